@@ -1,0 +1,35 @@
+"""The ``imaginenav`` command line (typer). Each command lives in its package's ``commands``
+module, which imports heavy libraries only inside the command body so ``--help`` stays fast."""
+
+from __future__ import annotations
+
+import typer
+
+from imaginenav_data import commands as data_commands
+from imaginenav_eval import commands as eval_commands
+
+app = typer.Typer(
+    help="ImagineNav++ toolkit: simulator, demonstrations, Where2Imagine datasets, training, evaluation.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+sim_app = typer.Typer(help="The grid-mesh simulator: look at houses, write episode files.", no_args_is_help=True)
+bench_app = typer.Typer(help="Benchmarks (speed is measured here, never in tests).", no_args_is_help=True)
+app.add_typer(sim_app, name="sim")
+app.add_typer(bench_app, name="bench")
+
+sim_app.command("show")(eval_commands.sim_show)
+sim_app.command("episodes")(eval_commands.sim_episodes)
+bench_app.command("sim")(eval_commands.bench_sim)
+app.command("collect-demos")(eval_commands.collect_demos)
+app.command("build-dataset")(data_commands.build_dataset)
+bench_app.command("dataset")(data_commands.bench_dataset)
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""imaginenav_eval: the grid-mesh simulator, demonstrators, agents, metrics and reports."""

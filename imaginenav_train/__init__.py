@@ -1,0 +1,1 @@
+"""imaginenav_train: Where2Imagine and PointNav models, training loops and checkpoints."""
