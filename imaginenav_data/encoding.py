@@ -1,0 +1,120 @@
+"""Frame encodings on disk: PNG RGB bytes, lossless float32 depth bytes, depth image files.
+
+RGB    PNG (8-bit, 3 channels, RGB order inside the file as PNG requires), written by OpenCV with
+       a fixed compression level, so the same pixels always give the same bytes.
+Depth  ``float32-le``: the raw little-endian float32 metres, row-major ``(H, W)``; lossless and
+       bit-exact. Parquet compresses the column (ZSTD).
+Depth files (Habitat-Web frames rendered elsewhere): ``.npy`` float32/float64 metres, or a
+       16-bit PNG in millimetres.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+DEPTH_ENCODING = "float32-le"
+PNG_LEVEL = 1  # fast, and PNG bytes barely shrink beyond it on rendered frames
+
+cv2.setNumThreads(1)  # one worker = one core; -j gives the parallelism
+
+
+class DecodeError(ValueError):
+    """An image or depth blob that cannot be decoded (the caller adds file/episode/frame)."""
+
+
+def encode_png_rgb(rgb: np.ndarray, level: int = PNG_LEVEL) -> bytes:
+    """uint8 ``(H, W, 3)`` RGB → PNG bytes."""
+    rgb = np.asarray(rgb)
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise DecodeError(f"expected uint8 (H, W, 3) RGB, got {rgb.dtype} {rgb.shape}")
+    ok, buf = cv2.imencode(".png", rgb[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, int(level)])
+    if not ok:  # pragma: no cover - OpenCV only fails on impossible shapes
+        raise DecodeError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def decode_png_rgb(data: bytes) -> np.ndarray:
+    """PNG (or JPEG) bytes → uint8 ``(H, W, 3)`` RGB. Grey images are expanded, alpha dropped."""
+    if not data:
+        raise DecodeError("empty image bytes")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise DecodeError("unreadable image (not a valid PNG/JPEG)")
+    return _to_rgb8(img)
+
+
+def _to_rgb8(img: np.ndarray) -> np.ndarray:
+    if img.dtype != np.uint8:
+        raise DecodeError(f"RGB image must be 8-bit, got {img.dtype}")
+    if img.ndim == 2:
+        return np.ascontiguousarray(np.repeat(img[:, :, None], 3, axis=2))
+    if img.shape[2] == 4:
+        img = img[:, :, :3]
+    if img.shape[2] != 3:
+        raise DecodeError(f"RGB image has {img.shape[2]} channels")
+    return np.ascontiguousarray(img[:, :, ::-1])
+
+
+def read_rgb_file(path) -> np.ndarray:
+    """An RGB image file (PNG/JPEG) → uint8 ``(H, W, 3)``."""
+    data = Path(path).read_bytes()
+    return decode_png_rgb(data)
+
+
+def encode_depth(depth: np.ndarray) -> bytes:
+    """float32 metres ``(H, W)`` → raw little-endian bytes (lossless)."""
+    return np.ascontiguousarray(depth, dtype="<f4").tobytes()
+
+
+def decode_depth(data: bytes, height: int, width: int) -> np.ndarray:
+    """Raw little-endian float32 bytes → float32 ``(H, W)`` metres (a writable copy)."""
+    n = int(height) * int(width)
+    if data is None or len(data) != 4 * n:
+        got = 0 if data is None else len(data)
+        raise DecodeError(f"depth blob has {got} bytes, expected {4 * n} for {height}x{width} float32")
+    return np.frombuffer(data, dtype="<f4").astype(np.float32).reshape(int(height), int(width))
+
+
+def read_depth_file(path, png_unit: str = "mm") -> np.ndarray:
+    """A depth file → float32 ``(H, W)`` metres.
+
+    ``.npy``: float metres (``(H, W)`` or ``(H, W, 1)``); ``.png``: 16-bit, ``png_unit`` (``mm``
+    default, or ``m`` for small synthetic files).
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".npy":
+        try:
+            arr = np.load(path, allow_pickle=False)
+        except Exception as exc:  # noqa: BLE001 - any parse failure is "unreadable"
+            raise DecodeError(f"unreadable depth .npy ({exc})") from None
+        if not np.issubdtype(arr.dtype, np.floating):
+            raise DecodeError(f"depth .npy must hold float metres, got {arr.dtype}")
+        arr = np.asarray(arr, dtype=np.float32)
+    elif suffix == ".png":
+        arr = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if arr is None:
+            raise DecodeError("unreadable depth PNG")
+        if arr.dtype != np.uint16:
+            raise DecodeError(f"depth PNG must be 16-bit (millimetres), got {arr.dtype}")
+        arr = arr.astype(np.float32) * (0.001 if png_unit == "mm" else 1.0)
+    else:
+        raise DecodeError(f"unknown depth file type {suffix!r} (use .npy or 16-bit .png)")
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[:, :, 0]
+    if arr.ndim != 2:
+        raise DecodeError(f"depth must be (H, W), got shape {arr.shape}")
+    return np.ascontiguousarray(arr)
+
+
+def resize_rgb(rgb: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
+    """Resize to ``size = (width, height)`` with INTER_AREA (no-op if ``None`` or same size)."""
+    if size is None:
+        return rgb
+    w, h = int(size[0]), int(size[1])
+    if rgb.shape[1] == w and rgb.shape[0] == h:
+        return rgb
+    return cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)

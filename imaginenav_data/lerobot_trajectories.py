@@ -1,0 +1,508 @@
+"""LeRobot v3.0 trajectory datasets (ours and foreign), written and read through lerobot's LeRobotDataset.
+
+Our layout (``open_trajectory_writer(..., format="lerobot")``), a normal LeRobot v3.0 dataset root:
+
+    observation.images.rgb    image (H, W, 3) uint8          (video with ``video=True``)
+    observation.images.depth  image (H, W, 1) float32 metres, info {"is_depth_map": True}
+    observation.state         float64 (3,) names [x, y, yaw]  floor-frame pose
+    action                    int64 (1,)                      action code after the frame
+    task                      goal text (schema.goal_text)
+    meta/imaginenav.json               {"format": "imaginenav-trajectories-lerobot/1", "keys": {...}, "meta": {...}}
+    meta/imaginenav_episodes.jsonl     one line per LeRobot episode_index: episode_id, scene_id,
+                                       goal, success, info, num_frames
+    card.json
+
+Image mode is lossless (RGB and depth come back bit-exact); video mode is lossy (RGB through the
+video codec, depth ~12-bit log-quantised by lerobot), so only image mode round-trips exactly.
+
+Foreign datasets: any local LeRobot dataset with an RGB camera, a depth camera and a pose state;
+see :class:`LeRobotKeys` for the key options. lerobot is imported lazily (it takes seconds).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from imaginenav_data import poses as _poses
+from imaginenav_data.errors import UserError
+from imaginenav_data.schema import NUM_ACTIONS, Episode, TrajectoryError, goal_text
+
+FORMAT_TAG = "imaginenav-trajectories-lerobot/1"
+RGB_KEY = "observation.images.rgb"
+DEPTH_KEY = "observation.images.depth"
+POSE_KEY = "observation.state"
+ACTION_KEY = "action"
+META_FILE = "imaginenav.json"
+EPISODES_FILE = "imaginenav_episodes.jsonl"
+DEFAULT_REPO_ID = "imaginenav/trajectories"
+POSE_LAYOUTS = ("xy_yaw", "habitat")
+
+
+# ------------------------------------------------------------------------------ lerobot import
+
+
+def import_lerobot():
+    """Import ``LeRobotDataset`` with the hub switched off and the datasets cache kept out of $HOME.
+
+    ``HF_HUB_OFFLINE`` defaults to 1 (we only ever read local folders) and ``HF_DATASETS_CACHE``,
+    when unset, points to a temporary folder of this process (datasets copies parquet files
+    into it as Arrow); both must be set before ``datasets``/``huggingface_hub`` are imported.
+    """
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    if "HF_DATASETS_CACHE" not in os.environ:
+        os.environ["HF_DATASETS_CACHE"] = tempfile.mkdtemp(prefix="imaginenav-hfds-")
+        import atexit
+        import shutil
+
+        atexit.register(shutil.rmtree, os.environ["HF_DATASETS_CACHE"], True)
+    # torchcodec without FFmpeg's shared libraries logs a long traceback, then falls back to PyAV.
+    logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    return LeRobotDataset
+
+
+def is_lerobot_root(path) -> bool:
+    return (Path(path) / "meta" / "info.json").is_file()
+
+
+def open_lerobot(root, *, depth_output_unit: str = "m"):
+    """Open a local LeRobot dataset read-only (``root=``, no hub)."""
+    root = Path(root)
+    if not is_lerobot_root(root):
+        raise UserError(f"{root}: not a LeRobot dataset (no meta/info.json)")
+    LeRobotDataset = import_lerobot()
+    try:
+        return LeRobotDataset(repo_id=f"local/{root.name}", root=root, depth_output_unit=depth_output_unit)
+    except Exception as exc:  # noqa: BLE001 - lerobot raises many types for broken folders
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise UserError(f"{root}: cannot open as a LeRobot dataset ({msg})") from None
+
+
+# ------------------------------------------------------------------------------------- writing
+
+
+def trajectory_features(height: int, width: int, video: bool) -> dict:
+    kind = "video" if video else "image"
+    return {
+        RGB_KEY: {"dtype": kind, "shape": (height, width, 3), "names": ["height", "width", "channels"]},
+        DEPTH_KEY: {
+            "dtype": kind,
+            "shape": (height, width, 1),
+            "names": ["height", "width", "channels"],
+            "info": {"is_depth_map": True},
+        },
+        POSE_KEY: {"dtype": "float64", "shape": (3,), "names": ["x", "y", "yaw"]},
+        ACTION_KEY: {"dtype": "int64", "shape": (1,), "names": ["action"]},
+    }
+
+
+class LeRobotTrajectoryWriter:
+    """Write :class:`Episode` objects into a new LeRobot dataset at ``root`` (which must not exist)."""
+
+    def __init__(self, root, *, fps: int = 10, video: bool = False, meta: dict | None = None, repo_id=None):
+        self.root = Path(root)
+        self.fps = int(fps)
+        self.video = bool(video)
+        self.meta = dict(meta or {})
+        self.repo_id = repo_id or self.meta.get("repo_id") or DEFAULT_REPO_ID
+        self._ds = None
+        self._size: tuple[int, int] | None = None
+        self._episodes: list[dict] = []
+        self.num_frames = 0
+
+    def _create(self, h: int, w: int):
+        LeRobotDataset = import_lerobot()
+        self._ds = LeRobotDataset.create(
+            repo_id=self.repo_id,
+            fps=self.fps,
+            features=trajectory_features(h, w, self.video),
+            root=self.root,
+            use_videos=self.video,
+        )
+        self._size = (h, w)
+
+    def write(self, episode: Episode) -> None:
+        episode.validate(source=str(self.root))
+        h, w = (int(s) for s in episode.rgb.shape[1:3])
+        if self._ds is None:
+            self._create(h, w)
+        elif (h, w) != self._size:
+            raise TrajectoryError(
+                f"{self.root}: episode {episode.episode_id!r}: image size {w}x{h} differs from the "
+                f"dataset's {self._size[1]}x{self._size[0]} (a LeRobot dataset has one size per camera)"
+            )
+        task = goal_text(episode.goal) if episode.goal else "navigate"
+        pose = np.asarray(episode.pose, np.float64)
+        for t in range(episode.num_frames):
+            self._ds.add_frame(
+                {
+                    RGB_KEY: episode.rgb[t],
+                    DEPTH_KEY: episode.depth[t][:, :, None].astype(np.float32, copy=False),
+                    POSE_KEY: pose[t],
+                    ACTION_KEY: np.array([int(episode.action[t])], np.int64),
+                    "task": task,
+                }
+            )
+        self._ds.save_episode()
+        self._episodes.append(
+            {
+                "episode_index": len(self._episodes),
+                "episode_id": episode.episode_id,
+                "scene_id": episode.scene_id,
+                "num_frames": episode.num_frames,
+                "goal": episode.goal,
+                "success": bool(episode.success),
+                "info": episode.info,
+            }
+        )
+        self.num_frames += episode.num_frames
+
+    @property
+    def episodes(self) -> list[dict]:
+        return list(self._episodes)
+
+    def close(self) -> None:
+        if self._ds is None:
+            raise UserError(f"{self.root}: no episodes were written (a LeRobot dataset needs at least one)")
+        self._ds.finalize()
+        _remove_empty_dirs(self.root / "images")
+        write_sidecars(self.root, FORMAT_TAG, self._episodes, keys={"rgb": RGB_KEY, "depth": DEPTH_KEY,
+                       "pose": POSE_KEY, "pose_layout": "xy_yaw", "action": ACTION_KEY}, meta=self.meta)
+
+    def abort(self) -> None:
+        if self._ds is not None and self._ds.has_pending_frames():
+            self._ds.clear_episode_buffer()
+
+
+def write_sidecars(root, tag: str, episodes: list[dict], *, keys: dict, meta: dict) -> None:
+    meta_dir = Path(root) / "meta"
+    meta_dir.mkdir(parents=True, exist_ok=True)
+    (meta_dir / META_FILE).write_text(
+        json.dumps({"format": tag, "keys": keys, "meta": meta}, indent=2, sort_keys=True, default=str) + "\n"
+    )
+    with open(meta_dir / EPISODES_FILE, "w") as f:
+        for ep in episodes:
+            f.write(json.dumps(ep, sort_keys=True) + "\n")
+
+
+def _remove_empty_dirs(path: Path) -> None:
+    if not path.is_dir():
+        return
+    for sub in sorted(path.rglob("*"), key=lambda p: len(p.parts), reverse=True):
+        if sub.is_dir() and not any(sub.iterdir()):
+            sub.rmdir()
+    if not any(path.iterdir()):
+        path.rmdir()
+
+
+# ------------------------------------------------------------------------------------- reading
+
+
+@dataclass(frozen=True)
+class LeRobotKeys:
+    """How to find an RGB-D + pose trajectory in a LeRobot dataset.
+
+    rgb_key      camera feature with RGB frames (default: ours, else ``observation.images.rgb``,
+                 else the first camera that is not a depth map)
+    depth_key    depth feature (default: ours, else the first feature flagged ``is_depth_map``,
+                 else the first camera whose name contains "depth"); a declared depth map is read
+                 in metres by lerobot; any other feature is read raw and scaled by ``depth_unit``
+    pose_key     state feature (default ``observation.state``)
+    pose_layout  ``xy_yaw``: state[0:3] = x, y, yaw (floor frame, radians);
+                 ``habitat``: state[0:7] = x, y, z, qx, qy, qz, qw (Habitat frame, y up)
+    depth_unit   ``m`` or ``mm``: unit of a depth feature that is not a declared depth map
+    scene_key    per-frame feature holding the scene id (its value at the episode's first frame);
+                 default: our sidecar, else ``episode_<index>`` (then each episode is its own scene)
+    action_key   discrete action feature (default ``action`` when it holds integer codes 0..5;
+                 otherwise actions are filled with STOP and info["action_source"] = "unavailable")
+    """
+
+    rgb_key: str | None = None
+    depth_key: str | None = None
+    pose_key: str | None = None
+    pose_layout: str = "xy_yaw"
+    depth_unit: str = "m"
+    scene_key: str | None = None
+    action_key: str | None = None
+
+
+@dataclass(frozen=True)
+class ResolvedKeys:
+    rgb: str
+    depth: str
+    depth_is_map: bool
+    pose: str
+    pose_layout: str
+    depth_scale: float
+    scene: str | None
+    action: str | None
+    ours: bool
+
+
+def read_sidecar(root) -> tuple[dict | None, list[dict] | None]:
+    meta_dir = Path(root) / "meta"
+    mf, ef = meta_dir / META_FILE, meta_dir / EPISODES_FILE
+    meta = json.loads(mf.read_text()) if mf.is_file() else None
+    eps = None
+    if ef.is_file():
+        eps = []
+        for lineno, line in enumerate(ef.read_text().splitlines(), 1):
+            if line.strip():
+                try:
+                    eps.append(json.loads(line))
+                except json.JSONDecodeError as exc:
+                    raise TrajectoryError(f"{ef}: line {lineno}: invalid JSON ({exc})") from None
+    return meta, eps
+
+
+def resolve_keys(root, features: dict, depth_keys: list[str], camera_keys: list[str], keys: LeRobotKeys) -> ResolvedKeys:
+    root = Path(root)
+    meta, _ = read_sidecar(root)
+    ours = bool(meta and str(meta.get("format", "")).startswith("imaginenav-trajectories-lerobot/"))
+    our_keys = (meta or {}).get("keys", {}) if ours else {}
+    available = ", ".join(sorted(features))
+
+    def need(key: str, what: str, option: str) -> str:
+        if key not in features:
+            raise TrajectoryError(f"{root}: missing key {key!r} ({what}; pass {option}); available: {available}")
+        return key
+
+    if keys.pose_layout not in POSE_LAYOUTS:
+        raise UserError(f"unknown --pose-layout {keys.pose_layout!r} (choose {', '.join(POSE_LAYOUTS)})")
+    if keys.depth_unit not in ("m", "mm"):
+        raise UserError(f"unknown --depth-unit {keys.depth_unit!r} (choose m or mm)")
+
+    rgb = keys.rgb_key or our_keys.get("rgb")
+    if rgb is None:
+        if RGB_KEY in features:
+            rgb = RGB_KEY
+        else:
+            cands = [k for k in camera_keys if k not in depth_keys and "depth" not in k.lower()]
+            if not cands:
+                raise TrajectoryError(f"{root}: no RGB camera found (pass --rgb-key); available: {available}")
+            rgb = cands[0]
+    need(rgb, "RGB camera", "--rgb-key")
+
+    depth = keys.depth_key or our_keys.get("depth")
+    if depth is None:
+        if depth_keys:
+            depth = depth_keys[0]
+        else:
+            cands = [k for k in features if "depth" in k.lower()]
+            if not cands:
+                raise TrajectoryError(f"{root}: no depth camera found (pass --depth-key); available: {available}")
+            depth = cands[0]
+    need(depth, "depth camera", "--depth-key")
+
+    pose = keys.pose_key or our_keys.get("pose") or POSE_KEY
+    need(pose, "pose/odometry state", "--pose-key")
+    layout = keys.pose_layout if (keys.pose_key or not ours) else our_keys.get("pose_layout", "xy_yaw")
+    shape = tuple(features[pose].get("shape") or ())
+    dim = int(np.prod(shape)) if shape else 1
+    want = 3 if layout == "xy_yaw" else 7
+    if dim < want:
+        raise TrajectoryError(f"{root}: pose key {pose!r} has {dim} values, pose layout {layout!r} needs {want}")
+
+    if keys.scene_key is not None:
+        need(keys.scene_key, "scene id", "--scene-key")
+
+    action = keys.action_key
+    if action is not None:
+        need(action, "discrete action", "--action-key")
+        if not _is_discrete(features[action]):
+            raise TrajectoryError(f"{root}: action key {action!r} is not a discrete (integer) feature")
+    elif ACTION_KEY in features and _is_discrete(features[ACTION_KEY]):
+        action = ACTION_KEY
+
+    return ResolvedKeys(
+        rgb=rgb,
+        depth=depth,
+        depth_is_map=depth in depth_keys,
+        pose=pose,
+        pose_layout=layout,
+        depth_scale=0.001 if (keys.depth_unit == "mm" and depth not in depth_keys) else 1.0,
+        scene=keys.scene_key,
+        action=action,
+        ours=ours,
+    )
+
+
+def _is_discrete(ft: dict) -> bool:
+    shape = tuple(ft.get("shape") or ())
+    return str(ft.get("dtype", "")).startswith(("int", "uint")) and int(np.prod(shape) if shape else 1) == 1
+
+
+class LeRobotSource:
+    """A LeRobot dataset opened for reading episodes one at a time (memory flat in episodes)."""
+
+    def __init__(self, root, keys: LeRobotKeys = LeRobotKeys()):
+        self.root = Path(root)
+        self.ds = open_lerobot(self.root, depth_output_unit="m")
+        meta = self.ds.meta
+        self.keys = resolve_keys(self.root, meta.features, list(meta.depth_keys), list(meta.camera_keys), keys)
+        _, self.sidecar = read_sidecar(self.root)
+        self._numeric = None
+        self.total_episodes = int(meta.total_episodes)
+        if self.keys.ours and self.sidecar is not None and len(self.sidecar) != self.total_episodes:
+            raise TrajectoryError(
+                f"{self.root / 'meta' / EPISODES_FILE}: lists {len(self.sidecar)} episodes, "
+                f"the dataset has {self.total_episodes}"
+            )
+
+    def _episode_row(self, i: int) -> dict:
+        return self.ds.meta.episodes[int(i)]
+
+    def _columns(self, a: int, b: int, cols: list[str]) -> dict:
+        if self._numeric is None:
+            self._numeric = self.ds.hf_dataset.with_format(None)
+        return self._numeric.select_columns(cols)[a:b]
+
+    def list_episodes(self) -> list[dict]:
+        out = []
+        for i in range(self.total_episodes):
+            row = self._episode_row(i)
+            a, b = int(row["dataset_from_index"]), int(row["dataset_to_index"])
+            side = self.sidecar[i] if (self.keys.ours and self.sidecar) else None
+            tasks = row.get("tasks") or []
+            if side is not None:
+                eid, scene = str(side["episode_id"]), str(side["scene_id"])
+                goal, success, info = side.get("goal") or {}, bool(side.get("success", False)), side.get("info") or {}
+            else:
+                eid = f"episode_{i}"
+                goal = {"type": "task", "text": str(tasks[0])} if tasks else {}
+                success, info = False, {"lerobot_episode_index": i}
+                scene = f"episode_{i}"
+            if self.keys.scene is not None:
+                vals = self._columns(a, min(b, a + 1), [self.keys.scene])[self.keys.scene]
+                scene = _scalar_str(vals[0]) if vals else scene
+            out.append(
+                dict(
+                    episode_index=i,
+                    episode_id=eid,
+                    scene_id=scene,
+                    num_frames=b - a,
+                    goal=goal,
+                    success=success,
+                    info=info,
+                    from_index=a,
+                    to_index=b,
+                )
+            )
+        return out
+
+    def read_episode(self, ep: dict) -> Episode:
+        root = self.root
+        a, b = int(ep["from_index"]), int(ep["to_index"])
+        where = f"{root}: episode {ep['episode_id']!r}"
+        n = b - a
+        if n <= 0:
+            raise TrajectoryError(f"{where}: empty episode (0 frames)")
+        k = self.keys
+        cols = ["frame_index", "episode_index", k.pose] + ([k.action] if k.action else [])
+        num = self._columns(a, b, cols)
+        if len(num["frame_index"]) != n:
+            raise TrajectoryError(f"{where}: mismatched lengths: {len(num['frame_index'])} rows, episode says {n}")
+        fidx = np.asarray(num["frame_index"], np.int64)
+        bad = np.nonzero(fidx != np.arange(n))[0]
+        if bad.size:
+            t = int(bad[0])
+            raise TrajectoryError(
+                f"{where}, frame {t}: non-monotonic frame indices (found frame_index {int(fidx[t])}, expected {t})"
+            )
+        state = np.asarray([np.asarray(s, np.float64).reshape(-1) for s in num[k.pose]], np.float64)
+        if k.pose_layout == "xy_yaw":
+            pose = state[:, :3].copy()
+        else:
+            finite = np.isfinite(state[:, :7]).all(axis=1)
+            pose = np.full((n, 3), np.nan)
+            if finite.any():
+                pose[finite] = _poses.habitat_to_floor(state[finite, 0:3], state[finite, 3:7])
+        badp = ~np.isfinite(pose).all(axis=1)
+        if badp.any():
+            raise TrajectoryError(f"{where}, frame {int(np.argmax(badp))}: pose is NaN or infinite")
+        info = dict(ep.get("info") or {})
+        if k.action:
+            action = np.asarray([int(np.asarray(v).reshape(-1)[0]) for v in num[k.action]], np.int64)
+            badact = (action < 0) | (action >= NUM_ACTIONS)
+            if badact.any():
+                t = int(np.argmax(badact))
+                raise TrajectoryError(f"{where}, frame {t}: unknown action code {int(action[t])}")
+        else:
+            action = np.zeros(n, np.int64)
+            info["action_source"] = "unavailable"
+        rgb = None
+        depth = None
+        for t in range(n):
+            try:
+                item = self.ds[a + t]
+            except Exception as exc:  # noqa: BLE001 - decoding errors of any kind
+                msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                raise TrajectoryError(f"{where}, frame {t}: unreadable frame ({msg})") from None
+            img = _to_rgb_uint8(item[k.rgb], f"{where}, frame {t}")
+            dep = _to_depth(item[k.depth], f"{where}, frame {t}") * np.float32(k.depth_scale)
+            if rgb is None:
+                rgb = np.empty((n, *img.shape), np.uint8)
+                depth = np.empty((n, *dep.shape), np.float32)
+            if img.shape != rgb.shape[1:] or dep.shape != depth.shape[1:]:
+                raise TrajectoryError(f"{where}, frame {t}: image size changes within the episode")
+            rgb[t] = img
+            depth[t] = dep
+        episode = Episode(
+            episode_id=str(ep["episode_id"]),
+            scene_id=str(ep["scene_id"]),
+            rgb=rgb,
+            depth=depth,
+            pose=pose,
+            action=action,
+            goal=dict(ep.get("goal") or {}),
+            success=bool(ep.get("success", False)),
+            info=info,
+        )
+        return episode.validate(source=str(root))
+
+
+def _scalar_str(v) -> str:
+    a = np.asarray(v)
+    if a.size == 1:
+        v = a.reshape(-1)[0].item() if a.dtype != object else a.reshape(-1)[0]
+    if isinstance(v, float) and v.is_integer():
+        v = int(v)
+    return str(v)
+
+
+def _to_rgb_uint8(x, where: str) -> np.ndarray:
+    """A camera frame from LeRobotDataset (torch CHW float in [0, 1] or uint8) → uint8 HWC."""
+    is_tensor = hasattr(x, "permute")
+    a = x.numpy() if is_tensor else np.asarray(x)
+    if a.ndim != 3:
+        raise TrajectoryError(f"{where}: RGB frame has shape {a.shape}, expected 3 dimensions")
+    if is_tensor:
+        a = np.moveaxis(a, 0, -1)  # lerobot returns channel-first tensors
+    if a.shape[-1] == 1:
+        a = np.repeat(a, 3, axis=-1)
+    if a.shape[-1] not in (3, 4):
+        raise TrajectoryError(f"{where}: RGB frame has {a.shape[-1]} channels")
+    a = a[..., :3]
+    if a.dtype != np.uint8:
+        a = np.clip(np.rint(a.astype(np.float32) * 255.0), 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(a)
+
+
+def _to_depth(x, where: str) -> np.ndarray:
+    a = x.numpy() if hasattr(x, "numpy") else np.asarray(x)
+    a = np.asarray(a, np.float32)
+    if a.ndim == 3 and a.shape[0] == 1:
+        a = a[0]
+    elif a.ndim == 3 and a.shape[-1] == 1:
+        a = a[..., 0]
+    if a.ndim != 2:
+        raise TrajectoryError(f"{where}: depth frame has shape {a.shape}, expected (H, W)")
+    return np.ascontiguousarray(a)

@@ -1,0 +1,237 @@
+"""A small gym-like navigation environment over a grid house (Habitat ObjectNav semantics).
+
+    env = NavEnv()                      # 128x128, HFOV 79, camera 0.88 m, 500 steps
+    obs = env.reset(episode)            # an Episode from imaginenav_eval.sim.episodes
+    obs, reward, done, info = env.step(MOVE_FORWARD)
+    views = env.panorama()              # 6 views, view i at heading + 60 deg * i (turning left)
+    frame = env.render_at((x, y, yaw), pitch=0.0)
+
+Observations: ``rgb`` uint8 (H, W, 3), ``depth`` float32 (H, W) metres (z-depth clipped to the
+sensor range), ``semantic`` int32 category index and ``instance`` int32 instance id maps,
+``pose`` (x, y, yaw) in the floor frame, ``gps`` = (lateral right, forward) metres relative to
+the episode start and ``compass`` = heading change since the start (+left, radians) — the same
+convention as Where2Imagine targets (:mod:`imaginenav_data.poses`); ``pitch`` radians;
+``objectgoal`` the goal's category index; ``instance_imagegoal`` (InsINav only) the goal image.
+
+Actions (Habitat's): STOP, MOVE_FORWARD 0.25 m, TURN_LEFT / TURN_RIGHT 30°, LOOK_UP / LOOK_DOWN
+30° (pitch kept within ±60°). Moving into an obstacle slides along it and counts a collision.
+An episode ends on STOP or after ``max_steps`` actions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from imaginenav_data.poses import relative_pose, wrap_angle
+from imaginenav_data.schema import ACTION_NAMES, LOOK_DOWN, LOOK_UP, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
+from imaginenav_eval.sim.house import House, generate_house, seed_from_scene_id
+
+
+@dataclasses.dataclass
+class SimConfig:
+    width: int = 128
+    height: int = 128
+    hfov_deg: float = 79.0
+    camera_height: float = 0.88
+    depth_range: tuple[float, float] = (0.5, 5.0)
+    forward_step: float = 0.25
+    turn_deg: float = 30.0
+    tilt_deg: float = 30.0
+    max_pitch_deg: float = 60.0
+    max_steps: int = 500
+    success_distance: float = 0.1  # to the goal's view points (which lie within 1 m of it)
+    pointnav_success_distance: float = 0.2  # Habitat's PointNav radius
+    outputs: tuple[str, ...] = ("rgb", "depth", "semantic")
+
+
+class HouseCache:
+    """Keeps a few recently used houses (and their renderers) alive between episodes."""
+
+    def __init__(self, size: int = 4):
+        self.size = size
+        self._houses: dict[int, House] = {}
+
+    def get(self, seed: int) -> House:
+        h = self._houses.pop(seed, None)
+        if h is None:
+            h = generate_house(seed)
+        self._houses[seed] = h
+        while len(self._houses) > self.size:
+            self._houses.pop(next(iter(self._houses)))
+        return h
+
+
+class NavEnv:
+    def __init__(self, config: SimConfig | None = None, render: bool = True, **overrides):
+        self.config = dataclasses.replace(config or SimConfig(), **overrides)
+        self.render_enabled = render
+        self._houses = HouseCache()
+        self._renderers: dict[int, object] = {}
+        self.house: House | None = None
+        self.episode = None
+        self.goal_field: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ set-up
+    def load_house(self, house_or_seed) -> House:
+        house = house_or_seed if isinstance(house_or_seed, House) else self._houses.get(int(house_or_seed))
+        self.house = house
+        return house
+
+    @property
+    def renderer(self):
+        from imaginenav_eval.sim.renderer import Renderer
+
+        key = self.house.seed
+        r = self._renderers.get(key)
+        if r is None:
+            for old in list(self._renderers):
+                if old != key:
+                    self._renderers.pop(old).close()
+            c = self.config
+            r = Renderer(self.house.mesh, width=c.width, height=c.height, hfov_deg=c.hfov_deg,
+                         camera_height=c.camera_height, depth_range=c.depth_range)
+            self._renderers[key] = r
+        return r
+
+    def close(self):
+        for r in self._renderers.values():
+            r.close()
+        self._renderers.clear()
+
+    # ------------------------------------------------------------------ episode
+    def reset(self, episode, start_pose=None):
+        """Start ``episode`` (from :mod:`imaginenav_eval.sim.episodes`); returns observations."""
+        from imaginenav_eval.sim.episodes import goal_distance_field
+
+        self.load_house(seed_from_scene_id(episode.scene_id))
+        self.episode = episode
+        pose = np.asarray(start_pose if start_pose is not None else episode.start_pose, np.float64)
+        self._check_pose(pose, "start pose")
+        self.pose = pose.copy()
+        self.start_pose = pose.copy()
+        self.pitch = 0.0
+        self.steps = 0
+        self.collisions = 0
+        self.path_length = 0.0
+        self.done = False
+        self.called_stop = False
+        self.goal_field = goal_distance_field(self.house, episode)
+        self.start_distance = float(episode.geodesic_distance)
+        self.trajectory = [self.pose.copy()]
+        self._last_dtg = self.distance_to_goal()
+        self._goal_image = None
+        return self.observe()
+
+    def _check_pose(self, pose, what):
+        if pose.shape != (3,) or not np.isfinite(pose).all():
+            raise ValueError(f"{self.house.scene_id}: {what} must be 3 finite numbers (x, y, yaw), got {pose.tolist()}")
+        x0, y0, x1, y1 = self.house.bounds
+        if not (x0 <= pose[0] <= x1 and y0 <= pose[1] <= y1):
+            raise ValueError(
+                f"{self.house.scene_id}: {what} ({pose[0]:.2f}, {pose[1]:.2f}) is outside the house "
+                f"bounds x∈[{x0:.1f}, {x1:.1f}], y∈[{y0:.1f}, {y1:.1f}]"
+            )
+
+    def distance_to_goal(self, pose=None) -> float:
+        p = self.pose if pose is None else pose
+        return self.house.navgrid.lookup(self.goal_field, p[0], p[1])
+
+    def step(self, action: int):
+        if self.done:
+            raise RuntimeError("episode is over: call reset() first")
+        action = int(action)
+        if not 0 <= action < len(ACTION_NAMES):
+            raise ValueError(f"unknown action {action}; valid: {dict(enumerate(ACTION_NAMES))}")
+        c = self.config
+        collided = False
+        self.steps += 1
+        if action == STOP:
+            self.called_stop = True
+            self.done = True
+        elif action == MOVE_FORWARD:
+            x, y, yaw = self.pose
+            nx, ny, collided = self.house.navgrid.try_move(x, y, c.forward_step * math.cos(yaw),
+                                                           c.forward_step * math.sin(yaw))
+            self.path_length += math.hypot(nx - x, ny - y)
+            self.pose = np.array([nx, ny, yaw])
+            self.collisions += int(collided)
+        elif action in (TURN_LEFT, TURN_RIGHT):
+            sign = 1.0 if action == TURN_LEFT else -1.0
+            self.pose = np.array([self.pose[0], self.pose[1], wrap_angle(self.pose[2] + sign * math.radians(c.turn_deg))])
+        elif action in (LOOK_UP, LOOK_DOWN):
+            sign = 1.0 if action == LOOK_UP else -1.0
+            lim = math.radians(c.max_pitch_deg)
+            self.pitch = float(np.clip(self.pitch + sign * math.radians(c.tilt_deg), -lim, lim))
+        self.trajectory.append(self.pose.copy())
+        if self.steps >= c.max_steps:
+            self.done = True
+        dtg = self.distance_to_goal()
+        success = bool(self.called_stop and dtg <= self.success_distance)
+        # Habitat-style shaped reward: progress on the geodesic, a slack penalty, a success bonus
+        progress = (self._last_dtg - dtg) if math.isfinite(dtg) and math.isfinite(self._last_dtg) else 0.0
+        reward = progress - 0.01 + (2.5 if success else 0.0)
+        self._last_dtg = dtg
+        info = {"collided": collided, "distance_to_goal": dtg, "steps": self.steps}
+        if self.done:
+            info["metrics"] = self.metrics()
+        return self.observe(), reward, self.done, info
+
+    def metrics(self) -> dict:
+        from imaginenav_eval.sim.metrics import episode_metrics
+
+        return episode_metrics(
+            called_stop=self.called_stop,
+            distance_to_goal=self.distance_to_goal(),
+            start_distance=self.start_distance,
+            path_length=self.path_length,
+            steps=self.steps,
+            collisions=self.collisions,
+            success_distance=self.success_distance,
+        )
+
+    @property
+    def success_distance(self) -> float:
+        c = self.config
+        return c.pointnav_success_distance if self.episode.task == "pointnav" else c.success_distance
+
+    # ------------------------------------------------------------------ sensing
+    def observe(self) -> dict:
+        obs = {}
+        if self.render_enabled:
+            obs.update(self.render_at(self.pose, self.pitch))
+        rel = relative_pose(self.start_pose, self.pose)
+        obs["pose"] = self.pose.copy()
+        obs["pitch"] = self.pitch
+        obs["gps"] = rel[:2].astype(np.float32)
+        obs["compass"] = np.float32(rel[2])
+        ep = self.episode
+        if ep is not None:
+            from imaginenav_eval.sim.objects import CATEGORY_INDEX
+
+            if ep.object_category is not None:
+                obs["objectgoal"] = CATEGORY_INDEX[ep.object_category]
+            if ep.task == "insinav" and self.render_enabled:
+                obs["instance_imagegoal"] = self.goal_image()
+        return obs
+
+    def goal_image(self) -> np.ndarray:
+        if self._goal_image is None:
+            ep = self.episode
+            self._goal_image = self.render_at(ep.goal_image_pose, 0.0, outputs=("rgb",))["rgb"]
+        return self._goal_image
+
+    def render_at(self, pose, pitch: float = 0.0, outputs=None) -> dict:
+        """Render at any pose (x, y, yaw) — not only the agent's (oracle imagination uses this)."""
+        pose = np.asarray(pose, np.float64)
+        self._check_pose(pose, "render pose")
+        return self.renderer.render(pose[0], pose[1], pose[2], pitch=pitch, outputs=outputs or self.config.outputs)
+
+    def panorama(self, pose=None, pitch: float = 0.0, outputs=None) -> dict:
+        """Six views at the agent's (or a given) position, view i at heading + 60°·i."""
+        pose = np.asarray(self.pose if pose is None else pose, np.float64)
+        self._check_pose(pose, "panorama pose")
+        return self.renderer.render_panorama(pose[0], pose[1], pose[2], pitch=pitch,
+                                             outputs=outputs or self.config.outputs)

@@ -1,0 +1,409 @@
+"""Navigation episodes: generation, and files modelled on Habitat's ObjectNav-v1 JSON.
+
+A file is ``{"episodes": [...], "generator_version": ..., "split": ...}`` (``.json`` or
+``.json.gz``). Each episode has Habitat's fields — ``episode_id``, ``scene_id``,
+``start_position`` ``[x, y, z]`` (y up, Habitat frame), ``start_rotation`` ``[x, y, z, w]``,
+``object_category``, ``goals`` (one per goal instance: ``object_id``, ``object_category``,
+``position``, ``view_points`` as ``{"agent_state": {"position", "rotation"}}``) and
+``info.geodesic_distance`` / ``info.euclidean_distance`` — plus ``task`` (``objectnav``,
+``insinav`` or ``pointnav``), ``goal_object_id`` and ``goal_image`` (camera pose of the
+instance's goal image) for InsINav, and ``goal_position`` for PointNav.
+
+The view points in a file are subsampled to a 0.25 m lattice to keep files small; the simulator
+measures distances to the full 5 cm view-point set of the goal objects, recomputed from the scene.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import gzip
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from imaginenav_data.errors import UserError
+from imaginenav_data.poses import floor_to_habitat, habitat_to_floor
+from imaginenav_eval.sim import GENERATOR_VERSION
+from imaginenav_eval.sim.house import House, scene_id_for_seed, seed_from_scene_id
+from imaginenav_eval.sim.objects import CATEGORY_INDEX, GOAL_CATEGORIES
+
+TASKS = ("objectnav", "insinav", "pointnav")
+
+
+@dataclasses.dataclass
+class NavEpisode:
+    episode_id: str
+    scene_id: str
+    task: str
+    start_pose: tuple[float, float, float]  # floor frame (x, y, yaw)
+    object_category: str | None
+    goal_object_ids: list[int]
+    geodesic_distance: float
+    euclidean_distance: float
+    goal_object_id: int | None = None  # InsINav: the one instance to find
+    goal_image_pose: tuple[float, float, float] | None = None  # InsINav goal image camera
+    goal_position: tuple[float, float] | None = None  # PointNav
+
+    @property
+    def seed(self) -> int:
+        return seed_from_scene_id(self.scene_id)
+
+    # ------------------------------------------------------------------ JSON
+    def to_json(self, house: House | None = None) -> dict:
+        pos, rot = floor_to_habitat(self.start_pose)
+        d = {
+            "episode_id": self.episode_id,
+            "scene_id": self.scene_id,
+            "task": self.task,
+            "start_position": _r(pos),
+            "start_rotation": _r(rot),
+            "object_category": self.object_category,
+            "goals": [],
+            "info": {
+                "geodesic_distance": round(self.geodesic_distance, 4),
+                "euclidean_distance": round(self.euclidean_distance, 4),
+            },
+        }
+        if house is not None and self.task != "pointnav":
+            d["goals"] = [_goal_json(house, house.object(i)) for i in self.goal_object_ids]
+        else:
+            d["goals"] = [{"object_id": i, "object_category": self.object_category} for i in self.goal_object_ids]
+        if self.task == "insinav":
+            gpos, grot = floor_to_habitat(self.goal_image_pose, height=0.88)
+            d["goal_object_id"] = self.goal_object_id
+            d["goal_image"] = {"position": _r(gpos), "rotation": _r(grot), "hfov": 79.0}
+        if self.task == "pointnav":
+            gp, _ = floor_to_habitat((*self.goal_position, 0.0))
+            d["goal_position"] = _r(gp)
+            d["goals"] = [{"position": _r(gp), "radius": None}]
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict, where: str) -> "NavEpisode":
+        def need(key, kind=None):
+            if key not in d:
+                raise UserError(f"{where}: missing field '{key}'")
+            v = d[key]
+            if kind is not None and not isinstance(v, kind):
+                raise UserError(f"{where}: field '{key}' must be {getattr(kind, '__name__', kind)}, got {type(v).__name__}")
+            return v
+
+        def vec(key, n):
+            v = need(key, list)
+            if len(v) != n or not all(isinstance(a, (int, float)) and math.isfinite(a) for a in v):
+                raise UserError(f"{where}: field '{key}' must be {n} finite numbers, got {v!r}")
+            return v
+
+        eid = str(need("episode_id"))
+        scene = need("scene_id", str)
+        try:
+            seed_from_scene_id(scene)
+        except ValueError as exc:
+            raise UserError(f"{where}: field 'scene_id': {exc}") from None
+        task = d.get("task", "objectnav")
+        if task not in TASKS:
+            raise UserError(f"{where}: field 'task' must be one of {TASKS}, got {task!r}")
+        pos = vec("start_position", 3)
+        rot = vec("start_rotation", 4)
+        if abs(np.linalg.norm(rot) - 1.0) > 1e-3:
+            raise UserError(f"{where}: field 'start_rotation' is not a unit quaternion: {rot!r}")
+        start = tuple(float(v) for v in habitat_to_floor(pos, rot))
+        info = need("info", dict)
+        if "geodesic_distance" not in info or not isinstance(info["geodesic_distance"], (int, float)):
+            raise UserError(f"{where}: field 'info.geodesic_distance' must be a number")
+        cat = d.get("object_category")
+        if task != "pointnav" and cat not in CATEGORY_INDEX:
+            raise UserError(f"{where}: field 'object_category' {cat!r} is not a known category")
+        goals = need("goals", list)
+        ids = []
+        for k, g in enumerate(goals):
+            if task == "pointnav":
+                break
+            if not isinstance(g, dict) or not isinstance(g.get("object_id"), int):
+                raise UserError(f"{where}: field 'goals[{k}].object_id' must be an integer")
+            ids.append(int(g["object_id"]))
+        if task != "pointnav" and not ids:
+            raise UserError(f"{where}: field 'goals' is empty")
+        ep = cls(eid, scene, task, start, cat, ids, float(info["geodesic_distance"]),
+                 float(info.get("euclidean_distance", math.nan)))
+        if task == "insinav":
+            ep.goal_object_id = int(need("goal_object_id", int))
+            gi = need("goal_image", dict)
+            if not isinstance(gi.get("position"), list) or not isinstance(gi.get("rotation"), list):
+                raise UserError(f"{where}: field 'goal_image' needs 'position' and 'rotation'")
+            ep.goal_image_pose = tuple(float(v) for v in habitat_to_floor(gi["position"], gi["rotation"]))
+        if task == "pointnav":
+            gp = vec("goal_position", 3)
+            ep.goal_position = (float(gp[0]), float(-gp[2]))
+        return ep
+
+
+def _r(v, nd=4):
+    return [round(float(a), nd) for a in np.asarray(v).ravel()]
+
+
+def _goal_json(house: House, obj) -> dict:
+    grid = house.navgrid
+    mask = object_view_points(house, obj.id)
+    rr, cc = np.nonzero(mask)
+    x, y = grid.cell_center(rr, cc)
+    # subsample to a 0.25 m lattice
+    key = np.stack([np.floor(x / 0.25), np.floor(y / 0.25)], 1)
+    _, first = np.unique(key, axis=0, return_index=True)
+    vps = []
+    for k in np.sort(first):
+        yaw = math.atan2(obj.center[1] - y[k], obj.center[0] - x[k])
+        p, q = floor_to_habitat((x[k], y[k], yaw))
+        vps.append({"agent_state": {"position": _r(p, 3), "rotation": _r(q)}})
+    cx, cy = obj.center
+    p, _ = floor_to_habitat((cx, cy, 0.0), height=obj.bbox[4] / 2)
+    return {"object_id": obj.id, "object_category": obj.category, "position": _r(p, 3),
+            "room": house.rooms[obj.room].type, "view_points": vps}
+
+
+# ------------------------------------------------------------------ distance fields
+
+
+def object_view_points(house: House, object_id: int) -> np.ndarray:
+    grid = house.navgrid
+    key = ("viewpoints", object_id)
+    m = grid._fields.get(key)
+    if m is None:
+        obj = house.object(object_id)
+        m = grid.view_point_mask(obj.bbox)
+        grid._fields[key] = m
+    return m
+
+
+def goal_distance_field(house: House, episode: NavEpisode) -> np.ndarray:
+    """Geodesic distance (m) from every cell to the episode's goal (view points or point)."""
+    grid = house.navgrid
+    if episode.task == "pointnav":
+        return grid.point_field(*episode.goal_position)
+    ids = (episode.goal_object_id,) if episode.task == "insinav" else tuple(sorted(episode.goal_object_ids))
+    key = ("goal", ids)
+    f = grid._fields.get(key)
+    if f is None:
+        mask = np.zeros(grid.shape, bool)
+        for i in ids:
+            mask |= object_view_points(house, i)
+        f = grid.distance_field(mask)
+        f.setflags(write=False)
+        grid._fields[key] = f
+    return f
+
+
+# ------------------------------------------------------------------ generation
+
+
+@dataclasses.dataclass
+class EpisodeRules:
+    min_geodesic: float = 1.0
+    max_geodesic: float = 30.0
+    min_ratio: float = 1.1  # geodesic / euclidean
+    keep_easy_probability: float = 0.1  # episodes below min_ratio are kept with this probability
+    same_room_keep_probability: float = 0.3  # goal in the start's room: kept with this probability
+    point_min: float = 1.0
+    point_max: float = 8.0
+    max_tries: int = 400
+
+
+def _goal_categories(house: House):
+    cats = []
+    for c in GOAL_CATEGORIES:
+        objs = house.objects_of(c)
+        if any(object_view_points(house, o.id)[house.navgrid.main_region()].any() for o in objs):
+            cats.append(c)
+    return cats
+
+
+def generate_episodes(house: House, n: int, seed: int, task: str = "objectnav", rules: EpisodeRules | None = None,
+                      id_prefix: str = "") -> list[NavEpisode]:
+    """Up to ``n`` solvable episodes in ``house`` (fewer if the house cannot hold them)."""
+    if task not in TASKS:
+        raise UserError(f"unknown task {task!r}; choose one of {TASKS}")
+    rules = rules or EpisodeRules()
+    rng = np.random.default_rng([int(seed), house.seed, TASKS.index(task)])
+    grid = house.navgrid
+    main = grid.main_region()
+    out: list[NavEpisode] = []
+    if task == "objectnav":
+        cats = _goal_categories(house)
+        if not cats:
+            return out
+        order = [cats[i % len(cats)] for i in rng.permutation(max(n, len(cats)))][:n]
+        targets = [("cat", c) for c in order]
+    elif task == "insinav":
+        multi = [o for o in house.objects if o.is_goal_category and len(house.objects_of(o.category)) >= 2
+                 and object_view_points(house, o.id)[main].any()]
+        if not multi:
+            return out
+        targets = [("inst", multi[int(i) % len(multi)].id) for i in rng.permutation(max(n, len(multi)))[:n]]
+    else:
+        targets = [("point", None)] * n
+    for k, (kind, target) in enumerate(targets):
+        ep = None
+        for _ in range(rules.max_tries):
+            sx, sy = grid.sample_navigable(rng, 1, main)[0]
+            yaw = float(rng.uniform(-math.pi, math.pi))
+            if kind == "point":
+                gx, gy = grid.sample_navigable(rng, 1, main)[0]
+                geo = grid.geodesic_distance((sx, sy), (gx, gy))
+                euc = math.hypot(gx - sx, gy - sy)
+                if not (rules.point_min <= geo <= rules.point_max):
+                    continue
+                if geo / max(euc, 1e-6) < rules.min_ratio and rng.random() > rules.keep_easy_probability:
+                    continue
+                ep = NavEpisode("", house.scene_id, "pointnav", (sx, sy, yaw), None, [], geo, euc,
+                                goal_position=(float(gx), float(gy)))
+                break
+            if kind == "cat":
+                ids = [o.id for o in house.objects_of(target)]
+                probe = NavEpisode("", house.scene_id, "objectnav", (sx, sy, yaw), target, ids, 0.0, 0.0)
+            else:
+                obj = house.object(target)
+                ids = [o.id for o in house.objects_of(obj.category)]
+                probe = NavEpisode("", house.scene_id, "insinav", (sx, sy, yaw), obj.category, ids, 0.0, 0.0,
+                                   goal_object_id=obj.id)
+            field = goal_distance_field(house, probe)
+            geo = grid.lookup(field, sx, sy)
+            if not (rules.min_geodesic <= geo <= rules.max_geodesic):
+                continue
+            vp = np.zeros(grid.shape, bool)
+            for i in ([probe.goal_object_id] if kind == "inst" else ids):
+                vp |= object_view_points(house, i)
+            rr, cc = np.nonzero(vp)
+            vx, vy = grid.cell_center(rr, cc)
+            euc = float(np.min(np.hypot(vx - sx, vy - sy)))
+            if geo / max(euc, 1e-6) < rules.min_ratio and rng.random() > rules.keep_easy_probability:
+                continue
+            start_room = house.room_at(sx, sy)
+            goal_rooms = {house.object(i).room for i in ([probe.goal_object_id] if kind == "inst" else ids)}
+            if start_room in goal_rooms and rng.random() > rules.same_room_keep_probability:
+                continue
+            probe.geodesic_distance, probe.euclidean_distance = float(geo), euc
+            if kind == "inst":
+                probe.goal_image_pose = _goal_image_pose(house, probe.goal_object_id, rng)
+            ep = probe
+            break
+        if ep is not None:
+            ep.episode_id = f"{id_prefix}{house.seed}-{task}-{k}"
+            out.append(ep)
+    return out
+
+
+def _goal_image_pose(house: House, object_id: int, rng):
+    """A camera pose looking at the instance from one of its view points.
+
+    Chosen geometrically (no rendering, so episode files do not depend on the renderer): among
+    the view points 0.8-1.6 m from the object's centre, those whose line of sight to the centre
+    crosses no other furniture, then one at random.
+    """
+    grid = house.navgrid
+    obj = house.object(object_id)
+    mask = object_view_points(house, object_id) & grid.main_region()
+    rr, cc = np.nonzero(mask)
+    x, y = grid.cell_center(rr, cc)
+    cx, cy = obj.center
+    dist = np.hypot(x - cx, y - cy)
+    half = 0.5 * max(obj.bbox[2] - obj.bbox[0], obj.bbox[3] - obj.bbox[1])
+    good = (dist >= 0.8 + half * 0.5) & (dist <= 1.6 + half)
+    idx = np.nonzero(good)[0] if good.any() else np.argsort(-dist)[:10]
+    others = np.zeros(grid.shape, bool)
+    for o in house.objects:
+        if o.id != object_id and o.id != obj.support and o.support != object_id:
+            x0, y0, x1, y1, _ = o.bbox
+            r0, c0 = grid.to_cell(x0, y0)
+            r1, c1 = grid.to_cell(x1, y1)
+            others[max(int(r0), 0):int(r1) + 1, max(int(c0), 0):int(c1) + 1] = True
+    t = np.linspace(0.0, 1.0, 40)[None, :]
+    sx = x[idx, None] + t * (cx - x[idx, None])
+    sy = y[idx, None] + t * (cy - y[idx, None])
+    sr, sc = grid.to_cell(sx, sy)
+    ok = grid.in_bounds(sr, sc)
+    hit = np.zeros(sr.shape, bool)
+    hit[ok] = others[sr[ok], sc[ok]] | grid.walls[sr[ok], sc[ok]]
+    clear = idx[~hit.any(axis=1)]
+    pool = clear if len(clear) else idx
+    k = int(pool[int(rng.integers(len(pool)))])
+    return (float(x[k]), float(y[k]), math.atan2(cy - y[k], cx - x[k]))
+
+
+# ------------------------------------------------------------------ files
+
+
+def save_episodes(path, episodes: list[NavEpisode], houses: dict[int, House] | None = None, **header) -> Path:
+    from imaginenav_data.cards import atomic_output_file
+
+    path = Path(path)
+    houses = houses or {}
+    body = {
+        "generator_version": GENERATOR_VERSION,
+        **header,
+        "category_to_task_category_id": {c: i for i, c in enumerate(GOAL_CATEGORIES)},
+        "episodes": [e.to_json(houses.get(e.seed)) for e in episodes],
+    }
+    data = json.dumps(body, separators=(",", ":")).encode()
+    with atomic_output_file(path) as tmp:
+        if path.name.endswith(".gz"):
+            with open(tmp, "wb") as fh, gzip.GzipFile(fileobj=fh, mode="wb", mtime=0) as gz:
+                gz.write(data)
+        else:
+            tmp.write_bytes(data)
+    return path
+
+
+def load_episodes(path, check_version: bool = True) -> list[NavEpisode]:
+    """Read an episode file; any problem raises UserError naming the file, episode and field."""
+    path = Path(path)
+    if not path.exists():
+        raise UserError(f"{path}: no such episode file")
+    try:
+        raw = path.read_bytes()
+        if raw[:2] == b"\x1f\x8b":
+            raw = gzip.decompress(raw)
+        body = json.loads(raw)
+    except (OSError, EOFError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise UserError(f"{path}: not a readable episode JSON file ({exc})") from None
+    if not isinstance(body, dict) or not isinstance(body.get("episodes"), list):
+        raise UserError(f"{path}: missing field 'episodes' (a list)")
+    version = body.get("generator_version")
+    if check_version and version is not None and version != GENERATOR_VERSION:
+        raise UserError(
+            f"{path}: field 'generator_version' is {version!r} but this simulator is {GENERATOR_VERSION!r}; "
+            "regenerate the episodes with `imaginenav sim episodes`"
+        )
+    eps = []
+    for i, d in enumerate(body["episodes"]):
+        eid = d.get("episode_id", "?") if isinstance(d, dict) else "?"
+        where = f"{path}: episode {i} ({eid})"
+        if not isinstance(d, dict):
+            raise UserError(f"{where}: not a JSON object")
+        eps.append(NavEpisode.from_json(d, where))
+    return eps
+
+
+def check_episode_in_house(ep: NavEpisode, house: House, where: str = "") -> None:
+    """Raise UserError if the episode's start or goals do not fit the regenerated house."""
+    x0, y0, x1, y1 = house.bounds
+    sx, sy, _ = ep.start_pose
+    if not (x0 <= sx <= x1 and y0 <= sy <= y1):
+        raise UserError(f"{where}episode {ep.episode_id}: field 'start_position' lies outside the house bounds")
+    ids = {o.id for o in house.objects}
+    for i in ep.goal_object_ids + ([ep.goal_object_id] if ep.goal_object_id else []):
+        if i not in ids:
+            raise UserError(f"{where}episode {ep.episode_id}: goal object {i} does not exist in {house.scene_id}")
+
+
+__all__ = [
+    "NavEpisode",
+    "EpisodeRules",
+    "generate_episodes",
+    "save_episodes",
+    "load_episodes",
+    "goal_distance_field",
+    "object_view_points",
+    "scene_id_for_seed",
+]
