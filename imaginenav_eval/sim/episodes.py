@@ -407,3 +407,24 @@ __all__ = [
     "object_view_points",
     "scene_id_for_seed",
 ]
+
+
+def generate_split_episodes(seeds, episodes_per_scene: dict[str, int], episode_seed: int, tasks=None,
+                            progress: bool = True) -> tuple[list[NavEpisode], dict[int, House], dict]:
+    """Episodes for many houses; returns (episodes, houses, per-task counts)."""
+    from tqdm import tqdm
+
+    from imaginenav_eval.sim.house import generate_house
+
+    tasks = [t for t in episodes_per_scene if (tasks is None or t in tasks)]
+    episodes: list[NavEpisode] = []
+    houses: dict[int, House] = {}
+    counts = {t: 0 for t in tasks}
+    for seed in tqdm(list(seeds), desc="episodes", unit="house", disable=not progress):
+        house = generate_house(seed)
+        houses[seed] = house
+        for t in tasks:
+            eps = generate_episodes(house, episodes_per_scene[t], seed=episode_seed, task=t)
+            counts[t] += len(eps)
+            episodes.extend(eps)
+    return episodes, houses, counts

@@ -209,8 +209,8 @@ def _split_rects(rng, width, height, n_target):
     base = [0.0, 0.0, width, height, False]
     long_is_x = width >= height
     long_len, short_len = (width, height) if long_is_x else (height, width)
-    if n_target >= 5 and short_len >= 2 * MIN_ROOM + 1.2 and rng.random() < 0.6:
-        hw = _r1(rng.uniform(1.2, 1.6))
+    hw = _r1(rng.uniform(1.2, 1.6))
+    if n_target >= 5 and short_len >= 2 * MIN_ROOM + hw and rng.random() < 0.6:
         pos = _r1(rng.uniform(MIN_ROOM, short_len - MIN_ROOM - hw))
         if long_is_x:
             rects += [[0, 0, width, pos, False], [0, pos, width, pos + hw, True], [0, pos + hw, width, height, False]]

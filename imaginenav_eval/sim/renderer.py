@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import ctypes
 import math
 import os
 import struct
@@ -12,20 +11,31 @@ import numpy as np
 
 from .mesh import SceneMesh
 
-__all__ = ["Renderer", "LIGHT_DIRECTION", "PANORAMA_VIEWS"]
+__all__ = ["Renderer", "PANORAMA_VIEWS", "OUTPUTS"]
 
 PANORAMA_VIEWS = 6
-# Directional light (world frame, pointing towards the light) and the wrap-around Lambert term
-# shade = AMBIENT + DIFFUSE * (0.5 + 0.5 * n.L): every axis-aligned face direction gets its own
-# brightness, and ceilings (n = -z) stay visible.
+OUTPUTS = ("rgb", "depth", "raw_depth", "semantic", "instance")
+
+# Lighting, baked per vertex: shade = AMBIENT + DIFFUSE * (0.5 + 0.5 * n.L) ("wrapped" Lambert)
+# with L pointing towards a fixed directional light. Each of the six axis directions gets its own
+# brightness (floor 0.96, +x 0.84, +y 0.78, -y 0.62, -x 0.56, ceiling 0.44).
 LIGHT_DIRECTION = (0.45, 0.25, 0.86)
 AMBIENT = 0.40
 DIFFUSE = 0.60
-NEAR_PLANE = 0.01
-FAR_PLANE = 200.0
 
-_GL_COLOR = 0x1800
-_GL_DEPTH = 0x1801
+NEAR_PLANE = 0.01  # metres; geometry nearer than this is clipped away
+FAR_PLANE = 200.0
+# Front-to-back draw order: triangles are pre-sorted by distance from the centre of each floor
+# cell of this size (metres), so that early depth testing skips most hidden fragments.
+SORT_CELL = 1.0
+SORT_MAX_BYTES = 32 << 20  # the cell size grows for huge scenes to keep the index buffer small
+
+_VERTEX_DTYPE = np.dtype(
+    [("position", "<f4", 3), ("uv", "<f4", 2), ("shade", "<f4"),
+     ("layer", "<i4"), ("instance", "<i4"), ("category", "<i4")]
+)
+_VERTEX_FORMAT = ("3f 2f 1f 1i 1i 1i", "in_position", "in_uv", "in_shade", "in_layer",
+                  "in_instance", "in_category")
 
 _VERTEX_SHADER = """
 #version 330
@@ -44,7 +54,7 @@ flat out int v_instance;
 flat out int v_category;
 void main() {
     gl_Position = u_clip_from_world * vec4(in_position, 1.0);
-    v_depth = gl_Position.w;  // z-depth: distance along the optical axis
+    v_depth = gl_Position.w;  // clip w of a perspective projection = distance along the optical axis
     v_uv = in_uv;
     v_shade = in_shade;
     v_layer = in_layer;
@@ -67,95 +77,161 @@ layout(location = 1) out float f_depth;
 layout(location = 2) out int f_instance;
 layout(location = 3) out int f_category;
 void main() {
-    vec3 albedo = texture(u_textures, vec3(v_uv, float(v_layer))).rgb;
-    f_color = vec4(albedo * v_shade, 1.0);
+    f_color = vec4(texture(u_textures, vec3(v_uv, float(v_layer))).rgb * v_shade, 1.0);
     f_depth = v_depth;
     f_instance = v_instance;
     f_category = v_category;
 }
 """
 
-# One GL context per (process, thread), shared by all renderers created there. Keyed by the pid
-# so that a forked child never uses its parent's context.
+# One GL context per (process, thread), shared by every renderer used there: a forked child or
+# another thread makes its own. Contexts inherited through fork are kept referenced but never
+# touched again (releasing them in the child could disturb the parent's driver state).
 _CONTEXTS: dict = {}
+_INHERITED: list = []
 _CONTEXTS_LOCK = threading.Lock()
 
 
 def _create_context(backend: str):
-    os.environ.setdefault("LP_NUM_THREADS", "0")  # llvmpipe's worker threads only slow 128x128 frames
-    try:
-        import moderngl
-    except ImportError as e:  # pragma: no cover - moderngl is a declared dependency
-        raise RuntimeError(f"the renderer needs moderngl and glcontext (pip install moderngl): {e}")
+    # llvmpipe's worker threads only slow down frames this small; one process per core instead.
+    os.environ.setdefault("LP_NUM_THREADS", "0")
+    import moderngl
+
     attempts = []
     if backend in ("auto", "egl"):
         device = int(os.environ.get("IMAGINENAV_EGL_DEVICE", "0"))
-        attempts.append(("egl", dict(backend="egl", device_index=device)))
+        attempts.append(("egl", {"backend": "egl", "device_index": device}))
     if backend == "auto":
-        attempts.append(("default", {}))
+        attempts.append(("platform default", {}))
     elif backend != "egl":
-        attempts.append((backend, dict(backend=backend)))
+        attempts.append((backend, {"backend": backend}))
     errors = []
     for name, settings in attempts:
         try:
             return moderngl.create_context(standalone=True, require=330, **settings)
-        except Exception as e:  # glcontext raises bare Exceptions
-            errors.append(f"{name}: {str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__}")
+        except Exception as e:  # glcontext raises plain Exception
+            message = " ".join(str(e).split()) or type(e).__name__
+            errors.append(f"{name}: {message}")
     raise RuntimeError(
-        "cannot create a headless OpenGL 3.3 context ("
-        + "; ".join(errors)
-        + "); install EGL and Mesa's drivers (Debian/Ubuntu: apt-get install libegl1 libgl1-mesa-dri)"
-        " or a GPU driver with EGL"
+        "cannot create a headless OpenGL 3.3 context (" + "; ".join(errors) + "); install EGL "
+        "and Mesa's drivers (Debian/Ubuntu: apt-get install libegl1 libgl1-mesa-dri) or a GPU "
+        "driver with EGL"
     )
 
 
 def _shared_context(backend: str):
-    key = (os.getpid(), threading.get_ident(), backend)
+    pid = os.getpid()
+    key = (pid, threading.get_ident(), backend)
     with _CONTEXTS_LOCK:
         ctx = _CONTEXTS.get(key)
         if ctx is None:
-            pid = os.getpid()
             for k in [k for k in _CONTEXTS if k[0] != pid]:
-                del _CONTEXTS[k]  # inherited through fork: abandon, never touch it here
+                _INHERITED.append(_CONTEXTS.pop(k))
             ctx = _CONTEXTS[key] = _create_context(backend)
         return ctx
 
 
-class _ClearBuffers:
-    """glClearBuffer* through the context's own entry points (moderngl's clear is float-only)."""
-
-    def __init__(self):
-        egl = ctypes.CDLL("libEGL.so.1")
-        egl.eglGetProcAddress.restype = ctypes.c_void_p
-        egl.eglGetProcAddress.argtypes = [ctypes.c_char_p]
-        fv = egl.eglGetProcAddress(b"glClearBufferfv")
-        iv = egl.eglGetProcAddress(b"glClearBufferiv")
-        if not fv or not iv:
-            raise RuntimeError("glClearBuffer* not found")
-        self.fv = ctypes.CFUNCTYPE(None, ctypes.c_uint, ctypes.c_int, ctypes.POINTER(ctypes.c_float))(fv)
-        self.iv = ctypes.CFUNCTYPE(None, ctypes.c_uint, ctypes.c_int, ctypes.POINTER(ctypes.c_int))(iv)
-
-
-def _camera_basis(yaw: float, pitch: float):
+def _camera_axes(yaw: float, pitch: float):
+    """(forward, right, up) unit vectors in the world frame (z up, yaw CCW from +x, pitch up)."""
     cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
-    forward = (cy * cp, sy * cp, sp)
-    right = (sy, -cy, 0.0)
-    up = (-cy * sp, -sy * sp, cp)
-    return forward, right, up
+    return (cy * cp, sy * cp, sp), (sy, -cy, 0.0), (-cy * sp, -sy * sp, cp)
 
 
-def _dot(a, b):
+def _dot(a, b) -> float:
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
-class Renderer:
-    """Renders a :class:`SceneMesh` from floor poses; see :meth:`render` for the outputs.
+class _Target:
+    """One set of render targets: colour, linear depth, instance and category, plus a z-buffer."""
 
-    The camera sits ``camera_height`` metres above the floor at ``(x, y)``, looks along
-    ``(cos yaw, sin yaw)`` tilted up by ``pitch`` radians. Images have row 0 at the top and
-    column 0 at the left; the horizontal field of view is ``hfov_deg`` and pixels are square.
-    The GL context is created lazily in the rendering process and thread (one shared per
-    process and thread; a forked child makes its own).
+    def __init__(self, ctx, width: int, height: int):
+        size = (width, height)
+        self.color = ctx.renderbuffer(size, 4)
+        self.depth = ctx.renderbuffer(size, 1, dtype="f4")
+        self.instance = ctx.renderbuffer(size, 1, dtype="i4")
+        self.category = ctx.renderbuffer(size, 1, dtype="i4")
+        self.zbuffer = ctx.depth_renderbuffer(size)
+        self.fbo = ctx.framebuffer([self.color, self.depth, self.instance, self.category], self.zbuffer)
+        # moderngl's clear writes one value to every attachment: clear the linear depth (to
+        # +inf, "nothing hit") through a framebuffer of its own and the rest to zero (0.0 has
+        # the bit pattern of integer 0, so the id targets read back 0).
+        self.fbo_depth = ctx.framebuffer([self.depth])
+        self.fbo_rest = ctx.framebuffer([self.color, self.instance, self.category], self.zbuffer)
+
+    def clear(self) -> None:
+        self.fbo_depth.clear(math.inf)
+        self.fbo_rest.clear(0.0, 0.0, 0.0, 1.0, depth=1.0)
+        self.fbo.use()
+
+    def release(self) -> None:
+        for obj in (self.fbo, self.fbo_depth, self.fbo_rest, self.color, self.depth,
+                    self.instance, self.category, self.zbuffer):
+            obj.release()
+
+
+class _Scene:
+    """The GL objects of one renderer inside the shared context of its process and thread."""
+
+    def __init__(self, ctx, renderer: "Renderer"):
+        import moderngl
+
+        self.ctx = ctx
+        self.key = (os.getpid(), threading.get_ident())
+        self.flags = moderngl.DEPTH_TEST | moderngl.CULL_FACE
+        self.program = ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
+        self.clip_uniform = self.program["u_clip_from_world"]
+        self.program["u_textures"].value = 0
+        vertices, indices = renderer._vertices, renderer._indices
+        self.vbo = ctx.buffer(vertices.tobytes() if len(vertices) else bytes(_VERTEX_DTYPE.itemsize))
+        self.ibo = ctx.buffer(indices.tobytes() if indices.size else bytes(4))
+        self.vao = ctx.vertex_array(self.program, [(self.vbo, *_VERTEX_FORMAT)],
+                                    index_buffer=self.ibo, index_element_size=4)
+        textures = np.ascontiguousarray(renderer.mesh.textures, dtype=np.uint8)
+        if len(textures) == 0:  # a mesh without materials: one white layer
+            textures = np.full((1, 1, 1, 3), 255, np.uint8)
+        n_layers, size = textures.shape[0], textures.shape[1]
+        # v = 0 is the bottom row of the image, as in trimesh/OpenGL (and so in the .glb export)
+        self.textures = ctx.texture_array((size, size, n_layers), 3, textures[:, ::-1].tobytes())
+        self.textures.repeat_x = self.textures.repeat_y = True
+        self.textures.build_mipmaps()
+        self.textures.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+        self.targets = [_Target(ctx, renderer.width, renderer.height)]
+
+    def panorama_targets(self, width, height):
+        while len(self.targets) < PANORAMA_VIEWS:
+            self.targets.append(_Target(self.ctx, width, height))
+        return self.targets
+
+    def begin(self) -> None:
+        """Set the context state this renderer needs (another renderer may have changed it)."""
+        ctx = self.ctx
+        ctx.enable_only(self.flags)
+        ctx.front_face = "cw"  # clip y is flipped (row 0 on top), which mirrors the winding
+        ctx.cull_face = "back"
+        ctx.depth_func = "<"
+        self.textures.use(0)
+
+    def draw(self, target: _Target, clip_from_world: bytes, first: int, count: int) -> None:
+        target.clear()
+        self.clip_uniform.write(clip_from_world)
+        if count:
+            self.vao.render(vertices=count, first=first)
+
+    def release(self) -> None:
+        for target in self.targets:
+            target.release()
+        for obj in (self.vao, self.ibo, self.vbo, self.textures, self.program):
+            obj.release()
+
+
+class Renderer:
+    """Renders a :class:`SceneMesh` from floor poses (see :meth:`render` for the outputs).
+
+    The camera sits ``camera_height`` metres above the floor at ``(x, y)`` and looks along
+    ``(cos yaw, sin yaw)``, tilted up by ``pitch`` radians. Images have row 0 at the top and
+    column 0 at the left; ``hfov_deg`` is the horizontal field of view and pixels are square.
+    The OpenGL context is made lazily by the first call that needs it, in the calling process
+    and thread (EGL: the GPU where EGL finds one, else Mesa's llvmpipe on the CPU).
     """
 
     def __init__(
@@ -175,6 +251,9 @@ class Renderer:
         lo, hi = float(depth_range[0]), float(depth_range[1])
         if not 0.0 <= lo < hi:
             raise ValueError("depth_range must be (min, max) with 0 <= min < max")
+        textures = np.asarray(mesh.textures)
+        if textures.ndim != 4 or textures.shape[1] != textures.shape[2] or textures.shape[3] != 3:
+            raise ValueError("SceneMesh.textures must be a (L, S, S, 3) uint8 array")
         self.mesh = mesh
         self.width = int(width)
         self.height = int(height)
@@ -182,115 +261,55 @@ class Renderer:
         self.camera_height = float(camera_height)
         self.depth_range = (lo, hi)
         self.backend = backend
-        tan_h = math.tan(math.radians(self.hfov_deg) / 2.0)
-        self._sx = 1.0 / tan_h
-        self._sy = self.width / (self.height * tan_h)
-        self.vfov_deg = math.degrees(2.0 * math.atan(tan_h * self.height / self.width))
-        self._vertices = self._vertex_array(mesh)
-        self._gl = None
-        self._gl_key = None
+        tan_half_h = math.tan(math.radians(self.hfov_deg) / 2.0)
+        tan_half_v = tan_half_h * self.height / self.width
+        self.vfov_deg = math.degrees(2.0 * math.atan(tan_half_v))
+        self._scale_x = 1.0 / tan_half_h
+        self._scale_y = 1.0 / tan_half_v
+        self._vertices = _vertex_array(mesh)
+        self._indices, self._cells = _sorted_indices(self._vertices, self.camera_height)
+        self._scene: _Scene | None = None
 
-    # -- scene upload -------------------------------------------------------------------------
+    # -- GL objects ---------------------------------------------------------------------------
 
-    @staticmethod
-    def _vertex_array(mesh: SceneMesh) -> np.ndarray:
-        """Interleaved vertices, triangles ordered objects, walls, then floor/ceiling (early-z)."""
-        n = len(mesh.positions)
-        if n % 3:
-            raise ValueError("SceneMesh.positions must hold whole triangles")
-        dtype = np.dtype([("pos", "<f4", 3), ("uv", "<f4", 2), ("shade", "<f4"),
-                          ("layer", "<i4"), ("instance", "<i4"), ("category", "<i4")])
-        v = np.zeros(n, dtype)
-        v["pos"] = mesh.positions
-        v["uv"] = mesh.uvs
-        light = np.asarray(LIGHT_DIRECTION, np.float64)
-        light /= np.linalg.norm(light)
-        normals = np.asarray(mesh.normals, np.float64)
-        norm = np.linalg.norm(normals, axis=1, keepdims=True)
-        normals = normals / np.where(norm > 0, norm, 1.0)
-        v["shade"] = AMBIENT + DIFFUSE * (0.5 + 0.5 * normals @ light)
-        v["layer"] = mesh.material
-        instance = np.asarray(mesh.instance, np.int64)
-        v["instance"] = instance
-        lut = mesh.instance_to_category()
-        if n and (instance.min() < 0 or instance.max() >= len(lut)):
-            raise ValueError("mesh instance ids must index SceneMesh.instances")
-        v["category"] = lut[instance] if n else 0
-        # sort key per triangle: 0 objects, 1 walls and other structure, 2 floor/ceiling
-        tri_inst = instance[0::3]
-        tri_nz = np.abs(normals[0::3, 2]) > 0.99
-        key = np.where(tri_inst > 0, 0, np.where(tri_nz, 2, 1))
-        order = np.argsort(key, kind="stable")
-        return v.reshape(-1, 3)[order].reshape(-1)
-
-    def _ensure_gl(self):
-        key = (os.getpid(), threading.get_ident())
-        if self._gl is not None and self._gl_key == key:
-            return self._gl
-        self._gl = None  # objects of another process/thread's context: abandon
-        ctx = _shared_context(self.backend)
-        import moderngl
-
-        gl = {"ctx": ctx}
-        prog = ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
-        gl["prog"] = prog
-        gl["clip"] = prog["u_clip_from_world"]
-        vbo = ctx.buffer(self._vertices.tobytes())
-        gl["vbo"] = vbo
-        gl["vao"] = ctx.vertex_array(
-            prog,
-            [(vbo, "3f 2f 1f 1i 1i 1i", "in_position", "in_uv", "in_shade", "in_layer",
-              "in_instance", "in_category")],
-            skip_errors=True,
-        )
-        gl["n_vertices"] = len(self._vertices)
-        textures = np.ascontiguousarray(self.mesh.textures, dtype=np.uint8)
-        if textures.ndim != 4 or textures.shape[1] != textures.shape[2] or textures.shape[3] != 3:
-            raise ValueError("SceneMesh.textures must be (L, S, S, 3) uint8")
-        n_layers, size = textures.shape[0], textures.shape[1]
-        # glTF / trimesh convention: v = 0 is the bottom row of the image
-        tex = ctx.texture_array((size, size, n_layers), 3, textures[:, ::-1].tobytes())
-        tex.repeat_x = tex.repeat_y = True
-        tex.build_mipmaps()
-        tex.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
-        gl["tex"] = tex
-        if "u_textures" in prog:
-            prog["u_textures"].value = 0
-        w, h = self.width, self.height
-        gl["rb"] = [
-            ctx.renderbuffer((w, h), 4),
-            ctx.renderbuffer((w, h), 1, dtype="f4"),
-            ctx.renderbuffer((w, h), 1, dtype="i4"),
-            ctx.renderbuffer((w, h), 1, dtype="i4"),
-        ]
-        gl["zb"] = ctx.depth_renderbuffer((w, h))
-        gl["fbo"] = ctx.framebuffer(gl["rb"], gl["zb"])
-        gl["clear"] = _ClearBuffers()
-        gl["c0f"] = (ctypes.c_float * 4)(0.0, 0.0, 0.0, 1.0)
-        gl["cinf"] = (ctypes.c_float * 4)(math.inf, 0.0, 0.0, 0.0)
-        gl["c0i"] = (ctypes.c_int * 4)(0, 0, 0, 0)
-        gl["c1f"] = (ctypes.c_float * 4)(1.0, 0.0, 0.0, 0.0)
-        self._gl = gl
-        self._gl_key = key
-        return gl
+    def _gl(self) -> _Scene:
+        scene = self._scene
+        if scene is not None and scene.key == (os.getpid(), threading.get_ident()):
+            return scene
+        # first use, or a forked child / another thread: the old objects belong to a context
+        # that is not current here, so they are dropped without a GL call
+        self._scene = None
+        self._scene = _Scene(_shared_context(self.backend), self)
+        return self._scene
 
     @property
     def device_info(self) -> str:
-        """The GL renderer string, e.g. ``llvmpipe (LLVM 15.0.6, 256 bits)`` or a GPU's name."""
-        ctx = self._ensure_gl()["ctx"]
-        return f"{ctx.info['GL_RENDERER']} ({ctx.info['GL_VERSION']})"
+        """The GL renderer and version strings, e.g. ``llvmpipe (LLVM 15.0.6, 256 bits) / 4.5 ...``."""
+        info = self._gl().ctx.info
+        return f"{info['GL_RENDERER']} / OpenGL {info['GL_VERSION']}"
+
+    def close(self) -> None:
+        """Release this renderer's GL objects; the shared context stays for other renderers."""
+        scene, self._scene = self._scene, None
+        if scene is not None and scene.key == (os.getpid(), threading.get_ident()):
+            scene.release()
+
+    def __enter__(self) -> "Renderer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     # -- rendering ----------------------------------------------------------------------------
 
-    def _clip_matrix(self, x, y, yaw, pitch, cam_h) -> bytes:
-        """Column-major clip-from-world matrix; clip y is flipped so that row 0 is the top."""
-        f, r, u = _camera_basis(yaw, pitch)
-        e = (x, y, cam_h)
-        n, fa = NEAR_PLANE, FAR_PLANE
-        a = -(fa + n) / (fa - n)
-        b = -2.0 * fa * n / (fa - n)
-        sx, sy = self._sx, self._sy
-        fe, re, ue = _dot(f, e), _dot(r, e), _dot(u, e)
+    def _clip_from_world(self, x: float, y: float, yaw: float, pitch: float, z: float) -> bytes:
+        """Column-major projection x view matrix. Clip y is negated so that row 0 is the top."""
+        f, r, u = _camera_axes(yaw, pitch)
+        eye = (x, y, z)
+        a = -(FAR_PLANE + NEAR_PLANE) / (FAR_PLANE - NEAR_PLANE)
+        b = -2.0 * FAR_PLANE * NEAR_PLANE / (FAR_PLANE - NEAR_PLANE)
+        sx, sy = self._scale_x, self._scale_y
+        fe, re, ue = _dot(f, eye), _dot(r, eye), _dot(u, eye)
         rows = (
             (sx * r[0], sx * r[1], sx * r[2], -sx * re),
             (-sy * u[0], -sy * u[1], -sy * u[2], sy * ue),
@@ -299,106 +318,160 @@ class Renderer:
         )
         return struct.pack("16f", *(rows[i][j] for j in range(4) for i in range(4)))
 
-    def _begin(self, gl):
-        ctx = gl["ctx"]
-        import moderngl
+    def _draw_range(self, x: float, y: float) -> tuple[int, int]:
+        """(first index, count) of the draw order pre-sorted for the floor cell holding (x, y)."""
+        x0, y0, cell, nx, ny, per_cell = self._cells
+        i = min(max(int((x - x0) / cell), 0), nx - 1)
+        j = min(max(int((y - y0) / cell), 0), ny - 1)
+        return (i * ny + j) * per_cell, per_cell
 
-        gl["fbo"].use()
-        ctx.enable_only(moderngl.DEPTH_TEST | moderngl.CULL_FACE)
-        ctx.front_face = "cw"  # clip y is flipped, so outward CCW faces arrive clockwise
-        ctx.cull_face = "back"
-        gl["tex"].use(0)
-
-    def _draw(self, gl, matrix: bytes):
-        clear = gl["clear"]
-        clear.fv(_GL_COLOR, 0, gl["c0f"])
-        clear.fv(_GL_COLOR, 1, gl["cinf"])
-        clear.iv(_GL_COLOR, 2, gl["c0i"])
-        clear.iv(_GL_COLOR, 3, gl["c0i"])
-        clear.fv(_GL_DEPTH, 0, gl["c1f"])
-        gl["clip"].write(matrix)
-        gl["vao"].render(vertices=gl["n_vertices"])
-
-    def _read(self, gl, outputs, out: dict, offset: int):
-        fbo = gl["fbo"]
-        wh = self.width * self.height
-        if "rgb" in out:
-            fbo.read_into(out["rgb"], components=3, attachment=0, dtype="f1", write_offset=3 * wh * offset)
-        if "depth" in out or "raw_depth" in out:
-            target = out.get("raw_depth", out.get("depth"))
-            fbo.read_into(target, components=1, attachment=1, dtype="f4", write_offset=4 * wh * offset)
-        if "instance" in out:
-            fbo.read_into(out["instance"], components=1, attachment=2, dtype="i4", write_offset=4 * wh * offset)
-            fbo.read_into(out["semantic"], components=1, attachment=3, dtype="i4", write_offset=4 * wh * offset)
-
-    def _allocate(self, outputs, lead=()):
-        h, w = self.height, self.width
-        out = {}
-        unknown = set(outputs) - {"rgb", "depth", "raw_depth", "semantic", "instance"}
+    def _allocate(self, outputs, lead=()) -> dict:
+        wanted = set(outputs)
+        unknown = wanted.difference(OUTPUTS)
         if unknown:
-            raise ValueError(f"unknown outputs {sorted(unknown)}")
-        if "rgb" in outputs:
-            out["rgb"] = np.empty(lead + (h, w, 3), np.uint8)
-        if "raw_depth" in outputs:
-            out["raw_depth"] = np.empty(lead + (h, w), np.float32)
-        elif "depth" in outputs:
-            out["depth"] = np.empty(lead + (h, w), np.float32)
-        if "semantic" in outputs or "instance" in outputs:
-            out["instance"] = np.empty(lead + (h, w), np.int32)
-            out["semantic"] = np.empty(lead + (h, w), np.int32)
+            raise ValueError(f"unknown outputs {sorted(unknown)}; choose from {OUTPUTS}")
+        shape = lead + (self.height, self.width)
+        out = {}
+        if "rgb" in wanted:
+            out["rgb"] = np.empty(shape + (3,), np.uint8)
+        if "depth" in wanted or "raw_depth" in wanted:
+            out["raw_depth"] = np.empty(shape, np.float32)
+        if "semantic" in wanted or "instance" in wanted:
+            out["instance"] = np.empty(shape, np.int32)
+            out["semantic"] = np.empty(shape, np.int32)
         return out
 
-    def _finish(self, out, outputs):
-        lo, hi = self.depth_range
-        if "raw_depth" in out and "depth" in outputs:
-            out["depth"] = np.clip(out["raw_depth"], lo, hi)
-        elif "depth" in out:
-            np.clip(out["depth"], lo, hi, out=out["depth"])
+    def _read(self, target: _Target, out: dict, view: int) -> None:
+        fbo, n = target.fbo, self.width * self.height
+        if "rgb" in out:
+            fbo.read_into(out["rgb"], components=3, attachment=0, write_offset=3 * n * view)
+        if "raw_depth" in out:
+            fbo.read_into(out["raw_depth"], components=1, attachment=1, dtype="f4",
+                          write_offset=4 * n * view)
+        if "instance" in out:
+            fbo.read_into(out["instance"], components=1, attachment=2, dtype="i4",
+                          write_offset=4 * n * view)
+            fbo.read_into(out["semantic"], components=1, attachment=3, dtype="i4",
+                          write_offset=4 * n * view)
+
+    def _finish(self, out: dict, outputs) -> dict:
+        if "raw_depth" in out:
+            lo, hi = self.depth_range
+            if "raw_depth" not in outputs:
+                raw = out.pop("raw_depth")
+                out["depth"] = np.clip(raw, lo, hi, out=raw)
+            elif "depth" in outputs:
+                out["depth"] = np.clip(out["raw_depth"], lo, hi)
         return out
 
-    def render(self, x, y, yaw, pitch=0.0, camera_height=None, outputs=("rgb", "depth", "semantic")) -> dict:
-        """One view. Returns the requested arrays (row 0 = top of the image):
+    def render(self, x, y, yaw, pitch=0.0, camera_height=None,
+               outputs=("rgb", "depth", "semantic")) -> dict:
+        """Render one view; returns a dict of freshly allocated arrays (row 0 = top):
 
-        ``rgb`` uint8 (H, W, 3); ``depth`` float32 (H, W) z-depth in metres clipped to
-        ``depth_range`` (no geometry counts as beyond the maximum); ``raw_depth`` the same
-        unclipped (``inf`` where nothing was hit); with ``semantic``: ``instance`` int32 (H, W)
-        mesh instance ids (0 = structure) and ``semantic`` int32 (H, W) category indices.
+        - ``rgb``: uint8 (H, W, 3);
+        - ``depth``: float32 (H, W) z-depth in metres (distance along the optical axis, like
+          Habitat's depth sensor) clipped to ``depth_range``; where nothing is hit it is the max;
+        - ``raw_depth``: float32 (H, W) unclipped z-depth, ``inf`` where nothing is hit;
+        - ``semantic`` (or ``instance``): both ``instance`` int32 (H, W), the mesh instance id
+          (0 = structure), and ``semantic`` int32 (H, W), its ``mesh.instance_to_category()``.
         """
-        gl = self._ensure_gl()
-        cam_h = self.camera_height if camera_height is None else float(camera_height)
+        scene = self._gl()
+        z = self.camera_height if camera_height is None else float(camera_height)
+        x, y = float(x), float(y)
         out = self._allocate(outputs)
-        self._begin(gl)
-        self._draw(gl, self._clip_matrix(float(x), float(y), float(yaw), float(pitch), cam_h))
-        self._read(gl, outputs, out, 0)
+        scene.begin()
+        first, count = self._draw_range(x, y)
+        target = scene.targets[0]
+        scene.draw(target, self._clip_from_world(x, y, float(yaw), float(pitch), z), first, count)
+        self._read(target, out, 0)
         return self._finish(out, outputs)
 
-    def render_panorama(self, x, y, yaw, pitch=0.0, camera_height=None, outputs=("rgb", "depth", "semantic")) -> dict:
+    def render_panorama(self, x, y, yaw, pitch=0.0, camera_height=None,
+                        outputs=("rgb", "depth", "semantic")) -> dict:
         """Six views at headings ``yaw + i * 60°`` (turning left); arrays get a leading axis of 6.
 
-        View ``i`` is bit-identical to ``render(x, y, yaw + i * pi / 3, pitch)``.
+        View ``i`` is bit-identical to ``render(x, y, yaw + i * pi / 3, pitch)``: every view is
+        drawn into its own framebuffer of the single-view size, and all are read back at the end.
         """
-        gl = self._ensure_gl()
-        cam_h = self.camera_height if camera_height is None else float(camera_height)
+        scene = self._gl()
+        z = self.camera_height if camera_height is None else float(camera_height)
         x, y, yaw, pitch = float(x), float(y), float(yaw), float(pitch)
         out = self._allocate(outputs, (PANORAMA_VIEWS,))
-        self._begin(gl)
-        for i in range(PANORAMA_VIEWS):
-            self._draw(gl, self._clip_matrix(x, y, yaw + i * math.pi / 3, pitch, cam_h))
-            self._read(gl, outputs, out, i)
+        scene.begin()
+        first, count = self._draw_range(x, y)
+        targets = scene.panorama_targets(self.width, self.height)
+        for i, target in enumerate(targets):
+            heading = yaw + i * math.pi / 3
+            scene.draw(target, self._clip_from_world(x, y, heading, pitch, z), first, count)
+        for i, target in enumerate(targets):
+            self._read(target, out, i)
         return self._finish(out, outputs)
 
-    def close(self) -> None:
-        """Release this renderer's GL objects (the shared context stays for other renderers)."""
-        gl, self._gl = self._gl, None
-        if gl is None or self._gl_key != (os.getpid(), threading.get_ident()):
-            return
-        for name in ("vao", "vbo", "prog", "tex", "fbo", "zb"):
-            gl[name].release()
-        for rb in gl["rb"]:
-            rb.release()
 
-    def __enter__(self):
-        return self
+def _vertex_array(mesh: SceneMesh) -> np.ndarray:
+    """Interleaved vertices with the lighting baked in and the category looked up per vertex."""
+    n = len(mesh.positions)
+    if n % 3:
+        raise ValueError("SceneMesh.positions must hold whole triangles (3 vertices each)")
+    v = np.zeros(n, _VERTEX_DTYPE)
+    if n == 0:
+        return v
+    instance = np.asarray(mesh.instance, np.int64)
+    lut = mesh.instance_to_category()
+    if instance.min() < 0 or instance.max() >= len(lut):
+        raise ValueError("mesh instance ids must index SceneMesh.instances")
+    layer = np.asarray(mesh.material, np.int64)
+    if layer.min() < 0 or layer.max() >= len(mesh.textures):
+        raise ValueError("mesh material ids must index SceneMesh.textures")
+    normals = np.asarray(mesh.normals, np.float64)
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    normals = normals / np.where(length > 0, length, 1.0)
+    light = np.asarray(LIGHT_DIRECTION, np.float64) / np.linalg.norm(LIGHT_DIRECTION)
+    v["position"] = mesh.positions
+    v["uv"] = mesh.uvs
+    v["shade"] = AMBIENT + DIFFUSE * (0.5 + 0.5 * normals @ light)
+    v["layer"] = layer
+    v["instance"] = instance
+    v["category"] = lut[instance]
+    return v
 
-    def __exit__(self, *exc):
-        self.close()
+
+def _sorted_indices(vertices: np.ndarray, camera_height: float):
+    """Index buffer with one draw order per floor cell, and the cell grid to pick it.
+
+    Objects and walls come nearest-first from the cell centre (distance to each triangle's
+    bounding box), then the floor and ceiling (structure triangles facing ±z), which cover most
+    of the screen and are mostly hidden, so early depth testing rejects them cheaply.
+    Returns ``(indices uint32 (cells * per_cell,), (x0, y0, cell, nx, ny, per_cell))``.
+    """
+    n_tri = len(vertices) // 3
+    if n_tri == 0:
+        return np.zeros(0, np.uint32), (0.0, 0.0, 1.0, 1, 1, 0)
+    corners = vertices["position"].reshape(n_tri, 3, 3).astype(np.float64)
+    lo, hi = corners.min(axis=1), corners.max(axis=1)
+    normal_z = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    normal_z = np.abs(normal_z[:, 2]) / np.maximum(np.linalg.norm(normal_z, axis=1), 1e-12)
+    background = (vertices["instance"][0::3] == 0) & (normal_z > 0.99)
+    front = np.flatnonzero(~background)
+    back = np.flatnonzero(background)
+
+    x0, y0 = lo[:, 0].min(), lo[:, 1].min()
+    extent = np.maximum(hi[:, :2].max(axis=0) - (x0, y0), 1e-6)
+    bytes_per_cell = 12 * n_tri
+    cell = max(SORT_CELL, math.sqrt(extent[0] * extent[1] * bytes_per_cell / SORT_MAX_BYTES))
+    nx, ny = (max(1, math.ceil(e / cell)) for e in extent)
+    cx = x0 + (np.arange(nx) + 0.5) * cell
+    cy = y0 + (np.arange(ny) + 0.5) * cell
+    centres = np.stack(np.meshgrid(cx, cy, indexing="ij"), axis=-1).reshape(-1, 2)
+
+    orders = np.empty((len(centres), n_tri), np.uint32)
+    orders[:, len(front):] = back
+    lo_f, hi_f = lo[front], hi[front]
+    for start in range(0, len(centres), 64):
+        c = np.concatenate([centres[start:start + 64],
+                            np.full((len(centres[start:start + 64]), 1), camera_height)], axis=1)
+        gap = np.maximum(lo_f[None] - c[:, None], 0.0) + np.maximum(c[:, None] - hi_f[None], 0.0)
+        dist = np.einsum("ctk,ctk->ct", gap, gap)
+        orders[start:start + 64, :len(front)] = front[np.argsort(dist, axis=1, kind="stable")]
+    indices = (orders[:, :, None] * 3 + np.arange(3, dtype=np.uint32)).reshape(-1)
+    return indices.astype(np.uint32), (float(x0), float(y0), float(cell), nx, ny, 3 * n_tri)

@@ -41,10 +41,18 @@ class ShortestPathFollower:
         turns = np.minimum(np.arange(self.n_headings), self.n_headings - np.arange(self.n_headings))
         best_val = np.min(vals)
         if not math.isfinite(best_val) or best_val >= here - 1e-6:
-            # no forward step helps (goal between lattice points, or boxed in): stop if close
-            if here <= self.stop_distance + self.step:
+            # no straight step helps (goal off the heading lattice, or a corner in the way):
+            # look at where each step really ends, sliding included
+            real = np.full(self.n_headings, np.inf)
+            for k in range(self.n_headings):
+                h = yaw + k * self.turn
+                nx, ny, _ = self.grid.try_move(x, y, self.step * math.cos(h), self.step * math.sin(h))
+                real[k] = self.grid.lookup(self.field, nx, ny)
+            if np.min(real) < here - 1e-3:
+                vals, best_val = real, float(np.min(real))
+            elif here <= self.stop_distance + self.step:
                 return STOP
-            if not math.isfinite(best_val):
+            else:
                 return TURN_LEFT
         score = vals + turns * 1e-4 + (vals > best_val + 0.02) * 1e3
         for k in np.argsort(score, kind="stable")[:4]:

@@ -1,0 +1,119 @@
+"""CLI commands of the simulator side (``sim show``, ``sim episodes``, ``bench sim``, ``collect-demos``).
+
+Module-level imports stay light (typer and the standard library) so ``imaginenav --help`` is fast.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+
+def sim_show(
+    seed: Annotated[int, typer.Option("--seed", help="House seed (any non-negative integer).")] = 0,
+    out: Annotated[Path, typer.Option("--out", help="Output folder (must not exist unless --overwrite).")] = Path("out/house"),
+    size: Annotated[int, typer.Option("--size", help="Image width and height in pixels.")] = 128,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output folder.")] = False,
+) -> None:
+    """Write pictures of one house: top-down map (rooms, objects), a 6-view panorama strip
+    (RGB, depth, semantic), RGB/depth/semantic samples looking down/level/up, the scene as .glb,
+    and house.json + card.json."""
+    from imaginenav_data.errors import UserError, cli_errors
+
+    with cli_errors():
+        if seed < 0:
+            raise UserError(f"--seed {seed}: house seeds are non-negative integers")
+        if not 16 <= size <= 2048:
+            raise UserError(f"--size {size}: choose 16..2048 pixels")
+        from imaginenav_eval.sim.show import show_house
+
+        card = show_house(seed, out, width=size, height=size, overwrite=overwrite)
+        typer.echo(f"{card['scene_id']}: {card['rooms']} rooms, {card['doors']} doors, {card['objects']} objects, "
+                   f"{card['triangles']} triangles -> {out}/ ({', '.join(card['files'])})")
+
+
+def sim_episodes(
+    out: Annotated[Path, typer.Option("--out", help="Episode file to write (.json or .json.gz).")],
+    split: Annotated[Optional[str], typer.Option("--split", help="Split name in datasets/ (grid-train, grid-val, grid-test) or a split JSON path.")] = None,
+    seeds: Annotated[Optional[str], typer.Option("--seeds", help="House seeds instead of the split's: A..B (inclusive), A, or A,B,C.")] = None,
+    task: Annotated[Optional[list[str]], typer.Option("--task", help="Only these tasks (objectnav, insinav, pointnav); default: the split's.")] = None,
+    per_scene: Annotated[Optional[int], typer.Option("--per-scene", help="Episodes per house and task (default: the split's, or 10).")] = None,
+    episode_seed: Annotated[Optional[int], typer.Option("--episode-seed", help="Seed of the episode sampler (default: the split's, or 0).")] = None,
+) -> None:
+    """Write ObjectNav / InsINav / PointNav episode files (Habitat ObjectNav-v1-like JSON).
+
+    With --split and no overrides, the episodes are checked against the checksum recorded in the
+    split file, so a change of the generator is reported instead of silently giving new episodes."""
+    from imaginenav_data.errors import UserError, cli_errors
+
+    with cli_errors():
+        from imaginenav_eval.sim import GENERATOR_VERSION
+        from imaginenav_eval.sim.episodes import TASKS, generate_split_episodes, save_episodes
+        from imaginenav_eval.splits import episodes_checksum, load_split, parse_seed_range
+
+        if split is None and seeds is None:
+            raise UserError("give --split NAME or --seeds A..B")
+        sp = load_split(split) if split else None
+        if sp is not None and sp.generator_version != GENERATOR_VERSION:
+            raise UserError(f"{sp.path}: field 'generator_version' is {sp.generator_version!r} but the simulator is "
+                            f"{GENERATOR_VERSION!r}")
+        house_seeds = parse_seed_range(seeds) if seeds else sp.seeds
+        eps_per = dict(sp.episodes_per_scene) if sp else {"objectnav": 10}
+        for t in task or []:
+            if t not in TASKS:
+                raise UserError(f"--task {t!r}: choose from {', '.join(TASKS)}")
+            eps_per.setdefault(t, 10)
+        if task:
+            eps_per = {t: eps_per[t] for t in task}
+        if per_scene is not None:
+            if per_scene <= 0:
+                raise UserError(f"--per-scene {per_scene}: must be positive")
+            eps_per = {t: per_scene for t in eps_per}
+        ep_seed = episode_seed if episode_seed is not None else (sp.episode_seed if sp else 0)
+        if not (str(out).endswith(".json") or str(out).endswith(".json.gz")):
+            raise UserError(f"{out}: episode files end in .json or .json.gz")
+        episodes, houses, counts = generate_split_episodes(house_seeds, eps_per, ep_seed)
+        dicts = [e.to_json(houses[e.seed]) for e in episodes]
+        exact_split = sp is not None and seeds is None and not task and per_scene is None and episode_seed is None
+        checksum = episodes_checksum(dicts)
+        if exact_split and sp.checksums.get("episodes") and sp.checksums["episodes"] != checksum:
+            raise UserError(f"{sp.path}: the generator now gives different episodes than the split recorded "
+                            f"(sha256 {checksum[:12]} != {sp.checksums['episodes'][:12]}); bump GENERATOR_VERSION")
+        save_episodes(out, episodes, houses, split=sp.name if sp else None, house_seeds=[min(house_seeds), max(house_seeds)],
+                      episode_seed=ep_seed, episodes_sha256=checksum)
+        per = ", ".join(f"{n} {t}" for t, n in counts.items())
+        typer.echo(f"{len(episodes)} episodes ({per}) in {len(house_seeds)} houses -> {out} (sha256 {checksum[:12]})")
+
+
+def bench_sim(
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
+    frames: Annotated[int, typer.Option("--frames", help="Single views to render.")] = 3000,
+    panoramas: Annotated[int, typer.Option("--panoramas", help="Six-view panoramas to render.")] = 500,
+    steps: Annotated[int, typer.Option("--steps", help="Agent steps (with rendering) to time.")] = 3000,
+    houses: Annotated[int, typer.Option("--houses", help="Houses to generate for the generation timing.")] = 20,
+    size: Annotated[int, typer.Option("--size", help="Image width and height.")] = 128,
+    seed: Annotated[int, typer.Option("--seed", help="House seed used for rendering and steps.")] = 0,
+    core: Annotated[Optional[int], typer.Option("--core", help="Pin to this CPU core (default: the first allowed).")] = None,
+) -> None:
+    """Measure the simulator on one core: frames/s for RGB+depth+semantic single views, 6-view
+    panoramas/s, agent steps/s, and house generation + navigation grid + distance fields per house."""
+    from imaginenav_data.errors import cli_errors
+
+    with cli_errors():
+        from imaginenav_eval.sim.bench import run_sim_bench
+
+        res = run_sim_bench(frames=frames, panoramas=panoramas, steps=steps, houses=houses, size=size, seed=seed,
+                            core=core)
+        if as_json:
+            typer.echo(json.dumps(res))
+        else:
+            for k, v in res.items():
+                typer.echo(f"{k:>28}: {v:.1f}" if isinstance(v, float) else f"{k:>28}: {v}")
+
+
+def collect_demos() -> None:
+    """Record demonstration trajectories in the simulator. (being written)"""
+    raise typer.Exit(2)

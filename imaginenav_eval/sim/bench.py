@@ -1,0 +1,98 @@
+"""``imaginenav bench sim``: measured simulator speed on one core (never asserted in tests)."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+
+
+def pin_to_one_core(core: int | None = None) -> int:
+    """Restrict this process to one CPU core; returns the core used."""
+    os.environ.setdefault("LP_NUM_THREADS", "0")
+    allowed = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [0]
+    c = allowed[0] if core is None else core
+    if c not in allowed:
+        from imaginenav_data.errors import UserError
+
+        raise UserError(f"--core {c}: not available (allowed: {allowed})")
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {c})
+    return c
+
+
+def time_house_generation(seeds) -> dict:
+    """Seconds per house for generation + navigation grid + every goal category's distance field."""
+    from imaginenav_eval.sim.episodes import NavEpisode, goal_distance_field
+    from imaginenav_eval.sim.house import generate_house
+    from imaginenav_eval.sim.objects import GOAL_CATEGORIES
+
+    times = []
+    for s in seeds:
+        t0 = time.perf_counter()
+        h = generate_house(s)
+        _ = h.navgrid
+        for c in GOAL_CATEGORIES:
+            ids = [o.id for o in h.objects_of(c)]
+            if ids:
+                goal_distance_field(h, NavEpisode("b", h.scene_id, "objectnav", (0, 0, 0), c, ids, 0, 0))
+        times.append(time.perf_counter() - t0)
+    return {"house_s_mean": float(np.mean(times)), "house_s_max": float(np.max(times))}
+
+
+def time_steps(seed: int, n_steps: int, size: int) -> dict:
+    """Agent steps per second through ``NavEnv.step`` with RGB+depth+semantic rendering."""
+    from imaginenav_eval.sim.env import NavEnv
+    from imaginenav_eval.sim.episodes import generate_episodes
+    from imaginenav_eval.sim.house import generate_house
+    from imaginenav_eval.sim.shortest_path import ShortestPathFollower
+
+    house = generate_house(seed)
+    eps = generate_episodes(house, 20, seed=5, task="objectnav")
+    rng = np.random.default_rng(0)
+    out = {}
+    for render in (True, False):
+        env = NavEnv(render=render, width=size, height=size)
+        env.load_house(house)
+        env.reset(eps[0])  # warm-up: renderer creation, fields
+        done_steps, k, t_total = 0, 0, 0.0
+        while done_steps < n_steps:
+            env.reset(eps[k % len(eps)])
+            k += 1
+            follower = ShortestPathFollower(house.navgrid, env.goal_field)
+            done = False
+            while not done and done_steps < n_steps:
+                a = follower.next_action(env.pose) if rng.random() < 0.8 else int(rng.integers(1, 4))
+                t0 = time.perf_counter()
+                _, _, done, _ = env.step(a)
+                t_total += time.perf_counter() - t0
+                done_steps += 1
+        env.close()
+        out["steps_per_s" if render else "steps_per_s_no_render"] = done_steps / t_total
+    return out
+
+
+def run_sim_bench(frames=3000, panoramas=500, steps=3000, houses=20, size=128, seed=0, core=None) -> dict:
+    core_used = pin_to_one_core(core)
+    from imaginenav_eval.sim.house import generate_house
+    from imaginenav_eval.sim.render_bench import measure_render
+
+    house = generate_house(seed)
+    r = measure_render(house.mesh, width=size, height=size, n_frames=frames, n_panoramas=panoramas, seed=seed)
+    res = {
+        "frames_per_s": float(r["frames_per_s"]),
+        "panoramas_per_s": float(r["panoramas_per_s"]),
+    }
+    res.update(time_steps(seed, steps, size))
+    res.update(time_house_generation(range(seed, seed + houses)))
+    res.update({
+        "resolution": f"{size}x{size}",
+        "outputs": "rgb+depth+semantic",
+        "threads": 1,
+        "core": core_used,
+        "device": r.get("device", ""),
+        "triangles": house.mesh.num_triangles,
+        "scene_id": house.scene_id,
+    })
+    return res

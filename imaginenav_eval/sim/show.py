@@ -1,0 +1,134 @@
+"""``imaginenav sim show``: pictures of one house (map, panorama, RGB/depth/semantic) and its .glb."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from imaginenav_eval.sim.objects import CATEGORIES
+
+
+def semantic_palette() -> np.ndarray:
+    """RGB colour per category index (0 = background is dark grey)."""
+    from imaginenav_eval.sim.topdown import CATEGORY_COLORS, DISTRACTOR_COLOR
+
+    pal = np.zeros((len(CATEGORIES), 3), np.uint8)
+    pal[0] = (60, 60, 60)
+    rng = np.random.default_rng(7)
+    for i, c in enumerate(CATEGORIES[1:], start=1):
+        col = CATEGORY_COLORS.get(c)
+        if col is None:
+            col = (np.asarray(DISTRACTOR_COLOR) * 0.5 + rng.integers(60, 200, 3) * 0.5).astype(int)
+        pal[i] = col
+    return pal
+
+
+def colorize_depth(depth: np.ndarray, depth_range=(0.5, 5.0)) -> np.ndarray:
+    import cv2
+
+    lo, hi = depth_range
+    d = np.clip((depth - lo) / (hi - lo), 0, 1)
+    return cv2.applyColorMap((255 * (1 - d)).astype(np.uint8), cv2.COLORMAP_INFERNO)[..., ::-1]
+
+
+def colorize_semantic(sem: np.ndarray) -> np.ndarray:
+    return semantic_palette()[np.clip(sem, 0, len(CATEGORIES) - 1)]
+
+
+def _save(path, rgb):
+    import cv2
+
+    cv2.imwrite(str(path), np.ascontiguousarray(rgb[..., ::-1]))
+
+
+def panorama_strip(views: dict, depth_range=(0.5, 5.0), gap: int = 2) -> np.ndarray:
+    """Rows RGB / depth / semantic of a 6-view panorama, views left to right in turning order."""
+    rows = []
+    for key in ("rgb", "depth", "semantic"):
+        if key not in views:
+            continue
+        imgs = views[key]
+        if key == "depth":
+            imgs = [colorize_depth(v, depth_range) for v in imgs]
+        elif key == "semantic":
+            imgs = [colorize_semantic(v) for v in imgs]
+        h, w = imgs[0].shape[:2]
+        row = np.full((h, len(imgs) * (w + gap) - gap, 3), 255, np.uint8)
+        for i, im in enumerate(imgs):
+            row[:, i * (w + gap): i * (w + gap) + w] = im
+        rows.append(row)
+    out = np.full((sum(r.shape[0] for r in rows) + gap * (len(rows) - 1), rows[0].shape[1], 3), 255, np.uint8)
+    y = 0
+    for r in rows:
+        out[y:y + r.shape[0]] = r
+        y += r.shape[0] + gap
+    return out
+
+
+def show_house(seed: int, out, width: int = 128, height: int = 128, overwrite: bool = False,
+               sample_seed: int = 0) -> dict:
+    from imaginenav_data.cards import atomic_output_dir, make_card, write_json
+    from imaginenav_eval.sim.house import generate_house
+    from imaginenav_eval.sim.renderer import Renderer
+    from imaginenav_eval.sim.topdown import MapCanvas
+
+    house = generate_house(seed)
+    grid = house.navgrid
+    rng = np.random.default_rng([seed, sample_seed])
+    # a viewpoint in the living room (or anywhere navigable), looking towards the room's centre
+    living = [r for r in house.rooms if r.type == "living_room"]
+    region = grid.main_region().copy()
+    if living:
+        x0, y0, x1, y1 = living[0].interior(0.3)
+        r0, c0 = grid.to_cell(x0, y0)
+        r1, c1 = grid.to_cell(x1, y1)
+        sub = np.zeros_like(region)
+        sub[max(r0, 0):r1, max(c0, 0):c1] = True
+        if (region & sub).any():
+            region &= sub
+    x, y = grid.sample_navigable(rng, 1, region)[0]
+    cx, cy = living[0].center if living else house.rooms[0].center
+    yaw = math.atan2(cy - y, cx - x) if math.hypot(cx - x, cy - y) > 0.3 else 0.0
+    renderer = Renderer(house.mesh, width=width, height=height)
+    try:
+        pano = renderer.render_panorama(x, y, yaw, pitch=0.0)
+        samples = {p: renderer.render(x, y, yaw, pitch=math.radians(p)) for p in (-30, 0, 30)}
+        device = getattr(renderer, "device_info", "")
+    finally:
+        renderer.close()
+    with atomic_output_dir(out, overwrite=overwrite) as tmp:
+        tmp = Path(tmp)
+        canvas = MapCanvas(house)
+        for i in range(6):
+            h = yaw + i * math.pi / 3
+            canvas.path([(x, y), (x + 0.9 * math.cos(h), y + 0.9 * math.sin(h))], color=(90, 90, 255), thickness=1)
+            canvas.text(canvas.img, str(i), (x + 1.1 * math.cos(h), y + 1.1 * math.sin(h)), (40, 40, 200), scale=0.4,
+                        center=True)
+        canvas.agent((x, y, yaw))
+        canvas.save(tmp / "map.png")
+        _save(tmp / "panorama.png", panorama_strip(pano))
+        for p, v in samples.items():
+            tag = {-30: "down", 0: "level", 30: "up"}[p]
+            _save(tmp / f"rgb_{tag}.png", v["rgb"])
+            _save(tmp / f"depth_{tag}.png", colorize_depth(v["depth"]))
+            _save(tmp / f"semantic_{tag}.png", colorize_semantic(v["semantic"]))
+        house.mesh.export_glb(tmp / f"house_{seed:06d}.glb")
+        summary = house.summary()
+        write_json(tmp / "house.json", summary)
+        card = make_card(
+            "house-preview",
+            config={"seed": seed, "width": width, "height": height, "sample_seed": sample_seed},
+            scene_id=house.scene_id,
+            generator_version=house.generator_version,
+            rooms=len(house.rooms),
+            doors=len(house.doors),
+            objects=len(house.objects),
+            triangles=house.mesh.num_triangles,
+            camera_pose=[x, y, yaw],
+            renderer=device,
+            files=sorted(p.name for p in tmp.iterdir()) + ["card.json"],
+        )
+        write_json(tmp / "card.json", card)
+    return card

@@ -1,0 +1,140 @@
+import dataclasses
+
+import numpy as np
+import pytest
+
+from imaginenav_eval.sim.house import (
+    MAX_ROOM,
+    MIN_ROOM,
+    generate_house,
+    scene_id_for_seed,
+    seed_from_scene_id,
+)
+from imaginenav_eval.sim.objects import GOAL_CATEGORIES
+
+SEEDS = range(40)
+
+
+@pytest.fixture(scope="module")
+def houses():
+    return [generate_house(s) for s in SEEDS]
+
+
+def test_same_seed_same_house_and_mesh():
+    a, b = generate_house(7), generate_house(7)
+    assert a.summary() == b.summary()
+    for f in ("positions", "normals", "uvs", "material", "instance"):
+        assert np.array_equal(getattr(a.mesh, f), getattr(b.mesh, f))
+    assert generate_house(8).summary() != a.summary()
+
+
+def test_room_counts_sizes_and_types(houses):
+    for h in houses:
+        assert 4 <= len(h.rooms) <= 10, h.scene_id
+        for r in h.rooms:
+            x0, y0, x1, y1 = r.rect
+            w, d = x1 - x0, y1 - y0
+            if r.type == "hallway":
+                assert 1.2 - 1e-6 <= min(w, d) <= 1.6 + 1e-6
+            else:
+                assert MIN_ROOM - 1e-6 <= min(w, d) and max(w, d) <= MAX_ROOM + 1e-6, (h.scene_id, r)
+        types = {r.type for r in h.rooms}
+        assert "living_room" in types and "bathroom" in types and "bedroom" in types
+
+
+def test_doors_widths_and_every_room_reachable(houses):
+    for h in houses:
+        for d in h.doors:
+            width = d.span[1] - d.span[0]
+            if d.kind == "door":
+                assert 0.8 - 1e-6 <= width <= 1.0 + 1e-6
+            else:
+                assert 1.2 - 1e-6 <= width <= 2.0 + 1e-6
+        # one connected region reaches every room
+        g = h.navgrid
+        main = g.main_region()
+        for r in h.rooms:
+            x0, y0, x1, y1 = r.rect
+            r0, c0 = g.to_cell(x0, y0)
+            r1, c1 = g.to_cell(x1, y1)
+            assert main[r0:r1, c0:c1].any(), (h.scene_id, r.type)
+    assert any(d.kind == "archway" for h in houses for d in h.doors)
+
+
+def test_objects_follow_room_priors(houses):
+    where = {}
+    for h in houses:
+        for o in h.objects:
+            where.setdefault(o.category, set()).add(h.rooms[o.room].type)
+    assert where["bed"] <= {"bedroom"}
+    assert where["toilet"] <= {"bathroom"}
+    assert where["sofa"] <= {"living_room"}
+    assert where["chair"] <= {"kitchen", "dining_room", "office", "living_room", "bedroom"}
+    seen = set(where)
+    for c in GOAL_CATEGORIES + ("table", "counter", "wardrobe", "sink"):
+        assert c in seen, c
+    # objects lie inside their room and do not overlap each other (stacked tv excepted)
+    for h in houses:
+        for o in h.objects:
+            x0, y0, x1, y1 = h.rooms[o.room].rect
+            b = o.bbox
+            assert x0 <= b[0] and b[2] <= x1 and y0 <= b[1] and b[3] <= y1
+        floor = [o for o in h.objects if o.support is None]
+        for i, a in enumerate(floor):
+            for b in floor[i + 1:]:
+                ov = min(a.bbox[2], b.bbox[2]) - max(a.bbox[0], b.bbox[0]), min(a.bbox[3], b.bbox[3]) - max(a.bbox[1], b.bbox[1])
+                assert not (ov[0] > 1e-6 and ov[1] > 1e-6), (h.scene_id, a.category, b.category)
+
+
+def test_several_instances_have_their_own_variants(houses):
+    multi = 0
+    for h in houses:
+        for c in ("chair", "bed", "sofa"):
+            objs = h.objects_of(c)
+            if len({o.variant for o in objs}) >= 2:
+                multi += 1
+    assert multi > 5
+
+
+def test_mesh_is_consistent(houses):
+    m = houses[0].mesh
+    assert m.positions.shape[0] % 3 == 0
+    assert len(m.instances) == len(houses[0].objects) + 1
+    assert set(np.unique(m.instance)) == {0} | {o.id for o in houses[0].objects}
+    # every normal is a unit axis vector and triangles wind counter-clockwise around it
+    tri = m.positions.reshape(-1, 3, 3)
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    assert np.allclose(n, m.normals[::3], atol=1e-5)
+    lut = m.instance_to_category()
+    assert lut[0] == 0 and all(lut[o.id] == o.category_index for o in houses[0].objects)
+
+
+def test_glb_export_round_trips(tmp_path):
+    trimesh = pytest.importorskip("trimesh")
+    h = generate_house(3)
+    p = h.mesh.export_glb(tmp_path / "h.glb")
+    scene = trimesh.load(p)
+    total = sum(len(g.faces) for g in scene.geometry.values())
+    assert total == h.mesh.num_triangles
+    # y-up in glTF: the ceiling height 2.6 m is the max y
+    bounds = scene.bounds
+    assert abs(bounds[1][1] - 2.61) < 0.02
+
+
+def test_scene_id_round_trip():
+    assert seed_from_scene_id(scene_id_for_seed(42)) == 42
+    with pytest.raises(ValueError):
+        seed_from_scene_id("mp3d/abc.glb")
+    with pytest.raises(ValueError):
+        generate_house(-1)
+
+
+def test_house_objects_dataclass_ids_dense(houses):
+    for h in houses:
+        ids = [o.id for o in h.objects]
+        assert ids == list(range(1, len(ids) + 1))
+        for o in h.objects:
+            if o.support is not None:
+                assert h.object(o.support).category in ("cabinet", "desk")
+            assert dataclasses.asdict(o)
