@@ -114,6 +114,44 @@ def bench_sim(
                 typer.echo(f"{k:>28}: {v:.1f}" if isinstance(v, float) else f"{k:>28}: {v}")
 
 
-def collect_demos() -> None:
-    """Record demonstration trajectories in the simulator. (being written)"""
-    raise typer.Exit(2)
+def collect_demos(
+    out: Annotated[Path, typer.Option("--out", help="Output trajectory dataset folder.")],
+    split: Annotated[str, typer.Option("--split", help="Split whose houses to use (datasets/NAME.json or a path).")] = "grid-train",
+    seeds: Annotated[Optional[str], typer.Option("--seeds", help="House seeds instead of the split's: A..B (inclusive), A, or A,B,C.")] = None,
+    episodes: Annotated[int, typer.Option("--episodes", "-n", help="Number of episodes to record (houses taken in split order).")] = 100,
+    per_house: Annotated[int, typer.Option("--episodes-per-house", help="Episodes sampled per house.")] = 10,
+    demonstrator: Annotated[str, typer.Option("--demonstrator", help="human-like (explores like Habitat-Web humans) or shortest-path (oracle expert).")] = "human-like",
+    task: Annotated[str, typer.Option("--task", help="objectnav, insinav, or pointnav (shortest-path only; 1-8 m goals).")] = "objectnav",
+    noise: Annotated[float, typer.Option("--noise", help="shortest-path: probability of executing a random action while recording the expert's label.")] = 0.0,
+    size: Annotated[int, typer.Option("--size", help="Image width and height in pixels.")] = 128,
+    fmt: Annotated[str, typer.Option("--format", help="parquet (fast) or lerobot (LeRobot v3.0 dataset).")] = "parquet",
+    video: Annotated[bool, typer.Option("--video", help="lerobot only: store RGB/depth as (lossy) videos.")] = False,
+    workers: Annotated[int, typer.Option("-j", "--workers", help="Worker processes (output is identical for any -j).")] = 1,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the episode sampler and the demonstrator.")] = 0,
+    max_steps: Annotated[int, typer.Option("--max-steps", help="Step limit per episode.")] = 500,
+    only_successful: Annotated[bool, typer.Option("--only-successful", help="Keep successful episodes only.")] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output folder.")] = False,
+) -> None:
+    """Record demonstration trajectories in the simulator (RGB, depth, pose, action per frame)
+    as a parquet or LeRobot dataset with a card.json. The demonstrators see the target through
+    the simulator's semantic map (privileged semantics)."""
+    from imaginenav_data.errors import UserError, cli_errors
+
+    with cli_errors():
+        from imaginenav_eval.collect import CollectConfig, collect_demos as run
+        from imaginenav_eval.splits import load_split, parse_seed_range
+
+        if fmt not in ("parquet", "lerobot"):
+            raise UserError(f"--format {fmt!r}: choose parquet or lerobot")
+        if not 16 <= size <= 1024:
+            raise UserError(f"--size {size}: choose 16..1024 pixels")
+        if per_house <= 0:
+            raise UserError(f"--episodes-per-house {per_house}: must be positive")
+        house_seeds = parse_seed_range(seeds) if seeds else load_split(split).seeds
+        cfg = CollectConfig(demonstrator=demonstrator, task=task, episodes=episodes, episodes_per_house=per_house,
+                            size=size, seed=seed, noise=noise, only_successful=only_successful, max_steps=max_steps)
+        summary = run(out, house_seeds, cfg, fmt=fmt, workers=workers, overwrite=overwrite, video=video,
+                      split=None if seeds else split)
+        typer.echo(f"{summary['episodes']} episodes, {summary['frames']} frames from {summary['houses']} houses, "
+                   f"success {summary['success_rate']:.1%}, SPL {summary['spl_mean']:.3f}, "
+                   f"{summary['frames_per_s']:.0f} frames/s -> {out}")

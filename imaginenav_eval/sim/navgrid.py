@@ -204,6 +204,9 @@ class NavGrid:
         # restrict to the regions that hold a source: fmm needs them connected to the front
         comps = np.unique(self.component[src])
         allowed = np.isin(self.component, comps) & self.navigable
+        if not (allowed & ~src).any():  # the sources fill their regions
+            out[src] = 0.0
+            return out
         phi_m = np.ma.MaskedArray(phi, mask=~allowed)
         d = skfmm.distance(phi_m, dx=self.resolution)
         d = np.ma.filled(d, np.inf)

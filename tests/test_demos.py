@@ -1,0 +1,121 @@
+import math
+
+import numpy as np
+import pytest
+
+from imaginenav_data.poses import relative_pose
+from imaginenav_data.schema import STOP
+from imaginenav_eval.collect import CollectConfig, collect_demos
+from imaginenav_eval.demonstrators import make_demonstrator
+from imaginenav_eval.sim.env import NavEnv
+from imaginenav_eval.sim.episodes import generate_episodes
+from imaginenav_eval.sim.house import generate_house
+from imaginenav_eval.splits import load_split
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = NavEnv()
+    yield e
+    e.close()
+
+
+@pytest.fixture(scope="module")
+def human_runs(env):
+    demo = make_demonstrator("human-like")
+    runs = []
+    for seed in load_split("grid-train").seeds[:4]:
+        h = generate_house(seed)
+        for ep in generate_episodes(h, 4, seed=0, task="objectnav"):
+            runs.append((h, ep, demo.run(env, ep, np.random.default_rng([seed, len(runs)]))))
+    return runs
+
+
+def test_human_like_succeeds_and_stops_near_target(human_runs):
+    succ = [r["metrics"]["success"] for _, _, r in human_runs]
+    assert len(succ) == 16
+    assert np.mean(succ) >= 0.9
+    for _, _, r in human_runs:
+        if r["metrics"]["success"]:
+            assert r["labels"][-1] == STOP
+        assert len(r["labels"]) == len(r["frames"])
+
+
+def test_human_like_looks_around_then_explores(human_runs):
+    # starts by turning on the spot, and its paths are longer than the oracle's (it searches)
+    # (unless the target is in sight from the start, when it walks straight to it)
+    look = [set(r["labels"][:6]) <= {2, 3} for _, _, r in human_runs]
+    assert np.mean(look) >= 0.6
+    spl = np.mean([r["metrics"]["spl"] for _, _, r in human_runs])
+    assert 0.2 < spl < 0.95
+
+
+def test_waypoints_eleven_steps_ahead_lie_along_free_space(human_runs):
+    free, total = 0, 0
+    for h, _, r in human_runs:
+        poses = np.stack([f["pose"] for f in r["frames"]])
+        rel = relative_pose(poses[:-11], poses[11:])
+        for t in range(len(rel)):
+            if abs(rel[t, 2]) <= math.radians(30) and np.hypot(rel[t, 0], rel[t, 1]) > 0.5:
+                total += 1
+                a, b = poses[t], poses[t + 11]
+                free += h.navgrid.segment_free(a[0], a[1], b[0], b[1])
+    assert total > 50
+    assert free / total >= 0.8
+
+
+def test_shortest_path_noise_records_expert_labels(env):
+    h = generate_house(1000)
+    ep = generate_episodes(h, 1, seed=0, task="pointnav")[0]
+    assert 1.0 <= ep.geodesic_distance <= 8.0
+    demo = make_demonstrator("shortest-path", noise=0.3)
+    r = demo.run(env, ep, np.random.default_rng(0))
+    labels, executed = np.asarray(r["labels"]), np.asarray(r["executed"])
+    assert len(labels) == len(executed) == len(r["frames"])
+    differ = np.mean(labels != executed)
+    assert 0.05 < differ < 0.45  # about noise * 2/3 (a random action can match the expert's)
+    clean = make_demonstrator("shortest-path").run(env, ep, np.random.default_rng(0))
+    assert clean["metrics"]["success"] == 1.0 and clean["labels"] == clean["executed"]
+    with pytest.raises(ValueError):
+        make_demonstrator("shortest-path", noise=1.5)
+
+
+def _bytes(path):
+    return (path / "trajectories.parquet").read_bytes()
+
+
+def test_collect_is_deterministic_and_independent_of_workers(tmp_path):
+    cfg = CollectConfig(demonstrator="shortest-path", task="pointnav", episodes=4, episodes_per_house=2, size=64,
+                        noise=0.1)
+    seeds = load_split("grid-train").seeds[:3]
+    a = collect_demos(tmp_path / "a", seeds, cfg, progress=False)
+    collect_demos(tmp_path / "b", seeds, cfg, progress=False)
+    collect_demos(tmp_path / "c", seeds, cfg, workers=2, progress=False)
+    assert a["episodes"] == 4
+    assert _bytes(tmp_path / "a") == _bytes(tmp_path / "b") == _bytes(tmp_path / "c")
+    card = (tmp_path / "a" / "card.json").read_text()
+    assert '"privileged_semantics": true' in card
+
+
+def test_collect_reads_back_as_trajectories(tmp_path):
+    from imaginenav_data.trajectories import read_trajectories
+
+    cfg = CollectConfig(episodes=2, episodes_per_house=2, size=64)
+    collect_demos(tmp_path / "d", load_split("grid-train").seeds[:1], cfg, progress=False)
+    eps = list(read_trajectories(tmp_path / "d"))
+    assert len(eps) == 2
+    for e in eps:
+        assert e.rgb.shape[1:] == (64, 64, 3) and e.depth.shape[1:] == (64, 64)
+        assert e.goal["type"] == "objectnav" and e.goal["category"]
+        assert e.scene_id.startswith("grid/house_")
+        assert np.all(np.isfinite(e.pose))
+
+
+def test_collect_fails_cleanly_without_output(tmp_path):
+    from imaginenav_data.errors import UserError
+
+    cfg = CollectConfig(episodes=50, episodes_per_house=1, size=32)
+    with pytest.raises(UserError, match="only 1 of 50"):
+        collect_demos(tmp_path / "e", [1000], cfg, progress=False)
+    assert not (tmp_path / "e").exists()
+    assert not any(p.name.startswith(".e") for p in tmp_path.iterdir())
