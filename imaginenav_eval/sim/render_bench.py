@@ -14,7 +14,7 @@ PITCHES = (-math.pi / 6.0, 0.0, math.pi / 6.0)
 
 
 def random_poses(mesh: SceneMesh, n: int, seed: int = 0, margin: float = 0.3) -> np.ndarray:
-    """``n`` poses ``(x, y, yaw, pitch)`` uniform in the mesh's floor bounding box, pitch −30/0/+30°."""
+    """``n`` poses ``(x, y, yaw, pitch)``, uniform in the mesh's floor bounding box, pitch ±30°/0."""
     rng = np.random.default_rng(seed)
     lo = mesh.positions[:, :2].min(axis=0) + margin
     hi = mesh.positions[:, :2].max(axis=0) - margin
@@ -34,12 +34,15 @@ def measure_render(
     poses=None,
     outputs=("rgb", "depth", "semantic"),
     warmup: int = 50,
+    **renderer_kwargs,
 ) -> dict:
     """Time :meth:`Renderer.render` and :meth:`Renderer.render_panorama` with ``time.perf_counter``.
 
+    Run it pinned to one core (``taskset -c 0``); llvmpipe renders in the calling thread.
     ``poses`` is an optional ``(n, 3)`` or ``(n, 4)`` array of ``(x, y, yaw[, pitch])``; by default
     random poses in the mesh's bounding box at pitch −30/0/+30° (see :func:`random_poses`). Poses
-    are cycled when fewer than the frames asked for. Returns the measured rates and the set-up.
+    are cycled when fewer than the frames asked for; ``renderer_kwargs`` go to :class:`Renderer`.
+    Returns the measured rates and the set-up.
     """
     if poses is None:
         poses = random_poses(mesh, max(n_frames, n_panoramas, 1), seed)
@@ -51,7 +54,7 @@ def measure_render(
     def pose(i):
         return pose_list[i % len(pose_list)]
 
-    renderer = Renderer(mesh, width=width, height=height)
+    renderer = Renderer(mesh, width=width, height=height, **renderer_kwargs)
     try:
         for i in range(warmup):
             x, y, yaw, pitch = pose(i)
@@ -59,24 +62,30 @@ def measure_render(
             if i % 10 == 0:
                 renderer.render_panorama(x, y, yaw, pitch, outputs=outputs)
 
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for i in range(n_frames):
             x, y, yaw, pitch = pose(i)
             renderer.render(x, y, yaw, pitch, outputs=outputs)
-        frame_s = time.perf_counter() - t0
+        frame_s, frame_cpu_s = time.perf_counter() - t0, time.process_time() - c0
 
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for i in range(n_panoramas):
             x, y, yaw, pitch = pose(i)
             renderer.render_panorama(x, y, yaw, pitch, outputs=outputs)
-        pano_s = time.perf_counter() - t0
+        pano_s, pano_cpu_s = time.perf_counter() - t0, time.process_time() - c0
         device = renderer.device_info
     finally:
         renderer.close()
 
+    def rate(n, seconds):
+        return n / seconds if seconds > 0 else float("nan")
+
     return {
-        "frames_per_s": n_frames / frame_s if frame_s > 0 else float("nan"),
-        "panoramas_per_s": n_panoramas / pano_s if pano_s > 0 else float("nan"),
+        "frames_per_s": rate(n_frames, frame_s),
+        "panoramas_per_s": rate(n_panoramas, pano_s),
+        # the same per second of this process's CPU time: less sensitive to other load
+        "frames_per_cpu_s": rate(n_frames, frame_cpu_s),
+        "panoramas_per_cpu_s": rate(n_panoramas, pano_cpu_s),
         "ms_per_frame": 1e3 * frame_s / max(n_frames, 1),
         "ms_per_panorama": 1e3 * pano_s / max(n_panoramas, 1),
         "n_frames": n_frames,
@@ -85,6 +94,7 @@ def measure_render(
         "outputs": list(outputs),
         "device": device,
         "triangles": mesh.num_triangles,
+        "texture_filter": renderer.texture_filter,
     }
 
 
@@ -173,10 +183,13 @@ def main(argv=None) -> None:
     p.add_argument("--frames", type=int, default=2000)
     p.add_argument("--panoramas", type=int, default=300)
     p.add_argument("--objects-per-room", type=int, default=10)
+    p.add_argument("--rooms", type=int, nargs=2, default=(3, 2), metavar=("NX", "NY"))
+    p.add_argument("--texture-filter", default="bilinear_mip")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
-    mesh = box_house(objects_per_room=args.objects_per_room, seed=args.seed)
-    result = measure_render(mesh, args.width, args.height, args.frames, args.panoramas, args.seed)
+    mesh = box_house(tuple(args.rooms), objects_per_room=args.objects_per_room, seed=args.seed)
+    result = measure_render(mesh, args.width, args.height, args.frames, args.panoramas, args.seed,
+                            texture_filter=args.texture_filter)
     print(json.dumps(result, indent=2))
 
 

@@ -1,4 +1,4 @@
-"""Headless OpenGL renderer of a SceneMesh: RGB, z-depth and instance/semantic ids (moderngl, EGL)."""
+"""Headless OpenGL renderer of a SceneMesh: RGB, z-depth, instance and semantic ids (moderngl)."""
 
 from __future__ import annotations
 
@@ -29,6 +29,14 @@ FAR_PLANE = 200.0
 # cell of this size (metres), so that early depth testing skips most hidden fragments.
 SORT_CELL = 1.0
 SORT_MAX_BYTES = 32 << 20  # the cell size grows for huge scenes to keep the index buffer small
+# Texture filters (minification, magnification). Against an 8x8-supersampled reference at
+# 128x128 (64-pixel textures) trilinear scored 40.0 dB PSNR, "bilinear_mip" 39.5 and
+# "bilinear" 37.8, costing about 490, 440 and 400 us per frame on one llvmpipe core.
+TEXTURE_FILTERS = {
+    "trilinear": ("LINEAR_MIPMAP_LINEAR", "LINEAR"),
+    "bilinear_mip": ("LINEAR_MIPMAP_NEAREST", "LINEAR"),  # bilinear in the nearest mip level
+    "bilinear": ("LINEAR", "LINEAR"),
+}
 
 _VERTEX_DTYPE = np.dtype(
     [("position", "<f4", 3), ("uv", "<f4", 2), ("shade", "<f4"),
@@ -54,7 +62,7 @@ flat out int v_instance;
 flat out int v_category;
 void main() {
     gl_Position = u_clip_from_world * vec4(in_position, 1.0);
-    v_depth = gl_Position.w;  // clip w of a perspective projection = distance along the optical axis
+    v_depth = gl_Position.w;  // perspective clip w = distance along the optical axis
     v_uv = in_uv;
     v_shade = in_shade;
     v_layer = in_layer;
@@ -84,12 +92,12 @@ void main() {
 }
 """
 
-# One GL context per (process, thread), shared by every renderer used there: a forked child or
-# another thread makes its own. Contexts inherited through fork are kept referenced but never
-# touched again (releasing them in the child could disturb the parent's driver state).
-_CONTEXTS: dict = {}
+# One GL context per thread and backend, shared by every renderer used there; kept in
+# thread-local storage so that a new thread (even one reusing a dead thread's id) makes its own.
+# After a fork the child's copy belongs to the parent: it is kept referenced but never touched
+# (releasing it in the child could disturb the parent's driver state) and a new one is made.
+_LOCAL = threading.local()
 _INHERITED: list = []
-_CONTEXTS_LOCK = threading.Lock()
 
 
 def _create_context(backend: str):
@@ -119,16 +127,27 @@ def _create_context(backend: str):
     )
 
 
-def _shared_context(backend: str):
+def _thread_contexts() -> dict:
+    """backend -> context of the calling thread in this process."""
+    contexts = getattr(_LOCAL, "contexts", None)
     pid = os.getpid()
-    key = (pid, threading.get_ident(), backend)
-    with _CONTEXTS_LOCK:
-        ctx = _CONTEXTS.get(key)
-        if ctx is None:
-            for k in [k for k in _CONTEXTS if k[0] != pid]:
-                _INHERITED.append(_CONTEXTS.pop(k))
-            ctx = _CONTEXTS[key] = _create_context(backend)
-        return ctx
+    if contexts is None or _LOCAL.pid != pid:
+        if contexts:
+            _INHERITED.append(contexts)
+        contexts = _LOCAL.contexts = {}
+        _LOCAL.pid = pid
+    return contexts
+
+
+def _current_context(backend: str):
+    """The calling thread's shared context for ``backend``, created if needed and made current."""
+    contexts = _thread_contexts()
+    ctx = contexts.get(backend)
+    if ctx is None:
+        ctx = contexts[backend] = _create_context(backend)
+    # make it current (about a microsecond): other GL code in this thread may have switched
+    ctx.__enter__()
+    return ctx
 
 
 def _camera_axes(yaw: float, pitch: float):
@@ -151,7 +170,8 @@ class _Target:
         self.instance = ctx.renderbuffer(size, 1, dtype="i4")
         self.category = ctx.renderbuffer(size, 1, dtype="i4")
         self.zbuffer = ctx.depth_renderbuffer(size)
-        self.fbo = ctx.framebuffer([self.color, self.depth, self.instance, self.category], self.zbuffer)
+        attachments = [self.color, self.depth, self.instance, self.category]
+        self.fbo = ctx.framebuffer(attachments, self.zbuffer)
         # moderngl's clear writes one value to every attachment: clear the linear depth (to
         # +inf, "nothing hit") through a framebuffer of its own and the rest to zero (0.0 has
         # the bit pattern of integer 0, so the id targets read back 0).
@@ -176,14 +196,14 @@ class _Scene:
         import moderngl
 
         self.ctx = ctx
-        self.key = (os.getpid(), threading.get_ident())
         self.flags = moderngl.DEPTH_TEST | moderngl.CULL_FACE
         self.program = ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
         self.clip_uniform = self.program["u_clip_from_world"]
         self.program["u_textures"].value = 0
-        vertices, indices = renderer._vertices, renderer._indices
-        self.vbo = ctx.buffer(vertices.tobytes() if len(vertices) else bytes(_VERTEX_DTYPE.itemsize))
-        self.ibo = ctx.buffer(indices.tobytes() if indices.size else bytes(4))
+        vertices, indices = renderer._vertices, renderer._order.indices
+        # GL buffers cannot be empty: an empty mesh gets a dummy vertex and index
+        self.vbo = ctx.buffer(vertices.tobytes() or bytes(_VERTEX_DTYPE.itemsize))
+        self.ibo = ctx.buffer(indices.tobytes() or bytes(4))
         self.vao = ctx.vertex_array(self.program, [(self.vbo, *_VERTEX_FORMAT)],
                                     index_buffer=self.ibo, index_element_size=4)
         textures = np.ascontiguousarray(renderer.mesh.textures, dtype=np.uint8)
@@ -193,8 +213,10 @@ class _Scene:
         # v = 0 is the bottom row of the image, as in trimesh/OpenGL (and so in the .glb export)
         self.textures = ctx.texture_array((size, size, n_layers), 3, textures[:, ::-1].tobytes())
         self.textures.repeat_x = self.textures.repeat_y = True
-        self.textures.build_mipmaps()
-        self.textures.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+        minify, magnify = TEXTURE_FILTERS[renderer.texture_filter]
+        if minify != "LINEAR":
+            self.textures.build_mipmaps()
+        self.textures.filter = (getattr(moderngl, minify), getattr(moderngl, magnify))
         self.targets = [_Target(ctx, renderer.width, renderer.height)]
 
     def panorama_targets(self, width, height):
@@ -231,7 +253,9 @@ class Renderer:
     ``(cos yaw, sin yaw)``, tilted up by ``pitch`` radians. Images have row 0 at the top and
     column 0 at the left; ``hfov_deg`` is the horizontal field of view and pixels are square.
     The OpenGL context is made lazily by the first call that needs it, in the calling process
-    and thread (EGL: the GPU where EGL finds one, else Mesa's llvmpipe on the CPU).
+    and thread (EGL: the GPU where EGL finds one, else Mesa's llvmpipe on the CPU), and shared
+    by all renderers of that thread. ``backend``: ``"auto"`` (EGL, then the platform's default),
+    ``"egl"``, or another glcontext backend name. ``texture_filter``: see ``TEXTURE_FILTERS``.
     """
 
     def __init__(
@@ -243,7 +267,11 @@ class Renderer:
         camera_height: float = 0.88,
         depth_range=(0.5, 5.0),
         backend: str = "auto",
+        *,
+        texture_filter: str = "bilinear_mip",
     ) -> None:
+        if texture_filter not in TEXTURE_FILTERS:
+            raise ValueError(f"texture_filter must be one of {sorted(TEXTURE_FILTERS)}")
         if width < 1 or height < 1:
             raise ValueError("width and height must be positive")
         if not 0.0 < hfov_deg < 180.0:
@@ -261,37 +289,39 @@ class Renderer:
         self.camera_height = float(camera_height)
         self.depth_range = (lo, hi)
         self.backend = backend
+        self.texture_filter = texture_filter
         tan_half_h = math.tan(math.radians(self.hfov_deg) / 2.0)
         tan_half_v = tan_half_h * self.height / self.width
         self.vfov_deg = math.degrees(2.0 * math.atan(tan_half_v))
         self._scale_x = 1.0 / tan_half_h
         self._scale_y = 1.0 / tan_half_v
         self._vertices = _vertex_array(mesh)
-        self._indices, self._cells = _sorted_indices(self._vertices, self.camera_height)
+        self._order = _DrawOrder(self._vertices, self.camera_height)
         self._scene: _Scene | None = None
 
     # -- GL objects ---------------------------------------------------------------------------
 
     def _gl(self) -> _Scene:
+        ctx = _current_context(self.backend)
         scene = self._scene
-        if scene is not None and scene.key == (os.getpid(), threading.get_ident()):
-            return scene
-        # first use, or a forked child / another thread: the old objects belong to a context
-        # that is not current here, so they are dropped without a GL call
-        self._scene = None
-        self._scene = _Scene(_shared_context(self.backend), self)
-        return self._scene
+        if scene is None or scene.ctx is not ctx:
+            # first use, or now in a forked child or another thread: the old objects belong to
+            # a context that is not current here, so they are dropped without a GL call
+            self._scene = None
+            self._scene = scene = _Scene(ctx, self)
+        return scene
 
     @property
     def device_info(self) -> str:
-        """The GL renderer and version strings, e.g. ``llvmpipe (LLVM 15.0.6, 256 bits) / 4.5 ...``."""
+        """GL renderer and version, e.g. ``llvmpipe (LLVM 15.0.6, 256 bits) / OpenGL 4.5 ...``."""
         info = self._gl().ctx.info
         return f"{info['GL_RENDERER']} / OpenGL {info['GL_VERSION']}"
 
     def close(self) -> None:
         """Release this renderer's GL objects; the shared context stays for other renderers."""
         scene, self._scene = self._scene, None
-        if scene is not None and scene.key == (os.getpid(), threading.get_ident()):
+        if scene is not None and _thread_contexts().get(self.backend) is scene.ctx:
+            scene.ctx.__enter__()
             scene.release()
 
     def __enter__(self) -> "Renderer":
@@ -317,13 +347,6 @@ class Renderer:
             (f[0], f[1], f[2], -fe),
         )
         return struct.pack("16f", *(rows[i][j] for j in range(4) for i in range(4)))
-
-    def _draw_range(self, x: float, y: float) -> tuple[int, int]:
-        """(first index, count) of the draw order pre-sorted for the floor cell holding (x, y)."""
-        x0, y0, cell, nx, ny, per_cell = self._cells
-        i = min(max(int((x - x0) / cell), 0), nx - 1)
-        j = min(max(int((y - y0) / cell), 0), ny - 1)
-        return (i * ny + j) * per_cell, per_cell
 
     def _allocate(self, outputs, lead=()) -> dict:
         wanted = set(outputs)
@@ -380,7 +403,7 @@ class Renderer:
         x, y = float(x), float(y)
         out = self._allocate(outputs)
         scene.begin()
-        first, count = self._draw_range(x, y)
+        first, count = self._order.range(x, y)
         target = scene.targets[0]
         scene.draw(target, self._clip_from_world(x, y, float(yaw), float(pitch), z), first, count)
         self._read(target, out, 0)
@@ -398,7 +421,7 @@ class Renderer:
         x, y, yaw, pitch = float(x), float(y), float(yaw), float(pitch)
         out = self._allocate(outputs, (PANORAMA_VIEWS,))
         scene.begin()
-        first, count = self._draw_range(x, y)
+        first, count = self._order.range(x, y)
         targets = scene.panorama_targets(self.width, self.height)
         for i, target in enumerate(targets):
             heading = yaw + i * math.pi / 3
@@ -436,42 +459,66 @@ def _vertex_array(mesh: SceneMesh) -> np.ndarray:
     return v
 
 
-def _sorted_indices(vertices: np.ndarray, camera_height: float):
-    """Index buffer with one draw order per floor cell, and the cell grid to pick it.
+class _DrawOrder:
+    """Per floor cell, the triangles to draw and their order, in one index buffer.
 
-    Objects and walls come nearest-first from the cell centre (distance to each triangle's
-    bounding box), then the floor and ceiling (structure triangles facing ±z), which cover most
-    of the screen and are mostly hidden, so early depth testing rejects them cheaply.
-    Returns ``(indices uint32 (cells * per_cell,), (x0, y0, cell, nx, ny, per_cell))``.
+    For a camera anywhere in the cell, objects and walls come nearest first (distance from the
+    cell centre to each triangle's bounding box), then the floor and ceiling (structure
+    triangles facing ±z), which cover most of the screen but are mostly hidden, so early depth
+    testing rejects them cheaply. Triangles that face away from every point of the cell (a cell
+    on the grid's border reaches to infinity outwards; heights are unbounded) are left out:
+    back-face culling would drop them anyway, so the images do not change.
     """
-    n_tri = len(vertices) // 3
-    if n_tri == 0:
-        return np.zeros(0, np.uint32), (0.0, 0.0, 1.0, 1, 1, 0)
-    corners = vertices["position"].reshape(n_tri, 3, 3).astype(np.float64)
-    lo, hi = corners.min(axis=1), corners.max(axis=1)
-    normal_z = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-    normal_z = np.abs(normal_z[:, 2]) / np.maximum(np.linalg.norm(normal_z, axis=1), 1e-12)
-    background = (vertices["instance"][0::3] == 0) & (normal_z > 0.99)
-    front = np.flatnonzero(~background)
-    back = np.flatnonzero(background)
 
-    x0, y0 = lo[:, 0].min(), lo[:, 1].min()
-    extent = np.maximum(hi[:, :2].max(axis=0) - (x0, y0), 1e-6)
-    bytes_per_cell = 12 * n_tri
-    cell = max(SORT_CELL, math.sqrt(extent[0] * extent[1] * bytes_per_cell / SORT_MAX_BYTES))
-    nx, ny = (max(1, math.ceil(e / cell)) for e in extent)
-    cx = x0 + (np.arange(nx) + 0.5) * cell
-    cy = y0 + (np.arange(ny) + 0.5) * cell
-    centres = np.stack(np.meshgrid(cx, cy, indexing="ij"), axis=-1).reshape(-1, 2)
+    def __init__(self, vertices: np.ndarray, camera_height: float):
+        n_tri = len(vertices) // 3
+        if n_tri == 0:
+            self.origin, self.cell, self.shape = (0.0, 0.0), 1.0, (1, 1)
+            self.indices, self.offsets = np.zeros(0, np.uint32), np.zeros(2, np.int64)
+            return
+        corners = vertices["position"].reshape(n_tri, 3, 3).astype(np.float64)
+        lo, hi = corners.min(axis=1), corners.max(axis=1)
+        normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        length = np.linalg.norm(normal, axis=1)
+        unit_z = np.abs(normal[:, 2]) / np.maximum(length, 1e-30)
+        background = (vertices["instance"][0::3] == 0) & (unit_z > 0.99)
+        front, back = np.flatnonzero(~background), np.flatnonzero(background)
 
-    orders = np.empty((len(centres), n_tri), np.uint32)
-    orders[:, len(front):] = back
-    lo_f, hi_f = lo[front], hi[front]
-    for start in range(0, len(centres), 64):
-        c = np.concatenate([centres[start:start + 64],
-                            np.full((len(centres[start:start + 64]), 1), camera_height)], axis=1)
-        gap = np.maximum(lo_f[None] - c[:, None], 0.0) + np.maximum(c[:, None] - hi_f[None], 0.0)
-        dist = np.einsum("ctk,ctk->ct", gap, gap)
-        orders[start:start + 64, :len(front)] = front[np.argsort(dist, axis=1, kind="stable")]
-    indices = (orders[:, :, None] * 3 + np.arange(3, dtype=np.uint32)).reshape(-1)
-    return indices.astype(np.uint32), (float(x0), float(y0), float(cell), nx, ny, 3 * n_tri)
+        x0, y0 = lo[:, 0].min(), lo[:, 1].min()
+        extent = np.maximum(hi[:, :2].max(axis=0) - (x0, y0), 1e-6)
+        cell = max(SORT_CELL, math.sqrt(extent[0] * extent[1] * 12 * n_tri / SORT_MAX_BYTES))
+        nx, ny = (max(1, math.ceil(e / cell)) for e in extent)
+        self.origin, self.cell, self.shape = (float(x0), float(y0)), float(cell), (nx, ny)
+
+        big = 1e9  # stands for infinity in the cell boxes
+        lo_f, hi_f = lo[front], hi[front]
+        n_f, d_f = normal[front], np.einsum("tk,tk->t", normal[front], corners[front, 0])
+        margin = 1e-3 * length[front]  # keep triangles within a millimetre of edge-on
+        chunks, counts = [], []
+        for i in range(nx):
+            for j in range(ny):
+                centre = np.array([x0 + (i + 0.5) * cell, y0 + (j + 0.5) * cell, camera_height])
+                box_lo = np.array([x0 + i * cell if i else -big,
+                                   y0 + j * cell if j else -big, -big])
+                box_hi = np.array([x0 + (i + 1) * cell if i < nx - 1 else big,
+                                   y0 + (j + 1) * cell if j < ny - 1 else big, big])
+                # the most any camera in the box can be in front of each triangle's plane
+                ahead = np.where(n_f > 0, n_f * box_hi, np.where(n_f < 0, n_f * box_lo, 0.0))
+                visible = ahead.sum(axis=1) - d_f > -margin
+                gap = np.maximum(lo_f[visible] - centre, 0.0)
+                gap += np.maximum(centre - hi_f[visible], 0.0)
+                near_first = np.argsort(np.einsum("tk,tk->t", gap, gap), kind="stable")
+                order = np.concatenate([front[visible][near_first], back])
+                chunks.append((order[:, None] * 3 + np.arange(3)).reshape(-1))
+                counts.append(3 * len(order))
+        self.indices = np.concatenate(chunks).astype(np.uint32)
+        self.offsets = np.concatenate([[0], np.cumsum(counts)])
+
+    def range(self, x: float, y: float) -> tuple[int, int]:
+        """(first index, count) of the draw list of the cell holding (x, y), clamped to the grid."""
+        nx, ny = self.shape
+        i = min(max(int((x - self.origin[0]) / self.cell), 0), nx - 1)
+        j = min(max(int((y - self.origin[1]) / self.cell), 0), ny - 1)
+        k = i * ny + j
+        first = int(self.offsets[k])
+        return first, int(self.offsets[k + 1]) - first
