@@ -111,7 +111,9 @@ def bench_sim(
             typer.echo(json.dumps(res))
         else:
             for k, v in res.items():
-                typer.echo(f"{k:>28}: {v:.1f}" if isinstance(v, float) else f"{k:>28}: {v}")
+                if isinstance(v, float):
+                    v = f"{v:.3f}" if abs(v) < 10 else f"{v:,.1f}"
+                typer.echo(f"{k:>24}: {v}")
 
 
 def collect_demos(

@@ -74,7 +74,15 @@ def time_steps(seed: int, n_steps: int, size: int) -> dict:
 
 
 def run_sim_bench(frames=3000, panoramas=500, steps=3000, houses=20, size=128, seed=0, core=None) -> dict:
-    core_used = pin_to_one_core(core)
+    before = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    try:
+        return _run_sim_bench(frames, panoramas, steps, houses, size, seed, pin_to_one_core(core))
+    finally:
+        if before is not None:
+            os.sched_setaffinity(0, before)
+
+
+def _run_sim_bench(frames, panoramas, steps, houses, size, seed, core_used) -> dict:
     from imaginenav_eval.sim.house import generate_house
     from imaginenav_eval.sim.render_bench import measure_render
 

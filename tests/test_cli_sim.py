@@ -1,0 +1,144 @@
+"""The simulator's CLI as a user runs it: outputs, and one-line errors on bad input."""
+
+import gzip
+import json
+import subprocess
+import sys
+
+import pytest
+from typer.testing import CliRunner
+
+from cli import app
+from imaginenav_eval.sim.episodes import load_episodes
+from imaginenav_eval.splits import load_split
+
+runner = CliRunner()
+
+
+def _run(*args):
+    return runner.invoke(app, list(args), catch_exceptions=False)
+
+
+def _one_line_error(res, *needles):
+    assert res.exit_code != 0
+    err = res.stderr if hasattr(res, "stderr") else res.output
+    lines = [l for l in err.strip().splitlines() if l.strip()]
+    assert len(lines) == 1, err
+    assert lines[0].startswith("imaginenav: error:")
+    for n in needles:
+        assert n in lines[0], lines[0]
+
+
+def test_help_is_fast_and_lists_commands():
+    out = subprocess.run([sys.executable, "-X", "importtime", "-c", "import cli"], capture_output=True, text=True)
+    loaded = {line.rsplit("|", 1)[-1].strip() for line in out.stderr.splitlines() if "|" in line}
+    heavy = [m for m in ("torch", "lerobot", "moderngl", "cv2", "pandas", "pyarrow", "scipy", "numpy") if m in loaded]
+    assert heavy == [], f"imported at start-up: {heavy}"
+    res = _run("--help")
+    for cmd in ("sim", "bench", "collect-demos", "build-dataset"):
+        assert cmd in res.output
+
+
+def test_sim_show_writes_pictures_and_glb(tmp_path):
+    out = tmp_path / "house"
+    res = _run("sim", "show", "--seed", "2", "--out", str(out), "--size", "64")
+    assert res.exit_code == 0, res.output
+    names = {p.name for p in out.iterdir()}
+    assert {"map.png", "panorama.png", "rgb_level.png", "depth_level.png", "semantic_level.png", "card.json",
+            "house.json", "house_000002.glb"} <= names
+    card = json.loads((out / "card.json").read_text())
+    assert card["scene_id"] == "grid/house_000002.glb" and card["triangles"] > 100
+    # refuses to overwrite without --overwrite, leaving the old output intact
+    res = _run("sim", "show", "--seed", "2", "--out", str(out))
+    _one_line_error(res, str(out), "--overwrite")
+    assert (out / "map.png").exists()
+
+
+def test_sim_episodes_split_and_seed_range(tmp_path):
+    f = tmp_path / "eps.json.gz"
+    res = _run("sim", "episodes", "--seeds", "3..4", "--task", "objectnav", "--task", "pointnav", "--per-scene", "2",
+               "--out", str(f))
+    assert res.exit_code == 0, res.output
+    eps = load_episodes(f)
+    assert len(eps) == 8 and {e.task for e in eps} == {"objectnav", "pointnav"}
+    body = json.loads(gzip.decompress(f.read_bytes()))
+    ep = body["episodes"][0]
+    for key in ("episode_id", "scene_id", "start_position", "start_rotation", "object_category", "goals", "info"):
+        assert key in ep
+    assert ep["goals"][0]["view_points"][0]["agent_state"]["position"][1] == 0.0  # y up, on the floor
+    assert body["generator_version"]
+
+
+def test_grid_val_matches_its_recorded_checksum(tmp_path):
+    sp = load_split("grid-val")
+    assert len(sp.seeds) == 20 and sp.episodes_per_scene["objectnav"] == 10
+    res = _run("sim", "episodes", "--split", "grid-val", "--out", str(tmp_path / "val.json"))
+    assert res.exit_code == 0, res.output
+    assert sp.checksums["episodes"][:12] in res.output
+    assert len(load_episodes(tmp_path / "val.json")) == sum(json.loads(sp.path.read_text())["episode_counts"].values())
+
+
+@pytest.mark.parametrize("args,needles", [
+    (("--split", "grid-nope"), ("grid-nope", "available")),
+    (("--seeds", "9..3"), ("--seeds",)),
+    (("--seeds", "a-b"), ("--seeds",)),
+    (("--seeds", "1", "--task", "flying"), ("--task",)),
+    (("--seeds", "1", "--per-scene", "0"), ("--per-scene",)),
+])
+def test_sim_episodes_bad_options(tmp_path, args, needles):
+    out = tmp_path / "x.json"
+    res = _run("sim", "episodes", *args, "--out", str(out))
+    _one_line_error(res, *needles)
+    assert not out.exists()
+
+
+def test_episode_file_errors_name_file_episode_and_field(tmp_path):
+    from imaginenav_data.errors import UserError
+
+    good = tmp_path / "good.json"
+    assert _run("sim", "episodes", "--seeds", "1", "--per-scene", "1", "--out", str(good)).exit_code == 0
+    body = json.loads(good.read_text())
+
+    def bad(mutate, needle):
+        b = json.loads(json.dumps(body))
+        mutate(b["episodes"][0])
+        p = tmp_path / "bad.json"
+        p.write_text(json.dumps(b))
+        with pytest.raises(UserError) as ei:
+            load_episodes(p)
+        msg = str(ei.value)
+        assert str(p) in msg and "episode 0" in msg and needle in msg, msg
+
+    bad(lambda e: e.pop("start_position"), "start_position")
+    bad(lambda e: e.__setitem__("start_position", [1, "x", 0]), "start_position")
+    bad(lambda e: e.__setitem__("start_rotation", [0, 0, 0, 3]), "start_rotation")
+    bad(lambda e: e.__setitem__("scene_id", "mp3d/x.glb"), "scene_id")
+    bad(lambda e: e.__setitem__("object_category", "unicorn"), "object_category")
+    bad(lambda e: e.__setitem__("goals", []), "goals")
+    bad(lambda e: e["info"].pop("geodesic_distance"), "geodesic_distance")
+    (tmp_path / "trunc.json.gz").write_bytes(gzip.compress(good.read_bytes())[:40])
+    with pytest.raises(UserError, match="trunc.json.gz"):
+        load_episodes(tmp_path / "trunc.json.gz")
+    b = dict(body, generator_version="grid-house-0")
+    (tmp_path / "old.json").write_text(json.dumps(b))
+    with pytest.raises(UserError, match="generator_version"):
+        load_episodes(tmp_path / "old.json")
+
+
+def test_bench_sim_json_reports_measurements():
+    res = _run("bench", "sim", "--json", "--frames", "100", "--panoramas", "20", "--steps", "100", "--houses", "2",
+               "--size", "32")
+    assert res.exit_code == 0, res.output
+    d = json.loads(res.output.strip().splitlines()[-1])
+    for k in ("frames_per_s", "panoramas_per_s", "steps_per_s", "resolution", "threads"):
+        assert k in d
+    assert d["frames_per_s"] > 0 and d["resolution"] == "32x32" and d["threads"] == 1
+
+
+def test_collect_demos_bad_input(tmp_path):
+    out = tmp_path / "demos"
+    _one_line_error(_run("collect-demos", "--out", str(out), "--demonstrator", "robot"), "--demonstrator")
+    _one_line_error(_run("collect-demos", "--out", str(out), "--task", "pointnav"), "pointnav")
+    _one_line_error(_run("collect-demos", "--out", str(out), "--format", "hdf5"), "--format")
+    _one_line_error(_run("collect-demos", "--out", str(out), "--split", "nope"), "nope")
+    assert not out.exists()
