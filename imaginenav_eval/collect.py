@@ -31,7 +31,7 @@ class CollectConfig:
 _WORKER: dict = {}
 
 
-def _worker_init(cfg: CollectConfig):
+def _worker_init(cfg: CollectConfig, given=None):
     import os
 
     os.environ.setdefault("LP_NUM_THREADS", "0")
@@ -42,11 +42,14 @@ def _worker_init(cfg: CollectConfig):
     _WORKER["env"] = NavEnv(width=cfg.size, height=cfg.size, max_steps=cfg.max_steps)
     _WORKER["demo"] = make_demonstrator(cfg.demonstrator, noise=cfg.noise, seed=cfg.seed)
     _WORKER["episodes"] = {}
+    _WORKER["given"] = given  # {house seed: [NavEpisode]} from --episodes-file, or None
 
 
 def _house_episodes(seed: int):
     from imaginenav_eval.sim.episodes import generate_episodes
 
+    if _WORKER.get("given") is not None:
+        return _WORKER["given"].get(seed, [])
     cache = _WORKER["episodes"]
     if seed not in cache:
         cfg = _WORKER["cfg"]
@@ -126,7 +129,10 @@ def plan_units(house_seeds, cfg: CollectConfig):
 
 
 def collect_demos(out, house_seeds, cfg: CollectConfig, fmt: str = "parquet", workers: int = 1,
-                  overwrite: bool = False, video: bool = False, progress: bool = True, split: str | None = None) -> dict:
+                  overwrite: bool = False, video: bool = False, progress: bool = True, split: str | None = None,
+                  episodes_file=None) -> dict:
+    """Record ``cfg.episodes`` demonstrations; with ``episodes_file`` play that file's episodes
+    (in file order) instead of sampling new ones in ``house_seeds``."""
     from tqdm import tqdm
 
     from imaginenav_data.trajectories import open_trajectory_writer
@@ -135,7 +141,7 @@ def collect_demos(out, house_seeds, cfg: CollectConfig, fmt: str = "parquet", wo
 
     if cfg.demonstrator not in DEMONSTRATORS:
         raise UserError(f"--demonstrator {cfg.demonstrator!r}: choose one of {', '.join(DEMONSTRATORS)}")
-    if cfg.task not in ("objectnav", "insinav", "pointnav"):
+    if cfg.task not in ("objectnav", "insinav", "pointnav", "from-file"):
         raise UserError(f"--task {cfg.task!r}: choose objectnav, insinav or pointnav")
     if cfg.task == "pointnav" and cfg.demonstrator == "human-like":
         raise UserError("--task pointnav needs --demonstrator shortest-path (the human-like one searches for objects)")
@@ -145,13 +151,35 @@ def collect_demos(out, house_seeds, cfg: CollectConfig, fmt: str = "parquet", wo
         raise UserError(f"--episodes {cfg.episodes}: must be positive")
     if workers < 1:
         raise UserError(f"-j {workers}: must be at least 1")
-    units = plan_units(house_seeds, cfg)
+    given = None
+    if episodes_file is not None:
+        from imaginenav_eval.sim.episodes import check_episode_in_house, load_episodes
+        from imaginenav_eval.sim.house import generate_house
+
+        eps = load_episodes(episodes_file)
+        if not eps:
+            raise UserError(f"{episodes_file}: the file holds no episodes")
+        given = {}
+        for e in eps:
+            if cfg.demonstrator == "human-like" and e.task == "pointnav":
+                raise UserError(f"{episodes_file}: episode {e.episode_id}: pointnav episodes need --demonstrator shortest-path")
+            given.setdefault(e.seed, []).append(e)
+        for s_, lst in given.items():
+            h = generate_house(s_)
+            for e in lst:
+                check_episode_in_house(e, h, where=f"{episodes_file}: ")
+        house_seeds = list(given)
+        units = [(s_, k) for s_ in given for k in range(len(given[s_]))]
+        cfg = dataclasses.replace(cfg, episodes=min(cfg.episodes, len(units)), task="from-file")
+    else:
+        units = plan_units(house_seeds, cfg)
     meta = {
         "source": "imaginenav collect-demos",
         "demonstrator": cfg.demonstrator,
         "privileged_semantics": True,
         "config": dataclasses.asdict(cfg),
         "split": split,
+        "episodes_file": str(episodes_file) if episodes_file is not None else None,
         "generator_version": GENERATOR_VERSION,
         "house_seed_pool": [int(min(house_seeds)), int(max(house_seeds))] if len(house_seeds) else [],
         "camera": {"hfov_deg": 79.0, "height_m": 0.88, "depth_range_m": [0.5, 5.0], "depth": "z-depth, clipped"},
@@ -161,12 +189,12 @@ def collect_demos(out, house_seeds, cfg: CollectConfig, fmt: str = "parquet", wo
     pool = None
     try:
         if workers == 1:
-            _worker_init(cfg)
+            _worker_init(cfg, given)
             results = map(_run_unit, units)
         else:
             import multiprocessing as mp
 
-            pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(cfg,))
+            pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(cfg, given))
             results = pool.imap(_run_unit, units, chunksize=1)
         with open_trajectory_writer(out, format=fmt, fps=10, video=video, meta=meta, overwrite=overwrite) as writer:
             bar = tqdm(total=cfg.episodes, desc=f"collect-demos ({cfg.demonstrator})", unit="ep", disable=not progress)
@@ -215,3 +243,46 @@ def collect_demos(out, house_seeds, cfg: CollectConfig, fmt: str = "parquet", wo
             env.close()
             _WORKER.clear()
     return summary
+
+
+def bench_collect(episodes: int = 30, size: int = 128, demonstrator: str = "human-like", fmt: str = "parquet",
+                  core: int | None = None, keep=None) -> dict:
+    """End-to-end collect-demos speed on one core (render + demonstrator + write), in frames/s."""
+    import os
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    from imaginenav_eval.sim.bench import pin_to_one_core
+    from imaginenav_eval.splits import load_split
+
+    before = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    tmp = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="imaginenav-bench-"))
+    try:
+        core_used = pin_to_one_core(core)
+        cfg = CollectConfig(demonstrator=demonstrator, task="pointnav" if demonstrator == "shortest-path" else "objectnav",
+                            episodes=episodes, episodes_per_house=10, size=size)
+        seeds = load_split("grid-train").seeds
+        # warm-up outside the timing: imports, first context
+        collect_demos(tmp / "warmup", seeds[:1], dataclasses.replace(cfg, episodes=1, episodes_per_house=1),
+                      fmt=fmt, progress=False, overwrite=True)
+        t0 = time.process_time()
+        s = collect_demos(tmp / "demos", seeds, cfg, fmt=fmt, progress=False, overwrite=True)
+        cpu = time.process_time() - t0
+        return {
+            "frames_per_s": s["frames_per_s"],
+            "frames_per_cpu_s": s["frames"] / cpu,
+            "episodes": s["episodes"],
+            "frames": s["frames"],
+            "success_rate": s["success_rate"],
+            "demonstrator": demonstrator,
+            "format": fmt,
+            "resolution": f"{size}x{size}",
+            "core": core_used,
+            "threads": 1,
+        }
+    finally:
+        if before is not None:
+            os.sched_setaffinity(0, before)
+        if not keep:
+            shutil.rmtree(tmp, ignore_errors=True)

@@ -35,6 +35,57 @@ def sim_show(
                    f"{card['triangles']} triangles -> {out}/ ({', '.join(card['files'])})")
 
 
+def sim_export(
+    out: Annotated[Path, typer.Option("--out", help="Output folder (must not exist unless --overwrite).")],
+    seeds: Annotated[str, typer.Option("--seeds", help="House seeds: A..B (inclusive), A, or A,B,C.")] = "0..4",
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output folder.")] = False,
+) -> None:
+    """Export houses as .glb scenes (y up, metres) with a top-down map PNG and a JSON layout each,
+    to open in any 3D viewer or load into another simulator."""
+    from imaginenav_data.errors import cli_errors
+
+    with cli_errors():
+        from imaginenav_eval.sim.show import export_houses
+        from imaginenav_eval.splits import parse_seed_range
+
+        card = export_houses(parse_seed_range(seeds), out, overwrite=overwrite)
+        typer.echo(f"{card['houses']} houses ({card['triangles']} triangles) -> {out}/")
+
+
+def _parse_pose(text: str) -> tuple[float, float, float]:
+    import math
+
+    from imaginenav_data.errors import UserError
+
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
+        raise UserError(f"--pose {text!r}: expected X,Y,YAW_DEG (metres, metres, degrees), e.g. 3.2,1.5,90")
+    return vals
+
+
+def sim_render(
+    out: Annotated[Path, typer.Option("--out", help="PNG file to write.")],
+    pose: Annotated[str, typer.Option("--pose", help="X,Y,YAW_DEG in the floor frame (yaw counter-clockwise from +x).")],
+    seed: Annotated[int, typer.Option("--seed", help="House seed.")] = 0,
+    pitch: Annotated[float, typer.Option("--pitch", help="Camera pitch in degrees (+ looks up).")] = 0.0,
+    size: Annotated[int, typer.Option("--size", help="Image width and height.")] = 256,
+    panorama: Annotated[bool, typer.Option("--panorama", help="Six views at yaw + 60°·i instead of one.")] = False,
+) -> None:
+    """Render RGB, depth and semantics at any pose of a house (rows: RGB / depth / semantic)."""
+    from imaginenav_data.errors import UserError, cli_errors
+
+    with cli_errors():
+        from imaginenav_eval.sim.show import render_views
+
+        if not 16 <= size <= 2048:
+            raise UserError(f"--size {size}: choose 16..2048 pixels")
+        render_views(seed, _parse_pose(pose), pitch, size, out, panorama=panorama)
+        typer.echo(f"-> {out}")
+
+
 def sim_episodes(
     out: Annotated[Path, typer.Option("--out", help="Episode file to write (.json or .json.gz).")],
     split: Annotated[Optional[str], typer.Option("--split", help="Split name in datasets/ (grid-train, grid-val, grid-test) or a split JSON path.")] = None,
@@ -132,6 +183,7 @@ def collect_demos(
     seed: Annotated[int, typer.Option("--seed", help="Seed of the episode sampler and the demonstrator.")] = 0,
     max_steps: Annotated[int, typer.Option("--max-steps", help="Step limit per episode.")] = 500,
     only_successful: Annotated[bool, typer.Option("--only-successful", help="Keep successful episodes only.")] = False,
+    episodes_file: Annotated[Optional[Path], typer.Option("--episodes-file", help="Play the episodes of this file (from `sim episodes`) instead of sampling new ones.")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output folder.")] = False,
 ) -> None:
     """Record demonstration trajectories in the simulator (RGB, depth, pose, action per frame)
@@ -153,7 +205,29 @@ def collect_demos(
         cfg = CollectConfig(demonstrator=demonstrator, task=task, episodes=episodes, episodes_per_house=per_house,
                             size=size, seed=seed, noise=noise, only_successful=only_successful, max_steps=max_steps)
         summary = run(out, house_seeds, cfg, fmt=fmt, workers=workers, overwrite=overwrite, video=video,
-                      split=None if seeds else split)
+                      split=None if (seeds or episodes_file) else split, episodes_file=episodes_file)
         typer.echo(f"{summary['episodes']} episodes, {summary['frames']} frames from {summary['houses']} houses, "
                    f"success {summary['success_rate']:.1%}, SPL {summary['spl_mean']:.3f}, "
                    f"{summary['frames_per_s']:.0f} frames/s -> {out}")
+
+
+def bench_demos(
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
+    episodes: Annotated[int, typer.Option("--episodes", "-n", help="Episodes to record.")] = 30,
+    size: Annotated[int, typer.Option("--size", help="Image width and height.")] = 128,
+    demonstrator: Annotated[str, typer.Option("--demonstrator", help="human-like or shortest-path.")] = "human-like",
+    fmt: Annotated[str, typer.Option("--format", help="parquet or lerobot.")] = "parquet",
+    core: Annotated[Optional[int], typer.Option("--core", help="Pin to this CPU core (default: the first allowed).")] = None,
+) -> None:
+    """Measure collect-demos end to end (render + demonstrator + write) on one core."""
+    from imaginenav_data.errors import cli_errors
+
+    with cli_errors():
+        from imaginenav_eval.collect import bench_collect
+
+        res = bench_collect(episodes=episodes, size=size, demonstrator=demonstrator, fmt=fmt, core=core)
+        if as_json:
+            typer.echo(json.dumps(res))
+        else:
+            for k, v in res.items():
+                typer.echo(f"{k:>20}: {v:,.1f}" if isinstance(v, float) else f"{k:>20}: {v}")

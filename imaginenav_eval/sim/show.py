@@ -132,3 +132,61 @@ def show_house(seed: int, out, width: int = 128, height: int = 128, overwrite: b
         )
         write_json(tmp / "card.json", card)
     return card
+
+
+def export_houses(seeds, out, overwrite: bool = False, progress: bool = True) -> dict:
+    """Write ``house_NNNNNN.glb``, a top-down ``house_NNNNNN_map.png`` and ``house_NNNNNN.json`` per seed."""
+    from tqdm import tqdm
+
+    from imaginenav_data.cards import atomic_output_dir, make_card, write_json
+    from imaginenav_eval.sim.house import generate_house
+    from imaginenav_eval.sim.topdown import MapCanvas
+
+    seeds = list(seeds)
+    with atomic_output_dir(out, overwrite=overwrite) as tmp:
+        tmp = Path(tmp)
+        tris = 0
+        for s in tqdm(seeds, desc="export", unit="house", disable=not progress):
+            h = generate_house(s)
+            h.mesh.export_glb(tmp / f"house_{s:06d}.glb")
+            MapCanvas(h).save(tmp / f"house_{s:06d}_map.png")
+            write_json(tmp / f"house_{s:06d}.json", h.summary())
+            tris += h.mesh.num_triangles
+        card = make_card("house-export", config={"seeds": [min(seeds), max(seeds)], "count": len(seeds)},
+                         houses=len(seeds), triangles=tris,
+                         glb={"up_axis": "+y (glTF)", "units": "metres", "world_to_glb": "(x, y, z) -> (x, z, -y)"})
+        write_json(tmp / "card.json", card)
+    return card
+
+
+def render_views(seed: int, pose, pitch_deg: float, size: int, out, panorama: bool = False) -> Path:
+    """Render RGB | depth | semantic at any pose of house ``seed`` into one PNG."""
+    from imaginenav_data.cards import atomic_output_file
+    from imaginenav_data.errors import UserError
+    from imaginenav_eval.sim.house import generate_house
+    from imaginenav_eval.sim.renderer import Renderer
+
+    house = generate_house(seed)
+    x, y, yaw_deg = pose
+    bx0, by0, bx1, by1 = house.bounds
+    if not (bx0 <= x <= bx1 and by0 <= y <= by1):
+        raise UserError(f"--pose: ({x}, {y}) is outside {house.scene_id}'s bounds x∈[{bx0:.1f}, {bx1:.1f}], "
+                        f"y∈[{by0:.1f}, {by1:.1f}]")
+    if not -90.0 <= pitch_deg <= 90.0:
+        raise UserError(f"--pitch {pitch_deg}: must be within ±90 degrees")
+    with Renderer(house.mesh, width=size, height=size) as r:
+        if panorama:
+            views = r.render_panorama(x, y, math.radians(yaw_deg), pitch=math.radians(pitch_deg))
+        else:
+            v = r.render(x, y, math.radians(yaw_deg), pitch=math.radians(pitch_deg))
+            views = {k: [v[k]] for k in ("rgb", "depth", "semantic")}
+    img = panorama_strip(views)
+    out = Path(out)
+    if out.suffix.lower() != ".png":
+        raise UserError(f"{out}: the output must be a .png file")
+    with atomic_output_file(out) as tmp:
+        import cv2
+
+        ok, buf = cv2.imencode(".png", np.ascontiguousarray(img[..., ::-1]))
+        tmp.write_bytes(buf.tobytes())
+    return out
