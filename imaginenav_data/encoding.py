@@ -46,6 +46,18 @@ def decode_png_rgb(data: bytes) -> np.ndarray:
     return _to_rgb8(img)
 
 
+def check_png(data: bytes) -> tuple[int, int]:
+    """Decode (to validate) without converting; returns (height, width). Raises :class:`DecodeError`."""
+    if not data:
+        raise DecodeError("empty image bytes")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise DecodeError("unreadable image (not a valid PNG/JPEG)")
+    if img.dtype != np.uint8 or (img.ndim == 3 and img.shape[2] not in (1, 3, 4)):
+        raise DecodeError(f"RGB image must be 8-bit with 1, 3 or 4 channels, got {img.dtype} {img.shape}")
+    return int(img.shape[0]), int(img.shape[1])
+
+
 def _to_rgb8(img: np.ndarray) -> np.ndarray:
     if img.dtype != np.uint8:
         raise DecodeError(f"RGB image must be 8-bit, got {img.dtype}")
@@ -70,12 +82,12 @@ def encode_depth(depth: np.ndarray) -> bytes:
 
 
 def decode_depth(data: bytes, height: int, width: int) -> np.ndarray:
-    """Raw little-endian float32 bytes → float32 ``(H, W)`` metres (a writable copy)."""
+    """Raw little-endian float32 bytes → float32 ``(H, W)`` metres (a read-only view of ``data``)."""
     n = int(height) * int(width)
     if data is None or len(data) != 4 * n:
         got = 0 if data is None else len(data)
         raise DecodeError(f"depth blob has {got} bytes, expected {4 * n} for {height}x{width} float32")
-    return np.frombuffer(data, dtype="<f4").astype(np.float32).reshape(int(height), int(width))
+    return np.frombuffer(data, dtype="<f4").reshape(int(height), int(width))
 
 
 def read_depth_file(path, png_unit: str = "mm") -> np.ndarray:

@@ -21,6 +21,7 @@ see :class:`LeRobotKeys` for the key options. lerobot is imported lazily (it tak
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -64,6 +65,9 @@ def import_lerobot():
         atexit.register(shutil.rmtree, os.environ["HF_DATASETS_CACHE"], True)
     # torchcodec without FFmpeg's shared libraries logs a long traceback, then falls back to PyAV.
     logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
+    import datasets
+
+    datasets.disable_progress_bars()  # save_episode() would print a "Map" bar per episode
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     return LeRobotDataset
@@ -151,7 +155,8 @@ class LeRobotTrajectoryWriter:
                     "task": task,
                 }
             )
-        self._ds.save_episode()
+        # serial encoding: a process pool forked from this (multi-threaded) process can deadlock
+        self._ds.save_episode(parallel_encoding=False)
         self._episodes.append(
             {
                 "episode_index": len(self._episodes),
@@ -178,8 +183,15 @@ class LeRobotTrajectoryWriter:
                        "pose": POSE_KEY, "pose_layout": "xy_yaw", "action": ACTION_KEY}, meta=self.meta)
 
     def abort(self) -> None:
-        if self._ds is not None and self._ds.has_pending_frames():
-            self._ds.clear_episode_buffer()
+        """Close lerobot's writer now (before the caller deletes the folder), so that its
+        ``__del__`` safety net does not write into a deleted folder later."""
+        if self._ds is None:
+            return
+        with contextlib.suppress(Exception):
+            if self._ds.has_pending_frames():
+                self._ds.clear_episode_buffer()
+        with contextlib.suppress(Exception):
+            self._ds.finalize()
 
 
 def write_sidecars(root, tag: str, episodes: list[dict], *, keys: dict, meta: dict) -> None:
@@ -263,7 +275,8 @@ def read_sidecar(root) -> tuple[dict | None, list[dict] | None]:
     return meta, eps
 
 
-def resolve_keys(root, features: dict, depth_keys: list[str], camera_keys: list[str], keys: LeRobotKeys) -> ResolvedKeys:
+def resolve_keys(root, features: dict, depth_keys: list[str], camera_keys: list[str],
+                 keys: LeRobotKeys) -> ResolvedKeys:
     root = Path(root)
     meta, _ = read_sidecar(root)
     ours = bool(meta and str(meta.get("format", "")).startswith("imaginenav-trajectories-lerobot/"))
@@ -361,9 +374,13 @@ class LeRobotSource:
         return self.ds.meta.episodes[int(i)]
 
     def _columns(self, a: int, b: int, cols: list[str]) -> dict:
+        """Rows ``a:b`` of some numeric columns as Python lists (no image is decoded)."""
         if self._numeric is None:
-            self._numeric = self.ds.hf_dataset.with_format(None)
-        return self._numeric.select_columns(cols)[a:b]
+            self._numeric = {}
+        key = tuple(cols)
+        if key not in self._numeric:
+            self._numeric[key] = self.ds.hf_dataset.with_format(None).select_columns(cols)
+        return self._numeric[key][a:b]
 
     def list_episodes(self) -> list[dict]:
         out = []
@@ -440,6 +457,24 @@ class LeRobotSource:
             info["action_source"] = "unavailable"
         rgb = None
         depth = None
+        with _torch_threads(1):
+            rgb, depth = self._read_frames(a, n, where)
+        episode = Episode(
+            episode_id=str(ep["episode_id"]),
+            scene_id=str(ep["scene_id"]),
+            rgb=rgb,
+            depth=depth,
+            pose=pose,
+            action=action,
+            goal=dict(ep.get("goal") or {}),
+            success=bool(ep.get("success", False)),
+            info=info,
+        )
+        return episode.validate(source=str(root))
+
+    def _read_frames(self, a: int, n: int, where: str):
+        k = self.keys
+        rgb = depth = None
         for t in range(n):
             try:
                 item = self.ds[a + t]
@@ -455,18 +490,23 @@ class LeRobotSource:
                 raise TrajectoryError(f"{where}, frame {t}: image size changes within the episode")
             rgb[t] = img
             depth[t] = dep
-        episode = Episode(
-            episode_id=str(ep["episode_id"]),
-            scene_id=str(ep["scene_id"]),
-            rgb=rgb,
-            depth=depth,
-            pose=pose,
-            action=action,
-            goal=dict(ep.get("goal") or {}),
-            success=bool(ep.get("success", False)),
-            info=info,
-        )
-        return episode.validate(source=str(root))
+        return rgb, depth
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int):
+    """Decode frames with ``n`` torch threads (lerobot's per-frame tensor ops on small images run
+    an order of magnitude slower with a multi-threaded pool here); restores the setting."""
+    import torch
+
+    old = torch.get_num_threads()
+    if old != n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if old != n:
+            torch.set_num_threads(old)
 
 
 def _scalar_str(v) -> str:

@@ -304,6 +304,16 @@ def decode_frame(data: bytes, where: str, t: int, hw: tuple[int, int] | None = N
     return img
 
 
+def check_frame(data: bytes, where: str, t: int, hw: tuple[int, int]) -> None:
+    """Validate one stored PNG frame (full decode) without keeping the pixels."""
+    try:
+        got = encoding.check_png(data)
+    except encoding.DecodeError as exc:
+        raise TrajectoryError(f"{where}, frame {t}: {exc}") from None
+    if got != tuple(hw):
+        raise TrajectoryError(f"{where}, frame {t}: image is {got[1]}x{got[0]}, row says {hw[1]}x{hw[0]}")
+
+
 def read_episode(file, row_group: int, ep_meta: dict) -> Episode:
     d = read_row_group(file, row_group, ep_meta, rgb="decode")
     ep = Episode(

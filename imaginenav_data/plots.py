@@ -63,7 +63,7 @@ def plot_examples(examples: list[dict], path, *, hfov_deg: float = camera.HFOV_D
     n = max(1, len(examples))
     cols = min(4, n)
     rows = int(math.ceil(n / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.5 * rows), dpi=110, squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.8 * rows), dpi=110, squeeze=False)
     for ax in axes.ravel():
         ax.axis("off")
     for ax, ex in zip(axes.ravel(), examples):

@@ -19,7 +19,7 @@ STEP_M = 0.25
 TURN_RAD = math.radians(30.0)
 
 
-def random_actions(rng: np.random.Generator, n: int, p=(0.6, 0.2, 0.2)) -> np.ndarray:
+def random_actions(rng: np.random.Generator, n: int, p=(0.85, 0.075, 0.075)) -> np.ndarray:
     acts = rng.choice([MOVE_FORWARD, TURN_LEFT, TURN_RIGHT], size=n, p=p).astype(np.int64)
     if n:
         acts[-1] = STOP
@@ -64,7 +64,7 @@ def render(pose, height: int, width: int, rng: np.random.Generator | None = None
     if rng is not None:
         rgb += rng.normal(0, 3.0, rgb.shape).astype(np.float32)
     rgb = np.clip(rgb, 0, 255).astype(np.uint8)
-    wall = 0.45 + 2.8 * (0.5 + 0.5 * math.sin(3 * yaw + 0.7 * x - 0.4 * y))
+    wall = 0.6 + 4.4 * math.sqrt(0.5 + 0.5 * math.sin(3 * yaw + 0.7 * x - 0.4 * y))
     depth = np.full((height, width), wall, np.float32) * (1.0 + 0.15 * np.abs(u))
     cam_h = 0.88
     below = np.maximum(v - 0.5, 1e-3)

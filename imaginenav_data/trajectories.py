@@ -102,6 +102,8 @@ class TrajectoryWriter:
         if self._closed:
             return self.out_dir
         try:
+            # meta may have been extended after opening (e.g. a collection summary): use it as it is now
+            self._backend.meta = {"fps": self.fps, **self.meta} if self.format == "parquet" else dict(self.meta)
             self._backend.close()
             self._tmp.mkdir(exist_ok=True)
             eps = self._backend.episodes
@@ -160,7 +162,8 @@ def open_trajectory_writer(out_dir, format: str = "parquet", fps: int = 10, vide
 
     ``format``: ``"parquet"`` (fast, our schema) or ``"lerobot"`` (LeRobot v3.0 via
     ``LeRobotDataset``; ``video=True`` stores RGB and depth as lossy videos). ``meta``: JSON-able
-    dict stored in the card (and the parquet footer / LeRobot ``meta/imaginenav.json``).
+    dict stored in the card (and the parquet footer / LeRobot ``meta/imaginenav.json``); the
+    writer's ``.meta`` may still be extended before ``close()``.
     ``overwrite``: replace an existing ``out_dir`` (only once the new one is complete).
     """
     return TrajectoryWriter(out_dir, format, fps=fps, video=video, meta=meta, overwrite=overwrite)

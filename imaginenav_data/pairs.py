@@ -1,0 +1,518 @@
+"""(O_t, P_t+T) pairs for Where2Imagine: the pair rule, its filters, the scene split, and the builder.
+
+The pair rule (paper, "Future-View Imagination"), for every frame ``t`` of an episode of ``n`` frames:
+
+1. **horizon** — the target frame ``t + T`` must exist (``t + T < n``); frames without one are
+   counted as ``dropped_horizon``;
+2. **depth** — O_t is kept only if its mean normalised depth ``d(O_t) >= min_mean_depth``
+   (Habitat's convention: ``(clip(depth, lo, hi) - lo) / (hi - lo)`` averaged over the image,
+   ``depth_range = (lo, hi)`` metres); counted as ``dropped_depth``;
+3. **heading** — ``P_t+T = relative_pose(pose[t], pose[t + T])`` (Δx right, Δy forward, Δθ left,
+   radians; :mod:`imaginenav_data.poses`) is kept only if ``|Δθ| <= max_dtheta`` (with a 1e-6 rad
+   tolerance, so an exact 30° turn survives float noise); counted as ``dropped_dtheta``.
+
+Filters are applied and counted in that order, each frame in exactly one bucket:
+``frames = dropped_horizon + dropped_depth + dropped_dtheta + kept``.
+
+The split is made by scene (no scene in two splits): the sorted unique scene ids are shuffled
+with ``numpy.random.default_rng(seed)`` and the first ``round(val_fraction * scenes)`` (at least
+one when ``val_fraction > 0`` and there are two or more scenes; never all of them) go to ``val``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import functools
+import math
+import multiprocessing as mp
+import sys
+import time
+from collections import deque
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Iterator
+
+import numpy as np
+
+from imaginenav_data import encoding, parquet_trajectories
+from imaginenav_data.cards import atomic_output_dir, make_card, write_json
+from imaginenav_data.errors import UserError
+from imaginenav_data.poses import relative_pose
+from imaginenav_data.schema import TrajectoryError
+from imaginenav_data.trajectories import EpisodeRef, ReadOptions, list_episodes, read_episode
+
+DTHETA_TOLERANCE_RAD = 1e-6
+FILTER_ORDER = ("horizon", "depth", "dtheta")
+SPLITS = ("train", "val")
+
+
+# ------------------------------------------------------------------------------------ the rule
+
+
+@dataclass(frozen=True)
+class PairConfig:
+    """The pair rule and how pair images are stored."""
+
+    horizon: int = 11
+    min_mean_depth: float = 0.3
+    depth_range: tuple[float, float] = (0.5, 5.0)
+    max_dtheta_deg: float = 30.0
+    image_size: tuple[int, int] | None = None  # (width, height); None keeps the source size
+    rgb_output: str = "png"  # "png" bytes (parquet output) or "array" (LeRobot output)
+    png_level: int = encoding.PNG_LEVEL
+
+    def check(self) -> "PairConfig":
+        if self.horizon < 1:
+            raise UserError(f"--horizon must be >= 1, got {self.horizon}")
+        lo, hi = self.depth_range
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo < hi):
+            raise UserError(f"--depth-range must be MIN,MAX metres with 0 <= MIN < MAX, got {lo},{hi}")
+        if not (0.0 <= self.min_mean_depth <= 1.0):
+            raise UserError(f"--min-mean-depth is a normalised depth in [0, 1], got {self.min_mean_depth}")
+        if not (0.0 <= self.max_dtheta_deg <= 180.0):
+            raise UserError(f"--max-dtheta must be in [0, 180] degrees, got {self.max_dtheta_deg}")
+        if self.image_size is not None and min(self.image_size) < 1:
+            raise UserError(f"--image-size must be positive, got {self.image_size}")
+        return self
+
+    def as_dict(self) -> dict:
+        return {
+            "horizon": self.horizon,
+            "min_mean_depth": self.min_mean_depth,
+            "depth_range": list(self.depth_range),
+            "max_dtheta_deg": self.max_dtheta_deg,
+            "image_size": None if self.image_size is None else list(self.image_size),
+            "filter_order": list(FILTER_ORDER),
+            "dtheta_tolerance_rad": DTHETA_TOLERANCE_RAD,
+            "target": {"names": ["dx", "dy", "dtheta"], "units": ["m", "m", "rad"],
+                       "convention": "dx lateral + right, dy forward, dtheta heading change + left, "
+                                     "in the frame of O_t (imaginenav_data.poses.relative_pose)"},
+        }
+
+
+def mean_normalised_depth(depth, depth_range=(0.5, 5.0)) -> np.ndarray:
+    """Mean over each image of ``(clip(d, lo, hi) - lo) / (hi - lo)``; ``(T, H, W)`` → ``(T,)`` float64."""
+    lo, hi = float(depth_range[0]), float(depth_range[1])
+    d = np.asarray(depth, np.float32)
+    if d.ndim == 2:
+        d = d[None]
+    d = np.clip(d, np.float32(lo), np.float32(hi))
+    m = d.reshape(len(d), -1).mean(axis=1, dtype=np.float64)
+    return (m - lo) / (hi - lo)
+
+
+@dataclass
+class PairSelection:
+    frames: np.ndarray  # (K,) int64, t
+    targets: np.ndarray  # (K, 3) float64
+    mean_depth: np.ndarray  # (K,) float64
+    counts: dict
+
+
+def select_pairs(pose, depth, cfg: PairConfig) -> PairSelection:
+    """Apply the pair rule to one episode (``pose`` (n, 3), ``depth`` (n, H, W) or a callable).
+
+    Only the depth of frames ``t < n - T`` is looked at.
+    """
+    pose = np.asarray(pose, np.float64)
+    n = len(pose)
+    T = int(cfg.horizon)
+    m = max(n - T, 0)
+    t = np.arange(m)
+    md = mean_normalised_depth(depth[:m], cfg.depth_range) if m else np.zeros(0)
+    depth_ok = md >= cfg.min_mean_depth
+    targets = relative_pose(pose[t], pose[t + T]) if m else np.zeros((0, 3))
+    dtheta_ok = np.abs(targets[:, 2]) <= math.radians(cfg.max_dtheta_deg) + DTHETA_TOLERANCE_RAD
+    keep = depth_ok & dtheta_ok
+    counts = {
+        "frames": n,
+        "dropped_horizon": n - m,
+        "dropped_depth": int((~depth_ok).sum()),
+        "dropped_dtheta": int((depth_ok & ~dtheta_ok).sum()),
+        "kept": int(keep.sum()),
+    }
+    return PairSelection(t[keep], targets[keep], md[keep], counts)
+
+
+# --------------------------------------------------------------------------- per-episode work
+
+
+@dataclass
+class EpisodeResult:
+    episode_id: str
+    scene_id: str
+    num_frames: int
+    goal: dict
+    success: bool
+    counts: dict
+    frames: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    target_frames: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    targets: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    mean_depth: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    images: list = field(default_factory=list)
+    size: tuple[int, int] = (0, 0)  # stored (height, width)
+    src_size: tuple[int, int] = (0, 0)  # source (height, width)
+    error: str | None = None
+    user_error: bool = False
+
+
+def process_episode(ref: EpisodeRef, opts: ReadOptions, cfg: PairConfig) -> EpisodeResult:
+    """Read one episode, apply the pair rule, prepare the kept images. Errors come back in ``.error``."""
+    try:
+        return _process(ref, opts, cfg)
+    except TrajectoryError as exc:
+        return EpisodeResult(ref.episode_id, ref.scene_id, ref.num_frames, ref.goal, ref.success, {},
+                             error=_one_line(exc))
+    except UserError as exc:
+        return EpisodeResult(ref.episode_id, ref.scene_id, ref.num_frames, ref.goal, ref.success, {},
+                             error=_one_line(exc), user_error=True)
+
+
+def _one_line(exc: Exception) -> str:
+    s = str(exc).strip()
+    return s.splitlines()[0] if s else type(exc).__name__
+
+
+def _process(ref: EpisodeRef, opts: ReadOptions, cfg: PairConfig) -> EpisodeResult:
+    T = int(cfg.horizon)
+    if ref.format == "parquet":
+        # Fast path: depth only where the rule needs it, RGB stays PNG bytes unless resized.
+        meta = ref.where["meta"]
+        d = parquet_trajectories.read_row_group(ref.source, ref.where["row_group"], meta, rgb="bytes",
+                                                depth_frames=max(int(meta["num_frames"]) - T, 0))
+        pose, depth, stored = d["pose"], d["depth"], d["rgb"]
+        goal, success = dict(d.get("goal") or {}), bool(d.get("success", False))
+        where = f"{ref.source}: episode {ref.episode_id!r}"
+        h, w = d["height"], d["width"]
+
+        def frame(t: int):
+            return parquet_trajectories.decode_frame(stored[t], where, t, (h, w))
+    else:
+        ep = read_episode(ref, opts)
+        where = ref.source
+        pose, depth, goal, success = ep.pose, ep.depth, ep.goal, ep.success
+        h, w = ep.rgb.shape[1:3]
+        stored = None
+
+        def frame(t: int):
+            return ep.rgb[t]
+
+    sel = select_pairs(pose, depth, cfg)
+    size = cfg.image_size  # (width, height)
+    out_hw = (h, w) if size is None else (int(size[1]), int(size[0]))
+    images = []
+    passthrough = stored is not None and cfg.rgb_output == "png" and out_hw == (h, w)
+    for t in sel.frames.tolist():
+        if passthrough:  # the stored PNG is copied, after a full decode to validate it
+            parquet_trajectories.check_frame(stored[t], where, t, (h, w))
+            images.append(stored[t])
+            continue
+        img = encoding.resize_rgb(frame(t), size)
+        images.append(encoding.encode_png_rgb(img, cfg.png_level) if cfg.rgb_output == "png" else img)
+    return EpisodeResult(
+        episode_id=ref.episode_id,
+        scene_id=ref.scene_id,
+        num_frames=len(pose),
+        goal=goal,
+        success=success,
+        counts=sel.counts,
+        frames=sel.frames,
+        target_frames=sel.frames + T,
+        targets=sel.targets.astype(np.float32),
+        mean_depth=sel.mean_depth.astype(np.float32),
+        images=images,
+        size=out_hw,
+        src_size=(int(h), int(w)),
+    )
+
+
+def ordered_map(fn: Callable, items: Iterable, workers: int = 1, window: int | None = None) -> Iterator:
+    """``map(fn, items)`` in order; with ``workers > 1`` in worker processes, at most ``window`` in flight."""
+    if workers <= 1:
+        for item in items:
+            yield fn(item)
+        return
+    window = window or 4 * workers
+    # "spawn": fresh interpreters. Forking this process is unsafe once pyarrow/OpenCV/torch threads
+    # exist (a lock held by another thread at fork time deadlocks the child).
+    ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+    try:
+        it = iter(items)
+        pending: deque = deque()
+        for item in it:
+            pending.append(ex.submit(fn, item))
+            if len(pending) >= window:
+                break
+        while pending:
+            res = pending.popleft().result()
+            nxt = next(it, _END)
+            if nxt is not _END:
+                pending.append(ex.submit(fn, nxt))
+            yield res
+    finally:
+        ex.shutdown(wait=True, cancel_futures=True)
+
+
+_END = object()
+
+
+# ------------------------------------------------------------------------------------- splits
+
+
+def split_scenes(scene_ids: Iterable[str], val_fraction: float, seed: int) -> tuple[list[str], list[str]]:
+    """(train scenes, val scenes), deterministic from ``seed``; see the module docstring."""
+    scenes = sorted(set(str(s) for s in scene_ids))
+    n = len(scenes)
+    if not (0.0 <= val_fraction < 1.0):
+        raise UserError(f"--val-fraction must be in [0, 1), got {val_fraction}")
+    n_val = int(round(val_fraction * n))
+    if val_fraction > 0 and n >= 2:
+        n_val = min(max(n_val, 1), n - 1)
+    else:
+        n_val = 0 if n < 2 else n_val
+    order = np.random.default_rng(seed).permutation(n)
+    val = sorted(scenes[i] for i in order[:n_val])
+    vset = set(val)
+    return [s for s in scenes if s not in vset], val
+
+
+# ------------------------------------------------------------------------------ running stats
+
+
+class RunningStats:
+    """Per-component count/mean/M2/min/max, merged episode by episode (Chan et al.)."""
+
+    def __init__(self, dim: int = 3):
+        self.n = 0
+        self.mean = np.zeros(dim)
+        self.m2 = np.zeros(dim)
+        self.min = np.full(dim, np.inf)
+        self.max = np.full(dim, -np.inf)
+
+    def add(self, x: np.ndarray) -> None:
+        x = np.asarray(x, np.float64)
+        k = len(x)
+        if k == 0:
+            return
+        mb = x.mean(axis=0)
+        m2b = ((x - mb) ** 2).sum(axis=0)
+        n = self.n + k
+        delta = mb - self.mean
+        self.mean = self.mean + delta * (k / n)
+        self.m2 = self.m2 + m2b + delta**2 * (self.n * k / n)
+        self.n = n
+        self.min = np.minimum(self.min, x.min(axis=0))
+        self.max = np.maximum(self.max, x.max(axis=0))
+
+    def summary(self, names) -> dict | None:
+        if self.n == 0:
+            return None
+        std = np.sqrt(self.m2 / self.n)
+        return {
+            "count": self.n,
+            "names": list(names),
+            "mean": [float(v) for v in self.mean],
+            "std": [float(v) for v in std],
+            "min": [float(v) for v in self.min],
+            "max": [float(v) for v in self.max],
+        }
+
+
+class Reservoir:
+    """Uniform sample of at most ``k`` items from a stream, deterministic from ``seed``."""
+
+    def __init__(self, k: int, seed: int):
+        self.k = int(k)
+        self.rng = np.random.default_rng(seed)
+        self.items: list = []
+        self.seen = 0
+
+    def offer(self, count: int, get: Callable[[int], object]) -> None:
+        if count <= 0 or self.k <= 0:
+            return
+        start = self.seen
+        self.seen += count
+        fill = max(0, min(self.k - len(self.items), count))
+        for i in range(fill):
+            self.items.append(get(i))
+        if fill == count:
+            return
+        idx = np.arange(start + fill, start + count)
+        draws = self.rng.integers(0, idx + 1)
+        for i, j in zip((idx - start)[draws < self.k].tolist(), draws[draws < self.k].tolist()):
+            self.items[j] = get(i)
+
+
+# ------------------------------------------------------------------------------------ builder
+
+
+@dataclass(frozen=True)
+class BuildOptions:
+    """Everything ``imaginenav build-dataset`` takes besides the input and output paths."""
+
+    pair: PairConfig = PairConfig()
+    val_fraction: float = 0.1
+    seed: int = 0
+    format: str = "parquet"  # parquet | lerobot
+    workers: int = 1
+    skip_bad_episodes: bool = False
+    overwrite: bool = False
+    examples: int = 8
+    scatter_points: int = 20000
+    fps: int = 10  # LeRobot output only (one frame per pair)
+
+
+def _input_card(path) -> dict | None:
+    """The trajectory dataset's own card (what made the input), when it has one."""
+    import json
+
+    path = Path(path)
+    for cand in ((path.parent / "card.json",) if path.is_file() else (path / "card.json",)):
+        if cand.is_file():
+            try:
+                return json.loads(cand.read_text())
+            except (OSError, ValueError):
+                return None
+    return None
+
+
+def build_pair_dataset(input_path, out, options: BuildOptions = BuildOptions(),
+                       read_options: ReadOptions = ReadOptions(), *, progress: bool | None = None) -> dict:
+    """Build the Where2Imagine pair dataset of ``input_path`` into the folder ``out``; return its card.
+
+    The output appears under its final name only when complete. ``progress``: show a tqdm bar
+    (``None``: only when stderr is a terminal).
+    """
+    started = time.time()
+    if options.format not in ("parquet", "lerobot"):
+        raise UserError(f"unknown --format {options.format!r} (choose parquet or lerobot)")
+    if options.workers < 1:
+        raise UserError(f"-j/--workers must be >= 1, got {options.workers}")
+    pair_cfg = dataclasses.replace(options.pair, rgb_output="array" if options.format == "lerobot" else "png").check()
+    out = Path(out)
+    if out.exists() and not options.overwrite:
+        raise FileExistsError(f"{out}: output already exists (pass --overwrite to replace it)")
+
+    refs = list_episodes(input_path, read_options)
+    if not refs:
+        raise UserError(f"{input_path}: no episodes found")
+    input_format = refs[0].format
+    train_scenes, val_scenes = split_scenes((r.scene_id for r in refs), options.val_fraction, options.seed)
+    val_set = set(val_scenes)
+    total_frames = sum(r.num_frames for r in refs)
+    config = {
+        "input": str(input_path),
+        "input_format": input_format,
+        "read_options": dataclasses.asdict(read_options),
+        "pair_rule": pair_cfg.as_dict(),
+        "val_fraction": options.val_fraction,
+        "seed": options.seed,
+        "format": options.format,
+        "workers": options.workers,
+        "skip_bad_episodes": options.skip_bad_episodes,
+    }
+    file_config = {k: v for k, v in config.items() if k != "workers"}  # what goes inside data files
+
+    counts = {"frames_read": 0, "dropped_horizon": 0, "dropped_depth": 0, "dropped_dtheta": 0,
+              "kept": {s: 0 for s in SPLITS}, "kept_total": 0, "episodes_read": 0, "episodes_skipped": 0}
+    split_eps = {s: 0 for s in SPLITS}
+    stats = {s: RunningStats() for s in SPLITS}
+    scatter = Reservoir(options.scatter_points, options.seed + 1)
+    examples = Reservoir(options.examples, options.seed + 2)
+    skipped: list[dict] = []
+    image_sizes: set[tuple[int, int]] = set()
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=total_frames, unit="frame", unit_scale=True, desc="build-dataset", dynamic_ncols=True,
+               disable=(not sys.stderr.isatty()) if progress is None else (not progress), file=sys.stderr)
+    work = functools.partial(process_episode, opts=read_options, cfg=pair_cfg)
+    t0 = time.time()
+    with contextlib.ExitStack() as stack:
+        stack.callback(bar.close)
+        tmp = stack.enter_context(atomic_output_dir(out, overwrite=options.overwrite))
+        if options.format == "parquet":
+            from imaginenav_data.pair_datasets import ParquetPairWriter
+
+            writers = {s: ParquetPairWriter(tmp / s, {**file_config, "split": s}) for s in SPLITS}
+        else:
+            from imaginenav_data.pair_datasets import LeRobotPairWriter
+
+            writers = {s: LeRobotPairWriter(tmp / s, {**file_config, "split": s}, fps=options.fps) for s in SPLITS}
+        results = stack.enter_context(contextlib.closing(ordered_map(work, refs, options.workers)))
+        for ref, res in zip(refs, results):
+            if res.error is not None:
+                if res.user_error or not options.skip_bad_episodes:
+                    raise (UserError if res.user_error else TrajectoryError)(res.error)
+                skipped.append({"episode_id": ref.episode_id, "scene_id": ref.scene_id, "reason": res.error})
+                counts["episodes_skipped"] += 1
+                bar.update(ref.num_frames)
+                continue
+            split = "val" if res.scene_id in val_set else "train"
+            writers[split].add(res)
+            if len(res.frames):
+                image_sizes.add((res.size[1], res.size[0]))
+            c = res.counts
+            counts["episodes_read"] += 1
+            counts["frames_read"] += c["frames"]
+            for key in ("dropped_horizon", "dropped_depth", "dropped_dtheta"):
+                counts[key] += c[key]
+            counts["kept"][split] += c["kept"]
+            counts["kept_total"] += c["kept"]
+            split_eps[split] += 1
+            stats[split].add(res.targets)
+            scatter.offer(len(res.frames), lambda i, r=res: r.targets[i].copy())
+            examples.offer(len(res.frames), lambda i, r=res, s=split: {
+                "rgb": r.images[i], "target": r.targets[i].copy(), "src_size": (r.src_size[1], r.src_size[0]),
+                "label": f"{s} {r.episode_id} t={int(r.frames[i])}"})
+            bar.update(c["frames"])
+            el = max(time.time() - t0, 1e-9)
+            bar.set_postfix(pairs=counts["kept_total"], pairs_per_s=f"{counts['kept_total'] / el:.0f}", refresh=False)
+        for s in SPLITS:
+            writers[s].close()
+        elapsed = time.time() - t0
+        if counts["episodes_read"] == 0:
+            raise UserError(f"{input_path}: every episode was skipped; nothing to build")
+
+        from imaginenav_data import plots
+
+        scatter_pts = np.array(scatter.items, np.float64).reshape(-1, 3)
+        plots.plot_target_distribution(scatter_pts, tmp / "target_distribution.png", total=counts["kept_total"])
+        plots.plot_examples(examples.items, tmp / "examples.png")
+        splits = {}
+        for s in SPLITS:
+            has_data = options.format == "parquet" or writers[s].num_pairs > 0
+            splits[s] = {
+                "path": s if has_data else None,
+                "scenes": train_scenes if s == "train" else val_scenes,
+                "num_scenes": len(train_scenes if s == "train" else val_scenes),
+                "episodes": split_eps[s],
+                "pairs": counts["kept"][s],
+                "target_stats": stats[s].summary(("dx", "dy", "dtheta")),
+            }
+        card = make_card(
+            "where2imagine-pairs",
+            config=config,
+            input={"path": str(input_path), "format": input_format, "episodes": len(refs),
+                   "frames": total_frames, "scenes": len(train_scenes) + len(val_scenes),
+                   "card": _input_card(input_path)},
+            image_sizes=[f"{w}x{h}" for w, h in sorted(image_sizes)],
+            format=options.format,
+            counts=counts,
+            filter_order=list(FILTER_ORDER),
+            splits=splits,
+            target_stats={"split": "train", "units": ["m", "m", "rad"],
+                          **(stats["train"].summary(("dx", "dy", "dtheta")) or {})},
+            skipped=skipped,
+            camera={"hfov_deg": 79.0, "height_m": 0.88, "pitch_deg": 0.0},
+            files={"card": "card.json", "target_distribution": "target_distribution.png", "examples": "examples.png",
+                   **{s: (f"{s}/pairs.parquet" if options.format == "parquet"
+                          else (f"{s}/" if splits[s]["path"] else None)) for s in SPLITS}},
+            timing={"seconds": round(elapsed, 3), "pairs_per_s": round(counts["kept_total"] / max(elapsed, 1e-9), 1),
+                    "frames_per_s": round(counts["frames_read"] / max(elapsed, 1e-9), 1),
+                    "total_seconds": round(time.time() - started, 3)},
+        )
+        write_json(tmp / "card.json", card)
+    return card
