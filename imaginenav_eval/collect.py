@@ -107,6 +107,25 @@ def _run_unit(unit):
     return episode, time.perf_counter() - t0
 
 
+def _save_previews(path, previews):
+    """Top-down maps of the first recorded episodes (a picture of what the demonstrator does)."""
+    import cv2
+
+    from imaginenav_eval.sim.house import generate_house, seed_from_scene_id
+    from imaginenav_eval.sim.topdown import panel_grid, trajectory_panel
+
+    if not previews:
+        return
+    panels = []
+    for scene_id, poses, goal, success, spl, eid in previews:
+        house = generate_house(seed_from_scene_id(scene_id))
+        what = goal.get("category") or "point"
+        title = f"{eid}: {what}, {'success' if success else 'FAIL'}, SPL {spl:.2f}, {len(poses)} steps"
+        panels.append(trajectory_panel(house, poses, title, goal_ids=goal.get("object_ids", [])))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), panel_grid(panels)[..., ::-1])
+
+
 def _add_timing_to_card(out, summary):
     import json
     from pathlib import Path
@@ -184,6 +203,7 @@ def collect_demos(out, house_seeds, cfg: CollectConfig, fmt: str = "parquet", wo
         "house_seed_pool": [int(min(house_seeds)), int(max(house_seeds))] if len(house_seeds) else [],
         "camera": {"hfov_deg": 79.0, "height_m": 0.88, "depth_range_m": [0.5, 5.0], "depth": "z-depth, clipped"},
     }
+    previews: list = []
     stats = {"episodes": 0, "frames": 0, "successes": 0, "skipped_unsuccessful": 0, "spl": [], "houses": set()}
     t_start = time.perf_counter()
     pool = None
@@ -206,6 +226,9 @@ def collect_demos(out, house_seeds, cfg: CollectConfig, fmt: str = "parquet", wo
                     stats["skipped_unsuccessful"] += 1
                     continue
                 writer.write(episode)
+                if len(previews) < 6:
+                    previews.append((episode.scene_id, episode.pose.copy(), episode.goal, episode.success,
+                                     episode.info["metrics"]["spl"], episode.episode_id))
                 stats["episodes"] += 1
                 stats["frames"] += episode.num_frames
                 stats["successes"] += int(episode.success)
@@ -231,6 +254,7 @@ def collect_demos(out, house_seeds, cfg: CollectConfig, fmt: str = "parquet", wo
             }
             # deterministic numbers only: this meta also goes into the data file's footer
             writer.meta["collection"] = dict(summary)
+            _save_previews(writer.path / "trajectories.png", previews)
         elapsed = time.perf_counter() - t_start
         summary.update({"seconds": round(elapsed, 2), "frames_per_s": stats["frames"] / elapsed, "workers": workers})
         _add_timing_to_card(out, summary)

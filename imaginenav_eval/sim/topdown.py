@@ -134,3 +134,41 @@ class MapCanvas:
 
 def top_down_map(house, **kw) -> np.ndarray:
     return MapCanvas(house, **kw).img
+
+
+def trajectory_panel(house, poses, title: str = "", goal_ids=(), px_per_m: float = 30.0, size=(360, 300)):
+    """A top-down map of ``house`` with one trajectory (start green, end red, goals highlighted)."""
+    import cv2
+
+    c = MapCanvas(house, px_per_m=px_per_m, labels=False)
+    for gid in goal_ids:
+        try:
+            o = house.object(gid)
+        except KeyError:
+            continue
+        x0, y0, x1, y1, _ = o.bbox
+        c._rect(c.img, (x0 - 0.08, y0 - 0.08, x1 + 0.08, y1 + 0.08), (255, 0, 160), 2)
+    poses = np.asarray(poses, float)
+    c.path(poses[:, :2], color=(0, 90, 255), thickness=2)
+    c.marker(poses[0, :2], color=(0, 170, 0), radius_px=5)
+    c.agent(poses[-1], color=(220, 0, 0))
+    img = c.img
+    h, w = img.shape[:2]
+    scale = min(size[0] / w, (size[1] - 22) / h)
+    img = cv2.resize(img, (max(1, int(w * scale)), max(1, int(h * scale))), interpolation=cv2.INTER_AREA)
+    panel = np.full((size[1], size[0], 3), 255, np.uint8)
+    y0 = 22
+    x0 = (size[0] - img.shape[1]) // 2
+    panel[y0:y0 + img.shape[0], x0:x0 + img.shape[1]] = img
+    cv2.putText(panel, title[:60], (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
+    return panel
+
+
+def panel_grid(panels, cols: int = 3) -> np.ndarray:
+    rows = []
+    h, w = panels[0].shape[:2]
+    for i in range(0, len(panels), cols):
+        row = list(panels[i:i + cols])
+        row += [np.full((h, w, 3), 255, np.uint8)] * (cols - len(row))
+        rows.append(np.concatenate(row, axis=1))
+    return np.concatenate(rows, axis=0)
