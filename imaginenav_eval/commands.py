@@ -1,4 +1,4 @@
-"""CLI commands of the simulator side (``sim show``, ``sim episodes``, ``bench sim``, ``collect-demos``).
+"""CLI commands of the simulator side (``sim ...``, ``collect-demos``, ``bench sim``, ``bench demos``).
 
 Module-level imports stay light (typer and the standard library) so ``imaginenav --help`` is fast.
 """
@@ -6,10 +6,41 @@ Module-level imports stay light (typer and the standard library) so ``imaginenav
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+
+_PROGRESS = typer.Option("--progress/--no-progress", help="Progress bar (default: when stderr is a terminal).",
+                         show_default=False)
+
+
+def _progress(flag: Optional[bool]) -> bool:
+    return sys.stderr.isatty() if flag is None else flag
+
+
+def _check_size(size: int, lo: int = 16, hi: int = 2048) -> None:
+    from imaginenav_data.errors import UserError
+
+    if not lo <= size <= hi:
+        raise UserError(f"--size {size}: choose {lo}..{hi} pixels")
+
+
+def _seeds(text: Optional[str]):
+    from imaginenav_eval.splits import parse_seed_range
+
+    return None if text is None else parse_seed_range(text)
+
+
+def _print_table(res: dict, as_json: bool) -> None:
+    if as_json:
+        typer.echo(json.dumps(res))
+        return
+    for k, v in res.items():
+        if isinstance(v, float):
+            v = f"{v:.3f}" if abs(v) < 10 else f"{v:,.1f}"
+        typer.echo(f"{k:>24}: {v}")
 
 
 def sim_show(
@@ -18,16 +49,16 @@ def sim_show(
     size: Annotated[int, typer.Option("--size", help="Image width and height in pixels.")] = 128,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output folder.")] = False,
 ) -> None:
-    """Write pictures of one house: top-down map (rooms, objects), a 6-view panorama strip
-    (RGB, depth, semantic), RGB/depth/semantic samples looking down/level/up, the scene as .glb,
-    and house.json + card.json."""
+    """Write pictures of one house and the house itself.
+
+    Top-down map (rooms, objects), a 6-view panorama strip (RGB, depth, semantic), RGB/depth/semantic samples looking down, level and up, the scene as .glb, house.json and card.json.
+    """
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():
         if seed < 0:
             raise UserError(f"--seed {seed}: house seeds are non-negative integers")
-        if not 16 <= size <= 2048:
-            raise UserError(f"--size {size}: choose 16..2048 pixels")
+        _check_size(size)
         from imaginenav_eval.sim.show import show_house
 
         card = show_house(seed, out, width=size, height=size, overwrite=overwrite)
@@ -39,16 +70,18 @@ def sim_export(
     out: Annotated[Path, typer.Option("--out", help="Output folder (must not exist unless --overwrite).")],
     seeds: Annotated[str, typer.Option("--seeds", help="House seeds: A..B (inclusive), A, or A,B,C.")] = "0..4",
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output folder.")] = False,
+    progress: Annotated[Optional[bool], _PROGRESS] = None,
 ) -> None:
-    """Export houses as .glb scenes (y up, metres) with a top-down map PNG and a JSON layout each,
-    to open in any 3D viewer or load into another simulator."""
+    """Export houses as .glb scenes with a top-down map PNG and a layout JSON each.
+
+    The .glb is y up in metres, as glTF expects: open it in any 3D viewer or load it into another simulator.
+    """
     from imaginenav_data.errors import cli_errors
 
     with cli_errors():
         from imaginenav_eval.sim.show import export_houses
-        from imaginenav_eval.splits import parse_seed_range
 
-        card = export_houses(parse_seed_range(seeds), out, overwrite=overwrite)
+        card = export_houses(_seeds(seeds), out, overwrite=overwrite, progress=_progress(progress))
         typer.echo(f"{card['houses']} houses ({card['triangles']} triangles) -> {out}/")
 
 
@@ -80,8 +113,9 @@ def sim_render(
     with cli_errors():
         from imaginenav_eval.sim.show import render_views
 
-        if not 16 <= size <= 2048:
-            raise UserError(f"--size {size}: choose 16..2048 pixels")
+        if seed < 0:
+            raise UserError(f"--seed {seed}: house seeds are non-negative integers")
+        _check_size(size)
         render_views(seed, _parse_pose(pose), pitch, size, out, panorama=panorama)
         typer.echo(f"-> {out}")
 
@@ -93,25 +127,34 @@ def sim_episodes(
     task: Annotated[Optional[list[str]], typer.Option("--task", help="Only these tasks (objectnav, insinav, pointnav); default: the split's.")] = None,
     per_scene: Annotated[Optional[int], typer.Option("--per-scene", help="Episodes per house and task (default: the split's, or 10).")] = None,
     episode_seed: Annotated[Optional[int], typer.Option("--episode-seed", help="Seed of the episode sampler (default: the split's, or 0).")] = None,
+    goal_images: Annotated[Optional[Path], typer.Option("--goal-images", help="Also write each InsINav goal image as PNG into this folder.")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing file.")] = False,
+    progress: Annotated[Optional[bool], _PROGRESS] = None,
 ) -> None:
     """Write ObjectNav / InsINav / PointNav episode files (Habitat ObjectNav-v1-like JSON).
 
-    With --split and no overrides, the episodes are checked against the checksum recorded in the
-    split file, so a change of the generator is reported instead of silently giving new episodes."""
+    With --split and no overrides, the episodes are checked against the checksum recorded in the split file, so a change of the generator is reported instead of silently giving new episodes.
+    """
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():
         from imaginenav_eval.sim import GENERATOR_VERSION
-        from imaginenav_eval.sim.episodes import TASKS, generate_split_episodes, save_episodes
-        from imaginenav_eval.splits import episodes_checksum, load_split, parse_seed_range
+        from imaginenav_eval.sim.episodes import TASKS, generate_split_episodes, save_episodes, write_goal_images
+        from imaginenav_eval.splits import episodes_checksum, load_split
 
         if split is None and seeds is None:
             raise UserError("give --split NAME or --seeds A..B")
+        if not (out.name.endswith(".json") or out.name.endswith(".json.gz")):
+            raise UserError(f"{out}: episode files end in .json or .json.gz")
+        if out.exists() and not overwrite:
+            raise UserError(f"{out}: output already exists (pass --overwrite to replace it)")
+        if out.is_dir():
+            raise UserError(f"{out}: is a folder, not a file")
         sp = load_split(split) if split else None
         if sp is not None and sp.generator_version != GENERATOR_VERSION:
             raise UserError(f"{sp.path}: field 'generator_version' is {sp.generator_version!r} but the simulator is "
                             f"{GENERATOR_VERSION!r}")
-        house_seeds = parse_seed_range(seeds) if seeds else sp.seeds
+        house_seeds = _seeds(seeds) if seeds is not None else sp.seeds
         eps_per = dict(sp.episodes_per_scene) if sp else {"objectnav": 10}
         for t in task or []:
             if t not in TASKS:
@@ -124,19 +167,83 @@ def sim_episodes(
                 raise UserError(f"--per-scene {per_scene}: must be positive")
             eps_per = {t: per_scene for t in eps_per}
         ep_seed = episode_seed if episode_seed is not None else (sp.episode_seed if sp else 0)
-        if not (str(out).endswith(".json") or str(out).endswith(".json.gz")):
-            raise UserError(f"{out}: episode files end in .json or .json.gz")
-        episodes, houses, counts = generate_split_episodes(house_seeds, eps_per, ep_seed)
+        episodes, houses, counts = generate_split_episodes(house_seeds, eps_per, ep_seed, progress=_progress(progress))
         dicts = [e.to_json(houses[e.seed]) for e in episodes]
         exact_split = sp is not None and seeds is None and not task and per_scene is None and episode_seed is None
         checksum = episodes_checksum(dicts)
         if exact_split and sp.checksums.get("episodes") and sp.checksums["episodes"] != checksum:
             raise UserError(f"{sp.path}: the generator now gives different episodes than the split recorded "
                             f"(sha256 {checksum[:12]} != {sp.checksums['episodes'][:12]}); bump GENERATOR_VERSION")
-        save_episodes(out, episodes, houses, split=sp.name if sp else None, house_seeds=[min(house_seeds), max(house_seeds)],
-                      episode_seed=ep_seed, episodes_sha256=checksum)
+        save_episodes(out, episodes, houses, split=sp.name if sp else None,
+                      house_seeds=[min(house_seeds), max(house_seeds)], episode_seed=ep_seed, episodes_sha256=checksum)
         per = ", ".join(f"{n} {t}" for t, n in counts.items())
         typer.echo(f"{len(episodes)} episodes ({per}) in {len(house_seeds)} houses -> {out} (sha256 {checksum[:12]})")
+        if goal_images is not None:
+            n = write_goal_images(episodes, houses, goal_images, overwrite=overwrite)
+            typer.echo(f"{n} InsINav goal images -> {goal_images}/")
+
+
+def collect_demos(
+    out: Annotated[Path, typer.Option("--out", help="Output trajectory dataset folder.")],
+    split: Annotated[str, typer.Option("--split", help="Split whose houses to use (datasets/NAME.json or a path).")] = "grid-train",
+    seeds: Annotated[Optional[str], typer.Option("--seeds", help="House seeds instead of the split's: A..B (inclusive), A, or A,B,C.")] = None,
+    episodes_file: Annotated[Optional[Path], typer.Option("--episodes-file", help="Play the episodes of this file (from `sim episodes`), in file order, instead of sampling.")] = None,
+    episodes: Annotated[Optional[int], typer.Option("--episodes", "-n", help="Episodes to record (default: 100, or all of --episodes-file). Houses are taken in split order.", show_default=False)] = None,
+    per_house: Annotated[int, typer.Option("--episodes-per-house", help="Episodes sampled per house.")] = 10,
+    episode_seed: Annotated[Optional[int], typer.Option("--episode-seed", help="Seed of the episode sampler (default: the split's episode_seed, or 0 with --seeds).", show_default=False)] = None,
+    demonstrator: Annotated[str, typer.Option("--demonstrator", help="human-like (explores like Habitat-Web humans) or shortest-path (oracle expert).")] = "human-like",
+    task: Annotated[str, typer.Option("--task", help="objectnav, insinav, or pointnav (shortest-path only; 1-8 m goals).")] = "objectnav",
+    noise: Annotated[float, typer.Option("--noise", help="shortest-path: probability of executing a random action while recording the expert's label.")] = 0.0,
+    size: Annotated[int, typer.Option("--size", help="Image width and height in pixels.")] = 128,
+    fmt: Annotated[str, typer.Option("--format", help="parquet (fast) or lerobot (LeRobot v3.0 dataset).")] = "parquet",
+    video: Annotated[bool, typer.Option("--video", help="lerobot only: store RGB/depth as (lossy) videos.")] = False,
+    workers: Annotated[int, typer.Option("-j", "--workers", help="Worker processes (the output is identical for any -j).")] = 1,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the demonstrator's own randomness.")] = 0,
+    max_steps: Annotated[int, typer.Option("--max-steps", help="Step limit per episode.")] = 500,
+    only_successful: Annotated[bool, typer.Option("--only-successful", help="Keep successful episodes only.")] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output folder.")] = False,
+    progress: Annotated[Optional[bool], _PROGRESS] = None,
+) -> None:
+    """Record demonstration trajectories in the simulator.
+
+    Per frame: RGB, depth, pose and the action taken; per episode: scene, goal, success. Written as a parquet or LeRobot dataset with card.json and trajectories.png (maps of the first episodes). The demonstrators see the target through the simulator's semantic map (privileged semantics).
+    """
+    from imaginenav_data.errors import UserError, cli_errors
+
+    with cli_errors():
+        from imaginenav_eval.collect import CollectConfig, collect_demos as run, load_given_episodes
+        from imaginenav_eval.splits import load_split
+
+        if out.exists() and not out.is_dir():
+            raise UserError(f"{out}: is a file, not a folder")
+        given = source = None
+        house_seeds = None
+        ep_seed = 0 if episode_seed is None else episode_seed
+        if episodes_file is not None:
+            if seeds is not None:
+                raise UserError("--episodes-file and --seeds exclude each other")
+            given = load_given_episodes(episodes_file, demonstrator)
+            source = {"episodes_file": str(episodes_file)}
+        elif seeds is not None:
+            house_seeds = _seeds(seeds)
+            source = {"seeds": seeds, "episode_seed": ep_seed}
+        else:
+            sp = load_split(split)
+            if sp.name != "grid-train":
+                print(f"imaginenav: warning: recording demonstrations in {sp.name} houses; keep them out of "
+                      "training data if you evaluate on that split", file=sys.stderr)
+            house_seeds = sp.seeds
+            ep_seed = sp.episode_seed if episode_seed is None else episode_seed
+            source = {"split": sp.name, "episode_seed": ep_seed}
+        n = episodes if episodes is not None else (len(given) if given is not None else 100)
+        cfg = CollectConfig(demonstrator=demonstrator, task=task, episodes=n, episodes_per_house=per_house,
+                            episode_seed=ep_seed, seed=seed, size=size, noise=noise, only_successful=only_successful,
+                            max_steps=max_steps)
+        summary = run(out, cfg, house_seeds=house_seeds, given=given, fmt=fmt, workers=workers, overwrite=overwrite,
+                      video=video, progress=_progress(progress), source=source)
+        typer.echo(f"{summary['episodes']} episodes, {summary['frames']} frames from {summary['houses']} houses, "
+                   f"success {summary['success_rate']:.1%}, SPL {summary['spl_mean']:.3f}, "
+                   f"{summary['frames_per_s']:.0f} frames/s -> {out}")
 
 
 def bench_sim(
@@ -149,66 +256,24 @@ def bench_sim(
     seed: Annotated[int, typer.Option("--seed", help="House seed used for rendering and steps.")] = 0,
     core: Annotated[Optional[int], typer.Option("--core", help="Pin to this CPU core (default: the first allowed).")] = None,
 ) -> None:
-    """Measure the simulator on one core: frames/s for RGB+depth+semantic single views, 6-view
-    panoramas/s, agent steps/s, and house generation + navigation grid + distance fields per house."""
-    from imaginenav_data.errors import cli_errors
+    """Measure the simulator on one core.
+
+    Frames/s for RGB+depth+semantic single views, 6-view panoramas/s, agent steps/s, and seconds per house for generation + navigation grid + goal distance fields.
+    """
+    from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():
         from imaginenav_eval.sim.bench import run_sim_bench
 
+        for name, v in (("--frames", frames), ("--panoramas", panoramas), ("--steps", steps), ("--houses", houses)):
+            if v < 1:
+                raise UserError(f"{name} {v}: must be at least 1")
+        if seed < 0:
+            raise UserError(f"--seed {seed}: house seeds are non-negative integers")
+        _check_size(size)
         res = run_sim_bench(frames=frames, panoramas=panoramas, steps=steps, houses=houses, size=size, seed=seed,
                             core=core)
-        if as_json:
-            typer.echo(json.dumps(res))
-        else:
-            for k, v in res.items():
-                if isinstance(v, float):
-                    v = f"{v:.3f}" if abs(v) < 10 else f"{v:,.1f}"
-                typer.echo(f"{k:>24}: {v}")
-
-
-def collect_demos(
-    out: Annotated[Path, typer.Option("--out", help="Output trajectory dataset folder.")],
-    split: Annotated[str, typer.Option("--split", help="Split whose houses to use (datasets/NAME.json or a path).")] = "grid-train",
-    seeds: Annotated[Optional[str], typer.Option("--seeds", help="House seeds instead of the split's: A..B (inclusive), A, or A,B,C.")] = None,
-    episodes: Annotated[int, typer.Option("--episodes", "-n", help="Number of episodes to record (houses taken in split order).")] = 100,
-    per_house: Annotated[int, typer.Option("--episodes-per-house", help="Episodes sampled per house.")] = 10,
-    demonstrator: Annotated[str, typer.Option("--demonstrator", help="human-like (explores like Habitat-Web humans) or shortest-path (oracle expert).")] = "human-like",
-    task: Annotated[str, typer.Option("--task", help="objectnav, insinav, or pointnav (shortest-path only; 1-8 m goals).")] = "objectnav",
-    noise: Annotated[float, typer.Option("--noise", help="shortest-path: probability of executing a random action while recording the expert's label.")] = 0.0,
-    size: Annotated[int, typer.Option("--size", help="Image width and height in pixels.")] = 128,
-    fmt: Annotated[str, typer.Option("--format", help="parquet (fast) or lerobot (LeRobot v3.0 dataset).")] = "parquet",
-    video: Annotated[bool, typer.Option("--video", help="lerobot only: store RGB/depth as (lossy) videos.")] = False,
-    workers: Annotated[int, typer.Option("-j", "--workers", help="Worker processes (output is identical for any -j).")] = 1,
-    seed: Annotated[int, typer.Option("--seed", help="Seed of the episode sampler and the demonstrator.")] = 0,
-    max_steps: Annotated[int, typer.Option("--max-steps", help="Step limit per episode.")] = 500,
-    only_successful: Annotated[bool, typer.Option("--only-successful", help="Keep successful episodes only.")] = False,
-    episodes_file: Annotated[Optional[Path], typer.Option("--episodes-file", help="Play the episodes of this file (from `sim episodes`) instead of sampling new ones.")] = None,
-    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output folder.")] = False,
-) -> None:
-    """Record demonstration trajectories in the simulator (RGB, depth, pose, action per frame)
-    as a parquet or LeRobot dataset with a card.json. The demonstrators see the target through
-    the simulator's semantic map (privileged semantics)."""
-    from imaginenav_data.errors import UserError, cli_errors
-
-    with cli_errors():
-        from imaginenav_eval.collect import CollectConfig, collect_demos as run
-        from imaginenav_eval.splits import load_split, parse_seed_range
-
-        if fmt not in ("parquet", "lerobot"):
-            raise UserError(f"--format {fmt!r}: choose parquet or lerobot")
-        if not 16 <= size <= 1024:
-            raise UserError(f"--size {size}: choose 16..1024 pixels")
-        if per_house <= 0:
-            raise UserError(f"--episodes-per-house {per_house}: must be positive")
-        house_seeds = parse_seed_range(seeds) if seeds else load_split(split).seeds
-        cfg = CollectConfig(demonstrator=demonstrator, task=task, episodes=episodes, episodes_per_house=per_house,
-                            size=size, seed=seed, noise=noise, only_successful=only_successful, max_steps=max_steps)
-        summary = run(out, house_seeds, cfg, fmt=fmt, workers=workers, overwrite=overwrite, video=video,
-                      split=None if (seeds or episodes_file) else split, episodes_file=episodes_file)
-        typer.echo(f"{summary['episodes']} episodes, {summary['frames']} frames from {summary['houses']} houses, "
-                   f"success {summary['success_rate']:.1%}, SPL {summary['spl_mean']:.3f}, "
-                   f"{summary['frames_per_s']:.0f} frames/s -> {out}")
+        _print_table(res, as_json)
 
 
 def bench_demos(
@@ -220,14 +285,12 @@ def bench_demos(
     core: Annotated[Optional[int], typer.Option("--core", help="Pin to this CPU core (default: the first allowed).")] = None,
 ) -> None:
     """Measure collect-demos end to end (render + demonstrator + write) on one core."""
-    from imaginenav_data.errors import cli_errors
+    from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():
         from imaginenav_eval.collect import bench_collect
 
+        if fmt not in ("parquet", "lerobot"):
+            raise UserError(f"--format {fmt!r}: choose parquet or lerobot")
         res = bench_collect(episodes=episodes, size=size, demonstrator=demonstrator, fmt=fmt, core=core)
-        if as_json:
-            typer.echo(json.dumps(res))
-        else:
-            for k, v in res.items():
-                typer.echo(f"{k:>20}: {v:,.1f}" if isinstance(v, float) else f"{k:>20}: {v}")
+        _print_table(res, as_json)

@@ -14,7 +14,22 @@ from pathlib import Path
 
 from imaginenav_data.errors import UserError
 
-DATASETS_DIR = Path(__file__).resolve().parent.parent / "datasets"
+def _datasets_dir() -> Path:
+    """The split files: the checkout's top-level datasets/ folder, shipped as the package data
+    ``imaginenav_eval.datasets`` in a wheel; ``IMAGINENAV_DATASETS`` overrides both."""
+    import os
+
+    env = os.environ.get("IMAGINENAV_DATASETS")
+    if env:
+        return Path(env)
+    here = Path(__file__).resolve().parent
+    for cand in (here.parent / "datasets", here / "datasets"):  # checkout, then installed wheel
+        if (cand / "grid-val.json").exists():
+            return cand
+    return here.parent / "datasets"
+
+
+DATASETS_DIR = _datasets_dir()
 
 
 @dataclasses.dataclass

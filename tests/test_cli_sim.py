@@ -135,10 +135,74 @@ def test_bench_sim_json_reports_measurements():
     assert d["frames_per_s"] > 0 and d["resolution"] == "32x32" and d["threads"] == 1
 
 
-def test_collect_demos_bad_input(tmp_path):
+@pytest.mark.parametrize("args,needle", [
+    (("--demonstrator", "robot"), "--demonstrator"),
+    (("--task", "pointnav"), "pointnav"),
+    (("--format", "hdf5"), "--format"),
+    (("--split", "nope"), "nope"),
+    (("--seeds", ""), "--seeds"),
+    (("--demonstrator", "shortest-path", "--noise", "1.5"), "--noise"),
+    (("--demonstrator", "shortest-path", "--noise", "-0.1"), "--noise"),
+    (("--size", "0"), "--size"),
+    (("--max-steps", "0"), "--max-steps"),
+    (("--episodes", "0"), "--episodes"),
+    (("-j", "0"), "-j"),
+])
+def test_collect_demos_bad_options(tmp_path, args, needle):
     out = tmp_path / "demos"
-    _one_line_error(_run("collect-demos", "--out", str(out), "--demonstrator", "robot"), "--demonstrator")
-    _one_line_error(_run("collect-demos", "--out", str(out), "--task", "pointnav"), "pointnav")
-    _one_line_error(_run("collect-demos", "--out", str(out), "--format", "hdf5"), "--format")
-    _one_line_error(_run("collect-demos", "--out", str(out), "--split", "nope"), "nope")
+    _one_line_error(_run("collect-demos", "--out", str(out), *args), needle)
     assert not out.exists()
+
+
+@pytest.fixture(scope="module")
+def episode_body(tmp_path_factory):
+    f = tmp_path_factory.mktemp("eps") / "good.json"
+    assert _run("sim", "episodes", "--seeds", "1000", "--per-scene", "1", "--task", "insinav", "--out", str(f)).exit_code == 0
+    return json.loads(f.read_text())
+
+
+@pytest.mark.parametrize("mutate,needle", [
+    (lambda e: e.__setitem__("start_position", [0.0, 0.0, 0.0]), "not navigable"),
+    (lambda e: e.__setitem__("start_position", [500.0, 0.0, 0.0]), "outside"),
+    (lambda e: e["goal_image"].__setitem__("position", [1.0, 2.0]), "goal_image.position"),
+    (lambda e: e["goal_image"].__setitem__("rotation", [0, "a", 0, 1]), "goal_image.rotation"),
+    (lambda e: e.__setitem__("goal_object_id", 0), "goal_object_id"),
+    (lambda e: e["info"].__setitem__("geodesic_distance", float("nan")), "geodesic_distance"),
+    (lambda e: e["info"].__setitem__("geodesic_distance", True), "geodesic_distance"),
+    (lambda e: e.__setitem__("start_rotation", [0.7071, 0.0, 0.0, 0.7071]), "tilts"),
+    (lambda e: [g.__setitem__("object_id", 999) for g in e["goals"]] and e.__setitem__("goal_object_id", 999), "999"),
+])
+def test_collect_demos_bad_episode_files(tmp_path, episode_body, mutate, needle):
+    body = json.loads(json.dumps(episode_body))
+    mutate(body["episodes"][0])
+    f = tmp_path / "bad.json"
+    f.write_text(json.dumps(body).replace("NaN", "NaN"))
+    out = tmp_path / "demos"
+    res = _run("collect-demos", "--episodes-file", str(f), "--out", str(out))
+    _one_line_error(res, str(f), needle)
+    assert not out.exists()
+
+
+def test_collect_demos_output_is_a_file(tmp_path):
+    f = tmp_path / "x.json"
+    f.write_text("{}")
+    _one_line_error(_run("collect-demos", "--out", str(f), "--overwrite"), "is a file")
+    assert f.read_text() == "{}"
+
+
+def test_episode_file_count_checks(tmp_path, episode_body):
+    f = tmp_path / "e.json"
+    f.write_text(json.dumps(episode_body))
+    n = len(episode_body["episodes"])
+    _one_line_error(_run("collect-demos", "--episodes-file", str(f), "-n", str(n + 5), "--out", str(tmp_path / "o")),
+                    "holds only")
+    _one_line_error(_run("sim", "episodes", "--seeds", "1", "--out", str(f)), "--overwrite")
+
+
+@pytest.mark.parametrize("args,needle", [
+    (("--size", "0"), "--size"),
+    (("--frames", "0"), "--frames"),
+    (("--houses", "0"), "--houses"),
+])
+def test_bench_sim_bad_options(args, needle):
+    _one_line_error(_run("bench", "sim", *args), needle)

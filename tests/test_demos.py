@@ -88,9 +88,9 @@ def test_collect_is_deterministic_and_independent_of_workers(tmp_path):
     cfg = CollectConfig(demonstrator="shortest-path", task="pointnav", episodes=4, episodes_per_house=2, size=64,
                         noise=0.1)
     seeds = load_split("grid-train").seeds[:3]
-    a = collect_demos(tmp_path / "a", seeds, cfg, progress=False)
-    collect_demos(tmp_path / "b", seeds, cfg, progress=False)
-    collect_demos(tmp_path / "c", seeds, cfg, workers=2, progress=False)
+    a = collect_demos(tmp_path / "a", cfg, seeds, progress=False)
+    collect_demos(tmp_path / "b", cfg, seeds, progress=False)
+    collect_demos(tmp_path / "c", cfg, seeds, workers=2, progress=False)
     assert a["episodes"] == 4
     assert _bytes(tmp_path / "a") == _bytes(tmp_path / "b") == _bytes(tmp_path / "c")
     card = (tmp_path / "a" / "card.json").read_text()
@@ -101,7 +101,7 @@ def test_collect_reads_back_as_trajectories(tmp_path):
     from imaginenav_data.trajectories import read_trajectories
 
     cfg = CollectConfig(episodes=2, episodes_per_house=2, size=64)
-    collect_demos(tmp_path / "d", load_split("grid-train").seeds[:1], cfg, progress=False)
+    collect_demos(tmp_path / "d", cfg, load_split("grid-train").seeds[:1], progress=False)
     eps = list(read_trajectories(tmp_path / "d"))
     assert len(eps) == 2
     for e in eps:
@@ -116,6 +116,23 @@ def test_collect_fails_cleanly_without_output(tmp_path):
 
     cfg = CollectConfig(episodes=50, episodes_per_house=1, size=32)
     with pytest.raises(UserError, match="only 1 of 50"):
-        collect_demos(tmp_path / "e", [1000], cfg, progress=False)
+        collect_demos(tmp_path / "e", cfg, [1000], progress=False)
     assert not (tmp_path / "e").exists()
     assert not any(p.name.startswith(".e") for p in tmp_path.iterdir())
+
+
+def test_collect_plays_an_episode_file_in_file_order(tmp_path):
+    from imaginenav_eval.collect import load_given_episodes
+    from imaginenav_eval.sim.episodes import save_episodes
+
+    houses = {s: generate_house(s) for s in (1001, 1000)}
+    eps = generate_episodes(houses[1001], 2, seed=4) + generate_episodes(houses[1000], 1, seed=4)
+    eps = [eps[0], eps[2], eps[1]]  # interleave houses
+    f = save_episodes(tmp_path / "e.json", eps, houses)
+    given = load_given_episodes(f, "human-like")
+    s = collect_demos(tmp_path / "d", CollectConfig(episodes=3, size=32), given=given, progress=False)
+    from imaginenav_data.trajectories import list_episodes
+
+    assert [r.episode_id for r in list_episodes(tmp_path / "d")] == [e.episode_id for e in eps]
+    assert s["episodes"] == 3
+    assert (tmp_path / "d" / "trajectories.png").exists()

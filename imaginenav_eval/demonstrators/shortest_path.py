@@ -17,11 +17,10 @@ from imaginenav_eval.sim.shortest_path import ShortestPathFollower
 class ShortestPathDemonstrator:
     name = "shortest-path"
 
-    def __init__(self, noise: float = 0.0, seed: int = 0, **_):
+    def __init__(self, noise: float = 0.0, **_):
         if not 0.0 <= noise < 1.0:
             raise ValueError(f"action noise must be in [0, 1), got {noise}")
         self.noise = float(noise)
-        self.seed = seed
 
     def run(self, env, episode, rng) -> dict:
         """Play ``episode`` in ``env``; returns frames and labels (see ``collect``)."""

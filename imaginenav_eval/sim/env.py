@@ -27,6 +27,7 @@ import numpy as np
 
 from imaginenav_data.poses import relative_pose, wrap_angle
 from imaginenav_data.schema import ACTION_NAMES, LOOK_DOWN, LOOK_UP, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
+from imaginenav_eval.sim import CAMERA_HEIGHT, DEPTH_RANGE, HFOV_DEG
 from imaginenav_eval.sim.house import House, generate_house, seed_from_scene_id
 
 
@@ -34,9 +35,9 @@ from imaginenav_eval.sim.house import House, generate_house, seed_from_scene_id
 class SimConfig:
     width: int = 128
     height: int = 128
-    hfov_deg: float = 79.0
-    camera_height: float = 0.88
-    depth_range: tuple[float, float] = (0.5, 5.0)
+    hfov_deg: float = HFOV_DEG
+    camera_height: float = CAMERA_HEIGHT
+    depth_range: tuple[float, float] = DEPTH_RANGE
     forward_step: float = 0.25
     turn_deg: float = 30.0
     tilt_deg: float = 30.0

@@ -25,7 +25,7 @@ import numpy as np
 
 from imaginenav_data.errors import UserError
 from imaginenav_data.poses import floor_to_habitat, habitat_to_floor
-from imaginenav_eval.sim import GENERATOR_VERSION
+from imaginenav_eval.sim import CAMERA_HEIGHT, GENERATOR_VERSION, HFOV_DEG
 from imaginenav_eval.sim.house import House, scene_id_for_seed, seed_from_scene_id
 from imaginenav_eval.sim.objects import CATEGORY_INDEX, GOAL_CATEGORIES
 
@@ -71,9 +71,9 @@ class NavEpisode:
         else:
             d["goals"] = [{"object_id": i, "object_category": self.object_category} for i in self.goal_object_ids]
         if self.task == "insinav":
-            gpos, grot = floor_to_habitat(self.goal_image_pose, height=0.88)
+            gpos, grot = floor_to_habitat(self.goal_image_pose, height=CAMERA_HEIGHT)
             d["goal_object_id"] = self.goal_object_id
-            d["goal_image"] = {"position": _r(gpos), "rotation": _r(grot), "hfov": 79.0}
+            d["goal_image"] = {"position": _r(gpos), "rotation": _r(grot), "hfov": HFOV_DEG}
         if self.task == "pointnav":
             gp, _ = floor_to_habitat((*self.goal_position, 0.0))
             d["goal_position"] = _r(gp)
@@ -90,11 +90,25 @@ class NavEpisode:
                 raise UserError(f"{where}: field '{key}' must be {getattr(kind, '__name__', kind)}, got {type(v).__name__}")
             return v
 
-        def vec(key, n):
-            v = need(key, list)
-            if len(v) != n or not all(isinstance(a, (int, float)) and math.isfinite(a) for a in v):
-                raise UserError(f"{where}: field '{key}' must be {n} finite numbers, got {v!r}")
+        def vec(key, n, src=None, label=None):
+            v = (src if src is not None else d).get(key)
+            label = label or key
+            if v is None:
+                raise UserError(f"{where}: missing field '{label}'")
+            if (not isinstance(v, list) or len(v) != n
+                    or not all(_is_number(a) and math.isfinite(a) for a in v)):
+                raise UserError(f"{where}: field '{label}' must be {n} finite numbers, got {v!r}")
             return v
+
+        def rotation(key, src=None, label=None):
+            q = vec(key, 4, src, label)
+            label = label or key
+            if abs(np.linalg.norm(q) - 1.0) > 1e-3:
+                raise UserError(f"{where}: field '{label}' is not a unit quaternion: {q!r}")
+            if abs(q[0]) > 1e-2 or abs(q[2]) > 1e-2:
+                raise UserError(f"{where}: field '{label}' tilts the agent ({q!r}); only rotations about "
+                                "the vertical y axis [0, y, 0, w] are valid")
+            return q
 
         eid = str(need("episode_id"))
         scene = need("scene_id", str)
@@ -106,13 +120,15 @@ class NavEpisode:
         if task not in TASKS:
             raise UserError(f"{where}: field 'task' must be one of {TASKS}, got {task!r}")
         pos = vec("start_position", 3)
-        rot = vec("start_rotation", 4)
-        if abs(np.linalg.norm(rot) - 1.0) > 1e-3:
-            raise UserError(f"{where}: field 'start_rotation' is not a unit quaternion: {rot!r}")
+        rot = rotation("start_rotation")
         start = tuple(float(v) for v in habitat_to_floor(pos, rot))
         info = need("info", dict)
-        if "geodesic_distance" not in info or not isinstance(info["geodesic_distance"], (int, float)):
-            raise UserError(f"{where}: field 'info.geodesic_distance' must be a number")
+        geo = info.get("geodesic_distance")
+        if not _is_number(geo) or not math.isfinite(geo) or geo < 0:
+            raise UserError(f"{where}: field 'info.geodesic_distance' must be a finite number >= 0, got {geo!r}")
+        euc = info.get("euclidean_distance", math.nan)
+        if not _is_number(euc):
+            raise UserError(f"{where}: field 'info.euclidean_distance' must be a number, got {euc!r}")
         cat = d.get("object_category")
         if task != "pointnav" and cat not in CATEGORY_INDEX:
             raise UserError(f"{where}: field 'object_category' {cat!r} is not a known category")
@@ -121,23 +137,29 @@ class NavEpisode:
         for k, g in enumerate(goals):
             if task == "pointnav":
                 break
-            if not isinstance(g, dict) or not isinstance(g.get("object_id"), int):
+            if not isinstance(g, dict) or not isinstance(g.get("object_id"), int) or isinstance(g.get("object_id"), bool):
                 raise UserError(f"{where}: field 'goals[{k}].object_id' must be an integer")
             ids.append(int(g["object_id"]))
         if task != "pointnav" and not ids:
             raise UserError(f"{where}: field 'goals' is empty")
-        ep = cls(eid, scene, task, start, cat, ids, float(info["geodesic_distance"]),
-                 float(info.get("euclidean_distance", math.nan)))
+        ep = cls(eid, scene, task, start, cat, ids, float(geo), float(euc))
         if task == "insinav":
-            ep.goal_object_id = int(need("goal_object_id", int))
+            gid = need("goal_object_id", int)
+            if isinstance(gid, bool) or gid not in ids:
+                raise UserError(f"{where}: field 'goal_object_id' {gid!r} is not one of the goals' object ids {ids}")
+            ep.goal_object_id = int(gid)
             gi = need("goal_image", dict)
-            if not isinstance(gi.get("position"), list) or not isinstance(gi.get("rotation"), list):
-                raise UserError(f"{where}: field 'goal_image' needs 'position' and 'rotation'")
-            ep.goal_image_pose = tuple(float(v) for v in habitat_to_floor(gi["position"], gi["rotation"]))
+            gpos = vec("position", 3, gi, "goal_image.position")
+            grot = rotation("rotation", gi, "goal_image.rotation")
+            ep.goal_image_pose = tuple(float(v) for v in habitat_to_floor(gpos, grot))
         if task == "pointnav":
             gp = vec("goal_position", 3)
             ep.goal_position = (float(gp[0]), float(-gp[2]))
         return ep
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
 def _r(v, nd=4):
@@ -389,12 +411,24 @@ def check_episode_in_house(ep: NavEpisode, house: House, where: str = "") -> Non
     """Raise UserError if the episode's start or goals do not fit the regenerated house."""
     x0, y0, x1, y1 = house.bounds
     sx, sy, _ = ep.start_pose
+    tag = f"{where}episode {ep.episode_id}: "
     if not (x0 <= sx <= x1 and y0 <= sy <= y1):
-        raise UserError(f"{where}episode {ep.episode_id}: field 'start_position' lies outside the house bounds")
+        raise UserError(f"{tag}field 'start_position' ({sx:.2f}, {sy:.2f}) lies outside {house.scene_id}'s bounds")
+    grid = house.navgrid
+    if not grid.is_navigable(sx, sy):
+        raise UserError(f"{tag}field 'start_position' ({sx:.2f}, {sy:.2f}) is not navigable in {house.scene_id} "
+                        "(inside a wall or furniture)")
     ids = {o.id for o in house.objects}
-    for i in ep.goal_object_ids + ([ep.goal_object_id] if ep.goal_object_id else []):
+    for i in ep.goal_object_ids + ([ep.goal_object_id] if ep.goal_object_id is not None else []):
         if i not in ids:
-            raise UserError(f"{where}episode {ep.episode_id}: goal object {i} does not exist in {house.scene_id}")
+            raise UserError(f"{tag}goal object {i} does not exist in {house.scene_id}")
+    if ep.task == "pointnav":
+        gx, gy = ep.goal_position
+        if not (x0 <= gx <= x1 and y0 <= gy <= y1):
+            raise UserError(f"{tag}field 'goal_position' lies outside {house.scene_id}'s bounds")
+    field = goal_distance_field(house, ep)
+    if not math.isfinite(grid.lookup(field, sx, sy)):
+        raise UserError(f"{tag}the goal cannot be reached from 'start_position' in {house.scene_id}")
 
 
 __all__ = [
@@ -428,3 +462,23 @@ def generate_split_episodes(seeds, episodes_per_scene: dict[str, int], episode_s
             counts[t] += len(eps)
             episodes.extend(eps)
     return episodes, houses, counts
+
+
+def write_goal_images(episodes, houses: dict, out, size: int = 256, overwrite: bool = False) -> int:
+    """Render each InsINav episode's goal image to ``out/<episode_id>.png``; returns the count."""
+    import cv2
+
+    from imaginenav_data.cards import atomic_output_dir
+    from imaginenav_eval.sim.renderer import Renderer
+
+    ins = [e for e in episodes if e.task == "insinav"]
+    with atomic_output_dir(out, overwrite=overwrite) as tmp:
+        by_house: dict[int, list] = {}
+        for e in ins:
+            by_house.setdefault(e.seed, []).append(e)
+        for seed, eps in by_house.items():
+            with Renderer(houses[seed].mesh, width=size, height=size) as r:
+                for e in eps:
+                    rgb = r.render(*e.goal_image_pose, pitch=0.0, outputs=("rgb",))["rgb"]
+                    cv2.imwrite(str(Path(tmp) / f"{e.episode_id}.png"), rgb[..., ::-1])
+    return len(ins)

@@ -9,6 +9,7 @@ import threading
 
 import numpy as np
 
+from . import CAMERA_HEIGHT, DEPTH_RANGE, HFOV_DEG
 from .mesh import SceneMesh
 
 __all__ = ["Renderer", "PANORAMA_VIEWS", "OUTPUTS"]
@@ -263,9 +264,9 @@ class Renderer:
         mesh: SceneMesh,
         width: int = 128,
         height: int = 128,
-        hfov_deg: float = 79.0,
-        camera_height: float = 0.88,
-        depth_range=(0.5, 5.0),
+        hfov_deg: float = HFOV_DEG,
+        camera_height: float = CAMERA_HEIGHT,
+        depth_range=DEPTH_RANGE,
         backend: str = "auto",
         *,
         texture_filter: str = "bilinear_mip",
