@@ -60,6 +60,7 @@ ax.set_aspect("auto")
 fig.savefig(img_dir / "pipeline.png")
 for src, dst in ((out / "house-0" / "map.png", "house_map.png"), (out / "house-0" / "panorama.png", "panorama.png"),
                  (out / "where2imagine" / "target_distribution.png", "target_distribution.png"),
-                 (out / "where2imagine" / "examples.png", "examples.png")):
+                 (out / "where2imagine" / "examples.png", "examples.png"),
+                 (out / "demos" / "trajectories.png", "trajectories.png")):
     shutil.copy(src, img_dir / dst)
 print("wrote", sorted(p.name for p in img_dir.iterdir()))
