@@ -340,6 +340,11 @@ def _goal_image_pose(house: House, object_id: int, rng):
             r0, c0 = grid.to_cell(x0, y0)
             r1, c1 = grid.to_cell(x1, y1)
             others[max(int(r0), 0):int(r1) + 1, max(int(c0), 0):int(c1) + 1] = True
+    # walls grown by 15 cm, so the view does not graze a door jamb; checked over the first 80 %
+    # of the ray (objects stand against walls)
+    from scipy import ndimage
+
+    near_wall = ndimage.binary_dilation(grid.walls, iterations=3)
     t = np.linspace(0.0, 1.0, 40)[None, :]
     sx = x[idx, None] + t * (cx - x[idx, None])
     sy = y[idx, None] + t * (cy - y[idx, None])
@@ -347,6 +352,9 @@ def _goal_image_pose(house: House, object_id: int, rng):
     ok = grid.in_bounds(sr, sc)
     hit = np.zeros(sr.shape, bool)
     hit[ok] = others[sr[ok], sc[ok]] | grid.walls[sr[ok], sc[ok]]
+    graze = np.zeros(sr.shape, bool)
+    graze[ok] = near_wall[sr[ok], sc[ok]]
+    hit |= graze & (t < 0.8)
     clear = idx[~hit.any(axis=1)]
     pool = clear if len(clear) else idx
     k = int(pool[int(rng.integers(len(pool)))])

@@ -407,8 +407,9 @@ _SIZE_CHOICES = {
 class _Placer:
     """Places furniture in one house, keeping door zones and other objects clear."""
 
-    def __init__(self, rng, rooms, doors):
+    def __init__(self, rng, rooms, doors, variant_rng):
         self.rng = rng
+        self.vrng = variant_rng
         self.rooms = rooms
         self.objects: list[ObjectInstance] = []
         self.blocked: list[tuple[float, float, float, float]] = []
@@ -434,16 +435,19 @@ class _Placer:
                 return False
         return True
 
-    def _variant(self, category):
-        fam = "fabric" if category in ("sofa", "bed", "chair") else "wood"
-        names = M.FAMILIES[fam]
-        return names[int(self.rng.integers(len(names)))]
+    def _variant(self, category=None) -> dict:
+        """One material per family for an instance, from its own random stream (so looks never
+        change the layout)."""
+        return {fam: names[int(self.vrng.integers(len(names)))] for fam, names in M.FAMILIES.items()}
 
-    def _add(self, category, room, parts_local, position, rot, variant, support=None, z=0.0):
+    def _add(self, category, room, parts_local, position, rot, variant=None, support=None, z=0.0):
+        variant = variant or self._variant()
         parts = O.rotate_parts(parts_local, rot, (position[0], position[1], z))
-        resolved = [(lo, hi, variant if m in M.FAMILIES else m) for lo, hi, m in parts]
+        resolved = [(lo, hi, variant.get(m, m)) for lo, hi, m in parts]
+        used = sorted({variant[m] for _, _, m in parts if m in variant})
         bb = O.footprint(parts)
-        inst = ObjectInstance(len(self.objects) + 1, category, room.index, tuple(position), rot, bb, resolved, variant, support)
+        inst = ObjectInstance(len(self.objects) + 1, category, room.index, tuple(position), rot, bb, resolved,
+                              "+".join(used), support)
         self.objects.append(inst)
         return inst
 
@@ -553,11 +557,11 @@ class _Placer:
         depth = (sy1 - sy0) if support.rot in (0, 2) else (sx1 - sx0)
         shift = max(0.0, depth / 2 - 0.12)
         pos = (cx + back[0] * shift, cy + back[1] * shift)
-        return self._add(category, room, parts, pos, support.rot, "black_plastic", support=support.id, z=sh)
+        return self._add(category, room, parts, pos, support.rot, support=support.id, z=sh)
 
 
-def _furnish(rng, rooms, doors):
-    pl = _Placer(rng, rooms, doors)
+def _furnish(rng, rooms, doors, variant_rng):
+    pl = _Placer(rng, rooms, doors, variant_rng)
     for room in rooms:
         for category, prob, count, how in _TEMPLATES[room.type]:
             for _ in range(count):
@@ -621,7 +625,7 @@ def generate_house(seed: int) -> House:
                           walls[int(rng.integers(len(walls)))]))
     doors = _place_doors(rng, rects, types)
     walls = _wall_segments(rects)
-    objects = _furnish(rng, rooms, doors)
+    objects = _furnish(rng, rooms, doors, np.random.default_rng([int(seed), 0x7A21]))
     bounds = (0.0, 0.0, float(max(r[2] for r in rects)), float(max(r[3] for r in rects)))
     house = House(int(seed), rooms, doors, walls, objects, bounds)
     _ensure_connected(house)

@@ -76,10 +76,10 @@ def _stripes(rng, c1, c2, n=8):
     return np.clip(img * (1.0 + 0.03 * (_noise(rng, 8)[..., None] - 0.5)), 0, 255)
 
 
-def _leaves(rng):
+def _leaves(rng, tint=(1.0, 1.0, 1.0)):
     n = _noise(rng, 16)
     spots = rng.random((TEX, TEX))
-    g = np.stack([40 + 60 * n, 110 + 90 * n, 35 + 30 * n], -1)
+    g = np.stack([40 + 60 * n, 110 + 90 * n, 35 + 30 * n], -1) * np.asarray(tint)[None, None, :]
     g[spots > 0.93] = (150, 200, 90)
     g[spots < 0.05] = (20, 60, 20)
     return g
@@ -137,6 +137,13 @@ _SPECS: list[tuple[str, str, tuple]] = [
     ("leaves", "leaves", ()),
     ("terracotta", "plain", ((180, 90, 60),)),
     ("stone_counter", "plain", ((90, 90, 95), 0.2)),
+    # per-instance variants of plants and screens (appended: earlier layers keep their index)
+    ("leaves_dark", "leaves", ((0.55, 0.75, 0.7),)),
+    ("leaves_yellow", "leaves", ((1.15, 1.0, 0.55),)),
+    ("pot_blue", "plain", ((60, 90, 150),)),
+    ("pot_white", "plain", ((230, 228, 220), 0.04)),
+    ("frame_silver", "plain", ((170, 172, 178), 0.06)),
+    ("frame_white", "plain", ((225, 225, 228), 0.04)),
 ]
 
 _GENERATORS = {
@@ -165,10 +172,14 @@ ROOM_MATERIALS = {
     "dining_room": (("floor_wood_oak", "floor_wood_dark"), ("wall_cream", "wall_rose", "wall_stripes")),
 }
 
-# Material families objects draw their per-instance variant from.
+# Material families: an object part whose material is a family name gets the instance's own
+# pick, so instances of one category look different (instance-image-goal navigation needs that).
 FAMILIES = {
     "fabric": ("fabric_red", "fabric_blue", "fabric_green", "fabric_grey", "fabric_yellow"),
     "wood": ("wood_light", "wood_medium", "wood_dark"),
+    "leaves": ("leaves", "leaves_dark", "leaves_yellow"),
+    "pot": ("terracotta", "pot_blue", "pot_white"),
+    "frame": ("black_plastic", "frame_silver", "frame_white"),
 }
 
 

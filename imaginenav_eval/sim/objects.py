@@ -4,7 +4,8 @@ A model is a list of parts ``(lo, hi, material_slot)`` in the object's local fra
 centre of its floor footprint, +y is the object's FRONT (the side facing into the room when it
 stands against a wall), z up from the floor. ``material_slot`` is a material name, or a family
 name ("fabric", "wood") that each instance resolves to its own variant, so several instances of
-one category look different (instance-image-goal navigation needs that).
+one category look different (instance-image-goal navigation needs that). Families: see
+:data:`imaginenav_eval.sim.materials.FAMILIES`.
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ def model(category: str, size: tuple[float, float] | None = None):
         w, d = size or (0.42, 0.42)
         r = min(w, d) / 2
         return [
-            ((-r * 0.6, -r * 0.6, 0.0), (r * 0.6, r * 0.6, 0.32), "terracotta"),
+            ((-r * 0.6, -r * 0.6, 0.0), (r * 0.6, r * 0.6, 0.32), "pot"),
             ((-r, -r, 0.32), (r, r, 0.75), "leaves"),
             ((-r * 0.8, -r * 0.8, 0.75), (r * 0.8, r * 0.8, 1.05), "leaves"),
             ((-r * 0.45, -r * 0.45, 1.05), (r * 0.45, r * 0.45, 1.25), "leaves"),
@@ -61,9 +62,9 @@ def model(category: str, size: tuple[float, float] | None = None):
     if category == "tv_monitor":
         w, d = size or (1.0, 0.25)
         return [
-            ((-0.12, -0.06, 0.0), (0.12, 0.06, 0.08), "black_plastic"),
-            ((-0.03, -0.03, 0.08), (0.03, 0.03, 0.14), "black_plastic"),
-            ((-w / 2, -0.05, 0.14), (w / 2, 0.0, 0.14 + 0.58 * w), "black_plastic"),
+            ((-0.12, -0.06, 0.0), (0.12, 0.06, 0.08), "frame"),
+            ((-0.03, -0.03, 0.08), (0.03, 0.03, 0.14), "frame"),
+            ((-w / 2, -0.05, 0.14), (w / 2, 0.0, 0.14 + 0.58 * w), "frame"),
             ((-w / 2 + 0.02, 0.0, 0.16), (w / 2 - 0.02, 0.01, 0.12 + 0.58 * w), "screen"),
         ]
     if category == "sofa":
