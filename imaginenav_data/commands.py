@@ -69,7 +69,13 @@ def build_dataset(
         help="Drop O_t whose mean normalised depth ((clip(d,min,max)-min)/(max-min)) is below this.")] = 0.3,
     depth_range: Annotated[str, typer.Option(help="MIN,MAX metres used to normalise depth (Habitat's sensor range).")]
     = "0.5,5.0",
-    max_dtheta: Annotated[float, typer.Option(help="Drop pairs with |Δθ| above this many degrees.")] = 30.0,
+    max_dtheta: Annotated[float, typer.Option(
+        help="Drop pairs with |Δθ| above this many degrees (Δθ wrapped to ±180°, so 330° on the spot is -30°).")]
+    = 30.0,
+    min_displacement: Annotated[float, typer.Option(
+        "--min-displacement", metavar="METRES",
+        help="Drop pairs whose target is nearer than this to O_t (after the |Δθ| filter; 0 = off). "
+             "E.g. 0.05 drops look-around pairs that end where they started.")] = 0.0,
     format: Annotated[OutFormat, typer.Option("--format", help="Pair dataset format.")] = OutFormat.parquet,
     image_size: Annotated[Optional[str], typer.Option(
         help="Resize O_t to N (square) or WxH with INTER_AREA; default: keep the source size.",
@@ -87,24 +93,34 @@ def build_dataset(
     depth_key: Annotated[Optional[str], typer.Option(help="LeRobot input: depth camera feature.", show_default=False)]
     = None,
     pose_key: Annotated[Optional[str], typer.Option(
-        help="LeRobot input: pose/odometry state feature [default: observation.state].", show_default=False)] = None,
-    pose_layout: Annotated[PoseLayout, typer.Option(
+        help="LeRobot input: pose/odometry state feature \\[default: ours, else observation.state].", show_default=False)] = None,
+    pose_layout: Annotated[Optional[PoseLayout], typer.Option(
         help="LeRobot input: xy_yaw = state[0:3] is x, y, yaw (floor frame, rad); "
-             "habitat = state[0:7] is x, y, z, qx, qy, qz, qw (Habitat frame).")] = PoseLayout.xy_yaw,
+             "habitat = state[0:7] is x, y, z, qx, qy, qz, qw (Habitat frame) "
+             "\\[default: our datasets' own layout, else habitat if the state is named x,y,z,qx,qy,qz,qw, "
+             "else xy_yaw].", show_default=False)] = None,
     depth_unit: Annotated[DepthUnit, typer.Option(
         help="LeRobot input: unit of a depth feature that is not a declared depth map.")] = DepthUnit.m,
     scene_key: Annotated[Optional[str], typer.Option(
-        help="LeRobot input: per-frame feature holding the scene id [default: our metadata, else the episode index].",
+        help="LeRobot input: per-frame feature holding the scene id \\[default: our metadata, else the episode index].",
         show_default=False)] = None,
     action_key: Annotated[Optional[str], typer.Option(
-        help="LeRobot input: discrete action feature [default: 'action' if it holds integer codes].",
+        help="LeRobot input: discrete action feature \\[default: 'action' if it holds integer codes].",
         show_default=False)] = None,
     habitat_frames: Annotated[Optional[Path], typer.Option(
         help="Habitat-Web input: folder of rendered frames, FRAMES/<scene>/<episode_id>/{rgb,depth}/<step:05d>.*",
         show_default=False)] = None,
-    examples: Annotated[int, typer.Option(help="Example pairs drawn in examples.png.")] = 8,
+    hfov: Annotated[Optional[float], typer.Option(
+        "--hfov", metavar="DEG",
+        help="Camera horizontal field of view for the card and examples.png "
+             "\\[default: the input's recorded camera, else 79].", show_default=False)] = None,
+    camera_height: Annotated[Optional[float], typer.Option(
+        "--camera-height", metavar="METRES",
+        help="Camera height above the floor for the card and examples.png "
+             "\\[default: the input's recorded camera, else 0.88].", show_default=False)] = None,
+    examples: Annotated[int, typer.Option(help="Example pairs drawn in examples.png (0: no examples.png).")] = 8,
     progress: Annotated[Optional[bool], typer.Option(
-        "--progress/--no-progress", help="Progress bar [default: when stderr is a terminal].", show_default=False)]
+        "--progress/--no-progress", help="Progress bar \\[default: when stderr is a terminal].", show_default=False)]
     = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the dataset card as JSON instead of a summary.")]
     = False,
@@ -115,7 +131,7 @@ def build_dataset(
 
     Target: dx right, dy forward (metres), dtheta heading change, + left (radians).
 
-    Filters, counted in this order: horizon (t+T past the end), depth (mean normalised depth of O_t below --min-mean-depth), dtheta (|dtheta| above --max-dtheta).
+    Filters, counted in this order: horizon (t+T past the end), depth (mean normalised depth of O_t below --min-mean-depth), dtheta (|dtheta| above --max-dtheta, dtheta wrapped to +-180 degrees), displacement (target nearer than --min-displacement; off by default).
 
     Output: OUT/train and OUT/val (split by scene), OUT/card.json (options, counts, train target mean/std), target_distribution.png and examples.png.
     """
@@ -124,7 +140,7 @@ def build_dataset(
         from imaginenav_data.trajectories import ReadOptions
 
         if not input.exists():
-            raise FileNotFoundError(2, "No such file or directory", str(input))
+            raise UserError(f"{input}: no such file or folder")
         if habitat_frames is not None and not habitat_frames.is_dir():
             raise UserError(f"{habitat_frames}: --habitat-frames must be an existing folder")
         pair = PairConfig(
@@ -132,13 +148,16 @@ def build_dataset(
             min_mean_depth=min_mean_depth,
             depth_range=_parse_range(depth_range),
             max_dtheta_deg=max_dtheta,
+            min_displacement_m=min_displacement,
             image_size=_parse_size(image_size),
         )
         options = BuildOptions(pair=pair, val_fraction=val_fraction, seed=seed, format=format.value, workers=workers,
-                               skip_bad_episodes=skip_bad_episodes, overwrite=overwrite, examples=examples)
+                               skip_bad_episodes=skip_bad_episodes, overwrite=overwrite, examples=examples,
+                               hfov_deg=hfov, camera_height_m=camera_height)
         read = ReadOptions(format=input_format.value, rgb_key=rgb_key, depth_key=depth_key, pose_key=pose_key,
-                           pose_layout=pose_layout.value, depth_unit=depth_unit.value, scene_key=scene_key,
-                           action_key=action_key, habitat_frames=None if habitat_frames is None else str(habitat_frames))
+                           pose_layout=None if pose_layout is None else pose_layout.value, depth_unit=depth_unit.value,
+                           scene_key=scene_key, action_key=action_key,
+                           habitat_frames=None if habitat_frames is None else str(habitat_frames))
         card = build_pair_dataset(input, out, options, read, progress=progress)
     if json_out:
         typer.echo(json.dumps(card, indent=2))
@@ -148,13 +167,16 @@ def build_dataset(
                f"(train {c['kept']['train']}, val {c['kept']['val']}) from {c['frames_read']} frames of "
                f"{c['episodes_read']} episodes")
     typer.echo(f"  dropped: {c['dropped_horizon']} by horizon, {c['dropped_depth']} by depth, "
-               f"{c['dropped_dtheta']} by |dtheta|" + (f"; skipped {c['episodes_skipped']} bad episodes"
-                                                      if c["episodes_skipped"] else ""))
+               f"{c['dropped_dtheta']} by |dtheta|"
+               + (f", {c['dropped_displacement']} by displacement" if min_displacement > 0 else "")
+               + (f"; skipped {c['episodes_skipped']} bad episodes" if c["episodes_skipped"] else ""))
     ts = card.get("target_stats") or {}
     if "mean" in ts:
         typer.echo("  train target mean " + ", ".join(f"{v:+.3f}" for v in ts["mean"])
                    + "  std " + ", ".join(f"{v:.3f}" for v in ts["std"]) + "  (dx m, dy m, dtheta rad)")
-    typer.echo(f"  {card['timing']['pairs_per_s']:.0f} pairs/s")
+    tm = card["timing"]
+    typer.echo(f"  {tm['pairs_per_s']:.0f} pairs/s in the build loop ({tm['seconds']:.1f} s; "
+               f"{tm['total_seconds']:.1f} s with listing, plots and card)")
 
 
 def bench_dataset(
@@ -164,7 +186,7 @@ def bench_dataset(
     size: Annotated[int, typer.Option(help="Square image size.")] = 128,
     workers: Annotated[int, typer.Option("--workers", "-j", help="Workers of the parallel build measurement.")] = 2,
     lerobot_episodes: Annotated[Optional[int], typer.Option(
-        help="Episodes written through LeRobotDataset [default: --episodes]; 0 skips LeRobot.",
+        help="Episodes written through LeRobotDataset \\[default: --episodes]; 0 skips LeRobot.",
         show_default=False)] = None,
     keep: Annotated[Optional[Path], typer.Option(help="Keep the benchmark files in this folder.",
                                                  show_default=False)] = None,
@@ -178,6 +200,11 @@ def bench_dataset(
     with cli_errors():
         from imaginenav_data.bench import format_table, run_bench
 
+        for name, value, low in (("--episodes", episodes, 1), ("--frames", frames, 12), ("--size", size, 8),
+                                 ("-j/--workers", workers, 1), ("--lerobot-episodes", lerobot_episodes, 0)):
+            if value is not None and value < low:
+                why = " (the build uses horizon 11: an episode needs 12 frames to give a pair)" if name == "--frames" else ""
+                raise UserError(f"{name} must be >= {low}, got {value}{why}")
         if keep is not None and keep.exists():
             raise FileExistsError(f"{keep}: already exists")
         res = run_bench(episodes=episodes, frames=frames, size=size, workers=workers,

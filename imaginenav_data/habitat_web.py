@@ -19,6 +19,10 @@ How steps become frames (``reference_replay[i].action`` is the action that LED t
   final STOP keeps all steps; its last frame gets STOP and ``info["truncated"] = True``.
 * LOOK_UP / LOOK_DOWN do not change the floor pose; the camera pitch they imply
   (+30 / -30 degrees each) is kept per frame in ``info["camera_pitch_deg"]`` when not all zero.
+* Rotations must be unit quaternions about the vertical: an all-zero or non-unit quaternion,
+  or one tilted more than ``poses.MAX_TILT_DEG`` (1 degree) off the vertical, is an error
+  naming the file, episode and step (a floor-plane agent only turns about +y). An episode
+  without a ``scene_id`` is an error too (the split is by scene).
 
 Frames layout (rendered by you, e.g. by replaying the actions in Habitat-Sim), for each episode:
 
@@ -46,7 +50,7 @@ import numpy as np
 
 from imaginenav_data import encoding
 from imaginenav_data.errors import UserError
-from imaginenav_data.poses import habitat_to_floor
+from imaginenav_data.poses import habitat_rotation_problem, habitat_to_floor
 from imaginenav_data.schema import ACTION_NAMES, LOOK_DOWN, LOOK_UP, NUM_ACTIONS, STOP, Episode, TrajectoryError
 
 PITCH_STEP_DEG = 30.0
@@ -81,7 +85,7 @@ def episode_files(path) -> list[Path]:
     if path.is_file():
         return [path]
     if not path.is_dir():
-        raise FileNotFoundError(2, "No such file or directory", str(path))
+        raise UserError(f"{path}: no such file or folder")
     return sorted(p for p in path.rglob("*") if p.is_file() and p.name.endswith((".json.gz", ".json")))
 
 
@@ -159,6 +163,10 @@ def replay_to_trajectory(replay, where: str):
     bad = ~(np.isfinite(pos).all(axis=1) & np.isfinite(rot).all(axis=1))
     if bad.any():
         raise TrajectoryError(f"{where}, frame {int(np.argmax(bad))}: pose is NaN or infinite")
+    problem = habitat_rotation_problem(rot)
+    if problem is not None:
+        i, why = problem
+        raise TrajectoryError(f"{where}, frame {i}: reference_replay step {i}: agent_state {why}")
     pose = habitat_to_floor(pos, rot)
     act = np.array([actions[i + 1] if i + 1 < len(actions) else STOP for i in range(k)], np.int64)
     if end is not None:
@@ -181,7 +189,13 @@ def list_episodes(path) -> list[dict]:
             raw = str(ep.get("episode_id", idx)) if isinstance(ep, dict) else str(idx)
             if not isinstance(ep, dict):
                 raise TrajectoryError(f"{file}: episode #{idx} is not an object")
-            scene = scene_stem(ep.get("scene_id", "unknown"))
+            sid = ep.get("scene_id")
+            if not isinstance(sid, str) or not sid.strip():
+                raise TrajectoryError(
+                    f"{file}: episode #{idx} (episode_id {raw!r}): no scene_id "
+                    f"(splits are made by scene, so every episode needs one)"
+                )
+            scene = scene_stem(sid)
             eid = f"{scene}:{raw}"
             if eid in seen:
                 raise TrajectoryError(f"{file}: episode {eid!r} appears twice")

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from imaginenav_data import poses as _poses
-from imaginenav_data.errors import UserError
+from imaginenav_data.errors import UserError, first_line
 from imaginenav_data.schema import NUM_ACTIONS, Episode, TrajectoryError, goal_text
 
 FORMAT_TAG = "imaginenav-trajectories-lerobot/1"
@@ -78,16 +78,120 @@ def is_lerobot_root(path) -> bool:
 
 
 def open_lerobot(root, *, depth_output_unit: str = "m"):
-    """Open a local LeRobot dataset read-only (``root=``, no hub)."""
+    """Open a local LeRobot dataset read-only (``root=``, no hub).
+
+    Before lerobot sees the folder, :func:`check_lerobot_files` names a corrupt file or a
+    feature that ``meta/info.json`` and the data files disagree on; lerobot's (and ``datasets``')
+    own log lines are silenced while it opens, so a failure is one line.
+    """
     root = Path(root)
     if not is_lerobot_root(root):
         raise UserError(f"{root}: not a LeRobot dataset (no meta/info.json)")
+    check_lerobot_files(root)
     LeRobotDataset = import_lerobot()
     try:
-        return LeRobotDataset(repo_id=f"local/{root.name}", root=root, depth_output_unit=depth_output_unit)
+        with quiet_datasets_logging():
+            return LeRobotDataset(repo_id=f"local/{root.name}", root=root, depth_output_unit=depth_output_unit)
     except Exception as exc:  # noqa: BLE001 - lerobot raises many types for broken folders
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise UserError(f"{root}: cannot open as a LeRobot dataset ({msg})") from None
+        cause = exc.__cause__ or exc.__context__
+        detail = first_line(exc) + (f": {first_line(cause)}" if cause is not None else "")
+        raise UserError(f"{root}: cannot open as a LeRobot dataset ({detail})") from None
+
+
+@contextlib.contextmanager
+def quiet_datasets_logging():
+    """Silence the ``datasets`` library's logger (it logs multi-line cast errors before raising)."""
+    logger = logging.getLogger("datasets")
+    old = logger.level
+    logger.setLevel(logging.CRITICAL + 1)
+    try:
+        yield
+    finally:
+        logger.setLevel(old)
+
+
+def _parquet_schema(file: Path, what: str):
+    import pyarrow.parquet as pq
+
+    try:
+        return pq.read_schema(str(file))
+    except Exception:  # noqa: BLE001 - ArrowInvalid, OSError, ...
+        raise UserError(f"{file}: corrupt or truncated parquet file ({what} of a LeRobot dataset)") from None
+
+
+def check_lerobot_files(root) -> dict:
+    """Check a LeRobot v3 root before lerobot loads it; returns ``info.json``.
+
+    Names the file on: unreadable ``meta/info.json`` or one without ``features``; a corrupt or
+    truncated parquet file (data, episodes, tasks); a data file whose columns differ from the
+    non-video features declared in ``info.json``.
+    """
+    root = Path(root)
+    info_path = root / "meta" / "info.json"
+    try:
+        info = json.loads(info_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise UserError(f"{info_path}: unreadable LeRobot info ({first_line(exc)})") from None
+    features = info.get("features") if isinstance(info, dict) else None
+    if not isinstance(features, dict) or not features:
+        raise UserError(f"{info_path}: no 'features' in the LeRobot info")
+    declared = {k for k, ft in features.items() if not (isinstance(ft, dict) and ft.get("dtype") == "video")}
+    for file in sorted((root / "meta").glob("episodes/**/*.parquet")) + sorted((root / "meta").glob("tasks*.parquet")):
+        _parquet_schema(file, "metadata")
+    data_files = sorted((root / "data").glob("**/*.parquet"))
+    for file in data_files:
+        cols = set(_parquet_schema(file, "data file").names)
+        extra, missing = sorted(cols - declared), sorted(declared - cols)
+        if extra:
+            raise UserError(
+                f"{info_path}: does not declare {', '.join(map(repr, extra))}, a column of {file} "
+                f"(info.json features and the data files disagree)"
+            )
+        if missing:
+            raise UserError(
+                f"{file}: lacks {', '.join(map(repr, missing))}, declared in {info_path} "
+                f"(info.json features and the data files disagree)"
+            )
+    return info
+
+
+def canonicalise_lerobot_files(root) -> None:
+    """Make a finished LeRobot dataset's bytes depend only on its content.
+
+    lerobot 0.6 writes two things that vary from run to run: each data parquet file's schema
+    metadata carries the Hugging Face ``datasets`` fingerprint of the first episode's table, a
+    hash that includes the temporary image paths (a random folder name) of the writer; and
+    ``meta/stats.json`` lists features in the order of a Python ``set`` (PYTHONHASHSEED). Here
+    the fingerprint is dropped from the data files (``datasets`` computes one itself when it
+    loads them; the features stay) and ``stats.json`` is rewritten with sorted keys. Row groups
+    and lerobot's writer settings (snappy, dictionaries) are kept.
+    """
+    import pyarrow.parquet as pq
+
+    root = Path(root)
+    for file in sorted((root / "data").glob("**/*.parquet")):
+        pf = pq.ParquetFile(str(file))
+        md = dict(pf.schema_arrow.metadata or {})
+        md.pop(b"ARROW:schema", None)
+        hf = md.get(b"huggingface")
+        if hf is None:
+            continue
+        meta = json.loads(hf)
+        if "fingerprint" not in meta:
+            continue
+        meta.pop("fingerprint")
+        md[b"huggingface"] = json.dumps(meta).encode()
+        schema = pf.schema_arrow.with_metadata(md)
+        tmp = file.with_name(f".{file.name}.canonical")
+        with pq.ParquetWriter(str(tmp), schema, compression="snappy", use_dictionary=True) as w:
+            for i in range(pf.num_row_groups):
+                t = pf.read_row_group(i)
+                w.write_table(t.replace_schema_metadata(md), row_group_size=max(t.num_rows, 1))
+        os.replace(tmp, file)
+    stats = root / "meta" / "stats.json"
+    if stats.is_file():
+        data = json.loads(stats.read_text(encoding="utf-8"))
+        stats.write_text(json.dumps(data, indent=4, ensure_ascii=False, sort_keys=True), encoding="utf-8")
 
 
 # ------------------------------------------------------------------------------------- writing
@@ -179,6 +283,7 @@ class LeRobotTrajectoryWriter:
             raise UserError(f"{self.root}: no episodes were written (a LeRobot dataset needs at least one)")
         self._ds.finalize()
         _remove_empty_dirs(self.root / "images")
+        canonicalise_lerobot_files(self.root)
         write_sidecars(self.root, FORMAT_TAG, self._episodes, keys={"rgb": RGB_KEY, "depth": DEPTH_KEY,
                        "pose": POSE_KEY, "pose_layout": "xy_yaw", "action": ACTION_KEY}, meta=self.meta)
 
@@ -227,9 +332,12 @@ class LeRobotKeys:
     depth_key    depth feature (default: ours, else the first feature flagged ``is_depth_map``,
                  else the first camera whose name contains "depth"); a declared depth map is read
                  in metres by lerobot; any other feature is read raw and scaled by ``depth_unit``
-    pose_key     state feature (default ``observation.state``)
+    pose_key     state feature (default: ours, else ``observation.state``)
     pose_layout  ``xy_yaw``: state[0:3] = x, y, yaw (floor frame, radians);
-                 ``habitat``: state[0:7] = x, y, z, qx, qy, qz, qw (Habitat frame, y up)
+                 ``habitat``: state[0:7] = x, y, z, qx, qy, qz, qw (Habitat frame, y up);
+                 None (default): our own datasets' recorded layout, else ``habitat`` when the
+                 state's names are x, y, z, qx, qy, qz, qw, else ``xy_yaw``. An explicit layout
+                 that contradicts our recorded one, or that the state is too short for, is an error
     depth_unit   ``m`` or ``mm``: unit of a depth feature that is not a declared depth map
     scene_key    per-frame feature holding the scene id (its value at the episode's first frame);
                  default: our sidecar, else ``episode_<index>`` (then each episode is its own scene)
@@ -240,7 +348,7 @@ class LeRobotKeys:
     rgb_key: str | None = None
     depth_key: str | None = None
     pose_key: str | None = None
-    pose_layout: str = "xy_yaw"
+    pose_layout: str | None = None
     depth_unit: str = "m"
     scene_key: str | None = None
     action_key: str | None = None
@@ -288,7 +396,7 @@ def resolve_keys(root, features: dict, depth_keys: list[str], camera_keys: list[
             raise TrajectoryError(f"{root}: missing key {key!r} ({what}; pass {option}); available: {available}")
         return key
 
-    if keys.pose_layout not in POSE_LAYOUTS:
+    if keys.pose_layout is not None and keys.pose_layout not in POSE_LAYOUTS:
         raise UserError(f"unknown --pose-layout {keys.pose_layout!r} (choose {', '.join(POSE_LAYOUTS)})")
     if keys.depth_unit not in ("m", "mm"):
         raise UserError(f"unknown --depth-unit {keys.depth_unit!r} (choose m or mm)")
@@ -317,12 +425,8 @@ def resolve_keys(root, features: dict, depth_keys: list[str], camera_keys: list[
 
     pose = keys.pose_key or our_keys.get("pose") or POSE_KEY
     need(pose, "pose/odometry state", "--pose-key")
-    layout = keys.pose_layout if (keys.pose_key or not ours) else our_keys.get("pose_layout", "xy_yaw")
-    shape = tuple(features[pose].get("shape") or ())
-    dim = int(np.prod(shape)) if shape else 1
-    want = 3 if layout == "xy_yaw" else 7
-    if dim < want:
-        raise TrajectoryError(f"{root}: pose key {pose!r} has {dim} values, pose layout {layout!r} needs {want}")
+    layout = _pose_layout(root, pose, features[pose], keys.pose_layout,
+                          our_keys.get("pose_layout", "xy_yaw") if ours and pose == our_keys.get("pose", POSE_KEY) else None)
 
     if keys.scene_key is not None:
         need(keys.scene_key, "scene id", "--scene-key")
@@ -346,6 +450,49 @@ def resolve_keys(root, features: dict, depth_keys: list[str], camera_keys: list[
         action=action,
         ours=ours,
     )
+
+
+HABITAT_STATE_NAMES = ("x", "y", "z", "qx", "qy", "qz", "qw")
+LAYOUT_SIZES = {"xy_yaw": 3, "habitat": 7}
+
+
+def _pose_layout(root: Path, key: str, feature: dict, asked: str | None, own: str | None) -> str:
+    """The pose layout to use for state feature ``key``.
+
+    ``asked``: ``--pose-layout`` (None = not given). ``own``: the layout our own sidecar records
+    for this key (None for foreign data). Our own layout wins over the default and must not be
+    contradicted; a foreign state whose names are Habitat's ``x, y, z, qx, qy, qz, qw`` defaults
+    to ``habitat``. The state must have at least the layout's number of values.
+    """
+    shape = tuple(feature.get("shape") or ())
+    dim = int(np.prod(shape)) if shape else 1
+    names = feature.get("names")
+    names = [str(n) for n in names] if isinstance(names, (list, tuple)) else []
+    side = root / "meta" / META_FILE
+    if own is not None:
+        if asked is not None and asked != own:
+            raise UserError(
+                f"{root}: --pose-layout {asked} conflicts with this dataset's own layout {own!r} of {key!r} "
+                f"(recorded in {side}); leave --pose-layout out"
+            )
+        layout = own
+    elif asked is not None:
+        layout = asked
+        if layout == "xy_yaw" and tuple(names[:7]) == HABITAT_STATE_NAMES:
+            raise UserError(
+                f"{root}: --pose-layout xy_yaw does not fit {key!r}: its names are {', '.join(names[:7])} "
+                f"(a Habitat position + quaternion; use --pose-layout habitat)"
+            )
+    else:
+        layout = "habitat" if tuple(names[:7]) == HABITAT_STATE_NAMES else "xy_yaw"
+    want = LAYOUT_SIZES[layout]
+    if dim < want:
+        how = f"--pose-layout {layout}" if asked is not None else f"pose layout {layout!r}"
+        raise TrajectoryError(
+            f"{root}: pose key {key!r} has {dim} values, {how} needs {want}"
+            + (" (x, y, z, qx, qy, qz, qw)" if layout == "habitat" else " (x, y, yaw)")
+        )
+    return layout
 
 
 def _is_discrete(ft: dict) -> bool:
@@ -438,10 +585,13 @@ class LeRobotSource:
         if k.pose_layout == "xy_yaw":
             pose = state[:, :3].copy()
         else:
-            finite = np.isfinite(state[:, :7]).all(axis=1)
-            pose = np.full((n, 3), np.nan)
-            if finite.any():
-                pose[finite] = _poses.habitat_to_floor(state[finite, 0:3], state[finite, 3:7])
+            bad_pos = ~np.isfinite(state[:, :3]).all(axis=1)
+            if bad_pos.any():
+                raise TrajectoryError(f"{where}, frame {int(np.argmax(bad_pos))}: pose is NaN or infinite")
+            problem = _poses.habitat_rotation_problem(state[:, 3:7])
+            if problem is not None:
+                raise TrajectoryError(f"{where}, frame {problem[0]}: {k.pose} {problem[1]}")
+            pose = _poses.habitat_to_floor(state[:, 0:3], state[:, 3:7])
         badp = ~np.isfinite(pose).all(axis=1)
         if badp.any():
             raise TrajectoryError(f"{where}, frame {int(np.argmax(badp))}: pose is NaN or infinite")
@@ -479,8 +629,7 @@ class LeRobotSource:
             try:
                 item = self.ds[a + t]
             except Exception as exc:  # noqa: BLE001 - decoding errors of any kind
-                msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-                raise TrajectoryError(f"{where}, frame {t}: unreadable frame ({msg})") from None
+                raise TrajectoryError(f"{where}, frame {t}: unreadable frame ({first_line(exc)})") from None
             img = _to_rgb_uint8(item[k.rgb], f"{where}, frame {t}")
             dep = _to_depth(item[k.depth], f"{where}, frame {t}") * np.float32(k.depth_scale)
             if rgb is None:

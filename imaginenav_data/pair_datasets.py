@@ -131,6 +131,13 @@ class ParquetPairWriter:
         self._writer.close()
         self._writer = None
 
+    def abort(self) -> None:
+        if self._writer is not None:
+            try:
+                self._writer.close()
+            finally:
+                self._writer = None
+
 
 class LeRobotPairWriter:
     """One LeRobot frame per pair; one LeRobot episode per source episode that has pairs."""
@@ -143,6 +150,7 @@ class LeRobotPairWriter:
         self._ds = None
         self._size = None
         self._episodes: list[dict] = []
+        self._closed = False
         self.num_pairs = 0
         self.num_episodes = 0
 
@@ -204,15 +212,32 @@ class LeRobotPairWriter:
         self.num_episodes += 1
 
     def close(self) -> None:
+        self._closed = True
         if self._ds is None:
             return  # no pairs: no LeRobot dataset is created for this split
         self._ds.finalize()
-        from imaginenav_data.lerobot_trajectories import _remove_empty_dirs, write_sidecars
+        from imaginenav_data.lerobot_trajectories import _remove_empty_dirs, canonicalise_lerobot_files, write_sidecars
 
         _remove_empty_dirs(self.folder / "images")
+        canonicalise_lerobot_files(self.folder)
         write_sidecars(self.folder, PAIRS_LEROBOT_FORMAT, self._episodes,
                        keys={"rgb": "observation.images.rgb", "target": "action", "target_names": list(TARGET_NAMES)},
                        meta=self._config)
+
+
+    def abort(self) -> None:
+        """Close lerobot's writer before the caller deletes the folder (its ``__del__`` would
+        otherwise write into the deleted folder later)."""
+        if self._ds is None or self._closed:
+            return
+        import contextlib
+
+        with contextlib.suppress(Exception):
+            if self._ds.has_pending_frames():
+                self._ds.clear_episode_buffer()
+        with contextlib.suppress(Exception):
+            self._ds.finalize()
+        self._ds = None
 
 
 def read_pair_table(path, columns=None) -> pa.Table:

@@ -9,10 +9,15 @@ The pair rule (paper, "Future-View Imagination"), for every frame ``t`` of an ep
    ``depth_range = (lo, hi)`` metres); counted as ``dropped_depth``;
 3. **heading** — ``P_t+T = relative_pose(pose[t], pose[t + T])`` (Δx right, Δy forward, Δθ left,
    radians; :mod:`imaginenav_data.poses`) is kept only if ``|Δθ| <= max_dtheta`` (with a 1e-6 rad
-   tolerance, so an exact 30° turn survives float noise); counted as ``dropped_dtheta``.
+   tolerance, so an exact 30° turn survives float noise); counted as ``dropped_dtheta``. Δθ is
+   wrapped to [-180°, 180°): eleven 30° turns on the spot (330°) count as -30° — the viewpoint
+   change the novel-view model sees — and pass;
+4. **displacement** — optional (``min_displacement_m``, default 0 = off): keep only if
+   ``hypot(Δx, Δy) >= min_displacement_m``; counted as ``dropped_displacement``. It removes the
+   look-around pairs that end where they started.
 
 Filters are applied and counted in that order, each frame in exactly one bucket:
-``frames = dropped_horizon + dropped_depth + dropped_dtheta + kept``.
+``frames = dropped_horizon + dropped_depth + dropped_dtheta + dropped_displacement + kept``.
 
 The split is made by scene (no scene in two splits): the sorted unique scene ids are shuffled
 with ``numpy.random.default_rng(seed)`` and the first ``round(val_fraction * scenes)`` (at least
@@ -38,13 +43,14 @@ import numpy as np
 
 from imaginenav_data import encoding, parquet_trajectories
 from imaginenav_data.cards import atomic_output_dir, make_card, write_json
-from imaginenav_data.errors import UserError
+from imaginenav_data.errors import UserError, first_line
 from imaginenav_data.poses import relative_pose
 from imaginenav_data.schema import TrajectoryError
 from imaginenav_data.trajectories import EpisodeRef, ReadOptions, list_episodes, read_episode
 
 DTHETA_TOLERANCE_RAD = 1e-6
-FILTER_ORDER = ("horizon", "depth", "dtheta")
+FILTER_ORDER = ("horizon", "depth", "dtheta", "displacement")
+DROP_KEYS = tuple(f"dropped_{f}" for f in FILTER_ORDER)
 SPLITS = ("train", "val")
 
 
@@ -59,6 +65,7 @@ class PairConfig:
     min_mean_depth: float = 0.3
     depth_range: tuple[float, float] = (0.5, 5.0)
     max_dtheta_deg: float = 30.0
+    min_displacement_m: float = 0.0  # 0 = off
     image_size: tuple[int, int] | None = None  # (width, height); None keeps the source size
     rgb_output: str = "png"  # "png" bytes (parquet output) or "array" (LeRobot output)
     png_level: int = encoding.PNG_LEVEL
@@ -73,6 +80,8 @@ class PairConfig:
             raise UserError(f"--min-mean-depth is a normalised depth in [0, 1], got {self.min_mean_depth}")
         if not (0.0 <= self.max_dtheta_deg <= 180.0):
             raise UserError(f"--max-dtheta must be in [0, 180] degrees, got {self.max_dtheta_deg}")
+        if not (math.isfinite(self.min_displacement_m) and self.min_displacement_m >= 0.0):
+            raise UserError(f"--min-displacement must be >= 0 metres, got {self.min_displacement_m}")
         if self.image_size is not None and min(self.image_size) < 1:
             raise UserError(f"--image-size must be positive, got {self.image_size}")
         return self
@@ -83,6 +92,7 @@ class PairConfig:
             "min_mean_depth": self.min_mean_depth,
             "depth_range": list(self.depth_range),
             "max_dtheta_deg": self.max_dtheta_deg,
+            "min_displacement_m": self.min_displacement_m,
             "image_size": None if self.image_size is None else list(self.image_size),
             "filter_order": list(FILTER_ORDER),
             "dtheta_tolerance_rad": DTHETA_TOLERANCE_RAD,
@@ -125,12 +135,14 @@ def select_pairs(pose, depth, cfg: PairConfig) -> PairSelection:
     depth_ok = md >= cfg.min_mean_depth
     targets = relative_pose(pose[t], pose[t + T]) if m else np.zeros((0, 3))
     dtheta_ok = np.abs(targets[:, 2]) <= math.radians(cfg.max_dtheta_deg) + DTHETA_TOLERANCE_RAD
-    keep = depth_ok & dtheta_ok
+    disp_ok = np.hypot(targets[:, 0], targets[:, 1]) >= cfg.min_displacement_m
+    keep = depth_ok & dtheta_ok & disp_ok
     counts = {
         "frames": n,
         "dropped_horizon": n - m,
         "dropped_depth": int((~depth_ok).sum()),
         "dropped_dtheta": int((depth_ok & ~dtheta_ok).sum()),
+        "dropped_displacement": int((depth_ok & dtheta_ok & ~disp_ok).sum()),
         "kept": int(keep.sum()),
     }
     return PairSelection(t[keep], targets[keep], md[keep], counts)
@@ -151,6 +163,7 @@ class EpisodeResult:
     target_frames: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     targets: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
     mean_depth: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    pitch_deg: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))  # camera pitch of O_t
     images: list = field(default_factory=list)
     size: tuple[int, int] = (0, 0)  # stored (height, width)
     src_size: tuple[int, int] = (0, 0)  # source (height, width)
@@ -164,15 +177,25 @@ def process_episode(ref: EpisodeRef, opts: ReadOptions, cfg: PairConfig) -> Epis
         return _process(ref, opts, cfg)
     except TrajectoryError as exc:
         return EpisodeResult(ref.episode_id, ref.scene_id, ref.num_frames, ref.goal, ref.success, {},
-                             error=_one_line(exc))
+                             error=first_line(exc))
     except UserError as exc:
         return EpisodeResult(ref.episode_id, ref.scene_id, ref.num_frames, ref.goal, ref.success, {},
-                             error=_one_line(exc), user_error=True)
+                             error=first_line(exc), user_error=True)
 
 
-def _one_line(exc: Exception) -> str:
-    s = str(exc).strip()
-    return s.splitlines()[0] if s else type(exc).__name__
+def _frame_pitch(info: dict, n: int, where: str) -> np.ndarray:
+    """Per-frame camera pitch (degrees, + up) from ``info["camera_pitch_deg"]`` (Habitat-Web's
+    LOOK_UP/LOOK_DOWN); zeros when absent."""
+    p = (info or {}).get("camera_pitch_deg")
+    if p is None:
+        return np.zeros(n)
+    try:
+        arr = np.asarray(p, np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise TrajectoryError(f"{where}: info.camera_pitch_deg must be a list of numbers") from None
+    if len(arr) != n or not np.isfinite(arr).all():
+        raise TrajectoryError(f"{where}: info.camera_pitch_deg has {len(arr)} values for {n} frames (or non-finite ones)")
+    return arr
 
 
 def _process(ref: EpisodeRef, opts: ReadOptions, cfg: PairConfig) -> EpisodeResult:
@@ -185,6 +208,7 @@ def _process(ref: EpisodeRef, opts: ReadOptions, cfg: PairConfig) -> EpisodeResu
         pose, depth, stored = d["pose"], d["depth"], d["rgb"]
         goal, success = dict(d.get("goal") or {}), bool(d.get("success", False))
         where = f"{ref.source}: episode {ref.episode_id!r}"
+        pitch = _frame_pitch(d.get("info"), len(pose), where)
         h, w = d["height"], d["width"]
 
         def frame(t: int):
@@ -193,6 +217,7 @@ def _process(ref: EpisodeRef, opts: ReadOptions, cfg: PairConfig) -> EpisodeResu
         ep = read_episode(ref, opts)
         where = ref.source
         pose, depth, goal, success = ep.pose, ep.depth, ep.goal, ep.success
+        pitch = _frame_pitch(ep.info, len(pose), f"{where}: episode {ref.episode_id!r}")
         h, w = ep.rgb.shape[1:3]
         stored = None
 
@@ -222,6 +247,7 @@ def _process(ref: EpisodeRef, opts: ReadOptions, cfg: PairConfig) -> EpisodeResu
         target_frames=sel.frames + T,
         targets=sel.targets.astype(np.float32),
         mean_depth=sel.mean_depth.astype(np.float32),
+        pitch_deg=pitch[sel.frames].astype(np.float32),
         images=images,
         size=out_hw,
         src_size=(int(h), int(w)),
@@ -362,6 +388,41 @@ class BuildOptions:
     examples: int = 8
     scatter_points: int = 20000
     fps: int = 10  # LeRobot output only (one frame per pair)
+    hfov_deg: float | None = None  # None: the input's recorded camera, else camera.HFOV_DEG
+    camera_height_m: float | None = None  # None: the input's recorded camera, else camera.CAMERA_HEIGHT_M
+
+    def check(self) -> "BuildOptions":
+        if self.format not in ("parquet", "lerobot"):
+            raise UserError(f"unknown --format {self.format!r} (choose parquet or lerobot)")
+        if self.workers < 1:
+            raise UserError(f"-j/--workers must be >= 1, got {self.workers}")
+        if not (0.0 <= self.val_fraction < 1.0):
+            raise UserError(f"--val-fraction must be in [0, 1), got {self.val_fraction}")
+        if self.seed < 0:
+            raise UserError(f"--seed must be >= 0, got {self.seed}")
+        if self.examples < 0:
+            raise UserError(f"--examples must be >= 0, got {self.examples}")
+        if self.scatter_points < 0:
+            raise UserError(f"scatter_points must be >= 0, got {self.scatter_points}")
+        if self.fps < 1:
+            raise UserError(f"fps must be >= 1, got {self.fps}")
+        if self.hfov_deg is not None:
+            _check_hfov(self.hfov_deg, "--hfov")
+        if self.camera_height_m is not None:
+            _check_height(self.camera_height_m, "--camera-height")
+        return self
+
+
+def _check_hfov(v, where: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and 0.0 < v < 180.0):
+        raise UserError(f"{where}: the horizontal field of view must be a number of degrees in (0, 180), got {v!r}")
+    return float(v)
+
+
+def _check_height(v, where: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0.0):
+        raise UserError(f"{where}: the camera height must be a positive number of metres, got {v!r}")
+    return float(v)
 
 
 def _input_card(path) -> dict | None:
@@ -378,20 +439,110 @@ def _input_card(path) -> dict | None:
     return None
 
 
+def input_camera(path, input_format: str) -> tuple[dict, str] | None:
+    """The camera an input records about itself, ``(camera dict, where)``, or None.
+
+    Our parquet trajectories: the writer meta's ``camera`` in each file's footer
+    (``imaginenav.meta``; collect-demos writes ``{"hfov_deg", "height_m", ...}``); files that
+    disagree are an error. Our LeRobot trajectories: ``meta/imaginenav.json``'s ``meta.camera``.
+    Foreign LeRobot and Habitat-Web inputs record none.
+    """
+    path = Path(path)
+    if input_format == "parquet":
+        found = None
+        for file in parquet_trajectories.parquet_files(path):
+            cam = parquet_trajectories.read_file_meta(file).get("camera")
+            if cam is None:
+                continue
+            if not isinstance(cam, dict):
+                raise UserError(f"{file}: footer imaginenav.meta: 'camera' must be an object, got {cam!r}")
+            if found is None:
+                found = (cam, f"{file} (footer imaginenav.meta, camera)", file)
+            elif _cam_values(cam) != _cam_values(found[0]):
+                raise UserError(
+                    f"{file}: records camera {_cam_values(cam)} but {found[2]} records {_cam_values(found[0])} "
+                    f"(hfov_deg, height_m); build them separately"
+                )
+        return None if found is None else found[:2]
+    if input_format == "lerobot":
+        from imaginenav_data.lerobot_trajectories import FORMAT_TAG, META_FILE, read_sidecar
+
+        meta, _ = read_sidecar(path)
+        if meta and str(meta.get("format", "")).split("/")[0] == FORMAT_TAG.split("/")[0]:
+            cam = (meta.get("meta") or {}).get("camera")
+            if cam is None:
+                return None
+            side = path / "meta" / META_FILE
+            if not isinstance(cam, dict):
+                raise UserError(f"{side}: meta.camera must be an object, got {cam!r}")
+            return cam, f"{side} (meta.camera)"
+    return None
+
+
+def _cam_values(cam: dict) -> tuple:
+    return cam.get("hfov_deg"), cam.get("height_m")
+
+
+def resolve_camera(options: BuildOptions, found: tuple[dict, str] | None) -> dict:
+    """The camera model of the dataset (the card's ``camera``, and the example plot's): each of
+    ``hfov_deg`` / ``height_m`` comes from the option when given, else from the input's record,
+    else the simulator's default; ``source`` says which, per field."""
+    from imaginenav_data import camera
+
+    cam_in, where = found if found is not None else ({}, None)
+    out: dict = {"source": {}}
+    for key, opt, name, default, check in (
+        ("hfov_deg", options.hfov_deg, "--hfov", camera.HFOV_DEG, _check_hfov),
+        ("height_m", options.camera_height_m, "--camera-height", camera.CAMERA_HEIGHT_M, _check_height),
+    ):
+        if opt is not None:
+            out[key], out["source"][key] = float(opt), f"option {name}"
+        elif key in cam_in:
+            out[key], out["source"][key] = check(cam_in[key], f"{where}: {key}"), f"input: {where}"
+        else:
+            out[key], out["source"][key] = float(default), "default (the imaginenav simulator's camera)"
+    out["pitch_deg"] = 0.0
+    if cam_in:
+        out["input_camera"] = {k: cam_in[k] for k in ("hfov_deg", "height_m") if k in cam_in}
+    return out
+
+
+def _abort_unclosed(writers: dict) -> None:
+    """Runs when the build's ExitStack unwinds (before the temporary folder is deleted on an
+    error): writers still open are aborted; closed ones are left alone."""
+    for w in writers.values():
+        w.abort()  # a no-op for a closed writer
+
+
+def _no_pairs_message(input_path, what: str, c: dict, n_scenes: int) -> str:
+    drops = ", ".join(f"{c[k]} by {k[len('dropped_'):].replace('dtheta', '|dtheta|')}" for k in DROP_KEYS)
+    msg = (f"{input_path}: {what} has no pairs: its {c['episodes']} episodes ({n_scenes} scenes, "
+           f"{c['frames']} frames) lost every frame ({drops})")
+    if c["skipped"]:
+        msg += f"; {c['skipped']} bad episodes were skipped (--skip-bad-episodes)"
+    return msg + "; nothing to train on (check --horizon, the filters, --val-fraction or the input)"
+
+
 def build_pair_dataset(input_path, out, options: BuildOptions = BuildOptions(),
                        read_options: ReadOptions = ReadOptions(), *, progress: bool | None = None) -> dict:
     """Build the Where2Imagine pair dataset of ``input_path`` into the folder ``out``; return its card.
 
-    The output appears under its final name only when complete. ``progress``: show a tqdm bar
-    (``None``: only when stderr is a terminal).
+    The output appears under its final name only when complete. ``out`` must not be, lie inside
+    or contain the input (or the Habitat-Web frames folder). A build whose train split (or
+    whole output) has no pairs is an error. ``progress``: show a tqdm bar (``None``: only when
+    stderr is a terminal).
     """
+    from imaginenav_data.cards import check_output_not_input
+
     started = time.time()
-    if options.format not in ("parquet", "lerobot"):
-        raise UserError(f"unknown --format {options.format!r} (choose parquet or lerobot)")
-    if options.workers < 1:
-        raise UserError(f"-j/--workers must be >= 1, got {options.workers}")
+    options.check()
     pair_cfg = dataclasses.replace(options.pair, rgb_output="array" if options.format == "lerobot" else "png").check()
     out = Path(out)
+    inputs = [input_path]
+    if Path(input_path).exists():
+        check_output_not_input(out, inputs)
+    # frames are looked up by exact names: OUT may sit inside the frames folder, not replace it
+    check_output_not_input(out, [read_options.habitat_frames], option="--out", allow_inside=True)
     if out.exists() and not options.overwrite:
         raise FileExistsError(f"{out}: output already exists (pass --overwrite to replace it)")
 
@@ -402,6 +553,7 @@ def build_pair_dataset(input_path, out, options: BuildOptions = BuildOptions(),
     train_scenes, val_scenes = split_scenes((r.scene_id for r in refs), options.val_fraction, options.seed)
     val_set = set(val_scenes)
     total_frames = sum(r.num_frames for r in refs)
+    cam = resolve_camera(options, input_camera(input_path, input_format))
     config = {
         "input": str(input_path),
         "input_format": input_format,
@@ -412,17 +564,25 @@ def build_pair_dataset(input_path, out, options: BuildOptions = BuildOptions(),
         "format": options.format,
         "workers": options.workers,
         "skip_bad_episodes": options.skip_bad_episodes,
+        "camera": {k: cam[k] for k in ("hfov_deg", "height_m", "source")},
     }
     file_config = {k: v for k, v in config.items() if k != "workers"}  # what goes inside data files
+    input_info = {"path": str(input_path), "format": input_format, "episodes": len(refs), "frames": total_frames,
+                  "scenes": len(train_scenes) + len(val_scenes), "card": _input_card(input_path)}
+    if input_format == "lerobot":
+        from imaginenav_data.trajectories import _lerobot_source
 
-    counts = {"frames_read": 0, "dropped_horizon": 0, "dropped_depth": 0, "dropped_dtheta": 0,
+        input_info["lerobot_keys"] = dataclasses.asdict(_lerobot_source(str(input_path), read_options).keys)
+
+    counts = {"frames_read": 0, **{k: 0 for k in DROP_KEYS},
               "kept": {s: 0 for s in SPLITS}, "kept_total": 0, "episodes_read": 0, "episodes_skipped": 0}
-    split_eps = {s: 0 for s in SPLITS}
+    by_split = {s: {"episodes": 0, "frames": 0, **{k: 0 for k in DROP_KEYS}, "kept": 0, "skipped": 0} for s in SPLITS}
     stats = {s: RunningStats() for s in SPLITS}
     scatter = Reservoir(options.scatter_points, options.seed + 1)
     examples = Reservoir(options.examples, options.seed + 2)
     skipped: list[dict] = []
     image_sizes: set[tuple[int, int]] = set()
+    pitched = 0
 
     from tqdm import tqdm
 
@@ -432,7 +592,7 @@ def build_pair_dataset(input_path, out, options: BuildOptions = BuildOptions(),
     t0 = time.time()
     with contextlib.ExitStack() as stack:
         stack.callback(bar.close)
-        tmp = stack.enter_context(atomic_output_dir(out, overwrite=options.overwrite))
+        tmp = stack.enter_context(atomic_output_dir(out, overwrite=options.overwrite, inputs=inputs))
         if options.format == "parquet":
             from imaginenav_data.pair_datasets import ParquetPairWriter
 
@@ -441,46 +601,67 @@ def build_pair_dataset(input_path, out, options: BuildOptions = BuildOptions(),
             from imaginenav_data.pair_datasets import LeRobotPairWriter
 
             writers = {s: LeRobotPairWriter(tmp / s, {**file_config, "split": s}, fps=options.fps) for s in SPLITS}
+        stack.callback(_abort_unclosed, writers)
         results = stack.enter_context(contextlib.closing(ordered_map(work, refs, options.workers)))
         for ref, res in zip(refs, results):
+            split = "val" if ref.scene_id in val_set else "train"
             if res.error is not None:
                 if res.user_error or not options.skip_bad_episodes:
                     raise (UserError if res.user_error else TrajectoryError)(res.error)
                 skipped.append({"episode_id": ref.episode_id, "scene_id": ref.scene_id, "reason": res.error})
                 counts["episodes_skipped"] += 1
+                by_split[split]["skipped"] += 1
                 bar.update(ref.num_frames)
                 continue
-            split = "val" if res.scene_id in val_set else "train"
             writers[split].add(res)
             if len(res.frames):
                 image_sizes.add((res.size[1], res.size[0]))
             c = res.counts
             counts["episodes_read"] += 1
             counts["frames_read"] += c["frames"]
-            for key in ("dropped_horizon", "dropped_depth", "dropped_dtheta"):
+            bs = by_split[split]
+            bs["episodes"] += 1
+            bs["frames"] += c["frames"]
+            for key in DROP_KEYS:
                 counts[key] += c[key]
+                bs[key] += c[key]
             counts["kept"][split] += c["kept"]
             counts["kept_total"] += c["kept"]
-            split_eps[split] += 1
+            bs["kept"] += c["kept"]
             stats[split].add(res.targets)
+            pitched += int(np.count_nonzero(res.pitch_deg))
             scatter.offer(len(res.frames), lambda i, r=res: r.targets[i].copy())
             examples.offer(len(res.frames), lambda i, r=res, s=split: {
                 "rgb": r.images[i], "target": r.targets[i].copy(), "src_size": (r.src_size[1], r.src_size[0]),
-                "label": f"{s} {r.episode_id} t={int(r.frames[i])}"})
+                "pitch_deg": float(r.pitch_deg[i]), "label": f"{s} {r.episode_id} t={int(r.frames[i])}"})
             bar.update(c["frames"])
             el = max(time.time() - t0, 1e-9)
             bar.set_postfix(pairs=counts["kept_total"], pairs_per_s=f"{counts['kept_total'] / el:.0f}", refresh=False)
+        if counts["episodes_read"] == 0:
+            raise UserError(f"{input_path}: every episode was skipped as bad ({len(skipped)}); nothing to build")
+        if counts["kept_total"] == 0:
+            total = {k: sum(by_split[s][k] for s in SPLITS) for k in by_split["train"]}
+            raise UserError(_no_pairs_message(input_path, "the input", total, len(train_scenes) + len(val_scenes)))
+        if counts["kept"]["train"] == 0:
+            raise UserError(_no_pairs_message(input_path, f"the train split ({len(train_scenes)} of "
+                                              f"{len(train_scenes) + len(val_scenes)} scenes)",
+                                              by_split["train"], len(train_scenes)))
         for s in SPLITS:
             writers[s].close()
         elapsed = time.time() - t0
-        if counts["episodes_read"] == 0:
-            raise UserError(f"{input_path}: every episode was skipped; nothing to build")
 
         from imaginenav_data import plots
 
         scatter_pts = np.array(scatter.items, np.float64).reshape(-1, 3)
         plots.plot_target_distribution(scatter_pts, tmp / "target_distribution.png", total=counts["kept_total"])
-        plots.plot_examples(examples.items, tmp / "examples.png")
+        if options.examples > 0:
+            plots.plot_examples(examples.items, tmp / "examples.png", hfov_deg=cam["hfov_deg"],
+                                camera_height=cam["height_m"])
+        cam["pitched_pairs"] = pitched
+        if pitched:
+            cam["pitch_source"] = ("per frame, info.camera_pitch_deg (Habitat-Web LOOK_UP/LOOK_DOWN); "
+                                   "examples.png draws each pair with its own pitch")
+        counts["by_split"] = by_split
         splits = {}
         for s in SPLITS:
             has_data = options.format == "parquet" or writers[s].num_pairs > 0
@@ -488,31 +669,31 @@ def build_pair_dataset(input_path, out, options: BuildOptions = BuildOptions(),
                 "path": s if has_data else None,
                 "scenes": train_scenes if s == "train" else val_scenes,
                 "num_scenes": len(train_scenes if s == "train" else val_scenes),
-                "episodes": split_eps[s],
+                "episodes": by_split[s]["episodes"],
                 "pairs": counts["kept"][s],
                 "target_stats": stats[s].summary(("dx", "dy", "dtheta")),
             }
         card = make_card(
             "where2imagine-pairs",
             config=config,
-            input={"path": str(input_path), "format": input_format, "episodes": len(refs),
-                   "frames": total_frames, "scenes": len(train_scenes) + len(val_scenes),
-                   "card": _input_card(input_path)},
+            input=input_info,
             image_sizes=[f"{w}x{h}" for w, h in sorted(image_sizes)],
             format=options.format,
             counts=counts,
             filter_order=list(FILTER_ORDER),
             splits=splits,
-            target_stats={"split": "train", "units": ["m", "m", "rad"],
-                          **(stats["train"].summary(("dx", "dy", "dtheta")) or {})},
+            target_stats={"split": "train", "units": ["m", "m", "rad"], **stats["train"].summary(("dx", "dy", "dtheta"))},
             skipped=skipped,
-            camera={"hfov_deg": 79.0, "height_m": 0.88, "pitch_deg": 0.0},
-            files={"card": "card.json", "target_distribution": "target_distribution.png", "examples": "examples.png",
+            camera=cam,
+            files={"card": "card.json", "target_distribution": "target_distribution.png",
+                   "examples": "examples.png" if options.examples > 0 else None,
                    **{s: (f"{s}/pairs.parquet" if options.format == "parquet"
                           else (f"{s}/" if splits[s]["path"] else None)) for s in SPLITS}},
             timing={"seconds": round(elapsed, 3), "pairs_per_s": round(counts["kept_total"] / max(elapsed, 1e-9), 1),
                     "frames_per_s": round(counts["frames_read"] / max(elapsed, 1e-9), 1),
-                    "total_seconds": round(time.time() - started, 3)},
+                    "total_seconds": round(time.time() - started, 3),
+                    "note": "seconds / pairs_per_s / frames_per_s: the build loop only (read, filter, encode, write); "
+                            "total_seconds adds listing, plots and the card"},
         )
         write_json(tmp / "card.json", card)
     return card

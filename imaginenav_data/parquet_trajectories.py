@@ -34,7 +34,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from imaginenav_data import encoding
-from imaginenav_data.errors import UserError
+from imaginenav_data.errors import UserError, first_line
 from imaginenav_data.schema import Episode, TrajectoryError
 
 FORMAT_TAG = "imaginenav-trajectories-parquet/1"
@@ -153,6 +153,27 @@ class ParquetTrajectoryWriter:
 # ----------------------------------------------------------------------------------------- reading
 
 
+def check_parquet_footer(path) -> None:
+    """Raise :class:`UserError` naming ``path`` when it is not a readable parquet file (e.g. a
+    truncated copy: the footer, which parquet keeps at the very end, is missing)."""
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            head = f.read(4)
+            f.seek(max(size - 4, 0))
+            tail = f.read(4)
+    except OSError as exc:
+        raise UserError(f"{path}: unreadable file ({first_line(exc)})") from None
+    if size < 12 or head != b"PAR1" or tail != b"PAR1":
+        what = "empty" if size == 0 else ("truncated or corrupt" if head == b"PAR1" else "not a parquet file")
+        raise UserError(f"{path}: {what} parquet file ({size} bytes, no parquet footer)")
+    try:
+        pq.read_metadata(str(path))
+    except Exception as exc:  # noqa: BLE001 - ArrowInvalid, OSError, ...
+        raise UserError(f"{path}: corrupt parquet file (unreadable footer: {first_line(exc)})") from None
+
+
 def is_our_parquet(path) -> bool:
     try:
         md = pq.read_metadata(str(path)).metadata or {}
@@ -181,10 +202,11 @@ class ParquetRef:
 def list_file_episodes(file) -> list[dict]:
     """The footer's episode list of one file (no image data is read). Checks it against the row groups."""
     file = Path(file)
+    check_parquet_footer(file)
     try:
         pf = pq.ParquetFile(str(file))
     except Exception as exc:  # noqa: BLE001
-        raise UserError(f"{file}: unreadable parquet file ({exc})") from None
+        raise UserError(f"{file}: unreadable parquet file ({first_line(exc)})") from None
     md = pf.metadata.metadata or {}
     if KEY_EPISODES not in md:
         raise UserError(f"{file}: not an imaginenav trajectory parquet (no '{KEY_EPISODES.decode()}' metadata)")
@@ -236,7 +258,9 @@ def read_row_group(file, row_group: int, ep_meta: dict, *, rgb: str = "decode", 
     try:
         table = pf.read_row_group(int(row_group), columns=cols)
     except Exception as exc:  # noqa: BLE001
-        raise TrajectoryError(f"{where}: unreadable row group {row_group} ({exc})") from None
+        raise TrajectoryError(
+            f"{where}: unreadable row group {row_group}, the file is corrupt ({first_line(exc)})"
+        ) from None
     n = table.num_rows
     if n == 0:
         raise TrajectoryError(f"{where}: empty episode (0 frames)")

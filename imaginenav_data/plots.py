@@ -57,7 +57,8 @@ def plot_examples(examples: list[dict], path, *, hfov_deg: float = camera.HFOV_D
     """A grid of observations with their waypoint drawn (or an arrow at the border if off-screen).
 
     Each example: ``rgb`` (array or PNG bytes), ``target`` (dx, dy, dtheta), ``src_size``
-    (src_width, src_height), ``label``.
+    (src_width, src_height), ``label``, and optionally ``pitch_deg`` (the frame's own camera
+    pitch, + up, e.g. from Habitat-Web LOOK_UP/LOOK_DOWN; default ``pitch_deg``).
     """
     plt = _plt()
     n = max(1, len(examples))
@@ -72,9 +73,10 @@ def plot_examples(examples: list[dict], path, *, hfov_deg: float = camera.HFOV_D
             img = encoding.decode_png_rgb(img)
         h, w = img.shape[:2]
         dx, dy, dth = (float(v) for v in ex["target"])
+        pitch = float(ex.get("pitch_deg", pitch_deg))
         ax.imshow(img, extent=(0, w, h, 0), interpolation="nearest")
         u, v, front = camera.project_ground_point(dx, dy, w, h, hfov_deg=hfov_deg, camera_height=camera_height,
-                                                  pitch_deg=pitch_deg, src_size=ex.get("src_size"))
+                                                  pitch_deg=pitch, src_size=ex.get("src_size"))
         inside = front and 0 <= u <= w and 0 <= v <= h
         if inside:
             ax.plot([u], [v], marker="o", markersize=9, markerfacecolor="none", markeredgecolor="yellow", mew=2)
@@ -90,9 +92,12 @@ def plot_examples(examples: list[dict], path, *, hfov_deg: float = camera.HFOV_D
         ax.set_xlim(0, w)
         ax.set_ylim(h, 0)
         ax.set_title(f"{ex.get('label', '')}\nΔx={dx:+.2f} Δy={dy:+.2f} Δθ={math.degrees(dth):+.0f}°"
+                     + (f" pitch {pitch:+.0f}°" if pitch != pitch_deg else "")
                      + ("" if inside else " (off-screen)"), fontsize=7)
     fig.suptitle(f"example pairs: waypoint projected with HFOV {hfov_deg:g}°, camera {camera_height:g} m, "
-                 f"pitch {pitch_deg:g}°", fontsize=8)
+                 f"pitch {pitch_deg:g}°" + (" (or the frame's own where shown)"
+                                           if any(float(e.get("pitch_deg", pitch_deg)) != pitch_deg for e in examples)
+                                           else ""), fontsize=8)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, metadata={"Software": None})

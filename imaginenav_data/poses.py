@@ -31,9 +31,14 @@ __all__ = [
     "floor_to_habitat",
     "yaw_to_habitat_quaternion",
     "habitat_quaternion_to_yaw",
+    "habitat_rotation_tilt_deg",
+    "habitat_rotation_problem",
+    "MAX_TILT_DEG",
 ]
 
 TWO_PI = 2.0 * math.pi
+MAX_TILT_DEG = 1.0  # a floor-plane agent turns about the vertical only; more tilt than this is bad data
+QUAT_NORM_TOLERANCE = 0.01
 
 
 def wrap_angle(angle):
@@ -81,11 +86,16 @@ def habitat_quaternion_to_yaw(quat_xyzw):
     """Floor-frame yaw of a Habitat rotation quaternion ``[x, y, z, w]`` (rotation about +y).
 
     Any tilt component is ignored: the heading is taken from where the rotated -z axis points
-    in the floor plane.
+    in the floor plane (check tilt with :func:`habitat_rotation_problem`). A quaternion that is
+    not quite unit length is normalised first.
     """
     q = np.asarray(quat_xyzw, dtype=np.float64)
     if q.shape[-1] != 4:
         raise ValueError("a Habitat quaternion has 4 components [x, y, z, w]")
+    norm = np.linalg.norm(q, axis=-1, keepdims=True)
+    off = (np.abs(norm - 1.0) > 1e-9) & (norm > 0)  # normalise near-unit ones; unit ones stay bit-exact
+    if off.any():
+        q = np.where(off, q / np.where(norm > 0, norm, 1.0), q)
     x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     # Rotated -z axis: -(third column of the rotation matrix).
     fx = -(2.0 * (x * z + w * y))
@@ -93,6 +103,40 @@ def habitat_quaternion_to_yaw(quat_xyzw):
     # floor frame: (X, Y) = (hab_x, -hab_z)
     yaw = np.arctan2(-fz, fx)
     return wrap_angle(yaw)
+
+
+def habitat_rotation_tilt_deg(quat_xyzw):
+    """Tilt in degrees of a Habitat rotation ``[x, y, z, w]``: the angle between the rotated up
+    axis (+y) and the vertical. 0 for a pure heading rotation (about +y). The quaternion is
+    normalised first; an all-zero one gives NaN."""
+    q = np.asarray(quat_xyzw, dtype=np.float64)
+    norm = np.linalg.norm(q, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        x, y, z, w = np.moveaxis(q / norm, -1, 0)
+    up_y = 1.0 - 2.0 * (x * x + z * z)  # y component of the rotated +y axis
+    return np.degrees(np.arccos(np.clip(up_y, -1.0, 1.0)))
+
+
+def habitat_rotation_problem(quat_xyzw, max_tilt_deg: float = MAX_TILT_DEG):
+    """``None`` if every rotation ``(..., 4)`` is a usable floor-plane heading, else
+    ``(index, problem)`` for the first that is not: non-finite, not a unit quaternion (e.g.
+    ``[0, 0, 0, 0]``), or tilted more than ``max_tilt_deg`` about a non-vertical axis."""
+    q = np.asarray(quat_xyzw, dtype=np.float64).reshape(-1, 4)
+    for i, row in enumerate(q):
+        if not np.isfinite(row).all():
+            return i, "rotation is NaN or infinite"
+        norm = float(np.linalg.norm(row))
+        if norm < 1e-6:
+            return i, f"rotation {row.tolist()} is not a rotation (all-zero quaternion)"
+        if abs(norm - 1.0) > QUAT_NORM_TOLERANCE:
+            return i, f"rotation {row.tolist()} is not a unit quaternion (norm {norm:.4g})"
+    tilt = np.asarray(habitat_rotation_tilt_deg(q)).reshape(-1)
+    bad = np.nonzero(tilt > max_tilt_deg)[0]
+    if bad.size:
+        i = int(bad[0])
+        return i, (f"rotation {q[i].tolist()} tilts the agent {tilt[i]:.1f} degrees off the vertical "
+                   f"(more than {max_tilt_deg:g}: not a floor-plane agent; camera pitch belongs to the sensor)")
+    return None
 
 
 def yaw_to_habitat_quaternion(yaw):

@@ -13,7 +13,7 @@ Reading (streaming, one episode in memory at a time)::
 
     for episode in read_trajectories("demos/"):           # our parquet or LeRobot layout, auto-detected
         ...
-    read_trajectories("foreign_lerobot/", rgb_key="observation.images.front", pose_layout="habitat")
+    read_trajectories("foreign_lerobot/", rgb_key="observation.images.front", pose_key="observation.odometry")
     read_trajectories("habitat_web/objectnav_mp3d/", habitat_frames="frames/")
 
 ``list_episodes(path, ...)`` lists episodes and scenes without decoding any image.
@@ -32,6 +32,7 @@ from typing import Any, Iterator
 from imaginenav_data import habitat_web, parquet_trajectories
 from imaginenav_data.cards import atomic_output_dir, make_card, write_json
 from imaginenav_data.errors import UserError
+from imaginenav_data.lerobot_trajectories import LeRobotKeys  # light: lerobot itself loads lazily
 from imaginenav_data.schema import Episode, TrajectoryError
 
 FORMATS = ("parquet", "lerobot", "habitat_web")
@@ -173,37 +174,22 @@ def open_trajectory_writer(out_dir, format: str = "parquet", fps: int = 10, vide
 
 
 @dataclass(frozen=True)
-class ReadOptions:
+class ReadOptions(LeRobotKeys):
     """Input options shared by ``read_trajectories``, ``list_episodes`` and ``build-dataset``.
 
-    ``format``: ``auto`` | ``parquet`` | ``lerobot`` | ``habitat_web``. The LeRobot key options
-    are described in :class:`imaginenav_data.lerobot_trajectories.LeRobotKeys`;
-    ``habitat_frames`` is the frames folder of a Habitat-Web input (its depth files are float
-    ``.npy`` metres or 16-bit PNG millimetres, whatever ``depth_unit`` says).
+    The LeRobot key options (``rgb_key``, ``depth_key``, ``pose_key``, ``pose_layout``,
+    ``depth_unit``, ``scene_key``, ``action_key``) are those of
+    :class:`imaginenav_data.lerobot_trajectories.LeRobotKeys`, which this class extends with
+    ``format`` (``auto`` | ``parquet`` | ``lerobot`` | ``habitat_web``) and ``habitat_frames``
+    (the frames folder of a Habitat-Web input; its depth files are float ``.npy`` metres or
+    16-bit PNG millimetres, whatever ``depth_unit`` says).
     """
 
     format: str = "auto"
-    rgb_key: str | None = None
-    depth_key: str | None = None
-    pose_key: str | None = None
-    pose_layout: str = "xy_yaw"
-    depth_unit: str = "m"
-    scene_key: str | None = None
-    action_key: str | None = None
     habitat_frames: str | None = None
 
-    def lerobot_keys(self):
-        from imaginenav_data.lerobot_trajectories import LeRobotKeys
-
-        return LeRobotKeys(
-            rgb_key=self.rgb_key,
-            depth_key=self.depth_key,
-            pose_key=self.pose_key,
-            pose_layout=self.pose_layout,
-            depth_unit=self.depth_unit,
-            scene_key=self.scene_key,
-            action_key=self.action_key,
-        )
+    def lerobot_keys(self) -> LeRobotKeys:
+        return LeRobotKeys(**{f.name: getattr(self, f.name) for f in dataclasses.fields(LeRobotKeys)})
 
 
 @dataclass
@@ -220,13 +206,21 @@ class EpisodeRef:
     where: dict = field(default_factory=dict)  # format-specific address (file/row group/index)
 
 
+_DESCRIPTIONS = {
+    "parquet": "an imaginenav parquet trajectory dataset (trajectories.parquet)",
+    "lerobot": "a LeRobot dataset (meta/info.json)",
+    "habitat_web": "a Habitat-Web episode folder (*.json.gz)",
+}
+
+
 def detect_format(path) -> str:
     """``parquet`` | ``lerobot`` | ``habitat_web`` for a local path, or :class:`UserError`."""
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(2, "No such file or directory", str(path))
+        raise UserError(f"{path}: no such file or folder")
     if path.is_file():
         if path.suffix == ".parquet":
+            parquet_trajectories.check_parquet_footer(path)
             if parquet_trajectories.is_our_parquet(path):
                 return "parquet"
             raise UserError(f"{path}: not an imaginenav trajectory parquet (unknown format)")
@@ -235,15 +229,40 @@ def detect_format(path) -> str:
         raise UserError(f"{path}: unknown input format (expected a trajectory folder, .parquet or .json.gz)")
     if (path / "meta" / "info.json").is_file():
         return "lerobot"
+    candidates = sorted(p for p in path.glob("*.parquet") if p.is_file())
+    for p in candidates:  # a truncated trajectories.parquet must not pass for "some other parquet file"
+        parquet_trajectories.check_parquet_footer(p)
     if parquet_trajectories.parquet_files(path):
         return "parquet"
-    if any(path.glob("*.parquet")):
+    if candidates:
         raise UserError(f"{path}: holds parquet files but none is an imaginenav trajectory file (unknown format)")
     if habitat_web.looks_like_habitat_web(path):
         return "habitat_web"
     raise UserError(
         f"{path}: unknown input format (no trajectories.parquet, no LeRobot meta/info.json, no *.json.gz)"
     )
+
+
+def resolve_format(path, asked: str = "auto") -> str:
+    """The format to read ``path`` as. An explicit ``asked`` format must agree with what the
+    path looks like when that is clear (else a :class:`UserError` saying what it looks like)."""
+    if asked not in ("auto", *FORMATS):
+        raise UserError(f"unknown input format {asked!r} (choose auto, {', '.join(FORMATS)})")
+    if asked == "auto":
+        return detect_format(path)
+    path = Path(path)
+    if not path.exists():
+        raise UserError(f"{path}: no such file or folder")
+    try:
+        seen = detect_format(path)
+    except UserError:
+        return asked  # nothing recognisable: let the format's own reader say what is wrong
+    if seen != asked:
+        raise UserError(
+            f"{path}: --input-format {asked}, but this looks like {_DESCRIPTIONS[seen]}; "
+            f"pass --input-format {seen} or auto"
+        )
+    return asked
 
 
 _LEROBOT_SOURCES: dict[tuple, Any] = {}
@@ -267,9 +286,7 @@ def list_episodes(path, options: ReadOptions | None = None, **kw) -> list[Episod
     """
     opts = _options(options, kw)
     path = Path(path)
-    fmt = detect_format(path) if opts.format == "auto" else opts.format
-    if fmt not in FORMATS:
-        raise UserError(f"unknown input format {fmt!r} (choose auto, {', '.join(FORMATS)})")
+    fmt = resolve_format(path, opts.format)
     refs: list[EpisodeRef] = []
     if fmt == "parquet":
         files = parquet_trajectories.parquet_files(path)
@@ -315,18 +332,15 @@ def read_episode(ref: EpisodeRef, options: ReadOptions | None = None, **kw) -> E
     raise UserError(f"unknown format {ref.format!r}")
 
 
-def read_trajectories(path, *, format: str = "auto", rgb_key: str | None = None, depth_key: str | None = None,
-                      pose_key: str | None = None, pose_layout: str = "xy_yaw", depth_unit: str = "m",
-                      scene_key: str | None = None, action_key: str | None = None,
-                      habitat_frames: str | None = None) -> Iterator[Episode]:
+def read_trajectories(path, options: ReadOptions | None = None, **kw) -> Iterator[Episode]:
     """Stream the episodes of a trajectory dataset (our parquet, any LeRobot dataset, Habitat-Web).
 
-    One episode is decoded at a time. Each is validated (:meth:`Episode.validate`); bad data
-    raises :class:`TrajectoryError` naming the file, episode and frame.
+    Keyword arguments are :class:`ReadOptions` fields (``format=``, ``rgb_key=``,
+    ``pose_layout=``, ``habitat_frames=``, ...). One episode is decoded at a time. Each is
+    validated (:meth:`Episode.validate`); bad data raises :class:`TrajectoryError` naming the
+    file, episode and frame.
     """
-    opts = ReadOptions(format=format, rgb_key=rgb_key, depth_key=depth_key, pose_key=pose_key,
-                       pose_layout=pose_layout, depth_unit=depth_unit, scene_key=scene_key,
-                       action_key=action_key, habitat_frames=None if habitat_frames is None else str(habitat_frames))
+    opts = _options(options, kw)
     for ref in list_episodes(path, opts):
         yield read_episode(ref, opts)
 

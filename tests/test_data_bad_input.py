@@ -159,7 +159,7 @@ def test_unknown_format(tmp_path, kind):
 
 
 def test_missing_input_and_bad_options(good, tmp_path):
-    _build_fails(tmp_path, tmp_path / "nope", str(tmp_path / "nope"), "No such file")
+    _build_fails(tmp_path, tmp_path / "nope", f"{tmp_path / 'nope'}: no such file or folder")
     _build_fails(tmp_path, good, "--depth-range", extra=("--depth-range", "5,1"))
     _build_fails(tmp_path, good, "--image-size", extra=("--image-size", "big"))
     _build_fails(tmp_path, good, "--val-fraction", extra=("--val-fraction", "1.5"))

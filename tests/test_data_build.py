@@ -38,9 +38,11 @@ def test_build_parquet_outputs_and_card(trajectories, tmp_path):
     c = card["counts"]
     assert c["frames_read"] == N_EPISODES * N_FRAMES and c["episodes_read"] == N_EPISODES
     assert c["dropped_horizon"] == N_EPISODES * 11
-    assert c["dropped_horizon"] + c["dropped_depth"] + c["dropped_dtheta"] + c["kept_total"] == c["frames_read"]
+    assert c["dropped_displacement"] == 0  # the displacement filter is off by default
+    assert (c["dropped_horizon"] + c["dropped_depth"] + c["dropped_dtheta"] + c["dropped_displacement"]
+            + c["kept_total"] == c["frames_read"])
     assert c["kept"]["train"] + c["kept"]["val"] == c["kept_total"] > 0
-    assert card["filter_order"] == ["horizon", "depth", "dtheta"]
+    assert card["filter_order"] == ["horizon", "depth", "dtheta", "displacement"]
     assert card["config"]["pair_rule"]["depth_range"] == [0.5, 5.0] and card["config"]["pair_rule"]["horizon"] == 11
     assert card["toolkit_version"] and card["artifact"] == "where2imagine-pairs"
     # scenes: 4 in total, 1 in val, none in both
@@ -134,3 +136,64 @@ def test_build_from_lerobot_trajectories_matches_parquet(trajectories, tmp_path)
             assert ta.column(col).to_pylist() == tb.column(col).to_pylist(), col
         ra, rb = ta.column("rgb").to_pylist(), tb.column("rgb").to_pylist()
         assert all(np.array_equal(decode_png_rgb(x), decode_png_rgb(y)) for x, y in zip(ra, rb))
+
+
+def test_camera_comes_from_the_input_or_the_options(tmp_path):
+    src = tmp_path / "cam"
+    cam = {"hfov_deg": 90.0, "height_m": 1.25, "depth_range_m": [0.5, 5.0]}
+    with open_trajectory_writer(src, meta={"camera": cam}) as w:  # what collect-demos writes
+        for i in range(2):
+            w.write(synthetic_episode(i, n_frames=20, height=16, width=16, seed=3))
+    card = _build(src, tmp_path / "a")
+    c = card["camera"]
+    assert (c["hfov_deg"], c["height_m"], c["pitch_deg"]) == (90.0, 1.25, 0.0)
+    assert c["source"]["hfov_deg"].startswith(f"input: {src / 'trajectories.parquet'}")
+    assert card["config"]["camera"]["hfov_deg"] == 90.0  # also inside the data files' config
+    md = json.loads(pq.read_metadata(tmp_path / "a" / "train" / "pairs.parquet").metadata[b"imaginenav.pairs"])
+    assert md["camera"]["height_m"] == 1.25
+    # options win, and the input's own record stays visible
+    c = _build(src, tmp_path / "b", "--hfov", "70", "--camera-height", "1.0")["camera"]
+    assert (c["hfov_deg"], c["height_m"]) == (70.0, 1.0) and c["input_camera"] == {"hfov_deg": 90.0, "height_m": 1.25}
+    assert c["source"] == {"hfov_deg": "option --hfov", "height_m": "option --camera-height"}
+    # no record: the defaults, said so
+    c = _build(trajectories_without_camera(tmp_path), tmp_path / "c")["camera"]
+    assert (c["hfov_deg"], c["height_m"]) == (79.0, 0.88) and c["source"]["hfov_deg"].startswith("default")
+    # a bad record names the file
+    bad = tmp_path / "badcam"
+    with open_trajectory_writer(bad, meta={"camera": {"hfov_deg": "wide"}}) as w:
+        w.write(synthetic_episode(0, n_frames=20, height=16, width=16, seed=3))
+    h.assert_clean_failure(h.run_cli("build-dataset", bad, "--out", tmp_path / "d"), tmp_path / "d",
+                           str(bad / "trajectories.parquet"), "hfov_deg")
+    # our LeRobot trajectories: meta/imaginenav.json
+    lr = tmp_path / "lr"
+    with open_trajectory_writer(lr, format="lerobot", meta={"camera": cam}) as w:
+        w.write(synthetic_episode(0, n_frames=20, height=16, width=16, seed=3))
+    c = _build(lr, tmp_path / "e")["camera"]
+    assert c["height_m"] == 1.25 and "meta/imaginenav.json" in c["source"]["height_m"]
+
+
+def trajectories_without_camera(tmp_path):
+    src = tmp_path / "nocam"
+    with open_trajectory_writer(src) as w:
+        w.write(synthetic_episode(0, n_frames=20, height=16, width=16, seed=3))
+    return src
+
+
+def test_min_displacement_is_counted_in_the_card(tmp_path):
+    from imaginenav_data.schema import Episode
+
+    # one look-around episode: 12 frames turning left on the spot, then 12 walking
+    base = synthetic_episode(0, n_frames=24, height=8, width=8, seed=0)
+    yaw = np.concatenate([np.radians(30.0 * np.arange(12)), np.full(12, np.radians(330.0))])
+    step = 0.25 * np.concatenate([np.zeros(12), np.arange(1, 13)])
+    pose = np.column_stack([step * np.cos(yaw[-1]), step * np.sin(yaw[-1]), yaw])
+    ep = Episode.from_arrays("look", "s0", base.rgb, np.full((24, 8, 8), 4.0, np.float32), pose, base.action)
+    src = tmp_path / "look"
+    with open_trajectory_writer(src) as w:
+        w.write(ep)
+    a = _build(src, tmp_path / "a", "--val-fraction", "0")["counts"]
+    b = _build(src, tmp_path / "b", "--val-fraction", "0", "--min-displacement", "0.05")
+    assert (a["kept_total"], a["dropped_displacement"]) == (4, 0)
+    assert (b["counts"]["kept_total"], b["counts"]["dropped_displacement"]) == (3, 1)
+    assert b["config"]["pair_rule"]["min_displacement_m"] == 0.05
+    assert b["counts"]["by_split"]["train"]["dropped_displacement"] == 1

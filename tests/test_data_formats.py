@@ -2,6 +2,7 @@
 
 import json
 import math
+import os
 
 import numpy as np
 import pytest
@@ -195,3 +196,151 @@ def test_foreign_lerobot_bad_keys(foreign_lerobot):
         list_episodes(root, pose_key="observation.house", pose_layout="habitat")
     with pytest.raises(TrajectoryError, match="not a discrete"):
         list_episodes(root, pose_key="observation.odometry", action_key="action")
+
+
+# ------------------------------------------------------------------ LeRobot: bytes, errors, keys
+
+_DETERMINISM_SCRIPT = """
+import sys
+from imaginenav_data.pairs import BuildOptions, build_pair_dataset
+from imaginenav_data.synthetic import synthetic_episode
+from imaginenav_data.trajectories import open_trajectory_writer
+with open_trajectory_writer("traj", format="lerobot", meta={"camera": {"hfov_deg": 79.0}}) as w:
+    for i in range(3):
+        w.write(synthetic_episode(i, n_frames=16, height=12, width=12, seed=1, scenes=3))
+build_pair_dataset("traj", "pairs", BuildOptions(format="lerobot", val_fraction=0.34), progress=False)
+"""
+
+
+def test_lerobot_outputs_are_byte_deterministic(tmp_path):
+    """Trajectory writer and build-dataset --format lerobot, in two interpreters with different
+    PYTHONHASHSEEDs (and different temporary folder names): every file but card.json is identical."""
+    import subprocess
+    import sys
+
+    procs = []
+    for k in (1, 2):
+        d = tmp_path / f"run{k}"
+        d.mkdir()
+        env = {**os.environ, "PYTHONHASHSEED": str(k), "HF_DATASETS_CACHE": str(tmp_path / f"cache{k}")}
+        procs.append(subprocess.Popen([sys.executable, "-c", _DETERMINISM_SCRIPT], cwd=d, env=env,
+                                      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+    for p in procs:
+        _, err = p.communicate(timeout=120)
+        assert p.returncode == 0, err
+    a, b = tmp_path / "run1", tmp_path / "run2"
+    files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(b) for p in b.rglob("*") if p.is_file())
+    data = [f for f in files if f.suffix == ".parquet" and "data" in f.parts]
+    assert len(data) == 3  # traj + pairs train/val
+    differ = [str(f) for f in files if (a / f).read_bytes() != (b / f).read_bytes()]
+    assert set(differ) <= {"pairs/card.json", "traj/card.json"}, differ
+    for card in ("pairs/card.json", "traj/card.json"):  # cards differ by when and how fast only
+        ca, cb = (json.loads((r / card).read_text()) for r in (a, b))
+        for c in (ca, cb):
+            c.pop("created_utc"), c.pop("timing", None)
+            ((c.get("input") or {}).get("card") or {}).pop("created_utc", None)
+        assert ca == cb
+    import pyarrow.parquet as pq
+
+    hf = json.loads(pq.read_metadata(a / data[0]).metadata[b"huggingface"])
+    assert "fingerprint" not in hf and "features" in hf["info"]
+    # still loads through lerobot, content intact
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset("x/traj", root=a / "traj", depth_output_unit="m")
+    e = synthetic_episode(0, n_frames=16, height=12, width=12, seed=1, scenes=3)
+    assert len(ds) == 48 and np.array_equal(np.asarray(ds.hf_dataset.with_format(None)[3]["observation.state"]), e.pose[3])
+    stats = json.loads((a / "traj" / "meta" / "stats.json").read_text())
+    assert list(stats) == sorted(stats)
+
+
+@pytest.fixture(scope="module")
+def small_lerobot(tmp_path_factory):
+    out = tmp_path_factory.mktemp("lr") / "lr"
+    with open_trajectory_writer(out, format="lerobot") as w:
+        for i in range(2):
+            w.write(synthetic_episode(i, n_frames=14, height=8, width=8, seed=4))
+    return out
+
+
+def _copy(src, dst):
+    import shutil
+
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_lerobot_truncated_data_file_and_undeclared_key_are_named(small_lerobot, tmp_path):
+    import test_data_helpers as h
+
+    bad = _copy(small_lerobot, tmp_path / "trunc")
+    (f,) = sorted((bad / "data").rglob("*.parquet"))
+    f.write_bytes(f.read_bytes()[:3000])
+    out = tmp_path / "out"
+    h.assert_clean_failure(h.run_cli("build-dataset", bad, "--out", out), out, str(f), "corrupt or truncated parquet")
+
+    bad = _copy(small_lerobot, tmp_path / "nostate")
+    info = json.loads((bad / "meta" / "info.json").read_text())
+    del info["features"]["observation.state"]
+    (bad / "meta" / "info.json").write_text(json.dumps(info))
+    h.assert_clean_failure(h.run_cli("build-dataset", bad, "--out", out), out, str(bad / "meta" / "info.json"),
+                           "does not declare 'observation.state'")
+
+
+def test_lerobot_load_failure_is_one_line_without_library_logging(small_lerobot, tmp_path):
+    """info.json declares the float64 state as int64: lerobot's `datasets` logs the failed cast
+    (two multi-line log records) before raising; the user sees our one line only."""
+    import test_data_helpers as h
+
+    bad = _copy(small_lerobot, tmp_path / "badtype")
+    info = json.loads((bad / "meta" / "info.json").read_text())
+    info["features"]["observation.state"]["dtype"] = "int64"
+    (bad / "meta" / "info.json").write_text(json.dumps(info))
+    out = tmp_path / "out"
+    r = h.cli_subprocess("build-dataset", bad, "--out", out, env={"HF_DATASETS_CACHE": str(tmp_path / "cache")})
+    h.assert_clean_failure_lines(r.stderr, r.returncode, out, f"{bad}: cannot open as a LeRobot dataset",
+                                 "converting to int64")
+
+
+def test_pose_layout_on_our_own_lerobot_data(small_lerobot, tmp_path):
+    import test_data_helpers as h
+
+    from imaginenav_data.errors import UserError
+
+    out = tmp_path / "out"
+    h.assert_clean_failure(h.run_cli("build-dataset", small_lerobot, "--out", out, "--pose-layout", "habitat"), out,
+                           "--pose-layout habitat conflicts with this dataset's own layout 'xy_yaw'")
+    # the layout it has is fine, and so is leaving it out
+    assert len(list_episodes(small_lerobot, pose_layout="xy_yaw")) == 2
+    assert len(list_episodes(small_lerobot)) == 2
+    # with --pose-key naming our own pose key the layout still applies (and still conflicts)
+    with pytest.raises(UserError, match="conflicts"):
+        list_episodes(small_lerobot, pose_key="observation.state", pose_layout="habitat")
+
+
+def test_pose_layout_that_does_not_fit_the_state(foreign_lerobot):
+    root, expected = foreign_lerobot
+    from imaginenav_data.errors import UserError
+
+    # the odometry is named x, y, z, qx, qy, qz, qw: habitat is picked without --pose-layout ...
+    eps = list(read_trajectories(root, rgb_key="observation.images.front", pose_key="observation.odometry"))
+    np.testing.assert_allclose(eps[0].pose[:, :2], expected[0][0][:, :2], atol=1e-9)
+    # ... and an explicit xy_yaw that would read z as the heading is refused
+    with pytest.raises(UserError, match="--pose-layout xy_yaw does not fit 'observation.odometry'"):
+        list_episodes(root, pose_key="observation.odometry", pose_layout="xy_yaw")
+    with pytest.raises(TrajectoryError, match="has 1 values, --pose-layout habitat needs 7"):
+        list_episodes(root, pose_key="observation.house", pose_layout="habitat")
+
+
+def test_read_options_extend_lerobot_keys():
+    import dataclasses
+
+    from imaginenav_data.lerobot_trajectories import LeRobotKeys
+    from imaginenav_data.trajectories import ReadOptions
+
+    names = [f.name for f in dataclasses.fields(LeRobotKeys)]
+    assert [f.name for f in dataclasses.fields(ReadOptions)] == [*names, "format", "habitat_frames"]
+    opts = ReadOptions(format="lerobot", rgb_key="a", pose_layout="habitat", habitat_frames="f")
+    assert opts.lerobot_keys() == LeRobotKeys(rgb_key="a", pose_layout="habitat")
+    assert ReadOptions().pose_layout is None  # auto: ours, else by state names, else xy_yaw

@@ -166,3 +166,65 @@ def test_unknown_action_and_missing_state(tmp_path):
     del ep["reference_replay"][1]["agent_state"]["rotation"]
     with pytest.raises(TrajectoryError, match="frame 1: reference_replay step 1 lacks agent_state"):
         habitat_web.replay_to_trajectory(ep["reference_replay"], "x")
+
+
+def _build(tmp_path, demos, frames, *extra, out_name="pairs"):
+    out = tmp_path / out_name
+    return out, h.run_cli("build-dataset", demos, "--habitat-frames", frames, "--out", out, *extra)
+
+
+@pytest.mark.parametrize("rot, needle", [
+    ([0, 0, 0, 0], "not a rotation (all-zero quaternion)"),
+    ([0, 0, 0, 2.0], "not a unit quaternion"),
+    # 10 degrees about the x axis: a tilted agent, not a floor-plane heading
+    ([math.sin(math.radians(5)), 0, 0, math.cos(math.radians(5))], "tilts the agent 10.0 degrees off the vertical"),
+])
+def test_bad_rotations_are_rejected_naming_the_step(tmp_path, rot, needle):
+    ep = _episode_a()
+    ep["reference_replay"][3]["agent_state"]["rotation"] = rot
+    demos, frames = make_fixture(tmp_path, [ep])
+    out, r = _build(tmp_path, demos, frames)
+    line = h.assert_clean_failure(r, out, "abcScene.json.gz", "episode 'abcScene:7'", "frame 3",
+                                  "reference_replay step 3", needle)
+    assert line
+    # --skip-bad-episodes skips it like any bad episode (then nothing is left: an error too)
+    out, r = _build(tmp_path, demos, frames, "--skip-bad-episodes", out_name="skip")
+    h.assert_clean_failure(r, out, "every episode was skipped")
+
+
+def test_small_tilt_and_near_unit_quaternions_are_accepted(tmp_path):
+    ep = _episode_a()
+    # 0.5 degrees of tilt (float noise of a real replay is far below) and a norm of 1.005
+    t = math.radians(0.25)
+    ep["reference_replay"][1]["agent_state"]["rotation"] = [math.sin(t), 0, 0, math.cos(t)]
+    ep["reference_replay"][3]["agent_state"]["rotation"] = [1.005 * v for v in ep["reference_replay"][3]["agent_state"]["rotation"]]
+    demos, frames = make_fixture(tmp_path, [ep])
+    (e,) = list(read_trajectories(demos, habitat_frames=frames))
+    np.testing.assert_allclose(e.pose[3, 2], math.radians(120), atol=1e-9)  # normalised before the heading
+
+
+def test_episode_without_scene_id_is_an_error(tmp_path):
+    ep = _episode_a()
+    del ep["scene_id"]
+    demos, frames = make_fixture(tmp_path, [dict(ep, scene_id="mp3d/abcScene/abcScene.glb")])
+    # rewrite the episode file without the scene id
+    (f,) = list(demos.rglob("*.json.gz"))
+    with gzip.open(f, "wt") as fh:
+        json.dump({"episodes": [ep]}, fh)
+    habitat_web._CACHE.clear()
+    out, r = _build(tmp_path, demos, frames)
+    h.assert_clean_failure(r, out, str(f), "episode #0 (episode_id '7')", "no scene_id")
+
+
+def test_camera_pitch_is_used_and_recorded(tmp_path):
+    demos, frames = make_fixture(tmp_path, [_episode_a()])
+    # T = 1: frame 4 (after LOOK_DOWN, pitch -30) has a target (frame 5, same pose)
+    out, r = _build(tmp_path, demos, frames, "--horizon", "1", "--min-mean-depth", "0", "--val-fraction", "0",
+                    "--examples", "8", "--hfov", "90", "--json")
+    assert r.exit_code == 0, r.output
+    card = json.loads(r.stdout)
+    cam = card["camera"]
+    assert cam["pitched_pairs"] == 1 and "camera_pitch_deg" in cam["pitch_source"]
+    assert cam["hfov_deg"] == 90.0 and cam["source"]["hfov_deg"] == "option --hfov"
+    assert cam["height_m"] == 0.88 and cam["source"]["height_m"].startswith("default")
+    assert (out / "examples.png").is_file()

@@ -40,8 +40,8 @@ def run_cli(*args):
 
 
 def assert_clean_failure(result, out: Path, *needles: str) -> str:
-    """Exit code != 0, exactly one error line naming each needle, and no output folder left."""
-    assert result.exit_code != 0, result.output
+    """Exit code 2, exactly one error line naming each needle, and no output folder left."""
+    assert result.exit_code == 2, (result.exit_code, result.output)
     lines = [ln for ln in result.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1, result.stderr
     line = lines[0]
@@ -50,7 +50,8 @@ def assert_clean_failure(result, out: Path, *needles: str) -> str:
         assert str(n) in line, (n, line)
     out = Path(out)
     assert not out.exists(), f"{out} exists after a failure"
-    leftovers = [p.name for p in out.parent.iterdir() if p.name.startswith(f".{out.name}.")]
+    leftovers = ([p.name for p in out.parent.iterdir() if p.name.startswith(f".{out.name}.")]
+                 if out.parent.is_dir() else [])
     assert not leftovers, leftovers
     return line
 
@@ -83,3 +84,32 @@ def replace_column(table: pa.Table, name: str, values) -> pa.Table:
 
 def episodes_meta(md: dict) -> list:
     return json.loads(md[b"imaginenav.episodes"])
+
+
+TESTS_DIR = Path(__file__).resolve().parent
+REPO_DIR = TESTS_DIR.parent
+
+
+def cli_subprocess(*args, cwd=None, env=None, timeout=120):
+    """Run the CLI in a fresh interpreter (real stderr: library logging included); returns
+    ``subprocess.CompletedProcess`` with text ``stdout``/``stderr``."""
+    import subprocess
+    import sys
+
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); import test_data_helpers as h; "
+            "h.cli_app()(args=sys.argv[2:], prog_name='imaginenav')")
+    full_env = {**os.environ, "PYTHONPATH": str(REPO_DIR), **(env or {})}
+    return subprocess.run([sys.executable, "-c", code, str(TESTS_DIR), *[str(a) for a in args]], cwd=cwd,
+                          env=full_env, capture_output=True, text=True, timeout=timeout)
+
+
+def assert_clean_failure_lines(stderr: str, returncode: int, out: Path, *needles: str) -> str:
+    """Like :func:`assert_clean_failure` for a subprocess run."""
+    assert returncode == 2, (returncode, stderr)
+    lines = [ln for ln in stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, stderr
+    assert lines[0].startswith("imaginenav: error: "), lines[0]
+    for n in needles:
+        assert str(n) in lines[0], (n, lines[0])
+    assert not Path(out).exists()
+    return lines[0]

@@ -36,7 +36,8 @@ def test_exact_filter_counts_and_order():
     sel = select_pairs(pose, depth, cfg)
     # dtheta(t) = yaw[t+2] - yaw[t]: 0, 60, 60, 0, 0, 0 for t = 0..5
     # frame 2 fails both depth and dtheta: counted once, as depth (depth is checked first)
-    assert sel.counts == {"frames": 8, "dropped_horizon": 2, "dropped_depth": 3, "dropped_dtheta": 1, "kept": 2}
+    assert sel.counts == {"frames": 8, "dropped_horizon": 2, "dropped_depth": 3, "dropped_dtheta": 1,
+                          "dropped_displacement": 0, "kept": 2}
     assert sel.frames.tolist() == [3, 5]
     # at t = 3 and 5 the agent faces 60 degrees left of +y while the path goes along +y by 0.5 m:
     # seen from O_t the target is ahead by 0.5 cos 60 and to the RIGHT by 0.5 sin 60
@@ -138,3 +139,54 @@ def test_camera_projection():
     assert fy_s == pytest.approx(fx_s * 4 / 3)
     tu, tv, du, dv = camera.border_arrow(0.0, -1.0, w, h)
     assert dv > 0 and tv == pytest.approx(h - 4)  # behind: arrow at the bottom border, pointing down
+
+
+def test_look_around_wraps_and_min_displacement_drops_it():
+    """Eleven 30-degree left turns on the spot (330 degrees) wrap to dtheta = -30 and pass the
+    |dtheta| filter with zero displacement; --min-displacement drops them, counted on their own."""
+    turns = [UP + math.radians(30 * k) for k in range(12)]  # frames 0..11: the look-around
+    walk = [turns[-1]] * 12  # then 12 frames walking straight ahead
+    yaw = np.array(turns + walk)
+    x = np.zeros(24)
+    y = np.concatenate([np.zeros(12), 0.25 * np.arange(1, 13)])
+    f = np.array([math.cos(turns[-1]), math.sin(turns[-1])])
+    pose = np.column_stack([x + (y * f[0]), y * f[1], yaw])  # walk along the final heading
+    depth = np.full((24, 2, 2), 4.0, np.float32)
+    sel = select_pairs(pose, depth, PairConfig())  # T = 11, displacement filter off
+    # t = 0: frames 0 -> 11 turned 330 degrees, wrapped to -30: kept, zero displacement;
+    # t = 1..9 end facing 330 - 30 t (wrapped -60 ... -300 -> +60): dropped by |dtheta|;
+    # t = 10 (+30), 11, 12 (0): kept, having walked
+    assert sel.frames.tolist() == [0, 10, 11, 12] and sel.counts["dropped_dtheta"] == 9
+    np.testing.assert_allclose(sel.targets[0], [0.0, 0.0, -math.radians(30)], atol=1e-12)
+    stay = np.hypot(sel.targets[:, 0], sel.targets[:, 1]) < 1e-9
+    assert stay.sum() == 1
+    sel2 = select_pairs(pose, depth, PairConfig(min_displacement_m=0.05))
+    assert sel2.counts == {**sel.counts, "dropped_displacement": 1, "kept": 3}
+    assert 0 not in sel2.frames.tolist()
+    # the displacement filter comes after |dtheta|: a pair dropped by both counts as dtheta
+    sel3 = select_pairs(pose, depth, PairConfig(min_displacement_m=0.05, max_dtheta_deg=20))
+    assert sel3.counts["dropped_dtheta"] >= 1 and sel3.counts["dropped_displacement"] == 0
+    c = sel3.counts
+    assert c["dropped_horizon"] + c["dropped_depth"] + c["dropped_dtheta"] + c["dropped_displacement"] + c["kept"] == 24
+    # inclusive threshold: exactly 0.25 m kept at 0.25
+    one = np.array([(0.0, 0.0, UP), (0.0, 0.25, UP)])
+    assert select_pairs(one, np.full((2, 2, 2), 4.0, np.float32), PairConfig(horizon=1, min_displacement_m=0.25)).counts["kept"] == 1
+
+
+def test_examples_are_drawn_with_each_frames_pitch(tmp_path, monkeypatch):
+    from imaginenav_data import plots
+
+    seen = []
+    real = camera.project_ground_point
+
+    def spy(*a, **kw):
+        seen.append((kw["pitch_deg"], kw["hfov_deg"], kw["camera_height"]))
+        return real(*a, **kw)
+
+    monkeypatch.setattr(camera, "project_ground_point", spy)
+    img = np.zeros((8, 8, 3), np.uint8)
+    exs = [{"rgb": img, "target": (0.0, 1.0, 0.0), "src_size": (8, 8), "label": "a"},
+           {"rgb": img, "target": (0.0, 1.0, 0.0), "src_size": (8, 8), "label": "b", "pitch_deg": -30.0}]
+    plots.plot_examples(exs, tmp_path / "ex.png", hfov_deg=90.0, camera_height=1.2)
+    assert seen == [(0.0, 90.0, 1.2), (-30.0, 90.0, 1.2)]
+    assert (tmp_path / "ex.png").stat().st_size > 0
