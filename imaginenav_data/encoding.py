@@ -130,3 +130,13 @@ def resize_rgb(rgb: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
     if rgb.shape[1] == w and rgb.shape[0] == h:
         return rgb
     return cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+
+
+def pre_encode(episode, level: int = PNG_LEVEL):
+    """Encode an episode's frames now (e.g. in a worker process); the parquet writer reuses them."""
+    episode.encoded = {
+        "png_level": level,
+        "rgb": [encode_png_rgb(episode.rgb[t], level) for t in range(episode.num_frames)],
+        "depth": [encode_depth(episode.depth[t]) for t in range(episode.num_frames)],
+    }
+    return episode

@@ -30,11 +30,8 @@ import contextlib
 import dataclasses
 import functools
 import math
-import multiprocessing as mp
 import sys
 import time
-from collections import deque
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
@@ -44,6 +41,7 @@ import numpy as np
 from imaginenav_data import encoding, parquet_trajectories
 from imaginenav_data.cards import atomic_output_dir, make_card, write_json
 from imaginenav_data.errors import UserError, first_line
+from imaginenav_data.parallel import ordered_map
 from imaginenav_data.poses import relative_pose
 from imaginenav_data.schema import TrajectoryError
 from imaginenav_data.trajectories import EpisodeRef, ReadOptions, list_episodes, read_episode
@@ -254,34 +252,6 @@ def _process(ref: EpisodeRef, opts: ReadOptions, cfg: PairConfig) -> EpisodeResu
     )
 
 
-def ordered_map(fn: Callable, items: Iterable, workers: int = 1, window: int | None = None) -> Iterator:
-    """``map(fn, items)`` in order; with ``workers > 1`` in worker processes, at most ``window`` in flight."""
-    if workers <= 1:
-        for item in items:
-            yield fn(item)
-        return
-    window = window or 4 * workers
-    # "spawn": fresh interpreters. Forking this process is unsafe once pyarrow/OpenCV/torch threads
-    # exist (a lock held by another thread at fork time deadlocks the child).
-    ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
-    try:
-        it = iter(items)
-        pending: deque = deque()
-        for item in it:
-            pending.append(ex.submit(fn, item))
-            if len(pending) >= window:
-                break
-        while pending:
-            res = pending.popleft().result()
-            nxt = next(it, _END)
-            if nxt is not _END:
-                pending.append(ex.submit(fn, nxt))
-            yield res
-    finally:
-        ex.shutdown(wait=True, cancel_futures=True)
-
-
-_END = object()
 
 
 # ------------------------------------------------------------------------------------- splits

@@ -88,8 +88,12 @@ class ParquetTrajectoryWriter:
         n = episode.num_frames
         h, w = episode.rgb.shape[1:3]
         idx = len(self._episodes)
-        rgb = [encoding.encode_png_rgb(episode.rgb[t], self.png_level) for t in range(n)]
-        depth = [encoding.encode_depth(episode.depth[t]) for t in range(n)]
+        enc = episode.encoded
+        if enc and enc.get("png_level") == self.png_level and len(enc["rgb"]) == len(enc["depth"]) == n:
+            rgb, depth = enc["rgb"], enc["depth"]  # encoded in a worker by encoding.pre_encode
+        else:
+            rgb = [encoding.encode_png_rgb(episode.rgb[t], self.png_level) for t in range(n)]
+            depth = [encoding.encode_depth(episode.depth[t]) for t in range(n)]
         pose = np.asarray(episode.pose, dtype=np.float64)
         table = pa.table(
             {

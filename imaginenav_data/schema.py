@@ -55,6 +55,9 @@ class Episode:
     goal: dict = dataclasses.field(default_factory=dict)
     success: bool = False
     info: dict = dataclasses.field(default_factory=dict)
+    # optional cache of encoded frames ({"png_level", "rgb": [png bytes], "depth": [bytes]}), filled
+    # by encoding.pre_encode in a worker process so the writer does not encode again; not data
+    encoded: dict | None = dataclasses.field(default=None, repr=False, compare=False)
 
     @property
     def num_frames(self) -> int:

@@ -60,14 +60,14 @@ class CollectConfig:
 _WORKER: dict = {}
 
 
-def _worker_init(cfg: CollectConfig, given=None):
+def _worker_init(cfg: CollectConfig, given=None, pre_encode: bool = False):
     import os
 
     os.environ.setdefault("LP_NUM_THREADS", "0")
     from imaginenav_eval.demonstrators import make_demonstrator
     from imaginenav_eval.sim.env import NavEnv
 
-    _WORKER.update(cfg=cfg, given=given, sampled={},
+    _WORKER.update(cfg=cfg, given=given, sampled={}, pre_encode=pre_encode,
                    env=NavEnv(width=cfg.size, height=cfg.size, max_steps=cfg.max_steps),
                    demo=make_demonstrator(cfg.demonstrator, noise=cfg.noise))
 
@@ -118,7 +118,7 @@ def _run_unit(unit):
     if cfg.noise > 0:
         info["action_noise"] = cfg.noise
         info["executed_actions"] = [int(a) for a in res["executed"]]
-    return Episode.from_arrays(
+    episode = Episode.from_arrays(
         episode_id=ep.episode_id,
         scene_id=ep.scene_id,
         rgb=np.stack([f["rgb"] for f in frames]),
@@ -129,6 +129,11 @@ def _run_unit(unit):
         success=bool(res["metrics"]["success"]),
         info=info,
     )
+    if _WORKER["pre_encode"]:
+        from imaginenav_data.encoding import pre_encode
+
+        pre_encode(episode)  # PNG work in the worker, not in the writing parent
+    return episode
 
 
 # ------------------------------------------------------------------ parent side
@@ -181,6 +186,7 @@ def collect_demos(out, cfg: CollectConfig, house_seeds=None, given=None, fmt: st
     """
     from tqdm import tqdm
 
+    from imaginenav_data.parallel import ordered_map
     from imaginenav_data.trajectories import open_trajectory_writer
     from imaginenav_eval.sim import GENERATOR_VERSION
 
@@ -208,16 +214,9 @@ def collect_demos(out, cfg: CollectConfig, house_seeds=None, given=None, fmt: st
     stats = {"episodes": 0, "frames": 0, "successes": 0, "skipped_unsuccessful": 0, "spl": [], "houses": set()}
     previews: list = []
     t_start = time.perf_counter()
-    pool = None
     try:
-        if workers == 1:
-            _worker_init(cfg, given)
-            results = map(_run_unit, units)
-        else:
-            import multiprocessing as mp
-
-            pool = mp.get_context("spawn").Pool(workers, initializer=_worker_init, initargs=(cfg, given))
-            results = pool.imap(_run_unit, units, chunksize=1)
+        results = ordered_map(_run_unit, units, workers, initializer=_worker_init,
+                               initargs=(cfg, given, fmt == "parquet" and workers > 1))
         with open_trajectory_writer(out, format=fmt, fps=10, video=video, meta=meta, overwrite=overwrite) as writer:
             bar = tqdm(total=cfg.episodes, desc=f"collect-demos ({cfg.demonstrator})", unit="ep", disable=not progress)
             for episode in results:
@@ -257,9 +256,7 @@ def collect_demos(out, cfg: CollectConfig, house_seeds=None, given=None, fmt: st
             writer.meta["collection"] = dict(summary)
             _save_previews(writer.path / "trajectories.png", previews)
     finally:
-        if pool is not None:
-            pool.terminate()
-            pool.join()
+        results.close()  # stops the workers when the loop ended early
         env = _WORKER.get("env")
         if env is not None:
             env.close()
