@@ -41,10 +41,9 @@ TEXTURE_FILTERS = {
 
 _VERTEX_DTYPE = np.dtype(
     [("position", "<f4", 3), ("uv", "<f4", 2), ("shade", "<f4"),
-     ("layer", "<i4"), ("instance", "<i4"), ("category", "<i4")]
+     ("layer", "<i4"), ("instance", "<i4")]
 )
-_VERTEX_FORMAT = ("3f 2f 1f 1i 1i 1i", "in_position", "in_uv", "in_shade", "in_layer",
-                  "in_instance", "in_category")
+_VERTEX_FORMAT = ("3f 2f 1f 1i 1i", "in_position", "in_uv", "in_shade", "in_layer", "in_instance")
 
 _VERTEX_SHADER = """
 #version 330
@@ -54,13 +53,11 @@ in vec2 in_uv;
 in float in_shade;
 in int in_layer;
 in int in_instance;
-in int in_category;
 out vec2 v_uv;
 out float v_shade;
 out float v_depth;
 flat out int v_layer;
 flat out int v_instance;
-flat out int v_category;
 void main() {
     gl_Position = u_clip_from_world * vec4(in_position, 1.0);
     v_depth = gl_Position.w;  // perspective clip w = distance along the optical axis
@@ -68,7 +65,6 @@ void main() {
     v_shade = in_shade;
     v_layer = in_layer;
     v_instance = in_instance;
-    v_category = in_category;
 }
 """
 
@@ -80,16 +76,13 @@ in float v_shade;
 in float v_depth;
 flat in int v_layer;
 flat in int v_instance;
-flat in int v_category;
 layout(location = 0) out vec4 f_color;
 layout(location = 1) out float f_depth;
 layout(location = 2) out int f_instance;
-layout(location = 3) out int f_category;
 void main() {
     f_color = vec4(texture(u_textures, vec3(v_uv, float(v_layer))).rgb * v_shade, 1.0);
     f_depth = v_depth;
     f_instance = v_instance;
-    f_category = v_category;
 }
 """
 
@@ -162,31 +155,28 @@ def _dot(a, b) -> float:
 
 
 class _Target:
-    """One set of render targets: colour, linear depth, instance and category, plus a z-buffer."""
+    """One set of render targets: colour, linear depth and instance id, plus a z-buffer.
+
+    One clear writes 0 everywhere (0.0 has the bit pattern of integer 0, so the id target reads
+    back 0); a linear depth of 0 — nearer than the near plane, so never drawn — means "nothing
+    hit" and becomes +inf on read-back. The category map is looked up from the instance ids on
+    the CPU (one attachment and one read-back fewer per view).
+    """
 
     def __init__(self, ctx, width: int, height: int):
         size = (width, height)
         self.color = ctx.renderbuffer(size, 4)
         self.depth = ctx.renderbuffer(size, 1, dtype="f4")
         self.instance = ctx.renderbuffer(size, 1, dtype="i4")
-        self.category = ctx.renderbuffer(size, 1, dtype="i4")
         self.zbuffer = ctx.depth_renderbuffer(size)
-        attachments = [self.color, self.depth, self.instance, self.category]
-        self.fbo = ctx.framebuffer(attachments, self.zbuffer)
-        # moderngl's clear writes one value to every attachment: clear the linear depth (to
-        # +inf, "nothing hit") through a framebuffer of its own and the rest to zero (0.0 has
-        # the bit pattern of integer 0, so the id targets read back 0).
-        self.fbo_depth = ctx.framebuffer([self.depth])
-        self.fbo_rest = ctx.framebuffer([self.color, self.instance, self.category], self.zbuffer)
+        self.fbo = ctx.framebuffer([self.color, self.depth, self.instance], self.zbuffer)
 
     def clear(self) -> None:
-        self.fbo_depth.clear(math.inf)
-        self.fbo_rest.clear(0.0, 0.0, 0.0, 1.0, depth=1.0)
         self.fbo.use()
+        self.fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
 
     def release(self) -> None:
-        for obj in (self.fbo, self.fbo_depth, self.fbo_rest, self.color, self.depth,
-                    self.instance, self.category, self.zbuffer):
+        for obj in (self.fbo, self.color, self.depth, self.instance, self.zbuffer):
             obj.release()
 
 
@@ -297,6 +287,9 @@ class Renderer:
         self._scale_x = 1.0 / tan_half_h
         self._scale_y = 1.0 / tan_half_v
         self._vertices = _vertex_array(mesh)
+        self._category_lut = np.asarray(mesh.instance_to_category(), np.int32)
+        if len(self._category_lut) == 0:
+            self._category_lut = np.zeros(1, np.int32)
         self._order = _DrawOrder(self._vertices, self.camera_height)
         self._scene: _Scene | None = None
 
@@ -375,11 +368,13 @@ class Renderer:
         if "instance" in out:
             fbo.read_into(out["instance"], components=1, attachment=2, dtype="i4",
                           write_offset=4 * n * view)
-            fbo.read_into(out["semantic"], components=1, attachment=3, dtype="i4",
-                          write_offset=4 * n * view)
 
     def _finish(self, out: dict, outputs) -> dict:
+        if "instance" in out:
+            np.take(self._category_lut, out["instance"], out=out["semantic"], mode="clip")
         if "raw_depth" in out:
+            raw = out["raw_depth"]
+            raw[raw == 0.0] = np.inf  # cleared, never drawn: nothing hit
             lo, hi = self.depth_range
             if "raw_depth" not in outputs:
                 raw = out.pop("raw_depth")
@@ -433,7 +428,7 @@ class Renderer:
 
 
 def _vertex_array(mesh: SceneMesh) -> np.ndarray:
-    """Interleaved vertices with the lighting baked in and the category looked up per vertex."""
+    """Interleaved vertices with the lighting baked in."""
     n = len(mesh.positions)
     if n % 3:
         raise ValueError("SceneMesh.positions must hold whole triangles (3 vertices each)")
@@ -456,7 +451,6 @@ def _vertex_array(mesh: SceneMesh) -> np.ndarray:
     v["shade"] = AMBIENT + DIFFUSE * (0.5 + 0.5 * normals @ light)
     v["layer"] = layer
     v["instance"] = instance
-    v["category"] = lut[instance]
     return v
 
 

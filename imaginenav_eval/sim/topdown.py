@@ -160,7 +160,7 @@ def trajectory_panel(house, poses, title: str = "", goal_ids=(), px_per_m: float
     y0 = 22
     x0 = (size[0] - img.shape[1]) // 2
     panel[y0:y0 + img.shape[0], x0:x0 + img.shape[1]] = img
-    cv2.putText(panel, title[:60], (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(panel, title[:70], (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.33, (0, 0, 0), 1, cv2.LINE_AA)
     return panel
 
 
