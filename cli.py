@@ -31,7 +31,27 @@ bench_app.command("dataset")(data_commands.bench_dataset)
 
 
 def main() -> None:
-    app()
+    """Entry point: usage errors (unknown option, bad value) become one line, like every other error."""
+    import sys
+
+    try:  # recent typer vendors click as typer._click; older versions use click itself
+        from typer._click.exceptions import UsageError
+    except ImportError:
+        from click.exceptions import UsageError
+    from typer import Abort
+
+    try:
+        rv = app(standalone_mode=False)
+    except UsageError as exc:
+        where = exc.ctx.command_path if exc.ctx is not None else "imaginenav"
+        msg = " ".join(exc.format_message().split())
+        print(f"imaginenav: error: {msg} (see '{where} --help')", file=sys.stderr)
+        raise SystemExit(2) from None
+    except Abort:
+        print("imaginenav: interrupted", file=sys.stderr)
+        raise SystemExit(130) from None
+    if isinstance(rv, int) and rv:  # typer.Exit(code) without standalone mode returns the code
+        raise SystemExit(rv)
 
 
 if __name__ == "__main__":

@@ -115,6 +115,8 @@ def atomic_output_dir(out, *, overwrite: bool = False, inputs=()) -> Iterator[Pa
     """
     out = Path(out)
     check_output_not_input(out, inputs)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: is a file, not a folder (the output is a folder)")
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out}: output already exists (pass --overwrite to replace it)")
     _prepare_parent(out)
@@ -149,8 +151,10 @@ def atomic_output_file(out, *, overwrite: bool = True, inputs=()) -> Iterator[Pa
     """
     out = Path(out)
     check_output_not_input(out, inputs)
+    if out.is_dir():
+        raise UserError(f"{out}: is a folder, not a file")
     if out.exists() and not overwrite:
-        raise FileExistsError(f"{out}: output already exists")
+        raise FileExistsError(f"{out}: output already exists (pass --overwrite to replace it)")
     if out.is_dir():
         raise UserError(f"{out}: is a folder, not a file")
     _prepare_parent(out)

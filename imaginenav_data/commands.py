@@ -59,7 +59,7 @@ def _parse_size(text: str | None) -> tuple[int, int] | None:
 
 
 def build_dataset(
-    input: Annotated[Path, typer.Argument(help="Trajectories: our parquet folder/file, a LeRobot dataset root "
+    input: Annotated[Path, typer.Argument(metavar="INPUT", help="Trajectories: our parquet folder/file, a LeRobot dataset root "
                                                "(ours or foreign), or a Habitat-Web folder / *.json.gz.",
                                           show_default=False)],
     out: Annotated[Path, typer.Option("--out", "-o", help="Output folder (train/, val/, card.json, plots).",
@@ -158,6 +158,16 @@ def build_dataset(
                            pose_layout=None if pose_layout is None else pose_layout.value, depth_unit=depth_unit.value,
                            scene_key=scene_key, action_key=action_key,
                            habitat_frames=None if habitat_frames is None else str(habitat_frames))
+        from imaginenav_data.trajectories import resolve_format
+
+        fmt_in = resolve_format(input, input_format.value)
+        lerobot_only = {"--rgb-key": rgb_key, "--depth-key": depth_key, "--pose-key": pose_key,
+                        "--pose-layout": pose_layout, "--scene-key": scene_key, "--action-key": action_key}
+        given = [k for k, v in lerobot_only.items() if v is not None]
+        if given and fmt_in != "lerobot":
+            raise UserError(f"{input}: {', '.join(given)} apply to LeRobot input, but this is {fmt_in} input")
+        if habitat_frames is not None and fmt_in != "habitat_web":
+            raise UserError(f"{input}: --habitat-frames applies to Habitat-Web input, but this is {fmt_in} input")
         card = build_pair_dataset(input, out, options, read, progress=progress)
     if json_out:
         typer.echo(json.dumps(card, indent=2))

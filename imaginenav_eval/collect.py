@@ -53,6 +53,8 @@ class CollectConfig:
             raise UserError(f"--max-steps {self.max_steps}: must be at least 2")
         if not 16 <= self.size <= 1024:
             raise UserError(f"--size {self.size}: choose 16..1024 pixels")
+        if self.seed < 0 or self.episode_seed < 0:
+            raise UserError(f"--seed {self.seed} / --episode-seed {self.episode_seed}: seeds are non-negative integers")
 
 
 # ------------------------------------------------------------------ worker side
@@ -171,7 +173,8 @@ def _save_previews(path, previews):
         house = generate_house(seed_from_scene_id(scene_id))
         what = goal.get("category") or "point"
         title = f"{eid}: {what}, {'success' if success else 'FAIL'}, SPL {spl:.2f}, {len(poses)} steps"
-        panels.append(trajectory_panel(house, poses, title, goal_ids=goal.get("object_ids", [])))
+        ids = [goal["instance_id"]] if goal.get("type") == "insinav" else goal.get("object_ids", [])
+        panels.append(trajectory_panel(house, poses, title, goal_ids=ids, goal_point=goal.get("position")))
     cv2.imwrite(str(path), panel_grid(panels)[..., ::-1])
 
 
@@ -193,6 +196,8 @@ def collect_demos(out, cfg: CollectConfig, house_seeds=None, given=None, fmt: st
     cfg.validate()
     if fmt not in ("parquet", "lerobot"):
         raise UserError(f"--format {fmt!r}: choose parquet or lerobot")
+    if video and fmt != "lerobot":
+        raise UserError("--video needs --format lerobot (parquet stores lossless PNG frames)")
     if workers < 1:
         raise UserError(f"-j {workers}: must be at least 1")
     if given is not None:

@@ -82,7 +82,8 @@ def sim_export(
         from imaginenav_eval.sim.show import export_houses
 
         card = export_houses(_seeds(seeds), out, overwrite=overwrite, progress=_progress(progress))
-        typer.echo(f"{card['houses']} houses ({card['triangles']} triangles) -> {out}/")
+        n = card["houses"]
+        typer.echo(f"{n} house{'s' if n != 1 else ''} ({card['triangles']} triangles) -> {out}/")
 
 
 def _parse_pose(text: str) -> tuple[float, float, float]:
@@ -106,6 +107,7 @@ def sim_render(
     pitch: Annotated[float, typer.Option("--pitch", help="Camera pitch in degrees (+ looks up).")] = 0.0,
     size: Annotated[int, typer.Option("--size", help="Image width and height.")] = 256,
     panorama: Annotated[bool, typer.Option("--panorama", help="Six views at yaw + 60°·i instead of one.")] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing file.")] = False,
 ) -> None:
     """Render RGB, depth and semantics at any pose of a house (rows: RGB / depth / semantic)."""
     from imaginenav_data.errors import UserError, cli_errors
@@ -113,6 +115,8 @@ def sim_render(
     with cli_errors():
         from imaginenav_eval.sim.show import render_views
 
+        if out.exists() and not overwrite:
+            raise UserError(f"{out}: output already exists (pass --overwrite to replace it)")
         if seed < 0:
             raise UserError(f"--seed {seed}: house seeds are non-negative integers")
         _check_size(size)
@@ -167,6 +171,13 @@ def sim_episodes(
                 raise UserError(f"--per-scene {per_scene}: must be positive")
             eps_per = {t: per_scene for t in eps_per}
         ep_seed = episode_seed if episode_seed is not None else (sp.episode_seed if sp else 0)
+        if ep_seed < 0:
+            raise UserError(f"--episode-seed {ep_seed}: seeds are non-negative integers")
+        if goal_images is not None:
+            if goal_images.exists() and not goal_images.is_dir():
+                raise UserError(f"{goal_images}: is a file, not a folder")
+            if goal_images.exists() and not overwrite:
+                raise UserError(f"{goal_images}: output already exists (pass --overwrite to replace it)")
         episodes, houses, counts = generate_split_episodes(house_seeds, eps_per, ep_seed, progress=_progress(progress))
         dicts = [e.to_json(houses[e.seed]) for e in episodes]
         exact_split = sp is not None and seeds is None and not task and per_scene is None and episode_seed is None
@@ -174,13 +185,13 @@ def sim_episodes(
         if exact_split and sp.checksums.get("episodes") and sp.checksums["episodes"] != checksum:
             raise UserError(f"{sp.path}: the generator now gives different episodes than the split recorded "
                             f"(sha256 {checksum[:12]} != {sp.checksums['episodes'][:12]}); bump GENERATOR_VERSION")
+        if goal_images is not None:  # first, so that a failure here leaves no episode file
+            n = write_goal_images(episodes, houses, goal_images, overwrite=overwrite)
+            typer.echo(f"{n} InsINav goal images -> {goal_images}/")
         save_episodes(out, episodes, houses, split=sp.name if sp else None,
                       house_seeds=[min(house_seeds), max(house_seeds)], episode_seed=ep_seed, episodes_sha256=checksum)
         per = ", ".join(f"{n} {t}" for t, n in counts.items())
         typer.echo(f"{len(episodes)} episodes ({per}) in {len(house_seeds)} houses -> {out} (sha256 {checksum[:12]})")
-        if goal_images is not None:
-            n = write_goal_images(episodes, houses, goal_images, overwrite=overwrite)
-            typer.echo(f"{n} InsINav goal images -> {goal_images}/")
 
 
 def collect_demos(

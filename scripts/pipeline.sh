@@ -10,7 +10,7 @@ IMAGINENAV=.venv/bin/imaginenav
 [ -x "$IMAGINENAV" ] || { echo "pipeline: run 'bash scripts/setup.sh' first" >&2; exit 1; }
 
 $IMAGINENAV sim show --seed 0 --out "$OUT/house-0" --overwrite
-$IMAGINENAV sim episodes --split grid-val --out "$OUT/episodes/grid-val.json.gz"
+$IMAGINENAV sim episodes --split grid-val --out "$OUT/episodes/grid-val.json.gz" --overwrite
 $IMAGINENAV collect-demos --split grid-train --episodes "${EPISODES:-200}" -j "$J" --out "$OUT/demos" --overwrite
 $IMAGINENAV build-dataset "$OUT/demos" --out "$OUT/where2imagine" -j "$J" --overwrite
 echo "pipeline: done — see $OUT/house-0/map.png, $OUT/where2imagine/card.json and its plots"

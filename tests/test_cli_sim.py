@@ -206,3 +206,39 @@ def test_episode_file_count_checks(tmp_path, episode_body):
 ])
 def test_bench_sim_bad_options(args, needle):
     _one_line_error(_run("bench", "sim", *args), needle)
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["sim", "show", "--seed", "abc"], "--seed"),
+    (["nosuchcommand"], "nosuchcommand"),
+    (["collect-demos", "--bogus", "x"], "--bogus"),
+    (["build-dataset"], "INPUT"),
+])
+def test_usage_errors_are_one_line_through_the_entry_point(args, needle):
+    res = subprocess.run([sys.executable, "-c", "import cli; cli.main()", *args], capture_output=True, text=True)
+    assert res.returncode == 2
+    lines = [l for l in res.stderr.strip().splitlines() if l.strip()]
+    assert len(lines) == 1 and lines[0].startswith("imaginenav: error:") and needle in lines[0], res.stderr
+
+
+def test_sim_episodes_goal_images_failure_leaves_no_episode_file(tmp_path):
+    gi = tmp_path / "gi"
+    gi.mkdir()
+    out = tmp_path / "e.json"
+    _one_line_error(_run("sim", "episodes", "--seeds", "0", "--task", "insinav", "--per-scene", "1",
+                         "--goal-images", str(gi), "--out", str(out)), str(gi))
+    assert not out.exists()
+    res = _run("sim", "episodes", "--seeds", "0", "--task", "insinav", "--per-scene", "2",
+               "--goal-images", str(tmp_path / "gi2"), "--out", str(out))
+    assert res.exit_code == 0, res.output
+    assert len(list((tmp_path / "gi2").glob("*.png"))) == 2
+
+
+def test_negative_seeds_and_overwriting_files_are_refused(tmp_path):
+    _one_line_error(_run("sim", "episodes", "--seeds", "1", "--episode-seed", "-1", "--out", str(tmp_path / "e.json")),
+                    "--episode-seed")
+    _one_line_error(_run("collect-demos", "--seed", "-1", "--out", str(tmp_path / "d")), "--seed")
+    f = tmp_path / "file.json"
+    f.write_text("keep")
+    _one_line_error(_run("sim", "show", "--seed", "1", "--out", str(f), "--overwrite"), "is a file")
+    assert f.read_text() == "keep" and not [p for p in tmp_path.iterdir() if p.name.startswith(".file")]

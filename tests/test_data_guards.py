@@ -209,3 +209,12 @@ def test_empty_train_split_is_an_error(tmp_path):
     assert r.exit_code == 0, r.output
     st = json.loads((out / "card.json").read_text())["target_stats"]
     assert len(st["mean"]) == len(st["std"]) == 3 and st["count"] > 0
+
+
+@pytest.mark.parametrize("args,needle", [
+    (("--rgb-key", "observation.images.front"), "--rgb-key"),
+    (("--pose-layout", "habitat"), "--pose-layout"),
+    (("--habitat-frames", "."), "--habitat-frames"),
+])
+def test_options_of_another_input_format_are_refused(demos, tmp_path, args, needle):
+    _fails(tmp_path / "o", str(demos), *args, needles=(needle, "parquet"))

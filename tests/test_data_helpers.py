@@ -8,7 +8,13 @@ import tempfile
 from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-os.environ.setdefault("HF_DATASETS_CACHE", tempfile.mkdtemp(prefix="imaginenav-test-hfds-"))
+if "HF_DATASETS_CACHE" not in os.environ:
+    import atexit
+    import shutil
+
+    _cache = tempfile.mkdtemp(prefix="imaginenav-test-hfds-")
+    atexit.register(shutil.rmtree, _cache, True)
+    os.environ["HF_DATASETS_CACHE"] = _cache
 
 import pyarrow as pa  # noqa: E402
 import pyarrow.parquet as pq  # noqa: E402

@@ -138,3 +138,14 @@ def test_house_objects_dataclass_ids_dense(houses):
             if o.support is not None:
                 assert h.object(o.support).category in ("cabinet", "desk")
             assert dataclasses.asdict(o)
+
+
+def test_seeds_at_floating_point_boundaries_generate():
+    # 586 and 2660 once crashed: a hallway left 2.4999999999999996 m where 2.5 m was needed
+    for s in (586, 2660):
+        h = generate_house(s)
+        assert 4 <= len(h.rooms) <= 10
+        for r in h.rooms:
+            x0, y0, x1, y1 = r.rect
+            if r.type != "hallway":
+                assert min(x1 - x0, y1 - y0) >= MIN_ROOM - 1e-6

@@ -211,7 +211,8 @@ def _split_rects(rng, width, height, n_target):
     long_len, short_len = (width, height) if long_is_x else (height, width)
     hw = _r1(rng.uniform(1.2, 1.6))
     if n_target >= 5 and short_len >= 2 * MIN_ROOM + hw and rng.random() < 0.6:
-        pos = _r1(rng.uniform(MIN_ROOM, short_len - MIN_ROOM - hw))
+        # max(): in floating point 6.6 - 2.5 - 1.6 is 2.4999999999999996, just below MIN_ROOM
+        pos = _r1(rng.uniform(MIN_ROOM, max(MIN_ROOM, short_len - MIN_ROOM - hw)))
         if long_is_x:
             rects += [[0, 0, width, pos, False], [0, pos, width, pos + hw, True], [0, pos + hw, width, height, False]]
         else:

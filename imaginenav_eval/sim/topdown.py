@@ -61,15 +61,18 @@ class MapCanvas:
             x0, y0, x1, y1, _ = o.bbox
             if o.support is None or o.category in CATEGORY_COLORS:
                 self._rect(img, (x0, y0, x1, y1), col, -1 if o.category in CATEGORY_COLORS else 2)
+        self._label_boxes: list = []
         if labels:
             for r in house.rooms:
-                cx, cy = r.center
-                self.text(img, r.type.replace("_", " "), (cx, cy), (70, 70, 70), scale=0.4, center=True)
+                self.label(img, r.type.replace("_", " "), r.center, (70, 70, 70), scale=0.4)
             for o in house.objects:
                 if o.category in CATEGORY_COLORS:
+                    x0, y0, x1, y1, _ = o.bbox
                     cx, cy = o.center
-                    self.text(img, f"{o.category}#{o.id}", (cx, cy - 0.25), CATEGORY_COLORS[o.category], scale=0.33,
-                              center=True)
+                    # beside the object, never on it (a label on a box of its own colour vanishes)
+                    spots = [(cx, y0 - 0.2), (cx, y1 + 0.2), (x0 - 0.1, cy), (x1 + 0.1, cy)]
+                    self.label(img, f"{o.category}#{o.id}", spots, CATEGORY_COLORS[o.category], scale=0.33,
+                               avoid=(x0, y0, x1, y1))
         self.img = img
 
     def to_px(self, x, y):
@@ -82,6 +85,37 @@ class MapCanvas:
         p0 = self.to_px(x0, y1)
         p1 = self.to_px(x1, y0)
         self.cv2.rectangle(img, (int(p0[0]), int(p0[1])), (int(p1[0]), int(p1[1])), tuple(int(c) for c in color), thickness)
+
+    def label(self, img, s, spots, color, scale=0.4, avoid=None):
+        """Text with a white halo at the first of ``spots`` (world points, or one point) where it
+        stays inside the image and clear of earlier labels and of ``avoid`` (a world rectangle)."""
+        cv2 = self.cv2
+        spots = [spots] if isinstance(spots[0], (int, float, np.floating)) else spots
+        (tw, th), base = cv2.getTextSize(s, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+        blocked = list(self._label_boxes)
+        if avoid is not None:
+            ax0, ay1 = self.to_px(avoid[0], avoid[1])
+            ax1, ay0 = self.to_px(avoid[2], avoid[3])
+            blocked.append((int(ax0), int(ay0), int(ax1), int(ay1)))
+        choice = None
+        for sx, sy in spots:
+            px, py = self.to_px(sx, sy)
+            box = (int(px - tw / 2) - 1, int(py - th / 2) - 1, int(px + tw / 2) + 1, int(py + th / 2 + base) + 1)
+            inside = box[0] >= 0 and box[1] >= 0 and box[2] < self.w and box[3] < self.h
+            free = all(box[2] < b[0] or box[0] > b[2] or box[3] < b[1] or box[1] > b[3] for b in blocked)
+            if inside and free:
+                choice = box
+                break
+        if choice is None:  # no free spot: clamp the first one into the image
+            px, py = self.to_px(*spots[0])
+            x = int(np.clip(px - tw / 2, 1, max(1, self.w - tw - 1)))
+            y = int(np.clip(py - th / 2, 1, max(1, self.h - th - base - 1)))
+            choice = (x - 1, y - 1, x + tw + 1, y + th + base + 1)
+        org = (choice[0] + 1, choice[1] + 1 + th)
+        cv2.putText(img, s, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 3, cv2.LINE_AA)
+        dark = tuple(int(c * 0.75) for c in color)
+        cv2.putText(img, s, org, cv2.FONT_HERSHEY_SIMPLEX, scale, dark, 1, cv2.LINE_AA)
+        self._label_boxes.append(choice)
 
     def text(self, img, s, xy, color, scale=0.4, center=False):
         px, py = self.to_px(*xy)
@@ -136,8 +170,9 @@ def top_down_map(house, **kw) -> np.ndarray:
     return MapCanvas(house, **kw).img
 
 
-def trajectory_panel(house, poses, title: str = "", goal_ids=(), px_per_m: float = 30.0, size=(360, 300)):
-    """A top-down map of ``house`` with one trajectory (start green, end red, goals highlighted)."""
+def trajectory_panel(house, poses, title: str = "", goal_ids=(), px_per_m: float = 30.0, size=(360, 300),
+                     goal_point=None):
+    """A top-down map of ``house`` with one trajectory (start green, end red, goals in magenta)."""
     import cv2
 
     c = MapCanvas(house, px_per_m=px_per_m, labels=False)
@@ -148,6 +183,8 @@ def trajectory_panel(house, poses, title: str = "", goal_ids=(), px_per_m: float
             continue
         x0, y0, x1, y1, _ = o.bbox
         c._rect(c.img, (x0 - 0.08, y0 - 0.08, x1 + 0.08, y1 + 0.08), (255, 0, 160), 2)
+    if goal_point is not None:
+        c.marker(goal_point, color=(255, 0, 160), radius_px=6, filled=False)
     poses = np.asarray(poses, float)
     c.path(poses[:, :2], color=(0, 90, 255), thickness=2)
     c.marker(poses[0, :2], color=(0, 170, 0), radius_px=5)
