@@ -16,6 +16,23 @@ app = typer.Typer(
 )
 sim_app = typer.Typer(help="The grid-mesh simulator: look at houses, write episode files.", no_args_is_help=True)
 bench_app = typer.Typer(help="Benchmarks (speed is measured here, never in tests).", no_args_is_help=True)
+
+
+def _version(value: bool) -> None:
+    if value:
+        from imaginenav_data import __version__
+
+        typer.echo(f"imaginenav {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version and exit."),
+) -> None:
+    """ImagineNav++ toolkit: simulator, demonstrations, Where2Imagine datasets, training, evaluation."""
+
+
 app.add_typer(sim_app, name="sim")
 app.add_typer(bench_app, name="bench")
 
