@@ -274,28 +274,26 @@ def collect_demos(out, cfg: CollectConfig, house_seeds=None, given=None, fmt: st
 def bench_collect(episodes: int = 30, size: int = 128, demonstrator: str = "human-like", fmt: str = "parquet",
                   core: int | None = None) -> dict:
     """End-to-end collect-demos speed on one core (render + demonstrator + write), in frames/s."""
-    import os
     import shutil
     import tempfile
     from pathlib import Path
 
-    from imaginenav_eval.sim.bench import pin_to_one_core
+    from imaginenav_eval.sim.bench import one_core
     from imaginenav_eval.splits import load_split
 
     cfg = CollectConfig(demonstrator=demonstrator, task="pointnav" if demonstrator == "shortest-path" else "objectnav",
                         episodes=episodes, episodes_per_house=10, size=size)
     cfg.validate()
-    before = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     tmp = Path(tempfile.mkdtemp(prefix="imaginenav-bench-"))
     try:
-        core_used = pin_to_one_core(core)
-        seeds = load_split("grid-train").seeds
-        # warm-up outside the timing: imports, the first GL context
-        collect_demos(tmp / "warmup", dataclasses.replace(cfg, episodes=1, episodes_per_house=1), seeds[:1],
-                      fmt=fmt, progress=False)
-        t0 = time.process_time()
-        s = collect_demos(tmp / "demos", cfg, seeds, fmt=fmt, progress=False)
-        cpu = time.process_time() - t0
+        with one_core(core) as core_used:
+            seeds = load_split("grid-train").seeds
+            # warm-up outside the timing: imports, the first GL context
+            collect_demos(tmp / "warmup", dataclasses.replace(cfg, episodes=1, episodes_per_house=1), seeds[:1],
+                          fmt=fmt, progress=False)
+            t0 = time.process_time()
+            s = collect_demos(tmp / "demos", cfg, seeds, fmt=fmt, progress=False)
+            cpu = time.process_time() - t0
         return {
             "frames_per_s": s["frames_per_s"],
             "frames_per_cpu_s": s["frames"] / cpu,
@@ -309,6 +307,4 @@ def bench_collect(episodes: int = 30, size: int = 128, demonstrator: str = "huma
             "threads": 1,
         }
     finally:
-        if before is not None:
-            os.sched_setaffinity(0, before)
         shutil.rmtree(tmp, ignore_errors=True)

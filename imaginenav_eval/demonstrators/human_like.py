@@ -25,7 +25,7 @@ import numpy as np
 
 from imaginenav_data.poses import wrap_angle
 from imaginenav_data.schema import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
-from imaginenav_eval.sim.episodes import NavEpisode, goal_distance_field
+from imaginenav_eval.sim.episodes import objects_distance_field
 from imaginenav_eval.sim.shortest_path import ShortestPathFollower
 
 
@@ -51,20 +51,12 @@ class HumanLikeDemonstrator:
             n = int(np.count_nonzero((inst == i) & near))
             if n >= need and n > best_n:
                 # only an instance the agent can actually walk up to
-                f = self._instance_field(env, episode, i)
+                f = objects_distance_field(env.house, [i])
                 if math.isfinite(env.house.navgrid.lookup(f, env.pose[0], env.pose[1])):
                     best, best_n = i, n
         return best
 
     # ------------------------------------------------------------------ helpers
-    def _field_to(self, env, x, y):
-        return env.house.navgrid.point_field(x, y)
-
-    def _instance_field(self, env, episode, object_id):
-        probe = NavEpisode("probe", episode.scene_id, "insinav", episode.start_pose, episode.object_category,
-                           [object_id], 0.0, 0.0, goal_object_id=object_id)
-        return goal_distance_field(env.house, probe)
-
     def _door_entries(self, house):
         """For each door: {room index: a navigable point 0.7 m inside that room}."""
         grid = house.navgrid
@@ -124,7 +116,7 @@ class HumanLikeDemonstrator:
                     follower = None
             if not plan:
                 plan = self._next_exploration(env, rng, entries, visited, room)
-            action = self._act(env, plan, rng, obs)
+            action = self._act(env, plan)
             if action is None:
                 idle += 1
                 if idle < 50:
@@ -182,7 +174,15 @@ class HumanLikeDemonstrator:
             steps.append(("goto", vp))
         return steps
 
-    def _act(self, env, plan, rng, obs):
+    def _follow(self, env, plan, field, stop_distance):
+        """One shortest-path action towards ``field``'s goal; pops the plan step on arrival."""
+        a = ShortestPathFollower(env.house.navgrid, field, stop_distance=stop_distance).next_action(env.pose)
+        if a == STOP:
+            plan.pop(0)
+            return None
+        return a
+
+    def _act(self, env, plan):
         step = plan[0]
         kind = step[0]
         x, y, yaw = env.pose
@@ -198,19 +198,9 @@ class HumanLikeDemonstrator:
             if math.hypot(gx - x, gy - y) < 0.3:
                 plan.pop(0)
                 return None
-            field = env.house.navgrid.point_field(gx, gy)
-            a = ShortestPathFollower(env.house.navgrid, field, stop_distance=0.25).next_action(env.pose)
-            if a == STOP:
-                plan.pop(0)
-                return None
-            return a
+            return self._follow(env, plan, env.house.navgrid.point_field(gx, gy), 0.25)
         if kind == "approach":
-            field = self._instance_field(env, env.episode, step[1])
-            a = ShortestPathFollower(env.house.navgrid, field, stop_distance=0.0).next_action(env.pose)
-            if a == STOP:
-                plan.pop(0)
-                return None
-            return a
+            return self._follow(env, plan, objects_distance_field(env.house, [step[1]]), 0.0)
         if kind == "face":
             obj = env.house.object(step[1])
             cx, cy = obj.center

@@ -2,10 +2,22 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 
 import numpy as np
+
+
+@contextlib.contextmanager
+def one_core(core: int | None = None):
+    """Run the block on one CPU core (yields the core); the caller's affinity comes back after."""
+    before = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    try:
+        yield pin_to_one_core(core)
+    finally:
+        if before is not None:
+            os.sched_setaffinity(0, before)
 
 
 def pin_to_one_core(core: int | None = None) -> int:
@@ -24,7 +36,7 @@ def pin_to_one_core(core: int | None = None) -> int:
 
 def time_house_generation(seeds) -> dict:
     """Seconds per house for generation + navigation grid + every goal category's distance field."""
-    from imaginenav_eval.sim.episodes import NavEpisode, goal_distance_field
+    from imaginenav_eval.sim.episodes import objects_distance_field
     from imaginenav_eval.sim.house import generate_house
     from imaginenav_eval.sim.objects import GOAL_CATEGORIES
 
@@ -36,7 +48,7 @@ def time_house_generation(seeds) -> dict:
         for c in GOAL_CATEGORIES:
             ids = [o.id for o in h.objects_of(c)]
             if ids:
-                goal_distance_field(h, NavEpisode("b", h.scene_id, "objectnav", (0, 0, 0), c, ids, 0, 0))
+                objects_distance_field(h, ids)
         times.append(time.perf_counter() - t0)
     return {"house_s_mean": float(np.mean(times)), "house_s_max": float(np.max(times))}
 
@@ -74,12 +86,8 @@ def time_steps(seed: int, n_steps: int, size: int) -> dict:
 
 
 def run_sim_bench(frames=3000, panoramas=500, steps=3000, houses=20, size=128, seed=0, core=None) -> dict:
-    before = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
-    try:
-        return _run_sim_bench(frames, panoramas, steps, houses, size, seed, pin_to_one_core(core))
-    finally:
-        if before is not None:
-            os.sched_setaffinity(0, before)
+    with one_core(core) as core_used:
+        return _run_sim_bench(frames, panoramas, steps, houses, size, seed, core_used)
 
 
 def _run_sim_bench(frames, panoramas, steps, houses, size, seed, core_used) -> dict:

@@ -199,12 +199,10 @@ def object_view_points(house: House, object_id: int) -> np.ndarray:
     return m
 
 
-def goal_distance_field(house: House, episode: NavEpisode) -> np.ndarray:
-    """Geodesic distance (m) from every cell to the episode's goal (view points or point)."""
+def objects_distance_field(house: House, object_ids) -> np.ndarray:
+    """Geodesic distance (m) from every cell to the nearest view point of any of ``object_ids``."""
     grid = house.navgrid
-    if episode.task == "pointnav":
-        return grid.point_field(*episode.goal_position)
-    ids = (episode.goal_object_id,) if episode.task == "insinav" else tuple(sorted(episode.goal_object_ids))
+    ids = tuple(sorted(int(i) for i in object_ids))
     key = ("goal", ids)
     f = grid._fields.get(key)
     if f is None:
@@ -215,6 +213,14 @@ def goal_distance_field(house: House, episode: NavEpisode) -> np.ndarray:
         f.setflags(write=False)
         grid._fields[key] = f
     return f
+
+
+def goal_distance_field(house: House, episode: NavEpisode) -> np.ndarray:
+    """Geodesic distance (m) from every cell to the episode's goal (view points or point)."""
+    if episode.task == "pointnav":
+        return house.navgrid.point_field(*episode.goal_position)
+    ids = (episode.goal_object_id,) if episode.task == "insinav" else episode.goal_object_ids
+    return objects_distance_field(house, ids)
 
 
 # ------------------------------------------------------------------ generation
@@ -345,16 +351,10 @@ def _goal_image_pose(house: House, object_id: int, rng):
     from scipy import ndimage
 
     near_wall = ndimage.binary_dilation(grid.walls, iterations=3)
-    t = np.linspace(0.0, 1.0, 40)[None, :]
-    sx = x[idx, None] + t * (cx - x[idx, None])
-    sy = y[idx, None] + t * (cy - y[idx, None])
-    sr, sc = grid.to_cell(sx, sy)
-    ok = grid.in_bounds(sr, sc)
-    hit = np.zeros(sr.shape, bool)
-    hit[ok] = others[sr[ok], sc[ok]] | grid.walls[sr[ok], sc[ok]]
-    graze = np.zeros(sr.shape, bool)
-    graze[ok] = near_wall[sr[ok], sc[ok]]
-    hit |= graze & (t < 0.8)
+    steps = 40
+    hit = grid.segment_hits(x[idx], y[idx], np.full(len(idx), cx), np.full(len(idx), cy), others | grid.walls, steps)
+    graze = grid.segment_hits(x[idx], y[idx], np.full(len(idx), cx), np.full(len(idx), cy), near_wall, steps)
+    hit |= graze & (np.linspace(0.0, 1.0, steps)[None, :] < 0.8)
     clear = idx[~hit.any(axis=1)]
     pool = clear if len(clear) else idx
     k = int(pool[int(rng.integers(len(pool)))])
@@ -446,6 +446,7 @@ __all__ = [
     "save_episodes",
     "load_episodes",
     "goal_distance_field",
+    "objects_distance_field",
     "object_view_points",
     "scene_id_for_seed",
 ]

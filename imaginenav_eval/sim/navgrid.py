@@ -256,6 +256,19 @@ class NavGrid:
         return self.lookup(self.point_field(float(b[0]), float(b[1])), float(a[0]), float(a[1]))
 
     # ------------------------------------------------------------------ objects
+    def segment_hits(self, x0, y0, x1, y1, mask: np.ndarray, steps: int) -> np.ndarray:
+        """For segments (x0, y0) -> (x1, y1) (arrays of n), whether each of ``steps`` evenly spaced
+        samples falls on a ``mask`` cell: bool (n, steps), False off the grid."""
+        t = np.linspace(0.0, 1.0, steps)[None, :]
+        x0, y0 = np.asarray(x0, np.float64), np.asarray(y0, np.float64)
+        sx = x0[:, None] + t * (np.asarray(x1) - x0)[:, None]
+        sy = y0[:, None] + t * (np.asarray(y1) - y0)[:, None]
+        sr, sc = self.to_cell(sx, sy)
+        ok = self.in_bounds(sr, sc)
+        hits = np.zeros(sr.shape, bool)
+        hits[ok] = mask[sr[ok], sc[ok]]
+        return hits
+
     def view_point_mask(self, bbox, radius: float = VIEW_POINT_RADIUS) -> np.ndarray:
         """Navigable cells within ``radius`` of the footprint with a wall-free line of sight."""
         x0, y0, x1, y1 = bbox[:4]
@@ -279,14 +292,7 @@ class NavGrid:
         qx = qx + np.sign(cx - qx) * min(0.03, (x1 - x0) / 2)
         qy = qy + np.sign(cy - qy) * min(0.03, (y1 - y0) / 2)
         steps = int(math.ceil((radius + 0.1) / (self.resolution / 2))) + 1
-        t = np.linspace(0.0, 1.0, steps)[None, :]
-        sx = px[:, None] + t * (qx - px)[:, None]
-        sy = py[:, None] + t * (qy - py)[:, None]
-        sr, sc = self.to_cell(sx, sy)
-        ok = self.in_bounds(sr, sc)
-        blocked = np.zeros(sr.shape, bool)
-        blocked[ok] = self.walls[sr[ok], sc[ok]]
-        visible = ~blocked.any(axis=1)
+        visible = ~self.segment_hits(px, py, qx, qy, self.walls, steps).any(axis=1)
         rr_c, cc_c = rr[cand][visible], cc[cand][visible]
         out[rr_c, cc_c] = True
         return out
