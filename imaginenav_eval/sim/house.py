@@ -466,20 +466,14 @@ class _Placer:
         for _ in range(tries):
             side = int(self.rng.integers(4))
             rot = (0, 2, 3, 1)[side]  # S wall: front +y; N: -y; W: +x; E: -x
-            if side in (0, 1):
-                lo, hi = ix0 + w / 2, ix1 - w / 2
-                if hi < lo:
-                    continue
-                px = self.rng.uniform(lo, hi)
-                py = iy0 + d / 2 - ly0 - d / 2 if side == 0 else iy1 - d / 2 + (ly0 + d / 2)
-                pos = (px, py)
-            else:
-                lo, hi = iy0 + w / 2, iy1 - w / 2
-                if hi < lo:
-                    continue
-                py = self.rng.uniform(lo, hi)
-                px = ix0 + d / 2 - ly0 - d / 2 if side == 2 else ix1 - d / 2 + (ly0 + d / 2)
-                pos = (px, py)
+            # the object's back (local y = ly0) touches the wall; it slides along the wall
+            along = (ix0, ix1) if side in (0, 1) else (iy0, iy1)
+            lo, hi = along[0] + w / 2, along[1] - w / 2
+            if hi < lo:
+                continue
+            t = self.rng.uniform(lo, hi)
+            across = {0: iy0 - ly0, 1: iy1 + ly0, 2: ix0 - ly0, 3: ix1 + ly0}[side]
+            pos = (t, across) if side in (0, 1) else (across, t)
             bb = O.footprint(O.rotate_parts(parts, rot, (pos[0], pos[1], 0.0)))
             if self._free(bb, room, gap):
                 return self._add(category, room, parts, pos, rot, variant)
