@@ -16,6 +16,8 @@ app = typer.Typer(
 )
 sim_app = typer.Typer(help="The grid-mesh simulator: look at houses, write episode files.", no_args_is_help=True)
 bench_app = typer.Typer(help="Benchmarks (speed is measured here, never in tests).", no_args_is_help=True)
+train_app = typer.Typer(help="Train the Where2Imagine model and the PointNav policy.", no_args_is_help=True)
+memory_app = typer.Typer(help="Selective Foveation Memory tools (threshold calibration).", no_args_is_help=True)
 
 
 def _version(value: bool) -> None:
@@ -35,6 +37,8 @@ def _root(
 
 app.add_typer(sim_app, name="sim")
 app.add_typer(bench_app, name="bench")
+app.add_typer(train_app, name="train")
+app.add_typer(memory_app, name="memory")
 
 sim_app.command("show")(eval_commands.sim_show)
 sim_app.command("episodes")(eval_commands.sim_episodes)
@@ -45,6 +49,12 @@ bench_app.command("demos")(eval_commands.bench_demos)
 app.command("collect-demos")(eval_commands.collect_demos)
 app.command("build-dataset")(data_commands.build_dataset)
 bench_app.command("dataset")(data_commands.bench_dataset)
+
+# --- training (imaginenav_train/commands.py, imaginenav_train/pointnav_commands.py) ---
+
+# --- agent and memory (imaginenav_eval/agent/commands.py) ---
+
+# --- evaluation (imaginenav_eval/eval_commands.py) ---
 
 
 def main() -> None:

@@ -1,0 +1,182 @@
+"""The agent's shared vocabulary: frames, observations, options, keyframes, decisions.
+
+Every component of the ImagineNav++ agent (imagination, nvs, memory, planner, detector, controller)
+speaks in these types, so each can be swapped without touching the others.
+
+Frames
+------
+* **View frame i**: the agent's frame turned left by ``60° * i`` (panorama view ``i``; view 0 looks
+  straight ahead). Where2Imagine predicts ``(dx right, dy forward, dtheta left)`` in a view frame
+  (:mod:`imaginenav_data.poses` conventions).
+* **Odometry frame**: what GPS+compass give, relative to the episode start. A pose there is
+  ``(x, y, yaw)`` with the start at ``(0, 0)`` looking along ``+y`` (``yaw = pi/2``); ``x`` points
+  to the start's right. So ``odom_pose(obs) = (gps[0], gps[1], pi/2 + compass)`` and the usual
+  :func:`imaginenav_data.poses.compose_pose` / :func:`relative_pose` apply unchanged. The agent
+  never sees floor-frame (simulator) coordinates.
+
+Sensors and privilege
+---------------------
+The agent gets observations (the env's ``obs`` dict) and a :class:`Sensors` handle whose
+``panorama()`` returns the 6-view panorama at the current pose (a 6-camera rig: no steps spent).
+Whatever a real robot would not have goes through :class:`Privileged` only, and each component
+that uses it lists a name in its ``privileged`` attribute (collected into every result).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+N_VIEWS = 6
+VIEW_STEP = math.radians(60.0)
+
+# names of privileged information, as they appear in every result's ``privileged`` list
+PRIV_SEMANTIC_DETECTOR = "semantic-detector (ground-truth semantic sensor)"
+PRIV_INSTANCE_DETECTOR = "instance-detector (ground-truth instance ids)"
+PRIV_ORACLE_NVS = "oracle-nvs (renders the true view at imagined poses)"
+PRIV_OFFLINE_PLANNER = "offline-planner semantics (ground-truth semantic maps of imagined views)"
+PRIV_ORACLE_CONTROLLER = "oracle-controller (simulator shortest paths)"
+
+
+def odom_pose(obs: dict) -> np.ndarray:
+    """The agent's pose in the odometry frame from its GPS+compass observation."""
+    g = obs["gps"]
+    return np.array([float(g[0]), float(g[1]), math.pi / 2 + float(obs["compass"])], np.float64)
+
+
+def view_pose(agent_pose, i: int) -> np.ndarray:
+    """Pose of panorama view ``i`` (agent pose turned left by 60°·i), same frame as ``agent_pose``."""
+    from imaginenav_data.poses import wrap_angle
+
+    p = np.asarray(agent_pose, np.float64)
+    return np.array([p[0], p[1], wrap_angle(p[2] + VIEW_STEP * i)], np.float64)
+
+
+@dataclasses.dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole camera of every view: HFOV spans the width, square pixels, z-depth in metres."""
+
+    width: int = 128
+    height: int = 128
+    hfov_deg: float = 79.0
+    camera_height: float = 0.88
+    depth_range: tuple[float, float] = (0.5, 5.0)
+
+    @property
+    def fx(self) -> float:
+        return (self.width / 2.0) / math.tan(math.radians(self.hfov_deg) / 2.0)
+
+    @property
+    def fy(self) -> float:
+        return self.fx
+
+    @property
+    def cx(self) -> float:
+        return self.width / 2.0
+
+    @property
+    def cy(self) -> float:
+        return self.height / 2.0
+
+
+@dataclasses.dataclass
+class Goal:
+    """What the episode asks for: a category (ObjectNav) or a goal image (InsINav)."""
+
+    task: str  # "objectnav" | "insinav"
+    category: str  # e.g. "chair" (InsINav: the instance's category)
+    category_index: int
+    image: np.ndarray | None = None  # InsINav goal image (H, W, 3) uint8
+
+
+@dataclasses.dataclass
+class Option:
+    """One candidate direction of a planning cycle (one per panorama view)."""
+
+    index: int  # view index 0..5
+    rel: np.ndarray  # (dx, dy, dtheta) in that view's frame, after the depth pull-back
+    pose: np.ndarray  # waypoint (x, y, yaw) in the odometry frame
+    raw_rel: np.ndarray | None = None  # prediction before the pull-back
+    pulled_back: bool = False
+    # the imagined view at ``pose`` (filled by nvs): rgb always; depth/semantic/instance when known
+    rgb: np.ndarray | None = None
+    depth: np.ndarray | None = None
+    semantic: np.ndarray | None = None
+    instance: np.ndarray | None = None
+    hole_fraction: float = 0.0
+
+
+@dataclasses.dataclass
+class Keyframe:
+    """A memory keyframe: which step, where, which tier (recent/medium/distant/full/uniform)."""
+
+    step: int
+    pose: np.ndarray  # odometry frame
+    tier: str
+    rgb: np.ndarray | None = None
+    embedding: np.ndarray | None = None
+
+
+@dataclasses.dataclass
+class Decision:
+    """The planner's answer for one cycle."""
+
+    choice: int  # option index
+    reason: str = ""
+    latency_s: float = 0.0
+    prompt_tokens: int = 0
+    completion_tokens: int = 0
+    fallback: bool = False  # True when the answer could not be used and a recorded fallback chose
+    raw: str | None = None
+
+
+@dataclasses.dataclass
+class Detection:
+    """The target seen in the current observation."""
+
+    pixels: int
+    position: np.ndarray  # (x, y) in the odometry frame, from the depth at the detection
+    distance: float  # metres from the agent
+    score: float = 1.0
+
+
+class Sensors(Protocol):
+    """The agent's sensor rig beyond the per-step observation."""
+
+    intrinsics: Intrinsics
+
+    def panorama(self) -> dict:
+        """6 views at the current pose: ``rgb`` (6,H,W,3) uint8, ``depth`` (6,H,W) float32 m, and
+        ``semantic`` / ``instance`` (6,H,W) int32 (privileged: only components that declare it read them)."""
+
+
+class Privileged(Protocol):
+    """Simulator access a real robot would not have; every use is named in ``privileged``."""
+
+    def render_odom(self, pose) -> dict:
+        """Render the true view at an odometry-frame pose: rgb, depth, semantic, instance."""
+
+    def shortest_path_action(self, goal_xy) -> int | None:
+        """The oracle's next action towards an odometry-frame point (None: reached / unreachable)."""
+
+
+class Agent(Protocol):
+    """What the episode runner drives: the ImagineNav++ agent and every baseline."""
+
+    name: str
+    privileged: list[str]
+
+    def reset(self, goal: Goal, sensors: Sensors, privileged: Privileged | None = None) -> None: ...
+
+    def act(self, obs: dict) -> int: ...
+
+    def episode_info(self) -> dict:
+        """Per-episode extras for the result line (planning cycles, keyframes, planner calls, ...)."""
+        ...
+
+
+RenderFn = Callable[[np.ndarray], dict]
+Json = dict[str, Any]
