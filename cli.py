@@ -17,6 +17,7 @@ app = typer.Typer(
 sim_app = typer.Typer(help="The grid-mesh simulator: look at houses, write episode files.", no_args_is_help=True)
 bench_app = typer.Typer(help="Benchmarks (speed is measured here, never in tests).", no_args_is_help=True)
 train_app = typer.Typer(help="Train the Where2Imagine model and the PointNav policy.", no_args_is_help=True)
+eval_app = typer.Typer(help="Evaluate agents and baselines on episode sets; ablations; reports.", no_args_is_help=True)
 memory_app = typer.Typer(help="Selective Foveation Memory tools (threshold calibration).", no_args_is_help=True)
 
 
@@ -39,6 +40,7 @@ app.add_typer(sim_app, name="sim")
 app.add_typer(bench_app, name="bench")
 app.add_typer(train_app, name="train")
 app.add_typer(memory_app, name="memory")
+app.add_typer(eval_app, name="eval")
 
 sim_app.command("show")(eval_commands.sim_show)
 sim_app.command("episodes")(eval_commands.sim_episodes)

@@ -180,3 +180,30 @@ class Agent(Protocol):
 
 RenderFn = Callable[[np.ndarray], dict]
 Json = dict[str, Any]
+
+
+@dataclasses.dataclass
+class AgentSpec:
+    """Every option of an agent run; one row of an ablation. Saved in every result.
+
+    ``agent``: ``imaginenav`` (the framework) or a baseline (``random``, ``fbe``).
+    Component options follow the paper's ablation rows (see each module).
+    """
+
+    agent: str = "imaginenav"
+    imagination: str = "where2imagine"  # where2imagine | uniform | none
+    nvs: str = "warp"  # oracle | warp | none | module:callable
+    memory: str = "global"  # none | full | uniform | global | incremental
+    memory_encoder: str = "w2i"  # w2i | stats | PATH to local DINOv2 weights
+    planner: str = "offline"  # offline | vlm | random
+    controller: str = "geometric"  # learned | geometric | oracle
+    detector: str = "auto"  # auto (semantic for ObjectNav, sift for InsINav) | semantic | sift | instance-oracle
+    w2i: str | None = None  # Where2Imagine checkpoint (run folder or .safetensors)
+    pointnav: str | None = None  # PointNav checkpoint (run folder or .safetensors)
+    cycle_steps: int = 11  # the T-step rule: steps the controller gets per sub-goal
+    uniform_distance: float = 2.0  # metres, for imagination uniform / none
+    vlm: dict = dataclasses.field(default_factory=dict)  # base_url, model, api_key_env, images, json_mode, ...
+    seed: int = 0
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
