@@ -90,6 +90,9 @@ class Goal:
     category: str  # e.g. "chair" (InsINav: the instance's category)
     category_index: int
     image: np.ndarray | None = None  # InsINav goal image (H, W, 3) uint8
+    # InsINav: the goal instance's id (the episode's ``goal_object_id`` = the renderer's instance id).
+    # Privileged: only the instance-oracle detector reads it (PRIV_INSTANCE_DETECTOR).
+    instance_id: int | None = None
 
 
 @dataclasses.dataclass
