@@ -53,6 +53,10 @@ app.command("build-dataset")(data_commands.build_dataset)
 bench_app.command("dataset")(data_commands.bench_dataset)
 
 # --- training (imaginenav_train/commands.py, imaginenav_train/pointnav_commands.py) ---
+from imaginenav_train import commands as train_commands  # noqa: E402 (light: heavy imports live in the bodies)
+
+train_app.command("where2imagine")(train_commands.train_where2imagine)
+bench_app.command("train")(train_commands.bench_train)
 
 # --- agent and memory (imaginenav_eval/agent/commands.py) ---
 

@@ -1,0 +1,116 @@
+"""``imaginenav train where2imagine`` and ``imaginenav bench train`` (heavy imports inside the bodies)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from imaginenav_data.errors import UserError, cli_errors
+
+_DEF = dict(epochs=12, batch_size=64, lr=2e-3, weight_decay=0.05, warmup_epochs=1.0, image_size=64, seed=0,
+            augment=True)
+
+
+def train_where2imagine(
+    data: Annotated[Optional[Path], typer.Option(
+        "--data", help="Pair dataset from build-dataset (parquet or LeRobot: train/, val/, card.json).",
+        show_default=False)] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Run folder to create.", show_default=False)] = None,
+    resume: Annotated[Optional[Path], typer.Option(
+        "--resume", metavar="RUN", help="Continue an interrupted run (kill -9 included) from its last finished epoch; "
+        "the run's own data and options are used.", show_default=False)] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace --out if it exists (after every input is checked).")]
+    = False,
+    epochs: Annotated[Optional[int], typer.Option(help=f"Epochs \\[default: {_DEF['epochs']}].", show_default=False)] = None,
+    batch_size: Annotated[Optional[int], typer.Option(
+        help=f"Global batch size (split over torchrun processes) \\[default: {_DEF['batch_size']}].", show_default=False)] = None,
+    lr: Annotated[Optional[float], typer.Option(help=f"AdamW peak learning rate \\[default: {_DEF['lr']:g}].",
+                                                show_default=False)] = None,
+    weight_decay: Annotated[Optional[float], typer.Option(
+        help=f"AdamW weight decay (conv/linear weights only) \\[default: {_DEF['weight_decay']:g}].", show_default=False)] = None,
+    warmup: Annotated[Optional[float], typer.Option(
+        "--warmup", metavar="EPOCHS", help=f"Linear warm-up length in epochs before the cosine decay "
+        f"\\[default: {_DEF['warmup_epochs']:g}].", show_default=False)] = None,
+    image_size: Annotated[Optional[int], typer.Option(
+        help=f"Square network input size; stored images are resized (INTER_AREA) \\[default: {_DEF['image_size']}, "
+             "chosen for CPUs; 128 = the pipeline's stored size].", show_default=False)] = None,
+    workers: Annotated[int, typer.Option(help="DataLoader worker processes (decode + augment).")] = 2,
+    seed: Annotated[Optional[int], typer.Option(help=f"Seed (Python, NumPy, torch, data order, augmentation) "
+                                                     f"\\[default: {_DEF['seed']}].", show_default=False)] = None,
+    device: Annotated[str, typer.Option(help="auto, cpu, cuda (AMP + channels-last) or mps.")] = "auto",
+    init: Annotated[Optional[str], typer.Option(
+        "--init", metavar="PATH", help="Start from local weights: a Where2Imagine run/checkpoint or a ResNet-18 "
+        ".safetensors state dict (never downloaded).", show_default=False)] = None,
+    augment: Annotated[Optional[bool], typer.Option(
+        "--augment/--no-augment", help="Flip (negating dx, dtheta), small crops, colour jitter \\[default: on].",
+        show_default=False)] = None,
+    amp: Annotated[bool, typer.Option("--amp/--no-amp", help="Mixed precision on CUDA (bf16, else fp16).")] = True,
+    examples: Annotated[int, typer.Option(help="Validation images in val_waypoints.png.")] = 12,
+    threads: Annotated[int, typer.Option(help="torch CPU threads (0 = torch's default).")] = 0,
+) -> None:
+    """Train the Where2Imagine ResNet-18 (from scratch) on (O_t, P_t+T) pairs.
+
+    The run folder gets config.json, metrics.csv (per epoch: val MSE on standardised targets and MAE per
+    component next to the predict-the-train-mean baseline), best/last checkpoints (safetensors + JSON),
+    loss_curves.png, val_waypoints.png, card.json and state/ for --resume. Under
+    `torchrun --nproc-per-node N` it trains with DistributedDataParallel.
+    """
+    with cli_errors():
+        from imaginenav_train.where2imagine import TrainOptions, train
+
+        given = dict(epochs=epochs, batch_size=batch_size, lr=lr, weight_decay=weight_decay, warmup_epochs=warmup,
+                     image_size=image_size, seed=seed, augment=augment)
+        if resume is not None:
+            if out is not None:
+                raise UserError("--out: not with --resume (the run folder is RUN)")
+            if overwrite:
+                raise UserError("--overwrite: not with --resume")
+            clash = [k for k, v in given.items() if v is not None] + (["data"] if data is not None else []) \
+                + (["init"] if init is not None else [])
+            if clash:
+                names = ", ".join("--" + ("warmup" if k == "warmup_epochs" else k.replace("_", "-")) for k in clash)
+                raise UserError(f"{names}: fixed by the run being resumed ({resume}/config.json); "
+                                f"only --workers, --device, --threads, --amp, --examples may change")
+            o = TrainOptions(data="", out=str(resume), workers=workers, device=device, amp=amp, examples=examples,
+                             threads=threads)
+            train(o, resume=True)
+            return
+        if data is None:
+            raise UserError("--data: missing (the pair dataset to train on)")
+        if out is None:
+            raise UserError("--out: missing (the run folder to create)")
+        opts = {k: (v if v is not None else _DEF[k]) for k, v in given.items()}
+        o = TrainOptions(data=str(data), out=str(out), workers=workers, device=device, init=init, amp=amp,
+                         examples=examples, threads=threads, **opts)
+        train(o, overwrite=overwrite)
+
+
+def bench_train(
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
+    data: Annotated[Path, typer.Option("--data", help="Pair dataset for the real-loader measurement.")]
+    = Path("out/where2imagine"),
+    image_size: Annotated[int, typer.Option(help="Network input size.")] = 128,
+    batch_size: Annotated[int, typer.Option(help="Batch size.")] = 32,
+    steps: Annotated[int, typer.Option(help="Timed optimisation steps per measurement (after warm-up).")] = 20,
+    workers: Annotated[int, typer.Option(help="DataLoader workers of the real loader.")] = 2,
+    threads: Annotated[int, typer.Option(help="torch threads for training (the issue's reference: 2).")] = 2,
+    pointnav_data: Annotated[Optional[Path], typer.Option(
+        help="Trajectories for the PointNav measurement \\[default: synthetic episodes].", show_default=False)] = None,
+) -> None:
+    """Training speed: ResNet-18 samples/s fed in-memory tensors vs the real loader (and their ratio), the loader's
+    decode rate per worker, the same for the PointNav policy, and the 6-view panorama inference latency on one core."""
+    import sys
+
+    with cli_errors():
+        from imaginenav_train.bench import format_table, run_bench
+
+        for name, v, lo in (("--image-size", image_size, 16), ("--batch-size", batch_size, 1), ("--steps", steps, 1),
+                            ("--workers", workers, 0), ("--threads", threads, 1)):
+            if v < lo:
+                raise UserError(f"{name}: must be >= {lo}, got {v}")
+        res = run_bench(data=data, image_size=image_size, batch_size=batch_size, steps=steps, workers=workers,
+                        threads=threads, pointnav_data=pointnav_data, log=lambda m: print(m, file=sys.stderr))
+    typer.echo(json.dumps(res) if json_out else format_table(res))

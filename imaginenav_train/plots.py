@@ -1,0 +1,98 @@
+"""Training figures: loss curves and predicted-vs-true waypoints on validation images (Fig. 7 style)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from imaginenav_data import camera, encoding
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_curves(metrics: list[dict], path, *, title: str = "") -> Path:
+    """Train loss and val MSE (standardised) per epoch with the mean baseline; val MAE gains per component."""
+    plt = _plt()
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8), dpi=110)
+    ep = [r["epoch"] for r in metrics]
+    if metrics:
+        a.plot(ep, [r["train_loss"] for r in metrics], "o-", label="train loss (augmented)")
+        a.plot(ep, [r["val_mse"] for r in metrics], "s-", label="val MSE")
+        a.axhline(metrics[0]["baseline_val_mse"], color="grey", ls="--", label="val MSE, predict train mean")
+        for comp, lab in (("dx", "Δx"), ("dy", "Δy"), ("dtheta", "Δθ")):
+            b.plot(ep, [100 * r[f"gain_{comp}"] for r in metrics], "o-", label=lab)
+    a.set_xlabel("epoch")
+    a.set_ylabel("MSE (standardised targets)")
+    a.legend(fontsize=8)
+    a.grid(alpha=0.3)
+    b.axhline(30, color="grey", ls=":", label="goal: 30 % (Δx, Δθ)")
+    b.axhline(0, color="black", lw=0.8)
+    b.set_xlabel("epoch")
+    b.set_ylabel("val MAE improvement over mean baseline (%)")
+    b.legend(fontsize=8)
+    b.grid(alpha=0.3)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, metadata={"Software": None})
+    plt.close(fig)
+    return path
+
+
+def _draw(ax, dx, dy, dth, w, h, colour, marker, src_size):
+    u, v, front = camera.project_ground_point(dx, dy, w, h, src_size=src_size)
+    if front and 0 <= u <= w and 0 <= v <= h:
+        ax.plot([u], [v], marker=marker, markersize=9, markerfacecolor="none", markeredgecolor=colour, mew=2)
+        L = 0.1 * w
+        ax.plot([u, u - L * math.sin(dth)], [v, v - L * math.cos(dth)], color=colour, lw=2)
+        return True
+    tu, tv, du, dv = camera.border_arrow(dx, dy, w, h, u if front else None, v if front else None)
+    L = 0.12 * min(w, h)
+    ax.annotate("", xy=(tu, tv), xytext=(tu - du * L, tv - dv * L),
+                arrowprops=dict(arrowstyle="-|>", color=colour, lw=2.5))
+    return False
+
+
+def plot_waypoints(examples: list[dict], path, *, title: str = "") -> Path:
+    """Each example's image with the true waypoint (yellow) and the predicted one (cyan).
+
+    Example keys: ``rgb`` (array or PNG bytes), ``target`` and ``pred`` (dx, dy, dtheta), ``src_size``
+    (src_width, src_height) or None, ``label``. A circle is the waypoint on the floor, its tick the
+    heading there (straight up = unchanged, tilted left = turned left); an arrow at the border marks
+    an off-screen waypoint.
+    """
+    plt = _plt()
+    n = max(1, len(examples))
+    cols = min(4, n)
+    rows = int(math.ceil(n / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.7 * rows), dpi=110, squeeze=False)
+    for ax in axes.ravel():
+        ax.axis("off")
+    for ax, ex in zip(axes.ravel(), examples):
+        img = ex["rgb"]
+        if isinstance(img, (bytes, bytearray)):
+            img = encoding.decode_png_rgb(img)
+        h, w = img.shape[:2]
+        ax.imshow(img, extent=(0, w, h, 0), interpolation="nearest")
+        t, p = np.asarray(ex["target"], float), np.asarray(ex["pred"], float)
+        _draw(ax, *t, w, h, "yellow", "o", ex.get("src_size"))
+        _draw(ax, *p, w, h, "cyan", "D", ex.get("src_size"))
+        ax.set_xlim(0, w)
+        ax.set_ylim(h, 0)
+        ax.set_title(f"{ex.get('label', '')}\ntrue {t[0]:+.2f} {t[1]:+.2f} m {math.degrees(t[2]):+.0f}°\n"
+                     f"pred {p[0]:+.2f} {p[1]:+.2f} m {math.degrees(p[2]):+.0f}°", fontsize=7)
+    fig.suptitle(title, fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, metadata={"Software": None})
+    plt.close(fig)
+    return path

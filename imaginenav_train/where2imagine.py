@@ -1,0 +1,709 @@
+"""Where2Imagine training: pair datasets in, a ResNet-18 waypoint regressor out.
+
+Data: the ``train/`` and ``val/`` splits of a ``build-dataset`` output, parquet
+(``<split>/pairs.parquet``) or LeRobot (``<split>/meta/info.json`` + data parquet files), read
+into memory as encoded images + targets (unknown columns are ignored); images are decoded and
+augmented in DataLoader workers. Targets are standardised with the train split's mean/std from
+the dataset card (computed from the train targets when the folder has no card; the config says
+which); the statistics go into every checkpoint.
+
+Augmentation (train only; each sample's randomness is seeded by (seed, epoch, index), so it does
+not depend on the number of workers, on resuming, or on DDP): a small crop (side 90-100 % of the
+image, random position) resized back, colour jitter (brightness, contrast, saturation +-20 %),
+and a horizontal flip (p = 0.5) that negates dx and dtheta: a mirrored view of a waypoint to the
+right is a view of the mirrored waypoint to the left, reached by the mirrored turn.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from imaginenav_data.errors import UserError, first_line
+
+KIND = "where2imagine"
+TARGET_NAMES = ("dx", "dy", "dtheta")
+MIN_SIDE = 16
+CROP_MIN = 0.9
+JITTER = 0.2
+
+
+# ------------------------------------------------------------------------------------------- data
+
+
+@dataclass
+class PairSplit:
+    """One split in memory: encoded images and raw targets (metres, radians)."""
+
+    path: Path
+    images: list
+    targets: np.ndarray  # (N, 3) float32
+    size: tuple[int, int]  # stored (height, width)
+    src_size: tuple[int, int] | None = None  # (src_width, src_height) for the camera model
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+
+@dataclass
+class PairData:
+    path: Path
+    format: str
+    train: PairSplit
+    val: PairSplit
+    target_mean: np.ndarray
+    target_std: np.ndarray
+    stats_source: str
+    card: dict | None
+    card_digest: str | None
+
+
+def _split_format(folder: Path) -> str | None:
+    if (folder / "pairs.parquet").is_file():
+        return "parquet"
+    if (folder / "meta" / "info.json").is_file():
+        return "lerobot"
+    return None
+
+
+def _check_targets(t: np.ndarray, where: Path) -> np.ndarray:
+    bad = ~np.isfinite(t).all(axis=1)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise UserError(f"{where}: {int(bad.sum())} pairs have NaN or infinite targets (first: row {i})")
+    return t.astype(np.float32)
+
+
+def _check_images(images: list, where: Path, heights=None, widths=None) -> tuple[int, int]:
+    """All images decodable with one size >= MIN_SIDE that matches the stored height/width."""
+    from imaginenav_data.encoding import DecodeError, check_png
+
+    size = None
+    for i, data in enumerate(images):
+        try:
+            hw = check_png(data)
+        except DecodeError as exc:
+            raise UserError(f"{where}: row {i}: {first_line(exc)}") from None
+        if heights is not None and (hw[0] != heights[i] or hw[1] != widths[i]):
+            raise UserError(f"{where}: row {i}: image is {hw[1]}x{hw[0]} but its height/width columns say "
+                            f"{widths[i]}x{heights[i]}")
+        if size is None:
+            size = hw
+            if min(hw) < MIN_SIDE:
+                raise UserError(f"{where}: images are {hw[1]}x{hw[0]}, smaller than {MIN_SIDE}x{MIN_SIDE}")
+        elif hw != size:
+            raise UserError(f"{where}: row {i}: image is {hw[1]}x{hw[0]}, row 0's is {size[1]}x{size[0]} "
+                            f"(a split needs one image size; rebuild with build-dataset --image-size)")
+    return size
+
+
+def _read_parquet_split(folder: Path) -> PairSplit:
+    import pyarrow.parquet as pq
+
+    f = folder / "pairs.parquet"
+    try:
+        schema = pq.read_schema(str(f))
+    except Exception:  # noqa: BLE001 - ArrowInvalid, OSError, ...
+        raise UserError(f"{f}: corrupt or truncated parquet file") from None
+    missing = [c for c in ("rgb", *TARGET_NAMES) if c not in schema.names]
+    if missing:
+        raise UserError(f"{f}: missing column{'s' if len(missing) > 1 else ''} {', '.join(missing)} "
+                        f"(not a Where2Imagine pair file)")
+    cols = ["rgb", *TARGET_NAMES] + [c for c in ("height", "width", "src_height", "src_width") if c in schema.names]
+    try:
+        t = pq.read_table(str(f), columns=cols)
+    except Exception as exc:  # noqa: BLE001
+        raise UserError(f"{f}: unreadable ({first_line(exc)})") from None
+    images = t.column("rgb").to_pylist()
+    if any(v is None for v in images):
+        raise UserError(f"{f}: null images in column rgb")
+    targets = np.stack([t.column(c).to_numpy(zero_copy_only=False).astype(np.float64) for c in TARGET_NAMES], 1)
+    targets = _check_targets(targets, f)
+    hw = (t.column("height").to_pylist(), t.column("width").to_pylist()) if "height" in t.column_names and "width" in t.column_names else (None, None)
+    size = _check_images(images, f, *hw) if images else None
+    src = None
+    if "src_width" in t.column_names and "src_height" in t.column_names and t.num_rows:
+        src = (int(t.column("src_width")[0].as_py()), int(t.column("src_height")[0].as_py()))
+    return PairSplit(f, images, targets, size, src)
+
+
+def _read_lerobot_split(folder: Path) -> PairSplit:
+    import pyarrow.parquet as pq
+
+    from imaginenav_data.lerobot_trajectories import check_lerobot_files, read_sidecar
+
+    info = check_lerobot_files(folder)
+    try:
+        meta, _ = read_sidecar(folder)
+    except Exception as exc:  # noqa: BLE001
+        raise UserError(f"{folder}: unreadable sidecar ({first_line(exc)})") from None
+    keys = (meta or {}).get("keys") or {}
+    rgb_key, tgt_key = keys.get("rgb", "observation.images.rgb"), keys.get("target", "action")
+    feats = info["features"]
+    info_path = folder / "meta" / "info.json"
+    for k in (rgb_key, tgt_key):
+        if k not in feats:
+            raise UserError(f"{info_path}: missing feature {k!r} (not a Where2Imagine pair dataset)")
+    if feats[rgb_key].get("dtype") == "video":
+        raise UserError(f"{info_path}: {rgb_key!r} is stored as video; build the pairs in image mode")
+    if tuple(feats[tgt_key].get("shape", ())) != (3,):
+        raise UserError(f"{info_path}: feature {tgt_key!r} has shape {feats[tgt_key].get('shape')}, expected (3,) = dx, dy, dtheta")
+    images, targets = [], []
+    for f in sorted((folder / "data").glob("**/*.parquet")):
+        try:
+            t = pq.read_table(str(f), columns=[rgb_key, tgt_key, "index"])
+        except Exception as exc:  # noqa: BLE001
+            raise UserError(f"{f}: unreadable ({first_line(exc)})") from None
+        order = np.argsort(t.column("index").to_numpy(), kind="stable")
+        for cell in (t.column(rgb_key).to_pylist()[i] for i in order):
+            data = cell.get("bytes") if isinstance(cell, dict) else None
+            if not data:
+                raise UserError(f"{f}: an image of {rgb_key!r} has no embedded bytes")
+            images.append(data)
+        tv = t.column(tgt_key).to_pylist()
+        targets.extend(tv[i] for i in order)
+    tarr = np.asarray(targets, dtype=np.float64).reshape(-1, 3) if targets else np.zeros((0, 3))
+    tarr = _check_targets(tarr, folder)
+    size = _check_images(images, folder) if images else None
+    return PairSplit(folder, images, tarr, size, (size[1], size[0]) if size else None)
+
+
+def load_pair_data(data) -> PairData:
+    """Read a pair dataset folder (parquet or LeRobot) and its card; every problem is a UserError."""
+    root = Path(data)
+    if not root.exists():
+        raise UserError(f"{root}: no such pair dataset")
+    if not root.is_dir():
+        raise UserError(f"{root}: not a pair dataset folder (expected train/ and val/ from build-dataset)")
+    splits = {}
+    fmt = None
+    for name in ("train", "val"):
+        folder = root / name
+        f = _split_format(folder) if folder.is_dir() else None
+        if f is None:
+            if name == "val" and not folder.exists():
+                raise UserError(f"{root}: empty val split (no val/ folder: build-dataset found no val scenes; "
+                                f"rebuild with a larger --val-fraction or more scenes)")
+            raise UserError(f"{root}: not a Where2Imagine pair dataset (no {name}/pairs.parquet or {name}/meta/info.json)")
+        if fmt is not None and f != fmt:
+            raise UserError(f"{root}: train is {fmt} but val is {f}")
+        fmt = f
+        splits[name] = _read_parquet_split(folder) if f == "parquet" else _read_lerobot_split(folder)
+        if len(splits[name]) == 0:
+            raise UserError(f"{splits[name].path}: empty {name} split (no pairs)")
+    card, digest = None, None
+    card_path = root / "card.json"
+    if card_path.is_file():
+        raw = card_path.read_bytes()
+        try:
+            card = json.loads(raw)
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise UserError(f"{card_path}: unreadable card ({first_line(exc)})") from None
+        digest = hashlib.sha256(raw).hexdigest()
+    stats = ((card or {}).get("splits") or {}).get("train", {}).get("target_stats") if isinstance(card, dict) else None
+    tr = splits["train"].targets.astype(np.float64)
+    if stats and len(stats.get("mean", [])) == 3 and len(stats.get("std", [])) == 3:
+        mean, std = np.asarray(stats["mean"], np.float64), np.asarray(stats["std"], np.float64)
+        source = f"{card_path} splits.train.target_stats"
+        if int(stats.get("count", len(tr))) != len(tr):
+            raise UserError(f"{card_path}: train target_stats count {stats.get('count')} != {len(tr)} train pairs "
+                            f"(card and data disagree)")
+    else:
+        mean, std = tr.mean(0), tr.std(0)
+        source = f"computed from the {len(tr)} train targets ({'no card.json' if card is None else 'card has no train target_stats'})"
+    if not (np.isfinite(mean).all() and np.isfinite(std).all()):
+        raise UserError(f"{card_path}: non-finite train target statistics")
+    std = np.where(std > 1e-6, std, 1.0)
+    return PairData(root, fmt, splits["train"], splits["val"], mean, std, source, card, digest)
+
+
+# ------------------------------------------------------------------------------------ augmentation
+
+
+def flip_pair(rgb: np.ndarray, target) -> tuple[np.ndarray, np.ndarray]:
+    """Mirror a view left-right and its target: (dx, dy, dtheta) -> (-dx, dy, -dtheta)."""
+    t = np.asarray(target, dtype=np.float64).copy()
+    t[0], t[2] = -t[0], -t[2]
+    return np.ascontiguousarray(rgb[:, ::-1]), t
+
+
+def crop_resize(rgb: np.ndarray, size: int, rng: np.random.Generator | None) -> np.ndarray:
+    """A random square-ish crop of side CROP_MIN..1 of the image (None: the whole image), resized to size."""
+    import cv2
+
+    h, w = rgb.shape[:2]
+    if rng is not None:
+        s = rng.uniform(CROP_MIN, 1.0)
+        ch, cw = max(1, int(round(h * s))), max(1, int(round(w * s)))
+        y0 = int(rng.integers(0, h - ch + 1))
+        x0 = int(rng.integers(0, w - cw + 1))
+        rgb = rgb[y0:y0 + ch, x0:x0 + cw]
+    if rgb.shape[0] == size and rgb.shape[1] == size:
+        return np.ascontiguousarray(rgb)
+    interp = cv2.INTER_AREA if rgb.shape[0] >= size else cv2.INTER_LINEAR
+    return cv2.resize(np.ascontiguousarray(rgb), (size, size), interpolation=interp)
+
+
+def colour_jitter(rgb: np.ndarray, rng: np.random.Generator, amount: float = JITTER) -> np.ndarray:
+    x = rgb.astype(np.float32)
+    b, c, s = rng.uniform(1 - amount, 1 + amount, size=3)
+    x *= b
+    x = (x - x.mean()) * c + x.mean()
+    grey = x @ np.array([0.299, 0.587, 0.114], np.float32)
+    x = (x - grey[..., None]) * s + grey[..., None]
+    return np.clip(x + 0.5, 0, 255).astype(np.uint8)
+
+
+def augment(rgb: np.ndarray, target, size: int, rng: np.random.Generator):
+    """The train-time augmentation of one pair -> (uint8 (size, size, 3), raw target (3,))."""
+    target = np.asarray(target, np.float64)
+    if rng.random() < 0.5:
+        rgb, target = flip_pair(rgb, target)
+    rgb = crop_resize(rgb, size, rng)
+    rgb = colour_jitter(rgb, rng)
+    return rgb, target
+
+
+class PairTorchDataset:
+    """torch Dataset over a :class:`PairSplit`: (uint8 tensor (3, S, S), standardised float32 (3,)).
+
+    ``augment=True``: the train-time augmentation seeded by (seed, epoch, index); set ``epoch``
+    before each epoch's DataLoader iterator is created.
+    """
+
+    def __init__(self, split: PairSplit, size: int, mean, std, *, augment: bool, seed: int = 0):
+        self.split, self.size, self.augment, self.seed, self.epoch = split, int(size), augment, int(seed), 0
+        self.mean, self.std = np.asarray(mean, np.float64), np.asarray(std, np.float64)
+
+    def __len__(self) -> int:
+        return len(self.split)
+
+    def decode(self, i: int) -> np.ndarray:
+        from imaginenav_data.encoding import decode_png_rgb
+
+        return decode_png_rgb(self.split.images[i])
+
+    def __getitem__(self, i: int):
+        import torch
+
+        rgb, t = self.decode(int(i)), self.split.targets[int(i)].astype(np.float64)
+        if self.augment:
+            rng = np.random.default_rng([self.seed, self.epoch, int(i)])
+            rgb, t = augment(rgb, t, self.size, rng)
+        else:
+            rgb = crop_resize(rgb, self.size, None)
+        z = ((t - self.mean) / self.std).astype(np.float32)
+        return torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1))), torch.from_numpy(z)
+
+
+def _worker_init(_):
+    import cv2
+    import torch
+
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+
+
+def make_loader(ds, batch_size: int, *, sampler=None, workers: int = 0, drop_last: bool = False, pin: bool = False):
+    from torch.utils.data import DataLoader
+
+    return DataLoader(ds, batch_size=batch_size, sampler=sampler, shuffle=False, num_workers=workers,
+                      drop_last=drop_last, pin_memory=pin, worker_init_fn=_worker_init if workers else None,
+                      persistent_workers=False, prefetch_factor=4 if workers else None)
+
+
+# ------------------------------------------------------------------------------------------ options
+
+
+@dataclass
+class TrainOptions:
+    data: str
+    out: str
+    epochs: int = 12
+    batch_size: int = 64
+    lr: float = 2e-3
+    weight_decay: float = 0.05
+    warmup_epochs: float = 1.0
+    image_size: int = 64
+    workers: int = 2
+    seed: int = 0
+    device: str = "auto"
+    init: str | None = None
+    augment: bool = True
+    amp: bool = True
+    examples: int = 12
+    threads: int = 0  # torch intra-op threads (0: torch's default)
+
+
+# Options that define the run (fixed on --resume; the others may change between sessions).
+RUN_DEFINING = ("data", "epochs", "batch_size", "lr", "weight_decay", "warmup_epochs", "image_size", "seed",
+                "init", "augment")
+
+
+def check_options(o: TrainOptions) -> None:
+    def bad(opt, why):
+        raise UserError(f"{opt}: {why}")
+
+    if o.epochs < 1:
+        bad("--epochs", f"must be >= 1, got {o.epochs}")
+    if o.batch_size < 1:
+        bad("--batch-size", f"must be >= 1, got {o.batch_size}")
+    if not (o.lr > 0 and math.isfinite(o.lr)):
+        bad("--lr", f"must be a positive number, got {o.lr}")
+    if not (o.weight_decay >= 0 and math.isfinite(o.weight_decay)):
+        bad("--weight-decay", f"must be >= 0, got {o.weight_decay}")
+    if not (0 <= o.warmup_epochs <= o.epochs):
+        bad("--warmup", f"must be between 0 and --epochs ({o.epochs}), got {o.warmup_epochs}")
+    if not (MIN_SIDE <= o.image_size <= 1024):
+        bad("--image-size", f"must be between {MIN_SIDE} and 1024, got {o.image_size}")
+    if o.workers < 0:
+        bad("--workers", f"must be >= 0, got {o.workers}")
+    if o.seed < 0:
+        bad("--seed", f"must be >= 0, got {o.seed}")
+    if o.examples < 0:
+        bad("--examples", f"must be >= 0, got {o.examples}")
+    if o.init is not None:
+        if "://" in o.init:
+            bad("--init", f"{o.init}: a local file is needed (nothing is downloaded)")
+        p = Path(o.init)
+        if not p.exists():
+            bad("--init", f"{o.init}: no such file")
+
+
+def lr_lambda(step: int, total: int, warmup: int) -> float:
+    """Linear warm-up over ``warmup`` steps, then cosine decay to 0 at ``total``."""
+    if warmup > 0 and step < warmup:
+        return (step + 1) / warmup
+    if total <= warmup:
+        return 1.0
+    p = min(1.0, (step - warmup) / max(1, total - warmup))
+    return 0.5 * (1.0 + math.cos(math.pi * p))
+
+
+def _load_init(model, path: str) -> str:
+    """Start from local weights: a Where2Imagine checkpoint, or any safetensors ResNet-18 state dict."""
+    from imaginenav_train.checkpoints import load_checkpoint
+
+    p = Path(path)
+    if p.is_dir() or p.with_suffix(".json").is_file():
+        src, _ = load_checkpoint(p, kind=KIND)
+        model.load_state_dict(src.state_dict())
+        return f"where2imagine checkpoint {p}"
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    try:
+        state = load_file(str(p))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise UserError(f"{p}: --init needs a checkpoint or a .safetensors state dict ({first_line(exc)})") from None
+    own = model.state_dict()
+    use = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+    if not any(k.startswith("layer") for k in use):
+        raise UserError(f"{p}: --init: no ResNet-18 backbone weights fit the model")
+    model.load_state_dict(use, strict=False)
+    return f"safetensors {p}: {len(use)}/{len(own)} tensors"
+
+
+# ------------------------------------------------------------------------------------------ loop
+
+
+def _evaluate(model, ds, device, batch_size: int, mean, std, channels_last: bool, autocast):
+    """Sums over this rank's shard of val, all-reduced: standardised squared error, abs error (raw units)."""
+    import torch
+
+    from imaginenav_train import runs
+
+    idx = list(runs.shard(len(ds)))
+    model.eval()
+    sse = torch.zeros(3, dtype=torch.float64)
+    sae = torch.zeros(3, dtype=torch.float64)
+    preds = np.zeros((len(idx), 3))
+    std_t = torch.tensor(std, dtype=torch.float64)
+    with torch.inference_mode():
+        for lo in range(0, len(idx), batch_size):
+            batch = [ds[i] for i in idx[lo:lo + batch_size]]
+            x = torch.stack([b[0] for b in batch]).to(device)
+            z = torch.stack([b[1] for b in batch]).to(torch.float64)
+            x = _normalise(x, channels_last)
+            with autocast():
+                out = model(x)
+            out = out.float().cpu().to(torch.float64)
+            sse += ((out - z) ** 2).sum(0)
+            sae += ((out - z).abs() * std_t).sum(0)
+            preds[lo:lo + len(batch)] = (out.numpy() * std + mean)
+    n = torch.tensor([len(idx)], dtype=torch.float64)
+    tot = runs.all_reduce_sum(torch.cat([sse, sae, n]))
+    model.train()
+    return tot[:3].numpy(), tot[3:6].numpy(), int(tot[6].item()), preds
+
+
+def _normalise(x, channels_last: bool):
+    import torch
+
+    from imaginenav_train.inference import IMAGE_MEAN, IMAGE_STD
+
+    m = torch.tensor(IMAGE_MEAN, device=x.device).view(1, 3, 1, 1)
+    s = torch.tensor(IMAGE_STD, device=x.device).view(1, 3, 1, 1)
+    x = (x.float().div_(255.0) - m) / s
+    return x.contiguous(memory_format=torch.channels_last) if channels_last else x
+
+
+def baseline_metrics(train_targets: np.ndarray, val_targets: np.ndarray, mean, std) -> dict:
+    """Predict-the-train-mean baseline on val: standardised MSE and MAE per component (m, m, deg)."""
+    err = val_targets.astype(np.float64) - np.asarray(mean)
+    z = err / np.asarray(std)
+    mae = np.abs(err).mean(0)
+    return {"mse": float((z ** 2).mean()), "mse_per": (z ** 2).mean(0).tolist(),
+            "mae_dx_m": float(mae[0]), "mae_dy_m": float(mae[1]), "mae_dtheta_deg": float(np.degrees(mae[2]))}
+
+
+def run_config(o: TrainOptions, data: PairData, device) -> dict:
+    from imaginenav_data import __version__
+    from imaginenav_train.inference import IMAGE_MEAN, IMAGE_STD
+
+    return {
+        "kind": KIND,
+        "arch": "resnet18",
+        "input_size": int(o.image_size),
+        "image_mean": list(IMAGE_MEAN),
+        "image_std": list(IMAGE_STD),
+        "target_names": list(TARGET_NAMES),
+        "target_units": ["m", "m", "rad"],
+        "target_mean": [float(v) for v in data.target_mean],
+        "target_std": [float(v) for v in data.target_std],
+        "target_stats_source": data.stats_source,
+        "data": str(o.data),
+        "data_format": data.format,
+        "data_card_sha256": data.card_digest,
+        "pairs": {"train": len(data.train), "val": len(data.val)},
+        "stored_image_size": list(data.train.size),
+        "options": asdict(o),
+        "seed": int(o.seed),
+        "toolkit_version": __version__,
+    }
+
+
+def train(o: TrainOptions, *, resume: bool = False, overwrite: bool = False) -> dict:
+    """Train (or resume) a Where2Imagine run; returns the final summary dict."""
+    import sys
+
+    import torch
+
+    from imaginenav_data.cards import check_output_not_input, make_card
+    from imaginenav_train import runs
+    from imaginenav_train.checkpoints import save_checkpoint
+    from imaginenav_train.models import build_where2imagine
+
+    rundir = runs.RunDir(o.out, overwrite=overwrite, resume=resume)
+    if resume:
+        stored = rundir.read_config()
+        so = stored.get("options") or {}
+        if stored.get("kind") != KIND:
+            raise UserError(f"{rundir.path / 'config.json'}: a {stored.get('kind')} run, not a where2imagine one")
+        for k in RUN_DEFINING:
+            setattr(o, k, so.get(k, getattr(o, k)))
+        o.out = str(rundir.path)
+    check_options(o)
+    check_output_not_input(o.out, [o.data], option="--out")
+    device = runs.resolve_device(o.device)
+    rank, world_size = runs.ddp_setup(device)
+    if o.batch_size % world_size:
+        raise UserError(f"--batch-size: {o.batch_size} is not divisible by the {world_size} processes (it is the global batch)")
+    if o.threads:
+        torch.set_num_threads(o.threads)
+    data = load_pair_data(o.data)
+    if resume and stored.get("data_card_sha256") != data.card_digest:
+        raise UserError(f"{o.data}: its card.json changed since the run started (digest differs); start a new run")
+    config = run_config(o, data, device)
+    config["command"] = " ".join(["imaginenav", *sys.argv[1:]])
+    config["world_size"] = world_size
+    if resume:
+        config["command_started"] = stored.get("command_started", stored.get("command"))
+    else:
+        config["command_started"] = config["command"]
+
+    runs.seed_everything(o.seed)
+    model = build_where2imagine(config)
+    init_note = _load_init(model, o.init) if o.init else None
+    config["init_note"] = init_note
+    cuda = device.type == "cuda"
+    channels_last = cuda
+    model.to(device)
+    if channels_last:
+        model = model.to(memory_format=torch.channels_last)
+    amp = bool(o.amp and cuda)
+    amp_dtype = torch.bfloat16 if amp and torch.cuda.is_bf16_supported() else torch.float16
+    scaler = torch.amp.GradScaler("cuda", enabled=amp and amp_dtype == torch.float16)
+
+    def autocast():
+        return torch.autocast(device_type="cuda", dtype=amp_dtype, enabled=amp) if cuda else _nullctx()
+
+    ddp_model = model
+    if world_size > 1:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        ddp_model = DDP(model, device_ids=[device.index] if cuda else None)
+    decay = [p for n, p in model.named_parameters() if p.ndim > 1]
+    no_decay = [p for n, p in model.named_parameters() if p.ndim <= 1]
+    opt = torch.optim.AdamW([{"params": decay, "weight_decay": o.weight_decay},
+                             {"params": no_decay, "weight_decay": 0.0}], lr=o.lr)
+    per_rank = o.batch_size // world_size
+    train_ds = PairTorchDataset(data.train, o.image_size, data.target_mean, data.target_std, augment=o.augment, seed=o.seed)
+    val_ds = PairTorchDataset(data.val, o.image_size, data.target_mean, data.target_std, augment=False)
+    sampler = runs.make_sampler(len(train_ds), shuffle=True, seed=o.seed, drop_last=True)
+    steps_per_epoch = len(sampler) // per_rank
+    if steps_per_epoch == 0:
+        raise UserError(f"--batch-size: {o.batch_size} is larger than the {len(train_ds)} train pairs")
+    total = steps_per_epoch * o.epochs
+    warmup = int(round(o.warmup_epochs * steps_per_epoch))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_lambda(s, total, warmup))
+    base = baseline_metrics(data.train.targets, data.val.targets, data.target_mean, data.target_std)
+    config["baseline_val"] = base
+    config["schedule"] = {"steps_per_epoch": steps_per_epoch, "total_steps": total, "warmup_steps": warmup,
+                          "per_rank_batch": per_rank}
+
+    start_epoch, step, best = 1, 0, {"val_mse": math.inf, "epoch": 0}
+    if resume:
+        st = rundir.load_state(model=model, optimizer=opt, scheduler=sched, scaler=scaler)
+        start_epoch, step = st["epoch"] + 1, st["step"]
+        best = st["extra"].get("best", best)
+        rundir.truncate_metrics(st["epoch"])
+        if start_epoch > o.epochs and (rundir.path / "card.json").is_file():
+            raise UserError(f"{rundir.path}: already complete ({o.epochs} epochs); nothing to resume")
+    rundir.start(config)
+    runs.barrier()
+
+    ckpt_config = {k: config[k] for k in ("kind", "arch", "input_size", "image_mean", "image_std", "target_names",
+                                         "target_units", "target_mean", "target_std", "target_stats_source",
+                                         "data", "data_format", "data_card_sha256", "seed", "toolkit_version",
+                                         "command_started", "options", "baseline_val")}
+    ckpt_config["command"] = ckpt_config.pop("command_started")
+    loss_fn = torch.nn.MSELoss()
+    t_start = time.perf_counter()
+    samples_done = 0
+    last_row = None
+    ddp_model.train()
+    for epoch in range(start_epoch, o.epochs + 1):
+        sampler.set_epoch(epoch)
+        train_ds.epoch = epoch
+        loader = make_loader(train_ds, per_rank, sampler=sampler, workers=o.workers, drop_last=True, pin=cuda)
+        bar = runs.progress_bar(steps_per_epoch * o.batch_size, f"epoch {epoch}/{o.epochs}")
+        t0 = time.perf_counter()
+        loss_sum, n_batches = 0.0, 0
+        for x, z in loader:
+            x = _normalise(x.to(device, non_blocking=True), channels_last)
+            z = z.to(device, non_blocking=True)
+            with autocast():
+                out = ddp_model(x)
+            loss = loss_fn(out.float(), z)
+            opt.zero_grad(set_to_none=True)
+            scaler.scale(loss).backward()
+            scaler.step(opt)
+            scaler.update()
+            sched.step()
+            step += 1
+            lv = float(loss.detach())
+            loss_sum += lv
+            n_batches += 1
+            bar.update(o.batch_size)
+            bar.set_postfix(loss=f"{lv:.3f}", refresh=False)
+        bar.close()
+        train_loss = runs.all_reduce_mean(loss_sum / max(1, n_batches))
+        secs = time.perf_counter() - t0
+        samples_done += n_batches * o.batch_size
+        sse, sae, n, _ = _evaluate(model, val_ds, device, max(per_rank, 64), data.target_mean, data.target_std,
+                                   channels_last, autocast)
+        mse_per = sse / n
+        mae = sae / n
+        row = {
+            "epoch": epoch, "step": step, "lr": float(sched.get_last_lr()[0]), "train_loss": float(train_loss),
+            "val_mse": float(mse_per.mean()), "val_mse_dx": float(mse_per[0]), "val_mse_dy": float(mse_per[1]),
+            "val_mse_dtheta": float(mse_per[2]), "baseline_val_mse": base["mse"],
+            "val_mae_dx_m": float(mae[0]), "val_mae_dy_m": float(mae[1]), "val_mae_dtheta_deg": float(np.degrees(mae[2])),
+            "baseline_mae_dx_m": base["mae_dx_m"], "baseline_mae_dy_m": base["mae_dy_m"],
+            "baseline_mae_dtheta_deg": base["mae_dtheta_deg"],
+            "gain_dx": 1 - float(mae[0]) / base["mae_dx_m"] if base["mae_dx_m"] else 0.0,
+            "gain_dy": 1 - float(mae[1]) / base["mae_dy_m"] if base["mae_dy_m"] else 0.0,
+            "gain_dtheta": 1 - float(np.degrees(mae[2])) / base["mae_dtheta_deg"] if base["mae_dtheta_deg"] else 0.0,
+            "train_seconds": round(secs, 3), "train_samples_per_s": round(n_batches * o.batch_size / max(secs, 1e-9), 2),
+        }
+        if rundir.writer:
+            if row["val_mse"] < best["val_mse"]:
+                best = {"val_mse": row["val_mse"], "epoch": epoch}
+                save_checkpoint(rundir.path, "best", model, dict(ckpt_config, epoch=epoch, val=row))
+            save_checkpoint(rundir.path, "last", model, dict(ckpt_config, epoch=epoch, val=row))
+            rundir.append_metrics(row)
+            rundir.save_state(model=model, optimizer=opt, scheduler=sched, scaler=scaler, epoch=epoch, step=step,
+                              extra={"best": best})
+            print(f"epoch {epoch}/{o.epochs}: train loss {row['train_loss']:.4f}  val MSE {row['val_mse']:.4f} "
+                  f"(mean baseline {base['mse']:.4f})  MAE dx {row['val_mae_dx_m']:.3f} m, dy {row['val_mae_dy_m']:.3f} m, "
+                  f"dtheta {row['val_mae_dtheta_deg']:.1f} deg  ({row['train_samples_per_s']:.0f} samples/s)",
+                  file=sys.stderr, flush=True)
+        _maybe_kill_for_test(epoch)
+        runs.barrier()
+        last_row = row
+    summary = _finish(rundir, o, config, data, model, val_ds, device, channels_last, autocast, best, base,
+                      time.perf_counter() - t_start, samples_done)
+    runs.ddp_cleanup()
+    return summary
+
+
+def _maybe_kill_for_test(epoch: int) -> None:
+    """Test hook: IMAGINENAV_TEST_KILL_AFTER_EPOCH=e sends SIGKILL to this process after epoch e's state is saved
+    (tests check that ``--resume`` after a kill -9 reaches the same weights)."""
+    import os
+    import signal
+
+    v = os.environ.get("IMAGINENAV_TEST_KILL_AFTER_EPOCH")
+    if v and int(v) == epoch and os.environ.get("IMAGINENAV_TEST_KILL_ARMED") == "1":
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+class _nullctx:
+    def __enter__(self):
+        return None
+
+    def __exit__(self, *a):
+        return False
+
+
+def _finish(rundir, o, config, data, model, val_ds, device, channels_last, autocast, best, base, seconds, samples):
+    import sys
+
+    from imaginenav_data.cards import make_card
+    from imaginenav_train import plots
+    from imaginenav_train.checkpoints import load_checkpoint
+
+    metrics = rundir.read_metrics() if rundir.writer else []
+    summary = {"epochs": o.epochs, "best_epoch": best["epoch"], "best_val_mse": best["val_mse"],
+               "final": metrics[-1] if metrics else None, "baseline_val": base,
+               "session_seconds": round(seconds, 1), "session_samples": samples}
+    if not rundir.writer:
+        return summary
+    plots.plot_curves(metrics, rundir.path / "loss_curves.png", title=f"Where2Imagine {rundir.path.name}")
+    if o.examples:
+        bm, _ = load_checkpoint(rundir.path, kind=KIND, device=device)
+        _, _, _, preds = _evaluate(bm, val_ds, device, 64, data.target_mean, data.target_std, channels_last, autocast) \
+            if len(val_ds) else (None, None, None, np.zeros((0, 3)))
+        k = min(o.examples, len(val_ds))
+        pick = np.linspace(0, len(val_ds) - 1, k).round().astype(int) if k else []
+        exs = [{"rgb": val_ds.split.images[i], "target": val_ds.split.targets[i], "pred": preds[i],
+                "src_size": val_ds.split.src_size, "label": f"val #{i}"} for i in pick]
+        plots.plot_waypoints(exs, rundir.path / "val_waypoints.png",
+                             title=f"validation: true (yellow) vs predicted (cyan), best epoch {best['epoch']}")
+    card = make_card("where2imagine-run", config, metrics_final=summary["final"], best=best, baseline_val=base,
+                     files=sorted(p.name for p in rundir.path.iterdir() if not p.name.startswith(".")),
+                     privileged=False)
+    rundir.finish(config, card)
+    f = summary["final"]
+    print(f"trained {rundir.path}: {o.epochs} epochs, best val MSE {best['val_mse']:.4f} (epoch {best['epoch']}; "
+          f"mean baseline {base['mse']:.4f}); last MAE dx {f['val_mae_dx_m']:.3f} m (baseline {base['mae_dx_m']:.3f}), "
+          f"dy {f['val_mae_dy_m']:.3f} m ({base['mae_dy_m']:.3f}), dtheta {f['val_mae_dtheta_deg']:.1f} deg "
+          f"({base['mae_dtheta_deg']:.1f})", file=sys.stderr)
+    return summary
