@@ -1,0 +1,484 @@
+"""Planners: offline scoring (target, co-occurrence, open space, novelty), seeded random, and the VLM
+client against a real HTTP server on loopback (retries, timeouts, repairs, request shapes, budget)."""
+
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from imaginenav_data.errors import UserError
+from imaginenav_eval.agent import cooccurrence as co
+from imaginenav_eval.agent.planner import OfflinePlanner, PromptTemplate, make_planner
+from imaginenav_eval.agent.types import PRIV_OFFLINE_PLANNER, Goal, Keyframe, Option
+from imaginenav_eval.agent.vlm import VLMConfigError, choice_schema, detect_server, parse_answer, parse_retry_after
+from imaginenav_eval.sim.objects import CATEGORY_INDEX
+from vlm_fake_server import (FakeVLMServer, answer, decode_image, fenced, option_text, prose, raw, reply,
+                             single_quoted, slow, status)
+
+H = W = 32
+
+
+def _goal(cat="toilet", task="objectnav", image=None):
+    return Goal(task=task, category=cat, category_index=CATEGORY_INDEX[cat], image=image)
+
+
+def _options(n=6, depth=2.0, seed=0, indices=None):
+    rng = np.random.default_rng(seed)
+    out = []
+    for k, i in enumerate(indices if indices is not None else range(n)):
+        out.append(Option(index=i, rel=np.zeros(3), pose=np.zeros(3),
+                          rgb=rng.integers(0, 255, (H, W, 3), dtype=np.uint8),
+                          depth=np.full((H, W), depth, np.float32), semantic=np.zeros((H, W), np.int32)))
+    return out
+
+
+def _paint(opt, cat, share):
+    """Mark the first ``share`` of ``opt``'s pixels as ``cat``."""
+    flat = opt.semantic.reshape(-1)
+    flat[: int(round(share * flat.size))] = CATEGORY_INDEX[cat]
+
+
+def _keyframes(n=2):
+    rng = np.random.default_rng(5)
+    return [Keyframe(step=3 * i, pose=np.zeros(3), tier=("recent", "medium", "distant")[i % 3],
+                     rgb=rng.integers(0, 255, (H, W, 3), dtype=np.uint8)) for i in range(n)]
+
+
+# ------------------------------------------------------------------------------------ offline
+
+def test_offline_picks_the_view_showing_the_target_over_priors_and_open_space():
+    opts = _options()
+    _paint(opts[3], "toilet", 0.01)
+    for i in (0, 1, 2):
+        _paint(opts[i], "sink", 0.3)
+    opts[5].depth[:] = 5.0  # wide open elsewhere
+    p = make_planner("offline", seed=0)
+    d = p.choose(opts, [], _goal("toilet"), step=0)
+    assert d.choice == 3
+    assert "toilet visible" in d.reason and "decided by target" in d.reason
+    assert p.privileged == [PRIV_OFFLINE_PLANNER]
+    # a bigger share of the target wins among views that show it
+    _paint(opts[1], "toilet", 0.04)
+    assert p.choose(opts, [], _goal("toilet"), step=1).choice == 1
+
+
+def test_offline_on_a_rendered_panorama_picks_a_view_showing_the_goal_category():
+    from imaginenav_eval.sim.env import NavEnv
+    from imaginenav_eval.sim.episodes import generate_episodes
+    from imaginenav_eval.sim.house import generate_house
+
+    h = generate_house(0)
+    ep = generate_episodes(h, 3, seed=0, task="insinav")[0]
+    env = NavEnv(width=64, height=64)
+    try:
+        env.reset(ep)
+        x, y, yaw = ep.goal_image_pose
+        views = [env.render_at((x, y, yaw + (i - 2) * math.pi / 3)) for i in range(6)]  # view 2 faces the goal
+    finally:
+        env.close()
+    opts = [Option(index=i, rel=np.zeros(3), pose=np.zeros(3), rgb=v["rgb"], depth=v["depth"], semantic=v["semantic"])
+            for i, v in enumerate(views)]
+    goal = _goal(ep.object_category, task="insinav", image=views[2]["rgb"])
+    shows = [float((v["semantic"] == goal.category_index).mean()) for v in views]
+    assert shows[2] > 0.02 and min(shows) == 0.0  # view 2 shows the goal category, some views do not
+    p = make_planner("offline")
+    d = p.choose(opts, [], goal, step=0)
+    assert shows[d.choice] > 0.001 and f"{ep.object_category} visible" in d.reason
+    total = p.score(opts, [], goal)["total"]
+    assert min(total[i] for i in range(6) if shows[i] > 0.001) > max(total[i] for i in range(6) if shows[i] == 0)
+
+
+def test_cooccurrence_ordering_follows_the_prior():
+    p = OfflinePlanner(w_open=0.0, w_novel=0.0)
+    for target, ranked in (("toilet", ["sink", "bathtub", "cabinet", "sofa"]),
+                           ("tv_monitor", ["sofa", "desk", "cabinet", "toilet"]),
+                           ("bed", ["wardrobe", "cabinet", "desk", "counter"])):
+        opts = _options(len(ranked))
+        for o, cat in zip(opts, ranked):
+            _paint(o, cat, 0.1)
+        sc = p.score(opts, [], _goal(target))
+        total = sc["total"]
+        assert all(total[i] > total[i + 1] for i in range(len(ranked) - 2)), (target, total)
+        assert total[-1] <= total[-2]
+        d = p.choose(opts, [], _goal(target), step=0)
+        assert d.choice == 0 and "decided by cooccurrence" in d.reason and ranked[0] in d.reason
+    # several related objects add up (noisy-or) and stay within [0, 1]
+    opts = _options(2)
+    _paint(opts[0], "sink", 0.1)
+    opts[1].semantic.reshape(-1)[:300] = CATEGORY_INDEX["sink"]
+    opts[1].semantic.reshape(-1)[300:600] = CATEGORY_INDEX["bathtub"]
+    t = p.score(opts, [], _goal("toilet"))["terms"][:, 1]
+    assert t[1] > t[0] and 0 < t[1] <= 1
+
+
+def test_prior_table_is_valid_and_a_user_table_replaces_it(tmp_path):
+    assert co.check_prior(co.PRIOR) == co.PRIOR
+    assert set(co.PRIOR) == {"chair", "bed", "plant", "toilet", "tv_monitor", "sofa"}
+    f = tmp_path / "prior.json"
+    f.write_text(json.dumps({"toilet": {"sofa": 1.0}}))
+    opts = _options(2)
+    _paint(opts[0], "sink", 0.1)
+    _paint(opts[1], "sofa", 0.1)
+    assert make_planner("offline", cooccurrence=str(f)).choose(opts, [], _goal("toilet"), step=0).choice == 1
+    assert make_planner("offline").choose(opts, [], _goal("toilet"), step=0).choice == 0
+    f.write_text(json.dumps({"toilet": {"spaceship": 0.5}}))
+    with pytest.raises(UserError, match="unknown category 'spaceship'"):
+        make_planner("offline", cooccurrence=str(f))
+    f.write_text("{not json")
+    with pytest.raises(UserError, match="not valid JSON"):
+        make_planner("offline", cooccurrence=str(f))
+
+
+def test_open_space_from_depth_ignores_holes():
+    opts = _options(3, depth=1.0)
+    opts[1].depth[:, W // 3: W - W // 3] = 4.5
+    opts[2].depth[:] = 0.0  # all holes: unknown, neutral 0.5
+    opts[2].depth[0, W // 2] = 5.0
+    p = OfflinePlanner()
+    sc = p.score(opts, [], _goal("chair"))
+    assert sc["terms"][1, 2] == pytest.approx((4.5 - 0.5) / 4.5)
+    assert sc["terms"][2, 2] == pytest.approx(1.0)  # the one known pixel
+    opts[2].depth[:] = np.nan
+    assert p.score(opts, [], _goal("chair"))["terms"][2, 2] == 0.5
+    d = p.choose(opts, [], _goal("chair"), step=0)
+    assert d.choice == 1 and "decided by open space" in d.reason
+
+
+def _embed(rgb):
+    a = np.asarray(rgb, np.float64)
+    return a.reshape(len(a), -1)[:, :96] - 127.5  # random images: nearly orthogonal embeddings
+
+
+def test_novelty_prefers_views_unlike_the_memory_keyframes():
+    opts = _options()
+    kfs = [Keyframe(step=i, pose=np.zeros(3), tier="recent", embedding=_embed(opts[i].rgb[None])[0]) for i in range(5)]
+    p = OfflinePlanner()
+    d = p.choose(opts, kfs, _goal("plant"), step=0, embed=_embed)
+    assert d.choice == 5 and "decided by novelty" in d.reason
+    nov = p.score(opts, kfs, _goal("plant"), embed=_embed)["terms"][:, 3]
+    assert np.allclose(nov[:5], 0.0, atol=1e-9) and nov[5] > 0.5
+    # keyframes without embeddings are embedded from their rgb
+    kfs_rgb = [Keyframe(step=i, pose=np.zeros(3), tier="recent", rgb=opts[i].rgb) for i in range(5)]
+    assert p.choose(opts, kfs_rgb, _goal("plant"), step=1, embed=_embed).choice == 5
+    # mismatched dimensions are an error, not a silent zero
+    bad = [Keyframe(step=0, pose=np.zeros(3), tier="recent", embedding=np.ones(3))]
+    with pytest.raises(ValueError, match="dims"):
+        p.choose(opts, bad, _goal("plant"), step=2, embed=_embed)
+
+
+def test_offline_ties_are_broken_by_a_seeded_draw():
+    opts = _options()  # all identical scores
+    picks = [make_planner("offline", seed=s).choose(opts, [], _goal("sofa"), step=7) for s in range(12)]
+    again = [make_planner("offline", seed=s).choose(opts, [], _goal("sofa"), step=7) for s in range(12)]
+    assert [d.choice for d in picks] == [d.choice for d in again]
+    assert len({d.choice for d in picks}) > 1
+    assert "seeded tie-break" in picks[0].reason
+
+
+def test_random_planner_is_seeded_and_uniform():
+    opts = _options()
+    a = make_planner("random", seed=3)
+    b = make_planner("random", seed=3)
+    ca = [a.choose(opts, [], _goal(), step=s).choice for s in range(120)]
+    cb = [b.choose(opts, [], _goal(), step=s).choice for s in range(120)]
+    cc = [make_planner("random", seed=4).choose(opts, [], _goal(), step=s).choice for s in range(120)]
+    assert ca == cb and ca != cc
+    counts = np.bincount(ca, minlength=6)
+    assert counts.min() >= 8, counts
+    assert a.stats()["calls"] == 120 and a.privileged == []
+
+
+def test_make_planner_rejects_bad_kinds_and_options():
+    with pytest.raises(UserError, match="--planner"):
+        make_planner("oracle")
+    with pytest.raises(UserError, match="unexpected keyword"):
+        make_planner("offline", colour="red")
+    with pytest.raises(UserError, match="w_target"):
+        make_planner("offline", w_target=-1)
+    with pytest.raises(UserError, match="images"):
+        make_planner("vlm", base_url="http://127.0.0.1:9/v1", images="mosaic", api_key_env=None)
+    with pytest.raises(UserError, match="base_url"):
+        make_planner("vlm", base_url="localhost:8000", api_key_env=None)
+
+
+# ------------------------------------------------------------------------------------ answers
+
+@pytest.mark.parametrize("text,choice,repair", [
+    ('{"Reason": "a sink", "Choice": 3}', 3, None),
+    ('```json\n{"Reason": "r", "Choice": 2}\n```', 2, "code-fence"),
+    ("{'Reason': 'python', 'Choice': 4}", 4, "python-literal"),
+    ('{"Reason": "t", "Choice": "Option 5"}', 5, "choice-text"),
+    ('I choose this. {"Reason": "p", "Choice": 1} Hope it helps.', 1, "prose-around"),
+    ('{"reason": "lower", "choice": "2",}', 2, "python-literal"),
+    ('{reason: \u201cbare keys\u201d, choice: 2,}', 2, "quotes-commas"),
+    ("<think>option 6 maybe {x}</think>\n{\"Reason\": \"q\", \"Choice\": 6}", 6, "think-block"),
+    ('"Choice": 3, "Reason": "broken', 3, "regex"),
+    ("Option 2", 2, "bare-number"),
+    ('{"Reason": "f", "Choice": 4.0}', 4, "choice-float"),
+])
+def test_parse_answer_repairs_real_vlm_answers(text, choice, repair):
+    a = parse_answer(text, 6)
+    assert a.choice == choice and a.error is None
+    assert (repair in a.repairs) if repair else a.repairs == []
+
+
+@pytest.mark.parametrize("text,err", [
+    ('{"Reason": "x", "Choice": 9}', "out of range"),
+    ('{"Reason": "x", "Choice": 0}', "out of range"),
+    ('{"Reason": "x", "Choice": "left"}', "not an option number"),
+    ("I would go left.", "no choice"),
+    ("", "empty"),
+    ('{"Reason": "x", "Choice": true}', "not an option number"),
+])
+def test_parse_answer_refuses_unusable_answers(text, err):
+    a = parse_answer(text, 6)
+    assert a.choice is None and err in a.error
+
+
+def test_retry_after_parsing_and_server_detection():
+    assert parse_retry_after("3") == 3.0
+    assert parse_retry_after("Wed, 21 Oct 2015 07:28:00 GMT", now=1445412470.0) == pytest.approx(10.0)
+    assert parse_retry_after("soon") is None and parse_retry_after(None) is None
+    assert detect_server("https://api.openai.com/v1") == "openai"
+    assert detect_server("http://localhost:11434/v1") == "ollama"
+    assert detect_server("http://gpu:8000/v1") == "vllm"
+    assert detect_server("http://gpu:30000/v1") == "sglang"
+    assert detect_server("http://gpu:1234/v1") == "openai"
+
+
+# ------------------------------------------------------------------------------------ VLM over HTTP
+
+def _vlm(srv, **kw):
+    kw.setdefault("api_key_env", None)
+    kw.setdefault("backoff_s", 0.01)
+    kw.setdefault("tile", 64)
+    kw.setdefault("memory_tile", 48)
+    return make_planner("vlm", base_url=kw.pop("base_url", srv.base_url), model=kw.pop("model", "fake"), **kw)
+
+
+def test_vlm_retries_429_honouring_retry_after_and_500_then_answers():
+    with FakeVLMServer([status(429, retry_after=1), status(503), answer(3, "a sink is there")]) as srv:
+        p = _vlm(srv)
+        d = p.choose(_options(), _keyframes(), _goal(), step=4)
+        assert len(srv.requests) == 3
+    assert d.choice == 2 and d.reason == "a sink is there" and not d.fallback
+    rec = p.log[-1]
+    assert rec["retries"] == 2 and rec["requests"] == 3 and rec["label"] == 3
+    assert any("HTTP 429" in e for e in rec["errors"]) and any("HTTP 503" in e for e in rec["errors"])
+    s = p.stats()
+    assert s["wait_s"] >= 1.0  # Retry-After: 1 beat the 0.01 s backoff
+    assert s["retries"] == 2 and s["requests"] == 3 and s["vlm_decisions"] == 1 and s["fallbacks"] == 0
+    assert d.latency_s >= 1.0 and s["latency_s_sum"] == pytest.approx(d.latency_s)
+
+
+def test_vlm_timeout_and_malformed_bodies_are_retried():
+    with FakeVLMServer([slow(1.5), raw("<html>bad gateway</html>"), raw('{"choices": []}'), answer(5)]) as srv:
+        p = _vlm(srv, timeout_s=0.3)
+        d = p.choose(_options(), [], _goal(), step=0)
+    errs = p.log[-1]["errors"]
+    assert d.choice == 4 and not d.fallback
+    assert any("timed out" in e for e in errs) and any("not JSON" in e for e in errs)
+    assert any("no message content" in e for e in errs)
+
+
+def test_vlm_falls_back_to_a_seeded_random_choice_when_all_fails():
+    def run(seed):
+        with FakeVLMServer(default=status(500)) as srv:
+            p = _vlm(srv, retries=2, seed=seed)
+            d = p.choose(_options(), [], _goal(), step=9)
+            return p, d, len(srv.requests)
+
+    p, d, n = run(1)
+    assert n == 3 and d.fallback and d.reason.startswith("fallback (seeded random choice)") and "HTTP 500" in d.reason
+    s = p.stats()
+    assert s["fallbacks"] == 1 and s["failures"] == 1 and s["vlm_decisions"] == 0
+    assert p.log[-1]["fallback_kind"] == "random" and p.privileged == []
+    assert run(1)[1].choice == d.choice
+
+
+def test_vlm_offline_fallback_is_declared_privileged_and_uses_the_semantics():
+    opts = _options()
+    _paint(opts[4], "toilet", 0.05)
+    with FakeVLMServer(default=reply("I cannot decide.")) as srv:
+        p = _vlm(srv, fallback="offline", reask=1)
+        d = p.choose(opts, [], _goal("toilet"), step=0)
+        assert len(srv.requests) == 2  # the answer, then one re-ask
+    assert p.privileged == [PRIV_OFFLINE_PLANNER]
+    assert d.fallback and d.choice == 4 and "offline planner" in d.reason and "no choice found" in d.reason
+
+
+@pytest.mark.parametrize("resp,repair", [(fenced(2), "code-fence"), (single_quoted(2), "python-literal"),
+                                         (option_text(2), "choice-text"), (prose(2), "prose-around")])
+def test_vlm_repairs_broken_answers_from_the_server(resp, repair):
+    with FakeVLMServer([resp]) as srv:
+        p = _vlm(srv)
+        d = p.choose(_options(indices=[0, 2, 4]), [], _goal(), step=0)
+    assert d.choice == 2 and not d.fallback  # label 2 = the second option = view 2
+    assert repair in p.log[-1]["repairs"] and p.stats()["repaired"] == 1
+
+
+def test_vlm_reasks_after_an_out_of_range_choice():
+    with FakeVLMServer([answer(9), answer(6, "open door")]) as srv:
+        p = _vlm(srv)
+        d = p.choose(_options(), [], _goal(), step=0)
+        second = srv.requests[1].body["messages"]
+    assert d.choice == 5 and d.reason == "open door"
+    assert second[-2] == {"role": "assistant", "content": json.dumps({"Reason": "it looks promising", "Choice": 9})}
+    assert "out of range 1..6" in second[-1]["content"]
+    assert p.stats()["reasks"] == 1 and p.stats()["prompt_tokens"] == 240
+
+
+def _constraint_keys(body):
+    return {k for k in ("response_format", "structured_outputs", "format", "guided_json") if k in body}
+
+
+def test_request_shapes_per_server_and_json_mode():
+    schema = choice_schema(6)
+    assert schema["properties"]["Choice"]["enum"] == [1, 2, 3, 4, 5, 6]
+    with FakeVLMServer() as srv:
+        for server, key in (("openai", "response_format"), ("vllm", "structured_outputs"),
+                            ("sglang", "response_format"), ("ollama", "response_format")):
+            _vlm(srv, server=server).choose(_options(), [], _goal(), step=0)
+            body = srv.requests[-1].body
+            assert srv.requests[-1].path == "/v1/chat/completions"
+            assert _constraint_keys(body) == {key}, server
+            if key == "response_format":
+                rf = body["response_format"]
+                assert rf["type"] == "json_schema" and rf["json_schema"]["schema"] == schema
+                assert rf["json_schema"].get("strict") is (True if server in ("openai", "ollama") else None)
+            else:
+                assert body["structured_outputs"] == {"json": schema}
+        _vlm(srv, server="vllm", json_mode="none").choose(_options(), [], _goal(), step=0)
+        assert _constraint_keys(srv.requests[-1].body) == set()
+        # Ollama's native API: /api/chat, format = schema, raw base64 images on the message
+        p = _vlm(srv, server="ollama", base_url=srv.base_url_native)
+        d = p.choose(_options(), _keyframes(), _goal(), step=0)
+        r = srv.requests[-1]
+        assert r.path == "/api/chat" and r.body["format"] == schema and r.body["stream"] is False
+        user = r.body["messages"][-1]
+        assert isinstance(user["content"], str) and len(user["images"]) == 1  # ollama: one stitched image
+        assert decode_image(user["images"][0])[:2] == b"\xff\xd8"
+        assert d.choice == 0 and p.stats()["prompt_tokens"] == 120
+
+
+def test_image_layouts_stitched_single_and_separate():
+    goal = _goal("chair", task="insinav", image=np.full((H, W, 3), 200, np.uint8))
+    kfs = _keyframes(3)
+    with FakeVLMServer() as srv:
+        cases = [(dict(), 3), (dict(single_image=True), 1), (dict(server="vllm"), 1),
+                 (dict(images="separate"), 1 + 6 + 3), (dict(images="separate", max_memory=2), 1 + 6 + 2)]
+        for opts, n_images in cases:
+            _vlm(srv, **opts).choose(_options(), kfs, goal, step=0)
+            r = srv.requests[-1]
+            urls = r.images()
+            assert len(urls) == n_images, opts
+            assert all(u.startswith("data:image/jpeg;base64,") for u in urls)
+            assert "goal image" in " ".join(r.texts()).lower()
+        # the stitched options strip: 6 labelled tiles side by side
+        _vlm(srv, image_format="png").choose(_options(), kfs, goal, step=0)
+        strip = cv2.imdecode(np.frombuffer(decode_image(srv.requests[-1].images()[0]), np.uint8), cv2.IMREAD_COLOR)
+        assert srv.requests[-1].images()[0].startswith("data:image/png;base64,")
+        assert strip.shape[1] == 6 * 64 + 5 * 4 and strip.shape[0] > 64
+        # no memory yet: no memory image, and the prompt says so
+        _vlm(srv).choose(_options(), [], _goal(), step=0)
+        assert len(srv.requests[-1].images()) == 1 and "no memory keyframes yet" in srv.requests[-1].texts()[-1]
+    with pytest.raises(UserError, match="separate images"):
+        _vlm(srv, images="separate", single_image=True)
+
+
+def test_json_auto_downgrades_once_when_the_server_refuses_the_schema():
+    with FakeVLMServer([status(400, body='{"error": {"message": "unknown field response_format"}}'),
+                        answer(2), answer(4)]) as srv:
+        p = _vlm(srv, json_mode="auto")
+        d1 = p.choose(_options(), [], _goal(), step=0)
+        d2 = p.choose(_options(), [], _goal(), step=1)
+        bodies = [r.body for r in srv.requests]
+    assert [d1.choice, d2.choice] == [1, 3]
+    assert "response_format" in bodies[0] and "response_format" not in bodies[1] and "response_format" not in bodies[2]
+    assert p.stats()["json_downgraded"] is True
+    with FakeVLMServer([status(400)]) as srv:  # schema mode: refusing it is a failure, not a silent downgrade
+        p = _vlm(srv, json_mode="schema")
+        d = p.choose(_options(), [], _goal(), step=0)
+        assert len(srv.requests) == 1
+    assert d.fallback and "HTTP 400" in d.reason
+
+
+def test_api_key_read_from_the_environment_never_recorded(monkeypatch):
+    secret = "sk-test-SECRET-123456"
+    monkeypatch.setenv("H5_TEST_KEY", secret)
+    with FakeVLMServer() as srv:
+        p = _vlm(srv, api_key_env="H5_TEST_KEY")
+        d = p.choose(_options(), [], _goal(), step=0)
+        assert srv.requests[-1].headers["authorization"] == "Bearer " + secret
+        _vlm(srv, api_key_env=None).choose(_options(), [], _goal(), step=0)
+        assert "authorization" not in srv.requests[-1].headers
+    blob = json.dumps([p.stats(), p.log, d.reason, d.raw], default=str) + repr(p.client.__dict__)
+    assert secret not in blob and "H5_TEST_KEY" in blob
+    monkeypatch.delenv("OPENAI_API_KEY", raising=False)
+    with pytest.raises(UserError, match="OPENAI_API_KEY is not set"):
+        make_planner("vlm", base_url="https://api.openai.com/v1", model="gpt-4o-mini")
+
+
+def test_unauthorised_is_a_configuration_error_not_a_fallback():
+    with FakeVLMServer([status(401)]) as srv:
+        p = _vlm(srv, api_key_env="H5_UNSET_KEY")
+        with pytest.raises(VLMConfigError, match="401"):
+            p.choose(_options(), [], _goal(), step=0)
+        assert len(srv.requests) == 1
+
+
+def test_max_calls_budget_then_recorded_fallback():
+    with FakeVLMServer([status(500), answer(2), answer(3)]) as srv:
+        p = _vlm(srv, max_calls=2)
+        d1 = p.choose(_options(), [], _goal(), step=0)  # 500 then the answer: 2 requests
+        d2 = p.choose(_options(), [], _goal(), step=1)
+        assert len(srv.requests) == 2
+    assert d1.choice == 1 and not d1.fallback
+    assert d2.fallback and "max_calls budget spent (2 requests)" in d2.reason
+    s = p.stats()
+    assert s["budget_exhausted"] == 1 and s["fallbacks"] == 1 and s["failures"] == 0 and s["requests"] == 2
+    assert p.log[-1]["budget_exhausted"] is True
+
+
+def test_token_and_cost_tally():
+    with FakeVLMServer([answer(1, prompt_tokens=1000, completion_tokens=100),
+                        answer(2, prompt_tokens=3000, completion_tokens=50), answer(1, usage=False)]) as srv:
+        p = _vlm(srv, model="gpt-4o-mini")
+        for s in range(3):
+            p.choose(_options(), [], _goal(), step=s)
+        q = _vlm(srv, model="qwen3-vl-8b", price_prompt_per_mtok=1.0, price_completion_per_mtok=2.0)
+        q.choose(_options(), [], _goal(), step=0)
+    s = p.stats()
+    assert (s["prompt_tokens"], s["completion_tokens"]) == (4000, 150)
+    assert s["est_cost_usd"] == pytest.approx((4000 * 0.15 + 150 * 0.60) / 1e6)
+    assert s["price_per_mtok"]["source"] == "table" and s["usage_missing"] == 1
+    assert [r["prompt_tokens"] for r in p.log] == [1000, 3000, 0]
+    assert q.stats()["est_cost_usd"] == pytest.approx((120 * 1.0 + 30 * 2.0) / 1e6)
+
+
+def test_prompt_templates_packaged_and_user_files(tmp_path):
+    for task in ("objectnav", "insinav"):
+        system, user = PromptTemplate.load(task).render(target="chair", goal_image="G", n=6, labels="1, 2",
+                                                        options="O", memory="M", step=1)
+        assert "robot" in system and '"Reason"' in user and '"Choice"' in user and "chair" in user
+    f = tmp_path / "mine.txt"
+    f.write_text("# my prompt\n[user]\nFind the $target among $n options, costs $$0. Reply JSON.\n")
+    with FakeVLMServer() as srv:
+        _vlm(srv, prompt=str(f)).choose(_options(), [], _goal("bed"), step=0)
+        msgs = srv.requests[-1].body["messages"]
+    assert len(msgs) == 1 and msgs[0]["content"][0]["text"] == "Find the bed among 6 options, costs $0. Reply JSON."
+    f.write_text("[user]\nFind the $targett\n")
+    with pytest.raises(UserError, match=r"unknown placeholder \$targett"):
+        _vlm(srv, prompt=str(f))
+    f.write_text("Find it\n")
+    with pytest.raises(UserError, match="before the first"):
+        _vlm(srv, prompt=str(f))
+
+
+def test_same_inputs_send_the_same_bytes():
+    with FakeVLMServer() as srv:
+        for _ in range(2):
+            _vlm(srv, seed=0).choose(_options(), _keyframes(), _goal("sofa"), step=3)
+        assert srv.requests[0].raw == srv.requests[1].raw
