@@ -482,3 +482,29 @@ def test_same_inputs_send_the_same_bytes():
         for _ in range(2):
             _vlm(srv, seed=0).choose(_options(), _keyframes(), _goal("sofa"), step=3)
         assert srv.requests[0].raw == srv.requests[1].raw
+
+
+def test_rate_limit_spaces_requests_and_prompt_file_alias(tmp_path):
+    f = tmp_path / "p.txt"
+    f.write_text("[user]\nFind a $target. $options\n")
+    with FakeVLMServer() as srv:
+        p = _vlm(srv, rate_limit=12.5, prompt_file=str(f))
+        for s in range(3):
+            p.choose(_options(), [], _goal("bed"), step=s)
+        t = [r.time for r in srv.requests]
+        text = srv.requests[-1].texts()[0]
+    assert min(np.diff(t)) >= 0.07  # 80 ms apart at 12.5 requests/s
+    assert text.startswith("Find a bed. Image 1 shows 6 imagined views") and p.stats()["client"]["rate_limit"] == 12.5
+
+
+def test_holes_of_warped_views_are_unknown_for_scores_and_named_in_the_prompt():
+    opts = _options(2)
+    opts[0].semantic[:] = -1  # a warped view: mostly holes
+    opts[0].semantic.reshape(-1)[:20] = CATEGORY_INDEX["sink"]
+    opts[0].hole_fraction = 0.98
+    _paint(opts[1], "sink", 0.1)
+    sc = OfflinePlanner().score(opts, [], _goal("toilet"))
+    assert sc["info"][0]["seen"][0][1] == pytest.approx(1.0)  # share among the known pixels
+    with FakeVLMServer() as srv:
+        _vlm(srv).choose(opts, [], _goal("toilet"), step=0)
+        assert "magenta areas" in srv.requests[-1].texts()[-1]

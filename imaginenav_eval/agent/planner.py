@@ -190,10 +190,12 @@ class OfflinePlanner(Planner):
 
         if sem is None:
             return 0.0, 0.0, 0.0, []
-        s = np.asarray(sem)
-        counts = np.bincount(s.reshape(-1).clip(0, len(CATEGORIES) - 1).astype(np.int64), minlength=len(CATEGORIES))
-        total = max(int(s.size), 1)
-        share = counts / total
+        s = np.asarray(sem).reshape(-1)
+        s = s[(s >= 0) & (s < len(CATEGORIES))]  # holes of a warped view (-1) are unknown, not background
+        if s.size == 0:
+            return 0.0, 0.0, 0.0, []
+        counts = np.bincount(s.astype(np.int64), minlength=len(CATEGORIES))
+        share = counts / s.size
         t_share = float(share[goal.category_index]) if 0 < goal.category_index < len(share) else 0.0
         target = (1.0 + min(1.0, t_share / 0.05)) if t_share >= self.min_target_share and t_share > 0 else 0.0
         keep = 1.0
@@ -462,7 +464,8 @@ class VLMPlanner(Planner):
                  jpeg_quality: int = 90, detail: str | None = None, temperature: float | None = 0.0,
                  max_tokens: int | None = 400, price_prompt_per_mtok: float | None = None,
                  price_completion_per_mtok: float | None = None, extra_body: dict | None = None,
-                 dump_dir: str | None = None, seed: int = 0, sleep=time.sleep):
+                 dump_dir: str | None = None, seed: int = 0, rate_limit: float | None = None, rate_limiter=None,
+                 prompt_file: str | None = None, sleep=time.sleep):
         super().__init__(seed)
         from imaginenav_eval.agent.vlm import ChatClient
 
@@ -470,7 +473,11 @@ class VLMPlanner(Planner):
                                  timeout_s=timeout_s, retries=retries, backoff_s=backoff_s,
                                  max_backoff_s=max_backoff_s, max_retry_after_s=max_retry_after_s,
                                  max_requests=max_calls, temperature=temperature, max_tokens=max_tokens,
-                                 detail=detail, extra_body=extra_body, seed=seed, sleep=sleep)
+                                 detail=detail, extra_body=extra_body, seed=seed, rate_limit=rate_limit,
+                                 rate_limiter=rate_limiter, sleep=sleep)
+        if prompt is not None and prompt_file is not None and str(prompt) != str(prompt_file):
+            raise ValueError("prompt and prompt_file: give one of them (they are the same option)")
+        prompt = prompt if prompt is not None else prompt_file
         if images not in ("stitched", "separate"):
             raise ValueError(f"images: expected stitched or separate, got {images!r}")
         if single_image == "auto":
@@ -515,7 +522,8 @@ class VLMPlanner(Planner):
         self._offline = OfflinePlanner(seed=seed) if fallback == "offline" else None
         self.privileged = [PRIV_OFFLINE_PLANNER] if fallback == "offline" else []
         self._v = {"vlm_decisions": 0, "requests": 0, "retries": 0, "reasks": 0, "repaired": 0,
-                   "budget_exhausted": 0, "usage_missing": 0, "http_errors": 0, "wait_s": 0.0, "encode_s": 0.0}
+                   "budget_exhausted": 0, "usage_missing": 0, "http_errors": 0, "wait_s": 0.0, "rate_wait_s": 0.0,
+                   "encode_s": 0.0}
 
     # -- prompt and images
     def template(self, task: str) -> PromptTemplate:
@@ -560,6 +568,9 @@ class VLMPlanner(Planner):
         has_goal_img = goal.task == "insinav" and goal.image is not None
         labels = [f"Option {i + 1}" for i in range(n)]
         dirs = "; ".join(f"Option {i + 1} looks {_direction_words(o.index)}" for i, o in enumerate(options))
+        if any(o.hole_fraction > 0 for o in options):
+            dirs += (". Flat magenta areas in an imagined view are parts you have not seen yet: unknown, "
+                     "not objects")
         opt_tiles = [_label_tile(o.rgb, self.tile, labels[i]) for i, o in enumerate(options)]
         mem_tiles = [_label_tile(k.rgb, self.memory_tile, f"step {k.step} {tier(k)}") for k in mem]
         goal_tile = _label_tile(goal.image, self.tile, "GOAL") if has_goal_img else None
@@ -660,14 +671,13 @@ class VLMPlanner(Planner):
             except VLMConfigError:
                 raise
             except VLMBudgetExceeded as exc:
+                if getattr(exc, "result", None) is not None:
+                    self._add_result(rec, exc.result)
                 why, budget = str(exc), True
                 break
             except VLMError as exc:
-                r = getattr(exc, "result", None)
-                if r is not None:
-                    self._add_result(rec, r)
-                else:
-                    rec["requests"] += 1
+                if getattr(exc, "result", None) is not None:
+                    self._add_result(rec, exc.result)
                 self._v["http_errors"] += 1
                 why = str(exc)
                 rec["errors"].append(why)
@@ -722,6 +732,7 @@ class VLMPlanner(Planner):
         self._v["requests"] += res.requests
         self._v["retries"] += res.retries
         self._v["wait_s"] += float(sum(res.waits_s))
+        self._v["rate_wait_s"] += res.rate_wait_s
 
     def _dump(self, arrays, step: int) -> None:
         import cv2

@@ -36,6 +36,7 @@ import math
 import os
 import re
 import socket
+import threading
 import time
 import urllib.error
 import urllib.parse
@@ -99,6 +100,40 @@ def json_constraint(server: str, schema: dict, *, native_ollama: bool = False) -
                                 "json_schema": {"name": "planner_choice", "schema": schema, "strict": True}}}
 
 
+class RateLimiter:
+    """At most ``rate`` requests per second across the threads of a process (token spacing)."""
+
+    def __init__(self, rate: float):
+        if not (isinstance(rate, (int, float)) and math.isfinite(rate) and rate > 0):
+            raise ValueError(f"rate_limit: expected a positive number of requests per second, got {rate!r}")
+        self.interval = 1.0 / float(rate)
+        self._next = 0.0
+        self._lock = threading.Lock()
+
+    def acquire(self) -> float:
+        """Block until the next slot; the seconds waited."""
+        with self._lock:
+            now = time.monotonic()
+            slot = max(now, self._next)
+            self._next = slot + self.interval
+        wait = slot - now
+        if wait > 0:
+            time.sleep(wait)
+        return wait
+
+
+_SHARED_LIMITERS: dict[float, RateLimiter] = {}
+_SHARED_LOCK = threading.Lock()
+
+
+def shared_rate_limiter(rate: float) -> RateLimiter:
+    """The process-wide limiter for ``rate`` (every client of one process with that rate shares it)."""
+    with _SHARED_LOCK:
+        if rate not in _SHARED_LIMITERS:
+            _SHARED_LIMITERS[rate] = RateLimiter(rate)
+        return _SHARED_LIMITERS[rate]
+
+
 def data_url(image_bytes: bytes, mime: str) -> str:
     return f"data:{mime};base64,{base64.b64encode(image_bytes).decode('ascii')}"
 
@@ -122,6 +157,7 @@ class ChatResult:
     retries: int = 0
     waits_s: list = dataclasses.field(default_factory=list)
     json_downgraded: bool = False
+    rate_wait_s: float = 0.0  # time spent waiting for the rate limiter
     errors: list = dataclasses.field(default_factory=list)  # one line per failed attempt
 
 
@@ -155,7 +191,8 @@ class ChatClient:
                  json_mode: str = "auto", timeout_s: float = 60.0, retries: int = 4, backoff_s: float = 1.0,
                  max_backoff_s: float = 30.0, max_retry_after_s: float = 120.0, max_requests: int | None = None,
                  temperature: float | None = 0.0, max_tokens: int | None = 400, detail: str | None = None,
-                 extra_body: dict | None = None, seed: int = 0, sleep=time.sleep):
+                 extra_body: dict | None = None, seed: int = 0, rate_limit: float | None = None,
+                 rate_limiter=None, sleep=time.sleep):
         if not isinstance(base_url, str) or not re.match(r"^https?://[^/\s]+", base_url):
             raise ValueError(f"base_url: expected http(s)://host[:port][/path], got {base_url!r}")
         if server not in ("auto",) + SERVERS:
@@ -190,6 +227,11 @@ class ChatClient:
         self.extra_body = dict(extra_body or {})
         self.seed = seed
         self._sleep = sleep
+        if rate_limiter is not None and not callable(getattr(rate_limiter, "acquire", None)):
+            raise ValueError("rate_limiter: expected an object with an acquire() method")
+        self.rate_limit = rate_limit
+        self.limiter = rate_limiter if rate_limiter is not None else (
+            shared_rate_limiter(float(rate_limit)) if rate_limit is not None else None)
         self.requests_sent = 0
         self.json_downgraded = False  # auto mode: the server refused the constraint once; now prompt-only
         host = (urllib.parse.urlsplit(self.base_url).hostname or "").lower()
@@ -212,7 +254,7 @@ class ChatClient:
                 "protocol": "ollama-native" if self.native_ollama else "openai-chat",
                 "api_key_env": self.api_key_env, "json_mode": self.json_mode,
                 "timeout_s": self.timeout_s, "retries": self.retries, "max_requests": self.max_requests,
-                "temperature": self.temperature, "max_tokens": self.max_tokens}
+                "temperature": self.temperature, "max_tokens": self.max_tokens, "rate_limit": self.rate_limit}
 
     def _messages(self, messages: list[dict]) -> list[dict]:
         out = []
@@ -305,15 +347,26 @@ class ChatClient:
         return min(self.max_backoff_s, self.backoff_s * (2.0 ** attempt))
 
     def chat(self, messages: list[dict], schema: dict | None = None) -> ChatResult:
-        """Send one chat request (with retries); the answer text and usage, or :class:`VLMError`."""
+        """Send one chat request (with retries); the answer text and usage, or :class:`VLMError`
+        whose ``result`` attribute holds the :class:`ChatResult` so far (requests, errors, waits)."""
         t0 = time.perf_counter()
         res = ChatResult(text="")
+        try:
+            return self._chat(messages, schema, res, t0)
+        except VLMError as exc:
+            res.latency_s = time.perf_counter() - t0
+            exc.result = res  # type: ignore[attr-defined]
+            raise
+
+    def _chat(self, messages, schema, res: ChatResult, t0: float) -> ChatResult:
         attempt = 0
         while True:
             constrain = schema is not None and self.json_mode != "none" and not self.json_downgraded
             if self.max_requests is not None and self.requests_sent >= self.max_requests:
                 res.latency_s = time.perf_counter() - t0
                 raise VLMBudgetExceeded(f"request budget spent ({self.max_requests} requests)")
+            if self.limiter is not None:
+                res.rate_wait_s += float(self.limiter.acquire() or 0.0)
             body = json.dumps(self.build_body(messages, schema, constrain=constrain)).encode("utf-8")
             req = urllib.request.Request(self.endpoint, data=body, headers=self._headers(), method="POST")
             self.requests_sent += 1
@@ -361,10 +414,8 @@ class ChatClient:
             # a retryable failure
             if attempt >= self.retries:
                 res.latency_s = time.perf_counter() - t0
-                err = VLMError(f"{self.endpoint}: gave up after {res.requests} requests; last: {res.errors[-1]}",
+                raise VLMError(f"{self.endpoint}: gave up after {res.requests} requests; last: {res.errors[-1]}",
                                retryable=True)
-                err.result = res  # type: ignore[attr-defined]
-                raise err
             wait = self._backoff(attempt)
             if retry_after is not None:
                 wait = max(wait, min(retry_after, self.max_retry_after_s))
