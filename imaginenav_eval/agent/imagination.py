@@ -1,0 +1,216 @@
+"""Imagination: one candidate waypoint per panorama view (the paper's Where2Imagine step).
+
+Kinds (the paper's ablation rows):
+
+* ``where2imagine`` — a Where2Imagine model predicts ``(dx right, dy forward, dtheta left)`` in
+  each view's frame, all 6 views in one batch (``predictor.predict(rgb (6, H, W, 3) uint8) ->
+  (6, 3)``, e.g. :class:`imaginenav_train.inference.Where2ImaginePredictor`); the prediction is
+  composed with view ``i``'s heading (agent yaw + 60° * i) into an odometry-frame pose.
+* ``uniform`` — ``distance`` metres (2.0) straight along each view's heading (no Where2Imagine).
+* ``none`` — no imagination: the current views themselves are the options (their rgb / depth /
+  semantic / instance are copied from the panorama, so an NVS leaves them as they are), with the
+  waypoint ``distance`` metres ahead of each view.
+
+Every waypoint then goes through the same **depth pull-back**, which uses only what the agent
+itself perceived (its panorama's depth; never the simulator's navigation grid):
+
+1. **Which pixels.** Every pixel of the 6 panorama depth images (z-depth ``z`` in metres, pinhole
+   from :class:`Intrinsics`, view ``v`` turned left by 60° * v) is unprojected: lateral
+   ``x = (col + 0.5 - cx) / fx * z``, height above the floor ``camera_height - (row + 0.5 - cy) /
+   fy * z``, horizontal range along its own ray ``hypot(x, z)`` (the z-depth converted to range).
+   Floor-height rows are excluded: a point below ``floor_clearance`` (0.1 m) is floor, one above
+   ``max_obstacle_height`` (1.5 m) passes over the agent (ceiling, lintels); neither blocks it.
+   A pixel reading the far clip (5.0 m) means "nothing within 5 m along this ray": it is no
+   obstacle (so a direction where only far-clip pixels lie keeps its waypoint, even beyond 5 m).
+   A pixel reading the near clip (0.5 m) is an obstacle at 0.5 m (the true surface may be nearer:
+   the sensor cannot tell).
+2. **Which of them are in the way.** The agent is a disc of radius ``margin`` (its radius, 0.18 m)
+   moving along the waypoint's bearing. The pixels that measure free space along that ray are
+   those whose floor-plane point lies within ``margin`` of the ray ahead of the agent: in the view
+   facing the bearing, the column band around the column the bearing projects to
+   (``cx + fx * tan(alpha)``) that is ``atan(margin / range)`` wide on each side at each range — so
+   wide near the agent (and reaching into the neighbouring views) and a few columns far away.
+3. **The free distance** ``s`` is how far the disc's centre moves along the ray before its rim
+   touches the first such point: ``min(along - sqrt(margin**2 - perp**2))`` (``along`` / ``perp``
+   the point's coordinates along / across the ray; ``inf`` when none is in the way). A waypoint
+   farther than ``s`` is moved back along its own ray to ``s``: its centre stops with the agent's
+   rim ``margin`` in front of the obstacle. The heading ``dtheta`` is kept; ``Option.raw_rel`` keeps
+   the prediction, ``Option.rel`` / ``Option.pose`` the result, ``Option.pulled_back`` whether it
+   moved.
+
+Known limits (measured on grid-val starts against the simulator's inflated grid, which the agent
+never reads): the free distance is accurate to a grid cell (median 3 cm over); it is too long
+where the obstacle lies in the camera's blind zone (below the lower image edge within ~1 m, which
+the other views do not see either) or nearer than the 0.5 m near clip.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from imaginenav_data.poses import compose_pose, wrap_angle
+from imaginenav_eval.agent.types import N_VIEWS, VIEW_STEP, Intrinsics, Option, view_pose
+
+KINDS = ("where2imagine", "uniform", "none")
+AGENT_RADIUS = 0.18
+
+
+# ----------------------------------------------------------------------------- the pull-back
+
+
+def obstacle_points(pano_depth: np.ndarray, intr: Intrinsics, floor_clearance: float = 0.1,
+                    max_obstacle_height: float = 1.5) -> np.ndarray:
+    """The obstacle points the panorama's depth measured, ``(N, 2)`` float32 ``(x right, y forward)``
+    metres in the agent's frame (see the module docstring for which pixels count)."""
+    d = np.asarray(pano_depth, np.float32)
+    if d.ndim != 3 or d.shape[0] != N_VIEWS:
+        raise ValueError(f"panorama depth must be ({N_VIEWS}, H, W), got shape {d.shape}")
+    _, h, w = d.shape
+    lo, hi = intr.depth_range
+    cols = (np.arange(w, dtype=np.float32) + 0.5 - intr.cx) / intr.fx  # x / z per column
+    rows = (np.arange(h, dtype=np.float32) + 0.5 - intr.cy) / intr.fy  # (down) / z per row
+    height = intr.camera_height - rows[None, :, None] * d
+    far = d >= hi - 1e-4  # the far clip: "at least that far", nothing within range
+    keep = np.isfinite(d) & (d > 0) & ~far & (height >= floor_clearance) & (height <= max_obstacle_height)
+    v, r, c = np.nonzero(keep)
+    z = d[v, r, c]
+    xc = cols[c] * z
+    a = (VIEW_STEP * v).astype(np.float32)  # view v is turned left by 60 deg * v
+    ca, sa = np.cos(a), np.sin(a)
+    # view forward = (-sin a, cos a), view right = (cos a, sin a) in the agent frame (x right, y forward)
+    return np.stack([-sa * z + ca * xc, ca * z + sa * xc], 1)
+
+
+def free_distance(points: np.ndarray, bearing: float, margin: float = AGENT_RADIUS) -> float:
+    """How far (metres) a disc of radius ``margin`` centred on the agent can move along the ray at
+    ``bearing`` (radians, + left of the agent's heading) before it touches one of ``points``
+    (from :func:`obstacle_points`); ``inf`` when none lies in its way."""
+    if len(points) == 0:
+        return math.inf
+    ux, uy = -math.sin(bearing), math.cos(bearing)
+    along = points[:, 0] * ux + points[:, 1] * uy
+    perp = np.abs(points[:, 0] * uy - points[:, 1] * ux)
+    hit = (perp < margin) & (along > 0)
+    if not hit.any():
+        return math.inf
+    touch = along[hit] - np.sqrt(margin * margin - perp[hit] ** 2)
+    return float(max(0.0, touch.min()))
+
+
+def pull_back(rel_view, view_index: int, points: np.ndarray, margin: float = AGENT_RADIUS) -> tuple[np.ndarray, bool]:
+    """Pull a waypoint ``rel_view = (dx, dy, dtheta)`` given in view ``view_index``'s frame back
+    to where the agent's disc first touches an obstacle point on the way (``points`` from
+    :func:`obstacle_points`). Returns ``(rel, moved)``; the heading ``dtheta`` is kept."""
+    r = np.asarray(rel_view, np.float64).copy()
+    d = math.hypot(r[0], r[1])
+    if d < 1e-9:
+        return r, False
+    bearing = VIEW_STEP * view_index + math.atan2(-r[0], r[1])  # left of the agent's heading
+    allowed = free_distance(points, bearing, margin)
+    if d <= allowed:
+        return r, False
+    k = allowed / d
+    r[0] *= k
+    r[1] *= k
+    return r, True
+
+
+# ----------------------------------------------------------------------------- imaginations
+
+
+class Imagination:
+    """Base: turns per-view ``rel`` proposals into pulled-back odometry-frame options."""
+
+    name = "imagination"
+    privileged: list[str] = []
+
+    def __init__(self, margin: float = AGENT_RADIUS, floor_clearance: float = 0.1,
+                 max_obstacle_height: float = 1.5):
+        if not margin >= 0:
+            raise ValueError(f"margin must be >= 0, got {margin}")
+        self.margin = float(margin)
+        self.floor_clearance = float(floor_clearance)
+        self.max_obstacle_height = float(max_obstacle_height)
+        self.privileged = []
+
+    def raw_proposals(self, pano: dict, intr: Intrinsics) -> np.ndarray:
+        raise NotImplementedError
+
+    def propose(self, pano: dict, agent_pose, intr: Intrinsics) -> list[Option]:
+        """Six options (one per panorama view), poses in the odometry frame."""
+        depth = np.asarray(pano["depth"])
+        if depth.shape[0] != N_VIEWS:
+            raise ValueError(f"panorama depth must have {N_VIEWS} views, got shape {depth.shape}")
+        raw = np.asarray(self.raw_proposals(pano, intr), np.float64)
+        if raw.shape != (N_VIEWS, 3) or not np.isfinite(raw).all():
+            raise ValueError(f"{self.name}: proposals must be {N_VIEWS} finite (dx, dy, dtheta) rows, "
+                             f"got shape {raw.shape}")
+        points = obstacle_points(depth, intr, self.floor_clearance, self.max_obstacle_height)
+        options = []
+        for i in range(N_VIEWS):
+            rel, moved = pull_back(raw[i], i, points, margin=self.margin)
+            pose = compose_pose(view_pose(agent_pose, i), rel)
+            options.append(Option(index=i, rel=rel, pose=pose, raw_rel=raw[i].copy(), pulled_back=moved))
+        return options
+
+
+class Where2ImagineImagination(Imagination):
+    name = "where2imagine"
+
+    def __init__(self, predictor, **kw):
+        super().__init__(**kw)
+        if predictor is None or not callable(getattr(predictor, "predict", None)):
+            raise ValueError("imagination 'where2imagine' needs a predictor with .predict(rgb (6,H,W,3)) -> (6,3) "
+                             "(a Where2Imagine checkpoint)")
+        self.predictor = predictor
+
+    def raw_proposals(self, pano, intr):
+        rgb = np.asarray(pano["rgb"])
+        out = self.predictor.predict(rgb)  # one batch of 6
+        return np.asarray(out, np.float64)
+
+
+class UniformImagination(Imagination):
+    name = "uniform"
+
+    def __init__(self, distance: float = 2.0, **kw):
+        super().__init__(**kw)
+        if not (math.isfinite(distance) and distance > 0):
+            raise ValueError(f"distance must be a positive number of metres, got {distance}")
+        self.distance = float(distance)
+
+    def raw_proposals(self, pano, intr):
+        raw = np.zeros((N_VIEWS, 3))
+        raw[:, 1] = self.distance
+        return raw
+
+
+class NoImagination(UniformImagination):
+    """The current views are the options (their images are the panorama's), waypoints ahead."""
+
+    name = "none"
+
+    def propose(self, pano, agent_pose, intr):
+        options = super().propose(pano, agent_pose, intr)
+        for o in options:
+            i = o.index
+            o.rgb = np.asarray(pano["rgb"][i]).copy()
+            o.depth = np.asarray(pano["depth"][i]).copy()
+            for k in ("semantic", "instance"):
+                if k in pano:
+                    setattr(o, k, np.asarray(pano[k][i]).copy())
+            o.hole_fraction = 0.0
+        return options
+
+
+def make_imagination(kind: str, predictor=None, distance: float = 2.0, margin: float = AGENT_RADIUS) -> Imagination:
+    """``where2imagine`` (needs ``predictor``) | ``uniform`` | ``none``."""
+    if kind == "where2imagine":
+        return Where2ImagineImagination(predictor, margin=margin)
+    if kind == "uniform":
+        return UniformImagination(distance, margin=margin)
+    if kind == "none":
+        return NoImagination(distance, margin=margin)
+    raise ValueError(f"unknown imagination {kind!r}; choose from {KINDS}")
