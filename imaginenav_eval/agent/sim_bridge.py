@@ -46,13 +46,25 @@ class SimSensors:
 class SimPrivileged:
     """Privileged access for oracle components; every caller names its use in ``privileged``."""
 
+    # how strongly the snapped target prefers cells the agent reaches sooner (per metre of path)
+    SNAP_PATH_WEIGHT = 0.25
+    # the oracle gives up (status "stuck") after this many actions without getting closer
+    STUCK_ACTIONS = 16
+
     def __init__(self, env):
         self.env = env
         self._follower = None
-        self._follower_goal = None
+        self._follower_key = None
+        self.status = "idle"  # idle | moving | reached | unreachable | stuck
+        self.target_odom: np.ndarray | None = None  # where the oracle is really driving (snapped)
+        self._best = math.inf
+        self._since_best = 0
 
     def to_floor(self, pose_odom) -> np.ndarray:
         return odom_to_floor(self.env.start_pose, pose_odom)
+
+    def to_odom(self, pose_floor) -> np.ndarray:
+        return floor_to_odom(self.env.start_pose, pose_floor)
 
     def render_odom(self, pose) -> dict:
         p = np.asarray(pose, np.float64)
@@ -64,21 +76,75 @@ class SimPrivileged:
         fp[1] = min(max(fp[1], y0), y1)
         return self.env.render_at(fp, 0.0, outputs=("rgb", "depth", "semantic", "instance"))
 
+    def snap_target(self, goal_floor_xy) -> tuple[int, int] | None:
+        """The navigable cell the oracle drives to for a floor-frame point (None: none reachable).
+
+        A navigable point is kept as it is. A point inside furniture or a wall (or behind one) goes
+        to the reachable cell minimising ``distance to the point + SNAP_PATH_WEIGHT * path length
+        from the agent``: plain nearest-cell snapping can pick the far side of a wall, which is
+        10 m of corridors away although a cell on the agent's side is 0.3 m from the point.
+        """
+        grid = self.env.house.navgrid
+        gx, gy = float(goal_floor_xy[0]), float(goal_floor_xy[1])
+        ax, ay = float(self.env.pose[0]), float(self.env.pose[1])
+        r, c = grid.to_cell(ax, ay)
+        if not (grid.in_bounds(r, c) and grid.navigable[r, c]):
+            r, c = grid.nearest_navigable(int(r), int(c), max_radius=6)
+            if r is None:
+                return None
+        from_agent = grid._point_field(int(r), int(c))  # cached per cell
+        gr, gc = grid.to_cell(gx, gy)
+        if grid.in_bounds(gr, gc) and np.isfinite(from_agent[gr, gc]):
+            return int(gr), int(gc)
+        h, w = grid.shape
+        xs = grid.origin[0] + (np.arange(w) + 0.5) * grid.resolution
+        ys = grid.origin[1] + (np.arange(h) + 0.5) * grid.resolution
+        cost = np.hypot(xs[None, :] - gx, ys[:, None] - gy) + self.SNAP_PATH_WEIGHT * from_agent
+        k = int(np.argmin(cost))
+        if not np.isfinite(cost.flat[k]):
+            return None
+        return divmod(k, w)
+
     def shortest_path_action(self, goal_xy, stop_distance: float = 0.25) -> int | None:
         """Next oracle action towards an odometry-frame point; None once within ``stop_distance``
-        or when the point is unreachable (it is snapped to the nearest navigable cell first)."""
+        (geodesic) of it, when it is unreachable, or when the follower stops making progress.
+        ``status`` says which (reached / unreachable / stuck) and ``target_odom`` where it drove.
+
+        Points off the navigable set are snapped with :meth:`snap_target`.
+        """
         from imaginenav_eval.sim.shortest_path import ShortestPathFollower
 
         g = np.asarray(goal_xy, np.float64)[:2]
         fg = self.to_floor(np.array([g[0], g[1], 0.0]))[:2]
-        key = (round(float(fg[0]), 3), round(float(fg[1]), 3))
-        if self._follower is None or self._follower_goal != key:
-            grid = self.env.house.navgrid
-            self._follower = ShortestPathFollower(grid, grid.point_field(float(fg[0]), float(fg[1])),
-                                                  stop_distance=stop_distance)
-            self._follower_goal = key
-        here = self.env.house.navgrid.lookup(self._follower.field, self.env.pose[0], self.env.pose[1])
-        if not np.isfinite(here):
+        grid = self.env.house.navgrid
+        key = (id(self.env.house), tuple(np.round(self.env.start_pose, 4)), round(float(g[0]), 3),
+               round(float(g[1]), 3), float(stop_distance))
+        if self._follower_key != key:
+            self._follower_key = key
+            self._best, self._since_best = math.inf, 0
+            cell = self.snap_target(fg)
+            if cell is None:
+                self._follower, self.target_odom, self.status = None, None, "unreachable"
+                return None
+            tx, ty = grid.cell_center(*cell)
+            self.target_odom = self.to_odom(np.array([float(tx), float(ty), 0.0]))[:2]
+            self._follower = ShortestPathFollower(grid, grid._point_field(*cell), stop_distance=stop_distance)
+            self.status = "moving"
+        if self._follower is None or self.status in ("unreachable", "stuck"):
             return None
+        here = grid.lookup(self._follower.field, self.env.pose[0], self.env.pose[1])
+        if not np.isfinite(here):
+            self.status = "unreachable"
+            return None
+        if here < self._best - 1e-3:
+            self._best, self._since_best = here, 0
+        else:
+            self._since_best += 1
+            if self._since_best > self.STUCK_ACTIONS:
+                self.status = "stuck"
+                return None
         a = self._follower.next_action(self.env.pose)
-        return None if a == 0 else a  # STOP from the follower means: reached
+        if a == 0:  # STOP from the follower means: reached
+            self.status = "reached"
+            return None
+        return a
