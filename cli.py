@@ -61,6 +61,11 @@ bench_app.command("train")(train_commands.bench_train)
 # --- agent and memory (imaginenav_eval/agent/commands.py) ---
 
 # --- evaluation (imaginenav_eval/eval_commands.py) ---
+from imaginenav_eval import eval_commands as _evaluation  # noqa: E402
+
+eval_app.callback(invoke_without_command=True)(_evaluation.eval_run)  # `imaginenav eval --split ... --out RUN`
+eval_app.command("compare")(_evaluation.eval_compare)
+eval_app.command("merge")(_evaluation.eval_merge)
 
 
 def main() -> None:

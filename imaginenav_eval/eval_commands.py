@@ -1,0 +1,194 @@
+"""CLI of the evaluation: ``imaginenav eval`` (run), ``eval compare``, ``eval merge``, ``bench eval``.
+
+Module-level imports stay light (typer and the standard library) so ``imaginenav --help`` is fast.
+The component defaults below are :class:`imaginenav_eval.agent.types.AgentSpec`'s (a test checks).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+_PROGRESS = typer.Option("--progress/--no-progress", help="Progress bar (default: when stderr is a terminal).",
+                         show_default=False)
+
+
+def _progress(flag: Optional[bool]) -> bool:
+    return sys.stderr.isatty() if flag is None else flag
+
+
+def eval_run(
+    ctx: typer.Context,
+    out: Annotated[Optional[Path], typer.Option("--out", help="Run folder (resumed when it holds this run).")] = None,
+    episodes: Annotated[Optional[Path], typer.Option("--episodes", help="Episode file (from `sim episodes`).")] = None,
+    split: Annotated[Optional[str], typer.Option("--split", help="Split name (grid-val, grid-test) or split JSON path.")] = None,
+    seeds: Annotated[Optional[str], typer.Option("--seeds", help="House seeds A..B (inclusive), A, or A,B,C: 10 ObjectNav + 5 InsINav episodes each.")] = None,
+    task: Annotated[str, typer.Option("--task", help="objectnav, insinav, or all.")] = "all",
+    per_scene: Annotated[Optional[int], typer.Option("--per-scene", help="--split/--seeds: episodes per house and task instead of the split's.")] = None,
+    limit: Annotated[Optional[int], typer.Option("--limit", help="Only N episodes, spread evenly over the list (houses and tasks).")] = None,
+    shard: Annotated[Optional[str], typer.Option("--shard", help="I/N: this job's share (every N-th episode from I, 0 <= I < N); join with `eval merge`.")] = None,
+    agent: Annotated[str, typer.Option("--agent", help="imaginenav, random, fbe, or oracle (privileged shortest path: an upper bound).")] = "imaginenav",
+    imagination: Annotated[str, typer.Option("--imagination", help="where2imagine, uniform, or none.")] = "where2imagine",
+    nvs: Annotated[str, typer.Option("--nvs", help="oracle (privileged), warp, none, or module:callable.")] = "warp",
+    memory: Annotated[str, typer.Option("--memory", help="none, full, uniform, global, or incremental.")] = "global",
+    memory_encoder: Annotated[str, typer.Option("--memory-encoder", help="w2i, stats, or a path to local DINOv2 weights.")] = "w2i",
+    planner: Annotated[str, typer.Option("--planner", help="offline (privileged semantics), vlm, or random.")] = "offline",
+    controller: Annotated[str, typer.Option("--controller", help="learned, geometric, or oracle (privileged).")] = "geometric",
+    detector: Annotated[str, typer.Option("--detector", help="auto, semantic (privileged), sift, or instance-oracle (privileged).")] = "auto",
+    w2i: Annotated[Optional[Path], typer.Option("--w2i", help="Where2Imagine checkpoint (run folder or .safetensors).")] = None,
+    pointnav: Annotated[Optional[Path], typer.Option("--pointnav", help="PointNav checkpoint (run folder or .safetensors).")] = None,
+    cycle_steps: Annotated[int, typer.Option("--cycle-steps", help="T-step rule: controller steps per sub-goal.")] = 11,
+    uniform_distance: Annotated[float, typer.Option("--uniform-distance", help="Metres ahead for --imagination uniform/none.")] = 2.0,
+    seed: Annotated[int, typer.Option("--seed", help="Agent seed (each episode is seeded from it and its ids).")] = 0,
+    vlm_url: Annotated[Optional[str], typer.Option("--vlm-url", help="vlm planner: OpenAI-compatible base URL, e.g. http://localhost:8000/v1.")] = None,
+    vlm_model: Annotated[Optional[str], typer.Option("--vlm-model", help="vlm planner: model name.")] = None,
+    vlm_api_key_env: Annotated[Optional[str], typer.Option("--vlm-api-key-env", help="vlm planner: environment variable holding the API key (never saved).")] = None,
+    vlm_images: Annotated[Optional[str], typer.Option("--vlm-images", help="vlm planner: stitched or separate.")] = None,
+    vlm_json: Annotated[Optional[str], typer.Option("--vlm-json", help="vlm planner: JSON enforcement auto, schema, or none.")] = None,
+    vlm_max_calls: Annotated[Optional[int], typer.Option("--vlm-max-calls", help="vlm planner: call budget for the run.")] = None,
+    vlm_timeout: Annotated[Optional[float], typer.Option("--vlm-timeout", help="vlm planner: seconds per request.")] = None,
+    vlm_prompt: Annotated[Optional[Path], typer.Option("--vlm-prompt", help="vlm planner: prompt template file.")] = None,
+    vlm_rate: Annotated[Optional[float], typer.Option("--vlm-rate", help="vlm planner: at most this many requests per second.")] = None,
+    concurrency: Annotated[int, typer.Option("--concurrency", help="Episodes in flight (threads) against a VLM server; with -j 1.")] = 1,
+    workers: Annotated[int, typer.Option("-j", "--workers", help="Worker processes (the results do not depend on it).")] = 1,
+    size: Annotated[int, typer.Option("--size", help="Image width and height.")] = 128,
+    max_steps: Annotated[int, typer.Option("--max-steps", help="Step limit per episode.")] = 500,
+    maps: Annotated[int, typer.Option("--maps", help="Top-down maps of the first N episodes.")] = 6,
+    video: Annotated[bool, typer.Option("--video", help="Also write mp4s (observations + imagined options) of the --maps episodes.")] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace the run folder instead of resuming it.")] = False,
+    progress: Annotated[Optional[bool], _PROGRESS] = None,
+) -> None:
+    """Evaluate an agent or baseline on an episode set (run with no subcommand).
+
+    Results go to RUN/results.jsonl as episodes finish (a rerun skips finished episodes; other options into the same folder are refused); RUN/summary.json and summary.md give SR, SPL, SoftSPL and DTG with 95 % bootstrap CIs, overall, per task and per category, and list the privileged information the agent used.
+    """
+    if ctx.invoked_subcommand is not None:
+        return
+    from imaginenav_data.errors import UserError, cli_errors
+
+    with cli_errors():
+        if out is None:
+            raise UserError("--out: give the run folder (imaginenav eval --split grid-val --out RUN ...)")
+        from imaginenav_eval.agent.types import AgentSpec
+        from imaginenav_eval.runner import (RunConfig, build_agent, limit_indices, parse_shard, run_eval,
+                                            select_episodes, shard_indices, validate_spec)
+
+        vlm = {k: v for k, v in (("base_url", vlm_url), ("model", vlm_model), ("api_key_env", vlm_api_key_env),
+                                 ("images", vlm_images), ("json_mode", vlm_json), ("max_calls", vlm_max_calls),
+                                 ("timeout_s", vlm_timeout),
+                                 ("prompt_file", str(vlm_prompt) if vlm_prompt else None),
+                                 ("rate_limit", vlm_rate)) if v is not None}
+        if vlm and planner != "vlm":
+            raise UserError(f"--vlm-*: options of the vlm planner, but --planner is {planner!r}")
+        if vlm_images is not None and vlm_images not in ("stitched", "separate"):
+            raise UserError(f"--vlm-images {vlm_images!r}: choose stitched or separate")
+        if vlm_json is not None and vlm_json not in ("auto", "schema", "none"):
+            raise UserError(f"--vlm-json {vlm_json!r}: choose auto, schema or none")
+        if vlm_rate is not None and not vlm_rate > 0:
+            raise UserError(f"--vlm-rate {vlm_rate}: must be a positive number of requests per second")
+        if vlm_max_calls is not None and vlm_max_calls < 0:
+            raise UserError(f"--vlm-max-calls {vlm_max_calls}: must be >= 0")
+        if vlm_prompt is not None and not vlm_prompt.is_file():
+            raise UserError(f"{vlm_prompt}: no such prompt template file")
+        if not 16 <= size <= 1024:
+            raise UserError(f"--size {size}: choose 16..1024 pixels")
+        if max_steps < 1:
+            raise UserError(f"--max-steps {max_steps}: must be at least 1")
+        if maps < 0:
+            raise UserError(f"--maps {maps}: must be >= 0")
+        spec = AgentSpec(agent=agent, imagination=imagination, nvs=nvs, memory=memory, memory_encoder=memory_encoder,
+                         planner=planner, controller=controller, detector=detector,
+                         w2i=str(w2i) if w2i else None, pointnav=str(pointnav) if pointnav else None,
+                         cycle_steps=cycle_steps, uniform_distance=uniform_distance, vlm=vlm, seed=seed)
+        validate_spec(spec)
+        sh = parse_shard(shard)
+        if limit is not None and limit < 1:
+            raise UserError(f"--limit {limit}: must be positive")
+        if workers < 1:
+            raise UserError(f"-j {workers}: must be at least 1")
+        eps, source = select_episodes(episodes, split, seeds, task, per_scene, progress=_progress(progress))
+        indices = shard_indices(limit_indices(len(eps), limit), sh)
+        if not indices:
+            raise UserError(f"--shard {shard}: gets no episodes of the {len(eps)} selected")
+        built = build_agent(spec)  # options the agent refuses fail here, before anything is written
+        cfg = RunConfig(spec=spec.to_json(), source=source, size=size, max_steps=max_steps, shard=sh)
+        res = run_eval(out, cfg, eps, indices, workers=workers, concurrency=concurrency, overwrite=overwrite,
+                       progress=_progress(progress), maps=maps, video=maps if video else 0, vlm_rate=vlm_rate,
+                       agent=built if workers == 1 and concurrency == 1 else None)
+        _report(res, out)
+        if res.interrupted:
+            raise SystemExit(130)
+        if res.errors:
+            raise SystemExit(1)
+
+
+def _report(res, out) -> None:
+    from imaginenav_eval.results import fmt_ci, privileged_line
+
+    s = res.summary
+    o = s["overall"]
+    line = (f"{res.finished}/{res.selected} episodes: SR {fmt_ci(o, 'success')}, SPL {fmt_ci(o, 'spl')}, "
+            f"SoftSPL {fmt_ci(o, 'soft_spl')}, DTG {fmt_ci(o, 'distance_to_goal', 2)} m") if res.finished else \
+        f"0/{res.selected} episodes finished"
+    typer.echo(line)
+    typer.echo(privileged_line(s["privileged"]))
+    if res.ran and res.wall_s > 0:
+        typer.echo(f"{res.ran} episodes run in {res.wall_s:.1f} s ({60 * res.ran / res.wall_s:.1f} episodes/min)")
+    missing = res.selected - res.finished
+    if missing:
+        why = []
+        if res.errors:
+            why.append(f"{res.errors} raised errors (see {out}/errors.jsonl)")
+        if res.interrupted:
+            why.append("interrupted")
+        print(f"imaginenav: {missing} of {res.selected} episodes not finished ({', '.join(why) or 'not run'}); "
+              "rerun the same command to continue", file=sys.stderr)
+    typer.echo(f"-> {out}/summary.md")
+
+
+def eval_compare(
+    runs: Annotated[list[Path], typer.Argument(help="Run folders (the first is the reference).")],
+    out: Annotated[Optional[Path], typer.Option("--out", help="Also write the table to this markdown file.")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing --out file.")] = False,
+) -> None:
+    """Put runs side by side with 95 % CIs; ≈ marks values whose CI overlaps the first run's."""
+    from imaginenav_data.errors import UserError, cli_errors
+
+    with cli_errors():
+        from imaginenav_eval.results import compare_markdown
+
+        if len(runs) < 2:
+            raise UserError("eval compare: give at least two run folders")
+        md = compare_markdown([str(r) for r in runs])
+        if out is not None:
+            from imaginenav_data.cards import atomic_output_file
+
+            with atomic_output_file(out, overwrite=overwrite) as tmp:
+                Path(tmp).write_text(md)
+        typer.echo(md, nl=False)
+
+
+def eval_merge(
+    shards: Annotated[list[Path], typer.Argument(help="The shard run folders (--shard i/n for every i).")],
+    out: Annotated[Path, typer.Option("--out", help="Merged run folder.")],
+    maps: Annotated[int, typer.Option("--maps", help="Top-down maps of the first N episodes.")] = 6,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output folder.")] = False,
+) -> None:
+    """Join the shards of a run into one run folder with the unsharded run's summary."""
+    from imaginenav_data.errors import cli_errors
+
+    with cli_errors():
+        from imaginenav_eval.results import fmt_ci, merge_runs, privileged_line
+
+        s = merge_runs([str(d) for d in shards], out, overwrite=overwrite, maps=maps)
+        ep = s["episodes"]
+        typer.echo(f"{len(shards)} shards, {ep['finished']}/{ep['selected']} episodes: "
+                   f"SR {fmt_ci(s['overall'], 'success')}, SPL {fmt_ci(s['overall'], 'spl')}")
+        typer.echo(privileged_line(s["privileged"]))
+        if not s["complete"]:
+            print(f"imaginenav: {ep['missing']} episodes not finished in the shards; rerun those shards, then merge "
+                  "again", file=sys.stderr)
+        typer.echo(f"-> {out}/summary.md")

@@ -1,0 +1,269 @@
+"""Run summaries with bootstrap CIs, side-by-side comparison of runs, and merging shards.
+
+Summaries are computed from the finished episodes ordered by their index in the full episode list,
+with a fixed bootstrap seed, so they do not depend on ``-j``, resuming or sharding: a merged set of
+shards gives exactly the summary of the unsharded run.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from imaginenav_data.errors import UserError
+
+METRICS = ("success", "spl", "soft_spl", "distance_to_goal", "steps", "collisions")
+HEADLINE = (("SR", "success"), ("SPL", "spl"), ("SoftSPL", "soft_spl"), ("DTG", "distance_to_goal"))
+N_BOOT = 2000
+BOOT_SEED = 0
+
+
+def _agg(records: list[dict]) -> dict:
+    from imaginenav_eval.sim.metrics import aggregate
+
+    rows = [{k: (math.inf if r.get(k) is None else r[k]) for k in METRICS} for r in records]
+    return aggregate(rows, keys=METRICS, n_boot=N_BOOT, seed=BOOT_SEED)
+
+
+def _mean(records, key) -> float | None:
+    vals = [float(r.get(key) or 0) for r in records]
+    return round(sum(vals) / len(vals), 4) if vals else None
+
+
+def summarize(records: list[dict], *, spec: dict, total: int, errors: int = 0, interrupted: bool = False) -> dict:
+    """The run's summary: SR/SPL/SoftSPL/DTG (+ steps, collisions) with 95 % CIs, overall, per task and
+    per category, the agent's components, and the privileged list. Deterministic in ``records``."""
+    records = sorted(records, key=lambda r: r["index"])
+    priv = sorted({p for r in records for p in (r.get("privileged") or [])})
+    per_task, per_cat = {}, {}
+    for t in sorted({r["task"] for r in records}):
+        sub = [r for r in records if r["task"] == t]
+        per_task[t] = _agg(sub)
+        for c in sorted({r["category"] for r in sub}):
+            per_cat[f"{t}/{c}"] = _agg([r for r in sub if r["category"] == c])
+    comps = [r.get("components") for r in records if r.get("components")]
+    extras = {
+        "planning_cycles_mean": _mean(records, "planning_cycles"),
+        "keyframes_mean": _mean(records, "keyframes"),
+        "planner_calls_mean": _mean(records, "planner_calls"),
+        "planner_calls_total": int(sum(float(r.get("planner_calls") or 0) for r in records)),
+        "planner_latency_s_mean": _mean(records, "planner_latency_s"),
+        "planner_fallbacks_total": int(sum(float(r.get("planner_fallbacks") or 0) for r in records)),
+        "prompt_tokens_total": int(sum(float(r.get("prompt_tokens") or 0) for r in records)),
+        "completion_tokens_total": int(sum(float(r.get("completion_tokens") or 0) for r in records)),
+        "path_length_mean": _mean(records, "path_length"),
+        "called_stop_rate": _mean(records, "called_stop"),
+    }
+    finished = len(records)
+    return {
+        "agent": spec.get("agent"),
+        "spec": spec,
+        "privileged": priv,
+        "components": comps[0] if comps else None,
+        "episodes": {"selected": total, "finished": finished, "errors": errors, "missing": total - finished},
+        "complete": finished == total,
+        "interrupted": bool(interrupted),
+        "overall": _agg(records),
+        "per_task": per_task,
+        "per_category": per_cat,
+        "extras": extras,
+        "episode_keys_sha256": _keys_digest(records),
+    }
+
+
+def _keys_digest(records) -> str:
+    import hashlib
+
+    keys = "\n".join(f"{r['scene_id']}::{r['episode_id']}" for r in records)
+    return hashlib.sha256(keys.encode()).hexdigest()
+
+
+def fmt_ci(m: dict | None, key: str, digits: int = 3) -> str:
+    if not m or key not in m:
+        return "–"
+    v = m[key]
+    if v["mean"] is None or not math.isfinite(v["mean"]):
+        return "–"
+    return f"{v['mean']:.{digits}f} [{v['ci_low']:.{digits}f}, {v['ci_high']:.{digits}f}]"
+
+
+def privileged_line(priv: list[str]) -> str:
+    return "privileged: " + ("; ".join(priv) if priv else "none")
+
+
+def summary_markdown(summary: dict, title: str = "") -> str:
+    """summary.md: the headline table (overall, per task, per category) with 95 % CIs."""
+    ep = summary["episodes"]
+    lines = []
+    if title:
+        lines += [f"# {title}", ""]
+    spec = summary["spec"]
+    lines.append(f"agent `{spec.get('agent')}`" + (_components_text(spec) if spec.get("agent") == "imaginenav" else ""))
+    lines.append("")
+    lines.append(privileged_line(summary["privileged"]))
+    lines.append("")
+    state = "complete" if summary["complete"] else (
+        f"INCOMPLETE: {ep['missing']} of {ep['selected']} episodes not finished"
+        + (f" ({ep['errors']} raised errors, see errors.jsonl)" if ep["errors"] else "")
+        + (" — interrupted" if summary.get("interrupted") else "") + "; rerun the same command to continue")
+    lines.append(f"{ep['finished']} of {ep['selected']} episodes — {state}")
+    lines.append("")
+    lines.append(f"| set ({privileged_line(summary['privileged'])}) | episodes | SR | SPL | SoftSPL | DTG (m) |")
+    lines.append("| --- | ---: | --- | --- | --- | --- |")
+
+    def row(name, m):
+        cells = [fmt_ci(m, k, 2 if k == "distance_to_goal" else 3) for _, k in HEADLINE]
+        lines.append(f"| {name} | {m.get('episodes', 0)} | " + " | ".join(cells) + " |")
+
+    row("all", summary["overall"])
+    for t, m in summary["per_task"].items():
+        row(t, m)
+    for c, m in summary["per_category"].items():
+        row(c, m)
+    lines.append("")
+    lines.append("95 % percentile-bootstrap confidence intervals (2,000 resamples, seed 0). "
+                 "DTG: geodesic distance to the goal at the end (m).")
+    ex = summary["extras"]
+    lines.append("")
+    lines.append(f"planning cycles/episode {ex['planning_cycles_mean']}, keyframes/episode {ex['keyframes_mean']}, "
+                 f"planner calls/episode {ex['planner_calls_mean']} (total {ex['planner_calls_total']}, "
+                 f"fallbacks {ex['planner_fallbacks_total']}), tokens {ex['prompt_tokens_total']} prompt + "
+                 f"{ex['completion_tokens_total']} completion")
+    return "\n".join(lines) + "\n"
+
+
+def _components_text(spec: dict) -> str:
+    keys = ("imagination", "nvs", "memory", "planner", "controller", "detector")
+    return " (" + ", ".join(f"{k} {spec.get(k)}" for k in keys) + f", T={spec.get('cycle_steps')})"
+
+
+# ====================================================================== compare
+
+
+def load_summary(run) -> dict:
+    p = Path(run)
+    f = p / "summary.json" if p.is_dir() else p
+    if not f.exists():
+        raise UserError(f"{run}: no summary.json (not an eval run folder, or the run never started)")
+    try:
+        return json.loads(f.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise UserError(f"{f}: unreadable summary ({exc})") from None
+
+
+def overlaps(a: dict, b: dict) -> bool:
+    return not (a["ci_high"] < b["ci_low"] or b["ci_high"] < a["ci_low"])
+
+
+def compare_markdown(runs: list, names: list[str] | None = None) -> str:
+    """Runs side by side: each cell ``mean [lo, hi]``; a ``≈`` marks a value whose CI overlaps the
+    first run's (the difference is not significant at 95 %); ``▲``/``▼`` marks one that does not."""
+    sums = [load_summary(r) for r in runs]
+    names = names or [Path(r).name or str(r) for r in runs]
+    lines = ["| metric | set | " + " | ".join(names) + " |", "| --- | --- |" + " --- |" * len(names)]
+    sets = ["all"] + sorted({t for s in sums for t in s["per_task"]})
+    for label, key in HEADLINE:
+        for st in sets:
+            ms = [s["overall"] if st == "all" else s["per_task"].get(st) for s in sums]
+            if all(m is None or key not in m for m in ms):
+                continue
+            cells = []
+            base = ms[0][key] if ms[0] and key in ms[0] else None
+            for j, m in enumerate(ms):
+                txt = fmt_ci(m, key, 2 if key == "distance_to_goal" else 3)
+                if j > 0 and base is not None and m and key in m:
+                    if overlaps(base, m[key]):
+                        txt += " ≈"
+                    else:
+                        txt += " ▲" if m[key]["mean"] > base["mean"] else " ▼"
+                cells.append(txt)
+            lines.append(f"| {label} | {st} | " + " | ".join(cells) + " |")
+    ep_row = " | ".join(f"{s['episodes']['finished']}/{s['episodes']['selected']}" for s in sums)
+    lines.append(f"| episodes | finished | {ep_row} |")
+    out = ["Runs side by side, 95 % bootstrap CIs. ≈: the CI overlaps the first run's (no significant "
+           "difference); ▲/▼: higher/lower with non-overlapping CIs.", ""]
+    for n, s in zip(names, sums):
+        out.append(f"- **{n}**: agent `{s['spec'].get('agent')}`"
+                   + (_components_text(s["spec"]) if s["spec"].get("agent") == "imaginenav" else "")
+                   + f"; {privileged_line(s['privileged'])}"
+                   + ("" if s["complete"] else " (INCOMPLETE)"))
+    digests = {s.get("episode_keys_sha256") for s in sums}
+    if len(digests) > 1:
+        out.append("")
+        out.append("warning: the runs did not finish the same episodes; their numbers are not paired.")
+    return "\n".join(out + [""] + lines) + "\n"
+
+
+# ====================================================================== merge
+
+
+def merge_runs(shard_dirs: list, out, overwrite: bool = False, maps: int = 6) -> dict:
+    """Join the shards of one run (``--shard i/n`` for every i) into ``out``; returns its summary."""
+    from imaginenav_data.cards import atomic_output_dir, write_json
+    from imaginenav_eval.runner import CONFIG, EPISODES, RESULTS, RunConfig, read_results
+    from imaginenav_eval.sim.episodes import load_episodes, save_episodes
+
+    if not shard_dirs:
+        raise UserError("eval merge: give the shard folders")
+    cfgs = []
+    for d in shard_dirs:
+        p = Path(d) / CONFIG
+        if not p.exists():
+            raise UserError(f"{d}: not an eval run folder (no {CONFIG})")
+        try:
+            cfgs.append(json.loads(p.read_text()))
+        except (OSError, json.JSONDecodeError):
+            raise UserError(f"{p}: unreadable run config") from None
+    base = {c.get("base_digest") for c in cfgs}
+    if len(base) != 1:
+        raise UserError(f"{shard_dirs[1]}: is a shard of another run than {shard_dirs[0]} (other options or episodes)")
+    shards = [tuple(c["config"]["shard"]) if c["config"].get("shard") else None for c in cfgs]
+    if None in shards:
+        d = shard_dirs[shards.index(None)]
+        raise UserError(f"{d}: is not a shard (it ran without --shard)")
+    n = shards[0][1]
+    if any(s[1] != n for s in shards):
+        raise UserError(f"shards of different counts: {', '.join(f'{i}/{m}' for i, m in shards)}")
+    have = sorted(s[0] for s in shards)
+    if len(set(have)) != len(have):
+        dup = next(i for i in have if have.count(i) > 1)
+        raise UserError(f"shard {dup}/{n} is given twice")
+    missing = sorted(set(range(n)) - set(have))
+    if missing:
+        raise UserError(f"shards {', '.join(f'{i}/{n}' for i in missing)} are missing (need all {n})")
+    c0 = cfgs[0]["config"]
+    cfg = RunConfig(spec=c0["spec"], source=c0["source"], size=c0["size"], max_steps=c0["max_steps"], shard=None)
+    records, episodes, index = [], [], {}
+    errors = 0
+    for d in shard_dirs:
+        eps = load_episodes(Path(d) / EPISODES)
+        idx = json.loads((Path(d) / ".index.json").read_text())
+        for e in eps:
+            k = f"{e.scene_id}::{e.episode_id}"
+            if k in index:
+                raise UserError(f"{d}: episode {e.episode_id} of {e.scene_id} is in two shards")
+            index[k] = idx[k]
+            episodes.append(e)
+        res = read_results(d)
+        records += [r for k, r in res.items() if k in idx]
+        errp = Path(d) / "errors.jsonl"
+        if errp.exists():
+            failed = {json.loads(line).get("episode_id") for line in errp.read_text().splitlines() if line.strip()}
+            errors += len([k for k in idx if k not in res and k.split("::", 1)[1] in failed])
+    episodes.sort(key=lambda e: index[f"{e.scene_id}::{e.episode_id}"])
+    records.sort(key=lambda r: r["index"])
+    from imaginenav_eval.report import write_run_report
+
+    with atomic_output_dir(out, overwrite=overwrite, inputs=shard_dirs) as tmp:
+        write_json(tmp / CONFIG, {"digest": cfg.digest(), "base_digest": cfg.digest(with_shard=False),
+                                  "config": cfg.to_json(), "merged_from": [str(d) for d in shard_dirs]})
+        save_episodes(tmp / EPISODES, episodes, split=cfg.source.get("split"))
+        write_json(tmp / ".index.json", {f"{e.scene_id}::{e.episode_id}": index[f"{e.scene_id}::{e.episode_id}"]
+                                         for e in episodes})
+        with open(tmp / RESULTS, "w", encoding="utf-8") as fh:
+            for r in records:
+                fh.write(json.dumps(r, separators=(",", ":")) + "\n")
+        summary = write_run_report(tmp, cfg, records, total=len(episodes), errors=errors, interrupted=False,
+                                   maps=maps, timing={"merged_from": [str(d) for d in shard_dirs]})
+    return summary

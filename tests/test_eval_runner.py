@@ -1,0 +1,224 @@
+"""The eval runner as a user runs it: end to end, resume after kill -9 and Ctrl-C, shards and merge,
+compare, and one-line errors for bad options. Tiny: 64x64 views, short step limits, the privileged
+shortest-path ``oracle`` agent (an upper bound that makes the expected outcome known)."""
+
+import inspect
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from cli import app
+
+runner = CliRunner()
+ROOT = Path(__file__).resolve().parents[1]
+EXE = [sys.executable, "-c", "import sys; sys.argv[0] = 'imaginenav'; from cli import main; main()"]
+
+
+def _run(*args):
+    return runner.invoke(app, [str(a) for a in args], catch_exceptions=False)
+
+
+def _one_line_error(res, *needles):
+    assert res.exit_code == 2, res.output
+    err = res.stderr if hasattr(res, "stderr") else res.output
+    lines = [l for l in err.strip().splitlines() if l.strip()]
+    assert len(lines) == 1, err
+    assert lines[0].startswith("imaginenav: error:")
+    for n in needles:
+        assert n in lines[0], lines[0]
+
+
+@pytest.fixture(scope="module")
+def episodes_file(tmp_path_factory):
+    from imaginenav_eval.sim.episodes import generate_split_episodes, save_episodes
+
+    eps, houses, _ = generate_split_episodes([0, 1], {"objectnav": 3, "insinav": 2}, 0, progress=False)
+    path = tmp_path_factory.mktemp("eval") / "eps.json.gz"
+    save_episodes(path, eps, houses)
+    return path
+
+
+BASE = ["--agent", "oracle", "--size", "64", "--max-steps", "120", "--no-progress"]
+
+
+def _lines(run):
+    return [json.loads(l) for l in (Path(run) / "results.jsonl").read_text().splitlines()]
+
+
+def test_end_to_end_oracle_run(episodes_file, tmp_path):
+    out = tmp_path / "run"
+    res = _run("eval", "--episodes", episodes_file, *BASE, "--maps", "2", "--out", out)
+    assert res.exit_code == 0, res.output
+    assert "10/10 episodes" in res.output and "privileged: oracle-agent" in res.output
+    recs = _lines(out)
+    assert len(recs) == 10 and sorted(r["index"] for r in recs) == list(range(10))
+    for r in recs:  # the metric definitions hold on every line
+        assert r["success"] == float(r["called_stop"] and r["distance_to_goal"] <= 0.1)
+        assert r["spl"] <= r["success"] + 1e-9 and 0 <= r["soft_spl"] <= 1
+        assert r["privileged"] == ["oracle-agent (simulator shortest path to the goal)"]
+        assert len(r["path"]) == r["steps"] + 1 and r["steps"] <= 120
+    s = json.loads((out / "summary.json").read_text())
+    assert s["complete"] and s["episodes"] == {"selected": 10, "finished": 10, "errors": 0, "missing": 0}
+    sr = sum(r["success"] for r in recs) / 10
+    assert s["overall"]["success"]["mean"] == pytest.approx(sr)
+    assert sr >= 0.8  # the shortest path reaches almost every goal within 120 steps
+    assert s["overall"]["spl"]["ci_low"] <= s["overall"]["spl"]["mean"] <= s["overall"]["spl"]["ci_high"]
+    assert set(s["per_task"]) == {"objectnav", "insinav"}
+    assert sum(m["episodes"] for m in s["per_category"].values()) == 10
+    md = (out / "summary.md").read_text()
+    assert md.count("privileged: oracle-agent") >= 2  # the line and the table header
+    for f in ("summary.png", "maps.png", "card.json", "config.json", "episodes.json.gz"):
+        assert (out / f).stat().st_size > 0, f
+    assert len(list((out / "maps").glob("*.png"))) == 2
+    card = json.loads((out / "card.json").read_text())
+    assert card["artifact"] == "eval-run" and card["privileged"] == s["privileged"]
+    # a rerun of the same command has nothing left to do and leaves the summary as it was
+    before = (out / "summary.json").read_bytes()
+    res = _run("eval", "--episodes", episodes_file, *BASE, "--maps", "2", "--out", out)
+    assert res.exit_code == 0 and (out / "summary.json").read_bytes() == before
+    assert len(_lines(out)) == 10
+
+
+def test_resume_after_kill_gives_the_uninterrupted_summary(episodes_file, tmp_path):
+    ref = tmp_path / "ref"
+    assert _run("eval", "--episodes", episodes_file, *BASE, "--maps", "0", "--out", ref).exit_code == 0
+    run = tmp_path / "killed"
+    cmd = EXE + ["eval", "--episodes", str(episodes_file), *BASE, "--maps", "0", "--max-steps", "120",
+                 "--out", str(run)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    results = run / "results.jsonl"
+    deadline = time.time() + 60
+    while time.time() < deadline and proc.poll() is None:
+        if results.exists() and results.read_bytes().count(b"\n") >= 2:
+            break
+        time.sleep(0.02)
+    alive = proc.poll() is None
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    if alive:
+        assert len(results.read_bytes().splitlines()) < 10  # it really was killed mid-run
+    # a torn last line, as a kill in the middle of a write leaves it
+    with open(results, "ab") as fh:
+        fh.write(b'{"index": 9, "scene_id": "grid/hou')
+    res = _run("eval", "--episodes", episodes_file, *BASE, "--maps", "0", "--out", run)
+    assert res.exit_code == 0, res.output
+    assert (run / "summary.json").read_bytes() == (ref / "summary.json").read_bytes()
+    recs = _lines(run)  # every line parses again, no episode twice
+    assert len(recs) == 10 and len({r["episode_id"] + r["scene_id"] for r in recs}) == 10
+
+
+def test_ctrl_c_ends_with_a_valid_partial_summary(episodes_file, tmp_path):
+    run = tmp_path / "interrupted"
+    cmd = EXE + ["eval", "--episodes", str(episodes_file), *BASE, "--maps", "0", "--max-steps", "300",
+                 "--out", str(run)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    results = run / "results.jsonl"
+    deadline = time.time() + 60
+    while time.time() < deadline and proc.poll() is None:
+        if results.exists() and results.read_bytes().count(b"\n") >= 1:
+            break
+        time.sleep(0.02)
+    if proc.poll() is not None:
+        pytest.skip("the run finished before it could be interrupted")
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    s = json.loads((run / "summary.json").read_text())
+    n = len(_lines(run))
+    assert s["episodes"]["finished"] == n
+    if n < 10:
+        assert proc.returncode == 130, err
+        assert not s["complete"] and s["interrupted"]
+        assert "not finished" in err and "rerun the same command" in err
+        assert "INCOMPLETE" in (run / "summary.md").read_text()
+
+
+def test_shards_merge_to_the_unsharded_summary(episodes_file, tmp_path):
+    full = tmp_path / "full"
+    assert _run("eval", "--episodes", episodes_file, *BASE, "--maps", "0", "--limit", "7", "--out", full).exit_code == 0
+    shards = []
+    for i in range(3):
+        d = tmp_path / f"shard{i}"
+        extra = ["-j", "2"] if i == 0 else []  # worker processes give the same results
+        res = _run("eval", "--episodes", episodes_file, *BASE, "--maps", "0", "--limit", "7", "--shard", f"{i}/3",
+                   *extra, "--out", d)
+        assert res.exit_code == 0, res.output
+        shards.append(d)
+    counts = [len(_lines(d)) for d in shards]
+    assert counts == [3, 2, 2]
+    merged = tmp_path / "merged"
+    res = _run("eval", "merge", *shards, "--out", merged, "--maps", "0")
+    assert res.exit_code == 0, res.output
+    assert (merged / "summary.json").read_bytes() == (full / "summary.json").read_bytes()
+    # the merged folder is the unsharded run: rerunning that command there has nothing to do
+    res = _run("eval", "--episodes", episodes_file, *BASE, "--maps", "0", "--limit", "7", "--out", merged)
+    assert res.exit_code == 0 and "7/7 episodes" in res.output
+    _one_line_error(_run("eval", "merge", shards[0], shards[1], "--out", tmp_path / "m2"), "2/3", "missing")
+    _one_line_error(_run("eval", "merge", shards[0], shards[0], shards[1], "--out", tmp_path / "m3"), "twice")
+    _one_line_error(_run("eval", "merge", full, shards[1], "--out", tmp_path / "m4"), "not a shard")
+    # compare: side by side, CIs, overlap marks, privileged line
+    res = _run("eval", "compare", full, merged, shards[0])
+    assert res.exit_code == 0, res.output
+    assert "≈" in res.output and "privileged: oracle-agent" in res.output and "not finish the same" in res.output
+
+
+def test_bad_options_are_one_line_errors_before_anything_starts(episodes_file, tmp_path):
+    out = tmp_path / "bad"
+    src = ["--episodes", episodes_file, "--out", out]
+    _one_line_error(_run("eval", *src, "--planner", "gpt"), "--planner 'gpt'", "offline")
+    _one_line_error(_run("eval", *src, "--memory", "huge"), "--memory 'huge'")
+    _one_line_error(_run("eval", *src, "--nvs", "nosuchmodule:fn"), "--nvs")
+    _one_line_error(_run("eval", *src, "--imagination", "where2imagine"), "--w2i")  # no checkpoint given
+    _one_line_error(_run("eval", *src, "--imagination", "uniform", "--w2i", tmp_path / "none.safetensors"),
+                    "--w2i", "no such checkpoint")
+    _one_line_error(_run("eval", *src, *BASE, "--shard", "3/3"), "--shard")
+    _one_line_error(_run("eval", *src, *BASE, "--task", "pointnav"), "--task")
+    _one_line_error(_run("eval", *src, *BASE, "--planner", "offline", "--vlm-model", "x"), "--vlm")
+    _one_line_error(_run("eval", "--episodes", tmp_path / "missing.json", *BASE, "--out", out), "missing.json")
+    _one_line_error(_run("eval", "--split", "grid-val", "--seeds", "0..1", *BASE, "--out", out), "exactly one")
+    _one_line_error(_run("eval", "--split", "grid-nope", *BASE, "--out", out), "grid-nope")
+    assert not out.exists()  # nothing was started
+    # another run's folder is refused; a folder that is no run is refused; a file is refused
+    assert _run("eval", *src, *BASE, "--limit", "1", "--maps", "0").exit_code == 0
+    _one_line_error(_run("eval", *src, *BASE, "--limit", "1", "--seed", "3"), "other options", "seed")
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "x.txt").write_text("x")
+    _one_line_error(_run("eval", "--episodes", episodes_file, *BASE, "--out", tmp_path / "other"), "not an eval run")
+    (tmp_path / "f").write_text("x")
+    _one_line_error(_run("eval", "--episodes", episodes_file, *BASE, "--out", tmp_path / "f"), "is a file")
+    # an episode file of another generator version
+    import gzip
+
+    body = json.loads(gzip.decompress(Path(episodes_file).read_bytes()))
+    body["generator_version"] = "grid-house-0"
+    old = tmp_path / "old.json"
+    old.write_text(json.dumps(body))
+    _one_line_error(_run("eval", "--episodes", old, *BASE, "--out", tmp_path / "o"), "generator_version")
+
+
+def test_cli_defaults_are_the_agent_spec_defaults():
+    from imaginenav_eval.agent.types import AgentSpec
+    from imaginenav_eval.eval_commands import eval_run
+
+    spec = AgentSpec()
+    params = inspect.signature(eval_run).parameters
+    for field in ("agent", "imagination", "nvs", "memory", "memory_encoder", "planner", "controller", "detector",
+                  "cycle_steps", "uniform_distance", "seed"):
+        assert params[field].default == getattr(spec, field), field
+
+
+def test_limit_and_shard_are_deterministic_and_cover_everything():
+    from imaginenav_eval.runner import limit_indices, parse_shard, shard_indices
+
+    assert limit_indices(10, 5) == [0, 2, 4, 6, 8] and limit_indices(3, 9) == [0, 1, 2]
+    idx = limit_indices(295, 40)
+    assert len(idx) == 40 and idx == sorted(set(idx))
+    parts = [shard_indices(idx, (i, 4)) for i in range(4)]
+    assert sorted(sum(parts, [])) == idx and max(map(len, parts)) - min(map(len, parts)) <= 1
+    assert parse_shard("2/4") == (2, 4)
