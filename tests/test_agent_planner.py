@@ -15,7 +15,7 @@ from imaginenav_eval.agent.types import PRIV_OFFLINE_PLANNER, Goal, Keyframe, Op
 from imaginenav_eval.agent.vlm import VLMConfigError, choice_schema, detect_server, parse_answer, parse_retry_after
 from imaginenav_eval.sim.objects import CATEGORY_INDEX
 from vlm_fake_server import (FakeVLMServer, answer, decode_image, fenced, option_text, prose, raw, reply,
-                             single_quoted, slow, status)
+                             single_quoted, slow, status, truncated)
 
 H = W = 32
 
@@ -508,3 +508,22 @@ def test_holes_of_warped_views_are_unknown_for_scores_and_named_in_the_prompt():
     with FakeVLMServer() as srv:
         _vlm(srv).choose(opts, [], _goal("toilet"), step=0)
         assert "magenta areas" in srv.requests[-1].texts()[-1]
+
+
+def test_connection_refused_and_dropped_connections_are_retried_then_fall_back():
+    import socket
+
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()  # nothing listens there now
+    p = make_planner("vlm", base_url=f"http://127.0.0.1:{port}/v1", model="m", api_key_env=None, retries=1,
+                     backoff_s=0.01)
+    d = p.choose(_options(), [], _goal(), step=0)
+    assert d.fallback and "connection failed" in d.reason and p.log[-1]["requests"] == 2
+    # a server that closes the connection mid-body
+    with FakeVLMServer([truncated(), answer(2)]) as srv:
+        q = _vlm(srv)
+        d = q.choose(_options(), [], _goal(), step=0)
+    assert d.choice == 1 and not d.fallback and q.log[-1]["retries"] == 1
+    assert "IncompleteRead" in q.log[-1]["errors"][0]

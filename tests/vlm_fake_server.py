@@ -2,7 +2,7 @@
 
 Usage (``tests/`` is on ``sys.path`` under pytest, so import it by its module name)::
 
-    from vlm_fake_server import FakeVLMServer, answer, status, slow, raw, reply, fenced
+    from vlm_fake_server import FakeVLMServer, answer, status, slow, raw, reply, fenced, truncated
 
     with FakeVLMServer([status(429, retry_after=1), status(500), answer(3, "a sink")]) as srv:
         planner = make_planner("vlm", base_url=srv.base_url, model="fake", api_key_env=None)
@@ -23,7 +23,8 @@ Usage (``tests/`` is on ``sys.path`` under pytest, so import it by its module na
   valid ``{"Reason", "Choice"}`` reply; ``fenced(choice)``, ``single_quoted(choice)``,
   ``option_text(choice)`` (``"Choice": "Option k"``), ``prose(choice)`` common broken answers;
   ``status(code, retry_after=None, body=...)`` an HTTP error; ``slow(seconds, then=answer(1))``
-  answers late (past a client's timeout); ``raw(data, status=200)`` arbitrary bytes (malformed).
+  answers late (past a client's timeout); ``truncated()`` drops the connection mid-body;
+  ``raw(data, status=200)`` arbitrary bytes (malformed).
 
 Run ``python tests/vlm_fake_server.py [--port 8000]`` to serve valid answers (Choice 1) by hand.
 """
@@ -48,6 +49,7 @@ class Response:
     headers: dict = dataclasses.field(default_factory=dict)
     body: bytes | None = None  # raw body instead of a chat completion
     delay_s: float = 0.0
+    truncate: bool = False  # advertise a longer body than sent, then drop the connection
 
 
 def reply(content: str, prompt_tokens: int = 120, completion_tokens: int = 30, usage: bool = True) -> Response:
@@ -83,6 +85,13 @@ def status(code: int, retry_after=None, body: str = '{"error": {"message": "scri
 def slow(seconds: float, then: Response | None = None) -> Response:
     r = dataclasses.replace(then or answer(1))
     r.delay_s = float(seconds)
+    return r
+
+
+def truncated(then: Response | None = None) -> Response:
+    """A 200 whose connection drops in the middle of the body."""
+    r = dataclasses.replace(then or answer(1))
+    r.truncate = True
     return r
 
 
@@ -161,9 +170,15 @@ class FakeVLMServer:
                     hdrs = {"Content-Type": "application/json", **resp.headers}
                     for k, v in hdrs.items():
                         self.send_header(k, v)
-                    self.send_header("Content-Length", str(len(payload)))
+                    if resp.truncate:
+                        self.send_header("Content-Length", str(len(payload) + 100))
+                        self.close_connection = True
+                        payload = payload[: len(payload) // 2]
+                    else:
+                        self.send_header("Content-Length", str(len(payload)))
                     self.end_headers()
                     self.wfile.write(payload)
+                    self.wfile.flush()
                 except (BrokenPipeError, ConnectionResetError):
                     pass  # the client gave up (timeout)
 

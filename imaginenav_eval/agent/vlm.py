@@ -31,6 +31,7 @@ import ast
 import base64
 import dataclasses
 import email.utils
+import http.client
 import json
 import math
 import os
@@ -408,8 +409,8 @@ class ChatClient:
                     raise
             except (TimeoutError, socket.timeout):
                 res.errors.append(f"timed out after {self.timeout_s:g} s")
-            except (urllib.error.URLError, ConnectionError, OSError) as exc:
-                reason = getattr(exc, "reason", exc)
+            except (urllib.error.URLError, ConnectionError, OSError, http.client.HTTPException) as exc:
+                reason = getattr(exc, "reason", None) or f"{type(exc).__name__}: {exc}"
                 res.errors.append(f"connection failed: {reason}")
             # a retryable failure
             if attempt >= self.retries:
