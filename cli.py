@@ -59,6 +59,9 @@ train_app.command("where2imagine")(train_commands.train_where2imagine)
 bench_app.command("train")(train_commands.bench_train)
 
 # --- agent and memory (imaginenav_eval/agent/commands.py) ---
+from imaginenav_eval.agent import memory_commands as _memory  # noqa: E402 (light: heavy imports inside)
+
+memory_app.command("calibrate")(_memory.memory_calibrate)
 
 # --- evaluation (imaginenav_eval/eval_commands.py) ---
 from imaginenav_eval import eval_commands as _evaluation  # noqa: E402

@@ -303,6 +303,37 @@ class FullMemory(Memory):
 # ----------------------------------------------------------------------------------------- global
 
 
+def select_global(emb, sims, thresholds: dict, n_recent: int, n_medium: int, *, uniform: bool = False,
+                  keyframes: bool = True) -> list[tuple[str, int, int, int]]:
+    """The paper's global Selective Foveation Memory over frames ``0..len(emb)-1``.
+
+    Walking backwards from the last frame: ``n_recent`` segments at ``tau_r``, then ``n_medium`` at
+    ``tau_m``, then everything older at ``tau_d`` (``uniform``: ``tau_r`` everywhere, tier
+    "uniform"). Returns ``(tier, first, last, key)`` frame indices, oldest first (``key`` = -1
+    when ``keyframes`` is False: only the partition, which depends on ``sims`` alone).
+    """
+    n = len(emb) if emb is not None else len(sims) + 1
+    if n == 0:
+        return []
+    if uniform:
+        bounds = [("uniform", a, b) for a, b in segment_bounds(sims, thresholds["tau_r"], 0, n - 1)]
+    else:
+        bounds = []
+        hi = n - 1
+        for tier, tau, quota in (("recent", thresholds["tau_r"], n_recent), ("medium", thresholds["tau_m"], n_medium),
+                                 ("distant", thresholds["tau_d"], None)):
+            if hi < 0:
+                break
+            segs = segment_bounds(sims, tau, 0, hi)
+            if quota is not None:
+                segs = segs[-quota:]
+            bounds[:0] = [(tier, a, b) for a, b in segs]
+            hi = segs[0][0] - 1
+    if not keyframes:
+        return [(tier, a, b, -1) for tier, a, b in bounds]
+    return [(tier, a, b, a + keyframe_index(emb[a:b + 1])) for tier, a, b in bounds]
+
+
 class GlobalMemory(Memory):
     """Recomputes the tiered segmentation over the whole history at every update (O(history))."""
 
@@ -345,30 +376,10 @@ class GlobalMemory(Memory):
         return len(self._emb)
 
     def _select(self) -> list[tuple[str, int, int, int]]:
-        """(tier, first, last, key) frame indices, oldest first: walk backwards from now."""
-        n = len(self._emb)
-        if n == 0:
+        if not self._emb:
             return []
-        emb = np.asarray(self._emb, np.float64)
-        sims = np.asarray(self._sims, np.float64)
-        if self.uniform:
-            bounds = [("uniform", s, e) for s, e in segment_bounds(sims, self.tau_r, 0, n - 1)]
-        else:
-            bounds = []
-            hi = n - 1
-            for tier, tau, quota in (("recent", self.tau_r, self.n_recent), ("medium", self.tau_m, self.n_medium),
-                                     ("distant", self.tau_d, None)):
-                if hi < 0:
-                    break
-                segs = segment_bounds(sims, tau, 0, hi)
-                if quota is not None:
-                    segs = segs[-quota:]
-                bounds[:0] = [(tier, s, e) for s, e in segs]
-                hi = segs[0][0] - 1
-        out = []
-        for tier, s, e in bounds:
-            out.append((tier, s, e, s + keyframe_index(emb[s:e + 1])))
-        return out
+        return select_global(np.asarray(self._emb, np.float64), np.asarray(self._sims, np.float64),
+                             self.thresholds, self.n_recent, self.n_medium, uniform=self.uniform)
 
     def _content(self) -> list[Keyframe]:
         return [Keyframe(step=self._steps[k], pose=self._poses[k], tier=tier, rgb=self._rgbs[k], embedding=self._emb[k])
@@ -590,3 +601,120 @@ def make_memory(kind: str, encoder=None, **opts) -> Memory:
     if extra:
         raise UserError(f"memory {kind!r} takes no option {', '.join(extra)}")
     return cls(encoder, **opts, **common)
+
+
+# ------------------------------------------------------------------------------------ calibration
+
+# The paper's memory table (HM3D ObjectNav, DINOv2): "Full" keeps 122.3 frames on average (so the
+# average episode is 122.3 frames long), "Uniform" (0.8 everywhere) 58.3 keyframes, "Selective" 21.8.
+PAPER_EPISODE_FRAMES = 122.3
+PAPER_UNIFORM_KEYFRAMES = 58.3
+PAPER_SELECTIVE_KEYFRAMES = 21.8
+
+
+def threshold_for_rate(sorted_sims: np.ndarray, rate: float) -> float:
+    """The threshold at which a fraction ``rate`` of the (sorted) consecutive similarities are
+    boundaries (``s <= tau``): the midpoint between the k-th and (k+1)-th smallest, k = round(rate*n)."""
+    n = len(sorted_sims)
+    k = int(round(float(np.clip(rate, 0.0, 1.0)) * n))
+    if k <= 0:
+        return float(max(-1.0, sorted_sims[0] - 1e-6))
+    if k >= n:
+        return float(min(1.0, sorted_sims[-1]))
+    return float(0.5 * (sorted_sims[k - 1] + sorted_sims[k]))
+
+
+def boundary_rate(sims: np.ndarray, tau: float) -> float:
+    """Fraction of consecutive similarities that end a segment at ``tau`` (``s <= tau``)."""
+    return float(np.mean(np.asarray(sims) <= tau)) if len(sims) else 0.0
+
+
+def windows_of(sim_stream: np.ndarray, frames: int) -> list[np.ndarray]:
+    """Non-overlapping windows of ``frames`` frames (``frames - 1`` similarities) of one stream."""
+    step = frames - 1
+    return [sim_stream[i:i + step] for i in range(0, len(sim_stream) - step + 1, frames)]
+
+
+def tier_counts(sims: np.ndarray, thresholds: dict, n_recent: int, n_medium: int) -> dict:
+    """Keyframes per tier of the global memory at the end of a stream (from its similarities alone)."""
+    out = {"recent": 0, "medium": 0, "distant": 0}
+    frames = {"recent": 0, "medium": 0, "distant": 0}
+    for tier, a, b, _ in select_global(None, np.asarray(sims), thresholds, n_recent, n_medium, keyframes=False):
+        out[tier] += 1
+        frames[tier] += b - a + 1
+    return {"keyframes": out, "frames": frames}
+
+
+def fit_thresholds(sim_stream: np.ndarray, *, n_recent: int = DEFAULT_N_RECENT, n_medium: int = DEFAULT_N_MEDIUM,
+                   episode_frames: float = PAPER_EPISODE_FRAMES, uniform_keyframes: float = PAPER_UNIFORM_KEYFRAMES,
+                   target_keyframes: float = PAPER_SELECTIVE_KEYFRAMES) -> dict:
+    """Fit ``tau_r``, ``tau_m``, ``tau_d`` for one encoder to the paper's keyframe density.
+
+    ``sim_stream``: the consecutive-frame similarities of recorded trajectories played one after
+    another (the similarity across each episode join included: a change of house is a real scene
+    change). The objective, in three parts:
+
+    1. ``tau_r``: the uniform memory at ``tau_r`` keeps ``uniform_keyframes`` per ``episode_frames``
+       frames, i.e. a boundary rate ``b_r = (U - 1) / (L - 1)`` (the paper's Uniform row: 58.3 of
+       122.3) - the ``b_r`` quantile of the similarities.
+    2. Tier densities fall geometrically, ``b_m = q * b_r`` and ``b_d = q^2 * b_r`` with ``0 < q < 1``
+       (so recent is denser than medium, denser than distant), each threshold the matching quantile.
+    3. ``q``: the global memory (``n_recent``, ``n_medium``) holds ``target_keyframes`` on average at
+       the end of windows of ``round(episode_frames)`` frames cut from the stream (the paper's
+       Selective row: 21.8 keyframes over its 122.3-frame average episode); bisection on ``q``.
+    """
+    sims = np.asarray(sim_stream, np.float64)
+    L = float(episode_frames)
+    frames = int(round(L))
+    wins = windows_of(sims, frames)
+    if not wins:
+        raise UserError(f"trajectories: {len(sims) + 1} frames in all, fewer than one window of {frames} "
+                        "(--episode-frames); record more or longer episodes")
+    if not 1.0 <= uniform_keyframes <= L:
+        raise UserError(f"--uniform-keyframes {uniform_keyframes} must lie in [1, --episode-frames {L}]")
+    if not n_recent + n_medium < target_keyframes < uniform_keyframes:
+        raise UserError(f"--target-keyframes {target_keyframes} must exceed n_recent + n_medium "
+                        f"({n_recent + n_medium}) and be below --uniform-keyframes {uniform_keyframes}")
+    srt = np.sort(sims)
+    b_r = (uniform_keyframes - 1.0) / (L - 1.0)
+    tau_r = threshold_for_rate(srt, b_r)
+
+    def thresholds_for(q: float) -> dict:
+        tm = min(tau_r, threshold_for_rate(srt, q * b_r))
+        td = min(tm, threshold_for_rate(srt, q * q * b_r))
+        return {"tau_r": tau_r, "tau_m": tm, "tau_d": td}
+
+    def mean_keyframes(q: float) -> float:
+        th = thresholds_for(q)
+        return float(np.mean([sum(tier_counts(w, th, n_recent, n_medium)["keyframes"].values()) for w in wins]))
+
+    lo, hi = 1e-4, 1.0
+    k_lo, k_hi = mean_keyframes(lo), mean_keyframes(hi)
+    if k_lo > target_keyframes:
+        raise UserError(f"--target-keyframes {target_keyframes}: even the sparsest tiers keep {k_lo:.1f} keyframes "
+                        "per window (lower --n-recent / --n-medium)")
+    if k_hi < target_keyframes:
+        raise UserError(f"--target-keyframes {target_keyframes}: the densest tiers keep only {k_hi:.1f} keyframes per "
+                        "window (raise --n-recent / --n-medium or --uniform-keyframes)")
+    for _ in range(40):  # mean_keyframes grows with q (a step function: quantiles of finite data)
+        mid = 0.5 * (lo + hi)
+        if mean_keyframes(mid) < target_keyframes:
+            lo = mid
+        else:
+            hi = mid
+    q = lo if abs(mean_keyframes(lo) - target_keyframes) <= abs(mean_keyframes(hi) - target_keyframes) else hi
+    th = thresholds_for(q)
+    per = [tier_counts(w, th, n_recent, n_medium) for w in wins]
+    kf = {t: float(np.mean([p["keyframes"][t] for p in per])) for t in ("recent", "medium", "distant")}
+    fr = {t: float(np.mean([p["frames"][t] for p in per])) for t in ("recent", "medium", "distant")}
+    uni = float(np.mean([1 + np.sum(w <= tau_r) for w in wins]))
+    return {
+        "thresholds": {k: round(v, 6) for k, v in th.items()},
+        "q": q,
+        "target_boundary_rates": {"tau_r": b_r, "tau_m": q * b_r, "tau_d": q * q * b_r},
+        "measured_boundary_rates": {k: boundary_rate(sims, v) for k, v in th.items()},
+        "windows": {"frames": frames, "count": len(wins), "mean_keyframes": sum(kf.values()),
+                    "mean_keyframes_per_tier": kf, "mean_frames_per_tier": fr,
+                    "frames_per_keyframe": {t: (fr[t] / kf[t] if kf[t] else None) for t in kf},
+                    "uniform_keyframes_at_tau_r": uni},
+    }
