@@ -49,7 +49,8 @@ sim_app.command("render")(eval_commands.sim_render)
 bench_app.command("sim")(eval_commands.bench_sim)
 bench_app.command("demos")(eval_commands.bench_demos)
 app.command("collect-demos")(eval_commands.collect_demos)
-app.command("build-dataset")(data_commands.build_dataset)
+app.command("build-dataset", cls=data_commands.PlainHelpCommand)(data_commands.build_dataset)
+app.command("inspect", cls=data_commands.PlainHelpCommand)(data_commands.inspect_input)
 bench_app.command("dataset")(data_commands.bench_dataset)
 
 # --- training (imaginenav_train/commands.py, imaginenav_train/pointnav_commands.py) ---

@@ -122,14 +122,56 @@ def read_depth_file(path, png_unit: str = "mm") -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
-def resize_rgb(rgb: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
-    """Resize to ``size = (width, height)`` with INTER_AREA (no-op if ``None`` or same size)."""
+RESIZE_MODES = ("stretch", "crop", "pad")
+
+
+def resize_region(src_w: int, src_h: int, out_w: int, out_h: int, mode: str = "stretch") -> tuple[float, float]:
+    """(width, height) in source pixels of the region that fills a ``out_w`` x ``out_h`` image.
+
+    ``stretch``: the whole source (pixels stop being square when the aspect changes); ``crop``:
+    the centred part of the source with the output's aspect; ``pad``: the source plus black
+    borders (a region larger than the source). The camera model of a stored image is that of
+    this region: its HFOV is ``2 atan(tan(hfov / 2) * width / src_w)``.
+    """
+    if mode == "stretch":
+        return float(src_w), float(src_h)
+    a_out, a_src = out_w / out_h, src_w / src_h
+    if mode == "crop":
+        return (src_h * a_out, float(src_h)) if a_src > a_out else (float(src_w), src_w / a_out)
+    if mode == "pad":
+        return (float(src_w), src_w / a_out) if a_src > a_out else (src_h * a_out, float(src_h))
+    raise ValueError(f"unknown resize mode {mode!r} (choose {', '.join(RESIZE_MODES)})")
+
+
+def resize_rgb(rgb: np.ndarray, size: tuple[int, int] | None, mode: str = "stretch") -> np.ndarray:
+    """Resize to ``size = (width, height)`` with INTER_AREA (no-op if ``None`` or same size).
+
+    ``mode`` (when the aspect ratio changes): ``stretch`` the whole frame, ``crop`` its centre to
+    the new aspect first, or ``pad`` it with black borders (see :func:`resize_region`).
+    """
     if size is None:
         return rgb
     w, h = int(size[0]), int(size[1])
-    if rgb.shape[1] == w and rgb.shape[0] == h:
+    sh, sw = rgb.shape[:2]
+    if sw == w and sh == h:
         return rgb
-    return cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+    if mode == "stretch" or sw * h == sh * w:
+        return cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
+    rw, rh = resize_region(sw, sh, w, h, mode)
+    if mode == "crop":
+        cw, ch = int(round(rw)), int(round(rh))
+        x0, y0 = (sw - cw) // 2, (sh - ch) // 2
+        return cv2.resize(np.ascontiguousarray(rgb[y0:y0 + ch, x0:x0 + cw]), (w, h), interpolation=cv2.INTER_AREA)
+    # pad: scale the whole frame into the output, centred on black
+    if sw * h > sh * w:
+        nw, nh = w, max(1, int(round(w * sh / sw)))
+    else:
+        nw, nh = max(1, int(round(h * sw / sh))), h
+    inner = cv2.resize(rgb, (nw, nh), interpolation=cv2.INTER_AREA)
+    out = np.zeros((h, w) + rgb.shape[2:], rgb.dtype)
+    y0, x0 = (h - nh) // 2, (w - nw) // 2
+    out[y0:y0 + nh, x0:x0 + nw] = inner
+    return out
 
 
 def pre_encode(episode, level: int = PNG_LEVEL):

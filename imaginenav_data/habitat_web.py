@@ -29,8 +29,10 @@ Frames layout (rendered by you, e.g. by replaying the actions in Habitat-Sim), f
     FRAMES/<scene>/<episode_id>/rgb/<step:05d>.png      (or .jpg)   8-bit RGB
     FRAMES/<scene>/<episode_id>/depth/<step:05d>.npy                float32 metres (H, W)
                                      depth/<step:05d>.png           or 16-bit millimetres
-or, when episode ids are unique over all files, ``FRAMES/<episode_id>/{rgb,depth}/...``
-(the ``<scene>`` form is looked for first). ``<scene>`` is the scene file's stem
+or, when an episode id belongs to one episode of the whole input, ``FRAMES/<episode_id>/{rgb,depth}/...``
+(the ``<scene>`` form is looked for first; frames are matched by (scene, episode): a flat folder
+whose id repeats in another scene is an error naming both episodes, and so is a flat match when
+``FRAMES`` is another scene's own folder). ``<scene>`` is the scene file's stem
 (``mp3d/17DRP5sb8fy/17DRP5sb8fy.glb`` → ``17DRP5sb8fy``), ``<step>`` the reference_replay index.
 Extra files (e.g. the frame of the final STOP step) are ignored.
 
@@ -148,6 +150,12 @@ def replay_to_trajectory(replay, where: str):
     for i in range(k):
         step = replay[i]
         st = step.get("agent_state") if isinstance(step, dict) else None
+        if isinstance(step, dict) and "agent_state" in step and st is None:
+            raise TrajectoryError(
+                f"{where}, frame {i}: reference_replay step {i} has agent_state null: this file carries actions "
+                f"but no poses (PIRLNav / HM3D human demonstrations are released this way); replay its actions "
+                f"in Habitat-Sim to record poses and frames first (docs/data.md, 'Habitat-Web and PIRLNav')"
+            )
         if not isinstance(st, dict) or st.get("position") is None or st.get("rotation") is None:
             raise TrajectoryError(f"{where}, frame {i}: reference_replay step {i} lacks agent_state position/rotation")
         p, q = st["position"], st["rotation"]
@@ -182,6 +190,7 @@ def list_episodes(path) -> list[dict]:
     out = []
     seen: set[str] = set()
     files = episode_files(path)
+    by_raw: dict[str, list[str]] = {}
     if not files:
         raise UserError(f"{path}: no Habitat-Web *.json.gz episode files found")
     for file in files:
@@ -216,16 +225,44 @@ def list_episodes(path) -> list[dict]:
                 entry["num_frames"] = len(pose)
             except TrajectoryError as exc:
                 entry["error"] = str(exc)  # reported when the episode is read
+            by_raw.setdefault(raw, []).append(eid)
             out.append(entry)
+    for entry in out:  # episodes whose raw id repeats in another scene: no flat FRAMES/<episode_id>/ match
+        entry["same_raw_id"] = [e for e in by_raw[entry["raw_episode_id"]] if e != entry["episode_id"]]
+    entry_scenes = sorted({e["scene_id"] for e in out})
+    for entry in out:
+        entry["scenes"] = entry_scenes
     return out
 
 
-def find_frames_dir(frames_root, scene: str, raw_id: str) -> Path | None:
+def find_frames_dir(frames_root, scene: str, raw_id: str, *, same_raw_id=(), scenes=()) -> Path | None:
+    """The frames folder of episode ``raw_id`` of ``scene``: ``FRAMES/<scene>/<raw_id>/``, else the
+    flat ``FRAMES/<raw_id>/`` — but only when that id belongs to no other listed episode
+    (``same_raw_id``: their ``<scene>:<id>``; an ambiguous flat match is a :class:`TrajectoryError`
+    naming both) and ``FRAMES`` is not another listed scene's own folder (``scenes``)."""
     root = Path(frames_root)
-    for cand in (root / scene / raw_id, root / raw_id):
-        if cand.is_dir():
-            return cand
-    return None
+    nested = root / scene / raw_id
+    if nested.is_dir():
+        return nested
+    flat = root / raw_id
+    if not flat.is_dir():
+        return None
+    eid = f"{scene}:{raw_id}"
+    if root.name == scene:
+        return flat  # FRAMES is this scene's own folder
+    if root.name in scenes:
+        raise TrajectoryError(
+            f"{flat}: episode {eid!r}: --habitat-frames {root} is the frames folder of scene {root.name!r}, "
+            f"so {raw_id}/ there is not episode {eid!r}'s; point --habitat-frames at the folder that holds "
+            f"<scene>/<episode_id>/"
+        )
+    if same_raw_id:
+        raise TrajectoryError(
+            f"{flat}: ambiguous frames folder: episode id {raw_id!r} belongs to {eid!r} and "
+            f"{', '.join(repr(e) for e in same_raw_id)} (Habitat-Web ids repeat across scenes); "
+            f"put each episode's frames in FRAMES/<scene>/<episode_id>/"
+        )
+    return flat
 
 
 def _frame_files(folder: Path, exts: tuple[str, ...]) -> dict[int, Path]:
@@ -251,8 +288,10 @@ def read_episode(entry: dict, frames_root, *, depth_png_unit: str = "mm") -> Epi
     pose, action, pitch, info = replay_to_trajectory(ep.get("reference_replay"), where)
     k = len(pose)
     if frames_root is None:
-        raise UserError("Habitat-Web input needs the rendered frames: pass --habitat-frames DIR")
-    fdir = find_frames_dir(frames_root, entry["scene_id"], entry["raw_episode_id"])
+        raise UserError(f"{file}: Habitat-Web input needs the rendered frames: pass --habitat-frames DIR "
+                        f"(FRAMES/<scene>/<episode_id>/{{rgb,depth}}/<step:05d>.*; see docs/data.md)")
+    fdir = find_frames_dir(frames_root, entry["scene_id"], entry["raw_episode_id"],
+                           same_raw_id=entry.get("same_raw_id", ()), scenes=entry.get("scenes", ()))
     if fdir is None:
         raise TrajectoryError(
             f"{Path(frames_root) / entry['scene_id'] / entry['raw_episode_id']}: episode {eid!r}: "

@@ -43,7 +43,11 @@ ACTION_KEY = "action"
 META_FILE = "imaginenav.json"
 EPISODES_FILE = "imaginenav_episodes.jsonl"
 DEFAULT_REPO_ID = "imaginenav/trajectories"
-POSE_LAYOUTS = ("xy_yaw", "habitat")
+POSE_LAYOUTS = ("xy_yaw", "habitat", "xyz_quat_zup")
+POSE_LAYOUT_HELP = ("xy_yaw (x, y, yaw: floor frame, z up), habitat (x, y, z, qx, qy, qz, qw: Habitat frame, y up), "
+                    "xyz_quat_zup (x, y, z, qx, qy, qz, qw: z up, ROS REP-103)")
+# columns lerobot adds to every dataset (not features a user can pick with --rgb-key etc.)
+LEROBOT_INTERNAL_FEATURES = frozenset({"index", "timestamp", "frame_index", "episode_index", "task_index"})
 
 
 # ------------------------------------------------------------------------------ lerobot import
@@ -341,6 +345,10 @@ class LeRobotKeys:
     depth_unit   ``m`` or ``mm``: unit of a depth feature that is not a declared depth map
     scene_key    per-frame feature holding the scene id (its value at the episode's first frame);
                  default: our sidecar, else ``episode_<index>`` (then each episode is its own scene)
+    pose_index   where the layout's values sit in the state: xy_yaw ``(x, y, yaw)`` indices
+                 (default: by the state's names x/y/yaw|theta|heading, else 0, 1, 2); the
+                 quaternion layouts ``(start,)`` (default 0)
+    yaw_unit     xy_yaw only: ``rad`` (default) or ``deg``
     action_key   discrete action feature (default ``action`` when it holds integer codes 0..5;
                  otherwise actions are filled with STOP and info["action_source"] = "unavailable")
     """
@@ -352,6 +360,8 @@ class LeRobotKeys:
     depth_unit: str = "m"
     scene_key: str | None = None
     action_key: str | None = None
+    pose_index: tuple[int, ...] | None = None  # xy_yaw: (x, y, yaw) indices; quaternion layouts: (start,)
+    yaw_unit: str = "rad"  # xy_yaw only: rad | deg
 
 
 @dataclass(frozen=True)
@@ -361,6 +371,9 @@ class ResolvedKeys:
     depth_is_map: bool
     pose: str
     pose_layout: str
+    pose_index: tuple[int, ...]
+    yaw_unit: str
+    layout_source: str
     depth_scale: float
     scene: str | None
     action: str | None
@@ -389,7 +402,8 @@ def resolve_keys(root, features: dict, depth_keys: list[str], camera_keys: list[
     meta, _ = read_sidecar(root)
     ours = bool(meta and str(meta.get("format", "")).startswith("imaginenav-trajectories-lerobot/"))
     our_keys = (meta or {}).get("keys", {}) if ours else {}
-    available = ", ".join(sorted(features))
+    # lerobot's own bookkeeping columns are no choice for a user: list only the dataset's features
+    available = ", ".join(sorted(k for k in features if k not in LEROBOT_INTERNAL_FEATURES)) or "(none)"
 
     def need(key: str, what: str, option: str) -> str:
         if key not in features:
@@ -397,7 +411,9 @@ def resolve_keys(root, features: dict, depth_keys: list[str], camera_keys: list[
         return key
 
     if keys.pose_layout is not None and keys.pose_layout not in POSE_LAYOUTS:
-        raise UserError(f"unknown --pose-layout {keys.pose_layout!r} (choose {', '.join(POSE_LAYOUTS)})")
+        raise UserError(f"unknown --pose-layout {keys.pose_layout!r} (layouts: {POSE_LAYOUT_HELP})")
+    if keys.yaw_unit not in ("rad", "deg"):
+        raise UserError(f"unknown --yaw-unit {keys.yaw_unit!r} (choose rad or deg)")
     if keys.depth_unit not in ("m", "mm"):
         raise UserError(f"unknown --depth-unit {keys.depth_unit!r} (choose m or mm)")
 
@@ -422,11 +438,29 @@ def resolve_keys(root, features: dict, depth_keys: list[str], camera_keys: list[
                 raise TrajectoryError(f"{root}: no depth camera found (pass --depth-key); available: {available}")
             depth = cands[0]
     need(depth, "depth camera", "--depth-key")
+    rgb_opt = "--rgb-key" if keys.rgb_key else "the RGB camera"
+    if rgb == depth or rgb in depth_keys:
+        why = "the depth key" if rgb == depth and rgb not in depth_keys else "declared a depth map (info.is_depth_map)"
+        rgb_cands = [k for k in camera_keys if k not in depth_keys and k != depth]
+        raise UserError(
+            f"{root}: {rgb_opt} {rgb!r} is {why}, not an RGB camera"
+            + (f"; RGB cameras: {', '.join(rgb_cands)}" if rgb_cands else "; this dataset has no other camera")
+        )
+    dshape = tuple(features[depth].get("shape") or ())
+    if depth not in depth_keys and len(dshape) == 3 and 3 in (dshape[0], dshape[-1]) and 1 not in (dshape[0], dshape[-1]):
+        depth_cands = list(depth_keys) or [k for k in camera_keys if k != rgb and "depth" in k.lower()]
+        raise UserError(
+            f"{root}: {'--depth-key' if keys.depth_key else 'the depth camera'} {depth!r} is an RGB camera "
+            f"(shape {list(dshape)}, 3 channels), not a depth map"
+            + (f"; depth maps: {', '.join(depth_cands)}" if depth_cands else "")
+        )
 
     pose = keys.pose_key or our_keys.get("pose") or POSE_KEY
     need(pose, "pose/odometry state", "--pose-key")
-    layout = _pose_layout(root, pose, features[pose], keys.pose_layout,
-                          our_keys.get("pose_layout", "xy_yaw") if ours and pose == our_keys.get("pose", POSE_KEY) else None)
+    layout, index, layout_source = _pose_layout(
+        root, pose, features[pose], keys.pose_layout,
+        our_keys.get("pose_layout", "xy_yaw") if ours and pose == our_keys.get("pose", POSE_KEY) else None,
+        keys.pose_index, keys.yaw_unit)
 
     if keys.scene_key is not None:
         need(keys.scene_key, "scene id", "--scene-key")
@@ -445,6 +479,9 @@ def resolve_keys(root, features: dict, depth_keys: list[str], camera_keys: list[
         depth_is_map=depth in depth_keys,
         pose=pose,
         pose_layout=layout,
+        pose_index=index,
+        yaw_unit=keys.yaw_unit,
+        layout_source=layout_source,
         depth_scale=0.001 if (keys.depth_unit == "mm" and depth not in depth_keys) else 1.0,
         scene=keys.scene_key,
         action=action,
@@ -456,13 +493,19 @@ HABITAT_STATE_NAMES = ("x", "y", "z", "qx", "qy", "qz", "qw")
 LAYOUT_SIZES = {"xy_yaw": 3, "habitat": 7}
 
 
-def _pose_layout(root: Path, key: str, feature: dict, asked: str | None, own: str | None) -> str:
-    """The pose layout to use for state feature ``key``.
+YAW_NAMES = ("yaw", "theta", "heading")
+
+
+def _pose_layout(root: Path, key: str, feature: dict, asked: str | None, own: str | None,
+                 index: tuple[int, ...] | None = None, yaw_unit: str = "rad") -> tuple[str, tuple[int, ...], str]:
+    """(layout, indices, how it was chosen) for state feature ``key``.
 
     ``asked``: ``--pose-layout`` (None = not given). ``own``: the layout our own sidecar records
     for this key (None for foreign data). Our own layout wins over the default and must not be
-    contradicted; a foreign state whose names are Habitat's ``x, y, z, qx, qy, qz, qw`` defaults
-    to ``habitat``. The state must have at least the layout's number of values.
+    contradicted; a foreign state whose names are ``x, y, z, qx, qy, qz, qw`` defaults to
+    ``habitat`` (the reader switches to ``xyz_quat_zup`` when the data are level only as z-up,
+    see :meth:`LeRobotSource._check_zup`). ``index``: ``--pose-index``. The state must hold
+    every index the layout reads.
     """
     shape = tuple(feature.get("shape") or ())
     dim = int(np.prod(shape)) if shape else 1
@@ -475,24 +518,79 @@ def _pose_layout(root: Path, key: str, feature: dict, asked: str | None, own: st
                 f"{root}: --pose-layout {asked} conflicts with this dataset's own layout {own!r} of {key!r} "
                 f"(recorded in {side}); leave --pose-layout out"
             )
-        layout = own
+        layout, source = own, f"recorded in {side}"
     elif asked is not None:
-        layout = asked
-        if layout == "xy_yaw" and tuple(names[:7]) == HABITAT_STATE_NAMES:
+        layout, source = asked, "--pose-layout"
+        if layout == "xy_yaw" and tuple(names[:7]) == HABITAT_STATE_NAMES and index is None:
             raise UserError(
                 f"{root}: --pose-layout xy_yaw does not fit {key!r}: its names are {', '.join(names[:7])} "
-                f"(a Habitat position + quaternion; use --pose-layout habitat)"
+                f"(a position + quaternion; use --pose-layout habitat, or xyz_quat_zup for a z-up ROS pose)"
             )
     else:
-        layout = "habitat" if tuple(names[:7]) == HABITAT_STATE_NAMES else "xy_yaw"
-    want = LAYOUT_SIZES[layout]
-    if dim < want:
+        if tuple(names[:7]) == HABITAT_STATE_NAMES:
+            layout, source = "habitat", f"default: {key!r} is named x, y, z, qx, qy, qz, qw"
+        else:
+            layout, source = "xy_yaw", "default"
+    if yaw_unit != "rad" and layout != "xy_yaw":
+        raise UserError(f"{root}: --yaw-unit applies to --pose-layout xy_yaw, not {layout}")
+    low = [n.lower() for n in names]
+    if layout == "xy_yaw":
+        if index is None:
+            yaw_i = next((low.index(n) for n in YAW_NAMES if n in low), None)
+            if "x" in low and "y" in low and yaw_i is not None:
+                index = (low.index("x"), low.index("y"), yaw_i)
+                if index != (0, 1, 2):
+                    source += f"; indices {index} from the state's names"
+            else:
+                index = (0, 1, 2)
+        elif len(index) != 3:
+            raise UserError(f"--pose-index: xy_yaw needs 3 indices X,Y,YAW, got {','.join(map(str, index))}")
+        what = "x, y, yaw"
+    else:
+        if index is None:
+            index = (0,)
+        elif len(index) != 1:
+            raise UserError(f"--pose-index: {layout} needs one start index (x, y, z, qx, qy, qz, qw follow it), "
+                            f"got {','.join(map(str, index))}")
+        what = "x, y, z, qx, qy, qz, qw"
+    index = tuple(int(i) for i in index)
+    need = max(index) + 1 if layout == "xy_yaw" else index[0] + 7
+    if min(index) < 0 or dim < need:
         how = f"--pose-layout {layout}" if asked is not None else f"pose layout {layout!r}"
+        at = f" at {','.join(map(str, index))}" if index not in ((0, 1, 2), (0,)) else ""
         raise TrajectoryError(
-            f"{root}: pose key {key!r} has {dim} values, {how} needs {want}"
-            + (" (x, y, z, qx, qy, qz, qw)" if layout == "habitat" else " (x, y, yaw)")
+            f"{root}: pose key {key!r} has {dim} values, {how} needs {need} ({what}{at}); layouts: {POSE_LAYOUT_HELP}"
         )
-    return layout
+    return layout, index, source
+
+
+def state_to_floor(state: np.ndarray, keys: "ResolvedKeys", where: str) -> np.ndarray:
+    """Per-frame state rows ``(n, D)`` → floor poses ``(n, 3)`` under the resolved layout."""
+    if keys.pose_layout == "xy_yaw":
+        ix, iy, iyaw = keys.pose_index
+        yaw = state[:, iyaw]
+        if keys.yaw_unit == "deg":
+            yaw = np.radians(yaw)
+        return np.column_stack([state[:, ix], state[:, iy], yaw])
+    i0 = keys.pose_index[0]
+    pos, quat = state[:, i0:i0 + 3], state[:, i0 + 3:i0 + 7]
+    bad_pos = ~np.isfinite(pos).all(axis=1)
+    if bad_pos.any():
+        raise TrajectoryError(f"{where}, frame {int(np.argmax(bad_pos))}: pose is NaN or infinite")
+    if keys.pose_layout == "xyz_quat_zup":
+        problem = _poses.zup_rotation_problem(quat)
+        if problem is not None:
+            raise TrajectoryError(f"{where}, frame {problem[0]}: {keys.pose} {problem[1]} "
+                                  f"(--pose-layout xyz_quat_zup; layouts: {POSE_LAYOUT_HELP})")
+        return np.column_stack([pos[:, 0], pos[:, 1], _poses.zup_quaternion_to_yaw(quat)])
+    problem = _poses.habitat_rotation_problem(quat)
+    if problem is not None:
+        hint = ""
+        if _poses.zup_rotation_problem(quat) is None:
+            hint = "; it is level as a z-up (ROS REP-103) pose: pass --pose-layout xyz_quat_zup"
+        raise TrajectoryError(f"{where}, frame {problem[0]}: {keys.pose} {problem[1]} "
+                              f"(read as --pose-layout habitat{hint}; layouts: {POSE_LAYOUT_HELP})")
+    return _poses.habitat_to_floor(pos, quat)
 
 
 def _is_discrete(ft: dict) -> bool:
@@ -510,12 +608,32 @@ class LeRobotSource:
         self.keys = resolve_keys(self.root, meta.features, list(meta.depth_keys), list(meta.camera_keys), keys)
         _, self.sidecar = read_sidecar(self.root)
         self._numeric = None
+        if keys.pose_layout is None and self.keys.pose_layout == "habitat" and not self.keys.ours:
+            self._check_zup()
         self.total_episodes = int(meta.total_episodes)
         if self.keys.ours and self.sidecar is not None and len(self.sidecar) != self.total_episodes:
             raise TrajectoryError(
                 f"{self.root / 'meta' / EPISODES_FILE}: lists {len(self.sidecar)} episodes, "
                 f"the dataset has {self.total_episodes}"
             )
+
+    def _check_zup(self) -> None:
+        """A state named x, y, z, qx, qy, qz, qw defaults to Habitat's y-up frame; when its first
+        rotation is tilted as a Habitat rotation but level as a z-up one, it is a z-up (ROS) pose."""
+        import dataclasses
+
+        if int(self.ds.meta.total_frames) == 0:
+            return
+        n = min(int(self.ds.meta.total_frames), 2000)
+        rows = self._columns(0, n, [self.keys.pose])[self.keys.pose]
+        i0 = self.keys.pose_index[0]
+        quat = np.asarray([np.asarray(r, np.float64).reshape(-1)[i0 + 3:i0 + 7] for r in rows], np.float64)
+        if (quat.shape[1:] == (4,) and _poses.habitat_rotation_problem(quat) is not None
+                and _poses.zup_rotation_problem(quat) is None):
+            self.keys = dataclasses.replace(
+                self.keys, pose_layout="xyz_quat_zup",
+                layout_source=f"default: {self.keys.pose!r} is named x, y, z, qx, qy, qz, qw and its first rotations "
+                              f"are level only as z-up (ROS REP-103)")
 
     def _episode_row(self, i: int) -> dict:
         return self.ds.meta.episodes[int(i)]
@@ -582,16 +700,7 @@ class LeRobotSource:
                 f"{where}, frame {t}: non-monotonic frame indices (found frame_index {int(fidx[t])}, expected {t})"
             )
         state = np.asarray([np.asarray(s, np.float64).reshape(-1) for s in num[k.pose]], np.float64)
-        if k.pose_layout == "xy_yaw":
-            pose = state[:, :3].copy()
-        else:
-            bad_pos = ~np.isfinite(state[:, :3]).all(axis=1)
-            if bad_pos.any():
-                raise TrajectoryError(f"{where}, frame {int(np.argmax(bad_pos))}: pose is NaN or infinite")
-            problem = _poses.habitat_rotation_problem(state[:, 3:7])
-            if problem is not None:
-                raise TrajectoryError(f"{where}, frame {problem[0]}: {k.pose} {problem[1]}")
-            pose = _poses.habitat_to_floor(state[:, 0:3], state[:, 3:7])
+        pose = state_to_floor(state, k, where)
         badp = ~np.isfinite(pose).all(axis=1)
         if badp.any():
             raise TrajectoryError(f"{where}, frame {int(np.argmax(badp))}: pose is NaN or infinite")

@@ -15,6 +15,8 @@ options + seed → the same bytes):
     src_height, src_width int32  size of the source frame (for the camera model: HFOV spans the width)
     dx, dy, dtheta      float32  target P_t+T: dx lateral (+ right, m), dy forward (m), dtheta (+ left, rad)
     mean_depth          float32  mean normalised depth of O_t (see pairs.mean_normalised_depth)
+    target_rgb          binary   PNG of O_t+T, same size as rgb — ONLY with --with-target-image (the last
+                                 column; files without it are read as before)
 
 Footer key-value metadata: ``imaginenav.format`` = "imaginenav-pairs-parquet/1" and
 ``imaginenav.pairs`` = the JSON build options of the pair rule.
@@ -27,6 +29,7 @@ one LeRobot episode per source episode with at least one pair, task = the goal t
     observation.mean_depth     float32 (1,)
     source.frame_index         int64 (1,)   t in the source episode
     source.target_frame_index  int64 (1,)   t + T
+    observation.images.target_rgb  image (H, W, 3)  O_t+T — only with --with-target-image
     meta/imaginenav.json, meta/imaginenav_episodes.jsonl (episode_id, scene_id, goal, ... per episode_index)
 """
 
@@ -48,6 +51,7 @@ PAIRS_LEROBOT_FORMAT = "imaginenav-pairs-lerobot/1"
 PAIRS_FILE = "pairs.parquet"
 ROW_GROUP_ROWS = 1024
 TARGET_NAMES = ("dx", "dy", "dtheta")
+LEROBOT_TARGET_IMAGE_KEY = "observation.images.target_rgb"
 
 PAIR_SCHEMA = pa.schema(
     [
@@ -67,8 +71,11 @@ PAIR_SCHEMA = pa.schema(
         ("mean_depth", pa.float32()),
     ]
 )
+TARGET_IMAGE_COLUMN = "target_rgb"
+PAIR_SCHEMA_WITH_TARGET = PAIR_SCHEMA.append(pa.field(TARGET_IMAGE_COLUMN, pa.binary()))
 PAIR_WRITER_OPTIONS = dict(
-    compression={name: ("NONE" if name == "rgb" else "ZSTD") for name in PAIR_SCHEMA.names},
+    compression={name: ("NONE" if name in ("rgb", TARGET_IMAGE_COLUMN) else "ZSTD")
+                 for name in PAIR_SCHEMA_WITH_TARGET.names},
     use_dictionary=["episode_id", "scene_id"],
     write_statistics=["pair_index", "frame_index", "dx", "dy", "dtheta", "mean_depth"],
     version="2.6",
@@ -78,13 +85,16 @@ PAIR_WRITER_OPTIONS = dict(
 class ParquetPairWriter:
     """Buffer pairs and write fixed-size row groups to ``<folder>/pairs.parquet``."""
 
-    def __init__(self, folder, build_config: dict):
+    def __init__(self, folder, build_config: dict, *, with_target_image: bool = False):
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.path = self.folder / PAIRS_FILE
-        self._writer = pq.ParquetWriter(str(self.path), PAIR_SCHEMA, **PAIR_WRITER_OPTIONS)
+        self.schema = PAIR_SCHEMA_WITH_TARGET if with_target_image else PAIR_SCHEMA
+        opts = dict(PAIR_WRITER_OPTIONS)
+        opts["compression"] = {n: c for n, c in opts["compression"].items() if n in self.schema.names}
+        self._writer = pq.ParquetWriter(str(self.path), self.schema, **opts)
         self._config = build_config
-        self._buf: dict[str, list] = {name: [] for name in PAIR_SCHEMA.names}
+        self._buf: dict[str, list] = {name: [] for name in self.schema.names}
         self.num_pairs = 0
         self.num_episodes = 0
 
@@ -106,6 +116,8 @@ class ParquetPairWriter:
         for j, name in enumerate(TARGET_NAMES):
             b[name].extend(result.targets[:, j].tolist())
         b["mean_depth"].extend(result.mean_depth.tolist())
+        if TARGET_IMAGE_COLUMN in b:
+            b[TARGET_IMAGE_COLUMN].extend(result.target_images)
         self.num_pairs += k
         self.num_episodes += 1
         while len(b["pair_index"]) >= ROW_GROUP_ROWS:
@@ -113,11 +125,11 @@ class ParquetPairWriter:
 
     def _flush(self, rows: int) -> None:
         b = self._buf
-        chunk = {name: b[name][:rows] for name in PAIR_SCHEMA.names}
-        for name in PAIR_SCHEMA.names:
+        sch = self.schema
+        chunk = {name: b[name][:rows] for name in sch.names}
+        for name in sch.names:
             del b[name][:rows]
-        table = pa.table({name: pa.array(chunk[name], PAIR_SCHEMA.field(name).type) for name in PAIR_SCHEMA.names},
-                         schema=PAIR_SCHEMA)
+        table = pa.table({name: pa.array(chunk[name], sch.field(name).type) for name in sch.names}, schema=sch)
         self._writer.write_table(table, row_group_size=rows)
 
     def close(self) -> None:
@@ -142,7 +154,9 @@ class ParquetPairWriter:
 class LeRobotPairWriter:
     """One LeRobot frame per pair; one LeRobot episode per source episode that has pairs."""
 
-    def __init__(self, folder, build_config: dict, fps: int = 10, repo_id: str = "imaginenav/where2imagine-pairs"):
+    def __init__(self, folder, build_config: dict, fps: int = 10, repo_id: str = "imaginenav/where2imagine-pairs",
+                 *, with_target_image: bool = False):
+        self.with_target_image = bool(with_target_image)
         self.folder = Path(folder)
         self._config = build_config
         self.fps = int(fps)
@@ -165,6 +179,9 @@ class LeRobotPairWriter:
             "source.frame_index": {"dtype": "int64", "shape": (1,), "names": ["frame_index"]},
             "source.target_frame_index": {"dtype": "int64", "shape": (1,), "names": ["target_frame_index"]},
         }
+        if self.with_target_image:
+            features[LEROBOT_TARGET_IMAGE_KEY] = {"dtype": "image", "shape": (h, w, 3),
+                                                  "names": ["height", "width", "channels"]}
         self._ds = LeRobotDataset.create(repo_id=self.repo_id, fps=self.fps, features=features, root=self.folder,
                                          use_videos=False)
         self._size = (h, w)
@@ -186,8 +203,14 @@ class LeRobotPairWriter:
             img = result.images[i]
             if isinstance(img, (bytes, bytearray)):
                 img = encoding.decode_png_rgb(img)
+            extra = {}
+            if self.with_target_image:
+                timg = result.target_images[i]
+                extra[LEROBOT_TARGET_IMAGE_KEY] = (encoding.decode_png_rgb(timg)
+                                                   if isinstance(timg, (bytes, bytearray)) else timg)
             self._ds.add_frame(
                 {
+                    **extra,
                     "observation.images.rgb": img,
                     "action": result.targets[i].astype(np.float32),
                     "observation.mean_depth": np.array([result.mean_depth[i]], np.float32),
@@ -221,7 +244,8 @@ class LeRobotPairWriter:
         _remove_empty_dirs(self.folder / "images")
         canonicalise_lerobot_files(self.folder)
         write_sidecars(self.folder, PAIRS_LEROBOT_FORMAT, self._episodes,
-                       keys={"rgb": "observation.images.rgb", "target": "action", "target_names": list(TARGET_NAMES)},
+                       keys={"rgb": "observation.images.rgb", "target": "action", "target_names": list(TARGET_NAMES),
+                             **({"target_rgb": LEROBOT_TARGET_IMAGE_KEY} if self.with_target_image else {})},
                        meta=self._config)
 
 
@@ -243,7 +267,9 @@ class LeRobotPairWriter:
 def read_pair_table(path, columns=None) -> pa.Table:
     """The pairs of a parquet split folder (or its ``pairs.parquet``) as a pyarrow Table.
 
-    Decode an image with :func:`imaginenav_data.encoding.decode_png_rgb`.
+    Decode an image with :func:`imaginenav_data.encoding.decode_png_rgb`. Datasets built with
+    ``--with-target-image`` have one more column, ``target_rgb`` (PNG of O_t+T); ``columns=None``
+    reads every column the file has, so older files (without it) read as before.
     """
     path = Path(path)
     if path.is_dir():

@@ -65,12 +65,41 @@ class PairConfig:
     max_dtheta_deg: float = 30.0
     min_displacement_m: float = 0.0  # 0 = off
     image_size: tuple[int, int] | None = None  # (width, height); None keeps the source size
-    rgb_output: str = "png"  # "png" bytes (parquet output) or "array" (LeRobot output)
+    rgb_output: str = "png"  # "png" bytes (parquet output), "array" (LeRobot output) or "none" (counts only)
     png_level: int = encoding.PNG_LEVEL
+    # how T is counted: "none" = recorded frames (the paper's data: one frame per discrete step);
+    # "steps" = keyframes, a new one each time the agent has moved >= step_distance_m or turned
+    # >= step_turn_deg since the last (for continuous recordings); horizon_m = the first frame at
+    # least this many metres of path later (instead of T frames)
+    resample: str = "none"
+    step_distance_m: float = 0.25
+    step_turn_deg: float = 30.0
+    horizon_m: float | None = None
+    resize: str = "stretch"  # stretch | crop | pad, when --image-size changes the aspect ratio
+    with_target_image: bool = False  # also store the image of O_t+T (for novel-view synthesis)
+
+    def drop_keys(self) -> tuple[str, ...]:
+        return tuple(f"dropped_{f}" for f in self.filter_order())
+
+    def filter_order(self) -> tuple[str, ...]:
+        return (("resample",) if self.resample == "steps" else ()) + FILTER_ORDER
 
     def check(self) -> "PairConfig":
         if self.horizon < 1:
             raise UserError(f"--horizon must be >= 1, got {self.horizon}")
+        if self.resample not in ("none", "steps"):
+            raise UserError(f"unknown --resample {self.resample!r} (choose none or steps)")
+        if not (math.isfinite(self.step_distance_m) and self.step_distance_m > 0):
+            raise UserError(f"--step-distance must be > 0 metres, got {self.step_distance_m}")
+        if not (math.isfinite(self.step_turn_deg) and 0 < self.step_turn_deg <= 180):
+            raise UserError(f"--step-turn must be in (0, 180] degrees, got {self.step_turn_deg}")
+        if self.horizon_m is not None:
+            if not (math.isfinite(self.horizon_m) and self.horizon_m > 0):
+                raise UserError(f"--horizon-m must be > 0 metres, got {self.horizon_m}")
+            if self.resample != "none":
+                raise UserError("--horizon-m and --resample steps are two ways to set the horizon: pass one")
+        if self.resize not in encoding.RESIZE_MODES:
+            raise UserError(f"unknown --resize {self.resize!r} (choose {', '.join(encoding.RESIZE_MODES)})")
         lo, hi = self.depth_range
         if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo < hi):
             raise UserError(f"--depth-range must be MIN,MAX metres with 0 <= MIN < MAX, got {lo},{hi}")
@@ -84,6 +113,16 @@ class PairConfig:
             raise UserError(f"--image-size must be positive, got {self.image_size}")
         return self
 
+    def _horizon_unit(self) -> str:
+        if self.horizon_m is not None:
+            return (f"metres: the target is the first frame at least {self.horizon_m:g} m of path after O_t "
+                    f"(--horizon-m; --horizon unused)")
+        if self.resample == "steps":
+            return (f"keyframes: T = {self.horizon} keyframes, a new keyframe each time the agent has moved "
+                    f">= {self.step_distance_m:g} m or turned >= {self.step_turn_deg:g} deg since the last one "
+                    f"(--resample steps)")
+        return f"frames: T = {self.horizon} recorded frames (one per discrete action step, as in the paper)"
+
     def as_dict(self) -> dict:
         return {
             "horizon": self.horizon,
@@ -92,7 +131,13 @@ class PairConfig:
             "max_dtheta_deg": self.max_dtheta_deg,
             "min_displacement_m": self.min_displacement_m,
             "image_size": None if self.image_size is None else list(self.image_size),
-            "filter_order": list(FILTER_ORDER),
+            "resize": self.resize,
+            "horizon_unit": self._horizon_unit(),
+            "resample": ({"mode": "steps", "step_distance_m": self.step_distance_m, "step_turn_deg": self.step_turn_deg}
+                         if self.resample == "steps" else {"mode": "none"}),
+            "horizon_m": self.horizon_m,
+            "with_target_image": self.with_target_image,
+            "filter_order": list(self.filter_order()),
             "dtheta_tolerance_rad": DTHETA_TOLERANCE_RAD,
             "target": {"names": ["dx", "dy", "dtheta"], "units": ["m", "m", "rad"],
                        "convention": "dx lateral + right, dy forward, dtheta heading change + left, "
@@ -117,33 +162,77 @@ class PairSelection:
     targets: np.ndarray  # (K, 3) float64
     mean_depth: np.ndarray  # (K,) float64
     counts: dict
+    target_frames: np.ndarray | None = None  # (K,) int64, the frame of the target (t + T without resampling)
 
 
-def select_pairs(pose, depth, cfg: PairConfig) -> PairSelection:
-    """Apply the pair rule to one episode (``pose`` (n, 3), ``depth`` (n, H, W) or a callable).
+def keyframes(pose, step_distance_m: float = 0.25, step_turn_deg: float = 30.0) -> np.ndarray:
+    """Indices of the keyframes of a trajectory: frame 0, then each frame at which the agent has
+    moved >= ``step_distance_m`` (straight-line, from the last keyframe) or turned >=
+    ``step_turn_deg`` (|wrapped yaw change|) since the last keyframe. A 1e-6 tolerance lets exact
+    0.25 m / 30 deg steps of a discrete agent count despite float noise."""
+    pose = np.asarray(pose, np.float64)
+    n = len(pose)
+    if n == 0:
+        return np.zeros(0, np.int64)
+    d2 = (float(step_distance_m) - 1e-6) ** 2
+    turn = math.radians(step_turn_deg) - DTHETA_TOLERANCE_RAD
+    out = [0]
+    kx, ky, kyaw = pose[0]
+    xs, ys, yaws = pose[:, 0].tolist(), pose[:, 1].tolist(), pose[:, 2].tolist()
+    for i in range(1, n):
+        dyaw = (yaws[i] - kyaw + math.pi) % (2 * math.pi) - math.pi
+        if (xs[i] - kx) ** 2 + (ys[i] - ky) ** 2 >= d2 or abs(dyaw) >= turn:
+            out.append(i)
+            kx, ky, kyaw = xs[i], ys[i], yaws[i]
+    return np.asarray(out, np.int64)
 
-    Only the depth of frames ``t < n - T`` is looked at.
-    """
+
+def pair_indices(pose, cfg: PairConfig) -> tuple[np.ndarray, np.ndarray, dict]:
+    """(t, target frame, drop counts before the depth filter) under the config's horizon rule."""
     pose = np.asarray(pose, np.float64)
     n = len(pose)
     T = int(cfg.horizon)
+    if cfg.horizon_m is not None:
+        step = np.hypot(np.diff(pose[:, 0]), np.diff(pose[:, 1])) if n > 1 else np.zeros(0)
+        cum = np.concatenate([[0.0], np.cumsum(step)])
+        tgt = np.searchsorted(cum, cum + cfg.horizon_m - 1e-9, side="left")
+        valid = np.nonzero(tgt < n)[0]
+        return valid.astype(np.int64), tgt[valid].astype(np.int64), {"dropped_horizon": int(n - len(valid))}
+    if cfg.resample == "steps":
+        k = keyframes(pose, cfg.step_distance_m, cfg.step_turn_deg)
+        m = max(len(k) - T, 0)
+        return k[:m], k[T:T + m], {"dropped_resample": int(n - len(k)), "dropped_horizon": int(len(k) - m)}
     m = max(n - T, 0)
     t = np.arange(m)
-    md = mean_normalised_depth(depth[:m], cfg.depth_range) if m else np.zeros(0)
+    return t, t + T, {"dropped_horizon": n - m}
+
+
+def select_pairs(pose, depth, cfg: PairConfig) -> PairSelection:
+    """Apply the pair rule to one episode (``pose`` (n, 3), ``depth`` (n, H, W)).
+
+    Only the depth of candidate frames is looked at (``t < n - T`` without resampling).
+    """
+    pose = np.asarray(pose, np.float64)
+    n = len(pose)
+    t, tgt, pre = pair_indices(pose, cfg)
+    m = len(t)
+    if m and cfg.resample == "none" and cfg.horizon_m is None:
+        md = mean_normalised_depth(depth[:m], cfg.depth_range)  # contiguous: frames 0..m-1
+    else:
+        md = mean_normalised_depth(np.asarray(depth)[t], cfg.depth_range) if m else np.zeros(0)
     depth_ok = md >= cfg.min_mean_depth
-    targets = relative_pose(pose[t], pose[t + T]) if m else np.zeros((0, 3))
+    targets = relative_pose(pose[t], pose[tgt]) if m else np.zeros((0, 3))
     dtheta_ok = np.abs(targets[:, 2]) <= math.radians(cfg.max_dtheta_deg) + DTHETA_TOLERANCE_RAD
     disp_ok = np.hypot(targets[:, 0], targets[:, 1]) >= cfg.min_displacement_m
     keep = depth_ok & dtheta_ok & disp_ok
-    counts = {
-        "frames": n,
-        "dropped_horizon": n - m,
+    counts = {"frames": n, **pre}
+    counts.update({
         "dropped_depth": int((~depth_ok).sum()),
         "dropped_dtheta": int((depth_ok & ~dtheta_ok).sum()),
         "dropped_displacement": int((depth_ok & dtheta_ok & ~disp_ok).sum()),
         "kept": int(keep.sum()),
-    }
-    return PairSelection(t[keep], targets[keep], md[keep], counts)
+    })
+    return PairSelection(t[keep], targets[keep], md[keep], counts, tgt[keep])
 
 
 # --------------------------------------------------------------------------- per-episode work
@@ -163,6 +252,7 @@ class EpisodeResult:
     mean_depth: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
     pitch_deg: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))  # camera pitch of O_t
     images: list = field(default_factory=list)
+    target_images: list | None = None  # the image of O_t+T per pair (with_target_image)
     size: tuple[int, int] = (0, 0)  # stored (height, width)
     src_size: tuple[int, int] = (0, 0)  # source (height, width)
     error: str | None = None
@@ -201,8 +291,10 @@ def _process(ref: EpisodeRef, opts: ReadOptions, cfg: PairConfig) -> EpisodeResu
     if ref.format == "parquet":
         # Fast path: depth only where the rule needs it, RGB stays PNG bytes unless resized.
         meta = ref.where["meta"]
-        d = parquet_trajectories.read_row_group(ref.source, ref.where["row_group"], meta, rgb="bytes",
-                                                depth_frames=max(int(meta["num_frames"]) - T, 0))
+        plain = cfg.resample == "none" and cfg.horizon_m is None  # candidates are frames 0 .. n-T-1
+        d = parquet_trajectories.read_row_group(ref.source, ref.where["row_group"], meta,
+                                                rgb="none" if cfg.rgb_output == "none" else "bytes",
+                                                depth_frames=max(int(meta["num_frames"]) - T, 0) if plain else None)
         pose, depth, stored = d["pose"], d["depth"], d["rgb"]
         goal, success = dict(d.get("goal") or {}), bool(d.get("success", False))
         where = f"{ref.source}: episode {ref.episode_id!r}"
@@ -225,15 +317,20 @@ def _process(ref: EpisodeRef, opts: ReadOptions, cfg: PairConfig) -> EpisodeResu
     sel = select_pairs(pose, depth, cfg)
     size = cfg.image_size  # (width, height)
     out_hw = (h, w) if size is None else (int(size[1]), int(size[0]))
-    images = []
     passthrough = stored is not None and cfg.rgb_output == "png" and out_hw == (h, w)
-    for t in sel.frames.tolist():
+
+    def image(t: int):
         if passthrough:  # the stored PNG is copied, after a full decode to validate it
             parquet_trajectories.check_frame(stored[t], where, t, (h, w))
-            images.append(stored[t])
-            continue
-        img = encoding.resize_rgb(frame(t), size)
-        images.append(encoding.encode_png_rgb(img, cfg.png_level) if cfg.rgb_output == "png" else img)
+            return stored[t]
+        img = encoding.resize_rgb(frame(t), size, cfg.resize)
+        return encoding.encode_png_rgb(img, cfg.png_level) if cfg.rgb_output == "png" else img
+
+    if cfg.rgb_output == "none":
+        images, target_images = [None] * len(sel.frames), None
+    else:
+        images = [image(t) for t in sel.frames.tolist()]
+        target_images = [image(t) for t in sel.target_frames.tolist()] if cfg.with_target_image else None
     return EpisodeResult(
         episode_id=ref.episode_id,
         scene_id=ref.scene_id,
@@ -242,11 +339,12 @@ def _process(ref: EpisodeRef, opts: ReadOptions, cfg: PairConfig) -> EpisodeResu
         success=success,
         counts=sel.counts,
         frames=sel.frames,
-        target_frames=sel.frames + T,
+        target_frames=sel.target_frames,
         targets=sel.targets.astype(np.float32),
         mean_depth=sel.mean_depth.astype(np.float32),
         pitch_deg=pitch[sel.frames].astype(np.float32),
         images=images,
+        target_images=target_images,
         size=out_hw,
         src_size=(int(h), int(w)),
     )
@@ -484,8 +582,8 @@ def _abort_unclosed(writers: dict) -> None:
         w.abort()  # a no-op for a closed writer
 
 
-def _no_pairs_message(input_path, what: str, c: dict, n_scenes: int) -> str:
-    drops = ", ".join(f"{c[k]} by {k[len('dropped_'):].replace('dtheta', '|dtheta|')}" for k in DROP_KEYS)
+def _no_pairs_message(input_path, what: str, c: dict, n_scenes: int, drop_keys=DROP_KEYS) -> str:
+    drops = ", ".join(f"{c[k]} by {k[len('dropped_'):].replace('dtheta', '|dtheta|')}" for k in drop_keys)
     msg = (f"{input_path}: {what} has no pairs: its {c['episodes']} episodes ({n_scenes} scenes, "
            f"{c['frames']} frames) lost every frame ({drops})")
     if c["skipped"]:
@@ -493,8 +591,67 @@ def _no_pairs_message(input_path, what: str, c: dict, n_scenes: int) -> str:
     return msg + "; nothing to train on (check --horizon, the filters, --val-fraction or the input)"
 
 
+class _CountingWriter:
+    """Stands in for a pair writer in a dry run: counts, writes nothing."""
+
+    def __init__(self):
+        self.num_pairs = 0
+
+    def add(self, result) -> None:
+        self.num_pairs += len(result.frames)
+
+    def close(self) -> None:
+        pass
+
+    def abort(self) -> None:
+        pass
+
+
+def split_warnings(input_path, refs, read_options: ReadOptions, train_scenes, val_scenes,
+                   val_fraction: float) -> list[str]:
+    """Warnings about the train/val split that a user should act on (scene leakage, empty val)."""
+    out = []
+    if refs and refs[0].format == "lerobot":
+        from imaginenav_data.trajectories import _lerobot_source
+
+        keys = _lerobot_source(str(input_path), read_options).keys
+        if keys.scene is None and not keys.ours and len(refs) > 1:
+            out.append(
+                f"{input_path}: no --scene-key, so each of the {len(refs)} episodes is its own scene and "
+                f"episodes recorded in one room can land in both train and val (leakage); pass "
+                f"--scene-key FEATURE (a per-frame feature naming the room/map/building)"
+            )
+    n = len(train_scenes) + len(val_scenes)
+    if val_fraction > 0 and not val_scenes:
+        out.append(
+            f"{input_path}: the val split is empty: the input has {n} scene{'' if n == 1 else 's'} "
+            f"({', '.join(list(train_scenes)[:3])}{', ...' if n > 3 else ''}) and a scene is never split; "
+            f"record episodes in more scenes, or pass --val-fraction 0 to build train only"
+        )
+    return out
+
+
+def effective_camera(hfov_deg: float, src_w: int, src_h: int, out_w: int, out_h: int, mode: str):
+    """(hfov_deg, (region_w, region_h)) of a stored image: the camera model after ``--resize``."""
+    from imaginenav_data import encoding as _enc
+
+    rw, rh = _enc.resize_region(src_w, src_h, out_w, out_h, mode) if (out_w, out_h) != (src_w, src_h) \
+        else (float(src_w), float(src_h))
+    if rw == src_w:
+        return float(hfov_deg), (rw, rh)
+    return math.degrees(2 * math.atan(math.tan(math.radians(hfov_deg) / 2) * rw / src_w)), (rw, rh)
+
+
+def inspect_input(input_path, options: BuildOptions = BuildOptions(), read_options: ReadOptions = ReadOptions(),
+                  *, progress: bool | None = None) -> dict:
+    """What ``build-dataset`` would do with ``input_path``, without writing anything: resolved
+    keys, pose layout, camera, scenes, the split, warnings and the pair counts of every filter."""
+    return build_pair_dataset(input_path, None, options, read_options, progress=progress, dry_run=True)
+
+
 def build_pair_dataset(input_path, out, options: BuildOptions = BuildOptions(),
-                       read_options: ReadOptions = ReadOptions(), *, progress: bool | None = None) -> dict:
+                       read_options: ReadOptions = ReadOptions(), *, progress: bool | None = None,
+                       dry_run: bool = False) -> dict:
     """Build the Where2Imagine pair dataset of ``input_path`` into the folder ``out``; return its card.
 
     The output appears under its final name only when complete. ``out`` must not be, lie inside
@@ -506,15 +663,18 @@ def build_pair_dataset(input_path, out, options: BuildOptions = BuildOptions(),
 
     started = time.time()
     options.check()
-    pair_cfg = dataclasses.replace(options.pair, rgb_output="array" if options.format == "lerobot" else "png").check()
-    out = Path(out)
+    rgb_output = "none" if dry_run else ("array" if options.format == "lerobot" else "png")
+    pair_cfg = dataclasses.replace(options.pair, rgb_output=rgb_output).check()
+    drop_keys = pair_cfg.drop_keys()
     inputs = [input_path]
-    if Path(input_path).exists():
-        check_output_not_input(out, inputs)
-    # frames are looked up by exact names: OUT may sit inside the frames folder, not replace it
-    check_output_not_input(out, [read_options.habitat_frames], option="--out", allow_inside=True)
-    if out.exists() and not options.overwrite:
-        raise FileExistsError(f"{out}: output already exists (pass --overwrite to replace it)")
+    if not dry_run:
+        out = Path(out)
+        if Path(input_path).exists():
+            check_output_not_input(out, inputs)
+        # frames are looked up by exact names: OUT may sit inside the frames folder, not replace it
+        check_output_not_input(out, [read_options.habitat_frames], option="--out", allow_inside=True)
+        if out.exists() and not options.overwrite:
+            raise FileExistsError(f"{out}: output already exists (pass --overwrite to replace it)")
 
     refs = list_episodes(input_path, read_options)
     if not refs:
@@ -528,7 +688,7 @@ def build_pair_dataset(input_path, out, options: BuildOptions = BuildOptions(),
         "input": str(input_path),
         "input_format": input_format,
         "read_options": dataclasses.asdict(read_options),
-        "pair_rule": pair_cfg.as_dict(),
+        "pair_rule": dataclasses.replace(pair_cfg, rgb_output="png").as_dict() if dry_run else pair_cfg.as_dict(),
         "val_fraction": options.val_fraction,
         "seed": options.seed,
         "format": options.format,
@@ -543,34 +703,44 @@ def build_pair_dataset(input_path, out, options: BuildOptions = BuildOptions(),
         from imaginenav_data.trajectories import _lerobot_source
 
         input_info["lerobot_keys"] = dataclasses.asdict(_lerobot_source(str(input_path), read_options).keys)
+    warnings = split_warnings(input_path, refs, read_options, train_scenes, val_scenes, options.val_fraction)
 
-    counts = {"frames_read": 0, **{k: 0 for k in DROP_KEYS},
+    counts = {"frames_read": 0, **{k: 0 for k in drop_keys},
               "kept": {s: 0 for s in SPLITS}, "kept_total": 0, "episodes_read": 0, "episodes_skipped": 0}
-    by_split = {s: {"episodes": 0, "frames": 0, **{k: 0 for k in DROP_KEYS}, "kept": 0, "skipped": 0} for s in SPLITS}
+    by_split = {s: {"episodes": 0, "frames": 0, **{k: 0 for k in drop_keys}, "kept": 0, "skipped": 0} for s in SPLITS}
     stats = {s: RunningStats() for s in SPLITS}
     scatter = Reservoir(options.scatter_points, options.seed + 1)
     examples = Reservoir(options.examples, options.seed + 2)
     skipped: list[dict] = []
     image_sizes: set[tuple[int, int]] = set()
+    src_sizes: set[tuple[int, int]] = set()
     pitched = 0
 
     from tqdm import tqdm
 
-    bar = tqdm(total=total_frames, unit="frame", unit_scale=True, desc="build-dataset", dynamic_ncols=True,
+    bar = tqdm(total=total_frames, unit="frame", unit_scale=True, desc="inspect" if dry_run else "build-dataset",
+               dynamic_ncols=True,
                disable=(not sys.stderr.isatty()) if progress is None else (not progress), file=sys.stderr)
     work = functools.partial(process_episode, opts=read_options, cfg=pair_cfg)
     t0 = time.time()
     with contextlib.ExitStack() as stack:
         stack.callback(bar.close)
-        tmp = stack.enter_context(atomic_output_dir(out, overwrite=options.overwrite, inputs=inputs))
-        if options.format == "parquet":
+        tgt_img = pair_cfg.with_target_image
+        if dry_run:
+            tmp = None
+            writers = {s: _CountingWriter() for s in SPLITS}
+        elif options.format == "parquet":
             from imaginenav_data.pair_datasets import ParquetPairWriter
 
-            writers = {s: ParquetPairWriter(tmp / s, {**file_config, "split": s}) for s in SPLITS}
+            tmp = stack.enter_context(atomic_output_dir(out, overwrite=options.overwrite, inputs=inputs))
+            writers = {s: ParquetPairWriter(tmp / s, {**file_config, "split": s}, with_target_image=tgt_img)
+                       for s in SPLITS}
         else:
             from imaginenav_data.pair_datasets import LeRobotPairWriter
 
-            writers = {s: LeRobotPairWriter(tmp / s, {**file_config, "split": s}, fps=options.fps) for s in SPLITS}
+            tmp = stack.enter_context(atomic_output_dir(out, overwrite=options.overwrite, inputs=inputs))
+            writers = {s: LeRobotPairWriter(tmp / s, {**file_config, "split": s}, fps=options.fps,
+                                            with_target_image=tgt_img) for s in SPLITS}
         stack.callback(_abort_unclosed, writers)
         results = stack.enter_context(contextlib.closing(ordered_map(work, refs, options.workers)))
         for ref, res in zip(refs, results):
@@ -586,13 +756,14 @@ def build_pair_dataset(input_path, out, options: BuildOptions = BuildOptions(),
             writers[split].add(res)
             if len(res.frames):
                 image_sizes.add((res.size[1], res.size[0]))
+                src_sizes.add((res.src_size[1], res.src_size[0]))
             c = res.counts
             counts["episodes_read"] += 1
             counts["frames_read"] += c["frames"]
             bs = by_split[split]
             bs["episodes"] += 1
             bs["frames"] += c["frames"]
-            for key in DROP_KEYS:
+            for key in drop_keys:
                 counts[key] += c[key]
                 bs[key] += c[key]
             counts["kept"][split] += c["kept"]
@@ -601,9 +772,13 @@ def build_pair_dataset(input_path, out, options: BuildOptions = BuildOptions(),
             stats[split].add(res.targets)
             pitched += int(np.count_nonzero(res.pitch_deg))
             scatter.offer(len(res.frames), lambda i, r=res: r.targets[i].copy())
-            examples.offer(len(res.frames), lambda i, r=res, s=split: {
-                "rgb": r.images[i], "target": r.targets[i].copy(), "src_size": (r.src_size[1], r.src_size[0]),
-                "pitch_deg": float(r.pitch_deg[i]), "label": f"{s} {r.episode_id} t={int(r.frames[i])}"})
+            if not dry_run:
+                ex_hfov, ex_region = effective_camera(cam["hfov_deg"], res.src_size[1], res.src_size[0],
+                                                      res.size[1], res.size[0], pair_cfg.resize)
+                examples.offer(len(res.frames), lambda i, r=res, s=split, hf=ex_hfov, reg=ex_region: {
+                    "rgb": r.images[i], "target": r.targets[i].copy(), "src_size": reg, "hfov_deg": hf,
+                    "pitch_deg": float(r.pitch_deg[i]),
+                    "label": f"{s} {r.episode_id} t={int(r.frames[i])}→{int(r.target_frames[i])}"})
             bar.update(c["frames"])
             el = max(time.time() - t0, 1e-9)
             bar.set_postfix(pairs=counts["kept_total"], pairs_per_s=f"{counts['kept_total'] / el:.0f}", refresh=False)
@@ -611,21 +786,50 @@ def build_pair_dataset(input_path, out, options: BuildOptions = BuildOptions(),
             raise UserError(f"{input_path}: every episode was skipped as bad ({len(skipped)}); nothing to build")
         if counts["kept_total"] == 0:
             total = {k: sum(by_split[s][k] for s in SPLITS) for k in by_split["train"]}
-            raise UserError(_no_pairs_message(input_path, "the input", total, len(train_scenes) + len(val_scenes)))
+            raise UserError(_no_pairs_message(input_path, "the input", total, len(train_scenes) + len(val_scenes),
+                                              drop_keys))
         if counts["kept"]["train"] == 0:
             raise UserError(_no_pairs_message(input_path, f"the train split ({len(train_scenes)} of "
                                               f"{len(train_scenes) + len(val_scenes)} scenes)",
-                                              by_split["train"], len(train_scenes)))
+                                              by_split["train"], len(train_scenes), drop_keys))
         for s in SPLITS:
             writers[s].close()
         elapsed = time.time() - t0
+        if pair_cfg.image_size is not None:
+            tw, th = pair_cfg.image_size
+            for sw, sh in sorted(src_sizes):
+                if sw * th != sh * tw:
+                    hf, _ = effective_camera(cam["hfov_deg"], sw, sh, tw, th, pair_cfg.resize)
+                    if pair_cfg.resize == "stretch":
+                        warnings.append(
+                            f"--image-size {tw}x{th} changes the {sw}x{sh} camera's aspect ratio "
+                            f"({sw / sh:.2f} -> {tw / th:.2f}): --resize stretch squashes the image (pixels no "
+                            f"longer square); pass --resize crop or --resize pad to keep its geometry")
+                    cam.setdefault("stored", []).append(
+                        {"src_size": f"{sw}x{sh}", "image_size": f"{tw}x{th}", "resize": pair_cfg.resize,
+                         "hfov_deg": round(hf, 4),
+                         "note": "HFOV across the stored image's width (crop narrows it, pad widens it)"})
+
+        def report(**kw) -> dict:
+            return dict(counts=counts, filter_order=list(pair_cfg.filter_order()), warnings=warnings, **kw)
+
+        if dry_run:
+            counts["by_split"] = by_split
+            return make_card(
+                "where2imagine-pairs-dry-run", config=config, input=input_info,
+                splits={s: {"scenes": train_scenes if s == "train" else val_scenes,
+                            "num_scenes": len(train_scenes if s == "train" else val_scenes),
+                            "episodes": by_split[s]["episodes"], "pairs": counts["kept"][s]} for s in SPLITS},
+                camera=cam, skipped=skipped, image_sizes=[f"{w}x{h}" for w, h in sorted(image_sizes)],
+                **report(), note="dry run: nothing was written")
 
         from imaginenav_data import plots
 
         scatter_pts = np.array(scatter.items, np.float64).reshape(-1, 3)
         plots.plot_target_distribution(scatter_pts, tmp / "target_distribution.png", total=counts["kept_total"])
         if options.examples > 0:
-            plots.plot_examples(examples.items, tmp / "examples.png", hfov_deg=cam["hfov_deg"],
+            plots.plot_examples(examples.items, tmp / "examples.png", hfov_deg=cam.get("stored", [{}])[0].get(
+                "hfov_deg", cam["hfov_deg"]),
                                 camera_height=cam["height_m"])
         cam["pitched_pairs"] = pitched
         if pitched:
@@ -650,7 +854,8 @@ def build_pair_dataset(input_path, out, options: BuildOptions = BuildOptions(),
             image_sizes=[f"{w}x{h}" for w, h in sorted(image_sizes)],
             format=options.format,
             counts=counts,
-            filter_order=list(FILTER_ORDER),
+            filter_order=list(pair_cfg.filter_order()),
+            warnings=warnings,
             splits=splits,
             target_stats={"split": "train", "units": ["m", "m", "rad"], **stats["train"].summary(("dx", "dy", "dtheta"))},
             skipped=skipped,

@@ -75,7 +75,8 @@ def plot_examples(examples: list[dict], path, *, hfov_deg: float = camera.HFOV_D
         dx, dy, dth = (float(v) for v in ex["target"])
         pitch = float(ex.get("pitch_deg", pitch_deg))
         ax.imshow(img, extent=(0, w, h, 0), interpolation="nearest")
-        u, v, front = camera.project_ground_point(dx, dy, w, h, hfov_deg=hfov_deg, camera_height=camera_height,
+        u, v, front = camera.project_ground_point(dx, dy, w, h, hfov_deg=float(ex.get("hfov_deg", hfov_deg)),
+                                                  camera_height=camera_height,
                                                   pitch_deg=pitch, src_size=ex.get("src_size"))
         inside = front and 0 <= u <= w and 0 <= v <= h
         if inside:
@@ -98,7 +99,18 @@ def plot_examples(examples: list[dict], path, *, hfov_deg: float = camera.HFOV_D
                  f"pitch {pitch_deg:g}°" + (" (or the frame's own where shown)"
                                            if any(float(e.get("pitch_deg", pitch_deg)) != pitch_deg for e in examples)
                                            else ""), fontsize=8)
-    fig.tight_layout()
+    from matplotlib.lines import Line2D
+
+    handles = [
+        Line2D([], [], marker="o", markersize=9, markerfacecolor="none", markeredgecolor="yellow", mew=2, ls="none",
+               label="waypoint P_t+T: the floor point (Δx, Δy) where the agent is T steps later"),
+        Line2D([], [], color="red", lw=2, label="its heading change Δθ (tick straight up = same heading, tilted left = turned left)"),
+        Line2D([], [], marker=r"$\rightarrow$", markersize=12, color="yellow", markeredgecolor="black", mew=0.3,
+               ls="none", label="arrow at the border: the waypoint is off-screen (behind or beside the camera), "
+                                "in this direction"),
+    ]
+    fig.legend(handles=handles, loc="lower center", ncol=1, fontsize=7, frameon=False)
+    fig.tight_layout(rect=(0, 0.12 if rows == 1 else 0.06, 1, 1))
     path = Path(path)
     fig.savefig(path, metadata={"Software": None})
     plt.close(fig)

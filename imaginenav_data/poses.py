@@ -34,6 +34,9 @@ __all__ = [
     "habitat_rotation_tilt_deg",
     "habitat_rotation_problem",
     "MAX_TILT_DEG",
+    "zup_quaternion_to_yaw",
+    "zup_rotation_tilt_deg",
+    "zup_rotation_problem",
 ]
 
 TWO_PI = 2.0 * math.pi
@@ -137,6 +140,57 @@ def habitat_rotation_problem(quat_xyzw, max_tilt_deg: float = MAX_TILT_DEG):
         return i, (f"rotation {q[i].tolist()} tilts the agent {tilt[i]:.1f} degrees off the vertical "
                    f"(more than {max_tilt_deg:g}: not a floor-plane agent; camera pitch belongs to the sensor)")
     return None
+
+
+def _quaternion_problem(q, tilt_deg, max_tilt_deg: float, frame: str):
+    for i, row in enumerate(q):
+        if not np.isfinite(row).all():
+            return i, "rotation is NaN or infinite"
+        norm = float(np.linalg.norm(row))
+        if norm < 1e-6:
+            return i, f"rotation {row.tolist()} is not a rotation (all-zero quaternion)"
+        if abs(norm - 1.0) > QUAT_NORM_TOLERANCE:
+            return i, f"rotation {row.tolist()} is not a unit quaternion (norm {norm:.4g})"
+    tilt = np.asarray(tilt_deg(q)).reshape(-1)
+    bad = np.nonzero(tilt > max_tilt_deg)[0]
+    if bad.size:
+        i = int(bad[0])
+        return i, (f"rotation {q[i].tolist()} tilts the agent {tilt[i]:.1f} degrees off the vertical of the {frame} "
+                   f"(more than {max_tilt_deg:g}: not a floor-plane agent; camera pitch belongs to the sensor)")
+    return None
+
+
+# ----------------------------------------------------------------- z-up (ROS REP-103) quaternions
+# A z-up pose (ROS REP-103: x forward, y left, z up; odometry / tf / nav_msgs) is already in the
+# floor frame: floor (x, y) = (x, y) and yaw is the rotation about +z, counter-clockwise.
+
+
+def zup_quaternion_to_yaw(quat_xyzw):
+    """Floor-frame yaw of a z-up quaternion ``[x, y, z, w]`` (ROS order): the heading of the
+    rotated +x axis in the x-y plane. A near-unit quaternion is normalised first."""
+    q = np.asarray(quat_xyzw, dtype=np.float64)
+    if q.shape[-1] != 4:
+        raise ValueError("a quaternion has 4 components [x, y, z, w]")
+    norm = np.linalg.norm(q, axis=-1, keepdims=True)
+    q = q / np.where(norm > 0, norm, 1.0)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return wrap_angle(np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
+
+
+def zup_rotation_tilt_deg(quat_xyzw):
+    """Angle in degrees between the rotated +z axis of a z-up quaternion ``[x, y, z, w]`` and the vertical."""
+    q = np.asarray(quat_xyzw, dtype=np.float64)
+    norm = np.linalg.norm(q, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        x, y, z, w = np.moveaxis(q / norm, -1, 0)
+    up_z = 1.0 - 2.0 * (x * x + y * y)  # z component of the rotated +z axis
+    return np.degrees(np.arccos(np.clip(up_z, -1.0, 1.0)))
+
+
+def zup_rotation_problem(quat_xyzw, max_tilt_deg: float = MAX_TILT_DEG):
+    """Like :func:`habitat_rotation_problem` for z-up quaternions ``[x, y, z, w]``."""
+    q = np.asarray(quat_xyzw, dtype=np.float64).reshape(-1, 4)
+    return _quaternion_problem(q, zup_rotation_tilt_deg, max_tilt_deg, "z-up frame")
 
 
 def yaw_to_habitat_quaternion(yaw):

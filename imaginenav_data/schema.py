@@ -132,4 +132,7 @@ def goal_text(goal: dict[str, Any]) -> str:
     if kind == "pointnav":
         pos = goal.get("position", [math.nan, math.nan])
         return f"go to point ({pos[0]:.2f}, {pos[1]:.2f})"
+    text = goal.get("text")
+    if isinstance(text, str) and text.strip():
+        return text  # a foreign dataset's own task text ({"type": "task", "text": ...}) is kept as it is
     return kind

@@ -50,4 +50,18 @@ if ! .venv/bin/python -c "import moderngl; moderngl.create_context(standalone=Tr
         exit 1
     }
 fi
+# lerobot decodes videos with torchcodec, which needs FFmpeg's shared libraries (without them it
+# logs a long traceback and falls back to PyAV). Debian 12 ships FFmpeg 5.1 as these packages.
+FFMPEG_PKGS="libavutil57 libavcodec59 libavformat59 libavdevice59 libavfilter8 libswscale6 libswresample4"
+if ! .venv/bin/python -c "import torchcodec.decoders" >/dev/null 2>&1; then
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 \
+        && apt-cache policy libavutil57 2>/dev/null | grep -q "Candidate: [0-9]"; then
+        echo "setup: installing FFmpeg shared libraries for torchcodec ($FFMPEG_PKGS)"
+        apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $FFMPEG_PKGS >/dev/null || true
+    fi
+    if ! .venv/bin/python -c "import torchcodec.decoders" >/dev/null 2>&1; then
+        echo "setup: note: torchcodec cannot load FFmpeg's shared libraries; LeRobot video datasets are decoded" >&2
+        echo "setup: with PyAV instead (slower). On Debian 12: apt-get install $FFMPEG_PKGS" >&2
+    fi
+fi
 echo "setup: ready — .venv/bin/imaginenav --help"
