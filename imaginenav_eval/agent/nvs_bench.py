@@ -1,0 +1,78 @@
+"""Speed of the novel-view synthesis options (``bench_nvs``; wired into ``imaginenav bench agent``).
+
+Measures, on one CPU core (the caller's affinity comes back after), the milliseconds per imagined
+option of ``warp`` (point cloud of the 6-view panorama built once per cycle, included, then one
+z-buffered warp per option) and ``oracle`` (one render per option), plus the depth pull-back of
+the 6 ``uniform`` options, over real panoramas of grid houses at 128x128.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+
+def bench_nvs(seeds=(0, 1, 2), cycles: int = 10, width: int = 128, height: int = 128, core: int | None = None) -> dict:
+    """Returns ``{"warp_ms_per_option", "oracle_ms_per_option", "pullback_ms_per_cycle",
+    "warp_hole_fraction_mean", "cycles", "options", "size", "core"}``."""
+    from imaginenav_eval.agent.imagination import make_imagination
+    from imaginenav_eval.agent.nvs import make_nvs
+    from imaginenav_eval.agent.sim_bridge import SimPrivileged, SimSensors
+    from imaginenav_eval.sim.bench import one_core
+    from imaginenav_eval.sim.env import NavEnv
+    from imaginenav_eval.sim.episodes import generate_episodes
+    from imaginenav_eval.sim.house import generate_house
+
+    start = np.array([0.0, 0.0, math.pi / 2])
+    env = NavEnv(width=width, height=height)
+    cases = []  # (env state, panorama) per cycle, rendered before timing
+    try:
+        with one_core(core) as used:
+            for seed in seeds:
+                for ep in generate_episodes(generate_house(int(seed)), cycles, seed=int(seed)):
+                    env.reset(ep)
+                    sensors = SimSensors(env)
+                    cases.append((ep, sensors.panorama()))
+            intr = SimSensors(env).intrinsics
+            imag = make_imagination("uniform")
+            warp, oracle = make_nvs("warp"), make_nvs("oracle")
+            t_pull = t_warp = t_oracle = 0.0
+            holes = []
+            n_opt = 0
+            for ep, pano in cases:
+                env.reset(ep)
+                priv = SimPrivileged(env)
+                t0 = time.perf_counter()
+                opts = imag.propose(pano, start, intr)
+                t1 = time.perf_counter()
+                warp.fill(opts, pano, start, intr)
+                t2 = time.perf_counter()
+                holes += [o.hole_fraction for o in opts]
+                for o in opts:
+                    o.rgb = None
+                oracle.fill(opts, pano, start, intr, privileged=priv)
+                t3 = time.perf_counter()
+                t_pull += t1 - t0
+                t_warp += t2 - t1
+                t_oracle += t3 - t2
+                n_opt += len(opts)
+    finally:
+        env.close()
+    return {
+        "warp_ms_per_option": 1e3 * t_warp / n_opt,
+        "oracle_ms_per_option": 1e3 * t_oracle / n_opt,
+        "pullback_ms_per_cycle": 1e3 * t_pull / len(cases),
+        "warp_hole_fraction_mean": float(np.mean(holes)),
+        "cycles": len(cases),
+        "options": n_opt,
+        "size": [width, height],
+        "core": used,
+    }
+
+
+if __name__ == "__main__":  # python -m imaginenav_eval.agent.nvs_bench
+    import json
+
+    print(json.dumps(bench_nvs(), indent=1))
