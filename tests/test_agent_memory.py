@@ -242,3 +242,176 @@ def test_thresholds_options_and_bad_input(tmp_path):
         make_memory("global", thresholds=tmp_path / "bad.json")
     with pytest.raises(ValueError, match="no encoder"):
         make_memory("global").add(np.zeros((4, 4, 3), np.uint8), POSE, 0)
+
+
+# ----------------------------------------------------------------------------------------- encoders
+
+
+def test_stats_encoder_separates_scenes():
+    from imaginenav_data.synthetic import render
+    from imaginenav_eval.agent.encoders import make_encoder
+
+    enc = make_encoder("stats")
+    a, _ = render((0.0, 0.0, 0.0), 32, 32)
+    b, _ = render((0.0, 0.0, 0.1), 32, 32)  # a small turn
+    c, _ = render((3.0, 1.0, 2.5), 32, 32)  # elsewhere, facing another way
+    e = enc.embed(np.stack([a, b, c]))
+    assert e.shape == (3, enc.dim) and e.dtype == np.float32
+    s = consecutive_similarities(np.stack([e[0], e[1], e[0], e[2]]))
+    assert s[0] > 0.9 and s[2] < s[0] - 0.2
+    np.testing.assert_array_equal(enc.embed(a[None]), enc.embed(a[None]))
+    with pytest.raises(UserError, match="unknown encoder"):
+        make_encoder("clip")
+
+
+def test_w2i_encoder_from_a_checkpoint(tmp_path):
+    from imaginenav_eval.agent.encoders import make_encoder
+    from imaginenav_train.checkpoints import save_checkpoint
+    from imaginenav_train.models import build_where2imagine
+
+    import torch
+
+    torch.manual_seed(0)
+    cfg = {"kind": "where2imagine", "arch": "resnet18", "input_size": 32}
+    save_checkpoint(tmp_path / "run", "best", build_where2imagine(cfg), cfg)
+    enc = make_encoder(f"w2i:{tmp_path / 'run'}")
+    rgb = np.random.default_rng(0).integers(0, 256, (3, 24, 24, 3), dtype=np.uint8)
+    e = enc.embed(rgb)
+    assert e.shape == (3, 512) and e.dtype == np.float32 and np.isfinite(e).all()
+    assert enc.kind == "w2i" and enc.thresholds_path == tmp_path / "run" / "best.memory_thresholds.json"
+    from imaginenav_eval.agent.encoders import _is_w2i_checkpoint
+
+    assert _is_w2i_checkpoint(tmp_path / "run") and _is_w2i_checkpoint(tmp_path / "run" / "best.safetensors")
+    assert not _is_w2i_checkpoint(tmp_path)  # a bare path that is no Where2Imagine run goes to DINOv2
+    shared = make_encoder("w2i", predictor=enc.predictor)  # the agent's loaded model, reused
+    np.testing.assert_allclose(shared.embed(rgb), e, rtol=1e-5, atol=1e-6)
+    with pytest.raises(UserError, match="needs a Where2Imagine checkpoint"):
+        make_encoder("w2i")
+
+
+def test_dinov2_encoder_from_local_weights(tmp_path):
+    pytest.importorskip("timm")
+    import torch
+    from safetensors.torch import save_file
+    from timm.models.vision_transformer import VisionTransformer
+
+    from imaginenav_eval.agent.encoders import dinov2_arch, make_encoder
+
+    torch.manual_seed(0)
+    tiny = VisionTransformer(img_size=28, patch_size=14, embed_dim=64, depth=2, num_heads=1, init_values=1e-5,
+                             num_classes=0)
+    state = tiny.state_dict()
+    save_file({k: v.contiguous() for k, v in state.items()}, str(tmp_path / "model.safetensors"))
+    official = dict(state, mask_token=torch.zeros(1, 64))  # the layout of Meta's *_pretrain.pth files
+    torch.save(official, tmp_path / "dinov2_tiny_pretrain.pth")
+    assert dinov2_arch(state)["depth"] == 2 and dinov2_arch(state)["embed_dim"] == 64
+    rgb = np.random.default_rng(1).integers(0, 256, (2, 40, 40, 3), dtype=np.uint8)
+    a = make_encoder(f"dinov2:{tmp_path / 'model.safetensors'}", image_size=28)
+    b = make_encoder(str(tmp_path / "dinov2_tiny_pretrain.pth"), image_size=28)
+    ea, eb = a.embed(rgb), b.embed(rgb)
+    assert ea.shape == (2, 64) and a.kind == "dinov2" and a.dim == 64
+    np.testing.assert_allclose(ea, eb, rtol=1e-5, atol=1e-5)
+    # the class token of the model itself, at the same preprocessing
+    x = torch.nn.functional.interpolate(torch.from_numpy(rgb).permute(0, 3, 1, 2).float() / 255, size=(28, 28),
+                                        mode="bicubic", align_corners=False, antialias=True).clamp(0, 1)
+    x = (x - torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)) / torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+    with torch.inference_mode():
+        np.testing.assert_allclose(ea, tiny.eval()(x).numpy(), rtol=1e-4, atol=1e-5)
+    with pytest.raises(UserError, match="not a multiple of the patch"):
+        make_encoder(f"dinov2:{tmp_path / 'model.safetensors'}", image_size=30)
+    (tmp_path / "junk.pth").write_bytes(b"not a checkpoint")
+    with pytest.raises(UserError, match="unreadable weights"):
+        make_encoder(f"dinov2:{tmp_path / 'junk.pth'}")
+    with pytest.raises(UserError, match="no such file"):
+        make_encoder(f"dinov2:{tmp_path / 'missing'}")
+
+
+# ---------------------------------------------------------------------------------- calibrate, bench
+
+
+@pytest.fixture(scope="module")
+def tiny_trajectories(tmp_path_factory):
+    from imaginenav_data.synthetic import synthetic_episode
+    from imaginenav_data.trajectories import open_trajectory_writer
+
+    path = tmp_path_factory.mktemp("memcal") / "demos"
+    with open_trajectory_writer(path, format="parquet") as w:
+        for i in range(5):
+            w.write(synthetic_episode(i, n_frames=60, height=32, width=32, seed=3))
+    return path
+
+
+def _cli(*args):
+    from typer.testing import CliRunner
+
+    from cli import app
+
+    return CliRunner().invoke(app, list(args), catch_exceptions=False)
+
+
+def _one_line_error(res, needle):
+    assert res.exit_code == 2, res.output
+    err = res.stderr if hasattr(res, "stderr") else res.output
+    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("imaginenav: error:") and needle in lines[0], err
+
+
+def test_calibrate_fits_the_density_and_the_memory_loads_it(tiny_trajectories, tmp_path):
+    out = tmp_path / "stats_thresholds.json"
+    args = ["memory", "calibrate", "--trajectories", str(tiny_trajectories), "--encoder", "stats", "--out", str(out),
+            "--n-recent", "4", "--n-medium", "4", "--episode-frames", "60", "--uniform-keyframes", "24",
+            "--target-keyframes", "12", "--no-progress"]
+    res = _cli(*args)
+    assert res.exit_code == 0, res.output
+    card = json.loads(out.read_text())
+    assert out.with_suffix(".png").stat().st_size > 10_000
+    th = card["thresholds"]
+    assert th["tau_d"] < th["tau_m"] < th["tau_r"]
+    w = card["fit"]["windows"]
+    assert w["count"] == 5 and abs(w["mean_keyframes"] - 12) <= 1.0
+    assert abs(w["uniform_keyframes_at_tau_r"] - 24) <= 1.5
+    fpk = w["frames_per_keyframe"]
+    assert fpk["recent"] < fpk["medium"] < fpk["distant"]
+    assert card["encoder_kind"] == "stats" and card["data"]["frames"] == 300 and "objective" in card
+    from imaginenav_eval.agent.encoders import make_encoder
+
+    mem = make_memory("global", make_encoder("stats"), thresholds=out, n_recent=4, n_medium=4)
+    assert mem.thresholds == th
+    # the same memory on the same data reproduces the fitted count
+    from imaginenav_data.trajectories import read_trajectories
+
+    ep = next(iter(read_trajectories(tiny_trajectories)))
+    for i in range(ep.num_frames):
+        mem.add(ep.rgb[i], ep.pose[i], i)
+    assert mem.stats()["per_tier"]["recent"] == 4
+    # reproducible, and no silent replacement
+    first = {k: v for k, v in card.items() if k != "created_utc"}
+    _one_line_error(_cli(*args), "already exists")
+    assert _cli(*args, "--overwrite").exit_code == 0
+    again = {k: v for k, v in json.loads(out.read_text()).items() if k != "created_utc"}
+    assert again == first
+
+
+def test_calibrate_bad_input(tiny_trajectories, tmp_path):
+    base = ["memory", "calibrate", "--trajectories", str(tiny_trajectories), "--no-progress"]
+    _one_line_error(_cli(*base, "--encoder", "clip", "--out", str(tmp_path / "a.json")), "unknown encoder")
+    _one_line_error(_cli(*base, "--encoder", "stats"), "give --out")
+    _one_line_error(_cli(*base, "--encoder", "stats", "--out", str(tmp_path / "a.txt")), "must be a .json")
+    _one_line_error(_cli(*base, "--encoder", "stats", "--out", str(tmp_path / "a.json"), "--episode-frames", "400"),
+                    "fewer than one window")
+    _one_line_error(_cli(*base, "--encoder", "stats", "--out", str(tmp_path / "a.json"), "--episode-frames", "60",
+                         "--target-keyframes", "10"), "must exceed n_recent + n_medium")
+    _one_line_error(_cli("memory", "calibrate", "--trajectories", str(tmp_path / "nope"), "--encoder", "stats",
+                         "--out", str(tmp_path / "a.json")), "no such file")
+    assert not (tmp_path / "a.json").exists() and not (tmp_path / "a.png").exists()
+
+
+def test_bench_memory_reports_both_variants():
+    from imaginenav_eval.agent.memory_bench import bench_memory, format_memory_bench
+
+    r = bench_memory(steps=(10, 40), repeats=1, pin=False, kinds=("incremental", "global"))
+    assert set(r["kinds"]) == {"incremental", "global"}
+    for k in r["kinds"].values():
+        assert set(k["latency_ms"]) == {10, 40} and k["ratio"] > 0
+    assert r["kinds"]["global"]["stored_frames"] == 46 and r["kinds"]["incremental"]["stored_frames"] < 46
+    assert "incremental" in format_memory_bench(r)
