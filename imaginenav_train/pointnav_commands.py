@@ -1,0 +1,205 @@
+"""CLI commands ``imaginenav train pointnav`` and ``imaginenav eval pointnav``.
+
+Module-level imports stay light (typer and the standard library) so ``imaginenav --help`` is fast.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+_PROGRESS = typer.Option("--progress/--no-progress", help="Progress bars (default: when stderr is a terminal).",
+                         show_default=False)
+
+
+def _progress(flag: Optional[bool]) -> bool:
+    return sys.stderr.isatty() if flag is None else flag
+
+
+def plot_curves(path, history: list[dict]) -> None:
+    """Loss and accuracy curves of a PointNav run (train and held-out scenes)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [r["epoch"] for r in history]
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.4))
+    ax[0].plot(ep, [r["train_loss"] for r in history], "o-", label="train")
+    ax[0].plot(ep, [r["val_loss"] for r in history], "s-", label="held-out scenes")
+    ax[0].set_xlabel("epoch")
+    ax[0].set_ylabel("class-weighted cross-entropy")
+    ax[0].legend()
+    ax[1].plot(ep, [r["train_accuracy"] for r in history], "o-", label="train accuracy")
+    ax[1].plot(ep, [r["val_accuracy"] for r in history], "s-", label="held-out accuracy")
+    ax[1].plot(ep, [r["val_stop_recall"] for r in history], "^-", label="held-out STOP recall")
+    ax[1].set_xlabel("epoch")
+    ax[1].set_ylim(0, 1.02)
+    ax[1].legend(fontsize=8)
+    fig.suptitle("PointNav policy (behaviour cloning, teacher-forced)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def train_pointnav(
+    data: Annotated[Optional[Path], typer.Option("--data", help="PointNav trajectories (collect-demos --demonstrator shortest-path --task pointnav --noise P).")] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", help="Run folder (must not exist unless --overwrite).")] = None,
+    epochs: Annotated[Optional[int], typer.Option("--epochs", help="Epochs over the training episodes (default 10; with --resume: the run's own).", show_default=False)] = None,
+    batch_size: Annotated[int, typer.Option("--batch-size", help="Episodes (sequences) per batch, over all processes.")] = 16,
+    lr: Annotated[float, typer.Option("--lr", help="Peak AdamW learning rate (cosine schedule over epochs).")] = 1e-3,
+    weight_decay: Annotated[float, typer.Option("--weight-decay", help="AdamW weight decay.")] = 1e-4,
+    bptt: Annotated[int, typer.Option("--bptt", help="Truncated back-propagation window (steps).")] = 32,
+    depth_size: Annotated[int, typer.Option("--depth-size", help="Depth input size (pixels; depth is area-downscaled).")] = 64,
+    hidden: Annotated[int, typer.Option("--hidden", help="GRU state size.")] = 128,
+    val_fraction: Annotated[float, typer.Option("--val-fraction", help="Fraction of scenes held out for teacher-forced validation.")] = 0.05,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of initialisation, data order and augmentation.")] = 0,
+    device: Annotated[str, typer.Option("--device", help="auto, cpu, cuda or mps.")] = "auto",
+    workers: Annotated[int, typer.Option("--workers", "-j", help="Processes that read and preprocess the trajectories.")] = 1,
+    threads: Annotated[Optional[int], typer.Option("--threads", help="torch CPU threads (default: torch's; 1 is fastest on a busy 2-core machine).", show_default=False)] = None,
+    eval_episodes: Annotated[int, typer.Option("--eval-episodes", help="After training: closed-loop episodes in grid-val houses for eval_map.png (0: skip).")] = 12,
+    resume: Annotated[Optional[Path], typer.Option("--resume", help="Continue this interrupted run folder (same options; the result equals an uninterrupted run).")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing run folder.")] = False,
+    progress: Annotated[Optional[bool], _PROGRESS] = None,
+) -> None:
+    """Train the PointNav policy by behaviour cloning (depth + GPS+compass goal + previous action -> CNN + GRU -> action).
+
+    Writes the run folder: config.json, metrics.csv, best/last checkpoints (safetensors + JSON), loss_curves.png, eval_map.png (closed-loop episodes in unseen grid-val houses) and card.json. Works under torchrun --nproc-per-node N (DDP).
+    """
+    from imaginenav_data.errors import UserError, cli_errors
+
+    with cli_errors():
+        if resume is not None:
+            if out is not None and Path(out).resolve() != Path(resume).resolve():
+                raise UserError(f"--out {out}: --resume continues {resume}; give one of them (or the same folder)")
+            if overwrite:
+                raise UserError("--overwrite and --resume exclude each other")
+            out = resume
+        if out is None:
+            raise UserError("--out: give the run folder to write")
+        if resume is None and data is None:
+            raise UserError("--data: give the PointNav trajectory dataset")
+        if data is not None and not data.exists():
+            raise UserError(f"{data}: no such file or folder")
+        if workers < 1:
+            raise UserError(f"--workers {workers}: must be at least 1")
+        if eval_episodes < 0:
+            raise UserError(f"--eval-episodes {eval_episodes}: must be >= 0")
+        if threads is not None and threads < 1:
+            raise UserError(f"--threads {threads}: must be at least 1")
+        from imaginenav_data.cards import check_output_not_input
+
+        check_output_not_input(out, [data])
+        import torch
+
+        if threads is not None:
+            torch.set_num_threads(threads)
+        from imaginenav_train.pointnav import TrainConfig, train_pointnav as run_training
+
+        cfg = TrainConfig(epochs=epochs or TrainConfig.epochs, batch_size=batch_size, lr=lr,
+                          weight_decay=weight_decay, bptt=bptt, depth_size=depth_size, hidden=hidden,
+                          val_fraction=val_fraction, seed=seed)
+        cmd = {"command_line": " ".join(["imaginenav", *sys.argv[1:]])}
+        res = run_training(data, out, cfg, device=device, workers=workers, resume=resume is not None,
+                           overwrite=overwrite, progress=_progress(progress), command=cmd,
+                           epochs_override=epochs if resume is not None else None, log=typer.echo)
+        finish_run(res, eval_episodes=eval_episodes, progress=_progress(progress), log=typer.echo)
+
+
+def finish_run(res: dict, *, eval_episodes: int, progress: bool, log=print) -> dict:
+    """After the last epoch (main rank): curves, a closed-loop eval map, the card; marks the run complete."""
+    from imaginenav_data.cards import make_card
+    from imaginenav_train import runs
+
+    run, config, history = res["run_dir"], res["config"], res["history"]
+    if not runs.is_main():
+        runs.ddp_cleanup()
+        return {}
+    files = ["config.json", "metrics.csv", "best.safetensors", "best.json", "last.safetensors", "last.json"]
+    plot_curves(run.path / "loss_curves.png", history)
+    files.append("loss_curves.png")
+    quick = None
+    if eval_episodes > 0:
+        quick = quick_eval(run.path, eval_episodes, progress=progress)
+        files += ["eval_map.png", "eval_episodes.csv"]
+    final = history[-1]
+    card = make_card("pointnav-run", config=config.get("train", {}), data=config.get("data"),
+                     data_summary=config.get("data_summary"), sensors=config.get("sensors"),
+                     class_weights=config.get("class_weights"), final_epoch=final,
+                     best_score=res["best_score"], seconds_this_process=res["seconds"],
+                     quick_eval=quick, files=files + ["card.json"])
+    run.finish(config, card)
+    runs.ddp_cleanup()
+    line = (f"pointnav: {len(history)} epochs, train loss {final['train_loss']:.4f}, val loss {final['val_loss']:.4f}, "
+            f"val acc {final['val_accuracy']:.3f}")
+    if quick:
+        line += f"; quick eval ({quick['episodes']} grid-val episodes): {quick['headline']}"
+    log(f"{line} -> {run.path}")
+    return card
+
+
+def quick_eval(run_path: Path, n: int, progress: bool = False) -> dict:
+    """A few closed-loop grid-val episodes for the run folder's eval map (the full eval is `eval pointnav`)."""
+    from imaginenav_eval.pointnav_eval import (headline, pointnav_episodes, run_episodes, summarise, trajectory_map,
+                                               write_results)
+    from imaginenav_train.pointnav import PointNavRunner
+
+    runner = PointNavRunner.from_checkpoint(run_path)
+    eps, source = pointnav_episodes("grid-val", None, per_scene=1, limit=n)
+    results = run_episodes(runner, eps, progress=progress)
+    summary = summarise(results)
+    write_results(run_path, results, summary)
+    (run_path / "episodes.csv").rename(run_path / "eval_episodes.csv")
+    # the eval map: failures first, then successes
+    trajectory_map(run_path / "eval_map.png", sorted(results, key=lambda r: r["outcome"] == "success"))
+    fp = run_path / "failures.png"
+    if fp.exists():
+        fp.unlink()
+    return {"episodes": len(results), "source": source, "headline": headline(summary),
+            "success": summary["aggregate"]["success"]["mean"], "spl": summary["aggregate"]["spl"]["mean"],
+            "outcomes": {k: v["episodes"] for k, v in summary["outcomes"].items()}}
+
+
+def eval_pointnav(
+    ckpt: Annotated[Path, typer.Option("--ckpt", help="PointNav run folder (best checkpoint) or .safetensors file.")],
+    split: Annotated[str, typer.Option("--split", help="Split whose houses to use (grid-val, grid-test, or a path).")] = "grid-val",
+    episodes_file: Annotated[Optional[Path], typer.Option("--episodes-file", help="Play the pointnav episodes of this file instead of sampling.")] = None,
+    per_scene: Annotated[int, typer.Option("--per-scene", help="Point-goal episodes sampled per house (split's episode seed).")] = 10,
+    episodes: Annotated[Optional[int], typer.Option("--episodes", "-n", help="Only the first N episodes.", show_default=False)] = None,
+    max_steps: Annotated[int, typer.Option("--max-steps", help="Step limit per episode.")] = 500,
+    out: Annotated[Optional[Path], typer.Option("--out", help="Output folder (default: CKPT/eval-SPLIT when CKPT is a run folder).", show_default=False)] = None,
+    device: Annotated[str, typer.Option("--device", help="cpu, cuda, mps or auto.")] = "cpu",
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the bootstrap confidence intervals.")] = 0,
+    threads: Annotated[int, typer.Option("--threads", help="torch CPU threads (one step at a time gains nothing from more).")] = 1,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output folder.")] = False,
+    progress: Annotated[Optional[bool], _PROGRESS] = None,
+) -> None:
+    """Run a PointNav policy on point-goal episodes (1-8 m) in unseen houses: SR and SPL with bootstrap CIs.
+
+    Writes summary.json (the card: metrics with 95 % CIs, failure breakdown - early stops, stuck on collisions, loops, timeouts - and results by start bearing and distance), episodes.csv and failures.png (top-down maps of failures).
+    """
+    from imaginenav_data.errors import UserError, cli_errors
+
+    with cli_errors():
+        if out is None:
+            if not ckpt.is_dir():
+                raise UserError("--out: give the output folder (CKPT is not a run folder)")
+            out = ckpt / f"eval-{Path(str(episodes_file or split)).name.split('.')[0]}"
+        if seed < 0:
+            raise UserError(f"--seed {seed}: must be non-negative")
+        if threads < 1:
+            raise UserError(f"--threads {threads}: must be at least 1")
+        import torch
+
+        torch.set_num_threads(threads)
+        from imaginenav_eval.pointnav_eval import evaluate_pointnav
+        from imaginenav_train.runs import resolve_device
+
+        dev = resolve_device(device)
+        card = evaluate_pointnav(ckpt, out, split=split, episodes_file=episodes_file, per_scene=per_scene,
+                                 limit=episodes, max_steps=max_steps, seed=seed, device=str(dev),
+                                 overwrite=overwrite, progress=_progress(progress))
+        typer.echo(f"pointnav ({card['sensors']}): {card['headline']} -> {out}")
