@@ -58,6 +58,10 @@ from imaginenav_train import commands as train_commands  # noqa: E402 (light: he
 
 train_app.command("where2imagine")(train_commands.train_where2imagine)
 bench_app.command("train")(train_commands.bench_train)
+from imaginenav_train import pointnav_commands as _pointnav  # noqa: E402
+
+train_app.command("pointnav")(_pointnav.train_pointnav)
+eval_app.command("pointnav")(_pointnav.eval_pointnav)
 
 # --- agent and memory (imaginenav_eval/agent/commands.py) ---
 from imaginenav_eval.agent import memory_commands as _memory  # noqa: E402 (light: heavy imports inside)
