@@ -10,7 +10,7 @@ import typer
 
 from imaginenav_data.errors import UserError, cli_errors
 
-_DEF = dict(epochs=12, batch_size=64, lr=2e-3, weight_decay=0.05, warmup_epochs=1.0, image_size=64, seed=0,
+_DEF = dict(epochs=6, batch_size=64, lr=2e-3, weight_decay=0.05, warmup_epochs=0.5, image_size=64, seed=0,
             augment=True)
 
 

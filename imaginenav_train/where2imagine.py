@@ -325,11 +325,11 @@ def make_loader(ds, batch_size: int, *, sampler=None, workers: int = 0, drop_las
 class TrainOptions:
     data: str
     out: str
-    epochs: int = 12
+    epochs: int = 6
     batch_size: int = 64
     lr: float = 2e-3
     weight_decay: float = 0.05
-    warmup_epochs: float = 1.0
+    warmup_epochs: float = 0.5
     image_size: int = 64
     workers: int = 2
     seed: int = 0
