@@ -438,14 +438,6 @@ def resolve_keys(root, features: dict, depth_keys: list[str], camera_keys: list[
                 raise TrajectoryError(f"{root}: no depth camera found (pass --depth-key); available: {available}")
             depth = cands[0]
     need(depth, "depth camera", "--depth-key")
-    rgb_opt = "--rgb-key" if keys.rgb_key else "the RGB camera"
-    if rgb == depth or rgb in depth_keys:
-        why = "the depth key" if rgb == depth and rgb not in depth_keys else "declared a depth map (info.is_depth_map)"
-        rgb_cands = [k for k in camera_keys if k not in depth_keys and k != depth]
-        raise UserError(
-            f"{root}: {rgb_opt} {rgb!r} is {why}, not an RGB camera"
-            + (f"; RGB cameras: {', '.join(rgb_cands)}" if rgb_cands else "; this dataset has no other camera")
-        )
     dshape = tuple(features[depth].get("shape") or ())
     if depth not in depth_keys and len(dshape) == 3 and 3 in (dshape[0], dshape[-1]) and 1 not in (dshape[0], dshape[-1]):
         depth_cands = list(depth_keys) or [k for k in camera_keys if k != rgb and "depth" in k.lower()]
@@ -453,6 +445,14 @@ def resolve_keys(root, features: dict, depth_keys: list[str], camera_keys: list[
             f"{root}: {'--depth-key' if keys.depth_key else 'the depth camera'} {depth!r} is an RGB camera "
             f"(shape {list(dshape)}, 3 channels), not a depth map"
             + (f"; depth maps: {', '.join(depth_cands)}" if depth_cands else "")
+        )
+    rgb_opt = "--rgb-key" if keys.rgb_key else "the RGB camera"
+    if rgb == depth or rgb in depth_keys:
+        why = "the depth key" if rgb == depth and rgb not in depth_keys else "declared a depth map (info.is_depth_map)"
+        rgb_cands = [k for k in camera_keys if k not in depth_keys and k != depth]
+        raise UserError(
+            f"{root}: {rgb_opt} {rgb!r} is {why}, not an RGB camera"
+            + (f"; RGB cameras: {', '.join(rgb_cands)}" if rgb_cands else "; this dataset has no other camera")
         )
 
     pose = keys.pose_key or our_keys.get("pose") or POSE_KEY
