@@ -49,7 +49,7 @@ def _keyframes(n=2):
 # ------------------------------------------------------------------------------------ offline
 
 def test_offline_picks_the_view_showing_the_target_over_priors_and_open_space():
-    opts = _options()
+    opts = _options(depth=3.0)
     _paint(opts[3], "toilet", 0.01)
     for i in (0, 1, 2):
         _paint(opts[i], "sink", 0.3)
@@ -95,7 +95,7 @@ def test_cooccurrence_ordering_follows_the_prior():
     for target, ranked in (("toilet", ["sink", "bathtub", "cabinet", "sofa"]),
                            ("tv_monitor", ["sofa", "desk", "cabinet", "toilet"]),
                            ("bed", ["wardrobe", "cabinet", "desk", "counter"])):
-        opts = _options(len(ranked))
+        opts = _options(len(ranked), depth=3.0)
         for o, cat in zip(opts, ranked):
             _paint(o, cat, 0.1)
         sc = p.score(opts, [], _goal(target))
@@ -105,12 +105,19 @@ def test_cooccurrence_ordering_follows_the_prior():
         d = p.choose(opts, [], _goal(target), step=0)
         assert d.choice == 0 and "decided by cooccurrence" in d.reason and ranked[0] in d.reason
     # several related objects add up (noisy-or) and stay within [0, 1]
-    opts = _options(2)
+    opts = _options(2, depth=3.0)
     _paint(opts[0], "sink", 0.1)
     opts[1].semantic.reshape(-1)[:300] = CATEGORY_INDEX["sink"]
     opts[1].semantic.reshape(-1)[300:600] = CATEGORY_INDEX["bathtub"]
     t = p.score(opts, [], _goal("toilet"))["terms"][:, 1]
     assert t[1] > t[0] and 0 < t[1] <= 1
+    # only objects seen at least cooc_min_depth away count: nearer ones are in the room already in view
+    opts[0].depth[:] = 1.0
+    t = p.score(opts, [], _goal("toilet"))["terms"][:, 1]
+    assert t[0] == 0.0 and t[1] > 0
+    assert OfflinePlanner(cooc_min_depth=0.0).score(opts, [], _goal("toilet"))["terms"][0, 1] > 0
+    opts[0].depth = None  # no depth: every pixel counts
+    assert p.score(opts, [], _goal("toilet"))["terms"][0, 1] > 0
 
 
 def test_prior_table_is_valid_and_a_user_table_replaces_it(tmp_path):
@@ -118,7 +125,7 @@ def test_prior_table_is_valid_and_a_user_table_replaces_it(tmp_path):
     assert set(co.PRIOR) == {"chair", "bed", "plant", "toilet", "tv_monitor", "sofa"}
     f = tmp_path / "prior.json"
     f.write_text(json.dumps({"toilet": {"sofa": 1.0}}))
-    opts = _options(2)
+    opts = _options(2, depth=3.0)
     _paint(opts[0], "sink", 0.1)
     _paint(opts[1], "sofa", 0.1)
     assert make_planner("offline", cooccurrence=str(f)).choose(opts, [], _goal("toilet"), step=0).choice == 1
@@ -498,7 +505,7 @@ def test_rate_limit_spaces_requests_and_prompt_file_alias(tmp_path):
 
 
 def test_holes_of_warped_views_are_unknown_for_scores_and_named_in_the_prompt():
-    opts = _options(2)
+    opts = _options(2, depth=3.0)
     opts[0].semantic[:] = -1  # a warped view: mostly holes
     opts[0].semantic.reshape(-1)[:20] = CATEGORY_INDEX["sink"]
     opts[0].hole_fraction = 0.98

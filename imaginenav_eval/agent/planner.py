@@ -143,8 +143,12 @@ class OfflinePlanner(Planner):
     * ``target`` = 0 unless the goal category covers at least ``min_target_share`` of the view's
       known pixels, then 1 + min(1, share / 0.05) (1..2): with the default weight 10 a view showing
       the target beats any view that does not; a bigger share wins among those that do;
-    * ``cooc`` = noisy-or over the other categories in view: 1 − Π(1 − prior(target, c) · p_c), with
-      p_c = min(1, share_c / 0.02) for categories covering at least ``min_share``;
+    * ``cooc`` = noisy-or over the other categories seen at least ``cooc_min_depth`` (2.5 m) away:
+      1 − Π(1 − prior(target, c) · p_c), with p_c = min(1, share_c / 0.02) for categories covering at
+      least ``min_share`` of the view that far. Nearer objects are in the room the view already shows
+      (had the target been there it would be visible); a related object farther away hints at a
+      region not explored yet. (On ObjectNav episode starts, one decision over the current views,
+      this beat counting every pixel: docs/planner.md has the figures.) Without depth, every pixel counts;
     * ``open`` = mean of the imagined depth normalised to the sensor range over the central third of
       the columns (known pixels only; holes and missing depth give 0.5, no preference);
     * ``novelty`` = 1 − max cosine similarity between the view's embedding and the memory keyframes'
@@ -157,20 +161,22 @@ class OfflinePlanner(Planner):
     name = "offline"
     TERMS = ("target", "cooccurrence", "open_space", "novelty")
 
-    def __init__(self, seed: int = 0, w_target: float = 10.0, w_cooc: float = 1.0, w_open: float = 0.5,
+    def __init__(self, seed: int = 0, w_target: float = 10.0, w_cooc: float = 0.5, w_open: float = 1.0,
                  w_novel: float = 0.75, min_target_share: float = 0.001, min_share: float = 0.002,
-                 cooccurrence=None, depth_range: tuple[float, float] = (0.5, 5.0)):
+                 cooc_min_depth: float = 2.5, cooccurrence=None, depth_range: tuple[float, float] = (0.5, 5.0)):
         super().__init__(seed)
         from imaginenav_eval.agent import cooccurrence as co
 
         for k, v in (("w_target", w_target), ("w_cooc", w_cooc), ("w_open", w_open), ("w_novel", w_novel),
-                     ("min_target_share", min_target_share), ("min_share", min_share)):
+                     ("min_target_share", min_target_share), ("min_share", min_share),
+                     ("cooc_min_depth", cooc_min_depth)):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"{k}: expected a number >= 0, got {v!r}")
         self.w = {"target": float(w_target), "cooccurrence": float(w_cooc), "open_space": float(w_open),
                   "novelty": float(w_novel)}
         self.min_target_share = float(min_target_share)
         self.min_share = float(min_share)
+        self.cooc_min_depth = float(cooc_min_depth)
         if cooccurrence is None:
             self.prior = co.PRIOR
         elif isinstance(cooccurrence, dict):
@@ -184,23 +190,29 @@ class OfflinePlanner(Planner):
         self.privileged = [PRIV_OFFLINE_PLANNER]
 
     # -- terms
-    def _semantic_terms(self, sem, goal: Goal) -> tuple[float, float, float, list]:
-        """(target term, target share, cooc term, [(category, share, weight), ...])."""
+    def _semantic_terms(self, sem, depth, goal: Goal) -> tuple[float, float, float, list]:
+        """(target term, target share, cooc term, [(category, far share, weight), ...])."""
         from imaginenav_eval.sim.objects import CATEGORIES
 
         if sem is None:
             return 0.0, 0.0, 0.0, []
         s = np.asarray(sem).reshape(-1)
-        s = s[(s >= 0) & (s < len(CATEGORIES))]  # holes of a warped view (-1) are unknown, not background
-        if s.size == 0:
+        known = (s >= 0) & (s < len(CATEGORIES))  # holes of a warped view (-1) are unknown, not background
+        if not known.any():
             return 0.0, 0.0, 0.0, []
-        counts = np.bincount(s.astype(np.int64), minlength=len(CATEGORIES))
-        share = counts / s.size
+        n_known = int(known.sum())
+        share = np.bincount(s[known].astype(np.int64), minlength=len(CATEGORIES)) / n_known
+        d = None if depth is None else np.asarray(depth, np.float64).reshape(-1)
+        if d is not None and d.shape == s.shape and self.cooc_min_depth > 0:
+            far = known & np.isfinite(d) & (d >= self.cooc_min_depth)
+            far_share = np.bincount(s[far].astype(np.int64), minlength=len(CATEGORIES)) / n_known
+        else:
+            far_share = share
         t_share = float(share[goal.category_index]) if 0 < goal.category_index < len(share) else 0.0
         target = (1.0 + min(1.0, t_share / 0.05)) if t_share >= self.min_target_share and t_share > 0 else 0.0
         keep = 1.0
         seen = []
-        for ci in np.nonzero(share >= max(self.min_share, 1e-12))[0]:
+        for ci in np.nonzero(far_share >= max(self.min_share, 1e-12))[0]:
             name = CATEGORIES[int(ci)]
             if ci == 0 or name == goal.category:
                 continue
@@ -209,9 +221,9 @@ class OfflinePlanner(Planner):
             w = weight(goal.category, name, self.prior)
             if w <= 0:
                 continue
-            p = min(1.0, float(share[ci]) / 0.02)
+            p = min(1.0, float(far_share[ci]) / 0.02)
             keep *= 1.0 - w * p
-            seen.append((name, float(share[ci]), w))
+            seen.append((name, float(far_share[ci]), w))
         seen.sort(key=lambda x: -x[1] * x[2])
         return target, t_share, 1.0 - keep, seen
 
@@ -260,7 +272,7 @@ class OfflinePlanner(Planner):
         info = []
         nov = self._novelty(options, keyframes, embed)
         for i, o in enumerate(options):
-            target, t_share, cooc, seen = self._semantic_terms(o.semantic, goal)
+            target, t_share, cooc, seen = self._semantic_terms(o.semantic, o.depth, goal)
             op = self._open(o.depth)
             T[i] = (target, cooc, 0.5 if op is None else op, 0.0 if nov is None else nov[i])
             info.append({"target_share": t_share, "seen": seen, "open_known": op is not None})
@@ -289,7 +301,7 @@ class OfflinePlanner(Planner):
         if info[k]["target_share"] > 0 and sc["terms"][k, 0] > 0:
             parts.append(f"{goal.category} visible ({100 * info[k]['target_share']:.1f}% of pixels)")
         if info[k]["seen"]:
-            parts.append("co-occurrence " + ", ".join(f"{c} {100 * s:.1f}%×{w:.2f}" for c, s, w in info[k]["seen"][:3])
+            parts.append(f"co-occurrence (objects >= {self.cooc_min_depth:g} m) " + ", ".join(f"{c} {100 * s:.1f}%×{w:.2f}" for c, s, w in info[k]["seen"][:3])
                          + f" = {sc['terms'][k, 1]:.2f}")
         parts.append(f"open space {sc['terms'][k, 2]:.2f}" + ("" if info[k]["open_known"] else " (no depth)"))
         if sc["novelty_used"]:
