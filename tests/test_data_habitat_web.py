@@ -228,3 +228,56 @@ def test_camera_pitch_is_used_and_recorded(tmp_path):
     assert cam["hfov_deg"] == 90.0 and cam["source"]["hfov_deg"] == "option --hfov"
     assert cam["height_m"] == 0.88 and cam["source"]["height_m"].startswith("default")
     assert (out / "examples.png").is_file()
+
+
+# ------------------------------------------------------------------ issue 6: frames of the right scene
+
+
+def _two_scenes_same_id(tmp_path):
+    """Episode id '0' in two scenes (Habitat-Web ids repeat across files)."""
+    a = dict(_episode_a(), episode_id="0", scene_id="mp3d/xyzScene1/xyzScene1.glb")
+    b = dict(_episode_a(), episode_id="0", scene_id="mp3d/abcScene2/abcScene2.glb")
+    return make_fixture(tmp_path, [a, b])
+
+
+def test_flat_frames_of_a_repeated_episode_id_are_an_error_not_another_scenes_frames(tmp_path):
+    import shutil
+
+    demos, frames = _two_scenes_same_id(tmp_path)
+    # the flat FRAMES/<episode_id>/ layout holds one scene's frames only: abcScene2:0 must not take them
+    (frames / "xyzScene1" / "0").rename(frames / "0")
+    shutil.rmtree(frames / "abcScene2")
+    shutil.rmtree(frames / "xyzScene1")
+    out, r = _build(tmp_path, demos, frames)
+    h.assert_clean_failure(r, out, "ambiguous frames folder", "'abcScene2:0'", "'xyzScene1:0'",
+                           "FRAMES/<scene>/<episode_id>/")
+
+
+def test_frames_folder_of_one_scene_does_not_match_another_scenes_episodes(tmp_path):
+    demos, frames = _two_scenes_same_id(tmp_path)
+    out, r = _build(tmp_path, demos, frames / "xyzScene1")
+    h.assert_clean_failure(r, out, "episode 'abcScene2:0'", "frames folder of scene 'xyzScene1'")
+    # pointed at the right folder, each episode gets its own scene's frames
+    eps = {e.episode_id: e for e in read_trajectories(demos, habitat_frames=frames)}
+    for scene in ("xyzScene1", "abcScene2"):
+        img0 = cv2.imread(str(frames / scene / "0" / "rgb" / "00000.png"))[..., ::-1]
+        assert np.array_equal(eps[f"{scene}:0"].rgb[0], img0)
+    assert not np.array_equal(eps["xyzScene1:0"].rgb, eps["abcScene2:0"].rgb)
+
+
+def test_pirlnav_replay_without_poses_says_what_to_do(tmp_path):
+    ep = _episode_a()
+    for step in ep["reference_replay"]:
+        step["agent_state"] = None  # PIRLNav / HM3D human demonstrations
+    demos, frames = make_fixture(tmp_path, [ep])
+    out, r = _build(tmp_path, demos, frames)
+    h.assert_clean_failure(r, out, "abcScene.json.gz", "reference_replay step 0 has agent_state null",
+                           "PIRLNav", "replay its actions in Habitat-Sim", "docs/data.md")
+
+
+def test_missing_frames_option_names_the_input_file(tmp_path):
+    demos, _ = make_fixture(tmp_path, [_episode_a()])
+    out = tmp_path / "pairs"
+    r = h.run_cli("build-dataset", demos, "--out", out)
+    h.assert_clean_failure(r, out, str(demos / "content" / "abcScene.json.gz"), "needs the rendered frames",
+                           "--habitat-frames")
