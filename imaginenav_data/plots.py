@@ -64,7 +64,8 @@ def plot_examples(examples: list[dict], path, *, hfov_deg: float = camera.HFOV_D
     n = max(1, len(examples))
     cols = min(4, n)
     rows = int(math.ceil(n / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.8 * rows), dpi=110, squeeze=False)
+    legend_h = 0.75  # inches under the grid for the legend
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.8 * rows + legend_h), dpi=110, squeeze=False)
     for ax in axes.ravel():
         ax.axis("off")
     for ax, ex in zip(axes.ravel(), examples):
@@ -110,7 +111,7 @@ def plot_examples(examples: list[dict], path, *, hfov_deg: float = camera.HFOV_D
                                 "in this direction"),
     ]
     fig.legend(handles=handles, loc="lower center", ncol=1, fontsize=7, frameon=False)
-    fig.tight_layout(rect=(0, 0.12 if rows == 1 else 0.06, 1, 1))
+    fig.tight_layout(rect=(0, legend_h / (3.8 * rows + legend_h), 1, 1))
     path = Path(path)
     fig.savefig(path, metadata={"Software": None})
     plt.close(fig)

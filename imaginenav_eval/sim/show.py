@@ -67,6 +67,65 @@ def panorama_strip(views: dict, depth_range=(0.5, 5.0), gap: int = 2) -> np.ndar
     return out
 
 
+def panorama_figure(views: dict, path, *, depth_range=(0.5, 5.0), heading_deg: float | None = None,
+                    title: str = "") -> Path:
+    """The 6-view panorama as a labelled figure: view numbers and headings over the columns, row
+    labels (RGB / depth / semantic), a depth colour bar in metres and a legend of the semantic
+    categories that appear. Same colours as :func:`panorama_strip`."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import Normalize
+    from matplotlib.patches import Patch
+
+    keys = [k for k in ("rgb", "depth", "semantic") if k in views]
+    n = len(views[keys[0]])
+    names = {"rgb": "RGB", "depth": "depth", "semantic": "semantic"}
+    fig, axes = plt.subplots(len(keys), n, figsize=(1.55 * n + 1.9, 1.6 * len(keys) + 0.9), dpi=110,
+                             squeeze=False)
+    for r, key in enumerate(keys):
+        for i in range(n):
+            ax = axes[r, i]
+            v = views[key][i]
+            img = colorize_depth(v, depth_range) if key == "depth" else colorize_semantic(v) if key == "semantic" else v
+            ax.imshow(img, interpolation="nearest")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if r == 0:
+                turn = f"+{60 * i}°" if i else "0°"
+                ax.set_title(f"view {i}: {turn}" + (f"\n(heading {(heading_deg + 60 * i + 180) % 360 - 180:.0f}°)"
+                                                    if heading_deg is not None else ""), fontsize=7.5)
+            if i == 0:
+                ax.set_ylabel(names[key], fontsize=9)
+    right = 0.80
+    handles = []
+    if "semantic" in keys:
+        pal = semantic_palette()
+        present = sorted(set(np.unique(np.asarray(views["semantic"])).tolist()))
+        for c in present:
+            if 0 <= c < len(CATEGORIES):
+                handles.append(Patch(color=pal[c] / 255.0, label=CATEGORIES[c].replace("_", " ")
+                                     if c else "background (walls, floor)"))
+    fig.suptitle(title or "panorama: 6 views turning left by 60° (view i looks i·60° left of view 0)", fontsize=8.5)
+    fig.tight_layout(rect=(0, 0, right, 0.95))
+    if "depth" in keys:
+        pos = axes[keys.index("depth"), -1].get_position()
+        cax = fig.add_axes([right + 0.01, pos.y0, 0.012, pos.height])
+        sm = plt.cm.ScalarMappable(norm=Normalize(*depth_range), cmap="inferno_r")
+        cb = fig.colorbar(sm, cax=cax)
+        cb.set_label("depth (m, z-depth)", fontsize=7)
+        cb.ax.tick_params(labelsize=6)
+    if handles:
+        pos = axes[keys.index("semantic"), -1].get_position()
+        fig.legend(handles=handles, loc="upper left", bbox_to_anchor=(right + 0.005, pos.y1), fontsize=6.5,
+                   frameon=False, title="semantic", title_fontsize=7)
+    path = Path(path)
+    fig.savefig(path, metadata={"Software": None})
+    plt.close(fig)
+    return path
+
+
 def show_house(seed: int, out, width: int = 128, height: int = 128, overwrite: bool = False,
                sample_seed: int = 0) -> dict:
     from imaginenav_data.cards import atomic_output_dir, make_card, write_json
@@ -108,7 +167,8 @@ def show_house(seed: int, out, width: int = 128, height: int = 128, overwrite: b
                         center=True)
         canvas.agent((x, y, yaw))
         canvas.save(tmp / "map.png")
-        _save(tmp / "panorama.png", panorama_strip(pano))
+        panorama_figure(pano, tmp / "panorama.png", heading_deg=math.degrees(yaw),
+                        title=f"{house.scene_id}: panorama from ({x:.2f}, {y:.2f}), 6 views turning left by 60°")
         for p, v in samples.items():
             tag = {-30: "down", 0: "level", 30: "up"}[p]
             _save(tmp / f"rgb_{tag}.png", v["rgb"])
