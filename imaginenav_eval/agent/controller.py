@@ -143,6 +143,8 @@ class GeometricController(Controller):
         self.n_headings = int(round(2 * math.pi / self.turn))
         self.map = None
         self._last = None  # (pose, action) of the previous step, for bump detection
+        self.replans = 0
+        self._plan = None
 
     def reset(self, intrinsics: Intrinsics | None = None, privileged=None) -> None:
         from imaginenav_eval.agent.occupancy import OccupancyMap
@@ -150,6 +152,7 @@ class GeometricController(Controller):
         super().reset(intrinsics, privileged)
         self.map = OccupancyMap(self.intrinsics, resolution=self.resolution)
         self._last = None
+        self.replans = 0
         self._on_goal()
 
     def _on_goal(self) -> None:
@@ -157,6 +160,7 @@ class GeometricController(Controller):
         self._best = math.inf
         self._faced: set[int] = set()
         self._last_turn = None
+        self._plan = None
 
     def observe(self, obs: dict, agent_pose) -> None:
         if self.map is None:
@@ -175,9 +179,10 @@ class GeometricController(Controller):
             self.reset()
         self.map.integrate_panorama(pano["depth"], agent_pose)
 
-    def _act(self, obs: dict, pose: np.ndarray) -> int | None:
-        from imaginenav_eval.agent.occupancy import plan_field
+    def stats(self) -> dict:
+        return {**super().stats(), "replans": self.replans}
 
+    def _act(self, obs: dict, pose: np.ndarray) -> int | None:
         a = self.next_action(pose, self.goal)
         if a is None:
             return None
@@ -190,10 +195,23 @@ class GeometricController(Controller):
         from imaginenav_eval.agent.occupancy import plan_field
 
         m = self.map
-        field, win, goal_cell = plan_field(m, goal, pose[:2], radius=self.radius, pad_m=self.plan_pad)
+        field = None
+        if self._plan is not None:  # reuse the last field while no new obstacle entered its window
+            f, win, g, n_occ = self._plan
+            r, c = m.to_cell(pose[0], pose[1])
+            margin = int(round(0.75 / m.resolution))
+            inside = win[0] + margin <= r < win[1] - margin and win[2] + margin <= c < win[3] - margin
+            if inside and np.array_equal(g, goal) and self._occupied(win) == n_occ:
+                field = f
+                if not math.isfinite(self._lookup(field, win, pose[0], pose[1])):
+                    field = None
         if field is None:
-            return self._end("unreachable", pose)
-        r0, r1, c0, c1 = win
+            field, win, goal_cell = plan_field(m, goal, pose[:2], radius=self.radius, pad_m=self.plan_pad)
+            if field is None:
+                self._plan = None
+                return self._end("unreachable", pose)
+            self._plan = (field, win, np.array(goal, np.float64), self._occupied(win))
+            self.replans += 1
         here = self._lookup(field, win, pose[0], pose[1])
         if not math.isfinite(here):
             return self._end("unreachable", pose)
@@ -244,6 +262,12 @@ class GeometricController(Controller):
                     a = self._last_turn or TURN_LEFT
         self._last_turn = a if a != MOVE_FORWARD else None
         return a
+
+    def _occupied(self, win) -> int:
+        from imaginenav_eval.agent.occupancy import OCCUPIED
+
+        r0, r1, c0, c1 = win
+        return int(np.count_nonzero(self.map.grid[r0:r1, c0:c1] == OCCUPIED))
 
     def _lookup(self, field, win, x, y):
         r0, r1, c0, c1 = win

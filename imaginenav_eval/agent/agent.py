@@ -1,0 +1,319 @@
+"""The ImagineNav++ agent: one readable loop composing the components (the paper's Fig. 2).
+
+    agent = build_agent(AgentSpec(imagination="uniform", nvs="warp", planner="offline",
+                                  controller="geometric", memory="global", memory_encoder="stats"))
+    agent.reset(goal, sensors, privileged)       # SimSensors / SimPrivileged on the runner's side
+    while not done:
+        obs, _, done, _ = env.step(agent.act(obs))
+    agent.episode_info()                         # cycles, keyframes, planner stats, privileged, trace
+
+Every step (:meth:`ImagineNavAgent.act`):
+
+1. the memory takes in the observation (:mod:`memory`), the detector looks for the goal
+   (:mod:`detector`);
+2. once the goal is seen the agent drives to its position (from the depth at the detection) and
+   STOPs when the detection is nearer than ``stop_distance`` (0.9 m: the env's success is STOP
+   within 0.1 m of a view point, i.e. within ~1 m of the object);
+3. otherwise, when no sub-goal is active (the controller reported it reached, unreachable or stuck,
+   or its ``cycle_steps`` budget — the paper's T-step rule — ran out) a planning cycle runs:
+   panorama (6 views, no steps spent) → ``imagination.propose`` → ``nvs.fill`` →
+   ``planner.choose(options, memory.keyframes(), goal)`` → ``controller.set_goal(chosen pose)``;
+4. the controller gives the action.
+
+The agent sees observations and the sensor rig only; components that use privileged simulator
+access (oracle NVS, oracle controller, semantic/instance detector, offline planner semantics) list
+it in their ``privileged``, and the agent's ``privileged`` is their union (in every result).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from imaginenav_data.schema import STOP, TURN_LEFT
+from imaginenav_eval.agent.types import AgentSpec, Goal, odom_pose
+
+
+def _r(v, nd=3):
+    return [round(float(x), nd) for x in np.asarray(v, np.float64).ravel()]
+
+
+class ImagineNavAgent:
+    """The framework's loop over swappable components (see the module doc)."""
+
+    name = "imaginenav"
+
+    def __init__(self, spec: AgentSpec, imagination, nvs, memory, planner, controller, *,
+                 detector_factory=None, embed=None, stop_distance: float = 0.9, approach_budget: int = 80,
+                 max_approach_failures: int = 3, min_option_distance: float = 0.5, timing: bool = False):
+        self.spec = spec
+        self.imagination = imagination
+        self.nvs = nvs
+        self.memory = memory
+        self.planner = planner
+        self.controller = controller
+        self._detector_factory = detector_factory
+        self._detectors: dict[str, object] = {}
+        self.detector = None
+        self.embed = embed  # embeds imagined views for the planner's novelty (the memory's encoder)
+        self.stop_distance = float(stop_distance)
+        self.approach_budget = int(approach_budget)
+        self.min_option_distance = float(min_option_distance)
+        self.max_approach_failures = int(max_approach_failures)
+        self.timing = bool(timing)
+        self.times: dict[str, list[float]] = {}
+        self.goal = None
+        self.sensors = None
+        self.privileged_access = None
+        self._reset_state()
+
+    # ------------------------------------------------------------------ bookkeeping
+    @property
+    def components(self) -> list:
+        comps = [self.imagination, self.nvs, self.memory, self.planner, self.controller]
+        return comps + ([self.detector] if self.detector is not None else [])
+
+    @property
+    def privileged(self) -> list[str]:
+        out: list[str] = []
+        for c in self.components:
+            for p in getattr(c, "privileged", None) or []:
+                if p not in out:
+                    out.append(p)
+        return out
+
+    def describe(self) -> dict:
+        d = {"agent": self.name}
+        for role, c in (("imagination", self.imagination), ("nvs", self.nvs), ("memory", self.memory),
+                        ("planner", self.planner), ("controller", self.controller), ("detector", self.detector)):
+            d[role] = None if c is None else getattr(c, "name", type(c).__name__)
+        enc = getattr(self.memory, "encoder", None)
+        d["memory_encoder"] = None if enc is None else getattr(enc, "name", type(enc).__name__)
+        return d
+
+    def _tick(self, key: str, t0: float) -> None:
+        if self.timing:
+            self.times.setdefault(key, []).append(time.perf_counter() - t0)
+
+    def _reset_state(self) -> None:
+        self.step = 0
+        self.path: list[list[float]] = []
+        self.cycles: list[dict] = []
+        self.detections: list[dict] = []
+        self.target: np.ndarray | None = None
+        self.mode = "explore"  # explore | approach
+        self.approach_failures = 0
+        self.ignore_far_detections = False
+        self.stop_reason = None
+        self._cycle = None
+
+    # ------------------------------------------------------------------ the Agent protocol
+    def seed(self, s: int) -> None:
+        """Per-episode seed from the runner (the planner's random stream)."""
+        if hasattr(self.planner, "reset"):
+            self.planner.reset(seed=int(s) & 0x7FFFFFFF)
+
+    def reset(self, goal: Goal, sensors, privileged=None) -> None:
+        self.goal = goal
+        self.sensors = sensors
+        self.privileged_access = privileged
+        if self._detector_factory is not None:
+            if goal.task not in self._detectors:
+                self._detectors[goal.task] = self._detector_factory(goal.task)
+            self.detector = self._detectors[goal.task]
+        self.memory.reset()
+        self.controller.reset(intrinsics=sensors.intrinsics, privileged=privileged)
+        self._reset_state()
+
+    def act(self, obs: dict) -> int:
+        self.step += 1
+        pose = odom_pose(obs)
+        self.path.append(_r(pose, 4))
+        intr = self.sensors.intrinsics
+
+        t0 = time.perf_counter()
+        self.memory.add(obs["rgb"], pose, self.step)
+        self._tick("memory", t0)
+
+        det = None
+        if self.detector is not None:
+            t0 = time.perf_counter()
+            det = self.detector.detect(obs, self.goal, pose, intr)
+            self._tick("detector", t0)
+        if det is not None:
+            self.detections.append({"step": self.step, "position": _r(det.position), "distance": round(float(det.distance), 3),
+                                    "pixels": int(det.pixels), "score": round(float(det.score), 3)})
+            if det.distance <= self.stop_distance:
+                return self._stop("detected within stop distance", pose)
+            if self.ignore_far_detections:
+                pass
+            elif self.mode != "approach" or self.target is None or \
+                    float(np.hypot(*(np.asarray(det.position) - self.target))) > 0.3:
+                self._approach(np.asarray(det.position, np.float64)[:2], pose)
+
+        t0 = time.perf_counter()
+        if self.mode == "approach":
+            a = self.controller.act(obs, pose)
+            if a is not None:
+                self._tick("controller", t0)
+                return a
+            # the approach ended: close enough to where the target was seen, or it failed
+            if float(np.hypot(*(pose[:2] - self.target))) <= self.stop_distance + 0.1:
+                return self._stop(f"reached the detected target ({self.controller.status})", pose)
+            self.approach_failures += 1
+            self.mode, self.target = "explore", None
+            # a target the controller failed to reach this often is left alone (it may be a false
+            # detection behind a wall); a detection within the stop distance still stops
+            self.ignore_far_detections = self.approach_failures >= self.max_approach_failures
+
+        for _ in range(2):  # a sub-goal that ends at once gets one more cycle this step
+            if self._cycle is None or self.controller.status != "moving":
+                self._end_cycle()
+                self._plan(obs, pose)
+            a = self.controller.act(obs, pose)
+            if a is not None:
+                self._tick("controller", t0)
+                return a
+        self._end_cycle()
+        return TURN_LEFT  # two sub-goals in a row ended where they began: look elsewhere
+
+    def episode_info(self) -> dict:
+        self._end_cycle()
+        kfs = self.memory.keyframes()
+        ps = self.planner.stats() if hasattr(self.planner, "stats") else {}
+        cs = self.controller.stats()
+        ms = self.memory.stats() if hasattr(self.memory, "stats") else {}
+        return {
+            "components": self.describe(),
+            "planning_cycles": len(self.cycles),
+            "keyframes": len(kfs),
+            "planner_calls": ps.get("calls", len(self.cycles)),
+            "planner_latency_s": ps.get("latency_s_sum", 0.0),
+            "prompt_tokens": ps.get("prompt_tokens", 0),
+            "completion_tokens": ps.get("completion_tokens", 0),
+            "planner_fallbacks": ps.get("fallbacks", 0),
+            "planner": ps,
+            "memory": {k: v for k, v in ms.items() if isinstance(v, (int, float, str, bool, type(None)))},
+            "controller": cs,
+            "controller_failures": cs.get("failures", 0),
+            "detections": len(self.detections),
+            "approach_failures": self.approach_failures,
+            "stop_reason": self.stop_reason,
+            "privileged": self.privileged,
+            "trace": {
+                "path": self.path,
+                "cycles": self.cycles,
+                "keyframes": [{"step": int(k.step), "pose": _r(k.pose), "tier": k.tier} for k in kfs],
+                "detections": self.detections,
+                "subgoals": self.controller.records,
+            },
+        }
+
+    # ------------------------------------------------------------------ the loop's pieces
+    def _stop(self, why: str, pose) -> int:
+        self._end_cycle()
+        self.stop_reason = why
+        return STOP
+
+    def _approach(self, target: np.ndarray, pose) -> None:
+        self._end_cycle()
+        self.mode, self.target = "approach", target.copy()
+        self.controller.set_goal(target, budget=self.approach_budget)
+
+    def _plan(self, obs: dict, pose: np.ndarray) -> None:
+        intr = self.sensors.intrinsics
+        t0 = time.perf_counter()
+        pano = self.sensors.panorama()
+        self._tick("panorama", t0)
+        self.controller.observe_panorama(pano, pose)
+        t0 = time.perf_counter()
+        options = self.imagination.propose(pano, pose, intr)
+        self._tick("imagination", t0)
+        t0 = time.perf_counter()
+        self.nvs.fill(options, pano, pose, intr, privileged=self.privileged_access)
+        self._tick("nvs", t0)
+        # a waypoint the depth pull-back left next to the agent leads nowhere (the controller would
+        # report it reached at once): the planner chooses among the others, unless none is left
+        far = [o for o in options if float(np.hypot(*(np.asarray(o.pose[:2]) - pose[:2]))) >= self.min_option_distance]
+        offered = far or options
+        t0 = time.perf_counter()
+        d = self.planner.choose(offered, self.memory.keyframes(), self.goal, step=self.step, embed=self.embed)
+        self._tick("planner", t0)
+        # Decision.choice is an option's view index (Option.index), not a list position
+        chosen = next((o for o in offered if int(o.index) == int(d.choice)), offered[0])
+        choice = options.index(chosen)
+        target = chosen.pose
+        self.controller.set_goal(target, budget=self.spec.cycle_steps)
+        self._cycle = {
+            "step": self.step,
+            "pose": _r(pose, 4),
+            "options": [_r(o.pose) for o in options],
+            "pulled_back": [bool(o.pulled_back) for o in options],
+            "hole_fraction": [round(float(o.hole_fraction), 3) for o in options],
+            "choice": choice,
+            "offered": [int(o.index) for o in offered],
+            "reason": str(d.reason)[:300],
+            "fallback": bool(d.fallback),
+            "latency_s": round(float(d.latency_s), 4),
+        }
+
+    def _end_cycle(self) -> None:
+        if self._cycle is None:
+            return
+        c = self._cycle
+        c["end"] = self.controller.status if self.controller.status != "moving" else "interrupted"
+        c["steps"] = self.step - c["step"]
+        self.cycles.append(c)
+        self._cycle = None
+
+
+# ---------------------------------------------------------------------------------------- factory
+def _load_predictor(spec: AgentSpec):
+    from imaginenav_data.errors import UserError
+
+    if not spec.w2i:
+        raise UserError("--w2i: the where2imagine imagination and the w2i memory encoder need a Where2Imagine "
+                        "checkpoint (or choose --imagination uniform/none and --memory-encoder stats)")
+    from imaginenav_train.inference import Where2ImaginePredictor
+
+    return Where2ImaginePredictor.from_checkpoint(spec.w2i)
+
+
+def build_agent(spec: AgentSpec, *, predictor=None, pointnav=None, encoder=None, timing: bool = False,
+                stop_distance: float = 0.9) -> ImagineNavAgent:
+    """The ImagineNav++ agent of ``spec``. ``predictor`` (a Where2ImaginePredictor), ``pointnav`` (a
+    PointNavRunner or checkpoint) and ``encoder`` (a memory encoder) override what the spec names
+    (tests pass freshly initialised models); otherwise checkpoints load from ``spec.w2i`` /
+    ``spec.pointnav``."""
+    from imaginenav_eval.agent.controller import make_controller
+    from imaginenav_eval.agent.detector import make_detector
+    from imaginenav_eval.agent.imagination import make_imagination
+    from imaginenav_eval.agent.memory import make_memory
+    from imaginenav_eval.agent.nvs import make_nvs
+    from imaginenav_eval.agent.planner import make_planner
+
+    needs_w2i = spec.imagination == "where2imagine" or (
+        encoder is None and spec.memory not in ("none", "full") and spec.memory_encoder == "w2i")
+    if predictor is None and needs_w2i:
+        predictor = _load_predictor(spec)
+    imagination = make_imagination(spec.imagination, predictor=predictor, distance=spec.uniform_distance)
+    nvs = make_nvs(spec.nvs)
+    if encoder is None and spec.memory not in ("none", "full"):
+        from imaginenav_eval.agent.encoders import make_encoder
+
+        encoder = make_encoder(spec.memory_encoder, checkpoint=spec.w2i, predictor=predictor)
+    memory = make_memory(spec.memory, encoder)
+    popts = {"seed": spec.seed}
+    if spec.planner == "vlm":
+        popts.update(spec.vlm or {})
+    planner = make_planner(spec.planner, **popts)
+    controller = make_controller(spec.controller, pointnav=pointnav if pointnav is not None else spec.pointnav)
+
+    def detector_factory(task: str):
+        return make_detector(task, spec.detector)
+
+    embed = None if encoder is None else encoder.embed
+    return ImagineNavAgent(spec, imagination, nvs, memory, planner, controller, detector_factory=detector_factory,
+                           embed=embed, stop_distance=stop_distance, timing=timing)
