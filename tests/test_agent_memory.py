@@ -199,11 +199,18 @@ def test_full_none_history_and_encoder_path():
     assert none.keyframes() == [] and none.stats()["count"] == 0
     kfs = glob.keyframes()
     assert [(k.tier, k.step) for k in kfs] == [("medium", 1), ("recent", 3), ("recent", 6)]
-    assert kfs[0].rgb is frames[1] and kfs[0].embedding.shape == (enc.dim,)
+    assert np.array_equal(kfs[0].rgb, frames[1]) and kfs[0].embedding.shape == (enc.dim,)
+    frames[1][:] = 0  # the memory kept its own copy (a simulator may reuse its buffers)
+    assert kfs[0].rgb.max() == 10
+    assert full.keyframes()[0].embedding is None  # no encoder: nothing to embed with
+    assert make_memory("full", enc).keyframes() == []
     hist = glob.history()
     assert {(h["keyframe"].step, h["keyframe"].tier) for h in hist} >= {(1, "medium"), (3, "recent"), (6, "recent")}
     first = {(h["keyframe"].step, h["keyframe"].tier): h["first_seen_step"] for h in hist}
     assert first[(0, "recent")] == 0 and first[(3, "recent")] == 3
+    fe = make_memory("full", enc)
+    fe.add(frames[0], POSE, 0)
+    assert fe.keyframes()[0].embedding.shape == (enc.dim,)  # with an encoder, full embeds too
     glob.reset()
     assert glob.keyframes() == [] and glob.history() == [] and glob.stats()["frames"] == 0
     with pytest.raises(ValueError):

@@ -198,7 +198,8 @@ class Memory:
             embedding = self.encoder.embed(np.asarray(rgb)[None])[0]
         emb = None if embedding is None else np.asarray(embedding, np.float32).reshape(-1)
         pose = np.asarray(pose, np.float64).copy()
-        rgb = np.asarray(rgb) if (self.keep_rgb and rgb is not None) else None
+        # a copy: a simulator may hand out the same buffer every step
+        rgb = np.array(rgb, copy=True) if (self.keep_rgb and rgb is not None) else None
         self._add(rgb, pose, int(step), emb)
         self._frames += 1
         self._last_step = int(step)
@@ -220,7 +221,8 @@ class Memory:
     def history(self) -> list[dict]:
         """Every keyframe that was ever part of :meth:`keyframes` (once per (step, tier)):
         ``{"keyframe": Keyframe, "first_seen_step": int}`` in order of appearance. Recorded when
-        :meth:`keyframes` is called (the agent calls it once per planning cycle; ``stats`` too)."""
+        :meth:`keyframes` is called (the agent calls it once per planning cycle), so a keyframe that
+        lived only between two reads is not in it."""
         return [{"keyframe": k, "first_seen_step": s} for k, s in zip(self._hist, self._hist_first)]
 
     def segments(self) -> list[tuple[str, int, int, int]]:
@@ -235,6 +237,7 @@ class Memory:
         u = np.asarray(self._update_s) if self._update_s else np.zeros(1)
         return {
             "memory": self.name,
+            "encoder": getattr(self.encoder, "name", None),
             "frames": self._frames,
             "count": len(kfs),
             "per_tier": per_tier,
@@ -282,10 +285,14 @@ class NoMemory(Memory):
 
 
 class FullMemory(Memory):
-    """The paper's "Full" row: every observation is a keyframe."""
+    """The paper's "Full" row: every observation is a keyframe (embedded when there is an encoder,
+    so a planner can compare views with the memory)."""
 
     name = "full"
-    _needs_embedding = False
+
+    @property
+    def _needs_embedding(self) -> bool:
+        return self.encoder is not None
 
     def _reset(self) -> None:
         self._kf: list[Keyframe] = []
@@ -389,6 +396,8 @@ class GlobalMemory(Memory):
         return [(tier, self._steps[s], self._steps[e], self._steps[k]) for tier, s, e, k in (self._cache or [])]
 
     def _extra_stats(self) -> dict:
+        if self.uniform:
+            return {"thresholds": {"tau": self.tau_r}}
         return {"thresholds": self.thresholds, "n_recent": self.n_recent, "n_medium": self.n_medium}
 
 
