@@ -1,20 +1,38 @@
-"""Make the README's figures from the output of scripts/pipeline.sh (run that first).
+"""Make the README's figures and the pipeline numbers quoted in the docs from the output of
+scripts/pipeline.sh (run that first).
 
-    .venv/bin/python scripts/make_readme_figures.py [OUT]     # OUT defaults to out/
+    .venv/bin/python scripts/make_readme_figures.py [OUT]              # OUT defaults to out/
+    .venv/bin/python scripts/make_readme_figures.py [OUT] --text-only  # only the quoted numbers
+
+The numbers go between the ``<!-- figures:NAME -->`` markers of README.md and docs/data.md
+(imaginenav_data/figures.py computes them from OUT/where2imagine's card.json and pair files;
+tests/test_data_figures.py fails when the docs and the pipeline output disagree).
 """
 
 import shutil
 import sys
 from pathlib import Path
 
-import cv2
-import matplotlib
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from imaginenav_data import figures  # noqa: E402
+
+args = [a for a in sys.argv[1:] if not a.startswith("--")]
+out = Path(args[0] if args else "out")
+blocks = figures.pipeline_paragraphs(figures.pipeline_figures(out / "where2imagine"))
+for doc in (Path("README.md"), Path("docs/data.md")):
+    text, found = figures.replace_blocks(doc.read_text(encoding="utf-8"), blocks)
+    doc.write_text(text, encoding="utf-8")
+    print(f"{doc}: updated {', '.join(found) or 'nothing (no figures markers)'}")
+if "--text-only" in sys.argv:
+    sys.exit(0)
+
+import cv2  # noqa: E402
+import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.patches import FancyArrowPatch, FancyBboxPatch  # noqa: E402
 
-out = Path(sys.argv[1] if len(sys.argv) > 1 else "out")
 img_dir = Path("docs/images")
 img_dir.mkdir(parents=True, exist_ok=True)
 
