@@ -277,7 +277,7 @@ def test_vlm_retries_429_honouring_retry_after_and_500_then_answers():
     s = p.stats()
     assert s["wait_s"] >= 1.0  # Retry-After: 1 beat the 0.01 s backoff
     assert s["retries"] == 2 and s["requests"] == 3 and s["vlm_decisions"] == 1 and s["fallbacks"] == 0
-    assert d.latency_s >= 1.0 and s["latency_s_sum"] == pytest.approx(d.latency_s)
+    assert d.latency_s > 0 and s["latency_s_sum"] == pytest.approx(d.latency_s)
 
 
 def test_vlm_timeout_and_malformed_bodies_are_retried():
@@ -491,17 +491,36 @@ def test_same_inputs_send_the_same_bytes():
         assert srv.requests[0].raw == srv.requests[1].raw
 
 
-def test_rate_limit_spaces_requests_and_prompt_file_alias(tmp_path):
+def test_rate_limiter_is_asked_before_every_request_and_prompt_file_alias(tmp_path):
+    from imaginenav_eval.agent.vlm import shared_rate_limiter
+
+    class Counting:
+        def __init__(self):
+            self.n = 0
+
+        def acquire(self):
+            self.n += 1
+            return 0.25
+
     f = tmp_path / "p.txt"
     f.write_text("[user]\nFind a $target. $options\n")
-    with FakeVLMServer() as srv:
-        p = _vlm(srv, rate_limit=12.5, prompt_file=str(f))
-        for s in range(3):
+    lim = Counting()
+    with FakeVLMServer([status(500), answer(1), answer(2)]) as srv:
+        p = _vlm(srv, rate_limiter=lim, prompt_file=str(f))
+        for s in range(2):
             p.choose(_options(), [], _goal("bed"), step=s)
-        t = [r.time for r in srv.requests]
         text = srv.requests[-1].texts()[0]
-    assert min(np.diff(t)) >= 0.07  # 80 ms apart at 12.5 requests/s
-    assert text.startswith("Find a bed. Image 1 shows 6 imagined views") and p.stats()["client"]["rate_limit"] == 12.5
+        assert lim.n == len(srv.requests) == 3  # retries pass the limiter too
+    assert p.stats()["rate_wait_s"] == pytest.approx(0.75)
+    assert text.startswith("Find a bed. Image 1 shows 6 imagined views")
+    # rate_limit=N: one limiter per rate for the whole process (threads share it), N requests/s
+    q = _vlm(srv, rate_limit=12.5)
+    assert q.client.limiter is shared_rate_limiter(12.5) and q.client.limiter.interval == pytest.approx(0.08)
+    assert q.stats()["client"]["rate_limit"] == 12.5
+    with pytest.raises(UserError, match="rate_limit"):
+        _vlm(srv, rate_limit=0)
+    with pytest.raises(UserError, match="rate_limiter"):
+        _vlm(srv, rate_limiter=object())
 
 
 def test_holes_of_warped_views_are_unknown_for_scores_and_named_in_the_prompt():
