@@ -44,6 +44,7 @@ def eval_run(
     uniform_distance: Annotated[float, typer.Option("--uniform-distance", help="Metres ahead for --imagination uniform/none.")] = 2.0,
     seed: Annotated[int, typer.Option("--seed", help="Agent seed (each episode is seeded from it and its ids).")] = 0,
     vlm_url: Annotated[Optional[str], typer.Option("--vlm-url", help="vlm planner: OpenAI-compatible base URL, e.g. http://localhost:8000/v1.")] = None,
+    vlm_server: Annotated[Optional[str], typer.Option("--vlm-server", help="vlm planner: auto, openai, vllm, ollama, or sglang (request shapes differ).")] = None,
     vlm_model: Annotated[Optional[str], typer.Option("--vlm-model", help="vlm planner: model name.")] = None,
     vlm_api_key_env: Annotated[Optional[str], typer.Option("--vlm-api-key-env", help="vlm planner: environment variable holding the API key (never saved).")] = None,
     vlm_images: Annotated[Optional[str], typer.Option("--vlm-images", help="vlm planner: stitched or separate.")] = None,
@@ -76,7 +77,7 @@ def eval_run(
         from imaginenav_eval.runner import (RunConfig, build_agent, limit_indices, parse_shard, run_eval,
                                             select_episodes, shard_indices, validate_spec)
 
-        vlm = {k: v for k, v in (("base_url", vlm_url), ("model", vlm_model), ("api_key_env", vlm_api_key_env),
+        vlm = {k: v for k, v in (("base_url", vlm_url), ("server", vlm_server), ("model", vlm_model), ("api_key_env", vlm_api_key_env),
                                  ("images", vlm_images), ("json_mode", vlm_json), ("max_calls", vlm_max_calls),
                                  ("timeout_s", vlm_timeout),
                                  ("prompt_file", str(vlm_prompt) if vlm_prompt else None),
@@ -85,6 +86,8 @@ def eval_run(
             raise UserError(f"--vlm-*: options of the vlm planner, but --planner is {planner!r}")
         if vlm_images is not None and vlm_images not in ("stitched", "separate"):
             raise UserError(f"--vlm-images {vlm_images!r}: choose stitched or separate")
+        if vlm_server is not None and vlm_server not in ("auto", "openai", "vllm", "ollama", "sglang"):
+            raise UserError(f"--vlm-server {vlm_server!r}: choose auto, openai, vllm, ollama or sglang")
         if vlm_json is not None and vlm_json not in ("auto", "schema", "none"):
             raise UserError(f"--vlm-json {vlm_json!r}: choose auto, schema or none")
         if vlm_rate is not None and not vlm_rate > 0:
@@ -116,7 +119,7 @@ def eval_run(
         built = build_agent(spec)  # options the agent refuses fail here, before anything is written
         cfg = RunConfig(spec=spec.to_json(), source=source, size=size, max_steps=max_steps, shard=sh)
         res = run_eval(out, cfg, eps, indices, workers=workers, concurrency=concurrency, overwrite=overwrite,
-                       progress=_progress(progress), maps=maps, video=maps if video else 0, vlm_rate=vlm_rate,
+                       progress=_progress(progress), maps=maps, video=maps if video else 0,
                        agent=built if workers == 1 and concurrency == 1 else None)
         _report(res, out)
         if res.interrupted:
@@ -192,3 +195,49 @@ def eval_merge(
             print(f"imaginenav: {ep['missing']} episodes not finished in the shards; rerun those shards, then merge "
                   "again", file=sys.stderr)
         typer.echo(f"-> {out}/summary.md")
+
+
+def bench_eval(
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
+    episodes: Annotated[int, typer.Option("--episodes", "-n", help="grid-val episodes (spread evenly over the split).")] = 20,
+    workers: Annotated[int, typer.Option("-j", "--workers", help="Worker processes.")] = 2,
+    w2i: Annotated[Optional[Path], typer.Option("--w2i", help="Where2Imagine checkpoint (else uniform imagination).")] = None,
+    pointnav: Annotated[Optional[Path], typer.Option("--pointnav", help="PointNav checkpoint (the learned controller row needs it).")] = None,
+    controller: Annotated[Optional[list[str]], typer.Option("--controller", help="Controllers to time (default: learned and geometric).")] = None,
+    size: Annotated[int, typer.Option("--size", help="Image width and height.")] = 128,
+    vlm_latency: Annotated[float, typer.Option("--vlm-latency", help="Seconds per remote VLM call for the cost estimate.")] = 2.0,
+    keep: Annotated[Optional[Path], typer.Option("--keep", help="Keep the bench runs in this folder (one per controller).")] = None,
+    progress: Annotated[Optional[bool], _PROGRESS] = None,
+) -> None:
+    """Evaluation throughput (episodes/minute, worker start-up included) for the offline planner + oracle NVS, and what a 1,000-episode run costs here and with a remote VLM."""
+    from imaginenav_data.errors import UserError, cli_errors
+
+    with cli_errors():
+        from imaginenav_eval.runner import bench_eval as run
+
+        if episodes < 1 or workers < 1:
+            raise UserError("--episodes and -j must be at least 1")
+        ctrls = tuple(controller or ("learned", "geometric"))
+        for c in ctrls:
+            if c not in ("learned", "geometric", "oracle"):
+                raise UserError(f"--controller {c!r}: choose learned, geometric or oracle")
+        if not vlm_latency > 0:
+            raise UserError(f"--vlm-latency {vlm_latency}: must be positive")
+        res = run(episodes=episodes, workers=workers, w2i=w2i, pointnav=pointnav, controllers=ctrls, size=size,
+                  vlm_latency_s=vlm_latency, progress=_progress(progress), keep=str(keep) if keep else None)
+        if as_json:
+            import json
+
+            typer.echo(json.dumps(res, indent=2))
+            return
+        typer.echo(f"bench eval: {res['episodes']} grid-val episodes, {res['size']}x{res['size']}")
+        for r in res["rows"]:
+            if "skipped" in r:
+                typer.echo(f"  {r['config']}: skipped ({r['skipped']})")
+                continue
+            typer.echo(f"  {r['config']}: {r['episodes_per_minute']:.1f} episodes/min with -j {r['workers']} "
+                       f"({r['steps_per_episode']:.0f} steps, {r['planning_cycles_per_episode']:.1f} planner calls "
+                       f"per episode, SR {r['success_rate']}); 1,000 episodes: {r['minutes_per_1000_episodes_here']:.0f} "
+                       f"min here, ~{r['vlm_minutes_per_1000_episodes_serial']:.0f} min with a remote VLM at "
+                       f"{r['vlm_assumed_latency_s']} s/call (one episode in flight)")
+        typer.echo(res["note"])

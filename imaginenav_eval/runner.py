@@ -126,11 +126,12 @@ def validate_spec(spec) -> None:
         if spec.imagination == "where2imagine" and not spec.w2i:
             raise UserError("--w2i: --imagination where2imagine needs a Where2Imagine checkpoint "
                             "(imaginenav train where2imagine), or choose --imagination uniform|none")
+        if not spec.w2i and spec.memory not in ("none", "full") and spec.memory_encoder == "w2i":
+            raise UserError("--w2i: --memory-encoder w2i (the default) embeds with the Where2Imagine backbone and "
+                            "needs its checkpoint, or choose --memory-encoder stats or a DINOv2 path")
         if spec.controller == "learned" and not spec.pointnav:
             raise UserError("--pointnav: --controller learned needs a PointNav checkpoint "
                             "(imaginenav train pointnav), or choose --controller geometric|oracle")
-        if spec.planner == "vlm" and not spec.vlm.get("base_url"):
-            raise UserError("--vlm-url: --planner vlm needs the endpoint's base URL (an OpenAI-compatible server)")
     for opt, path, kind in (("--w2i", spec.w2i, "where2imagine"), ("--pointnav", spec.pointnav, "pointnav")):
         if path:
             check_checkpoint(path, kind, opt)
@@ -310,7 +311,11 @@ def build_agent(spec):
         return OracleAgent(spec)
     try:
         from imaginenav_eval.baselines import make_agent
-    except ImportError as exc:
+    except ModuleNotFoundError as exc:
+        if spec.agent == "imaginenav" and exc.name == "imaginenav_eval.baselines":  # the framework alone
+            from imaginenav_eval.agent.agent import build_agent as build_imaginenav
+
+            return build_imaginenav(spec)
         raise UserError(f"--agent {spec.agent}: the agents are not available in this installation "
                         f"(imaginenav_eval.baselines: {first_line(exc)})") from None
     return make_agent(spec, privileged_ok=True)
@@ -324,41 +329,6 @@ def spec_from_json(d: dict):
 
 
 # ====================================================================== one episode
-
-
-class RateLimiter:
-    """At most ``rate`` acquisitions per second across the threads of a process (token spacing)."""
-
-    def __init__(self, rate: float | None):
-        self.interval = 1.0 / rate if rate else 0.0
-        self._next = 0.0
-        self._lock = threading.Lock()
-
-    def acquire(self) -> float:
-        """Block until the next slot; returns the seconds waited."""
-        if not self.interval:
-            return 0.0
-        with self._lock:
-            now = time.monotonic()
-            slot = max(now, self._next)
-            self._next = slot + self.interval
-        wait = slot - now
-        if wait > 0:
-            time.sleep(wait)
-        return wait
-
-
-# process-wide limiter for VLM requests (``--vlm-rate``); the planner's client calls ``vlm_rate_limiter().acquire()``
-_VLM_LIMITER = RateLimiter(None)
-
-
-def vlm_rate_limiter() -> RateLimiter:
-    return _VLM_LIMITER
-
-
-def set_vlm_rate(rate: float | None) -> None:
-    global _VLM_LIMITER
-    _VLM_LIMITER = RateLimiter(rate)
 
 
 def _floor_pose(start_pose, pose) -> list:
@@ -433,13 +403,19 @@ def run_episode(env, agent, ep, index: int, spec_seed: int, video_path=None) -> 
     goal = Goal(task=ep.task, category=ep.object_category, category_index=CATEGORY_INDEX[ep.object_category],
                 image=obs.get("instance_imagegoal"))
     agent.reset(goal, SimSensors(env), SimPrivileged(env))
+    before = _planner_stats(agent)  # after reset: right whether the planner's stats count per episode or per run
     frames = [] if video_path is not None else None
+    restore = _capture_options(agent) if frames is not None else None
     done = False
-    while not done:
-        action = agent.act(obs)
-        if frames is not None:
-            frames.append(_video_frame(obs, agent, goal))
-        obs, _, done, _ = env.step(int(action))
+    try:
+        while not done:
+            action = agent.act(obs)
+            if frames is not None:
+                frames.append(_video_frame(obs, agent, goal))
+            obs, _, done, _ = env.step(int(action))
+    finally:
+        if restore is not None:
+            restore()
     m = env.metrics()
     info = dict(agent.episode_info() or {})
     trace = info.pop("trace", None)
@@ -469,35 +445,78 @@ def run_episode(env, agent, ep, index: int, spec_seed: int, video_path=None) -> 
         "keyframes": _num(info, "keyframes", "keyframe_count", default=0),
         "components": info.get("components"),
         "privileged": sorted(set(getattr(agent, "privileged", []) or [])),
-        "info": _jsonable({k: v for k, v in info.items() if k not in ("components",)}),
+        "info": _jsonable({k: v for k, v in info.items() if k not in ("components", "privileged")}),
         "start_pose": [round(float(v), 4) for v in env.start_pose],
         "path": [[round(float(v), 3) for v in p] for p in env.trajectory],
         "trace": trace_to_floor(env.start_pose, trace),
         "wall_s": round(time.perf_counter() - t0, 3),
     }
+    after = _planner_stats(agent)
+    if before is not None and after is not None:  # this episode's share of the planner's counters
+        for field, key in (("planner_calls", "calls"), ("prompt_tokens", "prompt_tokens"),
+                           ("completion_tokens", "completion_tokens"), ("planner_fallbacks", "fallbacks"),
+                           ("planner_latency_s", "latency_s_sum")):
+            if isinstance(after.get(key), (int, float)) and isinstance(before.get(key), (int, float)):
+                v = after[key] - before[key]
+                rec[field] = round(v, 4) if isinstance(v, float) else v
     if frames:
         _write_video(video_path, frames)
         rec["video"] = str(Path(video_path).name)
     return rec
 
 
+def _planner_stats(agent) -> dict | None:
+    pl = getattr(agent, "planner", None)
+    fn = getattr(pl, "stats", None)
+    if not callable(fn):
+        return None
+    st = fn()
+    return dict(st) if isinstance(st, dict) else None
+
+
 # ------------------------------------------------------------------ video
 
 
+def _capture_options(agent):
+    """Keep the imagined options of each cycle for the video: wraps the agent's ``nvs.fill(options, ...)``
+    (the ImagineNav++ agent's NVS step) for one episode; returns the function that undoes it."""
+    nvs = getattr(agent, "nvs", None)
+    fill = getattr(nvs, "fill", None)
+    if not callable(fill):
+        return None
+
+    def capture(options, *a, **k):
+        res = fill(options, *a, **k)
+        agent._video_options = list(options)
+        return res
+
+    nvs.fill = capture
+
+    def restore():
+        del nvs.fill  # the instance attribute goes; the class's method is back
+        agent._video_options = None
+
+    return restore
+
+
 def _video_frame(obs, agent, goal) -> np.ndarray:
-    """Observation on the left; the current cycle's imagined options (or the goal image) beside it."""
+    """Observation on the left; the current cycle's imagined options (chosen one framed) or the
+    goal image beside it."""
     import cv2
 
     rgb = obs["rgb"]
     h, w = rgb.shape[:2]
-    opts = getattr(agent, "last_options", None) or getattr(agent, "options", None) or []
+    opts = getattr(agent, "_video_options", None) or []
+    cyc = getattr(agent, "_cycle", None)
+    chosen = cyc.get("choice") if isinstance(cyc, dict) else None
     tiles = []
-    for o in list(opts)[:6]:
+    for k, o in enumerate(list(opts)[:6]):
         img = getattr(o, "rgb", None)
-        if img is None and isinstance(o, dict):
-            img = o.get("rgb")
         if img is not None:
-            tiles.append(cv2.resize(np.asarray(img, np.uint8), (w // 2, h // 2), interpolation=cv2.INTER_AREA))
+            t = cv2.resize(np.asarray(img, np.uint8), (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+            if k == chosen:
+                cv2.rectangle(t, (0, 0), (t.shape[1] - 1, t.shape[0] - 1), (230, 0, 120), 2)
+            tiles.append(t)
     side = np.full((h, w * 3 // 2, 3), 255, np.uint8)
     if tiles:
         for k, t in enumerate(tiles):
@@ -528,7 +547,7 @@ _W: dict = {}
 _TLS = threading.local()
 
 
-def _worker_init(run_dir: str, cfg_json: dict, video_keys: frozenset, vlm_rate) -> None:
+def _worker_init(run_dir: str, cfg_json: dict, video_keys: frozenset) -> None:
     os.environ.setdefault("LP_NUM_THREADS", "0")
     if multiprocessing_child():
         for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # one process per core (read when torch loads)
@@ -540,7 +559,6 @@ def _worker_init(run_dir: str, cfg_json: dict, video_keys: frozenset, vlm_rate) 
     _W.update(run_dir=Path(run_dir), cfg=cfg_json, video_keys=video_keys,
               episodes={episode_key(e.scene_id, e.episode_id): (e, idx[episode_key(e.scene_id, e.episode_id)])
                         for e in eps})
-    set_vlm_rate(vlm_rate)
 
 
 def _thread_state():
@@ -691,7 +709,7 @@ class RunOutcome:
 
 def run_eval(out, cfg: RunConfig, episodes, indices: list[int], *, workers: int = 1, concurrency: int = 1,
              overwrite: bool = False, progress: bool = True, maps: int = 6, video: int = 0,
-             vlm_rate: float | None = None, agent=None) -> RunOutcome:
+             agent=None) -> RunOutcome:
     """Evaluate ``episodes[i] for i in indices`` into the run folder ``out`` (resuming when it holds
     this run). Always ends by writing the summary of what finished (Ctrl-C included)."""
     from tqdm import tqdm
@@ -747,7 +765,7 @@ def run_eval(out, cfg: RunConfig, episodes, indices: list[int], *, workers: int 
     try:
         if todo:
             _W.clear()
-            _worker_init(str(out), cfg.to_json(), video_keys, vlm_rate)
+            _worker_init(str(out), cfg.to_json(), video_keys)
             if workers == 1 and concurrency == 1:
                 if agent is not None:  # the agent the caller already built (to check its options)
                     from imaginenav_eval.sim.env import NavEnv
@@ -766,9 +784,11 @@ def run_eval(out, cfg: RunConfig, episodes, indices: list[int], *, workers: int 
                 else:
                     import multiprocessing as mp
 
+                    wcfg = json.loads(json.dumps(cfg.to_json()))
+                    if wcfg["spec"].get("vlm", {}).get("rate_limit"):  # --vlm-rate is for the whole run
+                        wcfg["spec"]["vlm"]["rate_limit"] = wcfg["spec"]["vlm"]["rate_limit"] / workers
                     pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                                               initializer=_worker_init,
-                                               initargs=(str(out), cfg.to_json(), video_keys, vlm_rate))
+                                               initializer=_worker_init, initargs=(str(out), wcfg, video_keys))
                     n_flight = 2 * workers
                 it = iter(todo)
                 pending = set()
@@ -801,8 +821,66 @@ def run_eval(out, cfg: RunConfig, episodes, indices: list[int], *, workers: int 
     wall = time.perf_counter() - t0
     from imaginenav_eval.report import write_run_report
 
+    done = {k: r for k, r in read_results(out).items() if k in index_of}  # the file is the truth (Ctrl-C mid-update)
     summary = write_run_report(out, cfg, [done[k] for k in keys if k in done], total=len(keys),
                                errors=len(errors), interrupted=interrupted, maps=maps,
                                timing={"wall_s": round(wall, 2), "episodes_run": ran, "workers": workers,
                                        "concurrency": concurrency, "resumed": resumed})
     return RunOutcome(summary, len(done), len(keys), len(errors), interrupted, wall, ran)
+
+
+# ====================================================================== bench eval
+
+
+def bench_eval(*, episodes: int = 20, workers: int = 2, w2i=None, pointnav=None, controllers=("learned", "geometric"),
+               size: int = 128, max_steps: int = 500, vlm_latency_s: float = 2.0, progress: bool = False,
+               keep: str | None = None) -> dict:
+    """Episodes per minute of whole evaluations (worker start-up included) on ``--limit episodes`` of
+    grid-val, for the offline planner + oracle NVS with each controller; and what 1,000 episodes cost
+    here and with a remote VLM (planner calls per episode × ``vlm_latency_s``)."""
+    import shutil
+    import tempfile
+
+    from imaginenav_eval.agent.types import AgentSpec
+
+    eps, source = select_episodes(split="grid-val", task="all")
+    indices = limit_indices(len(eps), episodes)
+    rows = []
+    for ctrl in controllers:
+        if ctrl == "learned" and not pointnav:
+            rows.append({"config": f"offline planner + oracle NVS + {ctrl} controller",
+                         "skipped": "no --pointnav checkpoint given"})
+            continue
+        spec = AgentSpec(imagination="where2imagine" if w2i else "uniform", nvs="oracle", planner="offline",
+                         controller=ctrl, memory="global", memory_encoder="w2i" if w2i else "stats",
+                         w2i=str(w2i) if w2i else None, pointnav=str(pointnav) if pointnav else None)
+        validate_spec(spec)
+        cfg = RunConfig(spec=spec.to_json(), source=source, size=size, max_steps=max_steps)
+        tmp = Path(tempfile.mkdtemp(prefix="imaginenav-bench-eval-"))
+        try:
+            res = run_eval(tmp / "run", cfg, eps, indices, workers=workers, progress=progress, maps=0)
+            recs = list(read_results(tmp / "run").values())
+            if keep:
+                shutil.copytree(tmp / "run", Path(keep) / ctrl, dirs_exist_ok=True)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        n = len(recs)
+        epm = 60.0 * n / res.wall_s if res.wall_s > 0 else float("nan")
+        calls = float(np.mean([r["planning_cycles"] or 0 for r in recs])) if recs else 0.0
+        steps = float(np.mean([r["steps"] for r in recs])) if recs else 0.0
+        local_min = 1000.0 / epm if epm > 0 else float("nan")
+        vlm_min = 1000.0 * calls * vlm_latency_s / 60.0
+        rows.append({
+            "config": f"{spec.imagination} imagination + offline planner + oracle NVS + {ctrl} controller",
+            "episodes": n, "workers": workers, "wall_s": round(res.wall_s, 2),
+            "episodes_per_minute": round(epm, 2), "steps_per_episode": round(steps, 1),
+            "planning_cycles_per_episode": round(calls, 2),
+            "success_rate": round(float(np.mean([r["success"] for r in recs])), 3) if recs else None,
+            "errors": res.errors,
+            "minutes_per_1000_episodes_here": round(local_min, 1),
+            "vlm_minutes_per_1000_episodes_serial": round(vlm_min + local_min, 1),
+            "vlm_assumed_latency_s": vlm_latency_s,
+        })
+    return {"benchmark": "eval", "split": "grid-val", "episodes": len(indices), "size": size, "rows": rows,
+            "note": ("VLM estimate: planner calls/episode x the stated latency per call, one call at a time, "
+                     "plus the local cost; --concurrency K divides the VLM part by about K")}

@@ -1,0 +1,121 @@
+"""The runner with the ImagineNav++ agent and the baselines: tiny end-to-end evals (64x64, a few
+dozen steps), the VLM planner against the loopback fake server with --concurrency, per-episode
+independence (an episode's result does not depend on what its worker ran before), videos."""
+
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from cli import app
+
+runner = CliRunner()
+
+TINY = ["--size", "64", "--max-steps", "30", "--no-progress", "--maps", "1"]
+FRAMEWORK = ["--agent", "imaginenav", "--imagination", "uniform", "--nvs", "oracle", "--memory", "global",
+             "--memory-encoder", "stats", "--controller", "oracle"]
+
+
+def _run(*args):
+    return runner.invoke(app, [str(a) for a in args], catch_exceptions=False)
+
+
+def _lines(run):
+    return [json.loads(l) for l in (Path(run) / "results.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def episodes_file(tmp_path_factory):
+    from imaginenav_eval.sim.episodes import generate_split_episodes, save_episodes
+
+    eps, houses, _ = generate_split_episodes([3], {"objectnav": 2, "insinav": 1}, 0, progress=False)
+    path = tmp_path_factory.mktemp("eval-agents") / "eps.json.gz"
+    save_episodes(path, eps, houses)
+    return path
+
+
+def test_framework_end_to_end_with_trace_maps_and_video(episodes_file, tmp_path):
+    out = tmp_path / "run"
+    res = _run("eval", "--episodes", episodes_file, *FRAMEWORK, "--planner", "offline", *TINY, "--video",
+               "--out", out)
+    assert res.exit_code == 0, res.output
+    recs = _lines(out)
+    assert len(recs) == 3
+    for r in recs:
+        assert r["components"]["imagination"] == "uniform" and r["components"]["planner"] == "offline"
+        assert r["planning_cycles"] >= 1 and r["planner_calls"] == r["planning_cycles"]
+        cyc = r["trace"]["cycles"]
+        assert len(cyc) == r["planning_cycles"] and all(len(c["options"]) == 6 for c in cyc)
+        # the trace came back in the floor frame: the first cycle starts at the episode's start
+        assert cyc[0]["pose"][:2] == pytest.approx(r["start_pose"][:2], abs=1e-3)
+        assert r["keyframes"] == len(r["trace"]["keyframes"]) >= 1
+        assert any("oracle-nvs" in p for p in r["privileged"])
+        assert any("oracle-controller" in p for p in r["privileged"])
+        assert any("offline-planner" in p for p in r["privileged"])
+    s = json.loads((out / "summary.json").read_text())
+    assert s["privileged"] == sorted({p for r in recs for p in r["privileged"]})
+    assert "oracle-nvs" in (out / "summary.md").read_text()
+    assert (out / "maps.png").exists()
+    import cv2
+
+    video = out / "videos" / f"00000_{recs[0]['episode_id']}.mp4"
+    cap = cv2.VideoCapture(str(video))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == recs[0]["steps"]
+    assert int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)) == 64 + 96  # observation + the options beside it
+
+
+@pytest.mark.xfail(strict=True, reason="imaginenav_eval/agent/planner.py Planner._rng seeds each decision with the "
+                   "run-cumulative call count (self._n['calls']), so a random-planner episode depends on the "
+                   "episodes its worker ran before; remove this mark once the stream restarts per episode")
+def test_an_episode_does_not_depend_on_what_ran_before(episodes_file, tmp_path):
+    """The random planner's choices for an episode are the same whether its worker ran other episodes
+    before it or not (resume, -j and shards rely on this)."""
+    common = ["--episodes", episodes_file, *FRAMEWORK, "--planner", "random", *TINY, "--maps", "0"]
+    assert _run("eval", *common, "--out", tmp_path / "all").exit_code == 0
+    assert _run("eval", *common, "--shard", "1/2", "--out", tmp_path / "one").exit_code == 0
+    alone = _lines(tmp_path / "one")
+    assert [r["index"] for r in alone] == [1]
+    after_another = {r["index"]: r for r in _lines(tmp_path / "all")}[1]
+    for k in ("steps", "success", "spl", "path", "planning_cycles", "planner_calls"):
+        assert alone[0][k] == after_another[k], k
+    assert [c["choice"] for c in alone[0]["trace"]["cycles"]] == [c["choice"] for c in after_another["trace"]["cycles"]]
+
+
+def test_vlm_planner_against_the_loopback_server_with_concurrency(episodes_file, tmp_path):
+    from vlm_fake_server import FakeVLMServer, answer, prose
+
+    with FakeVLMServer(script=[prose(2)], default=answer(1, "a door ahead")) as srv:
+        out = tmp_path / "vlm"
+        res = _run("eval", "--episodes", episodes_file, *FRAMEWORK, "--planner", "vlm", "--vlm-url", srv.base_url,
+                   "--vlm-model", "fake-vlm", "--vlm-rate", "200", "--concurrency", "2", *TINY, "--out", out)
+        assert res.exit_code == 0, res.output
+        n_requests = len(srv.requests)
+    recs = _lines(out)
+    assert len(recs) == 3
+    calls = sum(r["planner_calls"] for r in recs)
+    assert calls == sum(r["planning_cycles"] for r in recs) >= 3
+    assert n_requests == calls  # every planning cycle asked the server once (all answers usable)
+    assert sum(r["prompt_tokens"] for r in recs) == 120 * calls
+    assert all(r["planner_fallbacks"] == 0 for r in recs)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["extras"]["planner_calls_total"] == calls
+    assert s["extras"]["prompt_tokens_total"] == 120 * calls and s["extras"]["completion_tokens_total"] == 30 * calls
+    assert s["spec"]["vlm"] == {"base_url": srv.base_url, "model": "fake-vlm", "rate_limit": 200.0}
+    reasons = [c["reason"] for r in recs for c in r["trace"]["cycles"]]
+    assert "a door ahead" in reasons
+
+
+def test_vlm_endpoint_down_is_recorded_as_fallbacks(episodes_file, tmp_path):
+    import socket
+
+    with socket.socket() as sk:  # a port nobody listens on
+        sk.bind(("127.0.0.1", 0))
+        port = sk.getsockname()[1]
+    out = tmp_path / "down"
+    res = _run("eval", "--episodes", episodes_file, "--limit", "1", *FRAMEWORK, "--planner", "vlm",
+               "--vlm-url", f"http://127.0.0.1:{port}/v1", "--vlm-model", "x", "--vlm-timeout", "1",
+               "--vlm-max-calls", "2", *TINY, "--out", out)
+    assert res.exit_code == 0, res.output
+    (r,) = _lines(out)
+    assert r["planning_cycles"] >= 1 and r["planner_fallbacks"] == r["planning_cycles"]
