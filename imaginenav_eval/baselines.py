@@ -1,0 +1,236 @@
+"""Baselines beside the ImagineNav++ agent, all behind the same Agent protocol and sensors.
+
+* ``random``: a random action each step (MOVE_FORWARD / TURN_LEFT / TURN_RIGHT), STOP with
+  probability ``stop_probability`` per step (0.005: a 200-step mean). Seeded: the runner's
+  per-episode seed (``seed()``), else ``spec.seed`` and the episode count, so a rerun repeats it.
+* ``fbe``: frontier-based exploration (Yamauchi 1997; the paper's FBE row, a mapped method) on
+  the odometry-frame occupancy map from depth + pose (:mod:`imaginenav_eval.agent.occupancy`),
+  with the agent's detector and stopping rule: on each new exploration target it takes the
+  6-view panorama into the map (the same free sensor the agent gets), picks the frontier cluster
+  (free cells next to unknown ones) nearest by path, and drives to it with the geometric
+  controller; once the detector sees the goal it drives there and STOPs within ``stop_distance``.
+  A frontier it fails to reach is blacklisted. Privileged only through the detector it uses.
+
+``make_agent(spec)`` dispatches ``imaginenav`` / ``random`` / ``fbe``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from imaginenav_data.schema import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
+from imaginenav_eval.agent.types import AgentSpec, Goal, odom_pose
+
+AGENTS = ("imaginenav", "random", "fbe")
+
+
+def _r(v, nd=3):
+    return [round(float(x), nd) for x in np.asarray(v, np.float64).ravel()]
+
+
+class RandomAgent:
+    name = "random"
+    privileged: list[str] = []
+
+    def __init__(self, spec: AgentSpec, stop_probability: float = 0.005):
+        if not 0.0 <= stop_probability <= 1.0:
+            raise ValueError(f"stop_probability {stop_probability}: must be within 0..1")
+        self.spec = spec
+        self.stop_probability = float(stop_probability)
+        self._episodes = 0
+        self._seed = None
+        self.rng = np.random.default_rng(spec.seed)
+
+    def seed(self, s: int) -> None:
+        self._seed = int(s)
+
+    def reset(self, goal: Goal, sensors=None, privileged=None) -> None:
+        s = self._seed if self._seed is not None else [int(self.spec.seed) & 0xFFFFFFFF, self._episodes]
+        self.rng = np.random.default_rng(s)
+        self._seed = None
+        self._episodes += 1
+        self.steps = 0
+        self.path: list[list[float]] = []
+
+    def act(self, obs: dict) -> int:
+        self.steps += 1
+        self.path.append(_r(odom_pose(obs), 4))
+        if self.rng.random() < self.stop_probability:
+            return STOP
+        return int(self.rng.choice((MOVE_FORWARD, TURN_LEFT, TURN_RIGHT)))
+
+    def episode_info(self) -> dict:
+        return {"components": {"agent": "random", "stop_probability": self.stop_probability},
+                "planning_cycles": 0, "keyframes": 0, "privileged": [],
+                "trace": {"path": self.path, "cycles": [], "keyframes": []}}
+
+
+class FBEAgent:
+    name = "fbe"
+
+    def __init__(self, spec: AgentSpec, stop_distance: float = 0.9, target_budget: int = 60,
+                 approach_budget: int = 80, min_frontier_cells: int = 6, min_frontier_distance: float = 0.6,
+                 timing: bool = False):
+        from imaginenav_eval.agent.controller import GeometricController
+
+        self.spec = spec
+        self.stop_distance = float(stop_distance)
+        self.target_budget = int(target_budget)
+        self.approach_budget = int(approach_budget)
+        self.min_frontier_cells = int(min_frontier_cells)
+        self.min_frontier_distance = float(min_frontier_distance)
+        self.controller = GeometricController()
+        self._detectors: dict[str, object] = {}
+        self.detector = None
+        self.timing = timing
+
+    @property
+    def privileged(self) -> list[str]:
+        return list(getattr(self.detector, "privileged", None) or [])
+
+    def reset(self, goal: Goal, sensors, privileged=None) -> None:
+        from imaginenav_eval.agent.detector import make_detector
+
+        self.goal = goal
+        self.sensors = sensors
+        if goal.task not in self._detectors:
+            self._detectors[goal.task] = make_detector(goal.task, self.spec.detector)
+        self.detector = self._detectors[goal.task]
+        self.controller.reset(intrinsics=sensors.intrinsics)  # no privileged access: it maps from depth
+        self.steps = 0
+        self.mode = "explore"
+        self.target = None
+        self.blacklist: list[np.ndarray] = []
+        self.path: list[list[float]] = []
+        self.cycles: list[dict] = []
+        self.detections: list[dict] = []
+        self.approach_failures = 0
+        self.stop_reason = None
+        self._no_frontier = 0
+
+    def act(self, obs: dict) -> int:
+        self.steps += 1
+        pose = odom_pose(obs)
+        self.path.append(_r(pose, 4))
+        det = self.detector.detect(obs, self.goal, pose, self.sensors.intrinsics)
+        if det is not None:
+            self.detections.append({"step": self.steps, "position": _r(det.position),
+                                    "distance": round(float(det.distance), 3)})
+            if det.distance <= self.stop_distance:
+                self.stop_reason = "detected within stop distance"
+                return STOP
+            if self.approach_failures < 3 and (self.mode != "approach" or float(
+                    np.hypot(*(np.asarray(det.position)[:2] - self.target))) > 0.3):
+                self.mode, self.target = "approach", np.asarray(det.position, np.float64)[:2].copy()
+                self.controller.set_goal(self.target, budget=self.approach_budget)
+        if self.mode == "approach":
+            a = self.controller.act(obs, pose)
+            if a is not None:
+                return a
+            if float(np.hypot(*(pose[:2] - self.target))) <= self.stop_distance + 0.1:
+                self.stop_reason = "reached the detected target"
+                return STOP
+            self.approach_failures += 1
+            self.mode, self.target = "explore", None
+        for _ in range(2):
+            if self.controller.status != "moving" or self.target is None:
+                if self.target is not None and self.controller.status != "reached":
+                    self.blacklist.append(self.target.copy())
+                if not self._new_frontier(pose) and self.blacklist:
+                    self.blacklist = []  # everything left was blacklisted: give those another try
+                    self._new_frontier(pose)
+                if self.target is None:
+                    self._no_frontier += 1
+                    if self._no_frontier > 12:  # a full turn of looking found nothing left to explore
+                        self.stop_reason = "no frontier left"
+                        return STOP
+                    return TURN_LEFT
+                self._no_frontier = 0
+            a = self.controller.act(obs, pose)
+            if a is not None:
+                return a
+        return TURN_LEFT
+
+    def _new_frontier(self, pose) -> bool:
+        """Panorama into the map, then the nearest reachable frontier as the new target."""
+        from imaginenav_eval.agent.occupancy import plan_field
+
+        m = self.controller.map
+        self.controller.observe_panorama(self.sensors.panorama(), pose)
+        self.target = None
+        fronts = m.frontiers(min_cells=self.min_frontier_cells)
+        if not fronts:
+            return False
+        field, win, _ = plan_field(m, pose[:2], pose[:2], radius=self.controller.radius, pad_m=0.5, whole_map=True)
+        if field is None:
+            return False
+        r0, r1, c0, c1 = win
+        best = None
+        for f in fronts:
+            r, c = f["cells"]
+            ok = (r >= r0) & (r < r1) & (c >= c0) & (c < c1)
+            if not ok.any():
+                continue
+            d = field[r[ok] - r0, c[ok] - c0]
+            if not np.isfinite(d).any():
+                continue
+            x, y = m.cell_center(r[ok], c[ok])
+            # aim at the cluster's cell nearest its centroid (a real frontier cell, not a point in the unknown)
+            k = int(np.argmin(np.hypot(x - f["centroid"][0], y - f["centroid"][1])))
+            tgt = np.array([float(x[k]), float(y[k])])
+            if any(float(np.hypot(*(tgt - b))) < 0.5 for b in self.blacklist):
+                continue
+            dist = float(np.nanmin(np.where(np.isfinite(d), d, np.nan)))
+            key = (dist < self.min_frontier_distance, dist)
+            if best is None or key < best[0]:
+                best = (key, tgt, f["size"], dist)
+        if best is None:
+            return False
+        _, tgt, size, dist = best
+        self.target = tgt
+        self.controller.set_goal(tgt, budget=self.target_budget)
+        self.cycles.append({"step": self.steps, "pose": _r(pose, 4), "options": [_r(tgt)], "choice": 0,
+                            "reason": f"nearest frontier: {size} cells, {dist:.2f} m by path ({len(fronts)} clusters)"})
+        return True
+
+    def episode_info(self) -> dict:
+        cs = self.controller.stats()
+        return {"components": {"agent": "fbe", "controller": "geometric", "detector": getattr(self.detector, "name", None)},
+                "planning_cycles": len(self.cycles), "keyframes": 0, "controller": cs,
+                "controller_failures": cs.get("failures", 0), "detections": len(self.detections),
+                "approach_failures": self.approach_failures, "stop_reason": self.stop_reason,
+                "map": self.controller.map.counts(), "privileged": self.privileged,
+                "trace": {"path": self.path, "cycles": self.cycles, "keyframes": [], "detections": self.detections,
+                          "subgoals": self.controller.records}}
+
+
+def make_agent(spec: AgentSpec, privileged_ok: bool = True, **kwargs):
+    """The agent ``spec.agent`` names: ``imaginenav`` (:func:`imaginenav_eval.agent.agent.build_agent`;
+    ``kwargs`` go there), ``random`` or ``fbe``. With ``privileged_ok=False`` an agent whose components
+    use privileged information (known before the first episode) is refused."""
+    from imaginenav_data.errors import UserError
+
+    if spec.agent == "imaginenav":
+        from imaginenav_eval.agent.agent import build_agent
+
+        agent = build_agent(spec, **kwargs)
+    elif spec.agent == "random":
+        agent = RandomAgent(spec, **kwargs)
+    elif spec.agent == "fbe":
+        agent = FBEAgent(spec, **kwargs)
+    else:
+        raise UserError(f"--agent {spec.agent}: choose one of {', '.join(AGENTS)}")
+    if not privileged_ok:
+        priv = list(agent.privileged)
+        if spec.agent != "random" and spec.detector in ("auto", "semantic", "instance-oracle"):
+            from imaginenav_eval.agent.types import PRIV_INSTANCE_DETECTOR, PRIV_SEMANTIC_DETECTOR
+
+            extra = {"semantic": PRIV_SEMANTIC_DETECTOR, "instance-oracle": PRIV_INSTANCE_DETECTOR}
+            if spec.detector in extra:
+                priv.append(extra[spec.detector])
+        if priv:
+            raise UserError(f"--agent {spec.agent}: uses privileged information ({'; '.join(priv)}) "
+                            "but privileged components were not allowed")
+    return agent
