@@ -20,6 +20,15 @@ from vlm_fake_server import (FakeVLMServer, answer, decode_image, fenced, option
 H = W = 32
 
 
+@pytest.fixture(autouse=True)
+def _fresh_budgets():
+    """max_calls budgets are shared per process by (base URL, model, limit): ports get reused between tests."""
+    from imaginenav_eval.agent.vlm import reset_request_budgets
+
+    reset_request_budgets()
+    yield
+
+
 def _goal(cat="toilet", task="objectnav", image=None):
     return Goal(task=task, category=cat, category_index=CATEGORY_INDEX[cat], image=image)
 
@@ -553,3 +562,50 @@ def test_connection_refused_and_dropped_connections_are_retried_then_fall_back()
         d = q.choose(_options(), [], _goal(), step=0)
     assert d.choice == 1 and not d.fallback and q.log[-1]["retries"] == 1
     assert "IncompleteRead" in q.log[-1]["errors"][0]
+
+
+def test_stats_count_the_episode_since_reset_and_the_run():
+    with FakeVLMServer([answer(1, prompt_tokens=100, completion_tokens=10)] * 3) as srv:
+        p = _vlm(srv, model="gpt-4o-mini")
+        p.reset(seed=1)
+        p.choose(_options(), [], _goal(), step=0)
+        p.choose(_options(), [], _goal(), step=1)
+        p.reset(seed=2)
+        p.choose(_options(), [], _goal(), step=0)
+    s = p.stats()
+    assert (s["calls"], s["prompt_tokens"], s["requests"]) == (1, 100, 1)
+    assert (s["run"]["calls"], s["run"]["prompt_tokens"], s["run"]["requests"], s["run"]["episodes"]) == (3, 300, 3, 2)
+    assert s["est_cost_usd"] == pytest.approx((100 * 0.15 + 10 * 0.6) / 1e6)
+    assert s["run"]["est_cost_usd"] == pytest.approx(3 * s["est_cost_usd"])
+    assert s["latency_s_sum"] <= s["run"]["latency_s_sum"]
+    r = make_planner("random", seed=0)
+    r.choose(_options(), [], _goal(), step=0)
+    r.reset(seed=5)
+    assert r.stats()["calls"] == 0 and r.stats()["run"]["calls"] == 1
+
+
+def test_max_calls_is_shared_by_the_planners_of_a_process():
+    import threading
+
+    from imaginenav_eval.agent.vlm import reset_request_budgets
+
+    with FakeVLMServer() as srv:
+        planners = [_vlm(srv, max_calls=5) for _ in range(3)]  # one per thread of a concurrent run
+        out = []
+
+        def work(p):
+            for s in range(4):
+                out.append(p.choose(_options(), [], _goal(), step=s))
+
+        ts = [threading.Thread(target=work, args=(p,)) for p in planners]
+        for t in ts:
+            t.start()
+        for t in ts:
+            t.join()
+        assert len(srv.requests) == 5
+        assert sum(not d.fallback for d in out) == 5 and sum(d.fallback for d in out) == 7
+        assert planners[0].stats()["budget"] == {"max_calls": 5, "used": 5}
+        own = _vlm(srv, max_calls=5, budget="own")  # its own cap
+        assert not own.choose(_options(), [], _goal(), step=0).fallback
+        reset_request_budgets()  # a new run in the same process
+        assert not _vlm(srv, max_calls=5).choose(_options(), [], _goal(), step=0).fallback

@@ -76,15 +76,30 @@ class Planner:
             raise ValueError(f"seed: expected an integer, got {seed!r}")
         self.seed = int(seed)
         self.privileged: list[str] = []
-        self.log: list[dict] = []  # one record per choose() call
+        self.log: list[dict] = []  # one record per choose() call, over the planner's lifetime
         self._n = {"calls": 0, "failures": 0, "fallbacks": 0, "prompt_tokens": 0, "completion_tokens": 0}
         self._lat_sum = 0.0
         self._lat_max = 0.0
+        self._lat_max_ep = 0.0
+        self._episodes = 0
+        self._snap: dict = {}
 
     def reset(self, seed: int | None = None) -> None:
-        """A new episode: optionally a new seed (stats and the log keep counting for the run)."""
+        """A new episode: optionally a new seed; :meth:`stats` counts from here (its ``run`` part goes on)."""
         if seed is not None:
+            if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+                raise ValueError(f"seed: expected an integer, got {seed!r}")
             self.seed = int(seed)
+        self._snap = self._counters()
+        self._lat_max_ep = 0.0
+        self._episodes += 1
+
+    def _counters(self) -> dict:
+        """Every additive counter (episode figures are differences of these)."""
+        return {**self._n, "latency_s_sum": self._lat_sum}
+
+    def _cost(self, c: dict) -> float:
+        return 0.0
 
     def _rng(self, step: int) -> np.random.Generator:
         # one stream per (seed, step, call), so a decision does not depend on how many came before in
@@ -106,18 +121,25 @@ class Planner:
         self._n["completion_tokens"] += d.completion_tokens
         self._lat_sum += d.latency_s
         self._lat_max = max(self._lat_max, d.latency_s)
+        self._lat_max_ep = max(self._lat_max_ep, d.latency_s)
         return d
 
     def _choose(self, options, keyframes, goal, *, step, embed) -> Decision:
         raise NotImplementedError
 
     def stats(self) -> dict:
-        n = self._n
-        return {"planner": self.name, "calls": n["calls"], "failures": n["failures"], "fallbacks": n["fallbacks"],
-                "prompt_tokens": n["prompt_tokens"], "completion_tokens": n["completion_tokens"],
-                "est_cost_usd": 0.0, "latency_s_sum": self._lat_sum, "latency_s_max": self._lat_max,
-                "latency_s_mean": self._lat_sum / n["calls"] if n["calls"] else 0.0,
-                "privileged": list(self.privileged)}
+        """Counters since the last :meth:`reset` (the episode; everything if never reset): calls,
+        failures, fallbacks, tokens, ``est_cost_usd``, latency sum/mean/max; ``run`` holds the same
+        since the planner was made (its lifetime: one thread's share of a run)."""
+        cur = self._counters()
+        ep = {k: v - self._snap.get(k, 0) for k, v in cur.items()}
+
+        def block(c, lat_max):
+            return {**c, "est_cost_usd": self._cost(c), "latency_s_max": lat_max,
+                    "latency_s_mean": c["latency_s_sum"] / c["calls"] if c["calls"] else 0.0}
+
+        return {"planner": self.name, **block(ep, self._lat_max_ep), "privileged": list(self.privileged),
+                "run": {**block(cur, self._lat_max), "episodes": self._episodes}}
 
 
 # ---------------------------------------------------------------------------- random
@@ -477,7 +499,7 @@ class VLMPlanner(Planner):
                  max_tokens: int | None = 400, price_prompt_per_mtok: float | None = None,
                  price_completion_per_mtok: float | None = None, extra_body: dict | None = None,
                  dump_dir: str | None = None, seed: int = 0, rate_limit: float | None = None, rate_limiter=None,
-                 prompt_file: str | None = None, sleep=time.sleep):
+                 prompt_file: str | None = None, budget="shared", sleep=time.sleep):
         super().__init__(seed)
         from imaginenav_eval.agent.vlm import ChatClient
 
@@ -486,7 +508,7 @@ class VLMPlanner(Planner):
                                  max_backoff_s=max_backoff_s, max_retry_after_s=max_retry_after_s,
                                  max_requests=max_calls, temperature=temperature, max_tokens=max_tokens,
                                  detail=detail, extra_body=extra_body, seed=seed, rate_limit=rate_limit,
-                                 rate_limiter=rate_limiter, sleep=sleep)
+                                 rate_limiter=rate_limiter, budget=budget, sleep=sleep)
         if prompt is not None and prompt_file is not None and str(prompt) != str(prompt_file):
             raise ValueError("prompt and prompt_file: give one of them (they are the same option)")
         prompt = prompt if prompt is not None else prompt_file
@@ -754,12 +776,18 @@ class VLMPlanner(Planner):
             cv2.imwrite(str(self.dump_dir / f"call{self._n['calls']:05d}_step{step:04d}_{i}.png"),
                         np.ascontiguousarray(a[..., ::-1]))
 
+    def _counters(self) -> dict:
+        return {**super()._counters(), **self._v, "requests": self.client.requests_sent}
+
+    def _cost(self, c: dict) -> float:
+        pp, pc = self.prices
+        return (c["prompt_tokens"] * pp + c["completion_tokens"] * pc) / 1e6
+
     def stats(self) -> dict:
         s = super().stats()
-        s.update(self._v)
-        s["requests"] = self.client.requests_sent
         pp, pc = self.prices
-        s["est_cost_usd"] = (s["prompt_tokens"] * pp + s["completion_tokens"] * pc) / 1e6
+        b = self.client.budget
+        s["budget"] = {"max_calls": getattr(b, "limit", None), "used": getattr(b, "used", None)}
         s["price_per_mtok"] = {"prompt": pp, "completion": pc, "source": self.price_source}
         s["json_downgraded"] = self.client.json_downgraded
         s["images"] = self.images

@@ -135,6 +135,42 @@ def shared_rate_limiter(rate: float) -> RateLimiter:
         return _SHARED_LIMITERS[rate]
 
 
+class RequestBudget:
+    """A thread-safe count of HTTP requests against a limit (``None``: unlimited)."""
+
+    def __init__(self, limit: int | None):
+        self.limit = limit
+        self.used = 0
+        self._lock = threading.Lock()
+
+    def take(self) -> bool:
+        """Count one request; False (and nothing counted) once the limit is reached."""
+        with self._lock:
+            if self.limit is not None and self.used >= self.limit:
+                return False
+            self.used += 1
+            return True
+
+
+_BUDGETS: dict[tuple, RequestBudget] = {}
+
+
+def shared_request_budget(base_url: str, model: str, limit: int | None) -> RequestBudget:
+    """The process-wide budget of every client with this base URL, model and limit, so the K threads of
+    a concurrent run share one cap (worker processes each have their own: divide the cap by them)."""
+    key = (base_url.rstrip("/"), model, limit)
+    with _SHARED_LOCK:
+        if key not in _BUDGETS:
+            _BUDGETS[key] = RequestBudget(limit)
+        return _BUDGETS[key]
+
+
+def reset_request_budgets() -> None:
+    """Forget the shared budgets (a long-lived process starting a new run)."""
+    with _SHARED_LOCK:
+        _BUDGETS.clear()
+
+
 def data_url(image_bytes: bytes, mime: str) -> str:
     return f"data:{mime};base64,{base64.b64encode(image_bytes).decode('ascii')}"
 
@@ -193,7 +229,7 @@ class ChatClient:
                  max_backoff_s: float = 30.0, max_retry_after_s: float = 120.0, max_requests: int | None = None,
                  temperature: float | None = 0.0, max_tokens: int | None = 400, detail: str | None = None,
                  extra_body: dict | None = None, seed: int = 0, rate_limit: float | None = None,
-                 rate_limiter=None, sleep=time.sleep):
+                 rate_limiter=None, budget: RequestBudget | str | None = "shared", sleep=time.sleep):
         if not isinstance(base_url, str) or not re.match(r"^https?://[^/\s]+", base_url):
             raise ValueError(f"base_url: expected http(s)://host[:port][/path], got {base_url!r}")
         if server not in ("auto",) + SERVERS:
@@ -233,7 +269,15 @@ class ChatClient:
         self.rate_limit = rate_limit
         self.limiter = rate_limiter if rate_limiter is not None else (
             shared_rate_limiter(float(rate_limit)) if rate_limit is not None else None)
-        self.requests_sent = 0
+        self.requests_sent = 0  # by this client
+        if budget == "shared":
+            self.budget = shared_request_budget(self.base_url, model, max_requests)
+        elif budget is None or budget == "own":
+            self.budget = RequestBudget(max_requests)
+        elif callable(getattr(budget, "take", None)):
+            self.budget = budget
+        else:
+            raise ValueError(f"budget: expected shared, own or an object with take(), got {budget!r}")
         self.json_downgraded = False  # auto mode: the server refused the constraint once; now prompt-only
         host = (urllib.parse.urlsplit(self.base_url).hostname or "").lower()
         # loopback servers never go through an environment proxy
@@ -363,9 +407,9 @@ class ChatClient:
         attempt = 0
         while True:
             constrain = schema is not None and self.json_mode != "none" and not self.json_downgraded
-            if self.max_requests is not None and self.requests_sent >= self.max_requests:
+            if not self.budget.take():
                 res.latency_s = time.perf_counter() - t0
-                raise VLMBudgetExceeded(f"request budget spent ({self.max_requests} requests)")
+                raise VLMBudgetExceeded(f"request budget spent ({getattr(self.budget, 'limit', '?')} requests)")
             if self.limiter is not None:
                 res.rate_wait_s += float(self.limiter.acquire() or 0.0)
             body = json.dumps(self.build_body(messages, schema, constrain=constrain)).encode("utf-8")
