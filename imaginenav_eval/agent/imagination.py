@@ -74,13 +74,18 @@ def obstacle_points(pano_depth: np.ndarray, intr: Intrinsics, floor_clearance: f
     height = intr.camera_height - rows[None, :, None] * d
     far = d >= hi - 1e-4  # the far clip: "at least that far", nothing within range
     keep = np.isfinite(d) & (d > 0) & ~far & (height >= floor_clearance) & (height <= max_obstacle_height)
-    v, r, c = np.nonzero(keep)
-    z = d[v, r, c]
-    xc = cols[c] * z
-    a = (VIEW_STEP * v).astype(np.float32)  # view v is turned left by 60 deg * v
-    ca, sa = np.cos(a), np.sin(a)
+    a = (VIEW_STEP * np.arange(d.shape[0])).astype(np.float32)  # view v is turned left by 60 deg * v
     # view forward = (-sin a, cos a), view right = (cos a, sin a) in the agent frame (x right, y forward)
-    return np.stack([-sa * z + ca * xc, ca * z + sa * xc], 1)
+    out = np.empty((int(keep.sum()), 2), np.float32)
+    k = 0
+    for v in range(d.shape[0]):
+        z = d[v][keep[v]]
+        xc = np.broadcast_to(cols, (h, w))[keep[v]] * z
+        ca, sa = math.cos(a[v]), math.sin(a[v])
+        out[k:k + len(z), 0] = -sa * z + ca * xc
+        out[k:k + len(z), 1] = ca * z + sa * xc
+        k += len(z)
+    return out
 
 
 def free_distance(points: np.ndarray, bearing: float, margin: float = AGENT_RADIUS) -> float:
@@ -148,6 +153,9 @@ class Imagination:
             raise ValueError(f"{self.name}: proposals must be {N_VIEWS} finite (dx, dy, dtheta) rows, "
                              f"got shape {raw.shape}")
         points = obstacle_points(depth, intr, self.floor_clearance, self.max_obstacle_height)
+        # only points the farthest waypoint's disc could reach matter
+        reach = float(np.hypot(raw[:, 0], raw[:, 1]).max()) + self.margin
+        points = points[(points[:, 0] ** 2 + points[:, 1] ** 2) <= reach * reach]
         options = []
         for i in range(N_VIEWS):
             rel, moved = pull_back(raw[i], i, points, margin=self.margin)

@@ -5,9 +5,13 @@ Kinds (``make_nvs(kind)``):
 * ``warp`` (default; no privileged information) — a geometric NVS from what the agent has seen:
   all 6 panorama views' RGB-D are unprojected (z-depth, pinhole from :class:`Intrinsics`, view
   ``i`` turned left by 60° * i), moved into the imagined camera (level, same height) and
-  z-buffered: per pixel the nearest point wins. Each point covers the 2x2 pixels whose centres
-  surround its projection (so surfaces seen from nearer than before show no pinholes). Pixels no
-  point lands on are **holes**: ``hole_color`` (magenta) in rgb, depth 0, semantic and instance -1;
+  z-buffered: per pixel the nearest point wins. Each point is splatted as a square centred on its
+  projection, ``ceil(span) + 1`` pixels wide (2x2 when nothing changes scale, at most
+  ``max_splat`` = 12), where ``span`` is the larger of the depth ratio ``z_source / z_new`` and
+  the distance in the new image to the projections of its right and lower neighbours when they
+  lie on the same surface (nearer than ``SURFACE_GAP + SURFACE_GAP_PER_M * z`` in 3D; farther is
+  a depth edge, which stays a hole instead of being stretched over) — so surfaces approached or
+  seen at a new angle show no pinholes. Pixels no point lands on are **holes**: ``hole_color`` (magenta) in rgb, depth 0, semantic and instance -1;
   ``Option.hole_fraction`` is their share of the image. Source pixels reading the far clip (5.0 m:
   "at least 5 m", true distance unknown) are treated as unknown and not splatted, so they make
   holes, not fake walls at 5 m. Warped depth is z-depth in the new camera clipped to the sensor
@@ -39,6 +43,10 @@ from imaginenav_eval.agent.types import N_VIEWS, PRIV_ORACLE_NVS, VIEW_STEP, Int
 
 KINDS = ("warp", "oracle", "none", "module:callable")
 HOLE_COLOR = (255, 0, 255)
+# neighbouring source pixels farther apart than this (metres, + per metre of depth) are on
+# different surfaces: a depth edge, where the warp must leave a hole rather than stretch
+SURFACE_GAP = 0.06
+SURFACE_GAP_PER_M = 0.04
 
 
 class NVS:
@@ -100,7 +108,8 @@ class OracleNVS(NVS):
 
 
 class PointCloud:
-    """The panorama's points in the agent's frame (x right, y forward, z up from the floor)."""
+    """The panorama's points in the agent's frame (x right, y forward, up above the camera), kept
+    on the (6, H, W) pixel grid so that neighbours are array slices."""
 
     def __init__(self, pano: dict, intr: Intrinsics):
         depth = np.asarray(pano["depth"], np.float32)
@@ -110,22 +119,32 @@ class PointCloud:
         if (w, h) != (intr.width, intr.height):
             raise ValueError(f"panorama is {w}x{h} but the intrinsics say {intr.width}x{intr.height}")
         lo, hi = intr.depth_range
-        keep = np.isfinite(depth) & (depth > 0) & (depth < hi - 1e-4)  # far clip: unknown, not splatted
-        v, r, c = np.nonzero(keep)
-        z = depth[v, r, c]
-        xc = ((c.astype(np.float32) + 0.5 - intr.cx) / intr.fx) * z
-        up = -((r.astype(np.float32) + 0.5 - intr.cy) / intr.fy) * z
-        a = (VIEW_STEP * v).astype(np.float32)
+        self.valid = np.isfinite(depth) & (depth > 0) & (depth < hi - 1e-4)  # far clip: unknown, not splatted
+        z = np.where(self.valid, depth, np.float32(1.0))
+        tx = ((np.arange(w, dtype=np.float32) + 0.5 - intr.cx) / intr.fx)[None, None, :]
+        ty = ((np.arange(h, dtype=np.float32) + 0.5 - intr.cy) / intr.fy)[None, :, None]
+        a = (VIEW_STEP * np.arange(n)).astype(np.float32)[:, None, None]
         ca, sa = np.cos(a), np.sin(a)
+        xc = tx * z
+        # view v is turned left by 60 deg * v: forward (-sin a, cos a), right (cos a, sin a)
         self.x = -sa * z + ca * xc
         self.y = ca * z + sa * xc
-        self.up = up  # above the camera
+        self.up = -ty * z  # above the camera
         self.z = z  # z-depth in the source view (sets the splat size)
-        self.flat = (v * (h * w) + r * w + c).astype(np.int64)  # index into the (6*H*W) source arrays
+        # right / lower neighbour on the same surface? (farther apart: a depth edge, where the warp
+        # leaves a hole rather than stretching the foreground over it)
+        tol = SURFACE_GAP + SURFACE_GAP_PER_M * z
+        self.same_right = np.zeros_like(self.valid)
+        self.same_down = np.zeros_like(self.valid)
+        for same, sl, nb in ((self.same_right, np.s_[:, :, :-1], np.s_[:, :, 1:]),
+                             (self.same_down, np.s_[:, :-1, :], np.s_[:, 1:, :])):
+            gap2 = ((self.x[nb] - self.x[sl]) ** 2 + (self.y[nb] - self.y[sl]) ** 2
+                    + (self.up[nb] - self.up[sl]) ** 2)
+            same[sl] = self.valid[sl] & self.valid[nb] & (gap2 < tol[sl] ** 2)
         self.rgb = np.asarray(pano["rgb"]).reshape(-1, 3)
         self.semantic = np.asarray(pano["semantic"]).reshape(-1) if "semantic" in pano else None
         self.instance = np.asarray(pano["instance"]).reshape(-1) if "instance" in pano else None
-        self.n = len(z)
+        self.n = depth.size
 
 
 class WarpNVS(NVS):
@@ -133,8 +152,10 @@ class WarpNVS(NVS):
 
     name = "warp"
 
-    def __init__(self, hole_color=HOLE_COLOR, near: float = 0.1, max_splat: int = 8):
+    def __init__(self, hole_color=HOLE_COLOR, near: float = 0.1, max_splat: int = 12):
         super().__init__()
+        if not 2 <= int(max_splat) <= 32:
+            raise ValueError(f"max_splat must be in 2..32, got {max_splat}")
         self.max_splat = int(max_splat)
         self.hole_color = np.asarray(hole_color, np.uint8)
         self.near = float(near)
@@ -150,38 +171,52 @@ class WarpNVS(NVS):
         w, h = intr.width, intr.height
         # camera axes in the agent frame: heading = pi/2 + dtheta measured from +x (right)
         th = math.pi / 2 + float(rel[2])
-        fx_, fy_ = math.cos(th), math.sin(th)  # forward
-        rx_, ry_ = fy_, -fx_  # right
+        cf, sf = np.float32(math.cos(th)), np.float32(math.sin(th))  # forward (cf, sf), right (sf, -cf)
         px = cloud.x - np.float32(rel[0])
         py = cloud.y - np.float32(rel[1])
-        zc = px * np.float32(fx_) + py * np.float32(fy_)
-        xc = px * np.float32(rx_) + py * np.float32(ry_)
-        ok = zc > self.near
+        zc = px * cf + py * sf
+        ok = cloud.valid & (zc > self.near)
         inv = np.float32(1.0) / np.where(ok, zc, np.float32(1.0))
-        u = np.float32(intr.cx) + np.float32(intr.fx) * xc * inv
-        v = np.float32(intr.cy) - np.float32(intr.fy) * cloud.up * inv
-        # splat size: a source pixel seen from nearer covers mag = z_src / z_new pixels; a square of
-        # ceil(mag) + 1 (2x2 at the same distance) centred on the projection, at most max_splat
-        size = np.clip(np.ceil(cloud.z * inv) + 1, 2, self.max_splat).astype(np.int64)
-        bu = np.floor(u - 0.5 * size + 0.5)
-        bv = np.floor(v - 0.5 * size + 0.5)
+        u = (px * sf - py * cf) * inv
+        u *= np.float32(intr.fx)
+        u += np.float32(intr.cx)
+        v = cloud.up * inv
+        v *= np.float32(-intr.fy)
+        v += np.float32(intr.cy)
+        # splat size: a source pixel seen from nearer covers mag = z_src / z_new pixels, and on a
+        # surface the span to its right and lower neighbours' projections (surfaces seen at a
+        # grazing angle, then head-on); a square of ceil(span) + 1 pixels (2x2 at the same distance)
+        # centred on the projection, at most max_splat
+        span = (cloud.z * inv).reshape(-1)
+        ex = np.zeros_like(span)
+        ey = np.zeros_like(span)
+        uf, vf, okf = u.reshape(-1), v.reshape(-1), ok.reshape(-1)
+        for same, off in ((cloud.same_right, 1), (cloud.same_down, w)):  # flat offsets of the neighbours
+            use = same.reshape(-1)[:-off] & okf[:-off] & okf[off:]  # same_* is False across view edges
+            ex[:-off] += np.abs(uf[off:] - uf[:-off]) * use
+            ey[:-off] += np.abs(vf[off:] - vf[:-off]) * use
+        np.maximum(span, ex, out=span)
+        np.maximum(span, ey, out=span)
         pad = self.max_splat - 1
-        ok &= (bu >= -pad) & (bu <= w - 1) & (bv >= -pad) & (bv <= h - 1)
-        idx = np.nonzero(ok)[0]
-        zq = np.minimum(zc[idx] * 1e4, 2.0 ** 30).astype(np.int64)  # 0.1 mm steps
+        idx = np.flatnonzero(ok & (u > -pad) & (u < w + pad) & (v > -pad) & (v < h + pad))
+        zi = zc.reshape(-1)[idx]
+        size = np.clip(np.ceil(span[idx]) + 1, 2, self.max_splat).astype(np.int64)
+        bu = np.floor(u.reshape(-1)[idx] - 0.5 * size + 0.5).astype(np.int64)
+        bv = np.floor(v.reshape(-1)[idx] - 0.5 * size + 0.5).astype(np.int64)
+        inside = (bu >= -pad) & (bu <= w - 1) & (bv >= -pad) & (bv <= h - 1)
+        idx, zi, size, bu, bv = idx[inside], zi[inside], size[inside], bu[inside], bv[inside]
         bits = max(1, int(cloud.n).bit_length())
-        key = (zq << bits) | idx
-        # one z-buffer of splat origins per splat size, each min-filtered over its size; the
-        # nearest point wins per pixel over all of them
+        key = (np.minimum(zi * 1e4, 2.0 ** 30).astype(np.int64) << bits) | idx  # z in 0.1 mm steps
+        # one z-buffer of splat origins per splat size, min-filtered over its size; the nearest
+        # point wins per pixel over all of them
         wp, hp = w + pad, h + pad
         empty = np.iinfo(np.int64).max
         best = np.full((h, w), empty, np.int64)
-        lin_all = (bv[idx].astype(np.int64) + pad) * wp + (bu[idx].astype(np.int64) + pad)
-        sz = size[idx]
-        for k in np.unique(sz):
-            sel = sz == k
+        lin = (bv + pad) * wp + (bu + pad)
+        for k in np.unique(size):
+            sel = size == k
             zbuf = np.full(hp * wp, empty, np.int64)
-            np.minimum.at(zbuf, lin_all[sel], key[sel])
+            np.minimum.at(zbuf, lin[sel], key[sel])
             zbuf = zbuf.reshape(hp, wp)
             # pixel (r, c) is covered by the origins (r - j, c - i), 0 <= i, j < k (stored at + pad)
             rows = zbuf[pad:pad + h].copy()
@@ -192,12 +227,11 @@ class WarpNVS(NVS):
                 np.minimum(cols, rows[:, pad - i:pad - i + w], out=cols)
             np.minimum(best, cols, out=best)
         hole = best == empty
-        win = np.where(hole, 0, best & ((1 << bits) - 1))
-        src = cloud.flat[win]
+        src = np.where(hole, 0, best & ((1 << bits) - 1))  # flat index into the (6, H, W) sources
         rgb = cloud.rgb[src]
         rgb[hole] = self.hole_color
         lo, hi = intr.depth_range
-        depth = np.clip(zc[win], lo, hi).astype(np.float32)
+        depth = np.clip(zc.reshape(-1)[src], lo, hi).astype(np.float32)
         depth[hole] = 0.0
         res = {"rgb": rgb, "depth": depth, "hole_fraction": float(hole.mean())}
         for k in ("semantic", "instance"):

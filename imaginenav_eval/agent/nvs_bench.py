@@ -1,7 +1,7 @@
 """Speed of the novel-view synthesis options (``bench_nvs``; wired into ``imaginenav bench agent``).
 
-Measures, on one CPU core (the caller's affinity comes back after), the milliseconds per imagined
-option of ``warp`` (point cloud of the 6-view panorama built once per cycle, included, then one
+Measures, on one CPU core (the caller's affinity comes back after), wall-clock and CPU (process
+time: steadier on a shared, busy machine) milliseconds per imagined option of ``warp`` (point cloud of the 6-view panorama built once per cycle, included, then one
 z-buffered warp per option) and ``oracle`` (one render per option), plus the depth pull-back of
 the 6 ``uniform`` options, over real panoramas of grid houses at 128x128.
 """
@@ -15,8 +15,9 @@ import numpy as np
 
 
 def bench_nvs(seeds=(0, 1, 2), cycles: int = 10, width: int = 128, height: int = 128, core: int | None = None) -> dict:
-    """Returns ``{"warp_ms_per_option", "oracle_ms_per_option", "pullback_ms_per_cycle",
-    "warp_hole_fraction_mean", "cycles", "options", "size", "core"}``."""
+    """Returns ``{"warp_ms_per_option", "oracle_ms_per_option", "pullback_ms_per_cycle", the same
+    as ``*_cpu_ms_*`` (process time), "warp_hole_fraction_mean", "cycles", "options", "size",
+    "core"}``."""
     from imaginenav_eval.agent.imagination import make_imagination
     from imaginenav_eval.agent.nvs import make_nvs
     from imaginenav_eval.agent.sim_bridge import SimPrivileged, SimSensors
@@ -39,24 +40,28 @@ def bench_nvs(seeds=(0, 1, 2), cycles: int = 10, width: int = 128, height: int =
             imag = make_imagination("uniform")
             warp, oracle = make_nvs("warp"), make_nvs("oracle")
             t_pull = t_warp = t_oracle = 0.0
+            c_pull = c_warp = c_oracle = 0.0
             holes = []
             n_opt = 0
             for ep, pano in cases:
                 env.reset(ep)
                 priv = SimPrivileged(env)
-                t0 = time.perf_counter()
+                t0, p0 = time.perf_counter(), time.process_time()
                 opts = imag.propose(pano, start, intr)
-                t1 = time.perf_counter()
+                t1, p1 = time.perf_counter(), time.process_time()
                 warp.fill(opts, pano, start, intr)
-                t2 = time.perf_counter()
+                t2, p2 = time.perf_counter(), time.process_time()
                 holes += [o.hole_fraction for o in opts]
                 for o in opts:
                     o.rgb = None
                 oracle.fill(opts, pano, start, intr, privileged=priv)
-                t3 = time.perf_counter()
+                t3, p3 = time.perf_counter(), time.process_time()
                 t_pull += t1 - t0
                 t_warp += t2 - t1
                 t_oracle += t3 - t2
+                c_pull += p1 - p0
+                c_warp += p2 - p1
+                c_oracle += p3 - p2
                 n_opt += len(opts)
     finally:
         env.close()
@@ -64,6 +69,9 @@ def bench_nvs(seeds=(0, 1, 2), cycles: int = 10, width: int = 128, height: int =
         "warp_ms_per_option": 1e3 * t_warp / n_opt,
         "oracle_ms_per_option": 1e3 * t_oracle / n_opt,
         "pullback_ms_per_cycle": 1e3 * t_pull / len(cases),
+        "warp_cpu_ms_per_option": 1e3 * c_warp / n_opt,
+        "oracle_cpu_ms_per_option": 1e3 * c_oracle / n_opt,  # the GL driver (llvmpipe) runs in-process
+        "pullback_cpu_ms_per_cycle": 1e3 * c_pull / len(cases),
         "warp_hole_fraction_mean": float(np.mean(holes)),
         "cycles": len(cases),
         "options": n_opt,
