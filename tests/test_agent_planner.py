@@ -609,3 +609,22 @@ def test_max_calls_is_shared_by_the_planners_of_a_process():
         assert not own.choose(_options(), [], _goal(), step=0).fallback
         reset_request_budgets()  # a new run in the same process
         assert not _vlm(srv, max_calls=5).choose(_options(), [], _goal(), step=0).fallback
+
+
+def test_an_episode_does_not_depend_on_earlier_episodes():
+    opts = _options()
+    fresh = make_planner("random", seed=0)
+    fresh.reset(seed=11)
+    want = [fresh.choose(opts, [], _goal(), step=s).choice for s in (0, 0, 5, 9)]
+    used = make_planner("random", seed=0)
+    used.reset(seed=3)
+    for s in range(7):
+        used.choose(opts, [], _goal(), step=s)
+    used.reset(seed=11)
+    assert [used.choose(opts, [], _goal(), step=s).choice for s in (0, 0, 5, 9)] == want
+    # the offline planner's tie-breaks too
+    a, b = make_planner("offline"), make_planner("offline")
+    b.choose(opts, [], _goal(), step=0)
+    a.reset(seed=4)
+    b.reset(seed=4)
+    assert a.choose(opts, [], _goal(), step=2).choice == b.choose(opts, [], _goal(), step=2).choice

@@ -102,9 +102,11 @@ class Planner:
         return 0.0
 
     def _rng(self, step: int) -> np.random.Generator:
-        # one stream per (seed, step, call), so a decision does not depend on how many came before in
-        # other episodes, yet two calls at one step differ
-        return np.random.default_rng([self.seed & 0xFFFFFFFF, int(step) & 0xFFFFFFFF, self._n["calls"]])
+        # one stream per (seed, step, call of this episode): a decision does not depend on what the
+        # planner did in earlier episodes (resume, shards and -j rely on that), yet two calls at one
+        # step differ
+        ep_call = self._n["calls"] - self._snap.get("calls", 0)
+        return np.random.default_rng([self.seed & 0xFFFFFFFF, int(step) & 0xFFFFFFFF, ep_call])
 
     def choose(self, options: list[Option], keyframes: list[Keyframe], goal: Goal, *, step: int,
                embed=None) -> Decision:
