@@ -491,6 +491,8 @@ def test_prompt_templates_packaged_and_user_files(tmp_path):
     f.write_text("Find it\n")
     with pytest.raises(UserError, match="before the first"):
         _vlm(srv, prompt=str(f))
+    with pytest.raises(UserError, match="cannot read the prompt template"):
+        _vlm(srv, prompt=str(tmp_path / "missing.txt"))
 
 
 def test_same_inputs_send_the_same_bytes():

@@ -409,7 +409,12 @@ class PromptTemplate:
             text = resources.files("imaginenav_eval.agent").joinpath("prompts", f"{path_or_task}.txt").read_text("utf-8")
             return cls(text, f"prompts/{path_or_task}.txt")
         p = Path(path_or_task)
-        return cls(p.read_text("utf-8"), str(p))
+        try:
+            text = p.read_text("utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            why = exc.strerror if isinstance(exc, OSError) and exc.strerror else type(exc).__name__
+            raise ValueError(f"{p}: cannot read the prompt template ({why})") from None
+        return cls(text, str(p))
 
     def render(self, **fields) -> tuple[str, str]:
         vals = {k: str(v) for k, v in fields.items()}
@@ -560,6 +565,13 @@ class VLMPlanner(Planner):
         self._v = {"vlm_decisions": 0, "requests": 0, "retries": 0, "reasks": 0, "repaired": 0,
                    "budget_exhausted": 0, "usage_missing": 0, "http_errors": 0, "wait_s": 0.0, "rate_wait_s": 0.0,
                    "encode_s": 0.0}
+
+    def reset(self, seed: int | None = None) -> None:
+        super().reset(seed)
+        if seed is not None:
+            self.client.seed = self.seed  # local servers sample with the episode's seed
+            if self._offline is not None:
+                self._offline.reset(seed)
 
     # -- prompt and images
     def template(self, task: str) -> PromptTemplate:
