@@ -247,6 +247,7 @@ def test_parse_answer_repairs_real_vlm_answers(text, choice, repair):
     ("I would go left.", "no choice"),
     ("", "empty"),
     ('{"Reason": "x", "Choice": true}', "not an option number"),
+    ('<think>Option 3 has a sink, so "Choice": 3 would', "cut off inside its <think>"),
 ])
 def test_parse_answer_refuses_unusable_answers(text, err):
     a = parse_answer(text, 6)

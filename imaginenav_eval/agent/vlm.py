@@ -550,6 +550,8 @@ def parse_answer(text: str | None, n_options: int) -> ParsedAnswer:
     s = (text or "").strip()
     if not s:
         return ParsedAnswer(None, "", repairs, "empty answer")
+    if s.lower().startswith("<think>") and "</think>" not in s.lower():
+        return ParsedAnswer(None, "", ["think-block"], "answer cut off inside its <think> block (raise max_tokens)")
     if _THINK.search(s) or "</think>" in s.lower():
         s = _THINK.sub("", s)
         if "</think>" in s.lower():
