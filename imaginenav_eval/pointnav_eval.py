@@ -33,8 +33,8 @@ DISTANCE_BINS = (("1-3 m", 0.0, 3.0), ("3-5 m", 3.0, 5.0), ("5-8 m", 5.0, 99.0))
 
 
 def pointnav_episodes(split: str | None = None, episodes_file=None, per_scene: int = 10, limit: int | None = None,
-                      progress: bool = False):
-    """PointNav episodes of a split (generated) or of an episode file (its PointNav ones)."""
+                      progress: bool = False, seeds=None, allow_train: bool = False):
+    """PointNav episodes of a split (generated; ``seeds`` overrides its houses) or of an episode file."""
     from imaginenav_eval.sim.episodes import generate_split_episodes, load_episodes
     from imaginenav_eval.splits import load_split
 
@@ -48,10 +48,17 @@ def pointnav_episodes(split: str | None = None, episodes_file=None, per_scene: i
         if per_scene <= 0:
             raise UserError(f"--per-scene {per_scene}: must be positive")
         sp = load_split(split)
-        if sp.name == "grid-train":
-            raise UserError("--split grid-train: the policy was trained in these houses; evaluate on grid-val or grid-test")
-        eps, _, _ = generate_split_episodes(sp.seeds, {"pointnav": per_scene}, sp.episode_seed, progress=progress)
-        source = {"split": sp.name, "episode_seed": sp.episode_seed, "per_scene": per_scene, "houses": len(sp.seeds)}
+        if sp.name == "grid-train" and not allow_train:
+            raise UserError("--split grid-train: the policy was trained in these houses; evaluate on grid-val or grid-test "
+                            "(or record DAgger data there with --dagger-out)")
+        if sp.name != "grid-train" and allow_train:
+            raise UserError(f"--dagger-out records training data: use --split grid-train, not {sp.name}")
+        houses = sp.seeds if seeds is None else list(seeds)
+        if seeds is not None and not set(houses) <= set(sp.seeds):
+            raise UserError(f"--seeds: houses outside {sp.name} ({sp.seeds[0]}..{sp.seeds[-1]})")
+        eps, _, _ = generate_split_episodes(houses, {"pointnav": per_scene}, sp.episode_seed, progress=progress)
+        source = {"split": sp.name, "episode_seed": sp.episode_seed, "per_scene": per_scene, "houses": len(houses),
+                  "house_seeds": f"{houses[0]}..{houses[-1]}" if houses else ""}
     if limit is not None:
         if limit <= 0:
             raise UserError(f"--episodes {limit}: must be positive")
@@ -91,15 +98,21 @@ def classify(m: dict, trajectory: np.ndarray, max_steps: int) -> str:
     return "timeout"
 
 
-def run_episodes(runner, episodes, *, max_steps: int = 500, size: int = 128, progress: bool = True) -> list[dict]:
-    """Play the policy (a :class:`~imaginenav_train.pointnav.PointNavRunner`) on each episode."""
+def run_episodes(runner, episodes, *, max_steps: int = 500, size: int = 128, progress: bool = True,
+                 record=None) -> list[dict]:
+    """Play the policy (a :class:`~imaginenav_train.pointnav.PointNavRunner`) on each episode.
+
+    ``record`` (a trajectory writer): also write every visited state with the shortest-path
+    expert's action there as the label and the policy's action as the executed one (DAgger data)."""
     from tqdm import tqdm
 
     from imaginenav_data.poses import relative_pose
+    from imaginenav_data.schema import Episode
     from imaginenav_eval.agent.types import odom_pose
     from imaginenav_eval.sim.env import NavEnv
+    from imaginenav_eval.sim.shortest_path import ShortestPathFollower
 
-    env = NavEnv(width=size, height=size, max_steps=max_steps, outputs=("depth",))
+    env = NavEnv(width=size, height=size, max_steps=max_steps, outputs=("rgb", "depth") if record else ("depth",))
     results = []
     bar = tqdm(total=len(episodes), desc="eval pointnav", unit="ep", disable=not progress)
     ok = 0
@@ -113,13 +126,31 @@ def run_episodes(runner, episodes, *, max_steps: int = 500, size: int = 128, pro
             actions = []
             done = False
             info = {}
+            frames, labels = [], []
+            follower = (ShortestPathFollower(env.house.navgrid, env.goal_field, stop_distance=env.success_distance * 0.5)
+                        if record is not None else None)
             while not done:
                 rel = relative_pose(odom_pose(obs), np.array([goal[0], goal[1], 0.0]))[:2]
                 a = runner.act(obs["depth"], rel)
+                if record is not None:
+                    frames.append((obs["rgb"], obs["depth"], env.pose.copy()))
+                    labels.append(int(follower.next_action(env.pose)))
                 actions.append(a)
                 obs, _, done, info = env.step(a)
             m = info["metrics"]
             traj = np.asarray(env.trajectory)
+            if record is not None:
+                record.write(Episode.from_arrays(
+                    f"dagger-{ep.episode_id}", ep.scene_id, np.stack([f[0] for f in frames]),
+                    np.stack([f[1] for f in frames]), np.stack([f[2] for f in frames]), np.asarray(labels),
+                    goal={"type": "pointnav", "position": [round(float(v), 4) for v in ep.goal_position]},
+                    success=bool(m["success"]),
+                    info={"demonstrator": "shortest-path labels on policy rollouts (DAgger)",
+                          "nav_episode_id": ep.episode_id, "executed_actions": [int(x) for x in actions],
+                          "start_pose": [round(float(v), 5) for v in ep.start_pose],
+                          "geodesic_distance": round(float(ep.geodesic_distance), 4),
+                          "metrics": {k: (round(v, 5) if isinstance(v, float) else v) for k, v in m.items()},
+                          "privileged_semantics": True}))
             kind = classify(m, traj, max_steps)
             ok += int(kind == "success")
             steps_total += int(m["steps"])
@@ -227,8 +258,15 @@ def headline(summary: dict) -> str:
 
 def evaluate_pointnav(ckpt, out, *, split: str | None = "grid-val", episodes_file=None, per_scene: int = 10,
                       limit: int | None = None, max_steps: int = 500, size: int = 128, seed: int = 0,
-                      device: str = "cpu", overwrite: bool = False, progress: bool = True) -> dict:
-    """Evaluate a PointNav checkpoint; writes ``out/`` (summary.json = card, episodes.csv, failures.png)."""
+                      device: str = "cpu", overwrite: bool = False, progress: bool = True, seeds=None,
+                      dagger_out=None) -> dict:
+    """Evaluate a PointNav checkpoint; writes ``out/`` (summary.json = card, episodes.csv, failures.png).
+
+    ``dagger_out``: also record the rollouts (in grid-train houses only) with the expert's labels as a
+    trajectory dataset for the next round of training."""
+    import contextlib
+
+    from imaginenav_data.trajectories import open_trajectory_writer
     from imaginenav_data.cards import atomic_output_dir, check_output_not_input, make_card, write_json
     from imaginenav_train.checkpoints import read_checkpoint_meta
     from imaginenav_train.pointnav import PointNavRunner
@@ -240,13 +278,30 @@ def evaluate_pointnav(ckpt, out, *, split: str | None = "grid-val", episodes_fil
     out = Path(out)
     if out.exists() and not overwrite:
         raise UserError(f"{out}: output already exists (pass --overwrite to replace it)")
-    check_output_not_input(out, [episodes_file])
+    check_output_not_input(out, [episodes_file, dagger_out])
+    if dagger_out is not None:
+        if episodes_file is not None:
+            raise UserError("--dagger-out samples grid-train episodes; it excludes --episodes-file")
+        check_output_not_input(dagger_out, [out, ckpt], option="--dagger-out")
+        if Path(dagger_out).exists() and not overwrite:
+            raise UserError(f"{dagger_out}: output already exists (pass --overwrite to replace it)")
     weights, meta = read_checkpoint_meta(ckpt, kind="pointnav")
     runner = PointNavRunner.from_checkpoint(ckpt, device=device)
     episodes, source = pointnav_episodes(split if episodes_file is None else None, episodes_file, per_scene, limit,
-                                         progress=progress)
+                                         progress=progress, seeds=seeds, allow_train=dagger_out is not None)
     t0 = time.perf_counter()
-    results = run_episodes(runner, episodes, max_steps=max_steps, size=size, progress=progress)
+    with contextlib.ExitStack() as stack:
+        writer = None
+        if dagger_out is not None:
+            from imaginenav_eval.sim import CAMERA_HEIGHT, DEPTH_RANGE, HFOV_DEG
+
+            writer = stack.enter_context(open_trajectory_writer(dagger_out, meta={
+                "source": "imaginenav eval pointnav --dagger-out", "demonstrator": "shortest-path labels (DAgger)",
+                "policy_checkpoint": str(weights), "policy_sha256": meta["weights"]["sha256"],
+                "privileged_semantics": True, "episodes_from": source, "max_steps": max_steps,
+                "camera": {"hfov_deg": HFOV_DEG, "height_m": CAMERA_HEIGHT, "pitch_deg": 0.0,
+                           "depth_range_m": list(DEPTH_RANGE), "depth": "z-depth, clipped"}}, overwrite=overwrite))
+        results = run_episodes(runner, episodes, max_steps=max_steps, size=size, progress=progress, record=writer)
     secs = time.perf_counter() - t0
     summary = summarise(results, seed=seed)
     with atomic_output_dir(out, overwrite=overwrite) as tmp:
@@ -254,7 +309,7 @@ def evaluate_pointnav(ckpt, out, *, split: str | None = "grid-val", episodes_fil
         card = make_card(
             "pointnav-eval",
             config={"ckpt": str(ckpt), "max_steps": max_steps, "size": size, "bootstrap_seed": seed,
-                    "success_distance_m": 0.2, **source},
+                    "success_distance_m": 0.2, "dagger_out": str(dagger_out) if dagger_out else None, **source},
             checkpoint={"weights": str(weights), "sha256": meta["weights"]["sha256"],
                         "trained_on": (meta["config"].get("data") or {}).get("path")},
             sensors=SENSORS_NOTE,

@@ -304,18 +304,32 @@ def _episode_arrays(ref, size: int):
     return preprocess_depth(depth, size), goal_in_frame(pose, pos).astype(np.float32), prev, label, n
 
 
-def load_pointnav_data(path, depth_size: int = 64, max_episodes: int | None = None, progress: bool = True,
+def load_pointnav_data(paths, depth_size: int = 64, max_episodes: int | None = None, progress: bool = True,
                        workers: int = 1) -> PointNavData:
-    """Read a PointNav trajectory dataset (our parquet or LeRobot layout) into memory, preprocessed."""
+    """Read PointNav trajectory datasets (our parquet or LeRobot layout; one path or several) into memory."""
     from tqdm import tqdm
 
     from imaginenav_data.parallel import ordered_map
+    from imaginenav_data.schema import TrajectoryError
     from imaginenav_data.trajectories import list_episodes
 
-    path = Path(path)
-    refs = list_episodes(path)
-    if not refs:
-        raise UserError(f"{path}: the dataset holds no episodes")
+    paths = [Path(p) for p in ([paths] if isinstance(paths, (str, Path)) else paths)]
+    if not paths:
+        raise UserError("--data: give at least one PointNav trajectory dataset")
+    refs = []
+    digests = []
+    for path in paths:
+        got = list_episodes(path)
+        if not got:
+            raise UserError(f"{path}: the dataset holds no episodes")
+        refs += got
+        card = path / "card.json" if path.is_dir() else None
+        digests.append(hashlib.sha256(card.read_bytes()).hexdigest() if card is not None and card.is_file() else None)
+    seen: set = set()
+    for r in refs:
+        if r.episode_id in seen:
+            raise TrajectoryError(f"{r.source}: episode id {r.episode_id!r} appears in more than one --data input")
+        seen.add(r.episode_id)
     if max_episodes is not None:
         refs = refs[:max_episodes]
     parts = []
@@ -325,10 +339,6 @@ def load_pointnav_data(path, depth_size: int = 64, max_episodes: int | None = No
         bar.update(1)
     bar.close()
     lens = np.array([p[4] for p in parts], np.int64)
-    card_digest = None
-    card = path / "card.json" if path.is_dir() else None
-    if card is not None and card.is_file():
-        card_digest = hashlib.sha256(card.read_bytes()).hexdigest()
     return PointNavData(
         depth=np.concatenate([p[0] for p in parts]),
         goal_rel=np.concatenate([p[1] for p in parts]),
@@ -337,7 +347,8 @@ def load_pointnav_data(path, depth_size: int = 64, max_episodes: int | None = No
         offsets=np.concatenate([[0], np.cumsum(lens)]).astype(np.int64),
         episode_ids=[r.episode_id for r in refs],
         scene_ids=[r.scene_id for r in refs],
-        source={"path": str(path), "episodes": len(refs), "frames": int(lens.sum()), "card_sha256": card_digest},
+        source={"path": " + ".join(str(p) for p in paths), "paths": [str(p) for p in paths],
+                "episodes": len(refs), "frames": int(lens.sum()), "card_sha256": digests},
     )
 
 
@@ -433,6 +444,7 @@ class TrainConfig:
     feature_dim: int = 128
     goal_embed: int = 32
     action_embed: int = 16
+    init: str | None = None  # start from this pointnav checkpoint's weights (same architecture)
 
     def validate(self) -> None:
         if self.epochs < 1:
@@ -570,15 +582,15 @@ def train_pointnav(data_path, out, cfg: TrainConfig, *, device: str = "auto", wo
             cfg = TrainConfig(**{**train_cfg, **({"epochs": epochs_override} if epochs_override else {})})
         except TypeError as exc:
             raise UserError(f"{Path(out) / 'config.json'}: bad training options ({exc})") from None
-        stored_data = (stored.get("data") or {}).get("path")
-        if data is None and data_path is None:
+        stored_data = (stored.get("data") or {}).get("paths")
+        if data is None and not data_path:
             data_path = stored_data
     cfg.validate()
     dev = runs.resolve_device(device)
     rank, world = runs.ddp_setup(dev)
     runs.seed_everything(cfg.seed)
     if data is None:
-        if data_path is None:
+        if not data_path:
             raise UserError("--data: give the PointNav trajectory dataset")
         data = load_pointnav_data(data_path, cfg.depth_size, progress=progress and runs.is_main(), workers=workers)
     if data.depth.shape[1] != cfg.depth_size:
@@ -594,6 +606,16 @@ def train_pointnav(data_path, out, cfg: TrainConfig, *, device: str = "auto", wo
     lengths = np.diff(data.offsets)
 
     model = build_policy(cfg.model_config()).to(dev)
+    if cfg.init and not resume:
+        from imaginenav_train.checkpoints import load_checkpoint
+
+        init_model, init_cfg = load_checkpoint(cfg.init, kind=KIND)
+        mine = cfg.model_config()
+        diff = [k for k in mine if k != "kind" and init_cfg.get(k) != mine[k]]
+        if diff:
+            raise UserError(f"--init {cfg.init}: its model differs from this run's in {', '.join(diff)} "
+                            f"({', '.join(f'{k}={init_cfg.get(k)}' for k in diff)})")
+        model.load_state_dict(init_model.state_dict())
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     weights = torch.from_numpy(weights_np).to(dev)
     config = {**cfg.model_config(), "train": dataclasses.asdict(cfg), "data": data.source,

@@ -46,7 +46,7 @@ def plot_curves(path, history: list[dict]) -> None:
 
 
 def train_pointnav(
-    data: Annotated[Optional[Path], typer.Option("--data", help="PointNav trajectories (collect-demos --demonstrator shortest-path --task pointnav --noise P).")] = None,
+    data: Annotated[Optional[list[Path]], typer.Option("--data", help="PointNav trajectories (collect-demos --demonstrator shortest-path --task pointnav --noise P; eval pointnav --dagger-out). Repeat to train on several.")] = None,
     out: Annotated[Optional[Path], typer.Option("--out", help="Run folder (must not exist unless --overwrite).")] = None,
     epochs: Annotated[Optional[int], typer.Option("--epochs", help="Epochs over the training episodes (default 10; with --resume: the run's own).", show_default=False)] = None,
     batch_size: Annotated[int, typer.Option("--batch-size", help="Episodes (sequences) per batch, over all processes.")] = 16,
@@ -61,6 +61,7 @@ def train_pointnav(
     workers: Annotated[int, typer.Option("--workers", "-j", help="Processes that read and preprocess the trajectories.")] = 1,
     threads: Annotated[Optional[int], typer.Option("--threads", help="torch CPU threads (default: torch's; 1 is fastest on a busy 2-core machine).", show_default=False)] = None,
     eval_episodes: Annotated[int, typer.Option("--eval-episodes", help="After training: closed-loop episodes in grid-val houses for eval_map.png (0: skip).")] = 12,
+    init: Annotated[Optional[Path], typer.Option("--init", help="Start from this PointNav checkpoint (run folder or .safetensors; same architecture), e.g. for a DAgger round.")] = None,
     resume: Annotated[Optional[Path], typer.Option("--resume", help="Continue this interrupted run folder (same options; the result equals an uninterrupted run).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing run folder.")] = False,
     progress: Annotated[Optional[bool], _PROGRESS] = None,
@@ -80,10 +81,11 @@ def train_pointnav(
             out = resume
         if out is None:
             raise UserError("--out: give the run folder to write")
-        if resume is None and data is None:
+        if resume is None and not data:
             raise UserError("--data: give the PointNav trajectory dataset")
-        if data is not None and not data.exists():
-            raise UserError(f"{data}: no such file or folder")
+        for d in data or []:
+            if not d.exists():
+                raise UserError(f"{d}: no such file or folder")
         if workers < 1:
             raise UserError(f"--workers {workers}: must be at least 1")
         if eval_episodes < 0:
@@ -92,7 +94,9 @@ def train_pointnav(
             raise UserError(f"--threads {threads}: must be at least 1")
         from imaginenav_data.cards import check_output_not_input
 
-        check_output_not_input(out, [data])
+        check_output_not_input(out, list(data or []))
+        if init is not None and resume is None and not init.exists():
+            raise UserError(f"--init {init}: no such checkpoint")
         import torch
 
         if threads is not None:
@@ -101,9 +105,9 @@ def train_pointnav(
 
         cfg = TrainConfig(epochs=epochs or TrainConfig.epochs, batch_size=batch_size, lr=lr,
                           weight_decay=weight_decay, bptt=bptt, depth_size=depth_size, hidden=hidden,
-                          val_fraction=val_fraction, seed=seed)
+                          val_fraction=val_fraction, seed=seed, init=str(init) if init is not None else None)
         cmd = {"command_line": " ".join(["imaginenav", *sys.argv[1:]])}
-        res = run_training(data, out, cfg, device=device, workers=workers, resume=resume is not None,
+        res = run_training(list(data) if data else None, out, cfg, device=device, workers=workers, resume=resume is not None,
                            overwrite=overwrite, progress=_progress(progress), command=cmd,
                            epochs_override=epochs if resume is not None else None, log=typer.echo)
         finish_run(res, eval_episodes=eval_episodes, progress=_progress(progress), log=typer.echo)
@@ -168,6 +172,8 @@ def eval_pointnav(
     split: Annotated[str, typer.Option("--split", help="Split whose houses to use (grid-val, grid-test, or a path).")] = "grid-val",
     episodes_file: Annotated[Optional[Path], typer.Option("--episodes-file", help="Play the pointnav episodes of this file instead of sampling.")] = None,
     per_scene: Annotated[int, typer.Option("--per-scene", help="Point-goal episodes sampled per house (split's episode seed).")] = 10,
+    seeds: Annotated[Optional[str], typer.Option("--seeds", help="Only these houses of the split: A..B (inclusive), A, or A,B,C.")] = None,
+    dagger_out: Annotated[Optional[Path], typer.Option("--dagger-out", help="With --split grid-train: record the rollouts with the shortest-path expert's labels (DAgger data for train pointnav --data).")] = None,
     episodes: Annotated[Optional[int], typer.Option("--episodes", "-n", help="Only the first N episodes.", show_default=False)] = None,
     max_steps: Annotated[int, typer.Option("--max-steps", help="Step limit per episode.")] = 500,
     out: Annotated[Optional[Path], typer.Option("--out", help="Output folder (default: CKPT/eval-SPLIT when CKPT is a run folder).", show_default=False)] = None,
@@ -198,8 +204,11 @@ def eval_pointnav(
         from imaginenav_eval.pointnav_eval import evaluate_pointnav
         from imaginenav_train.runs import resolve_device
 
+        from imaginenav_eval.splits import parse_seed_range
+
         dev = resolve_device(device)
         card = evaluate_pointnav(ckpt, out, split=split, episodes_file=episodes_file, per_scene=per_scene,
                                  limit=episodes, max_steps=max_steps, seed=seed, device=str(dev),
-                                 overwrite=overwrite, progress=_progress(progress))
+                                 overwrite=overwrite, progress=_progress(progress),
+                                 seeds=parse_seed_range(seeds) if seeds is not None else None, dagger_out=dagger_out)
         typer.echo(f"pointnav ({card['sensors']}): {card['headline']} -> {out}")

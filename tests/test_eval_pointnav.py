@@ -93,3 +93,31 @@ def test_eval_end_to_end_in_unseen_houses(tmp_path):
                                      "--out", bad), bad, "grid-train")
     h.assert_clean_failure(h.run_cli("eval", "pointnav", "--ckpt", tmp_path / "run", "--device", "tpu",
                                      "--out", bad), bad, "tpu")
+
+
+def test_dagger_recording_in_training_houses(tmp_path):
+    """eval pointnav --dagger-out: policy rollouts in grid-train houses with the expert's labels, trainable data."""
+    import torch
+
+    from imaginenav_train.checkpoints import save_checkpoint
+    from imaginenav_train.pointnav import START_TOKEN, TrainConfig, build_policy, load_pointnav_data
+
+    torch.manual_seed(1)
+    cfg = TrainConfig(depth_size=16, channels=(4, 4), hidden=8, feature_dim=8, goal_embed=4, action_embed=4)
+    conf = {**cfg.model_config(), "data": {"path": "synthetic"}}
+    save_checkpoint(tmp_path / "run", "best", build_policy(conf), conf)
+    rec, ev = tmp_path / "dagger", tmp_path / "ev"
+    r = h.run_cli("eval", "pointnav", "--ckpt", tmp_path / "run", "--split", "grid-train", "--seeds", "1000",
+                  "--per-scene", "1", "--max-steps", "6", "--dagger-out", rec, "--out", ev)
+    assert r.exit_code == 0, r.output
+    d = load_pointnav_data(rec, 16, progress=False)
+    assert d.num_episodes == 1 and d.episode_ids[0].startswith("dagger-")
+    executed = [int(a) for a in d.prev[1:]]
+    actions = json.loads((ev / "summary.json").read_text())["episodes"]
+    assert actions == 1 and d.prev[0] == START_TOKEN and len(executed) == len(d.label) - 1
+    assert set(d.label.tolist()) <= {0, 1, 2, 3}
+    card = json.loads((rec / "card.json").read_text())
+    assert card["meta"]["source"] == "imaginenav eval pointnav --dagger-out" and card["meta"]["privileged_semantics"]
+    bad = tmp_path / "bad"
+    h.assert_clean_failure(h.run_cli("eval", "pointnav", "--ckpt", tmp_path / "run", "--split", "grid-val",
+                                     "--dagger-out", bad, "--out", tmp_path / "ev2"), bad, "--dagger-out", "grid-train")
