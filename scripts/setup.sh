@@ -57,7 +57,7 @@ if ! .venv/bin/python -c "import torchcodec.decoders" >/dev/null 2>&1; then
     if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 \
         && apt-cache policy libavutil57 2>/dev/null | grep -q "Candidate: [0-9]"; then
         echo "setup: installing FFmpeg shared libraries for torchcodec ($FFMPEG_PKGS)"
-        apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $FFMPEG_PKGS >/dev/null || true
+        apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $FFMPEG_PKGS >/dev/null || true
     fi
     if ! .venv/bin/python -c "import torchcodec.decoders" >/dev/null 2>&1; then
         echo "setup: note: torchcodec cannot load FFmpeg's shared libraries; LeRobot video datasets are decoded" >&2

@@ -325,3 +325,13 @@ def test_build_dataset_help_is_readable_in_80_columns():
     for opt in ("--min-displacement", "--skip-bad-episodes", "--habitat-frames", "--pose-layout", "--resample",
                 "--with-target-image", "--resize", "--dry-run", "--camera-height"):
         assert opt in text, opt
+
+
+def test_no_library_traceback_when_opening_a_lerobot_dataset(robot_log):
+    """torchcodec without FFmpeg's shared libraries logs a long traceback before lerobot falls back
+    to PyAV; a user of ours never sees it (the check runs in a fresh interpreter)."""
+    root, _ = robot_log
+    res = h.cli_subprocess("inspect", root, "--scene-key", "scene", "--horizon", "2", "--resample", "steps")
+    assert res.returncode == 0, res.stderr
+    assert "Traceback" not in res.stderr and "torchcodec" not in res.stderr, res.stderr
+    assert "pose layout: xy_yaw" in res.stdout
