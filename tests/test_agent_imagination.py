@@ -52,6 +52,16 @@ def test_wall_pulls_waypoint_back_by_the_agent_radius():
         assert o.pulled_back or np.hypot(*o.rel[:2]) * math.cos(math.radians(60)) <= 1.5
 
 
+def test_near_clip_reading_is_a_surface_too_near_to_measure():
+    pano = wall_panorama(wall_z=INTR.depth_range[0], view=0)  # view 0 reads the 0.5 m clip everywhere
+    opts = make_imagination("uniform").propose(pano, START, INTR)
+    # assumed at 0.3 m z-depth (not at 0.5 m: it may be nearer), so the waypoint stops 0.12 m ahead
+    assert opts[0].pulled_back and opts[0].rel[1] == pytest.approx(0.3 - 0.18, abs=0.01)
+    # 60 deg to the side of that wall the disc touches it after 0.24 m (0.3 - t cos 60 = 0.18)
+    assert np.hypot(*opts[1].rel[:2]) == pytest.approx(0.24, abs=0.02)
+    assert not opts[3].pulled_back
+
+
 def test_bearing_outside_its_own_view_is_measured_in_the_neighbouring_view():
     # a waypoint from view 0 at 60 deg right lies in view 5 (turned right by 60 deg)
     pano = wall_panorama(wall_z=1.0, view=5)
@@ -100,17 +110,24 @@ def test_where2imagine_composes_view_headings_in_one_batch():
         make_imagination("nope")
 
 
-def test_real_predictor_if_present():
-    inf = pytest.importorskip("imaginenav_train.inference")
-    pred = getattr(inf, "Where2ImaginePredictor", None)
-    if pred is None:
-        pytest.skip("Where2ImaginePredictor not there yet")
-    try:
-        p = pred.fresh(image_size=64) if hasattr(pred, "fresh") else pred()
-    except TypeError:
-        pytest.skip("Where2ImaginePredictor cannot be built without a checkpoint here")
-    opts = make_imagination("where2imagine", predictor=p).propose(wall_panorama(), START, INTR)
+def test_fresh_real_where2imagine_predictor():
+    """A freshly initialised Where2Imagine ResNet-18 (no checkpoint) through the real predictor."""
+    torch = pytest.importorskip("torch")
+    from imaginenav_train.inference import Where2ImaginePredictor
+    from imaginenav_train.models import build_where2imagine
+
+    torch.manual_seed(0)
+    pred = Where2ImaginePredictor(build_where2imagine({}), {"input_size": 64, "target_mean": (0.0, 1.5, 0.0),
+                                                            "target_std": (0.3, 0.5, 0.2)})
+    pano = wall_panorama(wall_z=1.0, view=1)
+    pano["rgb"] = np.random.default_rng(0).integers(0, 256, (6, 64, 64, 3), dtype=np.uint8)
+    raw = pred.predict(pano["rgb"])
+    opts = make_imagination("where2imagine", predictor=pred).propose(pano, START, INTR)
     assert len(opts) == 6 and all(np.isfinite(o.pose).all() for o in opts)
+    for i, o in enumerate(opts):
+        assert np.allclose(o.raw_rel, raw[i])
+        if not o.pulled_back:
+            assert np.allclose(o.pose, compose_pose([0.0, 0.0, math.pi / 2 + math.radians(60) * i], raw[i]))
 
 
 def test_none_copies_current_views():

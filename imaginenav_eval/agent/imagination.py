@@ -22,8 +22,9 @@ itself perceived (its panorama's depth; never the simulator's navigation grid):
    ``max_obstacle_height`` (1.5 m) passes over the agent (ceiling, lintels); neither blocks it.
    A pixel reading the far clip (5.0 m) means "nothing within 5 m along this ray": it is no
    obstacle (so a direction where only far-clip pixels lie keeps its waypoint, even beyond 5 m).
-   A pixel reading the near clip (0.5 m) is an obstacle at 0.5 m (the true surface may be nearer:
-   the sensor cannot tell).
+   A pixel reading the near clip (0.5 m) means "0.5 m or nearer": it is placed at a z-depth of
+   0.3 m (``NEAR_CLIP_AS``, between the agent's radius and the clip), so a waypoint heading into
+   a surface too near to measure stops short of it while one moving along it is not blocked.
 2. **Which of them are in the way.** The agent is a disc of radius ``margin`` (its radius, 0.18 m)
    moving along the waypoint's bearing. The pixels that measure free space along that ray are
    those whose floor-plane point lies within ``margin`` of the ray ahead of the agent: in the view
@@ -39,9 +40,10 @@ itself perceived (its panorama's depth; never the simulator's navigation grid):
    moved.
 
 Known limits (measured on grid-val starts against the simulator's inflated grid, which the agent
-never reads): the free distance is accurate to a grid cell (median 3 cm over); it is too long
-where the obstacle lies in the camera's blind zone (below the lower image edge within ~1 m, which
-the other views do not see either) or nearer than the 0.5 m near clip.
+never reads), over 120 rays of 20 grid-val starts: the free distance is accurate to a grid cell
+(median 3 cm over, 5th / 95th percentiles -0.24 / +0.09 m); it is too long where the obstacle lies
+in the camera's blind zone (below the lower image edge within ~1 m, which the other views do not
+see either), and short next to near-clip readings (the surface is assumed at 0.3 m).
 """
 
 from __future__ import annotations
@@ -60,13 +62,21 @@ AGENT_RADIUS = 0.18
 # ----------------------------------------------------------------------------- the pull-back
 
 
+NEAR_CLIP_AS = 0.3  # z-depth (m) assumed for a near-clip reading ("0.5 m or nearer"): between the
+# agent's radius (no surface can be nearer to a free agent) and the clip; 0.5 let imagined cameras pass
+# through walls 0.2-0.4 m away, 0.2 blocked motion along them (measured on grid-val starts)
+
+
 def obstacle_points(pano_depth: np.ndarray, intr: Intrinsics, floor_clearance: float = 0.1,
-                    max_obstacle_height: float = 1.5) -> np.ndarray:
+                    max_obstacle_height: float = 1.5, near_clip_as: float = NEAR_CLIP_AS) -> np.ndarray:
     """The obstacle points the panorama's depth measured, ``(N, 2)`` float32 ``(x right, y forward)``
     metres in the agent's frame (see the module docstring for which pixels count)."""
     d = np.asarray(pano_depth, np.float32)
     if d.ndim != 3 or d.shape[0] != N_VIEWS:
         raise ValueError(f"panorama depth must be ({N_VIEWS}, H, W), got shape {d.shape}")
+    lo_clip = intr.depth_range[0]
+    if lo_clip > 0 and near_clip_as < lo_clip:
+        d = np.where(d <= lo_clip + 1e-4, np.float32(near_clip_as), d)  # "this near or nearer"
     _, h, w = d.shape
     lo, hi = intr.depth_range
     cols = (np.arange(w, dtype=np.float32) + 0.5 - intr.cx) / intr.fx  # x / z per column

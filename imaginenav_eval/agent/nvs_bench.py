@@ -80,7 +80,66 @@ def bench_nvs(seeds=(0, 1, 2), cycles: int = 10, width: int = 128, height: int =
     }
 
 
-if __name__ == "__main__":  # python -m imaginenav_eval.agent.nvs_bench
-    import json
 
-    print(json.dumps(bench_nvs(), indent=1))
+
+def nvs_figure(out_png, seed: int = 0, episode: int = 0, size: int = 128) -> dict:
+    """A picture of one planning cycle's imagined views: per option (column) the current view, the
+    ``warp`` view (holes magenta) and the ``oracle`` view, with each option's waypoint and hole
+    fraction. Returns the hole fractions and the pulled-back flags."""
+    import cv2
+
+    from imaginenav_eval.agent.imagination import make_imagination
+    from imaginenav_eval.agent.nvs import make_nvs
+    from imaginenav_eval.agent.sim_bridge import SimPrivileged, SimSensors
+    from imaginenav_eval.sim.env import NavEnv
+    from imaginenav_eval.sim.episodes import generate_episodes
+    from imaginenav_eval.sim.house import generate_house
+
+    start = np.array([0.0, 0.0, math.pi / 2])
+    env = NavEnv(width=size, height=size)
+    try:
+        ep = generate_episodes(generate_house(int(seed)), episode + 1, seed=int(seed))[episode]
+        env.reset(ep)
+        sensors, priv = SimSensors(env), SimPrivileged(env)
+        pano = sensors.panorama()
+        intr = sensors.intrinsics
+        opts = make_imagination("uniform").propose(pano, start, intr)
+        make_nvs("warp").fill(opts, pano, start, intr)
+        oracle = [priv.render_odom(o.pose)["rgb"] for o in opts]
+    finally:
+        env.close()
+    label_h = 18
+    cols = []
+    for o, true in zip(opts, oracle):
+        head = np.full((label_h, size, 3), 255, np.uint8)
+        txt = f"{o.index}: {o.rel[1]:.2f} m{' (pulled)' if o.pulled_back else ''}"
+        cv2.putText(head, txt, (3, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+        holes = np.full((label_h, size, 3), 255, np.uint8)
+        cv2.putText(holes, f"holes {100 * o.hole_fraction:.1f}%", (3, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.35,
+                    (0, 0, 0), 1, cv2.LINE_AA)
+        cols.append(np.concatenate([head, pano["rgb"][o.index], holes, o.rgb, true], 0))
+    sep = np.full((cols[0].shape[0], 3, 3), 255, np.uint8)
+    grid = np.concatenate(sum(([c, sep] for c in cols), [])[:-1], 1)
+    side = np.full((grid.shape[0], 62, 3), 255, np.uint8)
+    for text, y in (("current", label_h + size // 2), ("warp", 2 * label_h + size + size // 2),
+                    ("oracle", 2 * label_h + 2 * size + size // 2)):
+        cv2.putText(side, text, (3, y), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    img = np.concatenate([side, grid], 1)
+    from imaginenav_data.cards import atomic_output_file
+
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img[:, :, ::-1]))
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    with atomic_output_file(out_png, overwrite=True) as tmp:
+        tmp.write_bytes(buf.tobytes())
+    return {"hole_fraction": [round(o.hole_fraction, 4) for o in opts], "pulled_back": [o.pulled_back for o in opts]}
+
+
+if __name__ == "__main__":  # python -m imaginenav_eval.agent.nvs_bench [FIGURE.png]
+    import json
+    import sys
+
+    if len(sys.argv) > 1:
+        print(json.dumps(nvs_figure(sys.argv[1])))
+    else:
+        print(json.dumps(bench_nvs(), indent=1))
