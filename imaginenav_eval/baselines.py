@@ -227,7 +227,8 @@ def make_agent(spec: AgentSpec, privileged_ok: bool = True, **kwargs):
         if spec.agent != "random" and spec.detector in ("auto", "semantic", "instance-oracle"):
             from imaginenav_eval.agent.types import PRIV_INSTANCE_DETECTOR, PRIV_SEMANTIC_DETECTOR
 
-            extra = {"semantic": PRIV_SEMANTIC_DETECTOR, "instance-oracle": PRIV_INSTANCE_DETECTOR}
+            extra = {"semantic": PRIV_SEMANTIC_DETECTOR, "instance-oracle": PRIV_INSTANCE_DETECTOR,
+                     "auto": PRIV_SEMANTIC_DETECTOR + " on ObjectNav (detector auto; choose sift for none)"}
             if spec.detector in extra:
                 priv.append(extra[spec.detector])
         if priv:

@@ -1,0 +1,181 @@
+"""The ImagineNav++ loop end to end: ObjectNav and InsINav episodes with every component option."""
+
+import json
+import threading
+from http.server import BaseHTTPRequestHandler, HTTPServer
+
+import numpy as np
+import pytest
+
+from imaginenav_eval.agent.agent import build_agent
+from imaginenav_eval.agent.sim_bridge import SimPrivileged, SimSensors
+from imaginenav_eval.agent.types import (PRIV_OFFLINE_PLANNER, PRIV_ORACLE_CONTROLLER, PRIV_ORACLE_NVS,
+                                         PRIV_SEMANTIC_DETECTOR, AgentSpec, Goal)
+from imaginenav_eval.sim.env import NavEnv
+from imaginenav_eval.sim.episodes import generate_episodes
+from imaginenav_eval.sim.house import generate_house
+from imaginenav_eval.sim.objects import CATEGORY_INDEX
+
+SIZE = 64
+
+
+@pytest.fixture(scope="module")
+def world():
+    house = generate_house(31)  # 4 rooms
+    eps = {"objectnav": generate_episodes(house, 2, seed=1, task="objectnav"),
+           "insinav": generate_episodes(house, 1, seed=1, task="insinav")}
+    env = NavEnv(width=SIZE, height=SIZE, max_steps=24)
+    env.load_house(house)
+    yield house, eps, env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def models():
+    from imaginenav_train.inference import Where2ImaginePredictor
+    from imaginenav_train.models import build_where2imagine
+    from imaginenav_train.pointnav import DEFAULT_MODEL, PointNavRunner, build_policy
+
+    import torch
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    pred = Where2ImaginePredictor(build_where2imagine({}), {"input_size": SIZE})
+
+    def runner():
+        torch.manual_seed(1)  # the same fresh policy each time
+        return PointNavRunner(build_policy(DEFAULT_MODEL), DEFAULT_MODEL)
+
+    return pred, runner
+
+
+@pytest.fixture(scope="module")
+def vlm_server():
+    """A loopback OpenAI-compatible endpoint that always answers option 2 (in a code fence)."""
+    calls = []
+
+    class H(BaseHTTPRequestHandler):
+        def do_POST(self):
+            body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+            calls.append(body)
+            text = '```json\n{"Reason": "the hallway looks open", "Choice": 2}\n```'
+            out = json.dumps({"id": "x", "object": "chat.completion", "model": body.get("model"),
+                              "choices": [{"index": 0, "message": {"role": "assistant", "content": text},
+                                           "finish_reason": "stop"}],
+                              "usage": {"prompt_tokens": 100, "completion_tokens": 20}}).encode()
+            self.send_response(200)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(out)))
+            self.end_headers()
+            self.wfile.write(out)
+
+        def log_message(self, *a):
+            pass
+
+    srv = HTTPServer(("127.0.0.1", 0), H)
+    t = threading.Thread(target=srv.serve_forever, daemon=True)
+    t.start()
+    yield f"http://127.0.0.1:{srv.server_port}/v1", calls
+    srv.shutdown()
+
+
+def run(env, agent, ep):
+    obs = env.reset(ep)
+    goal = Goal(task=ep.task, category=ep.object_category, category_index=CATEGORY_INDEX[ep.object_category],
+                image=obs.get("instance_imagegoal"), instance_id=ep.goal_object_id)
+    agent.reset(goal, SimSensors(env), SimPrivileged(env))
+    actions, done = [], False
+    while not done:
+        a = agent.act(obs)
+        actions.append(int(a))
+        obs, _, done, _ = env.step(a)
+    return actions, agent.episode_info(), env.metrics()
+
+
+# every option of every component (imagination, nvs, memory, planner, controller) runs; each nvs,
+# planner and controller option once per task
+CONFIGS = [
+    ("objectnav", dict(imagination="where2imagine", nvs="warp", memory="global", planner="offline", controller="geometric")),
+    ("objectnav", dict(imagination="uniform", nvs="oracle", memory="incremental", planner="random", controller="oracle")),
+    ("objectnav", dict(imagination="none", nvs="none", memory="none", planner="vlm", controller="learned")),
+    ("insinav", dict(imagination="uniform", nvs="none", memory="full", planner="offline", controller="oracle")),
+    ("insinav", dict(imagination="where2imagine", nvs="warp", memory="uniform", planner="random", controller="learned")),
+    ("insinav", dict(imagination="none", nvs="oracle", memory="global", planner="vlm", controller="geometric")),
+]
+
+
+def expected_privileged(cfg, task):
+    exp = set()
+    if cfg["nvs"] == "oracle":
+        exp.add(PRIV_ORACLE_NVS)
+    if cfg["planner"] == "offline":
+        exp.add(PRIV_OFFLINE_PLANNER)
+    if cfg["controller"] == "oracle":
+        exp.add(PRIV_ORACLE_CONTROLLER)
+    if task == "objectnav":  # detector auto: semantic for ObjectNav, SIFT (not privileged) for InsINav
+        exp.add(PRIV_SEMANTIC_DETECTOR)
+    return exp
+
+
+@pytest.mark.parametrize("k", range(len(CONFIGS)))
+def test_episode_with_each_option(world, models, vlm_server, k):
+    house, eps, env = world
+    pred, runner = models
+    task, cfg = CONFIGS[k]
+    cfg = dict(cfg)
+    url, calls = vlm_server
+    spec = AgentSpec(**cfg, memory_encoder="stats", cycle_steps=6,
+                     vlm={"base_url": url, "model": "test-vlm", "api_key_env": None, "timeout_s": 5, "retries": 0}
+                     if cfg["planner"] == "vlm" else {})
+    agent = build_agent(spec, predictor=pred, pointnav=runner() if cfg["controller"] == "learned" else None)
+    ep = eps[task][0]
+    actions, info, m = run(env, agent, ep)
+    assert 1 <= len(actions) <= 24 and all(0 <= a <= 3 for a in actions)
+    assert set(info["privileged"]) == expected_privileged(cfg, task)
+    comp = info["components"]
+    for role in ("imagination", "nvs", "memory", "planner", "controller"):
+        assert comp[role] == cfg[role], (role, comp)
+    tr = info["trace"]
+    assert len(tr["path"]) == len(actions)
+    assert info["planning_cycles"] == len(tr["cycles"]) >= 1
+    for c in tr["cycles"]:
+        assert len(c["options"]) == 6 and c["choice"] in c["offered"]
+        assert c["end"] in ("reached", "budget", "unreachable", "stuck", "interrupted")
+        assert c["steps"] <= spec.cycle_steps + 1
+    if cfg["memory"] in ("global", "incremental", "uniform", "full"):
+        assert info["keyframes"] >= 1 and all(kf["tier"] for kf in tr["keyframes"])
+    else:
+        assert info["keyframes"] == 0
+    if cfg["planner"] == "vlm":
+        assert calls and info["planner_calls"] >= 1 and not info["planner_fallbacks"]
+        # "Choice": 2 is the second option shown (labels count from 1 over the offered options)
+        assert all(c["choice"] == c["offered"][1] for c in tr["cycles"] if len(c["offered"]) >= 2)
+    if k not in (1, 2):
+        return
+    # the same spec and episode repeat exactly
+    agent2 = build_agent(spec, predictor=pred, pointnav=runner() if cfg["controller"] == "learned" else None)
+    actions2, _, _ = run(env, agent2, ep)
+    assert actions2 == actions
+
+
+def test_agent_finds_the_target_and_stops(models):
+    """A short ObjectNav episode: the agent sees the target, drives to it and STOPs in range."""
+    house = generate_house(31)
+    ep = generate_episodes(house, 1, seed=1, task="objectnav")[0]
+    env = NavEnv(width=SIZE, height=SIZE, max_steps=150)
+    env.load_house(house)
+    agent = build_agent(AgentSpec(imagination="uniform", nvs="none", memory="none", planner="offline",
+                                  controller="geometric"))
+    actions, info, m = run(env, agent, ep)
+    env.close()
+    assert actions[-1] == 0 and m["success"] == 1.0, (m, info["stop_reason"])
+    assert info["stop_reason"].startswith(("detected", "reached")) and info["trace"]["detections"]
+
+
+def test_missing_checkpoint_is_a_user_error():
+    from imaginenav_data.errors import UserError
+
+    with pytest.raises(UserError, match="--w2i"):
+        build_agent(AgentSpec(imagination="where2imagine", memory_encoder="stats"))
+    with pytest.raises(UserError, match="--pointnav"):
+        build_agent(AgentSpec(imagination="uniform", memory_encoder="stats", controller="learned"))
