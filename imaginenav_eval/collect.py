@@ -248,7 +248,7 @@ def collect_demos(out, cfg: CollectConfig, house_seeds=None, given=None, fmt: st
             if stats["episodes"] < cfg.episodes:
                 n_houses = len(house_seeds) if house_seeds is not None else len({e.seed for e in given})
                 raise UserError(f"only {stats['episodes']} of {cfg.episodes} episodes could be made from "
-                                f"{n_houses} houses; give more houses (--seeds) or fewer --episodes")
+                                f"{houses_text(n_houses)}; give more houses (--seeds) or fewer --episodes")
             summary = {
                 "episodes": stats["episodes"],
                 "frames": stats["frames"],
@@ -269,6 +269,24 @@ def collect_demos(out, cfg: CollectConfig, house_seeds=None, given=None, fmt: st
     elapsed = time.perf_counter() - t_start
     summary.update({"seconds": round(elapsed, 2), "frames_per_s": stats["frames"] / elapsed, "workers": workers})
     return summary
+
+
+def houses_text(n: int) -> str:
+    """``1 house`` / ``N houses``."""
+    return f"{n} house" if n == 1 else f"{n:,} houses"
+
+
+def summary_line(summary: dict, out) -> str:
+    """The one-line summary of a collection (what ``collect-demos`` prints), with the right plurals
+    and a note when every episode came from one house (then ``build-dataset`` has no val scene)."""
+    n_ep, n_h = summary["episodes"], summary["houses"]
+    line = (f"{n_ep} episode{'' if n_ep == 1 else 's'}, {summary['frames']} frames from {houses_text(n_h)}, "
+            f"success {summary['success_rate']:.1%}, SPL {summary['spl_mean']:.3f}, "
+            f"{summary['frames_per_s']:.0f} frames/s -> {out}")
+    if n_h == 1 and n_ep > 1:
+        line += ("\n  note: every episode is from one house, so a dataset built from it has no val split "
+                 "(split by scene); collect from more houses (--seeds, fewer episodes per house)")
+    return line
 
 
 def bench_collect(episodes: int = 30, size: int = 128, demonstrator: str = "human-like", fmt: str = "parquet",

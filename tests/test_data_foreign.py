@@ -335,3 +335,14 @@ def test_no_library_traceback_when_opening_a_lerobot_dataset(robot_log):
     assert res.returncode == 0, res.stderr
     assert "Traceback" not in res.stderr and "torchcodec" not in res.stderr, res.stderr
     assert "pose layout: xy_yaw" in res.stdout
+
+
+def test_collect_demos_summary_says_one_house_and_what_it_means():
+    from imaginenav_eval.collect import houses_text, summary_line
+
+    s = {"episodes": 4, "frames": 300, "houses": 1, "success_rate": 1.0, "spl_mean": 0.5, "frames_per_s": 99.6}
+    line = summary_line(s, "demos")
+    assert "from 1 house," in line and "1 houses" not in line and "no val split" in line
+    assert "from 3 houses," in summary_line({**s, "houses": 3}, "demos") and "note" not in summary_line(
+        {**s, "houses": 3}, "demos")
+    assert (houses_text(1), houses_text(1000)) == ("1 house", "1,000 houses")
