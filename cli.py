@@ -74,6 +74,7 @@ from imaginenav_eval import eval_commands as _evaluation  # noqa: E402
 eval_app.callback(invoke_without_command=True)(_evaluation.eval_run)  # `imaginenav eval --split ... --out RUN`
 eval_app.command("compare")(_evaluation.eval_compare)
 eval_app.command("merge")(_evaluation.eval_merge)
+eval_app.command("ablation")(_evaluation.eval_ablation)
 bench_app.command("eval")(_evaluation.bench_eval)
 
 

@@ -236,8 +236,67 @@ def bench_eval(
                 typer.echo(f"  {r['config']}: skipped ({r['skipped']})")
                 continue
             typer.echo(f"  {r['config']}: {r['episodes_per_minute']:.1f} episodes/min with -j {r['workers']} "
+                       f"(wall; {r['cpu_s_per_episode']:.2f} CPU-s/episode, {r['cpu_ms_per_step']:.1f} ms/step = "
+                       f"{r['episodes_per_minute_idle_cores']:.1f} episodes/min on {r['workers']} idle cores) "
                        f"({r['steps_per_episode']:.0f} steps, {r['planning_cycles_per_episode']:.1f} planner calls "
                        f"per episode, SR {r['success_rate']}); 1,000 episodes: {r['minutes_per_1000_episodes_here']:.0f} "
                        f"min here, ~{r['vlm_minutes_per_1000_episodes_serial']:.0f} min with a remote VLM at "
                        f"{r['vlm_assumed_latency_s']} s/call (one episode in flight)")
         typer.echo(res["note"])
+
+
+def eval_ablation(
+    preset: Annotated[str, typer.Option("--preset", help="table2 (the paper's Table 2) or memory (its memory table).")],
+    out: Annotated[Path, typer.Option("--out", help="Ablation folder: rows/<row>/ run folders, ablation.md, ablation.png.")],
+    episodes: Annotated[Optional[Path], typer.Option("--episodes", help="Episode file (from `sim episodes`).")] = None,
+    split: Annotated[Optional[str], typer.Option("--split", help="Split name or split JSON path.")] = None,
+    seeds: Annotated[Optional[str], typer.Option("--seeds", help="House seeds A..B (inclusive), A, or A,B,C.")] = None,
+    per_scene: Annotated[Optional[int], typer.Option("--per-scene", help="--split/--seeds: episodes per house and task.")] = None,
+    limit: Annotated[Optional[int], typer.Option("--limit", help="Only N episodes, spread evenly over the list.")] = None,
+    row: Annotated[Optional[list[str]], typer.Option("--row", help="Only these rows (by name; default: all).")] = None,
+    w2i: Annotated[Optional[Path], typer.Option("--w2i", help="Where2Imagine checkpoint (rows with Where2Imagine, and the w2i memory encoder).")] = None,
+    pointnav: Annotated[Optional[Path], typer.Option("--pointnav", help="PointNav checkpoint (for --controller learned).")] = None,
+    planner: Annotated[str, typer.Option("--planner", help="offline (privileged semantics), vlm, or random.")] = "offline",
+    controller: Annotated[str, typer.Option("--controller", help="learned, geometric, or oracle (privileged).")] = "geometric",
+    detector: Annotated[str, typer.Option("--detector", help="auto, semantic (privileged), sift, or instance-oracle.")] = "auto",
+    memory_encoder: Annotated[str, typer.Option("--memory-encoder", help="w2i, stats, or a path to local DINOv2 weights.")] = "w2i",
+    cycle_steps: Annotated[int, typer.Option("--cycle-steps", help="T-step rule: controller steps per sub-goal.")] = 11,
+    seed: Annotated[int, typer.Option("--seed", help="Agent seed.")] = 0,
+    vlm_url: Annotated[Optional[str], typer.Option("--vlm-url", help="vlm planner: base URL.")] = None,
+    vlm_model: Annotated[Optional[str], typer.Option("--vlm-model", help="vlm planner: model name.")] = None,
+    vlm_api_key_env: Annotated[Optional[str], typer.Option("--vlm-api-key-env", help="vlm planner: API key variable.")] = None,
+    workers: Annotated[int, typer.Option("-j", "--workers", help="Worker processes.")] = 1,
+    size: Annotated[int, typer.Option("--size", help="Image width and height.")] = 128,
+    max_steps: Annotated[int, typer.Option("--max-steps", help="Step limit per episode.")] = 500,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace the ablation folder instead of resuming it.")] = False,
+    progress: Annotated[Optional[bool], _PROGRESS] = None,
+) -> None:
+    """Run the rows of one of the paper's ablation tables on the chosen episodes (every row on the same episodes) and write ablation.md with the paper's numbers beside ours, and ablation.png."""
+    from imaginenav_data.errors import UserError, cli_errors
+
+    with cli_errors():
+        from imaginenav_eval.ablation import PRESETS, run_ablation
+        from imaginenav_eval.agent.types import AgentSpec
+        from imaginenav_eval.runner import limit_indices, select_episodes
+
+        if preset not in PRESETS:
+            raise UserError(f"--preset {preset!r}: choose {' or '.join(PRESETS)} (the horizon study is not a preset "
+                            "yet: rebuild the pairs with --horizon T, retrain, and evaluate each)")
+        vlm = {k: v for k, v in (("base_url", vlm_url), ("model", vlm_model), ("api_key_env", vlm_api_key_env))
+               if v is not None}
+        if vlm and planner != "vlm":
+            raise UserError(f"--vlm-*: options of the vlm planner, but --planner is {planner!r}")
+        if not 16 <= size <= 1024:
+            raise UserError(f"--size {size}: choose 16..1024 pixels")
+        if max_steps < 1 or workers < 1:
+            raise UserError("--max-steps and -j must be at least 1")
+        base = AgentSpec(agent="imaginenav", planner=planner, controller=controller, detector=detector,
+                         memory_encoder=memory_encoder, w2i=str(w2i) if w2i else None,
+                         pointnav=str(pointnav) if pointnav else None, cycle_steps=cycle_steps, seed=seed, vlm=vlm)
+        _, task = PRESETS[preset]
+        eps, source = select_episodes(episodes, split, seeds, task, per_scene, progress=_progress(progress))
+        indices = limit_indices(len(eps), limit)
+        res = run_ablation(preset, out, base, eps, source, indices, size=size, max_steps=max_steps, workers=workers,
+                           overwrite=overwrite, progress=_progress(progress), rows=list(row) if row else None)
+        typer.echo(res["markdown"], nl=False)
+        typer.echo(f"-> {out}/ablation.md")

@@ -398,7 +398,7 @@ def run_episode(env, agent, ep, index: int, spec_seed: int, video_path=None) -> 
         sys.modules["torch"].manual_seed(s)
     if callable(getattr(agent, "seed", None)):
         agent.seed(s)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     obs = env.reset(ep)
     goal = Goal(task=ep.task, category=ep.object_category, category_index=CATEGORY_INDEX[ep.object_category],
                 image=obs.get("instance_imagegoal"))
@@ -450,6 +450,7 @@ def run_episode(env, agent, ep, index: int, spec_seed: int, video_path=None) -> 
         "path": [[round(float(v), 3) for v in p] for p in env.trajectory],
         "trace": trace_to_floor(env.start_pose, trace),
         "wall_s": round(time.perf_counter() - t0, 3),
+        "cpu_s": round(time.thread_time() - c0, 3),  # this thread's CPU time (rendering runs in it too)
     }
     after = _planner_stats(agent)
     if before is not None and after is not None:  # this episode's share of the planner's counters
@@ -837,7 +838,11 @@ def bench_eval(*, episodes: int = 20, workers: int = 2, w2i=None, pointnav=None,
                keep: str | None = None) -> dict:
     """Episodes per minute of whole evaluations (worker start-up included) on ``--limit episodes`` of
     grid-val, for the offline planner + oracle NVS with each controller; and what 1,000 episodes cost
-    here and with a remote VLM (planner calls per episode × ``vlm_latency_s``)."""
+    here and with a remote VLM (planner calls per episode × ``vlm_latency_s``).
+
+    Wall-clock figures depend on what else runs on the machine, so each row also gives the CPU seconds
+    per episode (the episode's thread; the renderer runs in it) and the episodes/minute that means on
+    ``workers`` idle cores (``60 · workers / cpu_s``)."""
     import shutil
     import tempfile
 
@@ -868,12 +873,16 @@ def bench_eval(*, episodes: int = 20, workers: int = 2, w2i=None, pointnav=None,
         epm = 60.0 * n / res.wall_s if res.wall_s > 0 else float("nan")
         calls = float(np.mean([r["planning_cycles"] or 0 for r in recs])) if recs else 0.0
         steps = float(np.mean([r["steps"] for r in recs])) if recs else 0.0
+        cpu = float(np.mean([r.get("cpu_s", 0.0) for r in recs])) if recs else float("nan")
+        idle_epm = 60.0 * workers / cpu if cpu > 0 else float("nan")
         local_min = 1000.0 / epm if epm > 0 else float("nan")
         vlm_min = 1000.0 * calls * vlm_latency_s / 60.0
         rows.append({
             "config": f"{spec.imagination} imagination + offline planner + oracle NVS + {ctrl} controller",
             "episodes": n, "workers": workers, "wall_s": round(res.wall_s, 2),
             "episodes_per_minute": round(epm, 2), "steps_per_episode": round(steps, 1),
+            "cpu_s_per_episode": round(cpu, 2), "cpu_ms_per_step": round(1000 * cpu / max(steps, 1), 2),
+            "episodes_per_minute_idle_cores": round(idle_epm, 2),
             "planning_cycles_per_episode": round(calls, 2),
             "success_rate": round(float(np.mean([r["success"] for r in recs])), 3) if recs else None,
             "errors": res.errors,

@@ -119,3 +119,46 @@ def test_vlm_endpoint_down_is_recorded_as_fallbacks(episodes_file, tmp_path):
     assert res.exit_code == 0, res.output
     (r,) = _lines(out)
     assert r["planning_cycles"] >= 1 and r["planner_fallbacks"] == r["planning_cycles"]
+
+
+def _fresh_w2i(folder):
+    """A freshly initialised Where2Imagine checkpoint (32x32 input): the runner only needs the format."""
+    from imaginenav_train.checkpoints import save_checkpoint
+    from imaginenav_train.models import build_where2imagine
+
+    cfg = {"kind": "where2imagine", "arch": "resnet18", "input_size": 32, "target_mean": [0.0, 2.0, 0.0],
+           "target_std": [0.5, 0.3, 0.3]}
+    save_checkpoint(folder, "best", build_where2imagine(cfg), cfg)
+    return folder
+
+
+def test_checkpoints_are_checked_before_anything_starts(episodes_file, tmp_path):
+    w2i = _fresh_w2i(tmp_path / "w2i")
+    out = tmp_path / "run"
+    res = _run("eval", "--episodes", episodes_file, *FRAMEWORK, "--controller", "learned", "--pointnav", w2i,
+               *TINY, "--out", out)
+    lines = res.output.strip().splitlines()
+    assert res.exit_code == 2 and len(lines) == 1, res.output
+    assert lines[0].startswith("imaginenav: error:") and "is a where2imagine checkpoint, not a pointnav one" in lines[0]
+    res = _run("eval", "--episodes", episodes_file, *FRAMEWORK, "--imagination", "where2imagine", "--w2i",
+               tmp_path / "nothing", *TINY, "--out", out)
+    assert res.exit_code == 2 and "--w2i" in res.output and "no such checkpoint" in res.output
+    assert not out.exists()
+
+
+def test_ablation_rows_share_episodes_and_sit_beside_the_paper(episodes_file, tmp_path):
+    w2i = _fresh_w2i(tmp_path / "w2i")
+    out = tmp_path / "ablation"
+    res = _run("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--limit", "1", "--w2i", w2i,
+               "--controller", "oracle", "--row", "memory-none", "--row", "memory-global", "--size", "64",
+               "--max-steps", "15", "--no-progress", "--out", out)
+    assert res.exit_code == 0, res.output
+    md = (out / "ablation.md").read_text()
+    assert "(56.0)" in md and "(67.0)" in md and "privileged:" in md  # the paper's numbers beside ours
+    rows = [json.loads((out / "rows" / r / "summary.json").read_text()) for r in ("memory-none", "memory-global")]
+    assert rows[0]["episode_keys_sha256"] == rows[1]["episode_keys_sha256"]
+    assert rows[0]["spec"]["memory"] == "none" and rows[1]["spec"]["memory"] == "global"
+    assert rows[0]["extras"]["keyframes_mean"] == 0 and rows[1]["extras"]["keyframes_mean"] >= 1
+    assert (out / "ablation.png").exists() and (out / "card.json").exists()
+    bad = _run("eval", "ablation", "--preset", "horizon", "--episodes", episodes_file, "--out", tmp_path / "h")
+    assert bad.exit_code == 2 and "--preset" in bad.output

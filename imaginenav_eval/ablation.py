@@ -1,0 +1,192 @@
+"""``imaginenav eval ablation --preset table2|memory``: the paper's ablation rows as eval runs.
+
+Each row is one ordinary, resumable run folder ``OUT/rows/<row>/`` (same episodes for every row, so
+the rows are paired); ``OUT/ablation.md`` puts our numbers (95 % CIs) beside the paper's, with the
+privileged list of every row, and ``OUT/ablation.png`` charts them.
+
+* ``table2`` — the paper's Table 2 (imagination / Where2Imagine / NVS / memory; ObjectNav and InsINav).
+  The paper's NVS model is PolyOculus; ours is ``warp`` (geometric splatting of the panorama), so the
+  three PolyOculus rows are run with ``--nvs warp`` — not the same model, and said so in the table.
+* ``memory`` — the memory table (w/o, full, uniform 0.8, selective global, selective incremental, with
+  the average number of keyframes), on ObjectNav, with Where2Imagine + ``warp`` (the paper's
+  PolyOculus setting: its w/o row equals Table 2's row 6).
+
+The horizon study (T = 8…15: rebuild the pairs, retrain, evaluate) is not a preset here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from imaginenav_data.errors import UserError
+
+
+@dataclasses.dataclass(frozen=True)
+class Row:
+    name: str
+    label: str
+    overrides: dict
+    paper: dict  # metric -> paper value (percent)
+
+
+TABLE2 = [
+    Row("no-imagination", "✗ / ✗ / Oracle / ✗", {"imagination": "none", "nvs": "oracle", "memory": "none"},
+        {"objectnav_sr": 43.0, "objectnav_spl": 24.7, "insinav_sr": 34.9, "insinav_spl": 24.1}),
+    Row("uniform-oracle", "✓ / ✗ / Oracle / ✗", {"imagination": "uniform", "nvs": "oracle", "memory": "none"},
+        {"objectnav_sr": 55.0, "objectnav_spl": 27.6, "insinav_sr": 47.2, "insinav_spl": 34.4}),
+    Row("w2i-oracle", "✓ / ✓ / Oracle / ✗", {"imagination": "where2imagine", "nvs": "oracle", "memory": "none"},
+        {"objectnav_sr": 64.0, "objectnav_spl": 28.3, "insinav_sr": 50.3, "insinav_spl": 36.7}),
+    Row("w2i-oracle-memory", "✓ / ✓ / Oracle / ✓", {"imagination": "where2imagine", "nvs": "oracle", "memory": "global"},
+        {"objectnav_sr": 70.0, "objectnav_spl": 36.9, "insinav_sr": 51.9, "insinav_spl": 38.2}),
+    Row("uniform-warp", "✓ / ✗ / warp (paper: PolyOculus) / ✗", {"imagination": "uniform", "nvs": "warp", "memory": "none"},
+        {"objectnav_sr": 49.0, "objectnav_spl": 23.3, "insinav_sr": 37.2, "insinav_spl": 23.0}),
+    Row("w2i-warp", "✓ / ✓ / warp (paper: PolyOculus) / ✗", {"imagination": "where2imagine", "nvs": "warp", "memory": "none"},
+        {"objectnav_sr": 56.0, "objectnav_spl": 24.3, "insinav_sr": 43.4, "insinav_spl": 30.3}),
+    Row("w2i-warp-memory", "✓ / ✓ / warp (paper: PolyOculus) / ✓", {"imagination": "where2imagine", "nvs": "warp", "memory": "global"},
+        {"objectnav_sr": 67.0, "objectnav_spl": 30.4, "insinav_sr": 48.8, "insinav_spl": 33.1}),
+]
+MEMORY = [
+    Row("memory-none", "w/o", {"imagination": "where2imagine", "nvs": "warp", "memory": "none"},
+        {"objectnav_sr": 56.0, "objectnav_spl": 24.3, "keyframes": None}),
+    Row("memory-full", "Full", {"imagination": "where2imagine", "nvs": "warp", "memory": "full"},
+        {"objectnav_sr": 56.0, "objectnav_spl": 26.2, "keyframes": 122.3}),
+    Row("memory-uniform", "Uniform 0.8/0.8/0.8", {"imagination": "where2imagine", "nvs": "warp", "memory": "uniform"},
+        {"objectnav_sr": 65.0, "objectnav_spl": 28.2, "keyframes": 58.3}),
+    Row("memory-global", "Selective (Global) 0.8/0.73/0.6", {"imagination": "where2imagine", "nvs": "warp", "memory": "global"},
+        {"objectnav_sr": 67.0, "objectnav_spl": 30.4, "keyframes": 21.8}),
+    Row("memory-incremental", "Selective (Incremental) 0.8/0.73/0.6",
+        {"imagination": "where2imagine", "nvs": "warp", "memory": "incremental"},
+        {"objectnav_sr": 64.0, "objectnav_spl": 28.1, "keyframes": 21.8}),
+]
+PRESETS = {"table2": (TABLE2, "all"), "memory": (MEMORY, "objectnav")}
+
+
+def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size: int, max_steps: int,
+                 workers: int, overwrite: bool, progress: bool, rows: list[str] | None = None) -> dict:
+    """Run every row of ``preset`` into ``out/rows/<row>`` (resuming), then write the table and chart."""
+    import shutil
+
+    from imaginenav_data.cards import make_card, write_json
+    from imaginenav_eval.runner import RunConfig, build_agent, run_eval, validate_spec
+
+    table, _ = PRESETS[preset]
+    chosen = [r for r in table if rows is None or r.name in rows]
+    if rows:
+        unknown = sorted(set(rows) - {r.name for r in table})
+        if unknown:
+            raise UserError(f"--row {unknown[0]!r}: not a row of {preset} ({', '.join(r.name for r in table)})")
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"{out}: is a file, not a folder")
+    marker = out / "ablation.json"
+    if out.exists() and overwrite:
+        shutil.rmtree(out)
+    elif out.exists() and any(out.iterdir()) and not marker.exists():
+        raise UserError(f"{out}: exists and is not an ablation folder (pass --overwrite to replace it)")
+    specs = []
+    for r in chosen:  # every row's options are checked before any row runs
+        spec = dataclasses.replace(base_spec, **r.overrides)
+        validate_spec(spec)
+        build_agent(spec)
+        specs.append(spec)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(marker, {"preset": preset, "rows": [r.name for r in chosen]})
+    results = []
+    for r, spec in zip(chosen, specs):
+        if progress:
+            print(f"ablation {preset}: row {r.name} ({r.label})")
+        cfg = RunConfig(spec=spec.to_json(), source=source, size=size, max_steps=max_steps)
+        res = run_eval(out / "rows" / r.name, cfg, episodes, indices, workers=workers, progress=progress, maps=3)
+        results.append((r, res.summary))
+    md = ablation_markdown(preset, results)
+    (out / "ablation.md").write_text(md)
+    ablation_chart(preset, results, out / "ablation.png")
+    card = make_card("eval-ablation", config={"preset": preset, "base_spec": base_spec.to_json(), "source": source,
+                                              "size": size, "max_steps": max_steps},
+                     rows={r.name: {"overrides": r.overrides, "episodes": s["episodes"], "privileged": s["privileged"]}
+                           for r, s in results})
+    write_json(out / "card.json", card)
+    return {"rows": [(r.name, s) for r, s in results], "markdown": md}
+
+
+def _cell(summary, task, key):
+    from imaginenav_eval.results import fmt_ci
+
+    m = summary["per_task"].get(task)
+    if not m:
+        return "–"
+    if key in ("success", "spl"):
+        v = m[key]
+        return f"{100 * v['mean']:.1f} [{100 * v['ci_low']:.1f}, {100 * v['ci_high']:.1f}]"
+    return fmt_ci(m, key)
+
+
+def ablation_markdown(preset: str, results) -> str:
+    from imaginenav_eval.results import privileged_line
+
+    lines = [f"# Ablation `{preset}`", ""]
+    counts = []
+    for t, name in (("objectnav", "ObjectNav"), ("insinav", "InsINav")):
+        ns = sorted({s["per_task"][t]["episodes"] for _, s in results if t in s["per_task"]})
+        if ns:
+            counts.append(f"{name} {'/'.join(map(str, ns))}")
+    lines.append(f"Ours: percent with 95 % bootstrap CIs, every row on the same episodes ({', '.join(counts) or 'none'} "
+                 "finished); the paper's HM3D numbers in parentheses.")
+    lines.append("")
+    if preset == "table2":
+        lines.append("| row | imagination / Where2Imagine / NVS / memory | ObjectNav SR | ObjectNav SPL | InsINav SR | "
+                     "InsINav SPL | privileged |")
+        lines.append("| --- | --- | --- | --- | --- | --- | --- |")
+        for k, (r, s) in enumerate(results, 1):
+            p = r.paper
+            lines.append(f"| {k} {r.name} | {r.label} | {_cell(s, 'objectnav', 'success')} ({p['objectnav_sr']}) | "
+                         f"{_cell(s, 'objectnav', 'spl')} ({p['objectnav_spl']}) | {_cell(s, 'insinav', 'success')} "
+                         f"({p['insinav_sr']}) | {_cell(s, 'insinav', 'spl')} ({p['insinav_spl']}) | "
+                         f"{privileged_line(s['privileged'])} |")
+    else:
+        lines.append("| memory | avg. keyframes (paper) | ObjectNav SR (paper) | ObjectNav SPL (paper) | privileged |")
+        lines.append("| --- | --- | --- | --- | --- |")
+        for r, s in results:
+            p = r.paper
+            kf = s["extras"].get("keyframes_mean")
+            lines.append(f"| {r.label} | {kf if kf is not None else '–'} ({p['keyframes'] if p['keyframes'] else '–'}) | "
+                         f"{_cell(s, 'objectnav', 'success')} ({p['objectnav_sr']}) | {_cell(s, 'objectnav', 'spl')} "
+                         f"({p['objectnav_spl']}) | {privileged_line(s['privileged'])} |")
+    incomplete = [r.name for r, s in results if not s["complete"]]
+    if incomplete:
+        lines += ["", f"INCOMPLETE rows (rerun the same command to continue): {', '.join(incomplete)}"]
+    lines += ["", "Each row is a run folder in `rows/` (results.jsonl, summary.md, maps); compare any two with "
+                  "`imaginenav eval compare rows/A rows/B`.", ""]
+    return "\n".join(lines)
+
+
+def ablation_chart(preset: str, results, path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    tasks = ["objectnav", "insinav"] if preset == "table2" else ["objectnav"]
+    fig, axes = plt.subplots(1, len(tasks), figsize=(6 * len(tasks), 4.2), squeeze=False)
+    for ax, t in zip(axes[0], tasks):
+        xs = np.arange(len(results))
+        ours, lo, hi, paper = [], [], [], []
+        for r, s in results:
+            m = s["per_task"].get(t, {}).get("success")
+            ours.append(100 * m["mean"] if m else 0)
+            lo.append(100 * (m["mean"] - m["ci_low"]) if m else 0)
+            hi.append(100 * (m["ci_high"] - m["mean"]) if m else 0)
+            paper.append(r.paper.get(f"{t}_sr", 0))
+        ax.bar(xs - 0.2, ours, 0.4, yerr=[lo, hi], capsize=3, label="ours (95 % CI)")
+        ax.bar(xs + 0.2, paper, 0.4, label="paper (HM3D)", color="tab:gray")
+        ax.set_xticks(xs, [r.name for r, _ in results], rotation=35, ha="right", fontsize=7)
+        ax.set_ylabel(f"{t} SR (%)")
+        ax.set_ylim(0, 100)
+        ax.legend(fontsize=8)
+    fig.suptitle(f"ablation {preset}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
