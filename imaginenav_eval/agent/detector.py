@@ -16,7 +16,9 @@ Kinds (``make_detector(task, kind)``; ``auto`` = ``semantic`` for ObjectNav, ``s
   rest is mostly floor and walls that the same room shows from anywhere. No privileged
   information. On 30 grid-val InsINav episodes: 53/60 views near the goal-image pose detected
   (the misses: mostly chairs, thin and plainly textured; plants and beds match well),
-  0/180 start-panorama views without the instance fired.
+  0/180 start-panorama views and 0/687 random views without the instance fired (41 of them
+  showing another instance of the category). ``min_matches=8, min_inliers=6`` finds 57/60 but
+  fired once in those 687 views (on another instance), so the defaults stay stricter.
 * ``instance-oracle`` — the goal instance's pixels in the observation's instance map
   (``Goal.instance_id``). Privileged (:data:`PRIV_INSTANCE_DETECTOR`).
 
