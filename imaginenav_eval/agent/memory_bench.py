@@ -7,7 +7,8 @@ embedding is given, so the encoder's cost is measured separately (``embed_ms``).
 Where2Imagine features) whose consecutive cosine similarities follow Beta(8, 2) - a distribution
 for which ``imaginenav memory calibrate`` fits thresholds close to the paper's (0.81 / 0.69 / 0.60),
 so the paper's thresholds give a paper-like keyframe density. Latency at step k is the median over
-``repeats`` streams of the updates at steps k-5..k+5. Measured on one core; never asserted in tests.
+``repeats`` streams of the updates at steps k-5..k+5, in wall-clock time and in the thread's CPU
+time (which other processes on a busy machine do not inflate). Measured on one core; never asserted in tests.
 """
 
 from __future__ import annotations
@@ -37,33 +38,35 @@ def _stream(n: int, seed: int, dim: int = DIM) -> np.ndarray:
     return out
 
 
-def _latencies(kind: str, streams, rgb, **opts) -> tuple[np.ndarray, np.ndarray]:
-    """(update seconds, read seconds), each (repeats, steps)."""
+def _latencies(kind: str, streams, rgb, **opts) -> dict[str, np.ndarray]:
+    """Seconds per step, each (repeats, steps): ``update`` / ``update_cpu`` (wall clock / this
+    thread's CPU time, which a busy machine's other processes do not inflate) and ``read``."""
     from imaginenav_eval.agent.memory import make_memory
 
     n = streams[0].shape[0]
-    lat = np.empty((len(streams), n))
-    read = np.empty((len(streams), n))
+    out = {k: np.empty((len(streams), n)) for k in ("update", "update_cpu", "read")}
     pose = np.zeros(3)
+    clock, cpu = time.perf_counter, time.thread_time
     for r, emb in enumerate(streams):
         mem = make_memory(kind, **opts)
         gc.collect()
         gc.disable()
         try:
             for i in range(n):
-                t0 = time.perf_counter()
+                t0, c0 = clock(), cpu()
                 mem.add(rgb, pose, i, embedding=emb[i])
-                t1 = time.perf_counter()
+                t1, c1 = clock(), cpu()
                 mem.keyframes()
-                t2 = time.perf_counter()
-                lat[r, i] = t1 - t0
-                read[r, i] = t2 - t1
+                t2 = clock()
+                out["update"][r, i] = t1 - t0
+                out["update_cpu"][r, i] = c1 - c0
+                out["read"][r, i] = t2 - t1
         finally:
             gc.enable()
-    return lat, read
+    return out
 
 
-def bench_memory(steps=(50, 500), repeats: int = 5, seed: int = 0, size: int = 128, w2i=None,
+def bench_memory(steps=(50, 500), repeats: int = 10, seed: int = 0, size: int = 128, w2i=None,
                  kinds=("incremental", "global", "uniform"), pin: bool = True) -> dict:
     """Per-step memory update latency (ms) at each of ``steps``, per memory kind, on one core.
 
@@ -86,18 +89,21 @@ def bench_memory(steps=(50, 500), repeats: int = 5, seed: int = 0, size: int = 1
     with (one_core() if pin else nullcontext()) as core:
         out["core"] = core
         for kind in kinds:
-            lat, read = _latencies(kind, streams, rgb)
-            per, per_read = {}, {}
-            for s in steps:
-                lo, hi = max(0, s - 5), min(n, s + 6)
-                per[s] = float(np.median(lat[:, lo:hi]) * 1e3)
-                per_read[s] = float(np.median(read[:, lo:hi]) * 1e3)
+            _latencies(kind, streams[:1], rgb)  # warm-up (imports, allocator, caches)
+            lat = _latencies(kind, streams, rgb)
+
+            def at(key):
+                return {s: float(np.median(lat[key][:, max(0, s - 5):min(n, s + 6)]) * 1e3) for s in steps}
+
+            per, per_cpu, per_read = at("update"), at("update_cpu"), at("read")
             from imaginenav_eval.agent.memory import make_memory
 
             mem = make_memory(kind)
             for i in range(n):
                 mem.add(None, np.zeros(3), i, embedding=streams[0][i])
-            out["kinds"][kind] = {"latency_ms": per, "ratio": per[steps[-1]] / per[steps[0]], "read_ms": per_read,
+            out["kinds"][kind] = {"latency_ms": per, "ratio": per[steps[-1]] / per[steps[0]],
+                                  "cpu_ms": per_cpu, "cpu_ratio": per_cpu[steps[-1]] / per_cpu[steps[0]],
+                                  "read_ms": per_read,
                                   "keyframes_at_end": len(mem.keyframes()), "stored_frames": mem.state_size()}
         rng = np.random.default_rng(seed)
         frames = rng.integers(0, 256, size=(32, size, size, 3), dtype=np.uint8)
@@ -125,8 +131,9 @@ def format_memory_bench(res: dict) -> str:
     lines = [f"memory update per step (one core; {res['what']})"]
     for kind, r in res["kinds"].items():
         lines.append(f"  {kind:12s} step {s0}: {r['latency_ms'][s0]:.3f} ms   step {s1}: {r['latency_ms'][s1]:.3f} ms   "
-                     f"ratio {r['ratio']:.2f}   read-out {r['read_ms'][s0]:.3f} / {r['read_ms'][s1]:.3f} ms   "
-                     f"({r['keyframes_at_end']} keyframes, {r['stored_frames']} stored)")
+                     f"ratio {r['ratio']:.2f}   (CPU time {r['cpu_ms'][s0]:.3f} / {r['cpu_ms'][s1]:.3f} ms, "
+                     f"ratio {r['cpu_ratio']:.2f})   read-out {r['read_ms'][s0]:.3f} / {r['read_ms'][s1]:.3f} ms   "
+                     f"[{r['keyframes_at_end']} keyframes, {r['stored_frames']} stored]")
     lines.append("  embedding per frame: " + ", ".join(f"{k} {v:.2f} ms" for k, v in res["embed_ms"].items()))
     return "\n".join(lines)
 
