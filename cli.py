@@ -67,6 +67,9 @@ eval_app.command("pointnav")(_pointnav.eval_pointnav)
 from imaginenav_eval.agent import memory_commands as _memory  # noqa: E402 (light: heavy imports inside)
 
 memory_app.command("calibrate")(_memory.memory_calibrate)
+from imaginenav_eval.agent import commands as _agent  # noqa: E402 (light: heavy imports inside)
+
+bench_app.command("agent")(_agent.bench_agent)
 
 # --- evaluation (imaginenav_eval/eval_commands.py) ---
 from imaginenav_eval import eval_commands as _evaluation  # noqa: E402
@@ -76,6 +79,7 @@ eval_app.command("compare")(_evaluation.eval_compare)
 eval_app.command("merge")(_evaluation.eval_merge)
 eval_app.command("ablation")(_evaluation.eval_ablation)
 bench_app.command("eval")(_evaluation.bench_eval)
+app.command("quickstart")(_evaluation.quickstart)
 
 
 def main() -> None:

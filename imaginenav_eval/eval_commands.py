@@ -300,3 +300,21 @@ def eval_ablation(
                            overwrite=overwrite, progress=_progress(progress), rows=list(row) if row else None)
         typer.echo(res["markdown"], nl=False)
         typer.echo(f"-> {out}/ablation.md")
+
+
+def quickstart(
+    out: Annotated[Path, typer.Option("--out", help="Folder for every stage's output and report.md.")] = Path("runs/quickstart"),
+    tiny: Annotated[bool, typer.Option("--tiny", help="CI size: a few demos, one epoch each, two episodes per row (a few minutes).")] = False,
+    workers: Annotated[int, typer.Option("-j", "--workers", help="Worker processes for demos, dataset and eval.")] = 2,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo every stage instead of reusing finished ones.")] = False,
+) -> None:
+    """The whole pipeline at CPU size: demos -> Where2Imagine pairs -> train Where2Imagine and PointNav -> evaluate the framework (oracle and warp NVS), the no-imagination variant and the baselines on grid-val -> report.md."""
+    from imaginenav_data.errors import UserError, cli_errors
+
+    with cli_errors():
+        from imaginenav_eval.quickstart import run_quickstart
+
+        if workers < 1:
+            raise UserError(f"-j {workers}: must be at least 1")
+        report = run_quickstart(out, tiny=tiny, workers=workers, overwrite=overwrite)
+        typer.echo(f"quickstart done: the report is {report}")
