@@ -3,7 +3,7 @@
 A checkpoint ``<run>/<name>`` is two files written atomically:
 
 * ``<name>.safetensors`` - the model's ``state_dict`` (safetensors: tensors only, no code);
-  its header metadata carries the model kind;
+  its header metadata (one key, ``imaginenav``) carries the format and the model kind;
 * ``<name>.json`` - ``{"format", "kind", "weights": {"file", "sha256", "bytes"}, "config"}``,
   where ``config`` is the training's config dict (model kind, input size, normalisation, target
   statistics, the data card's digest, command line, seed, toolkit version, ...).
@@ -78,7 +78,10 @@ def save_checkpoint(run_dir, name: str, model, config: dict) -> Path:
     state = {k: v.detach().to("cpu").contiguous().clone() for k, v in unwrap(model).state_dict().items()}
     tmp = weights.with_name(f".{weights.name}.{uuid.uuid4().hex[:8]}.tmp")
     try:
-        save_file(state, str(tmp), metadata={"imaginenav.format": CKPT_FORMAT, "imaginenav.kind": kind})
+        # one metadata key: safetensors orders several keys differently from run to run, and the bytes
+        # of a checkpoint must depend only on its contents
+        save_file(state, str(tmp), metadata={"imaginenav": json.dumps({"format": CKPT_FORMAT, "kind": kind},
+                                                                      sort_keys=True)})
         digest, size = _sha256(tmp), tmp.stat().st_size
         os.replace(tmp, weights)
     finally:

@@ -678,7 +678,6 @@ def _finish(rundir, o, config, data, model, val_ds, device, channels_last, autoc
 
     from imaginenav_data.cards import make_card
     from imaginenav_train import plots
-    from imaginenav_train.checkpoints import load_checkpoint
 
     metrics = rundir.read_metrics() if rundir.writer else []
     summary = {"epochs": o.epochs, "best_epoch": best["epoch"], "best_val_mse": best["val_mse"],
@@ -688,13 +687,15 @@ def _finish(rundir, o, config, data, model, val_ds, device, channels_last, autoc
         return summary
     plots.plot_curves(metrics, rundir.path / "loss_curves.png", title=f"Where2Imagine {rundir.path.name}")
     if o.examples:
-        bm, _ = load_checkpoint(rundir.path, kind=KIND, device=device)
-        _, _, _, preds = _evaluate(bm, val_ds, device, 64, data.target_mean, data.target_std, channels_last, autocast) \
-            if len(val_ds) else (None, None, None, np.zeros((0, 3)))
+        from imaginenav_train.inference import Where2ImaginePredictor
+
+        # the best checkpoint through the agent's own inference path (main rank only: no collectives here)
+        pred = Where2ImaginePredictor.from_checkpoint(rundir.path, device=device)
         k = min(o.examples, len(val_ds))
         pick = np.linspace(0, len(val_ds) - 1, k).round().astype(int) if k else []
-        exs = [{"rgb": val_ds.split.images[i], "target": val_ds.split.targets[i], "pred": preds[i],
-                "src_size": val_ds.split.src_size, "label": f"val #{i}"} for i in pick]
+        preds = pred.predict(np.stack([val_ds.decode(int(i)) for i in pick])) if k else []
+        exs = [{"rgb": val_ds.split.images[i], "target": val_ds.split.targets[i], "pred": preds[j],
+                "src_size": val_ds.split.src_size, "label": f"val #{i}"} for j, i in enumerate(pick)]
         plots.plot_waypoints(exs, rundir.path / "val_waypoints.png",
                              title=f"validation: true (yellow) vs predicted (cyan), best epoch {best['epoch']}")
     card = make_card("where2imagine-run", config, metrics_final=summary["final"], best=best, baseline_val=base,
