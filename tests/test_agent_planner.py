@@ -415,7 +415,12 @@ def test_json_auto_downgrades_once_when_the_server_refuses_the_schema():
     assert [d1.choice, d2.choice] == [1, 3]
     assert "response_format" in bodies[0] and "response_format" not in bodies[1] and "response_format" not in bodies[2]
     assert p.stats()["json_downgraded"] is True
-    with FakeVLMServer([status(400)]) as srv:  # schema mode: refusing it is a failure, not a silent downgrade
+    with FakeVLMServer([status(400, body='{"error": {"message": "maximum context length exceeded"}}')]) as srv:
+        p = _vlm(srv, json_mode="auto")  # a 400 about something else is no reason to drop the schema
+        d = p.choose(_options(), [], _goal(), step=0)
+        assert len(srv.requests) == 1 and d.fallback and p.stats()["json_downgraded"] is False
+    with FakeVLMServer([status(400, body='{"error": {"message": "response_format is not supported"}}')]) as srv:
+        # schema mode: refusing it is a failure, not a silent downgrade
         p = _vlm(srv, json_mode="schema")
         d = p.choose(_options(), [], _goal(), step=0)
         assert len(srv.requests) == 1
@@ -436,6 +441,15 @@ def test_api_key_read_from_the_environment_never_recorded(monkeypatch):
     monkeypatch.delenv("OPENAI_API_KEY", raising=False)
     with pytest.raises(UserError, match="OPENAI_API_KEY is not set"):
         make_planner("vlm", base_url="https://api.openai.com/v1", model="gpt-4o-mini")
+
+
+def test_too_many_images_is_a_configuration_error_with_a_hint():
+    body = '{"object": "error", "message": "At most 1 image(s) may be provided in one request.", "code": 400}'
+    with FakeVLMServer([status(400, body=body)]) as srv:
+        p = _vlm(srv, server="vllm", images="separate")
+        with pytest.raises(VLMConfigError, match="single_image"):
+            p.choose(_options(), _keyframes(), _goal(), step=0)
+        assert p.client.json_downgraded is False
 
 
 def test_unauthorised_is_a_configuration_error_not_a_fallback():

@@ -44,6 +44,10 @@ import urllib.parse
 import urllib.request
 
 SERVERS = ("openai", "vllm", "ollama", "sglang")
+# a 400 that names one of these refuses the JSON constraint (json_mode auto then asks without it)
+_CONSTRAINT_WORDS = ("response_format", "structured_output", "json_schema", "format", "schema", "guided", "grammar")
+_TOO_MANY_IMAGES = re.compile(r"at most \d+ image|limit[-_]mm[-_]per[-_]prompt|only (?:supports? )?one image|"
+                              r"too many images|more than \d+ images?")
 JSON_MODES = ("auto", "schema", "none")
 _LOOPBACK = {"localhost", "127.0.0.1", "::1", "[::1]"}
 
@@ -438,8 +442,13 @@ class ChatClient:
                     hint = {401: f"check the API key in ${self.api_key_env}", 403: "the key may lack access",
                             404: "check the base URL and model name"}[status]
                     raise VLMConfigError(f"{self.endpoint}: {line} ({hint})", status=status) from None
-                if (status in (400, 422) and constrain and self.json_mode == "auto"
-                        and not self.json_downgraded):
+                low = detail.lower()
+                if status in (400, 413, 422) and _TOO_MANY_IMAGES.search(low):
+                    raise VLMConfigError(f"{self.endpoint}: {line} (the server takes fewer images per prompt: use "
+                                         f"images=stitched with single_image, or start vLLM with "
+                                         f"--limit-mm-per-prompt)", status=status) from None
+                if (status in (400, 422) and constrain and self.json_mode == "auto" and not self.json_downgraded
+                        and any(k in low for k in _CONSTRAINT_WORDS)):
                     # the server does not take this JSON constraint: ask again with the prompt alone
                     self.json_downgraded = True
                     res.json_downgraded = True
