@@ -455,8 +455,9 @@ def test_too_many_images_is_a_configuration_error_with_a_hint():
 def test_unauthorised_is_a_configuration_error_not_a_fallback():
     with FakeVLMServer([status(401)]) as srv:
         p = _vlm(srv, api_key_env="H5_UNSET_KEY")
-        with pytest.raises(VLMConfigError, match="401"):
+        with pytest.raises(VLMConfigError, match="401") as exc:
             p.choose(_options(), [], _goal(), step=0)
+        assert isinstance(exc.value, UserError)  # the CLI prints it as one line, exit 2
         assert len(srv.requests) == 1
 
 

@@ -43,6 +43,8 @@ import urllib.error
 import urllib.parse
 import urllib.request
 
+from imaginenav_data.errors import UserError
+
 SERVERS = ("openai", "vllm", "ollama", "sglang")
 # a 400 that names one of these refuses the JSON constraint (json_mode auto then asks without it)
 _CONSTRAINT_WORDS = ("response_format", "structured_output", "json_schema", "format", "schema", "guided", "grammar")
@@ -65,8 +67,9 @@ class VLMBudgetExceeded(VLMError):
     """The request budget (``max_requests``) is spent; no request was sent."""
 
 
-class VLMConfigError(VLMError):
-    """The server refuses us for a reason no retry fixes (401, 403, 404): a misconfigured run."""
+class VLMConfigError(VLMError, UserError):
+    """The server refuses us for a reason no retry fixes (401, 403, 404, too many images): a
+    misconfigured run. A ``UserError`` too, so the CLI prints it as one line and exits 2."""
 
 
 def choice_schema(n_options: int) -> dict:
