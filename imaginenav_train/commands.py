@@ -98,7 +98,10 @@ def bench_train(
     workers: Annotated[int, typer.Option(help="DataLoader workers of the real loader.")] = 2,
     threads: Annotated[int, typer.Option(help="torch threads for training (the issue's reference: 2).")] = 2,
     pointnav_data: Annotated[Optional[Path], typer.Option(
-        help="Trajectories for the PointNav measurement \\[default: synthetic episodes].", show_default=False)] = None,
+        help="PointNav trajectories for its loader measurement \\[default: in-memory only].", show_default=False)] = None,
+    checkpoint: Annotated[Optional[Path], typer.Option(
+        "--ckpt", help="Where2Imagine run for the panorama latency \\[default: a fresh model at --image-size].",
+        show_default=False)] = None,
 ) -> None:
     """Training speed: ResNet-18 samples/s fed in-memory tensors vs the real loader (and their ratio), the loader's
     decode rate per worker, the same for the PointNav policy, and the 6-view panorama inference latency on one core."""
@@ -112,5 +115,5 @@ def bench_train(
             if v < lo:
                 raise UserError(f"{name}: must be >= {lo}, got {v}")
         res = run_bench(data=data, image_size=image_size, batch_size=batch_size, steps=steps, workers=workers,
-                        threads=threads, pointnav_data=pointnav_data, log=lambda m: print(m, file=sys.stderr))
+                        threads=threads, pointnav_data=pointnav_data, checkpoint=checkpoint, log=lambda m: print(m, file=sys.stderr))
     typer.echo(json.dumps(res) if json_out else format_table(res))
