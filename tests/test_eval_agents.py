@@ -162,3 +162,18 @@ def test_ablation_rows_share_episodes_and_sit_beside_the_paper(episodes_file, tm
     assert (out / "ablation.png").exists() and (out / "card.json").exists()
     bad = _run("eval", "ablation", "--preset", "horizon", "--episodes", episodes_file, "--out", tmp_path / "h")
     assert bad.exit_code == 2 and "--preset" in bad.output
+
+
+@pytest.mark.parametrize("agent", ["random", "fbe"])
+def test_baselines_end_to_end(episodes_file, tmp_path, agent):
+    out = tmp_path / agent
+    res = _run("eval", "--episodes", episodes_file, "--agent", agent, "--controller", "geometric", *TINY, "--out", out)
+    assert res.exit_code == 0, res.output
+    recs = _lines(out)
+    assert len(recs) == 3 and all(r["components"] for r in recs)
+    assert all(len(r["path"]) == r["steps"] + 1 <= 31 for r in recs)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["agent"] == agent and s["complete"]
+    if agent == "random":
+        assert s["privileged"] == []  # random actions use nothing a robot lacks
+    assert "privileged:" in (out / "summary.md").read_text()
