@@ -67,6 +67,9 @@ eval_app.command("pointnav")(_pointnav.eval_pointnav)
 from imaginenav_eval.agent import memory_commands as _memory  # noqa: E402 (light: heavy imports inside)
 
 memory_app.command("calibrate")(_memory.memory_calibrate)
+from imaginenav_eval.agent import commands as _agent  # noqa: E402 (light: heavy imports inside)
+
+bench_app.command("agent")(_agent.bench_agent)
 
 # --- evaluation (imaginenav_eval/eval_commands.py) ---
 from imaginenav_eval import eval_commands as _evaluation  # noqa: E402

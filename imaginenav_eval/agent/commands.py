@@ -1,0 +1,54 @@
+"""CLI commands of the agent (``bench agent``). Module-level imports stay light (typer only)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+
+def bench_agent(
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
+    size: Annotated[int, typer.Option("--size", help="Image width and height.")] = 128,
+    cycles: Annotated[int, typer.Option("--cycles", help="Planning cycles to time (after one warm-up).")] = 20,
+    episodes: Annotated[int, typer.Option("--episodes", help="Whole episodes for agent steps/s.")] = 2,
+    seed: Annotated[int, typer.Option("--seed", help="House seed.")] = 0,
+    w2i: Annotated[Optional[Path], typer.Option("--w2i", help="Where2Imagine checkpoint (default: a fresh ResNet-18, "
+                                                "the same computation).")] = None,
+    memory: Annotated[bool, typer.Option("--memory/--no-memory", help="Memory update latency at step 50 vs 500.")] = True,
+    nvs: Annotated[bool, typer.Option("--nvs/--no-nvs", help="The NVS benchmark's per-option figures.")] = True,
+    core: Annotated[Optional[int], typer.Option("--core", help="Pin to this CPU core (default: the first allowed).")] = None,
+    progress: Annotated[Optional[bool], typer.Option("--progress/--no-progress", help="Progress bar (default: when "
+                                                     "stderr is a terminal).", show_default=False)] = None,
+) -> None:
+    """Measure the ImagineNav++ agent on one core.
+
+    One planning cycle per component (panorama, 6 Where2Imagine inferences, NVS warp and oracle, memory update, offline planner; goal <= 100 ms), memory update latency at step 50 vs 500 (incremental vs global), and agent steps/s over whole episodes. Wall and CPU milliseconds both: on a busy machine the CPU figure is the agent's own cost.
+    """
+    from imaginenav_data.errors import UserError, cli_errors
+
+    with cli_errors():
+        for name, v in (("--cycles", cycles), ("--episodes", episodes)):
+            if v < 1:
+                raise UserError(f"{name} {v}: must be at least 1")
+        if seed < 0:
+            raise UserError(f"--seed {seed}: house seeds are non-negative integers")
+        if not 16 <= size <= 1024:
+            raise UserError(f"--size {size}: choose 16..1024 pixels")
+        if w2i is not None and not w2i.exists():
+            raise UserError(f"--w2i {w2i}: no such checkpoint")
+        from imaginenav_eval.agent.agent_bench import run_agent_bench
+
+        res = run_agent_bench(size=size, cycles=cycles, episodes=episodes, seed=seed,
+                              w2i=None if w2i is None else str(w2i), core=core, memory=memory, nvs=nvs,
+                              progress=sys.stderr.isatty() if progress is None else progress)
+        if as_json:
+            typer.echo(json.dumps(res))
+            return
+        for k, v in res.items():
+            if isinstance(v, float):
+                v = f"{v:.3f}" if abs(v) < 10 else f"{v:,.1f}"
+            typer.echo(f"{k:>36}: {v}")
