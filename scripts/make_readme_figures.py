@@ -45,7 +45,7 @@ stages = [
     ("grid-mesh simulator", "seeded houses, 6 ObjectNav\ncategories, RGB-D + semantics\n`sim show / episodes`",
      rgb(out / "house-0" / "map.png")),
     ("demonstrations", "human-like explorer or\nnoisy shortest-path expert\n`collect-demos`",
-     rgb(out / "house-0" / "panorama.png")[:, : 3 * 130]),
+     (lambda im: im[:, : im.shape[1] // 2])(rgb(out / "house-0" / "panorama.png"))),
     ("trajectories", "LeRobot v3.0 or parquet\n(+ Habitat-Web replays,\nyour own LeRobot data)", None),
     ("(O_t, P_t+T) pairs", "T=11, mean depth ≥ 0.3,\n|Δθ| ≤ 30°, split by scene\n`build-dataset`",
      rgb(out / "where2imagine" / "target_distribution.png")),
