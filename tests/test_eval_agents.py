@@ -65,9 +65,6 @@ def test_framework_end_to_end_with_trace_maps_and_video(episodes_file, tmp_path)
     assert int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)) == 64 + 96  # observation + the options beside it
 
 
-@pytest.mark.xfail(strict=True, reason="imaginenav_eval/agent/planner.py Planner._rng seeds each decision with the "
-                   "run-cumulative call count (self._n['calls']), so a random-planner episode depends on the "
-                   "episodes its worker ran before; remove this mark once the stream restarts per episode")
 def test_an_episode_does_not_depend_on_what_ran_before(episodes_file, tmp_path):
     """The random planner's choices for an episode are the same whether its worker ran other episodes
     before it or not (resume, -j and shards rely on this)."""
