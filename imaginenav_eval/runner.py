@@ -586,11 +586,11 @@ def multiprocessing_child() -> bool:
 
 def _run_key(key: str) -> dict:
     ep, index = _W["episodes"][key]
-    st = _thread_state()
     video = None
     if key in _W["video_keys"]:
         video = _W["run_dir"] / "videos" / f"{index:05d}_{ep.episode_id}.mp4"
     try:
+        st = _thread_state()
         return run_episode(st["env"], st["agent"], ep, index, st["seed"], video_path=video)
     except Exception as exc:  # an agent bug must not end the run: recorded, retried by a rerun
         import traceback
