@@ -30,6 +30,8 @@ SENSORS_NOTE = "depth + GPS+compass (noise-free in the simulator)"
 FAILURE_KINDS = ("early_stop", "stuck", "loop", "timeout")
 BEARING_BINS = (("ahead (|phi| <= 60)", 0, 60), ("side (60-120)", 60, 120), ("behind (> 120)", 120, 181))
 DISTANCE_BINS = (("1-3 m", 0.0, 3.0), ("3-5 m", 3.0, 5.0), ("5-8 m", 5.0, 99.0))
+# geodesic / straight-line distance: ~1 = a nearly straight path, large = a detour round walls (another room)
+DETOUR_BINS = (("straight (ratio < 1.1)", 0.0, 1.1), ("detour 1.1-1.5", 1.1, 1.5), ("long detour (> 1.5)", 1.5, 1e9))
 
 
 def pointnav_episodes(split: str | None = None, episodes_file=None, per_scene: int = 10, limit: int | None = None,
@@ -195,6 +197,11 @@ def summarise(results: list[dict], seed: int = 0) -> dict:
 
     out["by_start_bearing"] = by("start_bearing_deg", BEARING_BINS)
     out["by_geodesic_distance"] = by("geodesic_distance", DISTANCE_BINS)
+    for r in results:
+        if "detour_ratio" not in r and "euclidean_distance" in r:
+            r["detour_ratio"] = r["geodesic_distance"] / max(r["euclidean_distance"], 1e-6)
+    if all("detour_ratio" in r for r in results):
+        out["by_detour_ratio"] = by("detour_ratio", DETOUR_BINS)
     behind = [r for r in results if r["start_bearing_deg"] > 120]
     first_turn = [r for r in behind if r["actions"] and r["actions"][0] in (2, 3)]
     out["goal_behind"] = {"episodes": len(behind), "first_action_is_a_turn": len(first_turn),
@@ -233,12 +240,13 @@ def write_results(out_dir: Path, results: list[dict], summary: dict) -> list[str
     import csv
 
     cols = ["episode_id", "scene_id", "outcome", "success", "spl", "soft_spl", "distance_to_goal", "steps",
-            "collisions", "path_length", "shortest_path_length", "geodesic_distance", "start_bearing_deg"]
+            "collisions", "path_length", "shortest_path_length", "geodesic_distance", "euclidean_distance",
+            "start_bearing_deg"]
     with open(out_dir / "episodes.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(cols)
         for r in results:
-            w.writerow([f"{r[c]:.6g}" if isinstance(r[c], float) else r[c] for c in cols])
+            w.writerow([f"{r.get(c, float('nan')):.6g}" if isinstance(r.get(c, 0.0), float) else r[c] for c in cols])
     files = ["episodes.csv"]
     if failure_map(out_dir / "failures.png", results):
         files.append("failures.png")
