@@ -180,7 +180,7 @@ class Memory:
     # -- public API
     def reset(self) -> None:
         self._frames = 0
-        self._update_s: list[float] = []
+        self._upd = {"n": 0, "sum": 0.0, "max": 0.0, "last": 0.0}  # running update-time stats (O(1))
         self._hist: list[Keyframe] = []
         self._hist_seen: set[tuple[int, str]] = set()
         self._hist_first: list[int | None] = []
@@ -203,7 +203,12 @@ class Memory:
         self._add(rgb, pose, int(step), emb)
         self._frames += 1
         self._last_step = int(step)
-        self._update_s.append(time.perf_counter() - t0)
+        dt = time.perf_counter() - t0
+        u = self._upd
+        u["n"] += 1
+        u["sum"] += dt
+        u["max"] = max(u["max"], dt)
+        u["last"] = dt
 
     def keyframes(self) -> list[Keyframe]:
         """The memory content now (oldest first), for the planner."""
@@ -234,16 +239,16 @@ class Memory:
         per_tier: dict[str, int] = {}
         for k in kfs:
             per_tier[k.tier] = per_tier.get(k.tier, 0) + 1
-        u = np.asarray(self._update_s) if self._update_s else np.zeros(1)
+        u = self._upd
         return {
             "memory": self.name,
             "encoder": getattr(self.encoder, "name", None),
             "frames": self._frames,
             "count": len(kfs),
             "per_tier": per_tier,
-            "update_ms_mean": float(u.mean() * 1e3),
-            "update_ms_last": float(u[-1] * 1e3),
-            "update_ms_max": float(u.max() * 1e3),
+            "update_ms_mean": (u["sum"] / u["n"] * 1e3) if u["n"] else 0.0,
+            "update_ms_last": u["last"] * 1e3,
+            "update_ms_max": u["max"] * 1e3,
             "stored_frames": self.state_size(),
             **self._extra_stats(),
         }
