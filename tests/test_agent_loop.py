@@ -139,8 +139,9 @@ def test_episode_with_each_option(world, models, vlm_server, k):
     assert len(tr["path"]) == len(actions)
     assert info["planning_cycles"] == len(tr["cycles"]) >= 1
     for c in tr["cycles"]:
-        assert len(c["options"]) == 6 and c["choice"] in c["offered"]
-        assert c["end"] in ("reached", "budget", "unreachable", "stuck", "interrupted")
+        assert len(c["options"]) == 6
+        assert c["choice"] in c["offered"] or (c["end"] == "no-option" and c["choice"] is None and not c["offered"])
+        assert c["end"] in ("reached", "budget", "unreachable", "stuck", "interrupted", "no-option")
         assert c["steps"] <= spec.cycle_steps + 1
     if cfg["memory"] in ("global", "incremental", "uniform", "full"):
         assert info["keyframes"] >= 1 and all(kf["tier"] for kf in tr["keyframes"])
@@ -150,6 +151,7 @@ def test_episode_with_each_option(world, models, vlm_server, k):
         assert calls and info["planner_calls"] >= 1 and not info["planner_fallbacks"]
         # "Choice": 2 is the second option shown (labels count from 1 over the offered options)
         assert all(c["choice"] == c["offered"][1] for c in tr["cycles"] if len(c["offered"]) >= 2)
+        assert any(len(c["offered"]) >= 2 for c in tr["cycles"])
     if k not in (1, 2):
         return
     # the same spec and episode repeat exactly

@@ -171,7 +171,9 @@ class ImagineNavAgent:
         for _ in range(2):  # a sub-goal that ends at once gets one more cycle this step
             if self._cycle is None or self.controller.status != "moving":
                 self._end_cycle()
-                self._plan(obs, pose)
+                if not self._plan(obs, pose):
+                    self._end_cycle("no-option")
+                    return TURN_LEFT  # every waypoint is next to the agent: turn and look again
             a = self.controller.act(obs, pose)
             if a is not None:
                 self._tick("controller", t0)
@@ -222,7 +224,7 @@ class ImagineNavAgent:
         self.mode, self.target = "approach", target.copy()
         self.controller.set_goal(target, budget=self.approach_budget)
 
-    def _plan(self, obs: dict, pose: np.ndarray) -> None:
+    def _plan(self, obs: dict, pose: np.ndarray) -> bool:
         intr = self.sensors.intrinsics
         t0 = time.perf_counter()
         pano = self.sensors.panorama()
@@ -231,13 +233,20 @@ class ImagineNavAgent:
         t0 = time.perf_counter()
         options = self.imagination.propose(pano, pose, intr)
         self._tick("imagination", t0)
-        t0 = time.perf_counter()
-        self.nvs.fill(options, pano, pose, intr, privileged=self.privileged_access)
-        self._tick("nvs", t0)
         # a waypoint the depth pull-back left next to the agent leads nowhere (the controller would
-        # report it reached at once): the planner chooses among the others, unless none is left
-        far = [o for o in options if float(np.hypot(*(np.asarray(o.pose[:2]) - pose[:2]))) >= self.min_option_distance]
-        offered = far or options
+        # report it reached at once): the planner chooses among the others; with none left the
+        # cycle ends "no-option" and the agent turns to look elsewhere
+        offered = [o for o in options if float(np.hypot(*(np.asarray(o.pose[:2]) - pose[:2]))) >= self.min_option_distance]
+        self._cycle = {"step": self.step, "pose": _r(pose, 4), "options": [_r(o.pose) for o in options],
+                       "pulled_back": [bool(o.pulled_back) for o in options],
+                       "hole_fraction": [None] * len(options), "offered": [],
+                       "choice": None, "reason": "", "fallback": False, "latency_s": 0.0}
+        if not offered:
+            return False
+        t0 = time.perf_counter()
+        self.nvs.fill(offered, pano, pose, intr, privileged=self.privileged_access)  # the views the planner sees
+        self._tick("nvs", t0)
+        self._cycle["hole_fraction"] = [round(float(o.hole_fraction), 3) if o in offered else None for o in options]
         t0 = time.perf_counter()
         d = self.planner.choose(offered, self.memory.keyframes(), self.goal, step=self.step, embed=self.embed)
         self._tick("planner", t0)
@@ -246,24 +255,15 @@ class ImagineNavAgent:
         choice = options.index(chosen)
         target = chosen.pose
         self.controller.set_goal(target, budget=self.spec.cycle_steps)
-        self._cycle = {
-            "step": self.step,
-            "pose": _r(pose, 4),
-            "options": [_r(o.pose) for o in options],
-            "pulled_back": [bool(o.pulled_back) for o in options],
-            "hole_fraction": [round(float(o.hole_fraction), 3) for o in options],
-            "choice": choice,
-            "offered": [int(o.index) for o in offered],
-            "reason": str(d.reason)[:300],
-            "fallback": bool(d.fallback),
-            "latency_s": round(float(d.latency_s), 4),
-        }
+        self._cycle.update(offered=[int(o.index) for o in offered], choice=choice, reason=str(d.reason)[:300],
+                           fallback=bool(d.fallback), latency_s=round(float(d.latency_s), 4))
+        return True
 
-    def _end_cycle(self) -> None:
+    def _end_cycle(self, end: str | None = None) -> None:
         if self._cycle is None:
             return
         c = self._cycle
-        c["end"] = self.controller.status if self.controller.status != "moving" else "interrupted"
+        c["end"] = end or (self.controller.status if self.controller.status != "moving" else "interrupted")
         c["steps"] = self.step - c["step"]
         self.cycles.append(c)
         self._cycle = None

@@ -96,18 +96,24 @@ def bench_cycle(predictor, env, episodes, cycles: int) -> dict:
     return res
 
 
-def bench_episodes(predictor, env, episodes, n: int, nvs: str = "warp") -> dict:
-    """Agent steps per second over ``n`` whole episodes of the full agent."""
+def bench_episodes(predictor, env, episodes, n: int, nvs: str = "warp", progress: bool = False) -> dict:
+    """Agent steps per second over ``n`` whole episodes of the full agent (``env``'s step limit)."""
+    from tqdm import tqdm
+
     from imaginenav_eval.agent.agent import build_agent
     from imaginenav_eval.agent.sim_bridge import SimPrivileged, SimSensors
     from imaginenav_eval.agent.types import AgentSpec, Goal
     from imaginenav_eval.sim.objects import CATEGORY_INDEX
 
-    spec = AgentSpec(imagination="where2imagine", nvs=nvs, memory="global", memory_encoder="w2i", planner="offline",
+    # a fresh (untrained) Where2Imagine puts every waypoint next to the agent, which would only
+    # turn on the spot: without a checkpoint the episodes use the uniform 2 m imagination instead
+    trained = "checkpoint" in str(getattr(predictor, "_bench_source", ""))
+    spec = AgentSpec(imagination="where2imagine" if trained else "uniform", nvs=nvs, memory="global", memory_encoder="w2i", planner="offline",
                      controller="geometric")
     agent = build_agent(spec, predictor=predictor)
     steps = cycles = 0
     wall = cpu = 0.0
+    bar = tqdm(total=n * env.config.max_steps, desc="agent steps", disable=not progress, leave=False)
     for ep in episodes[:n]:
         obs = env.reset(ep)
         goal = Goal(task=ep.task, category=ep.object_category, category_index=CATEGORY_INDEX[ep.object_category],
@@ -117,15 +123,17 @@ def bench_episodes(predictor, env, episodes, n: int, nvs: str = "warp") -> dict:
         t0, p0 = time.perf_counter(), time.process_time()
         while not done:
             obs, _, done, _ = env.step(agent.act(obs))
+            bar.update(1)
         wall += time.perf_counter() - t0
         cpu += time.process_time() - p0
         steps += env.steps
         cycles += agent.episode_info()["planning_cycles"]
-    return {f"episode_steps_per_s_{nvs}": steps / wall, f"episode_steps_per_cpu_s_{nvs}": steps / cpu,
+    bar.close()
+    return {"episode_imagination": spec.imagination, f"episode_steps_per_s_{nvs}": steps / wall, f"episode_steps_per_cpu_s_{nvs}": steps / cpu,
             f"episode_steps_{nvs}": steps, f"episode_cycles_{nvs}": cycles}
 
 
-def run_agent_bench(size: int = 128, cycles: int = 20, episodes: int = 2, seed: int = 0, w2i=None,
+def run_agent_bench(size: int = 128, cycles: int = 20, episodes: int = 1, episode_steps: int = 200, seed: int = 0, w2i=None,
                     core: int | None = None, memory: bool = True, nvs: bool = True, progress: bool = False) -> dict:
     import os
 
@@ -145,16 +153,17 @@ def run_agent_bench(size: int = 128, cycles: int = 20, episodes: int = 2, seed: 
     bar = tqdm(stages, desc="bench agent", disable=not progress)
     with one_core(core) as used:
         predictor, source = _predictor(w2i, size)
+        predictor._bench_source = source
         house = generate_house(seed)
         eps = generate_episodes(house, max(cycles, episodes, 1), seed=seed + 1, task="objectnav")
-        env = NavEnv(width=size, height=size)
+        env = NavEnv(width=size, height=size, max_steps=episode_steps)
         env.load_house(house)
         for stage in bar:
             bar.set_postfix_str(stage)
             if stage == "cycle":
                 out.update(bench_cycle(predictor, env, eps, cycles))
             elif stage == "episodes":
-                out.update(bench_episodes(predictor, env, eps, episodes, "warp"))
+                out.update(bench_episodes(predictor, env, eps, episodes, "warp", progress=progress))
             elif stage == "memory":
                 from imaginenav_eval.agent.memory_bench import bench_memory
 
@@ -177,10 +186,12 @@ def run_agent_bench(size: int = 128, cycles: int = 20, episodes: int = 2, seed: 
         "cycle_warp_meets_goal": out["cycle_warp_cpu_ms"] <= 100.0,
         "cycle_oracle_meets_goal": out["cycle_oracle_cpu_ms"] <= 100.0,
         "where2imagine": source,
+        "episode_step_limit": episode_steps,
         "resolution": f"{size}x{size}",
         "threads": 1,
         "core": used,
         "scene_id": house.scene_id,
-        "agent": "where2imagine + warp + global memory (w2i encoder) + offline planner + geometric controller",
+        "agent": f"{out.get('episode_imagination')} imagination + warp + global memory (w2i encoder) + offline planner "
+                 "+ geometric controller",
     })
     return out

@@ -14,7 +14,8 @@ def bench_agent(
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
     size: Annotated[int, typer.Option("--size", help="Image width and height.")] = 128,
     cycles: Annotated[int, typer.Option("--cycles", help="Planning cycles to time (after one warm-up).")] = 20,
-    episodes: Annotated[int, typer.Option("--episodes", help="Whole episodes for agent steps/s.")] = 2,
+    episodes: Annotated[int, typer.Option("--episodes", help="Episodes for agent steps/s.")] = 1,
+    episode_steps: Annotated[int, typer.Option("--episode-steps", help="Step limit of those episodes.")] = 200,
     seed: Annotated[int, typer.Option("--seed", help="House seed.")] = 0,
     w2i: Annotated[Optional[Path], typer.Option("--w2i", help="Where2Imagine checkpoint (default: a fresh ResNet-18, "
                                                 "the same computation).")] = None,
@@ -31,7 +32,7 @@ def bench_agent(
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():
-        for name, v in (("--cycles", cycles), ("--episodes", episodes)):
+        for name, v in (("--cycles", cycles), ("--episodes", episodes), ("--episode-steps", episode_steps)):
             if v < 1:
                 raise UserError(f"{name} {v}: must be at least 1")
         if seed < 0:
@@ -42,7 +43,7 @@ def bench_agent(
             raise UserError(f"--w2i {w2i}: no such checkpoint")
         from imaginenav_eval.agent.agent_bench import run_agent_bench
 
-        res = run_agent_bench(size=size, cycles=cycles, episodes=episodes, seed=seed,
+        res = run_agent_bench(size=size, cycles=cycles, episodes=episodes, episode_steps=episode_steps, seed=seed,
                               w2i=None if w2i is None else str(w2i), core=core, memory=memory, nvs=nvs,
                               progress=sys.stderr.isatty() if progress is None else progress)
         if as_json:
