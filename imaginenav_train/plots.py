@@ -96,3 +96,35 @@ def plot_waypoints(examples: list[dict], path, *, title: str = "") -> Path:
     fig.savefig(path, metadata={"Software": None})
     plt.close(fig)
     return path
+
+
+def plot_scatter(true: np.ndarray, pred: np.ndarray, path, *, mean=None, title: str = "") -> Path:
+    """Predicted vs true per component (dx m, dy m, dtheta deg), with the mean baseline's MAE and the model's.
+
+    dtheta of the pipeline's pairs takes three values (0 and +-30 deg: net turns in T steps), so its panel is
+    a strip per true value: how well the view tells the demonstrator's coming net turn.
+    """
+    plt = _plt()
+    true, pred = np.asarray(true, float), np.asarray(pred, float)
+    mean = np.asarray(mean if mean is not None else true.mean(0), float)
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.9), dpi=110)
+    names, scale = ("Δx (m)", "Δy (m)", "Δθ (deg)"), (1.0, 1.0, 180.0 / math.pi)
+    for j, ax in enumerate(axes):
+        t, p = true[:, j] * scale[j], pred[:, j] * scale[j]
+        mae, base = np.abs(p - t).mean(), np.abs(mean[j] * scale[j] - t).mean()
+        jitter = np.random.default_rng(0).normal(0, 0.01 * (np.ptp(t) or 1), len(t)) if j == 2 else 0
+        ax.scatter(t + jitter, p, s=5, alpha=0.35)
+        lo, hi = float(min(t.min(), p.min())), float(max(t.max(), p.max()))
+        ax.plot([lo, hi], [lo, hi], color="black", lw=0.8)
+        ax.axhline(mean[j] * scale[j], color="grey", ls="--", lw=0.8)
+        ax.set_xlabel(f"true {names[j]}")
+        ax.set_ylabel(f"predicted {names[j]}")
+        ax.set_title(f"{names[j]}: MAE {mae:.3g} vs mean baseline {base:.3g} ({100 * (1 - mae / base):+.0f} %)",
+                     fontsize=8)
+        ax.grid(alpha=0.3)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, metadata={"Software": None})
+    plt.close(fig)
+    return path

@@ -413,13 +413,15 @@ def _load_init(model, path: str) -> str:
 # ------------------------------------------------------------------------------------------ loop
 
 
-def _evaluate(model, ds, device, batch_size: int, mean, std, channels_last: bool, autocast):
-    """Sums over this rank's shard of val, all-reduced: standardised squared error, abs error (raw units)."""
+def _evaluate(model, ds, device, batch_size: int, mean, std, channels_last: bool, autocast, reduce: bool = True):
+    """Sums over this rank's shard of val, all-reduced: standardised squared error, abs error (raw units).
+
+    ``reduce=False``: the whole of ``ds`` on this process, no collectives (predictions for figures)."""
     import torch
 
     from imaginenav_train import runs
 
-    idx = list(runs.shard(len(ds)))
+    idx = list(runs.shard(len(ds))) if reduce else list(range(len(ds)))
     model.eval()
     sse = torch.zeros(3, dtype=torch.float64)
     sae = torch.zeros(3, dtype=torch.float64)
@@ -438,7 +440,7 @@ def _evaluate(model, ds, device, batch_size: int, mean, std, channels_last: bool
             sae += ((out - z).abs() * std_t).sum(0)
             preds[lo:lo + len(batch)] = (out.numpy() * std + mean)
     n = torch.tensor([len(idx)], dtype=torch.float64)
-    tot = runs.all_reduce_sum(torch.cat([sse, sae, n]))
+    tot = runs.all_reduce_sum(torch.cat([sse, sae, n])) if reduce else torch.cat([sse, sae, n])
     model.train()
     return tot[:3].numpy(), tot[3:6].numpy(), int(tot[6].item()), preds
 
@@ -698,6 +700,10 @@ def _finish(rundir, o, config, data, model, val_ds, device, channels_last, autoc
                 "src_size": val_ds.split.src_size, "label": f"val #{i}"} for j, i in enumerate(pick)]
         plots.plot_waypoints(exs, rundir.path / "val_waypoints.png",
                              title=f"validation: true (yellow) vs predicted (cyan), best epoch {best['epoch']}")
+        _, _, _, all_pred = _evaluate(pred.model, val_ds, device, 64, data.target_mean, data.target_std, channels_last,
+                                      autocast, reduce=False)
+        plots.plot_scatter(val_ds.split.targets, all_pred, rundir.path / "val_scatter.png", mean=data.target_mean,
+                           title=f"validation, best checkpoint (epoch {best['epoch']}): predicted vs true")
     card = make_card("where2imagine-run", config, metrics_final=summary["final"], best=best, baseline_val=base,
                      files=sorted(p.name for p in rundir.path.iterdir() if not p.name.startswith(".")),
                      privileged=False)

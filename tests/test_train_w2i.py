@@ -124,7 +124,7 @@ def test_a_few_steps_reduce_the_loss(pairs):
 def test_run_folder(uninterrupted, pairs):
     run = uninterrupted
     for name in ("config.json", "metrics.csv", "card.json", "best.safetensors", "best.json", "last.safetensors",
-                 "last.json", "loss_curves.png", "val_waypoints.png", "state/state.pt"):
+                 "last.json", "loss_curves.png", "val_waypoints.png", "val_scatter.png", "state/state.pt"):
         assert (run / name).is_file(), name
     cfg = json.loads((run / "config.json").read_text())
     assert cfg["status"] == "complete" and cfg["kind"] == "where2imagine" and cfg["input_size"] == 32
@@ -163,7 +163,7 @@ def test_lerobot_pairs_read_like_parquet(trajectories, pairs, tmp_path):
     assert torch.equal(ds_a[0][0], ds_b[0][0])
     r = h.run_cli("train", "where2imagine", "--data", lr, "--out", tmp_path / "run", *TINY, "--examples", "0")
     assert r.exit_code == 0, r.output
-    assert len(_metrics(tmp_path / "run")) == 1
+    assert len(_metrics(tmp_path / "run")) == 2
 
 
 def test_resume_after_kill9_equals_uninterrupted(uninterrupted, pairs, tmp_path):
