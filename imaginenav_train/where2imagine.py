@@ -481,6 +481,7 @@ def run_config(o: TrainOptions, data: PairData, device) -> dict:
         "target_std": [float(v) for v in data.target_std],
         "target_stats_source": data.stats_source,
         "data": str(o.data),
+        "data_abs": str(Path(o.data).resolve()),
         "data_format": data.format,
         "data_card_sha256": data.card_digest,
         "pairs": {"train": len(data.train), "val": len(data.val)},
@@ -510,6 +511,8 @@ def train(o: TrainOptions, *, resume: bool = False, overwrite: bool = False) -> 
             raise UserError(f"{rundir.path / 'config.json'}: a {stored.get('kind')} run, not a where2imagine one")
         for k in RUN_DEFINING:
             setattr(o, k, so.get(k, getattr(o, k)))
+        if not Path(o.data).exists() and stored.get("data_abs"):
+            o.data = stored["data_abs"]  # the run was started from another working directory
         o.out = str(rundir.path)
     check_options(o)
     check_output_not_input(o.out, [o.data], option="--out")
