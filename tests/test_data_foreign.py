@@ -104,12 +104,14 @@ def test_task_text_is_kept_in_lerobot_output(robot_log, tmp_path):
     root, _ = robot_log
     out = tmp_path / "pairs"
     r = h.run_cli("build-dataset", root, "--out", out, "--format", "lerobot", "--scene-key", "scene",
-                  "--horizon", "2", "--resample", "steps", "--examples", "0")
+                  "--horizon", "2", "--resample", "steps", "--examples", "0", "--with-target-image")
     assert r.exit_code == 0, r.output
     tasks = set()
     for split in ("train", "val"):
         t = pq.read_table(out / split / "meta" / "tasks.parquet").to_pandas()
         tasks |= set(t.index.tolist())
+        feats = json.loads((out / split / "meta" / "info.json").read_text())["features"]
+        assert feats["observation.images.target_rgb"]["shape"] == feats["observation.images.rgb"]["shape"]
     assert tasks == {"explore lab_a", "explore lab_b"}
 
 

@@ -281,3 +281,15 @@ def test_missing_frames_option_names_the_input_file(tmp_path):
     r = h.run_cli("build-dataset", demos, "--out", out)
     h.assert_clean_failure(r, out, str(demos / "content" / "abcScene.json.gz"), "needs the rendered frames",
                            "--habitat-frames")
+
+
+def test_inspect_habitat_web_writes_nothing(tmp_path):
+    demos, frames = make_fixture(tmp_path)
+    before = sorted(p.name for p in tmp_path.iterdir())
+    r = h.run_cli("inspect", demos, "--habitat-frames", frames, "--horizon", "2", "--val-fraction", "0.5",
+                  "--min-mean-depth", "0")
+    assert r.exit_code == 0, r.output
+    for needle in ("(habitat_web): 2 episodes, 9 frames, 2 scenes", "Habitat agent_state",
+                   "pairs: 5 of 9 frames; dropped 4 by horizon", "nothing written"):
+        assert needle in r.stdout, (needle, r.stdout)
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
