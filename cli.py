@@ -90,10 +90,19 @@ def main() -> None:
         from typer._click.exceptions import UsageError
     except ImportError:
         from click.exceptions import UsageError
+    try:
+        from typer._click.exceptions import NoArgsIsHelpError
+    except ImportError:
+        try:
+            from click.exceptions import NoArgsIsHelpError
+        except ImportError:  # older click prints the help and exits by itself
+            NoArgsIsHelpError = ()
     from typer import Abort
 
     try:
         rv = app(standalone_mode=False)
+    except NoArgsIsHelpError:  # a group called bare: its help is already printed, nothing more to say
+        raise SystemExit(2) from None
     except UsageError as exc:
         where = exc.ctx.command_path if exc.ctx is not None else "imaginenav"
         msg = " ".join(exc.format_message().split())
