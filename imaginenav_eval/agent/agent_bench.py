@@ -107,7 +107,7 @@ def bench_episodes(predictor, env, episodes, n: int, nvs: str = "warp", progress
 
     # a fresh (untrained) Where2Imagine puts every waypoint next to the agent, which would only
     # turn on the spot: without a checkpoint the episodes use the uniform 2 m imagination instead
-    trained = "checkpoint" in str(getattr(predictor, "_bench_source", ""))
+    trained = bool(getattr(predictor, "_bench_trained", False))
     spec = AgentSpec(imagination="where2imagine" if trained else "uniform", nvs=nvs, memory="global", memory_encoder="w2i", planner="offline",
                      controller="geometric")
     agent = build_agent(spec, predictor=predictor)
@@ -153,7 +153,7 @@ def run_agent_bench(size: int = 128, cycles: int = 20, episodes: int = 1, episod
     bar = tqdm(stages, desc="bench agent", disable=not progress)
     with one_core(core) as used:
         predictor, source = _predictor(w2i, size)
-        predictor._bench_source = source
+        predictor._bench_trained = bool(w2i)
         house = generate_house(seed)
         eps = generate_episodes(house, max(cycles, episodes, 1), seed=seed + 1, task="objectnav")
         env = NavEnv(width=size, height=size, max_steps=episode_steps)
