@@ -252,9 +252,9 @@ def collect_demos(
                             max_steps=max_steps)
         summary = run(out, cfg, house_seeds=house_seeds, given=given, fmt=fmt, workers=workers, overwrite=overwrite,
                       video=video, progress=_progress(progress), source=source)
-        typer.echo(f"{summary['episodes']} episodes, {summary['frames']} frames from {summary['houses']} houses, "
-                   f"success {summary['success_rate']:.1%}, SPL {summary['spl_mean']:.3f}, "
-                   f"{summary['frames_per_s']:.0f} frames/s -> {out}")
+        from imaginenav_eval.collect import summary_line
+
+        typer.echo(summary_line(summary, out))
 
 
 def bench_sim(
