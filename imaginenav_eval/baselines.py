@@ -124,7 +124,10 @@ class FBEAgent:
             if self.approach_failures < 3 and (self.mode != "approach" or float(
                     np.hypot(*(np.asarray(det.position)[:2] - self.target))) > 0.3):
                 self.mode, self.target = "approach", np.asarray(det.position, np.float64)[:2].copy()
-                self.controller.set_goal(self.target, budget=self.approach_budget)
+                v = self.target - pose[:2]  # a stand-off point short of the detection, as the agent does
+                d = float(np.hypot(*v))
+                goal = self.target - v / d * min(0.6, d) if d > 1e-6 else self.target
+                self.controller.set_goal(goal, budget=self.approach_budget)
         if self.mode == "approach":
             a = self.controller.act(obs, pose)
             if a is not None:

@@ -47,7 +47,8 @@ class ImagineNavAgent:
 
     def __init__(self, spec: AgentSpec, imagination, nvs, memory, planner, controller, *,
                  detector_factory=None, embed=None, stop_distance: float = 0.9, approach_budget: int = 80,
-                 max_approach_failures: int = 3, min_option_distance: float = 0.5, timing: bool = False):
+                 max_approach_failures: int = 3, min_option_distance: float = 0.5, approach_standoff: float = 0.6,
+                 timing: bool = False):
         self.spec = spec
         self.imagination = imagination
         self.nvs = nvs
@@ -61,6 +62,7 @@ class ImagineNavAgent:
         self.stop_distance = float(stop_distance)
         self.approach_budget = int(approach_budget)
         self.min_option_distance = float(min_option_distance)
+        self.approach_standoff = float(approach_standoff)
         self.max_approach_failures = int(max_approach_failures)
         self.timing = bool(timing)
         self.times: dict[str, list[float]] = {}
@@ -220,9 +222,15 @@ class ImagineNavAgent:
         return STOP
 
     def _approach(self, target: np.ndarray, pose) -> None:
+        """Drive towards a detection: to a stand-off point ``approach_standoff`` short of it on the
+        line from the agent (the detection is on the object's surface, inside an obstacle: a
+        controller sent there keeps pushing into it)."""
         self._end_cycle()
         self.mode, self.target = "approach", target.copy()
-        self.controller.set_goal(target, budget=self.approach_budget)
+        v = target - np.asarray(pose, np.float64)[:2]
+        d = float(np.hypot(*v))
+        goal = target - v / d * min(self.approach_standoff, d) if d > 1e-6 else target
+        self.controller.set_goal(goal, budget=self.approach_budget)
 
     def _plan(self, obs: dict, pose: np.ndarray) -> bool:
         intr = self.sensors.intrinsics
