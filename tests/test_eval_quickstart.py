@@ -1,7 +1,6 @@
-"""``imaginenav quickstart --tiny`` end to end (every stage, the report, reuse on a rerun).
+"""``imaginenav quickstart --tiny`` end to end (every stage, the report, reuse on a rerun), as CI runs it.
 
-It takes a few minutes on 2 cores, more than the suite's budget, so it runs only with
-``IMAGINENAV_SLOW_TESTS=1`` (set it in CI: ``IMAGINENAV_SLOW_TESTS=1 pytest tests/test_eval_quickstart.py``)."""
+About 80 s on 2 idle cores; ``IMAGINENAV_SKIP_QUICKSTART=1`` skips it during quick local iterations."""
 
 import json
 import os
@@ -11,8 +10,8 @@ from typer.testing import CliRunner
 
 from cli import app
 
-pytestmark = pytest.mark.skipif(os.environ.get("IMAGINENAV_SLOW_TESTS") != "1",
-                                reason="the tiny quickstart takes minutes; set IMAGINENAV_SLOW_TESTS=1")
+pytestmark = pytest.mark.skipif(os.environ.get("IMAGINENAV_SKIP_QUICKSTART") == "1",
+                                reason="IMAGINENAV_SKIP_QUICKSTART=1")
 
 
 def test_tiny_quickstart_runs_every_stage_and_reuses_them(tmp_path):
@@ -23,7 +22,7 @@ def test_tiny_quickstart_runs_every_stage_and_reuses_them(tmp_path):
     card = json.loads((out / "card.json").read_text())
     stages = {s["stage"]: s for s in card["stages"]}
     for name in ("demos", "where2imagine-pairs", "train-where2imagine", "pointnav-demos", "train-pointnav",
-                 "imaginenav-oracle-nvs", "imaginenav-warp-nvs", "no-imagination"):
+                 "imaginenav-oracle-nvs", "imaginenav-warp-nvs", "no-imagination", "random", "fbe"):
         assert stages[name]["status"] == "ran", name
     for row in ("imaginenav-oracle-nvs", "imaginenav-warp-nvs", "no-imagination"):
         s = json.loads((out / "eval" / row / "summary.json").read_text())
