@@ -2,7 +2,7 @@
 
 demos (human-like, grid-train) → build-dataset → train Where2Imagine; PointNav demos (shortest-path
 with action noise) → train PointNav; then evaluate on a grid-val subset: the full framework (offline
-planner, learned controller) with ``oracle`` and with ``warp`` NVS, the no-imagination variant, and the
+planner, geometric controller) with ``oracle`` and with ``warp`` NVS, the no-imagination variant, and the
 ``random`` / ``fbe`` baselines where this installation has them → ``report.md`` with the table (95 %
 CIs), a chart and episode maps.
 
@@ -35,8 +35,8 @@ class Sizes:
     max_steps: int
 
 
-FULL = Sizes(demos=200, demo_size=128, pair_size=128, w2i_epochs=4, w2i_input=96, pointnav_demos=400,
-             pointnav_epochs=4, eval_episodes=24, eval_size=128, max_steps=500)
+FULL = Sizes(demos=200, demo_size=128, pair_size=128, w2i_epochs=6, w2i_input=64, pointnav_demos=800,
+             pointnav_epochs=6, eval_episodes=12, eval_size=128, max_steps=500)
 TINY = Sizes(demos=20, demo_size=64, pair_size=64, w2i_epochs=1, w2i_input=32, pointnav_demos=16,
              pointnav_epochs=1, eval_episodes=2, eval_size=64, max_steps=40)
 
@@ -71,7 +71,11 @@ def plan(out: Path, s: Sizes, workers: int) -> tuple[list, list]:
     ]
     common = ["--split", "grid-val", "--limit", str(s.eval_episodes), "--size", str(s.eval_size), "--max-steps",
               str(s.max_steps), *j, "--maps", "3", "--no-progress"]
-    ckpt = ["--w2i", str(out / "where2imagine"), "--pointnav", str(out / "pointnav"), "--controller", "learned"]
+    # The eval rows drive with the geometric controller (depth occupancy grid + local planner, no privileged
+    # information): a PointNav policy trained in the quickstart's two minutes reaches too few waypoints to
+    # compare planners with (its own SR/SPL is in the train-pointnav stage's card; `--controller learned`
+    # runs it in the agent). Every row uses the same controller, so the rows differ only where the paper's do.
+    ckpt = ["--w2i", str(out / "where2imagine"), "--controller", "geometric"]
     rows = [
         ("imaginenav-oracle-nvs", ["--agent", "imaginenav", "--nvs", "oracle", *ckpt]),
         ("imaginenav-warp-nvs", ["--agent", "imaginenav", "--nvs", "warp", *ckpt]),
@@ -79,8 +83,7 @@ def plan(out: Path, s: Sizes, workers: int) -> tuple[list, list]:
                             *ckpt]),
     ]
     if baselines_available():
-        rows += [("random", ["--agent", "random"]), ("fbe", ["--agent", "fbe", "--pointnav", str(out / "pointnav"),
-                                                              "--controller", "learned"])]
+        rows += [("random", ["--agent", "random"]), ("fbe", ["--agent", "fbe", "--controller", "geometric"])]
     evals = [(name, out / "eval" / name, ["eval", *common, *args, "--out", str(out / "eval" / name)])
              for name, args in rows]
     return train, evals
@@ -175,8 +178,9 @@ def write_report(out: Path, log, evals, sizes: Sizes, tiny: bool, total: float) 
     lines = [f"# imaginenav quickstart{' (--tiny)' if tiny else ''}", "",
              f"{sizes.eval_episodes} grid-val episodes (spread over houses and both tasks), {sizes.eval_size}x"
              f"{sizes.eval_size} views, at most {sizes.max_steps} steps; offline planner (privileged semantics); "
-             f"learned PointNav controller trained here on {sizes.pointnav_demos} shortest-path demos; Where2Imagine "
-             f"trained here on the pairs of {sizes.demos} human-like demos ({sizes.w2i_epochs} epochs)."
+             f"geometric controller in every row (the PointNav policy trained here on {sizes.pointnav_demos} "
+             f"shortest-path demos is evaluated on its own in `pointnav/card.json`); Where2Imagine trained here on "
+             f"the pairs of {sizes.demos} human-like demos ({sizes.w2i_epochs} epochs at {sizes.w2i_input} px)."
              + (" Tiny models and episodes: the numbers only show that the pipeline runs." if tiny else ""), ""]
     if not baselines_available():
         lines += ["The `random` and `fbe` baselines are not in this installation (imaginenav_eval.baselines), "
