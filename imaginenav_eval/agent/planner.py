@@ -176,28 +176,38 @@ class OfflinePlanner(Planner):
     * ``open`` = mean of the imagined depth normalised to the sensor range over the central third of
       the columns (known pixels only; holes and missing depth give 0.5, no preference);
     * ``novelty`` = 1 − max cosine similarity between the view's embedding and the memory keyframes'
-      (only with an ``embed`` callable and keyframes; else 0 for every option).
+      (only with an ``embed`` callable and keyframes; else 0 for every option);
+    * ``unexplored`` = min(1, d / ``unexplored_radius``), d = the distance from the option's waypoint to
+      the nearest memory keyframe's pose (odometry: what the agent itself recorded, not privileged); 0 for
+      every option without keyframes. A mapless agent that compares views one by one otherwise keeps
+      choosing waypoints it has already stood at (the quickstart's maps: it circled in the start room);
+      the memory is what tells it where it has been, as in the paper's memory ablation.
 
     Ties (within 1e-9) are broken by a draw seeded with (seed, step). The reason string names the
     term with the largest lead over the runner-up ("decided by ...").
     """
 
     name = "offline"
-    TERMS = ("target", "cooccurrence", "open_space", "novelty")
+    TERMS = ("target", "cooccurrence", "open_space", "novelty", "unexplored")
 
     def __init__(self, seed: int = 0, w_target: float = 10.0, w_cooc: float = 0.5, w_open: float = 1.0,
                  w_novel: float = 0.75, min_target_share: float = 0.001, min_share: float = 0.002,
-                 cooc_min_depth: float = 2.5, cooccurrence=None, depth_range: tuple[float, float] = (0.5, 5.0)):
+                 cooc_min_depth: float = 2.5, cooccurrence=None, depth_range: tuple[float, float] = (0.5, 5.0),
+                 w_unexplored: float = 1.5, unexplored_radius: float = 2.0):
         super().__init__(seed)
         from imaginenav_eval.agent import cooccurrence as co
 
         for k, v in (("w_target", w_target), ("w_cooc", w_cooc), ("w_open", w_open), ("w_novel", w_novel),
                      ("min_target_share", min_target_share), ("min_share", min_share),
-                     ("cooc_min_depth", cooc_min_depth)):
+                     ("cooc_min_depth", cooc_min_depth), ("w_unexplored", w_unexplored),
+                     ("unexplored_radius", unexplored_radius)):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"{k}: expected a number >= 0, got {v!r}")
         self.w = {"target": float(w_target), "cooccurrence": float(w_cooc), "open_space": float(w_open),
-                  "novelty": float(w_novel)}
+                  "novelty": float(w_novel), "unexplored": float(w_unexplored)}
+        if unexplored_radius <= 0:
+            raise ValueError(f"unexplored_radius: expected a number > 0, got {unexplored_radius!r}")
+        self.unexplored_radius = float(unexplored_radius)
         self.min_target_share = float(min_target_share)
         self.min_share = float(min_share)
         self.cooc_min_depth = float(cooc_min_depth)
@@ -289,20 +299,32 @@ class OfflinePlanner(Planner):
         sim = _unit(e) @ _unit(K).T
         return np.clip(1.0 - sim.max(axis=1), 0.0, 1.0)
 
+    def _unexplored(self, options, keyframes) -> np.ndarray | None:
+        poses = [np.asarray(k.pose, np.float64).reshape(-1)[:2] for k in keyframes if k.pose is not None]
+        if not poses:
+            return None
+        P = np.stack(poses)
+        W = np.stack([np.asarray(o.pose, np.float64).reshape(-1)[:2] for o in options])
+        d = np.sqrt(((W[:, None, :] - P[None, :, :]) ** 2).sum(-1)).min(axis=1)
+        return np.clip(d / self.unexplored_radius, 0.0, 1.0)
+
     def score(self, options, keyframes, goal: Goal, *, embed=None) -> dict:
         """Every option's terms and total (what :meth:`choose` decides on); for reports and tests."""
         n = len(options)
-        T = np.zeros((n, 4))
+        T = np.zeros((n, 5))
+        unexp = self._unexplored(options, keyframes) if keyframes else None
         info = []
         nov = self._novelty(options, keyframes, embed)
         for i, o in enumerate(options):
             target, t_share, cooc, seen = self._semantic_terms(o.semantic, o.depth, goal)
             op = self._open(o.depth)
-            T[i] = (target, cooc, 0.5 if op is None else op, 0.0 if nov is None else nov[i])
+            T[i] = (target, cooc, 0.5 if op is None else op, 0.0 if nov is None else nov[i],
+                    0.0 if unexp is None else unexp[i])
             info.append({"target_share": t_share, "seen": seen, "open_known": op is not None})
         W = np.array([self.w[t] for t in self.TERMS])
         C = T * W
         return {"terms": T, "contrib": C, "total": C.sum(axis=1), "info": info, "novelty_used": nov is not None,
+                "unexplored_used": unexp is not None,
                 "semantic_used": any(o.semantic is not None for o in options)}
 
     def _choose(self, options, keyframes, goal, *, step, embed) -> Decision:
@@ -330,6 +352,8 @@ class OfflinePlanner(Planner):
         parts.append(f"open space {sc['terms'][k, 2]:.2f}" + ("" if info[k]["open_known"] else " (no depth)"))
         if sc["novelty_used"]:
             parts.append(f"novelty {sc['terms'][k, 3]:.2f}")
+        if sc.get("unexplored_used"):
+            parts.append(f"unexplored {sc['terms'][k, 4]:.2f}")
         others = [i for i in range(len(options)) if i != k]
         if len(best) > 1:
             decided = "a seeded tie-break between " + ", ".join(label(int(i)) for i in best)
