@@ -205,3 +205,20 @@ def test_out_of_range_pose_rejected(house):
         env.reset(_episode(house, (-50.0, 0.0, 0.0)))
     with pytest.raises(ValueError, match="finite"):
         env.reset(_episode(house, (float("nan"), 0.0, 0.0)))
+
+
+def test_is_navigable_off_the_grid_is_false_for_scalars_and_arrays():
+    from imaginenav_eval.sim.house import generate_house
+
+    grid = generate_house(0).navgrid
+    x0, y0 = grid.origin[0], grid.origin[1]
+    h, w = grid.shape
+    far_x, far_y = x0 + (w + 5) * grid.resolution, y0 + (h + 5) * grid.resolution
+    # scalars beyond either edge (a negative cell used to wrap round to the far side of the grid)
+    for x, y in ((far_x, y0 + 1.0), (x0 + 1.0, far_y), (x0 - 0.5, y0 + 1.0), (x0 + 1.0, y0 - 0.5)):
+        assert grid.is_navigable(x, y) is False
+    rr, cc = np.nonzero(grid.navigable)
+    xs, ys = grid.cell_center(rr[0], cc[0])
+    assert grid.is_navigable(float(xs), float(ys)) is True
+    arr = grid.is_navigable(np.array([float(xs), x0 - 0.5, far_x]), np.array([float(ys), y0 + 1.0, y0 + 1.0]))
+    assert arr.tolist() == [True, False, False]

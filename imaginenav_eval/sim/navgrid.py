@@ -101,9 +101,11 @@ class NavGrid:
         """Whether world point(s) lie on navigable cells (False outside the grid)."""
         r, c = self.to_cell(x, y)
         ok = self.in_bounds(r, c)
+        if np.ndim(r) == 0:  # a scalar point: index only when it is on the grid (negative cells would wrap)
+            return bool(ok) and bool(self.navigable[int(r), int(c)])
         out = np.zeros(np.shape(r), bool)
-        out[ok] = self.navigable[r[ok], c[ok]] if np.ndim(r) else self.navigable[r, c]
-        return bool(out) if np.ndim(out) == 0 else out
+        out[ok] = self.navigable[r[ok], c[ok]]
+        return out
 
     def segment_free(self, x0, y0, x1, y1) -> bool:
         """Whether the straight move from (x0, y0) to (x1, y1) stays on navigable cells."""
