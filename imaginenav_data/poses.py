@@ -125,24 +125,12 @@ def habitat_rotation_problem(quat_xyzw, max_tilt_deg: float = MAX_TILT_DEG):
     ``(index, problem)`` for the first that is not: non-finite, not a unit quaternion (e.g.
     ``[0, 0, 0, 0]``), or tilted more than ``max_tilt_deg`` about a non-vertical axis."""
     q = np.asarray(quat_xyzw, dtype=np.float64).reshape(-1, 4)
-    for i, row in enumerate(q):
-        if not np.isfinite(row).all():
-            return i, "rotation is NaN or infinite"
-        norm = float(np.linalg.norm(row))
-        if norm < 1e-6:
-            return i, f"rotation {row.tolist()} is not a rotation (all-zero quaternion)"
-        if abs(norm - 1.0) > QUAT_NORM_TOLERANCE:
-            return i, f"rotation {row.tolist()} is not a unit quaternion (norm {norm:.4g})"
-    tilt = np.asarray(habitat_rotation_tilt_deg(q)).reshape(-1)
-    bad = np.nonzero(tilt > max_tilt_deg)[0]
-    if bad.size:
-        i = int(bad[0])
-        return i, (f"rotation {q[i].tolist()} tilts the agent {tilt[i]:.1f} degrees off the vertical "
-                   f"(more than {max_tilt_deg:g}: not a floor-plane agent; camera pitch belongs to the sensor)")
-    return None
+    return _quaternion_problem(q, habitat_rotation_tilt_deg, max_tilt_deg, None)
 
 
-def _quaternion_problem(q, tilt_deg, max_tilt_deg: float, frame: str):
+def _quaternion_problem(q, tilt_deg, max_tilt_deg: float, frame: str | None):
+    """The first unusable rotation of ``q`` (N, 4) as ``(index, problem)``, else None; ``tilt_deg``
+    gives each rotation's tilt off the vertical of its frame (named in the message when given)."""
     for i, row in enumerate(q):
         if not np.isfinite(row).all():
             return i, "rotation is NaN or infinite"
@@ -155,7 +143,8 @@ def _quaternion_problem(q, tilt_deg, max_tilt_deg: float, frame: str):
     bad = np.nonzero(tilt > max_tilt_deg)[0]
     if bad.size:
         i = int(bad[0])
-        return i, (f"rotation {q[i].tolist()} tilts the agent {tilt[i]:.1f} degrees off the vertical of the {frame} "
+        return i, (f"rotation {q[i].tolist()} tilts the agent {tilt[i]:.1f} degrees off the vertical"
+                   f"{'' if frame is None else ' of the ' + frame} "
                    f"(more than {max_tilt_deg:g}: not a floor-plane agent; camera pitch belongs to the sensor)")
     return None
 
