@@ -312,7 +312,7 @@ class OfflinePlanner(Planner):
         """Every option's terms and total (what :meth:`choose` decides on); for reports and tests."""
         n = len(options)
         T = np.zeros((n, 5))
-        unexp = self._unexplored(options, keyframes) if keyframes else None
+        unexp = self._unexplored(options, keyframes)
         info = []
         nov = self._novelty(options, keyframes, embed)
         for i, o in enumerate(options):
