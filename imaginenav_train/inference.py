@@ -5,6 +5,13 @@ unpickling); ``predict(rgb)`` maps a batch of uint8 RGB views of any size to de-
 targets in metres and radians (dx lateral + right, dy forward, dtheta + left, in the view's
 frame); ``embed(rgb)`` returns the 512-d pooled backbone features. Each call is one forward pass
 over the whole batch (a 6-view panorama is one batch).
+
+``enable_cache()`` memoises the backbone features per input image (keyed by a hash of the resized
+pixels): the agent's imagination, memory and planner all run the same backbone, often on the same
+image (the current frame is panorama view 0; two turns permute the panorama; a looping agent sees
+the same views again), so each distinct image is encoded once. ``predict`` is ``fc`` on those
+features, the same computation as the model's forward. The agent clears the cache every episode, so
+results never depend on which episodes a worker ran before.
 """
 
 from __future__ import annotations
@@ -65,6 +72,10 @@ class Where2ImaginePredictor:
         self.image_std = tuple(config.get("image_std", IMAGE_STD))
         self.target_mean = np.asarray(config.get("target_mean", (0.0, 0.0, 0.0)), dtype=np.float64)
         self.target_std = np.asarray(config.get("target_std", (1.0, 1.0, 1.0)), dtype=np.float64)
+        self._cache: dict | None = None
+        self._cache_max = 0
+        self.cache_hits = 0
+        self.cache_misses = 0
 
     @classmethod
     def from_checkpoint(cls, path, device="cpu") -> "Where2ImaginePredictor":
@@ -73,23 +84,52 @@ class Where2ImaginePredictor:
         model, config = load_checkpoint(path, kind="where2imagine", device=device)
         return cls(model, config, device=device)
 
-    def _input(self, rgb):
-        rgb = resize_batch(check_rgb_batch(rgb), self.input_size)
-        return to_tensor(rgb, self.image_mean, self.image_std).to(self.device)
+    # -- the per-image feature cache
+    def enable_cache(self, max_items: int = 2048) -> None:
+        """Memoise backbone features per image (see the module doc); ``max_items`` bounds it."""
+        self._cache = {}
+        self._cache_max = int(max_items)
+
+    def clear_cache(self) -> None:
+        if self._cache is not None:
+            self._cache.clear()
+
+    def _features(self, rgb):
+        """(N, 512) float32 torch features of a uint8 batch; cached images are not encoded again."""
+        import torch
+
+        from imaginenav_train.models import backbone_features
+
+        small = resize_batch(check_rgb_batch(rgb), self.input_size)
+        if self._cache is None:
+            x = to_tensor(small, self.image_mean, self.image_std).to(self.device)
+            return backbone_features(self.model, x).float()
+        import hashlib
+
+        keys = [hashlib.blake2b(im.tobytes(), digest_size=16).digest() for im in small]
+        missing = [i for i, k in enumerate(keys) if k not in self._cache]
+        self.cache_hits += len(keys) - len(missing)
+        self.cache_misses += len(missing)
+        if missing:
+            x = to_tensor(small[missing], self.image_mean, self.image_std).to(self.device)
+            feats = backbone_features(self.model, x).float().cpu()
+            if len(self._cache) + len(missing) > self._cache_max:
+                self._cache.clear()
+            for i, f in zip(missing, feats):
+                self._cache[keys[i]] = f
+        return torch.stack([self._cache[k] for k in keys]).to(self.device)
 
     def predict(self, rgb) -> np.ndarray:
         """(N, H, W, 3) uint8 -> (N, 3) float64 (dx m, dy m, dtheta rad), one forward pass."""
         import torch
 
         with torch.inference_mode():
-            out = self.model(self._input(rgb)).float().cpu().numpy().astype(np.float64)
+            out = self.model.fc(self._features(rgb)).float().cpu().numpy().astype(np.float64)
         return out * self.target_std + self.target_mean
 
     def embed(self, rgb) -> np.ndarray:
         """(N, H, W, 3) uint8 -> (N, 512) float32 pooled backbone features, one forward pass."""
         import torch
 
-        from imaginenav_train.models import backbone_features
-
         with torch.inference_mode():
-            return backbone_features(self.model, self._input(rgb)).float().cpu().numpy()
+            return self._features(rgb).cpu().numpy()

@@ -181,3 +181,38 @@ def test_missing_checkpoint_is_a_user_error():
         build_agent(AgentSpec(imagination="where2imagine", memory_encoder="stats"))
     with pytest.raises(UserError, match="--pointnav"):
         build_agent(AgentSpec(imagination="uniform", memory_encoder="stats", controller="learned"))
+
+
+def test_feature_cache_and_batched_memory_match_the_plain_path(world, models):
+    """The agent's per-image feature cache and its batched memory embedding change the cost only: the
+    same episode with the cache off and one embedding per step (the memory fed eagerly) gives the
+    same actions and keyframes; the cache is hit (the current frame is panorama view 0) and it is
+    cleared every episode."""
+    from imaginenav_train.inference import Where2ImaginePredictor
+
+    house, eps, env = world
+    pred, _ = models
+    spec = AgentSpec(imagination="where2imagine", nvs="warp", memory="global", planner="offline",
+                     controller="geometric", memory_encoder="w2i")
+    fast = build_agent(spec, predictor=pred)
+    assert fast._defer_memory and fast.feature_caches == [pred]
+    ep = eps["objectnav"][0]
+    a_fast, info_fast, _ = run(env, fast, ep)
+    assert pred.cache_hits > 0 and pred.cache_misses > 0
+
+    plain_pred = Where2ImaginePredictor(pred.model, pred.config)  # the same weights, no cache
+    plain = build_agent(spec, predictor=plain_pred)
+    plain.feature_caches = []
+    plain._defer_memory = False  # one forward pass per step, as before
+    plain_pred._cache = None
+    a_plain, info_plain, _ = run(env, plain, ep)
+    assert a_fast == a_plain
+    assert info_fast["trace"]["keyframes"] == info_plain["trace"]["keyframes"]
+    assert info_fast["keyframes"] == info_plain["keyframes"]
+
+    x = np.random.default_rng(0).integers(0, 255, (6, SIZE, SIZE, 3), dtype=np.uint8)
+    np.testing.assert_allclose(pred.predict(x), plain_pred.predict(x), rtol=1e-4, atol=1e-5)
+    n = len(pred._cache)
+    fast.reset(Goal(task="objectnav", category=ep.object_category,
+                    category_index=CATEGORY_INDEX[ep.object_category]), SimSensors(env), SimPrivileged(env))
+    assert n > 0 and len(pred._cache) == 0

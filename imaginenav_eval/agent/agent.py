@@ -10,7 +10,9 @@
 Every step (:meth:`ImagineNavAgent.act`):
 
 1. the memory takes in the observation (:mod:`memory`), the detector looks for the goal
-   (:mod:`detector`);
+   (:mod:`detector`); frames that need an embedding wait until the memory is next read (a planning
+   cycle, or 32 frames) and are then embedded in one batch — the same frames, steps and order, at a
+   fraction of the cost of one forward pass per step;
 2. once the goal is seen the agent drives to its position (from the depth at the detection) and
    STOPs when the detection is nearer than ``stop_distance`` (0.9 m: the env's success is STOP
    within 0.1 m of a view point, i.e. within ~1 m of the object);
@@ -48,7 +50,7 @@ class ImagineNavAgent:
     def __init__(self, spec: AgentSpec, imagination, nvs, memory, planner, controller, *,
                  detector_factory=None, embed=None, stop_distance: float = 0.9, approach_budget: int = 80,
                  max_approach_failures: int = 3, min_option_distance: float = 0.5, approach_standoff: float = 0.6,
-                 timing: bool = False):
+                 timing: bool = False, feature_caches=()):
         self.spec = spec
         self.imagination = imagination
         self.nvs = nvs
@@ -66,6 +68,10 @@ class ImagineNavAgent:
         self.max_approach_failures = int(max_approach_failures)
         self.timing = bool(timing)
         self.times: dict[str, list[float]] = {}
+        # models whose per-image feature caches are cleared every episode (Where2ImaginePredictor)
+        self.feature_caches = list(feature_caches)
+        enc = getattr(memory, "encoder", None)
+        self._defer_memory = bool(getattr(memory, "_needs_embedding", False)) and enc is not None
         self.goal = None
         self.sensors = None
         self.privileged_access = None
@@ -110,6 +116,7 @@ class ImagineNavAgent:
         self.ignore_far_detections = False
         self.stop_reason = None
         self._cycle = None
+        self._pending_memory: list[tuple] = []
 
     # ------------------------------------------------------------------ the Agent protocol
     def seed(self, s: int) -> None:
@@ -126,6 +133,8 @@ class ImagineNavAgent:
                 self._detectors[goal.task] = self._detector_factory(goal.task)
             self.detector = self._detectors[goal.task]
         self.memory.reset()
+        for c in self.feature_caches:
+            c.clear_cache()
         self.controller.reset(intrinsics=sensors.intrinsics, privileged=privileged)
         self._reset_state()
 
@@ -136,7 +145,12 @@ class ImagineNavAgent:
         intr = self.sensors.intrinsics
 
         t0 = time.perf_counter()
-        self.memory.add(obs["rgb"], pose, self.step)
+        if self._defer_memory:
+            self._pending_memory.append((np.array(obs["rgb"], copy=True), pose, self.step))
+            if len(self._pending_memory) >= self.MEMORY_BATCH:
+                self._flush_memory()
+        else:
+            self.memory.add(obs["rgb"], pose, self.step)
         self._tick("memory", t0)
 
         det = None
@@ -183,9 +197,25 @@ class ImagineNavAgent:
         self._end_cycle()
         return TURN_LEFT  # two sub-goals in a row ended where they began: look elsewhere
 
+    MEMORY_BATCH = 32
+
+    def _flush_memory(self) -> None:
+        """Embed the frames waiting for the memory in one batch and hand them over, in order."""
+        if not self._pending_memory:
+            return
+        pending, self._pending_memory = self._pending_memory, []
+        embs = self.memory.encoder.embed(np.stack([p[0] for p in pending]))
+        for (rgb, pose, step), e in zip(pending, embs):
+            self.memory.add(rgb, pose, step, embedding=e)
+
+    def keyframes(self) -> list:
+        """The memory's keyframes now (frames still waiting are taken in first)."""
+        self._flush_memory()
+        return self.memory.keyframes()
+
     def episode_info(self) -> dict:
         self._end_cycle()
-        kfs = self.memory.keyframes()
+        kfs = self.keyframes()
         ps = self.planner.stats() if hasattr(self.planner, "stats") else {}
         cs = self.controller.stats()
         ms = self.memory.stats() if hasattr(self.memory, "stats") else {}
@@ -256,7 +286,7 @@ class ImagineNavAgent:
         self._tick("nvs", t0)
         self._cycle["hole_fraction"] = [round(float(o.hole_fraction), 3) if o in offered else None for o in options]
         t0 = time.perf_counter()
-        d = self.planner.choose(offered, self.memory.keyframes(), self.goal, step=self.step, embed=self.embed)
+        d = self.planner.choose(offered, self.keyframes(), self.goal, step=self.step, embed=self.embed)
         self._tick("planner", t0)
         # Decision.choice is an option's view index (Option.index), not a list position
         chosen = next((o for o in offered if int(o.index) == int(d.choice)), offered[0])
@@ -323,5 +353,10 @@ def build_agent(spec: AgentSpec, *, predictor=None, pointnav=None, encoder=None,
         return make_detector(task, spec.detector)
 
     embed = None if encoder is None else encoder.embed
+    caches = []
+    for m in (predictor, getattr(encoder, "predictor", None)):
+        if m is not None and callable(getattr(m, "enable_cache", None)) and m not in caches:
+            m.enable_cache()
+            caches.append(m)
     return ImagineNavAgent(spec, imagination, nvs, memory, planner, controller, detector_factory=detector_factory,
-                           embed=embed, stop_distance=stop_distance, timing=timing)
+                           embed=embed, stop_distance=stop_distance, timing=timing, feature_caches=caches)
