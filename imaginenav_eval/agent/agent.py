@@ -22,6 +22,12 @@ Every step (:meth:`ImagineNavAgent.act`):
    ``planner.choose(options, memory.keyframes(), goal)`` → ``controller.set_goal(chosen pose)``;
 4. the controller gives the action.
 
+When a cycle offers nothing (every waypoint was pulled back to within ``min_option_distance`` of the
+agent: it is wedged in a corner, its disc touching an obstacle in all six directions), turning in
+place changes nothing — the panorama already sees all round — so the agent turns towards the most
+open of twelve bearings (30 degrees apart, from the same panorama's depth) and steps forward once,
+then plans again.
+
 The agent sees observations and the sensor rig only; components that use privileged simulator
 access (oracle NVS, oracle controller, semantic/instance detector, offline planner semantics) list
 it in their ``privileged``, and the agent's ``privileged`` is their union (in every result).
@@ -34,7 +40,7 @@ import time
 
 import numpy as np
 
-from imaginenav_data.schema import STOP, TURN_LEFT
+from imaginenav_data.schema import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
 from imaginenav_eval.agent.types import AgentSpec, Goal, odom_pose
 
 
@@ -117,6 +123,9 @@ class ImagineNavAgent:
         self.stop_reason = None
         self._cycle = None
         self._pending_memory: list[tuple] = []
+        self._recovery: list[int] = []
+        self._pano = None
+        self.recoveries = 0
 
     # ------------------------------------------------------------------ the Agent protocol
     def seed(self, s: int) -> None:
@@ -167,7 +176,11 @@ class ImagineNavAgent:
                 pass
             elif self.mode != "approach" or self.target is None or \
                     float(np.hypot(*(np.asarray(det.position) - self.target))) > 0.3:
+                self._recovery = []
                 self._approach(np.asarray(det.position, np.float64)[:2], pose)
+
+        if self._recovery and self.mode != "approach":
+            return self._recovery.pop(0)
 
         t0 = time.perf_counter()
         if self.mode == "approach":
@@ -189,7 +202,7 @@ class ImagineNavAgent:
                 self._end_cycle()
                 if not self._plan(obs, pose):
                     self._end_cycle("no-option")
-                    return TURN_LEFT  # every waypoint is next to the agent: turn and look again
+                    return self._recover()  # every waypoint is next to the agent (see the module doc)
             a = self.controller.act(obs, pose)
             if a is not None:
                 self._tick("controller", t0)
@@ -198,6 +211,26 @@ class ImagineNavAgent:
         return TURN_LEFT  # two sub-goals in a row ended where they began: look elsewhere
 
     MEMORY_BATCH = 32
+    TURN_DEG = 30.0  # the action space's turn (NavEnv's turn_deg, Habitat's 30 degrees)
+
+    def _recover(self) -> int:
+        """Turn towards the most open bearing and step forward once (queued; see the module doc)."""
+        from imaginenav_eval.agent.imagination import free_distance, obstacle_points
+
+        self.recoveries += 1
+        n = int(round(360.0 / self.TURN_DEG))
+        try:
+            pts = obstacle_points(self._pano["depth"], self.sensors.intrinsics)
+        except (TypeError, KeyError, ValueError):
+            return TURN_LEFT
+        margin = float(getattr(self.imagination, "margin", 0.18))
+        free = [free_distance(pts, math.radians(k * self.TURN_DEG), margin) for k in range(n)]
+        # the most open bearing; among equally open ones (to 1 cm) the smallest turn, left first
+        k = max(range(n), key=lambda i: (round(min(free[i], 5.0), 2), -min(i, n - i), i <= n // 2))
+        turns = k if k <= n // 2 else k - n
+        self._recovery = [TURN_LEFT] * turns if turns > 0 else [TURN_RIGHT] * (-turns)
+        self._recovery.append(MOVE_FORWARD)
+        return self._recovery.pop(0)
 
     def _flush_memory(self) -> None:
         """Embed the frames waiting for the memory in one batch and hand them over, in order."""
@@ -234,6 +267,7 @@ class ImagineNavAgent:
             "controller_failures": cs.get("failures", 0),
             "detections": len(self.detections),
             "approach_failures": self.approach_failures,
+            "recoveries": self.recoveries,
             "stop_reason": self.stop_reason,
             "privileged": self.privileged,
             "trace": {
@@ -265,7 +299,7 @@ class ImagineNavAgent:
     def _plan(self, obs: dict, pose: np.ndarray) -> bool:
         intr = self.sensors.intrinsics
         t0 = time.perf_counter()
-        pano = self.sensors.panorama()
+        pano = self._pano = self.sensors.panorama()
         self._tick("panorama", t0)
         self.controller.observe_panorama(pano, pose)
         t0 = time.perf_counter()
