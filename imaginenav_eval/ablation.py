@@ -11,7 +11,14 @@ privileged list of every row, and ``OUT/ablation.png`` charts them.
   the average number of keyframes), on ObjectNav, with Where2Imagine + ``warp`` (the paper's
   PolyOculus setting: its w/o row equals Table 2's row 6).
 
-The horizon study (T = 8…15: rebuild the pairs, retrain, evaluate) is not a preset here.
+* ``horizon`` — the horizon study (T = 8…15): for each T the pairs are rebuilt from the demonstrations
+  with ``--horizon T``, Where2Imagine is retrained, and the memory-free framework is evaluated with real
+  panoramic views (``--nvs oracle``) and the T-step rule at T (:mod:`imaginenav_eval.horizon`).
+
+``--reuse DIR`` (another ablation folder, or run folders): a row whose options equal a finished run's
+(the same agent spec, image size, step limit and episode source, that run's task filter covering this
+one's) takes that run's episode results instead of running them again — the memory table's w/o and
+Selective (Global) rows are Table 2's rows 6 and 7 on ObjectNav. The card lists what was reused.
 """
 
 from __future__ import annotations
@@ -59,11 +66,71 @@ MEMORY = [
         {"imagination": "where2imagine", "nvs": "warp", "memory": "incremental"},
         {"objectnav_sr": 64.0, "objectnav_spl": 28.1, "keyframes": 21.8}),
 ]
-PRESETS = {"table2": (TABLE2, "all"), "memory": (MEMORY, "objectnav")}
+PRESETS = {"table2": (TABLE2, "all"), "memory": (MEMORY, "objectnav"), "horizon": (None, "objectnav")}
+
+
+def _run_dirs(paths) -> list[Path]:
+    """Run folders under ``paths`` (a run folder itself, or an ablation folder's ``rows/*``)."""
+    from imaginenav_eval.runner import CONFIG
+
+    found = []
+    for p in paths or []:
+        p = Path(p)
+        if not p.is_dir():
+            raise UserError(f"--reuse {p}: no such folder")
+        cands = [p] if (p / CONFIG).exists() else sorted(d for d in (p / "rows").glob("*") if (d / CONFIG).exists())
+        if not cands:
+            raise UserError(f"--reuse {p}: neither a run folder (config.json) nor an ablation folder (rows/*/config.json)")
+        found += cands
+    return found
+
+
+def _covers(run_source: dict, source: dict) -> bool:
+    a = {k: v for k, v in run_source.items() if k != "task"}
+    b = {k: v for k, v in source.items() if k != "task"}
+    return a == b and run_source.get("task") in ("all", source.get("task"))
+
+
+def seed_from_reuse(row_dir: Path, cfg, episodes, indices, reuse_dirs) -> dict | None:
+    """Copy the finished episodes of a run with the same options as ``cfg`` into ``row_dir`` (its
+    results then count as this row's; the runner resumes from them). Returns what was reused."""
+    import json
+
+    from imaginenav_eval.runner import CONFIG, RESULTS, _Appender, episode_key, prepare_run_dir, read_results
+
+    want = cfg.to_json()
+    for d in reuse_dirs:
+        try:
+            other = json.loads((d / CONFIG).read_text()).get("config", {})
+        except (OSError, ValueError):
+            continue
+        if other.get("spec") != want["spec"] or other.get("size") != want["size"] or \
+                other.get("max_steps") != want["max_steps"] or other.get("shard") or \
+                not _covers(other.get("source", {}), want["source"]):
+            continue
+        if d.resolve() == Path(row_dir).resolve():
+            return None
+        theirs = read_results(d)
+        prepare_run_dir(row_dir, cfg, overwrite=False)
+        mine = read_results(row_dir)
+        app = _Appender(Path(row_dir) / RESULTS)
+        n = 0
+        try:
+            for i in indices:
+                e = episodes[i]
+                k = episode_key(e.scene_id, e.episode_id)
+                if k in theirs and k not in mine:
+                    app.write({**theirs[k], "index": int(i), "reused_from": str(d)})
+                    n += 1
+        finally:
+            app.close()
+        return {"from": str(d), "episodes": n}
+    return None
 
 
 def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size: int, max_steps: int,
-                 workers: int, overwrite: bool, progress: bool, rows: list[str] | None = None) -> dict:
+                 workers: int, overwrite: bool, progress: bool, rows: list[str] | None = None,
+                 reuse=None) -> dict:
     """Run every row of ``preset`` into ``out/rows/<row>`` (resuming), then write the table and chart."""
     import shutil
 
@@ -71,6 +138,7 @@ def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size
     from imaginenav_eval.runner import RunConfig, build_agent, run_eval, validate_spec
 
     table, _ = PRESETS[preset]
+    reuse_dirs = _run_dirs(reuse)
     chosen = [r for r in table if rows is None or r.name in rows]
     if rows:
         unknown = sorted(set(rows) - {r.name for r in table})
@@ -92,11 +160,15 @@ def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size
         specs.append(spec)
     out.mkdir(parents=True, exist_ok=True)
     write_json(marker, {"preset": preset, "rows": [r.name for r in chosen]})
-    results = []
+    results, reused = [], {}
     for r, spec in zip(chosen, specs):
-        if progress:
-            print(f"ablation {preset}: row {r.name} ({r.label})")
         cfg = RunConfig(spec=spec.to_json(), source=source, size=size, max_steps=max_steps)
+        got = seed_from_reuse(out / "rows" / r.name, cfg, episodes, indices, reuse_dirs) if reuse_dirs else None
+        if got:
+            reused[r.name] = got
+        if progress:
+            extra = f"; {got['episodes']} episodes reused from {got['from']}" if got else ""
+            print(f"ablation {preset}: row {r.name} ({r.label}){extra}")
         res = run_eval(out / "rows" / r.name, cfg, episodes, indices, workers=workers, progress=progress, maps=3)
         results.append((r, res.summary))
     md = ablation_markdown(preset, results)
@@ -104,7 +176,8 @@ def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size
     ablation_chart(preset, results, out / "ablation.png")
     card = make_card("eval-ablation", config={"preset": preset, "base_spec": base_spec.to_json(), "source": source,
                                               "size": size, "max_steps": max_steps},
-                     rows={r.name: {"overrides": r.overrides, "episodes": s["episodes"], "privileged": s["privileged"]}
+                     rows={r.name: {"overrides": r.overrides, "episodes": s["episodes"], "privileged": s["privileged"],
+                                    "reused": reused.get(r.name)}
                            for r, s in results})
     write_json(out / "card.json", card)
     return {"rows": [(r.name, s) for r, s in results], "markdown": md}

@@ -246,7 +246,7 @@ def bench_eval(
 
 
 def eval_ablation(
-    preset: Annotated[str, typer.Option("--preset", help="table2 (the paper's Table 2) or memory (its memory table).")],
+    preset: Annotated[str, typer.Option("--preset", help="table2 (the paper's Table 2), memory (its memory table) or horizon (its T = 8..15 study: rebuild pairs, retrain, evaluate; needs --demos).")],
     out: Annotated[Path, typer.Option("--out", help="Ablation folder: rows/<row>/ run folders, ablation.md, ablation.png.")],
     episodes: Annotated[Optional[Path], typer.Option("--episodes", help="Episode file (from `sim episodes`).")] = None,
     split: Annotated[Optional[str], typer.Option("--split", help="Split name or split JSON path.")] = None,
@@ -268,6 +268,12 @@ def eval_ablation(
     workers: Annotated[int, typer.Option("-j", "--workers", help="Worker processes.")] = 1,
     size: Annotated[int, typer.Option("--size", help="Image width and height.")] = 128,
     max_steps: Annotated[int, typer.Option("--max-steps", help="Step limit per episode.")] = 500,
+    reuse: Annotated[Optional[list[Path]], typer.Option("--reuse", help="table2/memory: take the results of rows with the same options from this ablation or run folder (e.g. the memory table's w/o and Selective rows from a table2 folder).")] = None,
+    demos: Annotated[Optional[Path], typer.Option("--demos", help="horizon: the demonstrations to rebuild the pairs from (collect-demos output or a LeRobot dataset), e.g. runs/quickstart/demos.")] = None,
+    horizons: Annotated[str, typer.Option("--horizons", help="horizon: the values of T, A..B or a comma list.")] = "8..15",
+    pair_size: Annotated[int, typer.Option("--pair-size", help="horizon: build-dataset --image-size of the rebuilt pairs.")] = 128,
+    w2i_epochs: Annotated[int, typer.Option("--w2i-epochs", help="horizon: epochs of each Where2Imagine retraining.")] = 6,
+    w2i_image_size: Annotated[int, typer.Option("--w2i-image-size", help="horizon: input size of each retrained Where2Imagine.")] = 64,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace the ablation folder instead of resuming it.")] = False,
     progress: Annotated[Optional[bool], _PROGRESS] = None,
 ) -> None:
@@ -280,8 +286,22 @@ def eval_ablation(
         from imaginenav_eval.runner import limit_indices, select_episodes
 
         if preset not in PRESETS:
-            raise UserError(f"--preset {preset!r}: choose {' or '.join(PRESETS)} (the horizon study is not a preset "
-                            "yet: rebuild the pairs with --horizon T, retrain, and evaluate each)")
+            raise UserError(f"--preset {preset!r}: choose {', '.join(PRESETS)}")
+        if preset == "horizon":
+            from imaginenav_eval.horizon import parse_horizons
+
+            if demos is None:
+                raise UserError("--preset horizon: give --demos (the demonstrations the pairs are rebuilt from, "
+                                "e.g. runs/quickstart/demos)")
+            if row or reuse:
+                raise UserError("--row and --reuse are for table2/memory; the horizon rows are --horizons")
+            if w2i is not None:
+                raise UserError("--w2i: the horizon study trains its own Where2Imagine for every T")
+            hs = parse_horizons(horizons)
+            if w2i_epochs < 1 or not 16 <= w2i_image_size <= 512 or not 16 <= pair_size <= 1024:
+                raise UserError("--w2i-epochs must be >= 1, --w2i-image-size 16..512, --pair-size 16..1024")
+        elif demos is not None:
+            raise UserError(f"--demos: only the horizon preset rebuilds pairs (this is {preset})")
         vlm = {k: v for k, v in (("base_url", vlm_url), ("model", vlm_model), ("api_key_env", vlm_api_key_env))
                if v is not None}
         if vlm and planner != "vlm":
@@ -296,8 +316,19 @@ def eval_ablation(
         _, task = PRESETS[preset]
         eps, source = select_episodes(episodes, split, seeds, task, per_scene, progress=_progress(progress))
         indices = limit_indices(len(eps), limit)
+        if preset == "horizon":
+            from imaginenav_eval.horizon import HorizonSettings, run_horizon
+
+            settings = HorizonSettings(demos=str(demos), horizons=tuple(hs), pair_size=pair_size,
+                                       w2i_epochs=w2i_epochs, w2i_image_size=w2i_image_size, seed=seed)
+            res = run_horizon(out, settings, base, eps, source, indices, size=size, max_steps=max_steps,
+                              workers=workers, overwrite=overwrite, progress=_progress(progress))
+            typer.echo(res["markdown"], nl=False)
+            typer.echo(f"-> {out}/horizon.md")
+            return
         res = run_ablation(preset, out, base, eps, source, indices, size=size, max_steps=max_steps, workers=workers,
-                           overwrite=overwrite, progress=_progress(progress), rows=list(row) if row else None)
+                           overwrite=overwrite, progress=_progress(progress), rows=list(row) if row else None,
+                           reuse=[str(r) for r in reuse] if reuse else None)
         typer.echo(res["markdown"], nl=False)
         typer.echo(f"-> {out}/ablation.md")
 

@@ -548,9 +548,24 @@ _W: dict = {}
 _TLS = threading.local()
 
 
+def _exit_with_parent() -> None:
+    """A worker whose parent died (kill -9, a cluster job cancelled) exits at once instead of running
+    the episodes still queued for it: their results would have nowhere to go."""
+    parent = os.getppid()
+
+    def watch():
+        while True:
+            time.sleep(2.0)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="imaginenav-parent-watch", daemon=True).start()
+
+
 def _worker_init(run_dir: str, cfg_json: dict, video_keys: frozenset) -> None:
     os.environ.setdefault("LP_NUM_THREADS", "0")
     if multiprocessing_child():
+        _exit_with_parent()
         for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # one process per core (read when torch loads)
             os.environ.setdefault(var, "1")
     from imaginenav_eval.sim.episodes import load_episodes

@@ -158,7 +158,70 @@ def test_ablation_rows_share_episodes_and_sit_beside_the_paper(episodes_file, tm
     assert rows[0]["extras"]["keyframes_mean"] == 0 and rows[1]["extras"]["keyframes_mean"] >= 1
     assert (out / "ablation.png").exists() and (out / "card.json").exists()
     bad = _run("eval", "ablation", "--preset", "horizon", "--episodes", episodes_file, "--out", tmp_path / "h")
-    assert bad.exit_code == 2 and "--preset" in bad.output
+    assert bad.exit_code == 2 and "--demos" in bad.output
+    bad = _run("eval", "ablation", "--preset", "tabel2", "--episodes", episodes_file, "--out", tmp_path / "h")
+    assert bad.exit_code == 2 and "--preset" in bad.output and "horizon" in bad.output
+
+    # --reuse: a row with the same options takes the finished results instead of running them again
+    again = tmp_path / "again"
+    res = _run("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--limit", "1", "--w2i", w2i,
+               "--controller", "oracle", "--row", "memory-global", "--size", "64", "--max-steps", "15",
+               "--no-progress", "--out", again, "--reuse", out)
+    assert res.exit_code == 0, res.output
+    got = _lines(again / "rows" / "memory-global")
+    assert len(got) == 1 and got[0]["reused_from"].endswith("memory-global")
+    theirs = _lines(out / "rows" / "memory-global")[0]
+    assert {k: v for k, v in got[0].items() if k != "reused_from"} == theirs
+    s_again = json.loads((again / "rows" / "memory-global" / "summary.json").read_text())
+    assert s_again["overall"] == rows[1]["overall"]
+    card = json.loads((again / "card.json").read_text())
+    assert card["rows"]["memory-global"]["reused"]["episodes"] == 1
+    # other options (here the step limit) are not reused: the row runs
+    other = tmp_path / "other"
+    res = _run("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--limit", "1", "--w2i", w2i,
+               "--controller", "oracle", "--row", "memory-global", "--size", "64", "--max-steps", "12",
+               "--no-progress", "--out", other, "--reuse", out)
+    assert res.exit_code == 0, res.output
+    assert "reused_from" not in _lines(other / "rows" / "memory-global")[0]
+    bad = _run("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--out", tmp_path / "x",
+               "--reuse", tmp_path / "nowhere")
+    assert bad.exit_code == 2 and "--reuse" in bad.output
+
+
+def test_horizon_preset_rebuilds_retrains_and_evaluates(episodes_file, tmp_path):
+    """--preset horizon: pairs rebuilt with --horizon T, Where2Imagine retrained, the memory-free framework
+    with oracle views and --cycle-steps T evaluated, for every T; a rerun reuses every stage."""
+    demos = tmp_path / "demos"
+    res = _run("collect-demos", "--out", demos, "-n", "6", "--episodes-per-house", "3", "--size", "32",
+               "--no-progress")
+    assert res.exit_code == 0, res.output
+    out = tmp_path / "horizon"
+    args = ["eval", "ablation", "--preset", "horizon", "--demos", demos, "--horizons", "6,9", "--pair-size", "32",
+            "--w2i-epochs", "1", "--w2i-image-size", "32", "--episodes", episodes_file, "--limit", "1",
+            "--controller", "oracle", "--size", "64", "--max-steps", "15", "--no-progress", "--out", out]
+    res = _run(*args)
+    assert res.exit_code == 0, res.output
+    for T in (6, 9):
+        pairs = json.loads((out / "pairs" / f"T{T}" / "card.json").read_text())
+        assert pairs["config"]["pair_rule"]["horizon"] == T
+        w2i = json.loads((out / "w2i" / f"T{T}" / "card.json").read_text())
+        assert str(out / "pairs" / f"T{T}") in json.dumps(w2i)
+        s = json.loads((out / "rows" / f"T{T}" / "summary.json").read_text())
+        assert s["complete"] and s["spec"]["cycle_steps"] == T
+        assert s["spec"]["nvs"] == "oracle" and s["spec"]["memory"] == "none"
+        assert s["spec"]["w2i"] == str(out / "w2i" / f"T{T}")
+    md = (out / "horizon.md").read_text()
+    assert "| 6 |" in md and "| 9 |" in md and "T = 11" in md and "privileged:" in md
+    assert (out / "horizon.png").exists()
+    mtime = (out / "w2i" / "T6" / "best.safetensors").stat().st_mtime_ns
+    res = _run(*args)
+    assert res.exit_code == 0, res.output
+    assert (out / "w2i" / "T6" / "best.safetensors").stat().st_mtime_ns == mtime  # reused, not retrained
+    card = json.loads((out / "card.json").read_text())
+    assert {st["status"] for st in card["stages"] if st["stage"].startswith(("pairs", "train"))} == {"reused"}
+    bad = _run("eval", "ablation", "--preset", "horizon", "--demos", demos, "--horizons", "9..6",
+               "--episodes", episodes_file, "--out", tmp_path / "h2")
+    assert bad.exit_code == 2 and "--horizons" in bad.output
 
 
 @pytest.mark.parametrize("agent", ["random", "fbe"])

@@ -222,3 +222,48 @@ def test_limit_and_shard_are_deterministic_and_cover_everything():
     parts = [shard_indices(idx, (i, 4)) for i in range(4)]
     assert sorted(sum(parts, [])) == idx and max(map(len, parts)) - min(map(len, parts)) <= 1
     assert parse_shard("2/4") == (2, 4)
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(d.name))
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
+def test_workers_exit_when_the_run_is_killed(episodes_file, tmp_path):
+    """kill -9 of `imaginenav eval -j 2` leaves no worker running the episodes still queued for it."""
+    run = tmp_path / "killed"
+    cmd = EXE + ["eval", "--episodes", str(episodes_file), "--agent", "imaginenav", "--imagination", "uniform",
+                 "--memory", "none", "--controller", "geometric", "--size", "64", "--max-steps", "400", "--maps", "0",
+                 "-j", "2", "--no-progress", "--out", str(run)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 90
+    workers = []
+    while time.time() < deadline and proc.poll() is None:
+        workers = [c for c in _children(proc.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes().decode(errors="replace")]
+        if len(workers) >= 2 and (run / "results.jsonl").exists() and (run / "results.jsonl").read_bytes():
+            break
+        time.sleep(0.05)
+    if proc.poll() is not None or len(workers) < 2:
+        proc.kill()
+        pytest.skip("the run finished before its workers could be seen")
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    deadline = time.time() + 20
+    while time.time() < deadline and any(Path(f"/proc/{w}").exists() and
+                                         (Path(f"/proc/{w}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z")
+                                         for w in workers):
+        time.sleep(0.2)
+    alive = [w for w in workers if Path(f"/proc/{w}").exists() and
+             Path(f"/proc/{w}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"]
+    for w in alive:
+        os.kill(w, signal.SIGKILL)
+    assert not alive, f"workers {alive} kept running after their parent was killed"
