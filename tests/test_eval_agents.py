@@ -103,6 +103,23 @@ def test_vlm_planner_against_the_loopback_server_with_concurrency(episodes_file,
     assert "a door ahead" in reasons
 
 
+def test_vlm_max_calls_is_the_whole_runs_budget_with_workers(episodes_file, tmp_path):
+    """-j 2 splits --vlm-max-calls between the worker processes: the server never gets more requests
+    than the budget, and the cycles past it are recorded fallbacks."""
+    from vlm_fake_server import FakeVLMServer, answer
+
+    with FakeVLMServer(default=answer(1)) as srv:
+        out = tmp_path / "budget"
+        res = _run("eval", "--episodes", episodes_file, *FRAMEWORK, "--planner", "vlm", "--vlm-url", srv.base_url,
+                   "--vlm-model", "fake-vlm", "--vlm-max-calls", "3", "-j", "2", *TINY, "--out", out)
+        assert res.exit_code == 0, res.output
+        n_requests = len(srv.requests)
+    recs = _lines(out)
+    cycles = sum(r["planning_cycles"] for r in recs)
+    assert cycles > 3 and n_requests <= 3
+    assert sum(r["planner_fallbacks"] for r in recs) >= cycles - 3
+
+
 def test_vlm_endpoint_down_is_recorded_as_fallbacks(episodes_file, tmp_path):
     import socket
 
