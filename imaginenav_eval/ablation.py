@@ -35,36 +35,37 @@ class Row:
     label: str
     overrides: dict
     paper: dict  # metric -> paper value (percent)
+    vs: str | None = None  # the row this one adds a component to (its paired comparison)
 
 
 TABLE2 = [
     Row("no-imagination", "✗ / ✗ / Oracle / ✗", {"imagination": "none", "nvs": "oracle", "memory": "none"},
         {"objectnav_sr": 43.0, "objectnav_spl": 24.7, "insinav_sr": 34.9, "insinav_spl": 24.1}),
     Row("uniform-oracle", "✓ / ✗ / Oracle / ✗", {"imagination": "uniform", "nvs": "oracle", "memory": "none"},
-        {"objectnav_sr": 55.0, "objectnav_spl": 27.6, "insinav_sr": 47.2, "insinav_spl": 34.4}),
+        {"objectnav_sr": 55.0, "objectnav_spl": 27.6, "insinav_sr": 47.2, "insinav_spl": 34.4}, vs="no-imagination"),
     Row("w2i-oracle", "✓ / ✓ / Oracle / ✗", {"imagination": "where2imagine", "nvs": "oracle", "memory": "none"},
-        {"objectnav_sr": 64.0, "objectnav_spl": 28.3, "insinav_sr": 50.3, "insinav_spl": 36.7}),
+        {"objectnav_sr": 64.0, "objectnav_spl": 28.3, "insinav_sr": 50.3, "insinav_spl": 36.7}, vs="uniform-oracle"),
     Row("w2i-oracle-memory", "✓ / ✓ / Oracle / ✓", {"imagination": "where2imagine", "nvs": "oracle", "memory": "global"},
-        {"objectnav_sr": 70.0, "objectnav_spl": 36.9, "insinav_sr": 51.9, "insinav_spl": 38.2}),
+        {"objectnav_sr": 70.0, "objectnav_spl": 36.9, "insinav_sr": 51.9, "insinav_spl": 38.2}, vs="w2i-oracle"),
     Row("uniform-warp", "✓ / ✗ / warp (paper: PolyOculus) / ✗", {"imagination": "uniform", "nvs": "warp", "memory": "none"},
-        {"objectnav_sr": 49.0, "objectnav_spl": 23.3, "insinav_sr": 37.2, "insinav_spl": 23.0}),
+        {"objectnav_sr": 49.0, "objectnav_spl": 23.3, "insinav_sr": 37.2, "insinav_spl": 23.0}, vs="uniform-oracle"),
     Row("w2i-warp", "✓ / ✓ / warp (paper: PolyOculus) / ✗", {"imagination": "where2imagine", "nvs": "warp", "memory": "none"},
-        {"objectnav_sr": 56.0, "objectnav_spl": 24.3, "insinav_sr": 43.4, "insinav_spl": 30.3}),
+        {"objectnav_sr": 56.0, "objectnav_spl": 24.3, "insinav_sr": 43.4, "insinav_spl": 30.3}, vs="uniform-warp"),
     Row("w2i-warp-memory", "✓ / ✓ / warp (paper: PolyOculus) / ✓", {"imagination": "where2imagine", "nvs": "warp", "memory": "global"},
-        {"objectnav_sr": 67.0, "objectnav_spl": 30.4, "insinav_sr": 48.8, "insinav_spl": 33.1}),
+        {"objectnav_sr": 67.0, "objectnav_spl": 30.4, "insinav_sr": 48.8, "insinav_spl": 33.1}, vs="w2i-warp"),
 ]
 MEMORY = [
     Row("memory-none", "w/o", {"imagination": "where2imagine", "nvs": "warp", "memory": "none"},
         {"objectnav_sr": 56.0, "objectnav_spl": 24.3, "keyframes": None}),
     Row("memory-full", "Full", {"imagination": "where2imagine", "nvs": "warp", "memory": "full"},
-        {"objectnav_sr": 56.0, "objectnav_spl": 26.2, "keyframes": 122.3}),
+        {"objectnav_sr": 56.0, "objectnav_spl": 26.2, "keyframes": 122.3}, vs="memory-none"),
     Row("memory-uniform", "Uniform 0.8/0.8/0.8", {"imagination": "where2imagine", "nvs": "warp", "memory": "uniform"},
-        {"objectnav_sr": 65.0, "objectnav_spl": 28.2, "keyframes": 58.3}),
+        {"objectnav_sr": 65.0, "objectnav_spl": 28.2, "keyframes": 58.3}, vs="memory-none"),
     Row("memory-global", "Selective (Global) 0.8/0.73/0.6", {"imagination": "where2imagine", "nvs": "warp", "memory": "global"},
-        {"objectnav_sr": 67.0, "objectnav_spl": 30.4, "keyframes": 21.8}),
+        {"objectnav_sr": 67.0, "objectnav_spl": 30.4, "keyframes": 21.8}, vs="memory-none"),
     Row("memory-incremental", "Selective (Incremental) 0.8/0.73/0.6",
         {"imagination": "where2imagine", "nvs": "warp", "memory": "incremental"},
-        {"objectnav_sr": 64.0, "objectnav_spl": 28.1, "keyframes": 21.8}),
+        {"objectnav_sr": 64.0, "objectnav_spl": 28.1, "keyframes": 21.8}, vs="memory-global"),
 ]
 PRESETS = {"table2": (TABLE2, "all"), "memory": (MEMORY, "objectnav"), "horizon": (None, "objectnav")}
 
@@ -130,7 +131,7 @@ def seed_from_reuse(row_dir: Path, cfg, episodes, indices, reuse_dirs) -> dict |
 
 def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size: int, max_steps: int,
                  workers: int, overwrite: bool, progress: bool, rows: list[str] | None = None,
-                 reuse=None) -> dict:
+                 reuse=None, report_only: bool = False) -> dict:
     """Run every row of ``preset`` into ``out/rows/<row>`` (resuming), then write the table and chart."""
     import shutil
 
@@ -148,7 +149,9 @@ def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: is a file, not a folder")
     marker = out / "ablation.json"
-    if out.exists() and overwrite:
+    if report_only and not marker.exists():
+        raise UserError(f"{out}: no ablation here to report on (run it first, without --report-only)")
+    if out.exists() and overwrite and not report_only:
         shutil.rmtree(out)
     elif out.exists() and any(out.iterdir()) and not marker.exists():
         raise UserError(f"{out}: exists and is not an ablation folder (pass --overwrite to replace it)")
@@ -156,24 +159,42 @@ def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size
     for r in chosen:  # every row's options are checked before any row runs
         spec = dataclasses.replace(base_spec, **r.overrides)
         validate_spec(spec)
-        build_agent(spec)
+        if not report_only:
+            build_agent(spec)
         specs.append(spec)
     out.mkdir(parents=True, exist_ok=True)
-    write_json(marker, {"preset": preset, "rows": [r.name for r in chosen]})
+    if not report_only:
+        write_json(marker, {"preset": preset, "rows": [r.name for r in chosen]})
     results, reused = [], {}
     for r, spec in zip(chosen, specs):
         cfg = RunConfig(spec=spec.to_json(), source=source, size=size, max_steps=max_steps)
-        got = seed_from_reuse(out / "rows" / r.name, cfg, episodes, indices, reuse_dirs) if reuse_dirs else None
+        got = seed_from_reuse(out / "rows" / r.name, cfg, episodes, indices, reuse_dirs) \
+            if reuse_dirs and not report_only else None
         if got:
             reused[r.name] = got
         if progress:
             extra = f"; {got['episodes']} episodes reused from {got['from']}" if got else ""
             print(f"ablation {preset}: row {r.name} ({r.label}){extra}")
+        if report_only:  # what has finished so far (another process may still be running the rows)
+            from imaginenav_eval.results import summarize
+            from imaginenav_eval.runner import episode_key, read_results
+
+            wanted = {episode_key(episodes[i].scene_id, episodes[i].episode_id) for i in indices}
+            recs = [v for k, v in read_results(out / "rows" / r.name).items() if k in wanted]
+            results.append((r, summarize(recs, spec=cfg.spec, total=len(indices))))
+            continue
         res = run_eval(out / "rows" / r.name, cfg, episodes, indices, workers=workers, progress=progress, maps=3)
         results.append((r, res.summary))
-    md = ablation_markdown(preset, results)
-    (out / "ablation.md").write_text(md)
+    from imaginenav_eval.runner import read_results
+
+    records = {r.name: list(read_results(out / "rows" / r.name).values()) for r in chosen}
+    md = ablation_markdown(preset, results, records)
+    tmp = out / ".ablation.md.tmp"
+    tmp.write_text(md)
+    tmp.replace(out / "ablation.md")
     ablation_chart(preset, results, out / "ablation.png")
+    if report_only:
+        return {"rows": [(r.name, s) for r, s in results], "markdown": md}
     card = make_card("eval-ablation", config={"preset": preset, "base_spec": base_spec.to_json(), "source": source,
                                               "size": size, "max_steps": max_steps},
                      rows={r.name: {"overrides": r.overrides, "episodes": s["episodes"], "privileged": s["privileged"],
@@ -195,7 +216,61 @@ def _cell(summary, task, key):
     return fmt_ci(m, key)
 
 
-def ablation_markdown(preset: str, results) -> str:
+def paired_delta(a: list[dict], b: list[dict], key: str, task: str | None = None, n_boot: int = 2000,
+                 seed: int = 0) -> dict | None:
+    """Mean of ``a[key] - b[key]`` over the episodes both finished (optionally one task), with a 95 %
+    paired percentile-bootstrap CI: rows run on the same episodes, so pairing removes the episodes'
+    own difficulty from the comparison (far tighter than comparing two CIs)."""
+    import numpy as np
+
+    from imaginenav_eval.runner import episode_key
+
+    def table(recs):
+        return {episode_key(r["scene_id"], r["episode_id"]): r for r in recs if task is None or r["task"] == task}
+
+    ta, tb = table(a), table(b)
+    common = sorted(set(ta) & set(tb), key=lambda k: ta[k]["index"])
+    if not common:
+        return None
+    d = np.array([float(ta[k][key] or 0.0) - float(tb[k][key] or 0.0) for k in common])
+    rng = np.random.default_rng(seed)
+    boots = d[rng.integers(0, len(d), size=(n_boot, len(d)))].mean(axis=1)
+    lo, hi = np.percentile(boots, [2.5, 97.5])
+    return {"mean": float(d.mean()), "ci_low": float(lo), "ci_high": float(hi), "episodes": len(common)}
+
+
+def _delta_cell(m: dict | None) -> str:
+    if m is None:
+        return "–"
+    mark = " ▲" if m["ci_low"] > 0 else " ▼" if m["ci_high"] < 0 else ""
+    return f"{100 * m['mean']:+.1f} [{100 * m['ci_low']:+.1f}, {100 * m['ci_high']:+.1f}]{mark}"
+
+
+def paired_markdown(preset: str, results, records: dict) -> list[str]:
+    tasks = [("objectnav", "ObjectNav"), ("insinav", "InsINav")] if preset == "table2" else [("objectnav", "ObjectNav")]
+    names = {r.name for r, _ in results}
+    rows = [(r, r.vs) for r, _ in results if r.vs in names]
+    if not rows:
+        return []
+    by = {r.name: r for r, _ in results}
+    head = " | ".join(f"{t} ΔSR | {t} ΔSPL" for _, t in tasks)
+    lines = ["", "Paired differences (the row minus the row it adds a component to, on the episodes both finished; "
+                 "percentage points, 95 % paired bootstrap CI; ▲/▼ where the CI excludes 0), with the paper's "
+                 "difference in parentheses:", "", f"| row | vs | {head} |",
+             "| --- | --- | " + " | ".join("---" for _ in range(2 * len(tasks))) + " |"]
+    for r, vs in rows:
+        cells = []
+        for t, _ in tasks:
+            for key, pk in (("success", "sr"), ("spl", "spl")):
+                m = paired_delta(records.get(r.name, []), records.get(vs, []), key, task=t)
+                pa, pb = r.paper.get(f"{t}_{pk}"), by[vs].paper.get(f"{t}_{pk}")
+                paper = f" ({pa - pb:+.1f})" if pa is not None and pb is not None else ""
+                cells.append(_delta_cell(m) + paper)
+        lines.append(f"| {r.name} | {vs} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def ablation_markdown(preset: str, results, records: dict | None = None) -> str:
     from imaginenav_eval.results import privileged_line
 
     lines = [f"# Ablation `{preset}`", ""]
@@ -226,6 +301,8 @@ def ablation_markdown(preset: str, results) -> str:
             lines.append(f"| {r.label} | {kf if kf is not None else '–'} ({p['keyframes'] if p['keyframes'] else '–'}) | "
                          f"{_cell(s, 'objectnav', 'success')} ({p['objectnav_sr']}) | {_cell(s, 'objectnav', 'spl')} "
                          f"({p['objectnav_spl']}) | {privileged_line(s['privileged'])} |")
+    if records:
+        lines += paired_markdown(preset, results, records)
     incomplete = [r.name for r, s in results if not s["complete"]]
     if incomplete:
         lines += ["", f"INCOMPLETE rows (rerun the same command to continue): {', '.join(incomplete)}"]

@@ -274,6 +274,7 @@ def eval_ablation(
     pair_size: Annotated[int, typer.Option("--pair-size", help="horizon: build-dataset --image-size of the rebuilt pairs.")] = 128,
     w2i_epochs: Annotated[int, typer.Option("--w2i-epochs", help="horizon: epochs of each Where2Imagine retraining.")] = 6,
     w2i_image_size: Annotated[int, typer.Option("--w2i-image-size", help="horizon: input size of each retrained Where2Imagine.")] = 64,
+    report_only: Annotated[bool, typer.Option("--report-only", help="table2/memory: write ablation.md from the episodes finished so far and run nothing (e.g. while the ablation runs in another terminal).")] = False,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace the ablation folder instead of resuming it.")] = False,
     progress: Annotated[Optional[bool], _PROGRESS] = None,
 ) -> None:
@@ -293,8 +294,9 @@ def eval_ablation(
             if demos is None:
                 raise UserError("--preset horizon: give --demos (the demonstrations the pairs are rebuilt from, "
                                 "e.g. runs/quickstart/demos)")
-            if row or reuse:
-                raise UserError("--row and --reuse are for table2/memory; the horizon rows are --horizons")
+            if row or reuse or report_only:
+                raise UserError("--row, --reuse and --report-only are for table2/memory; the horizon rows are --horizons "
+                                "(a rerun reports and resumes)")
             if w2i is not None:
                 raise UserError("--w2i: the horizon study trains its own Where2Imagine for every T")
             hs = parse_horizons(horizons)
@@ -328,7 +330,7 @@ def eval_ablation(
             return
         res = run_ablation(preset, out, base, eps, source, indices, size=size, max_steps=max_steps, workers=workers,
                            overwrite=overwrite, progress=_progress(progress), rows=list(row) if row else None,
-                           reuse=[str(r) for r in reuse] if reuse else None)
+                           reuse=[str(r) for r in reuse] if reuse else None, report_only=report_only)
         typer.echo(res["markdown"], nl=False)
         typer.echo(f"-> {out}/ablation.md")
 

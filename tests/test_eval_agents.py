@@ -174,6 +174,16 @@ def test_ablation_rows_share_episodes_and_sit_beside_the_paper(episodes_file, tm
     assert rows[0]["spec"]["memory"] == "none" and rows[1]["spec"]["memory"] == "global"
     assert rows[0]["extras"]["keyframes_mean"] == 0 and rows[1]["extras"]["keyframes_mean"] >= 1
     assert (out / "ablation.png").exists() and (out / "card.json").exists()
+    assert "| memory-global | memory-none |" in md and "(+6.1)" in md  # paired difference, the paper's beside it
+    (out / "ablation.md").unlink()
+    res = _run("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--limit", "1", "--w2i", w2i,
+               "--controller", "oracle", "--row", "memory-none", "--row", "memory-global", "--size", "64",
+               "--max-steps", "15", "--no-progress", "--out", out, "--report-only")
+    assert res.exit_code == 0, res.output
+    assert (out / "ablation.md").read_text() == md  # the same table from the finished rows, nothing run
+    bad = _run("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--out", tmp_path / "none",
+               "--report-only")
+    assert bad.exit_code == 2 and "no ablation here" in bad.output
     bad = _run("eval", "ablation", "--preset", "horizon", "--episodes", episodes_file, "--out", tmp_path / "h")
     assert bad.exit_code == 2 and "--demos" in bad.output
     bad = _run("eval", "ablation", "--preset", "tabel2", "--episodes", episodes_file, "--out", tmp_path / "h")
