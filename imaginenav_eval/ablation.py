@@ -158,6 +158,8 @@ def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size
     specs = []
     for r in chosen:  # every row's options are checked before any row runs
         spec = dataclasses.replace(base_spec, **r.overrides)
+        if spec.memory in ("none", "full"):  # no thresholds there: the row equals (and reuses) other runs'
+            spec = dataclasses.replace(spec, memory_thresholds=None)
         validate_spec(spec)
         if not report_only:
             build_agent(spec)

@@ -35,6 +35,7 @@ def eval_run(
     nvs: Annotated[str, typer.Option("--nvs", help="oracle (privileged), warp, none, or module:callable.")] = "warp",
     memory: Annotated[str, typer.Option("--memory", help="none, full, uniform, global, or incremental.")] = "global",
     memory_encoder: Annotated[str, typer.Option("--memory-encoder", help="w2i, stats, or a path to local DINOv2 weights.")] = "w2i",
+    memory_thresholds: Annotated[Optional[str], typer.Option("--memory-thresholds", help="uniform/global/incremental memory: tau_r,tau_m,tau_d, paper (0.8,0.73,0.6, the default), or a JSON file from `imaginenav memory calibrate` (fit them to your encoder).")] = None,
     planner: Annotated[str, typer.Option("--planner", help="offline (privileged semantics), vlm, or random.")] = "offline",
     controller: Annotated[str, typer.Option("--controller", help="learned, geometric, or oracle (privileged).")] = "geometric",
     detector: Annotated[str, typer.Option("--detector", help="auto, semantic (privileged), sift, or instance-oracle (privileged).")] = "auto",
@@ -102,7 +103,10 @@ def eval_run(
             raise UserError(f"--max-steps {max_steps}: must be at least 1")
         if maps < 0:
             raise UserError(f"--maps {maps}: must be >= 0")
+        from imaginenav_eval.agent.agent import thresholds_option
+
         spec = AgentSpec(agent=agent, imagination=imagination, nvs=nvs, memory=memory, memory_encoder=memory_encoder,
+                         memory_thresholds=thresholds_option(memory_thresholds),
                          planner=planner, controller=controller, detector=detector,
                          w2i=str(w2i) if w2i else None, pointnav=str(pointnav) if pointnav else None,
                          cycle_steps=cycle_steps, uniform_distance=uniform_distance, vlm=vlm, seed=seed)
@@ -260,6 +264,7 @@ def eval_ablation(
     controller: Annotated[str, typer.Option("--controller", help="learned, geometric, or oracle (privileged).")] = "geometric",
     detector: Annotated[str, typer.Option("--detector", help="auto, semantic (privileged), sift, or instance-oracle.")] = "auto",
     memory_encoder: Annotated[str, typer.Option("--memory-encoder", help="w2i, stats, or a path to local DINOv2 weights.")] = "w2i",
+    memory_thresholds: Annotated[Optional[str], typer.Option("--memory-thresholds", help="uniform/global/incremental memory: tau_r,tau_m,tau_d, paper (0.8,0.73,0.6, the default), or a JSON file from `imaginenav memory calibrate` (fit them to your encoder).")] = None,
     cycle_steps: Annotated[int, typer.Option("--cycle-steps", help="T-step rule: controller steps per sub-goal.")] = 11,
     seed: Annotated[int, typer.Option("--seed", help="Agent seed.")] = 0,
     vlm_url: Annotated[Optional[str], typer.Option("--vlm-url", help="vlm planner: base URL.")] = None,
@@ -283,6 +288,7 @@ def eval_ablation(
 
     with cli_errors():
         from imaginenav_eval.ablation import PRESETS, run_ablation
+        from imaginenav_eval.agent.agent import thresholds_option
         from imaginenav_eval.agent.types import AgentSpec
         from imaginenav_eval.runner import limit_indices, select_episodes
 
@@ -314,6 +320,7 @@ def eval_ablation(
             raise UserError("--max-steps and -j must be at least 1")
         base = AgentSpec(agent="imaginenav", planner=planner, controller=controller, detector=detector,
                          memory_encoder=memory_encoder, w2i=str(w2i) if w2i else None,
+                         memory_thresholds=thresholds_option(memory_thresholds),
                          pointnav=str(pointnav) if pointnav else None, cycle_steps=cycle_steps, seed=seed, vlm=vlm)
         _, task = PRESETS[preset]
         eps, source = select_episodes(episodes, split, seeds, task, per_scene, progress=_progress(progress))

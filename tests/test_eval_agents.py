@@ -120,6 +120,33 @@ def test_vlm_max_calls_is_the_whole_runs_budget_with_workers(episodes_file, tmp_
     assert sum(r["planner_fallbacks"] for r in recs) >= cycles - 3
 
 
+def test_memory_thresholds_option(episodes_file, tmp_path):
+    """--memory-thresholds reaches the memory and the spec (as values, so the digest covers them); a
+    calibration JSON gives the same run as its values; bad values are one-line errors."""
+    def run(name, value):
+        out = tmp_path / name
+        res = _run("eval", "--episodes", episodes_file, "--limit", "1", *FRAMEWORK, "--memory-thresholds", value,
+                   *TINY, "--out", out)
+        assert res.exit_code == 0, res.output
+        return json.loads((out / "summary.json").read_text()), _lines(out)[0]
+
+    never, r_never = run("never", "-1,-1,-1")  # no frame starts a new segment: one keyframe
+    always, r_always = run("always", "1,1,1")  # every frame does
+    assert never["spec"]["memory_thresholds"] == "-1,-1,-1"
+    assert r_never["keyframes"] == 1 < r_always["keyframes"]
+    calib = tmp_path / "thr.json"
+    calib.write_text(json.dumps({"thresholds": {"tau_r": 1.0, "tau_m": 1.0, "tau_d": 1.0}}))
+    from_file, r_file = run("file", str(calib))
+    assert from_file["spec"]["memory_thresholds"] == "1,1,1" and r_file["keyframes"] == r_always["keyframes"]
+    default = _run("eval", "--episodes", episodes_file, "--limit", "1", *FRAMEWORK, *TINY, "--out", tmp_path / "d")
+    assert default.exit_code == 0
+    assert "memory_thresholds" not in json.loads((tmp_path / "d" / "summary.json").read_text())["spec"]
+    for bad in ("0.8,0.7", "a,b,c", "2,0,0", str(tmp_path / "missing.json")):
+        res = _run("eval", "--episodes", episodes_file, "--limit", "1", *FRAMEWORK, "--memory-thresholds", bad,
+                   *TINY, "--out", tmp_path / "bad")
+        assert res.exit_code == 2 and "--memory-thresholds" in res.output and len(res.output.strip().splitlines()) == 1
+
+
 def test_vlm_endpoint_down_is_recorded_as_fallbacks(episodes_file, tmp_path):
     import socket
 

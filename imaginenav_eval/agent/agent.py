@@ -342,6 +342,41 @@ class ImagineNavAgent:
 
 
 # ---------------------------------------------------------------------------------------- factory
+def parse_thresholds(text: str) -> dict:
+    """``"tau_r,tau_m,tau_d"`` -> the memory's thresholds dict (one-line error otherwise)."""
+    from imaginenav_data.errors import UserError
+
+    try:
+        vals = [float(v) for v in str(text).split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) != 3 or not all(-1.0 <= v <= 1.0 for v in vals):
+        raise UserError(f"--memory-thresholds {text!r}: expected tau_r,tau_m,tau_d (cosine similarities in -1..1) "
+                        "or a JSON file from `imaginenav memory calibrate`")
+    return {"tau_r": vals[0], "tau_m": vals[1], "tau_d": vals[2]}
+
+
+def thresholds_option(value: str | None) -> str | None:
+    """The CLI's ``--memory-thresholds``: ``paper`` / None, ``R,M,D``, or a calibration JSON file, as the
+    ``R,M,D`` string the spec keeps."""
+    from pathlib import Path
+
+    from imaginenav_data.errors import UserError
+
+    if value is None or value == "paper":
+        return None
+    if Path(value).is_file():
+        from imaginenav_eval.agent.memory import load_thresholds
+
+        t = load_thresholds(Path(value))
+        value = f"{t['tau_r']:.6g},{t['tau_m']:.6g},{t['tau_d']:.6g}"
+    elif "," not in value:
+        raise UserError(f"--memory-thresholds {value}: no such file (give tau_r,tau_m,tau_d, paper, or a JSON file "
+                        "from `imaginenav memory calibrate`)")
+    parse_thresholds(value)
+    return value
+
+
 def _load_predictor(spec: AgentSpec):
     from imaginenav_data.errors import UserError
 
@@ -376,7 +411,10 @@ def build_agent(spec: AgentSpec, *, predictor=None, pointnav=None, encoder=None,
         from imaginenav_eval.agent.encoders import make_encoder
 
         encoder = make_encoder(spec.memory_encoder, checkpoint=spec.w2i, predictor=predictor)
-    memory = make_memory(spec.memory, encoder)
+    mem_opts = {}
+    if spec.memory_thresholds and spec.memory in ("uniform", "global", "incremental"):
+        mem_opts["thresholds"] = parse_thresholds(spec.memory_thresholds)
+    memory = make_memory(spec.memory, encoder, **mem_opts)
     popts = {"seed": spec.seed}
     if spec.planner == "vlm":
         popts.update(spec.vlm or {})

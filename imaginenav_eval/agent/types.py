@@ -207,6 +207,13 @@ class AgentSpec:
     uniform_distance: float = 2.0  # metres, for imagination uniform / none
     vlm: dict = dataclasses.field(default_factory=dict)  # base_url, model, api_key_env, images, json_mode, ...
     seed: int = 0
+    # "tau_r,tau_m,tau_d" for the uniform/global/incremental memory (None: the paper's 0.8/0.73/0.6;
+    # fit your encoder's with `imaginenav memory calibrate`); the values, not a file, so the run's
+    # digest covers them
+    memory_thresholds: str | None = None
 
     def to_json(self) -> dict:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        if d.get("memory_thresholds") is None:  # absent = the paper's: older runs keep their digest
+            d.pop("memory_thresholds", None)
+        return d
