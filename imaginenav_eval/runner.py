@@ -778,6 +778,14 @@ def run_eval(out, cfg: RunConfig, episodes, indices: list[int], *, workers: int 
         bar.set_postfix(SR=f"{n_ok / max(len(done), 1):.2f}", errors=len(errors))
 
     pool = None
+    import signal
+
+    old_term = None
+    if threading.current_thread() is threading.main_thread():  # a scheduler's cancel (SIGTERM) ends like Ctrl-C
+        def _on_term(signum, frame):
+            raise KeyboardInterrupt
+
+        old_term = signal.signal(signal.SIGTERM, _on_term)
     try:
         if todo:
             _W.clear()
@@ -827,6 +835,8 @@ def run_eval(out, cfg: RunConfig, episodes, indices: list[int], *, workers: int 
         interrupted = True
         print(f"imaginenav: warning: a worker process died ({first_line(exc)}); stopping the run", file=sys.stderr)
     finally:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
         if pool is not None:
             pool.shutdown(wait=not interrupted, cancel_futures=True)
         bar.close()

@@ -114,7 +114,9 @@ def test_resume_after_kill_gives_the_uninterrupted_summary(episodes_file, tmp_pa
     assert len(recs) == 10 and len({r["episode_id"] + r["scene_id"] for r in recs}) == 10
 
 
-def test_ctrl_c_ends_with_a_valid_partial_summary(episodes_file, tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_ctrl_c_ends_with_a_valid_partial_summary(episodes_file, tmp_path, sig):
+    """Ctrl-C, and SIGTERM (what Slurm and other schedulers send on cancel), end with a valid summary."""
     run = tmp_path / "interrupted"
     cmd = EXE + ["eval", "--episodes", str(episodes_file), *BASE, "--maps", "0", "--max-steps", "300",
                  "--out", str(run)]
@@ -127,7 +129,7 @@ def test_ctrl_c_ends_with_a_valid_partial_summary(episodes_file, tmp_path):
         time.sleep(0.02)
     if proc.poll() is not None:
         pytest.skip("the run finished before it could be interrupted")
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     out, err = proc.communicate(timeout=60)
     s = json.loads((run / "summary.json").read_text())
     n = len(_lines(run))
