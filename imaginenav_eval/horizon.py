@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 from imaginenav_data.errors import UserError
+from imaginenav_eval.quickstart import _invoke
 
 PAPER_BEST_T = 11
 
@@ -85,19 +86,6 @@ def _stages(out: Path, s: HorizonSettings, T: int, workers: int) -> list[tuple[s
                                  str(s.pair_size), "-j", str(workers)]),
         (f"train T={T}", w2i, train_argv),
     ]
-
-
-def _invoke(argv: list[str], name: str) -> None:
-    from cli import app
-
-    print(f"horizon: {name}: imaginenav {' '.join(argv)}", flush=True)
-    try:
-        rv = app(argv, standalone_mode=False)
-    except SystemExit as exc:
-        rv = exc.code
-    if isinstance(rv, int) and rv:
-        raise UserError(f"horizon: stage {name} failed (exit {rv}; its error is above); fix it and rerun — finished "
-                        "stages are reused")
 
 
 def _val_mae(w2i_dir: Path) -> dict | None:
@@ -173,7 +161,7 @@ def run_horizon(out, settings: HorizonSettings, base_spec, episodes, source, ind
                 if later.exists():
                     shutil.rmtree(later)
             t0 = time.perf_counter()
-            _invoke(argv, name)
+            _invoke(argv, name, who="horizon")
             finished[name] = argv
             save_state()
             retrained = True

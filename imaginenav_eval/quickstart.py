@@ -89,16 +89,17 @@ def plan(out: Path, s: Sizes, workers: int) -> tuple[list, list]:
     return train, evals
 
 
-def _invoke(argv: list[str], name: str) -> None:
+def _invoke(argv: list[str], name: str, who: str = "quickstart") -> None:
+    """Run one stage as the ordinary ``imaginenav`` command (also the horizon study's stages)."""
     from cli import app
 
-    print(f"quickstart: {name}: imaginenav {' '.join(argv)}", flush=True)
+    print(f"{who}: {name}: imaginenav {' '.join(argv)}", flush=True)
     try:
         rv = app(argv, standalone_mode=False)
     except SystemExit as exc:
         rv = exc.code
     if isinstance(rv, int) and rv:
-        raise UserError(f"quickstart: stage {name} failed (exit {rv}; its error is above); fix it and rerun — finished "
+        raise UserError(f"{who}: stage {name} failed (exit {rv}; its error is above); fix it and rerun — finished "
                         "stages are reused")
 
 
