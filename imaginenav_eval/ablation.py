@@ -176,7 +176,7 @@ def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size
             reused[r.name] = got
         if progress:
             extra = f"; {got['episodes']} episodes reused from {got['from']}" if got else ""
-            print(f"ablation {preset}: row {r.name} ({r.label}){extra}")
+            print(f"ablation {preset}: row {r.name} ({row_label(r, spec.to_json())}){extra}")
         if report_only:  # what has finished so far (another process may still be running the rows)
             from imaginenav_eval.results import summarize
             from imaginenav_eval.runner import episode_key, read_results
@@ -272,6 +272,25 @@ def paired_markdown(preset: str, results, records: dict) -> list[str]:
     return lines
 
 
+PAPER_THRESHOLDS_TEXT = {"uniform": "0.8/0.8/0.8", "global": "0.8/0.73/0.6", "incremental": "0.8/0.73/0.6"}
+
+
+def row_label(row: Row, spec: dict | None) -> str:
+    """The row's label with the memory thresholds it really ran with: a row run with
+    ``--memory-thresholds`` must not carry the paper's 0.8/0.73/0.6 in its name."""
+    spec = spec or {}
+    text = spec.get("memory_thresholds")
+    mem = spec.get("memory")
+    if not text or mem not in PAPER_THRESHOLDS_TEXT:
+        return row.label
+    r, m, d = (f"{float(v):.3f}" for v in str(text).split(","))
+    ours = f"{r}/{r}/{r}" if mem == "uniform" else f"{r}/{m}/{d}"
+    paper = PAPER_THRESHOLDS_TEXT[mem]
+    if paper in row.label:
+        return row.label.replace(paper, ours) + " (--memory-thresholds)"
+    return f"{row.label} (thresholds {ours})"
+
+
 def ablation_markdown(preset: str, results, records: dict | None = None) -> str:
     from imaginenav_eval.results import privileged_line
 
@@ -290,7 +309,7 @@ def ablation_markdown(preset: str, results, records: dict | None = None) -> str:
         lines.append("| --- | --- | --- | --- | --- | --- | --- |")
         for k, (r, s) in enumerate(results, 1):
             p = r.paper
-            lines.append(f"| {k} {r.name} | {r.label} | {_cell(s, 'objectnav', 'success')} ({p['objectnav_sr']}) | "
+            lines.append(f"| {k} {r.name} | {row_label(r, s.get('spec'))} | {_cell(s, 'objectnav', 'success')} ({p['objectnav_sr']}) | "
                          f"{_cell(s, 'objectnav', 'spl')} ({p['objectnav_spl']}) | {_cell(s, 'insinav', 'success')} "
                          f"({p['insinav_sr']}) | {_cell(s, 'insinav', 'spl')} ({p['insinav_spl']}) | "
                          f"{privileged_line(s['privileged'])} |")
@@ -300,7 +319,8 @@ def ablation_markdown(preset: str, results, records: dict | None = None) -> str:
         for r, s in results:
             p = r.paper
             kf = s["extras"].get("keyframes_mean")
-            lines.append(f"| {r.label} | {kf if kf is not None else '–'} ({p['keyframes'] if p['keyframes'] else '–'}) | "
+            kf = f"{kf:.1f}" if isinstance(kf, (int, float)) else "–"
+            lines.append(f"| {row_label(r, s.get('spec'))} | {kf} ({p['keyframes'] if p['keyframes'] else '–'}) | "
                          f"{_cell(s, 'objectnav', 'success')} ({p['objectnav_sr']}) | {_cell(s, 'objectnav', 'spl')} "
                          f"({p['objectnav_spl']}) | {privileged_line(s['privileged'])} |")
     if records:

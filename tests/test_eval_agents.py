@@ -237,6 +237,18 @@ def test_ablation_rows_share_episodes_and_sit_beside_the_paper(episodes_file, tm
                "--no-progress", "--out", other, "--reuse", out)
     assert res.exit_code == 0, res.output
     assert "reused_from" not in _lines(other / "rows" / "memory-global")[0]
+    # rows run with other thresholds are labelled with them, not with the paper's (and are not reused)
+    cal = tmp_path / "cal"
+    res = _run("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--limit", "1", "--w2i", w2i,
+               "--controller", "oracle", "--row", "memory-uniform", "--row", "memory-global", "--size", "64",
+               "--max-steps", "15", "--memory-thresholds", "0.9,0.85,0.7", "--no-progress", "--out", cal,
+               "--reuse", out)
+    assert res.exit_code == 0, res.output
+    md_cal = (cal / "ablation.md").read_text()
+    assert "| Uniform 0.900/0.900/0.900 (--memory-thresholds) |" in md_cal
+    assert "| Selective (Global) 0.900/0.850/0.700 (--memory-thresholds) |" in md_cal
+    assert "0.8/0.73/0.6" not in md_cal and "0.8/0.8/0.8" not in md_cal
+    assert "reused_from" not in _lines(cal / "rows" / "memory-global")[0]
     bad = _run("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--out", tmp_path / "x",
                "--reuse", tmp_path / "nowhere")
     assert bad.exit_code == 2 and "--reuse" in bad.output
