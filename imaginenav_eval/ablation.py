@@ -353,11 +353,20 @@ def ablation_chart(preset: str, results, path) -> Path:
             paper.append(r.paper.get(f"{t}_sr", 0))
         ax.bar(xs - 0.2, ours, 0.4, yerr=[lo, hi], capsize=3, label="ours (95 % CI)")
         ax.bar(xs + 0.2, paper, 0.4, label="paper (HM3D)", color="tab:gray")
+        if preset == "memory":  # the memory table's other axis: how many keyframes each row kept
+            for x, (r, s), y, e in zip(xs, results, ours, hi):
+                kf = s["extras"].get("keyframes_mean")
+                pk = r.paper.get("keyframes")
+                text = (f"{kf:.1f}" if isinstance(kf, (int, float)) else "–") + (f"\n({pk})" if pk else "")
+                ax.text(x - 0.2, min(y + e + 1.5, 92), text, ha="center", va="bottom", fontsize=6.5)
+            ax.set_xlabel("numbers above the bars: avg. keyframes (paper's in parentheses)", fontsize=7)
         ax.set_xticks(xs, [r.name for r, _ in results], rotation=35, ha="right", fontsize=7)
         ax.set_ylabel(f"{t} SR (%)")
         ax.set_ylim(0, 100)
-        ax.legend(fontsize=8)
-    fig.suptitle(f"ablation {preset}", fontsize=9)
+        ax.legend(fontsize=8, loc="upper left")
+    thr = next((s.get("spec", {}).get("memory_thresholds") for _, s in results
+                if s.get("spec", {}).get("memory_thresholds")), None)
+    fig.suptitle(f"ablation {preset}" + (f" (--memory-thresholds {thr})" if thr else ""), fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
