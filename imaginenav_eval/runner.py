@@ -126,7 +126,7 @@ def validate_spec(spec) -> None:
         if spec.imagination == "where2imagine" and not spec.w2i:
             raise UserError("--w2i: --imagination where2imagine needs a Where2Imagine checkpoint "
                             "(imaginenav train where2imagine), or choose --imagination uniform|none")
-        if not spec.w2i and spec.memory not in ("none", "full") and spec.memory_encoder == "w2i":
+        if not spec.w2i and spec.memory != "none" and spec.memory_encoder == "w2i":
             raise UserError("--w2i: --memory-encoder w2i (the default) embeds with the Where2Imagine backbone and "
                             "needs its checkpoint, or choose --memory-encoder stats or a DINOv2 path")
         if spec.controller == "learned" and not spec.pointnav:

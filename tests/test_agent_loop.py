@@ -1,5 +1,6 @@
 """The ImagineNav++ loop end to end: ObjectNav and InsINav episodes with every component option."""
 
+import dataclasses
 import json
 import threading
 from http.server import BaseHTTPRequestHandler, HTTPServer
@@ -115,6 +116,25 @@ def expected_privileged(cfg, task):
     if task == "objectnav":  # detector auto: semantic for ObjectNav, SIFT (not privileged) for InsINav
         exp.add(PRIV_SEMANTIC_DETECTOR)
     return exp
+
+
+@pytest.mark.parametrize("memory", ["full", "global"])
+def test_every_memory_gives_the_planner_its_embeddings(world, models, memory):
+    """Full memory too: the planner's novelty term compares imagined views with the keyframes through
+    the memory's encoder (the full row once ran without it, so it had fewer planner terms than the
+    selective rows it is compared with)."""
+    house, eps, env = world
+    pred, _ = models
+    spec = AgentSpec(imagination="uniform", nvs="oracle", memory=memory, planner="offline", controller="oracle",
+                     memory_encoder="stats", cycle_steps=6)
+    agent = build_agent(spec, predictor=pred)
+    assert agent.embed is not None
+    run(env, agent, eps["objectnav"][0])
+    kfs = agent.keyframes()
+    assert kfs and all(k.embedding is not None for k in kfs)
+    assert agent.episode_info()["components"]["memory_encoder"] is not None
+    none = build_agent(dataclasses.replace(spec, memory="none"), predictor=pred)
+    assert none.embed is None
 
 
 @pytest.mark.parametrize("k", range(len(CONFIGS)))

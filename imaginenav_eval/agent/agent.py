@@ -401,13 +401,15 @@ def build_agent(spec: AgentSpec, *, predictor=None, pointnav=None, encoder=None,
     from imaginenav_eval.agent.nvs import make_nvs
     from imaginenav_eval.agent.planner import make_planner
 
+    # every memory but none gets the encoder: the selective ones choose keyframes with it, and the
+    # planner's novelty term compares the imagined views with the keyframes through it (full too)
     needs_w2i = spec.imagination == "where2imagine" or (
-        encoder is None and spec.memory not in ("none", "full") and spec.memory_encoder == "w2i")
+        encoder is None and spec.memory != "none" and spec.memory_encoder == "w2i")
     if predictor is None and needs_w2i:
         predictor = _load_predictor(spec)
     imagination = make_imagination(spec.imagination, predictor=predictor, distance=spec.uniform_distance)
     nvs = make_nvs(spec.nvs)
-    if encoder is None and spec.memory not in ("none", "full"):
+    if encoder is None and spec.memory != "none":
         from imaginenav_eval.agent.encoders import make_encoder
 
         encoder = make_encoder(spec.memory_encoder, checkpoint=spec.w2i, predictor=predictor)
