@@ -87,19 +87,25 @@ def _run_dirs(paths) -> list[Path]:
 
 
 def _covers(run_source: dict, source: dict) -> bool:
+    """The other run's episodes are (some of) this row's: the same episode source, and its task is
+    this row's, ``all``, or one task of this row's ``all`` (that run then seeds those episodes only)."""
     a = {k: v for k, v in run_source.items() if k != "task"}
     b = {k: v for k, v in source.items() if k != "task"}
-    return a == b and run_source.get("task") in ("all", source.get("task"))
+    return a == b and (run_source.get("task") in ("all", source.get("task")) or source.get("task") == "all")
 
 
 def seed_from_reuse(row_dir: Path, cfg, episodes, indices, reuse_dirs) -> dict | None:
-    """Copy the finished episodes of a run with the same options as ``cfg`` into ``row_dir`` (its
-    results then count as this row's; the runner resumes from them). Returns what was reused."""
+    """Copy the finished episodes of runs with the same options as ``cfg`` into ``row_dir`` (its
+    results then count as this row's; the runner resumes from them). Several runs may each cover a
+    part (e.g. an ObjectNav-only run and an all-task run for an all-task row). Returns what was
+    reused (``from``: the runs that gave episodes, ``episodes``: how many)."""
     import json
 
     from imaginenav_eval.runner import CONFIG, RESULTS, _Appender, episode_key, prepare_run_dir, read_results
 
     want = cfg.to_json()
+    given: dict[str, int] = {}
+    mine = None
     for d in reuse_dirs:
         try:
             other = json.loads((d / CONFIG).read_text()).get("config", {})
@@ -110,10 +116,11 @@ def seed_from_reuse(row_dir: Path, cfg, episodes, indices, reuse_dirs) -> dict |
                 not _covers(other.get("source", {}), want["source"]):
             continue
         if d.resolve() == Path(row_dir).resolve():
-            return None
+            continue
         theirs = read_results(d)
-        prepare_run_dir(row_dir, cfg, overwrite=False)
-        mine = read_results(row_dir)
+        if mine is None:
+            prepare_run_dir(row_dir, cfg, overwrite=False)
+            mine = read_results(row_dir)
         app = _Appender(Path(row_dir) / RESULTS)
         n = 0
         try:
@@ -121,12 +128,17 @@ def seed_from_reuse(row_dir: Path, cfg, episodes, indices, reuse_dirs) -> dict |
                 e = episodes[i]
                 k = episode_key(e.scene_id, e.episode_id)
                 if k in theirs and k not in mine:
-                    app.write({**theirs[k], "index": int(i), "reused_from": str(d)})
+                    rec = {**theirs[k], "index": int(i), "reused_from": str(d)}
+                    app.write(rec)
+                    mine[k] = rec
                     n += 1
         finally:
             app.close()
-        return {"from": str(d), "episodes": n}
-    return None
+        if n:
+            given[str(d)] = n
+    if not given:
+        return None
+    return {"from": ", ".join(given), "episodes": sum(given.values()), "per_run": given}
 
 
 def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size: int, max_steps: int,
@@ -248,8 +260,20 @@ def _delta_cell(m: dict | None) -> str:
     return f"{100 * m['mean']:+.1f} [{100 * m['ci_low']:+.1f}, {100 * m['ci_high']:+.1f}]{mark}"
 
 
+TASK_NAMES = (("objectnav", "ObjectNav"), ("insinav", "InsINav"))
+
+
+def _tasks(preset: str, results) -> list[tuple[str, str]]:
+    """The task columns: both for Table 2; for the memory table (ObjectNav in the paper) the tasks
+    the rows ran (``--task all`` adds InsINav)."""
+    if preset == "table2":
+        return list(TASK_NAMES)
+    ran = [(t, n) for t, n in TASK_NAMES if any(t in s["per_task"] for _, s in results)]
+    return ran or [TASK_NAMES[0]]
+
+
 def paired_markdown(preset: str, results, records: dict) -> list[str]:
-    tasks = [("objectnav", "ObjectNav"), ("insinav", "InsINav")] if preset == "table2" else [("objectnav", "ObjectNav")]
+    tasks = _tasks(preset, results)
     names = {r.name for r, _ in results}
     rows = [(r, r.vs) for r, _ in results if r.vs in names]
     if not rows:
@@ -314,15 +338,21 @@ def ablation_markdown(preset: str, results, records: dict | None = None) -> str:
                          f"({p['insinav_sr']}) | {_cell(s, 'insinav', 'spl')} ({p['insinav_spl']}) | "
                          f"{privileged_line(s['privileged'])} |")
     else:
-        lines.append("| memory | avg. keyframes (paper) | ObjectNav SR (paper) | ObjectNav SPL (paper) | privileged |")
-        lines.append("| --- | --- | --- | --- | --- |")
+        tasks = _tasks(preset, results)
+        head = " | ".join(f"{n} SR{' (paper)' if t == 'objectnav' else ''} | {n} SPL{' (paper)' if t == 'objectnav' else ''}"
+                          for t, n in tasks)
+        lines.append(f"| memory | avg. keyframes (paper) | {head} | privileged |")
+        lines.append("| --- | --- | " + " | ".join("---" for _ in range(2 * len(tasks))) + " | --- |")
         for r, s in results:
             p = r.paper
             kf = s["extras"].get("keyframes_mean")
             kf = f"{kf:.1f}" if isinstance(kf, (int, float)) else "–"
+            cells = []
+            for t, _ in tasks:  # the paper's memory table has ObjectNav numbers only
+                sr, spl = (f" ({p['objectnav_sr']})", f" ({p['objectnav_spl']})") if t == "objectnav" else ("", "")
+                cells += [f"{_cell(s, t, 'success')}{sr}", f"{_cell(s, t, 'spl')}{spl}"]
             lines.append(f"| {row_label(r, s.get('spec'))} | {kf} ({p['keyframes'] if p['keyframes'] else '–'}) | "
-                         f"{_cell(s, 'objectnav', 'success')} ({p['objectnav_sr']}) | {_cell(s, 'objectnav', 'spl')} "
-                         f"({p['objectnav_spl']}) | {privileged_line(s['privileged'])} |")
+                         + " | ".join(cells) + f" | {privileged_line(s['privileged'])} |")
     if records:
         lines += paired_markdown(preset, results, records)
     incomplete = [r.name for r, s in results if not s["complete"]]
@@ -340,7 +370,7 @@ def ablation_chart(preset: str, results, path) -> Path:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    tasks = ["objectnav", "insinav"] if preset == "table2" else ["objectnav"]
+    tasks = [t for t, _ in _tasks(preset, results)]
     fig, axes = plt.subplots(1, len(tasks), figsize=(6 * len(tasks), 4.2), squeeze=False)
     for ax, t in zip(axes[0], tasks):
         xs = np.arange(len(results))
@@ -350,9 +380,12 @@ def ablation_chart(preset: str, results, path) -> Path:
             ours.append(100 * m["mean"] if m else 0)
             lo.append(100 * (m["mean"] - m["ci_low"]) if m else 0)
             hi.append(100 * (m["ci_high"] - m["mean"]) if m else 0)
-            paper.append(r.paper.get(f"{t}_sr", 0))
+            paper.append(r.paper.get(f"{t}_sr"))
         ax.bar(xs - 0.2, ours, 0.4, yerr=[lo, hi], capsize=3, label="ours (95 % CI)")
-        ax.bar(xs + 0.2, paper, 0.4, label="paper (HM3D)", color="tab:gray")
+        if any(v is not None for v in paper):
+            ax.bar(xs + 0.2, [np.nan if v is None else v for v in paper], 0.4, label="paper (HM3D)", color="tab:gray")
+        else:  # the paper's memory table has no InsINav column
+            ax.set_title("(the paper gives no numbers here)", fontsize=7)
         if preset == "memory":  # the memory table's other axis: how many keyframes each row kept
             for x, (r, s), y, e in zip(xs, results, ours, hi):
                 kf = s["extras"].get("keyframes_mean")

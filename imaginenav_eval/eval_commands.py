@@ -257,6 +257,7 @@ def eval_ablation(
     seeds: Annotated[Optional[str], typer.Option("--seeds", help="House seeds A..B (inclusive), A, or A,B,C.")] = None,
     per_scene: Annotated[Optional[int], typer.Option("--per-scene", help="--split/--seeds: episodes per house and task.")] = None,
     limit: Annotated[Optional[int], typer.Option("--limit", help="Only N episodes, spread evenly over the list.")] = None,
+    task: Annotated[Optional[str], typer.Option("--task", help="objectnav, insinav, or all (default: the paper's: all for table2, objectnav for memory and horizon).")] = None,
     row: Annotated[Optional[list[str]], typer.Option("--row", help="Only these rows (by name; default: all).")] = None,
     w2i: Annotated[Optional[Path], typer.Option("--w2i", help="Where2Imagine checkpoint (rows with Where2Imagine, and the w2i memory encoder).")] = None,
     pointnav: Annotated[Optional[Path], typer.Option("--pointnav", help="PointNav checkpoint (for --controller learned).")] = None,
@@ -322,7 +323,9 @@ def eval_ablation(
                          memory_encoder=memory_encoder, w2i=str(w2i) if w2i else None,
                          memory_thresholds=thresholds_option(memory_thresholds),
                          pointnav=str(pointnav) if pointnav else None, cycle_steps=cycle_steps, seed=seed, vlm=vlm)
-        _, task = PRESETS[preset]
+        if task is not None and task not in ("objectnav", "insinav", "all"):
+            raise UserError(f"--task {task!r}: choose objectnav, insinav or all")
+        task = task or PRESETS[preset][1]
         eps, source = select_episodes(episodes, split, seeds, task, per_scene, progress=_progress(progress))
         indices = limit_indices(len(eps), limit)
         if preset == "horizon":

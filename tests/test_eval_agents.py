@@ -249,6 +249,21 @@ def test_ablation_rows_share_episodes_and_sit_beside_the_paper(episodes_file, tm
     assert "| Selective (Global) 0.900/0.850/0.700 (--memory-thresholds) |" in md_cal
     assert "0.8/0.73/0.6" not in md_cal and "0.8/0.8/0.8" not in md_cal
     assert "reused_from" not in _lines(cal / "rows" / "memory-global")[0]
+    # --task all: the memory table on both tasks; an ObjectNav-only run seeds its ObjectNav episodes
+    common = ["eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--w2i", w2i, "--controller",
+              "oracle", "--row", "memory-global", "--size", "64", "--max-steps", "15", "--no-progress"]
+    on = tmp_path / "objectnav-only"
+    assert _run(*common, "--out", on).exit_code == 0
+    both = tmp_path / "both"
+    res = _run(*common, "--task", "all", "--out", both, "--reuse", on)
+    assert res.exit_code == 0, res.output
+    got = _lines(both / "rows" / "memory-global")
+    assert sorted(r["task"] for r in got) == ["insinav", "objectnav", "objectnav"]
+    assert sorted(r["task"] for r in got if "reused_from" in r) == ["objectnav", "objectnav"]
+    md_both = (both / "ablation.md").read_text()
+    assert "| ObjectNav SR (paper) | ObjectNav SPL (paper) | InsINav SR | InsINav SPL |" in md_both
+    bad = _run(*common, "--task", "both", "--out", tmp_path / "t")
+    assert bad.exit_code == 2 and "--task" in bad.output
     bad = _run("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--out", tmp_path / "x",
                "--reuse", tmp_path / "nowhere")
     assert bad.exit_code == 2 and "--reuse" in bad.output
