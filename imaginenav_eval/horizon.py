@@ -88,6 +88,21 @@ def _stages(out: Path, s: HorizonSettings, T: int, workers: int) -> list[tuple[s
     ]
 
 
+def _stage_key(argv) -> list | None:
+    """A stage's command without what does not change its output (``-j N``): what reuse compares."""
+    if not argv:
+        return None
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == "-j":
+            skip = True
+        else:
+            out.append(a)
+    return out
+
+
 def _val_mae(w2i_dir: Path) -> dict | None:
     """The best epoch's val MAE (dx, dy m; dtheta deg) from the training run's metrics.csv."""
     import csv
@@ -113,7 +128,10 @@ def run_horizon(out, settings: HorizonSettings, base_spec, episodes, source, ind
     from imaginenav_data.cards import make_card, write_json
     from imaginenav_eval.runner import RunConfig, run_eval, validate_spec
 
-    out = Path(out)
+    # absolute paths in every stage's command, so that a rerun from another folder, or with relative
+    # instead of absolute paths, recognises its finished stages (it redid them)
+    out = Path(out).resolve()
+    settings = dataclasses.replace(settings, demos=str(Path(settings.demos).resolve()))
     demos = Path(settings.demos)
     if not demos.exists():
         raise UserError(f"--demos {demos}: no such file or folder (the demonstrations to rebuild the pairs from, "
@@ -151,7 +169,8 @@ def run_horizon(out, settings: HorizonSettings, base_spec, episodes, source, ind
         retrained = False
         for k, (name, folder, argv) in enumerate(stages):
             argv = argv() if callable(argv) else argv
-            if (folder / "card.json").exists() and finished.get(name) == argv and not retrained:
+            if (folder / "card.json").exists() and _stage_key(finished.get(name)) == _stage_key(argv) \
+                    and not retrained:
                 log.append((name, folder, argv, "reused", 0.0))
                 continue
             if folder.exists():  # interrupted, or made with other settings: redo it and what depends on it

@@ -269,7 +269,7 @@ def test_ablation_rows_share_episodes_and_sit_beside_the_paper(episodes_file, tm
     assert bad.exit_code == 2 and "--reuse" in bad.output
 
 
-def test_horizon_preset_rebuilds_retrains_and_evaluates(episodes_file, tmp_path):
+def test_horizon_preset_rebuilds_retrains_and_evaluates(episodes_file, tmp_path, monkeypatch):
     """--preset horizon: pairs rebuilt with --horizon T, Where2Imagine retrained, the memory-free framework
     with oracle views and --cycle-steps T evaluated, for every T; a rerun reuses every stage."""
     demos = tmp_path / "demos"
@@ -300,6 +300,14 @@ def test_horizon_preset_rebuilds_retrains_and_evaluates(episodes_file, tmp_path)
     assert (out / "w2i" / "T6" / "best.safetensors").stat().st_mtime_ns == mtime  # reused, not retrained
     card = json.loads((out / "card.json").read_text())
     assert {st["status"] for st in card["stages"] if st["stage"].startswith(("pairs", "train"))} == {"reused"}
+    # the same study named with relative paths and another -j still reuses every stage (it redid them)
+    monkeypatch.chdir(tmp_path)
+    rel = [a for a in args if a not in (out, demos)]
+    rel[rel.index("--demos") + 1:rel.index("--demos") + 1] = ["demos"]
+    rel[rel.index("--out") + 1:rel.index("--out") + 1] = ["horizon"]
+    res = _run(*rel, "-j", "2")
+    assert res.exit_code == 0, res.output
+    assert (out / "w2i" / "T6" / "best.safetensors").stat().st_mtime_ns == mtime
     bad = _run("eval", "ablation", "--preset", "horizon", "--demos", demos, "--horizons", "9..6",
                "--episodes", episodes_file, "--out", tmp_path / "h2")
     assert bad.exit_code == 2 and "--horizons" in bad.output
