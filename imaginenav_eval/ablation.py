@@ -307,12 +307,19 @@ def row_label(row: Row, spec: dict | None) -> str:
     mem = spec.get("memory")
     if not text or mem not in PAPER_THRESHOLDS_TEXT:
         return row.label
-    r, m, d = (f"{float(v):.3f}" for v in str(text).split(","))
+    from imaginenav_eval.agent.agent import parse_thresholds
+
+    r, m, d = (f"{v:.3f}" for v in parse_thresholds(text).values())
     ours = f"{r}/{r}/{r}" if mem == "uniform" else f"{r}/{m}/{d}"
     paper = PAPER_THRESHOLDS_TEXT[mem]
     if paper in row.label:
         return row.label.replace(paper, ours) + " (--memory-thresholds)"
     return f"{row.label} (thresholds {ours})"
+
+
+def _keyframes_text(summary) -> str:
+    kf = summary["extras"].get("keyframes_mean")
+    return f"{kf:.1f}" if isinstance(kf, (int, float)) else "–"
 
 
 def ablation_markdown(preset: str, results, records: dict | None = None) -> str:
@@ -345,8 +352,7 @@ def ablation_markdown(preset: str, results, records: dict | None = None) -> str:
         lines.append("| --- | --- | " + " | ".join("---" for _ in range(2 * len(tasks))) + " | --- |")
         for r, s in results:
             p = r.paper
-            kf = s["extras"].get("keyframes_mean")
-            kf = f"{kf:.1f}" if isinstance(kf, (int, float)) else "–"
+            kf = _keyframes_text(s)
             cells = []
             for t, _ in tasks:  # the paper's memory table has ObjectNav numbers only
                 sr, spl = (f" ({p['objectnav_sr']})", f" ({p['objectnav_spl']})") if t == "objectnav" else ("", "")
@@ -388,9 +394,8 @@ def ablation_chart(preset: str, results, path) -> Path:
             ax.set_title("(the paper gives no numbers here)", fontsize=7)
         if preset == "memory":  # the memory table's other axis: how many keyframes each row kept
             for x, (r, s), y, e in zip(xs, results, ours, hi):
-                kf = s["extras"].get("keyframes_mean")
                 pk = r.paper.get("keyframes")
-                text = (f"{kf:.1f}" if isinstance(kf, (int, float)) else "–") + (f"\n({pk})" if pk else "")
+                text = _keyframes_text(s) + (f"\n({pk})" if pk else "")
                 ax.text(x - 0.2, min(y + e + 1.5, 92), text, ha="center", va="bottom", fontsize=6.5)
             ax.set_xlabel("numbers above the bars: avg. keyframes (paper's in parentheses)", fontsize=7)
         ax.set_xticks(xs, [r.name for r, _ in results], rotation=35, ha="right", fontsize=7)

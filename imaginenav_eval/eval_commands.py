@@ -323,9 +323,7 @@ def eval_ablation(
                          memory_encoder=memory_encoder, w2i=str(w2i) if w2i else None,
                          memory_thresholds=thresholds_option(memory_thresholds),
                          pointnav=str(pointnav) if pointnav else None, cycle_steps=cycle_steps, seed=seed, vlm=vlm)
-        if task is not None and task not in ("objectnav", "insinav", "all"):
-            raise UserError(f"--task {task!r}: choose objectnav, insinav or all")
-        task = task or PRESETS[preset][1]
+        task = task or PRESETS[preset][1]  # select_episodes checks the value
         eps, source = select_episodes(episodes, split, seeds, task, per_scene, progress=_progress(progress))
         indices = limit_indices(len(eps), limit)
         if preset == "horizon":

@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 from imaginenav_data.errors import UserError
-from imaginenav_eval.quickstart import _invoke
+from imaginenav_eval.quickstart import _invoke, _stage_key
 
 PAPER_BEST_T = 11
 
@@ -86,21 +86,6 @@ def _stages(out: Path, s: HorizonSettings, T: int, workers: int) -> list[tuple[s
                                  str(s.pair_size), "-j", str(workers)]),
         (f"train T={T}", w2i, train_argv),
     ]
-
-
-def _stage_key(argv) -> list | None:
-    """A stage's command without what does not change its output (``-j N``): what reuse compares."""
-    if not argv:
-        return None
-    out, skip = [], False
-    for a in argv:
-        if skip:
-            skip = False
-        elif a == "-j":
-            skip = True
-        else:
-            out.append(a)
-    return out
 
 
 def _val_mae(w2i_dir: Path) -> dict | None:

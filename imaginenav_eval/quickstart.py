@@ -89,6 +89,22 @@ def plan(out: Path, s: Sizes, workers: int) -> tuple[list, list]:
     return train, evals
 
 
+def _stage_key(argv) -> list | None:
+    """A stage's command without what does not change its output (``-j N``): what stage reuse compares
+    (the quickstart's and the horizon study's)."""
+    if not argv:
+        return None
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == "-j":
+            skip = True
+        else:
+            out.append(a)
+    return out
+
+
 def _invoke(argv: list[str], name: str, who: str = "quickstart") -> None:
     """Run one stage as the ordinary ``imaginenav`` command (also the horizon study's stages)."""
     from cli import app
@@ -130,7 +146,7 @@ def run_quickstart(out, *, tiny: bool = False, workers: int = 2, overwrite: bool
     log = []
     t_all = time.perf_counter()
     for name, folder, argv in train:
-        if (folder / "card.json").exists() and finished.get(name) == argv:
+        if (folder / "card.json").exists() and _stage_key(finished.get(name)) == _stage_key(argv):
             log.append((name, folder, argv, "reused", 0.0))
             continue
         if folder.exists():  # interrupted, or made with other settings (--tiny or not): redo it
