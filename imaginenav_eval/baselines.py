@@ -21,7 +21,7 @@ import math
 import numpy as np
 
 from imaginenav_data.schema import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
-from imaginenav_eval.agent.types import AgentSpec, Goal, odom_pose
+from imaginenav_eval.agent.types import AgentSpec, Goal, odom_pose, privileged_for
 
 AGENTS = ("imaginenav", "random", "fbe")
 
@@ -88,16 +88,23 @@ class FBEAgent:
 
     @property
     def privileged(self) -> list[str]:
-        return list(getattr(self.detector, "privileged", None) or [])
+        return privileged_for(self.detector, self.goal.task) if self.detector is not None else []
 
-    def reset(self, goal: Goal, sensors, privileged=None) -> None:
+    def privileged_for(self, task: str) -> list[str]:
+        """Only the detector's (the map comes from depth and odometry)."""
+        return privileged_for(self._detector_for(task), task)
+
+    def _detector_for(self, task: str):
         from imaginenav_eval.agent.detector import make_detector
 
+        if task not in self._detectors:
+            self._detectors[task] = make_detector(task, self.spec.detector)
+        return self._detectors[task]
+
+    def reset(self, goal: Goal, sensors, privileged=None) -> None:
         self.goal = goal
         self.sensors = sensors
-        if goal.task not in self._detectors:
-            self._detectors[goal.task] = make_detector(goal.task, self.spec.detector)
-        self.detector = self._detectors[goal.task]
+        self.detector = self._detector_for(goal.task)
         self.controller.reset(intrinsics=sensors.intrinsics)  # no privileged access: it maps from depth
         self.steps = 0
         self.mode = "explore"

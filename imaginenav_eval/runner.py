@@ -39,13 +39,12 @@ from pathlib import Path
 import numpy as np
 
 from imaginenav_data.errors import UserError, first_line
+from imaginenav_eval.agent.types import PRIV_ORACLE_AGENT
 
 RESULTS = "results.jsonl"
 ERRORS = "errors.jsonl"
 CONFIG = "config.json"
 EPISODES = "episodes.json.gz"
-
-PRIV_ORACLE_AGENT = "oracle-agent (simulator shortest path to the goal)"
 
 CHOICES = {
     "agent": ("imaginenav", "random", "fbe", "oracle"),
@@ -285,20 +284,16 @@ class OracleAgent:
         self._follower = None
 
     def reset(self, goal, sensors, privileged=None):
-        from imaginenav_eval.sim.shortest_path import ShortestPathFollower
-
         if privileged is None:
             raise RuntimeError("the oracle agent needs privileged access")
-        env = privileged.env
-        self._env = env
-        self._follower = ShortestPathFollower(env.house.navgrid, env.goal_field, stop_distance=0.05)
+        self._privileged = privileged
         self._odom = []
 
     def act(self, obs) -> int:
         from imaginenav_eval.agent.types import odom_pose
 
         self._odom.append(odom_pose(obs).round(4).tolist())
-        return int(self._follower.next_action(self._env.pose))
+        return self._privileged.goal_action(stop_distance=0.05)
 
     def episode_info(self) -> dict:
         return {"components": {"agent": "oracle"}, "planning_cycles": 0,
@@ -387,9 +382,7 @@ def run_episode(env, agent, ep, index: int, spec_seed: int, video_path=None) -> 
     """Play one episode with ``agent``; returns its result line (a JSON-able dict)."""
     import random
 
-    from imaginenav_eval.agent.sim_bridge import SimPrivileged, SimSensors
-    from imaginenav_eval.agent.types import Goal
-    from imaginenav_eval.sim.objects import CATEGORY_INDEX
+    from imaginenav_eval.agent.sim_bridge import episode_inputs
 
     s = episode_seed(spec_seed, ep.scene_id, ep.episode_id)
     random.seed(s)
@@ -400,9 +393,12 @@ def run_episode(env, agent, ep, index: int, spec_seed: int, video_path=None) -> 
         agent.seed(s)
     t0, c0 = time.perf_counter(), time.thread_time()
     obs = env.reset(ep)
-    goal = Goal(task=ep.task, category=ep.object_category, category_index=CATEGORY_INDEX[ep.object_category],
-                image=obs.get("instance_imagegoal"))
-    agent.reset(goal, SimSensors(env), SimPrivileged(env))
+    # the agent gets what its components declare, nothing more: stripped observations and panoramas,
+    # a goal without the privileged fields, and a handle that raises unless it declared the simulator
+    inputs = episode_inputs(env, agent, ep, obs)
+    goal = inputs.goal
+    obs = inputs.observe(obs)
+    agent.reset(goal, inputs.sensors, inputs.handle)
     before = _planner_stats(agent)  # after reset: right whether the planner's stats count per episode or per run
     frames = [] if video_path is not None else None
     restore = _capture_options(agent) if frames is not None else None
@@ -413,6 +409,7 @@ def run_episode(env, agent, ep, index: int, spec_seed: int, video_path=None) -> 
             if frames is not None:
                 frames.append(_video_frame(obs, agent, goal))
             obs, _, done, _ = env.step(int(action))
+            obs = inputs.observe(obs)
     finally:
         if restore is not None:
             restore()
@@ -444,7 +441,7 @@ def run_episode(env, agent, ep, index: int, spec_seed: int, video_path=None) -> 
         "planner_fallbacks": _num(info, "planner_fallbacks", "fallbacks", default=0),
         "keyframes": _num(info, "keyframes", "keyframe_count", default=0),
         "components": info.get("components"),
-        "privileged": sorted(set(getattr(agent, "privileged", []) or [])),
+        "privileged": inputs.privileged,  # what the runner granted: exactly what the components declared
         "info": _jsonable({k: v for k, v in info.items() if k not in ("components", "privileged")}),
         "start_pose": [round(float(v), 4) for v in env.start_pose],
         "path": [[round(float(v), 3) for v in p] for p in env.trajectory],

@@ -1,5 +1,29 @@
 import os
 
+import pytest
+
 os.environ.setdefault("LP_NUM_THREADS", "0")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MPLBACKEND", "Agg")
+
+
+
+@pytest.fixture(scope="session")
+def models():
+    """Freshly initialised (untrained) Where2Imagine predictor at 64 px and a PointNav runner factory:
+    the agent's learned components, for tests of wiring rather than of training quality."""
+    import torch
+
+    from imaginenav_train.inference import Where2ImaginePredictor
+    from imaginenav_train.models import build_where2imagine
+    from imaginenav_train.pointnav import DEFAULT_MODEL, PointNavRunner, build_policy
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    pred = Where2ImaginePredictor(build_where2imagine({}), {"input_size": 64})
+
+    def runner():
+        torch.manual_seed(1)  # the same fresh policy each time
+        return PointNavRunner(build_policy(DEFAULT_MODEL), DEFAULT_MODEL)
+
+    return pred, runner

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from imaginenav_eval.agent.agent import build_agent
-from imaginenav_eval.agent.sim_bridge import SimPrivileged, SimSensors
-from imaginenav_eval.agent.types import (PRIV_OFFLINE_PLANNER, PRIV_ORACLE_CONTROLLER, PRIV_ORACLE_NVS,
-                                         PRIV_SEMANTIC_DETECTOR, AgentSpec, Goal)
+from imaginenav_eval.agent.sim_bridge import SimPrivileged, SimSensors, episode_inputs
+from imaginenav_eval.agent.types import (PRIV_GOAL_CATEGORY, PRIV_OFFLINE_PLANNER, PRIV_ORACLE_CONTROLLER,
+                                         PRIV_ORACLE_NVS, PRIV_SEMANTIC_DETECTOR, AgentSpec, Goal)
 from imaginenav_eval.sim.env import NavEnv
 from imaginenav_eval.sim.episodes import generate_episodes
 from imaginenav_eval.sim.house import generate_house
@@ -29,25 +29,6 @@ def world():
     env.load_house(house)
     yield house, eps, env
     env.close()
-
-
-@pytest.fixture(scope="module")
-def models():
-    from imaginenav_train.inference import Where2ImaginePredictor
-    from imaginenav_train.models import build_where2imagine
-    from imaginenav_train.pointnav import DEFAULT_MODEL, PointNavRunner, build_policy
-
-    import torch
-
-    torch.set_num_threads(1)
-    torch.manual_seed(0)
-    pred = Where2ImaginePredictor(build_where2imagine({}), {"input_size": SIZE})
-
-    def runner():
-        torch.manual_seed(1)  # the same fresh policy each time
-        return PointNavRunner(build_policy(DEFAULT_MODEL), DEFAULT_MODEL)
-
-    return pred, runner
 
 
 @pytest.fixture(scope="module")
@@ -81,15 +62,17 @@ def vlm_server():
 
 
 def run(env, agent, ep):
+    """The runner's way: the agent sees only what its components declare (episode_inputs)."""
     obs = env.reset(ep)
-    goal = Goal(task=ep.task, category=ep.object_category, category_index=CATEGORY_INDEX[ep.object_category],
-                image=obs.get("instance_imagegoal"), instance_id=ep.goal_object_id)
-    agent.reset(goal, SimSensors(env), SimPrivileged(env))
+    inputs = episode_inputs(env, agent, ep, obs)
+    agent.reset(inputs.goal, inputs.sensors, inputs.handle)
+    obs = inputs.observe(obs)
     actions, done = [], False
     while not done:
         a = agent.act(obs)
         actions.append(int(a))
         obs, _, done, _ = env.step(a)
+        obs = inputs.observe(obs)
     return actions, agent.episode_info(), env.metrics()
 
 
@@ -111,6 +94,8 @@ def expected_privileged(cfg, task):
         exp.add(PRIV_ORACLE_NVS)
     if cfg["planner"] == "offline":
         exp.add(PRIV_OFFLINE_PLANNER)
+        if task == "insinav":  # its semantic terms need the goal instance's category as text
+            exp.add(PRIV_GOAL_CATEGORY)
     if cfg["controller"] == "oracle":
         exp.add(PRIV_ORACLE_CONTROLLER)
     if task == "objectnav":  # detector auto: semantic for ObjectNav, SIFT (not privileged) for InsINav

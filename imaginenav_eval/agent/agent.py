@@ -28,9 +28,12 @@ place changes nothing — the panorama already sees all round — so the agent t
 open of twelve bearings (30 degrees apart, from the same panorama's depth) and steps forward once,
 then plans again.
 
-The agent sees observations and the sensor rig only; components that use privileged simulator
-access (oracle NVS, oracle controller, semantic/instance detector, offline planner semantics) list
-it in their ``privileged``, and the agent's ``privileged`` is their union (in every result).
+The agent sees observations and the sensor rig only; components that use privileged information
+(oracle NVS, oracle controller, semantic/instance detector, offline planner semantics) list it in
+their ``privileged`` (or ``privileged_for(task)``), and the agent's ``privileged_for(task)`` is their
+union (in every result). The runner enforces it: the agent gets only what that union opens
+(:func:`imaginenav_eval.agent.sim_bridge.episode_inputs`), and the agent hands its privileged
+handle only to the components that declare the simulator.
 """
 
 from __future__ import annotations
@@ -41,11 +44,20 @@ import time
 import numpy as np
 
 from imaginenav_data.schema import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
-from imaginenav_eval.agent.types import AgentSpec, Goal, odom_pose
+from imaginenav_eval.agent.types import AgentSpec, Goal, odom_pose, privileged_for, uses_simulator
 
 
 def _r(v, nd=3):
     return [round(float(x), nd) for x in np.asarray(v, np.float64).ravel()]
+
+
+def _union(lists) -> list[str]:
+    out: list[str] = []
+    for names in lists:
+        for p in names or []:
+            if p not in out:
+                out.append(p)
+    return out
 
 
 class ImagineNavAgent:
@@ -91,12 +103,22 @@ class ImagineNavAgent:
 
     @property
     def privileged(self) -> list[str]:
-        out: list[str] = []
-        for c in self.components:
-            for p in getattr(c, "privileged", None) or []:
-                if p not in out:
-                    out.append(p)
-        return out
+        """The privileges of the components now in use (the current episode's task)."""
+        return self.privileged_for(self.goal.task) if self.goal is not None else _union(
+            getattr(c, "privileged", None) for c in self.components)
+
+    def privileged_for(self, task: str) -> list[str]:
+        """The union of the components' privileges on ``task`` (its detector included): what the runner
+        grants before :meth:`reset`."""
+        comps = [self.imagination, self.nvs, self.memory, self.planner, self.controller, self._detector_for(task)]
+        return _union(privileged_for(c, task) for c in comps)
+
+    def _detector_for(self, task: str):
+        if self._detector_factory is None:
+            return None
+        if task not in self._detectors:
+            self._detectors[task] = self._detector_factory(task)
+        return self._detectors[task]
 
     def describe(self) -> dict:
         d = {"agent": self.name}
@@ -137,14 +159,13 @@ class ImagineNavAgent:
         self.goal = goal
         self.sensors = sensors
         self.privileged_access = privileged
-        if self._detector_factory is not None:
-            if goal.task not in self._detectors:
-                self._detectors[goal.task] = self._detector_factory(goal.task)
-            self.detector = self._detectors[goal.task]
+        self.detector = self._detector_for(goal.task)
         self.memory.reset()
         for c in self.feature_caches:
             c.clear_cache()
-        self.controller.reset(intrinsics=sensors.intrinsics, privileged=privileged)
+        # the privileged handle goes only to the components that declare the simulator
+        self.controller.reset(intrinsics=sensors.intrinsics,
+                              privileged=privileged if uses_simulator(self.controller, goal.task) else None)
         self._reset_state()
 
     def act(self, obs: dict) -> int:
@@ -316,7 +337,8 @@ class ImagineNavAgent:
         if not offered:
             return False
         t0 = time.perf_counter()
-        self.nvs.fill(offered, pano, pose, intr, privileged=self.privileged_access)  # the views the planner sees
+        handle = self.privileged_access if uses_simulator(self.nvs, self.goal.task) else None
+        self.nvs.fill(offered, pano, pose, intr, privileged=handle)  # the views the planner sees
         self._tick("nvs", t0)
         self._cycle["hole_fraction"] = [round(float(o.hole_fraction), 3) if o in offered else None for o in options]
         t0 = time.perf_counter()

@@ -101,9 +101,8 @@ def bench_episodes(predictor, env, episodes, n: int, nvs: str = "warp", progress
     from tqdm import tqdm
 
     from imaginenav_eval.agent.agent import build_agent
-    from imaginenav_eval.agent.sim_bridge import SimPrivileged, SimSensors
-    from imaginenav_eval.agent.types import AgentSpec, Goal
-    from imaginenav_eval.sim.objects import CATEGORY_INDEX
+    from imaginenav_eval.agent.sim_bridge import episode_inputs
+    from imaginenav_eval.agent.types import AgentSpec
 
     # a fresh (untrained) Where2Imagine puts every waypoint next to the agent, which would only
     # turn on the spot: without a checkpoint the episodes use the uniform 2 m imagination instead
@@ -116,13 +115,14 @@ def bench_episodes(predictor, env, episodes, n: int, nvs: str = "warp", progress
     bar = tqdm(total=n * env.config.max_steps, desc="agent steps", disable=not progress, leave=False)
     for ep in episodes[:n]:
         obs = env.reset(ep)
-        goal = Goal(task=ep.task, category=ep.object_category, category_index=CATEGORY_INDEX[ep.object_category],
-                    image=obs.get("instance_imagegoal"))
-        agent.reset(goal, SimSensors(env), SimPrivileged(env))
+        inputs = episode_inputs(env, agent, ep, obs)  # what the runner gives it
+        agent.reset(inputs.goal, inputs.sensors, inputs.handle)
+        obs = inputs.observe(obs)
         done = False
         t0, p0 = time.perf_counter(), time.process_time()
         while not done:
             obs, _, done, _ = env.step(agent.act(obs))
+            obs = inputs.observe(obs)
             bar.update(1)
         wall += time.perf_counter() - t0
         cpu += time.process_time() - p0

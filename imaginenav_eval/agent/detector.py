@@ -36,7 +36,14 @@ import math
 
 import numpy as np
 
-from imaginenav_eval.agent.types import PRIV_INSTANCE_DETECTOR, PRIV_SEMANTIC_DETECTOR, Detection, Goal, Intrinsics
+from imaginenav_eval.agent.types import (
+    PRIV_GOAL_CATEGORY,
+    PRIV_INSTANCE_DETECTOR,
+    PRIV_SEMANTIC_DETECTOR,
+    Detection,
+    Goal,
+    Intrinsics,
+)
 
 KINDS = ("auto", "semantic", "sift", "instance-oracle")
 
@@ -92,8 +99,15 @@ class MaskDetector(Detector):
             self.name = "instance-oracle"
             self.privileged = [PRIV_INSTANCE_DETECTOR]
 
+    def privileged_for(self, task: str) -> list[str]:
+        """The semantic detector on InsINav looks for the goal's category: its text is privileged there."""
+        extra = [PRIV_GOAL_CATEGORY] if self.key == "semantic" and task == "insinav" else []
+        return self.privileged + extra
+
     def detect(self, obs, goal, agent_pose, intr):
         if self.key == "semantic":
+            if goal.category_index is None:
+                raise ValueError("detector 'semantic' needs the goal category (InsINav: the goal-category privilege)")
             target = goal.category_index
         else:
             if goal.instance_id is None:

@@ -28,7 +28,15 @@ from pathlib import Path
 
 import numpy as np
 
-from imaginenav_eval.agent.types import PRIV_OFFLINE_PLANNER, VIEW_STEP, Decision, Goal, Keyframe, Option
+from imaginenav_eval.agent.types import (
+    PRIV_GOAL_CATEGORY,
+    PRIV_OFFLINE_PLANNER,
+    VIEW_STEP,
+    Decision,
+    Goal,
+    Keyframe,
+    Option,
+)
 
 PLANNERS = ("offline", "vlm", "random")
 
@@ -223,6 +231,11 @@ class OfflinePlanner(Planner):
         self.depth_range = (lo, hi)
         self.privileged = [PRIV_OFFLINE_PLANNER]
 
+    def privileged_for(self, task: str) -> list[str]:
+        """On InsINav the semantic terms need the goal instance's category as text (the task gives
+        only the goal image): one more privilege there."""
+        return self.privileged + ([PRIV_GOAL_CATEGORY] if task == "insinav" else [])
+
     # -- terms
     def _semantic_terms(self, sem, depth, goal: Goal) -> tuple[float, float, float, list]:
         """(target term, target share, cooc term, [(category, far share, weight), ...])."""
@@ -242,13 +255,14 @@ class OfflinePlanner(Planner):
             far_share = np.bincount(s[far].astype(np.int64), minlength=len(CATEGORIES)) / n_known
         else:
             far_share = share
-        t_share = float(share[goal.category_index]) if 0 < goal.category_index < len(share) else 0.0
+        ci_goal = goal.category_index if goal.category_index is not None else -1
+        t_share = float(share[ci_goal]) if 0 < ci_goal < len(share) else 0.0
         target = (1.0 + min(1.0, t_share / 0.05)) if t_share >= self.min_target_share and t_share > 0 else 0.0
         keep = 1.0
         seen = []
         for ci in np.nonzero(far_share >= max(self.min_share, 1e-12))[0]:
             name = CATEGORIES[int(ci)]
-            if ci == 0 or name == goal.category:
+            if ci == 0 or name == goal.category or goal.category is None:
                 continue
             from imaginenav_eval.agent.cooccurrence import weight
 
@@ -590,6 +604,10 @@ class VLMPlanner(Planner):
                    "budget_exhausted": 0, "usage_missing": 0, "http_errors": 0, "wait_s": 0.0, "rate_wait_s": 0.0,
                    "encode_s": 0.0}
 
+    def privileged_for(self, task: str) -> list[str]:
+        """The offline fallback (when chosen) reads the InsINav goal's category text too."""
+        return self._offline.privileged_for(task) if self._offline is not None else []
+
     def reset(self, seed: int | None = None) -> None:
         super().reset(seed)
         if seed is not None:
@@ -636,7 +654,7 @@ class VLMPlanner(Planner):
         n = len(options)
         mem = self._memory_subset(keyframes)
         tier = lambda k: (k.tier or "?")[:1].upper()  # noqa: E731
-        target = goal.category.replace("_", " or ") if goal.category == "tv_monitor" else goal.category.replace("_", " ")
+        target = goal.target_words()
         has_goal_img = goal.task == "insinav" and goal.image is not None
         labels = [f"Option {i + 1}" for i in range(n)]
         dirs = "; ".join(f"Option {i + 1} looks {_direction_words(o.index)}" for i, o in enumerate(options))

@@ -39,6 +39,52 @@ PRIV_INSTANCE_DETECTOR = "instance-detector (ground-truth instance ids)"
 PRIV_ORACLE_NVS = "oracle-nvs (renders the true view at imagined poses)"
 PRIV_OFFLINE_PLANNER = "offline-planner semantics (ground-truth semantic maps of imagined views)"
 PRIV_ORACLE_CONTROLLER = "oracle-controller (simulator shortest paths)"
+PRIV_ORACLE_AGENT = "oracle-agent (simulator shortest path to the goal)"
+PRIV_GOAL_CATEGORY = "goal-category-text (the InsINav goal instance's category as text)"
+
+# What each privilege opens to the agent. The runner gives the agent exactly the union of what its
+# components declare and strips the rest (:func:`imaginenav_eval.agent.sim_bridge.episode_inputs`):
+#   semantic / instance   the ground-truth label maps in observations and panoramas (and in the
+#                         views the simulator handle renders)
+#   simulator             the simulator handle (true views at any pose, shortest paths)
+#   goal-instance-id      ``Goal.instance_id`` (InsINav)
+#   goal-category         ``Goal.category`` and the ``objectgoal`` observation on InsINav episodes
+# The true floor-frame pose is opened by no privilege: no component needs it.
+PRIV_ACCESS: dict[str, frozenset[str]] = {
+    PRIV_SEMANTIC_DETECTOR: frozenset({"semantic"}),
+    PRIV_INSTANCE_DETECTOR: frozenset({"instance", "goal-instance-id"}),
+    # the offline planner scores the imagined views' semantic maps: rendered (oracle NVS) or warped
+    # from the panorama's (warp NVS)
+    PRIV_OFFLINE_PLANNER: frozenset({"semantic"}),
+    PRIV_ORACLE_NVS: frozenset({"simulator"}),
+    PRIV_ORACLE_CONTROLLER: frozenset({"simulator"}),
+    PRIV_ORACLE_AGENT: frozenset({"simulator"}),
+    PRIV_GOAL_CATEGORY: frozenset({"goal-category"}),
+}
+
+
+def access_of(privileged) -> frozenset[str]:
+    """What a list of privilege names opens (see :data:`PRIV_ACCESS`); a name the table does not know
+    (a plugin's own) opens nothing."""
+    out: set[str] = set()
+    for p in privileged or ():
+        out |= PRIV_ACCESS.get(p, frozenset())
+    return frozenset(out)
+
+
+def privileged_for(component, task: str) -> list[str]:
+    """A component's privileges on ``task``: its ``privileged_for(task)`` where it has one (some
+    depend on the task), else its ``privileged`` list."""
+    if component is None:
+        return []
+    fn = getattr(component, "privileged_for", None)
+    return list(fn(task) if callable(fn) else (getattr(component, "privileged", None) or []))
+
+
+def uses_simulator(component, task: str | None = None) -> bool:
+    """Whether ``component`` declares a privilege that opens the simulator handle."""
+    names = privileged_for(component, task) if task else list(getattr(component, "privileged", None) or [])
+    return "simulator" in access_of(names)
 
 
 def odom_pose(obs: dict) -> np.ndarray:
@@ -87,12 +133,21 @@ class Goal:
     """What the episode asks for: a category (ObjectNav) or a goal image (InsINav)."""
 
     task: str  # "objectnav" | "insinav"
-    category: str  # e.g. "chair" (InsINav: the instance's category)
-    category_index: int
+    # e.g. "chair". InsINav: None unless a component declares PRIV_GOAL_CATEGORY (the task gives the
+    # goal as an image; its category as text is privileged there)
+    category: str | None
+    category_index: int | None
     image: np.ndarray | None = None  # InsINav goal image (H, W, 3) uint8
     # InsINav: the goal instance's id (the episode's ``goal_object_id`` = the renderer's instance id).
-    # Privileged: only the instance-oracle detector reads it (PRIV_INSTANCE_DETECTOR).
+    # Privileged: only the instance-oracle detector reads it (PRIV_INSTANCE_DETECTOR); None otherwise.
     instance_id: int | None = None
+
+    def target_words(self) -> str:
+        """The target in words for a prompt: "chair", "tv or monitor"; "object" when the category is
+        not given (InsINav without PRIV_GOAL_CATEGORY)."""
+        if not self.category:
+            return "object"
+        return self.category.replace("_", " or ") if self.category == "tv_monitor" else self.category.replace("_", " ")
 
 
 @dataclasses.dataclass
@@ -153,11 +208,12 @@ class Sensors(Protocol):
 
     def panorama(self) -> dict:
         """6 views at the current pose: ``rgb`` (6,H,W,3) uint8, ``depth`` (6,H,W) float32 m, and
-        ``semantic`` / ``instance`` (6,H,W) int32 (privileged: only components that declare it read them)."""
+        ``semantic`` / ``instance`` (6,H,W) int32 only when a component declares a privilege that opens them."""
 
 
 class Privileged(Protocol):
-    """Simulator access a real robot would not have; every use is named in ``privileged``."""
+    """Simulator access a real robot would not have; every use is named in ``privileged``. A
+    configuration that declares no privilege opening ``simulator`` gets a handle that raises on any use."""
 
     def render_odom(self, pose) -> dict:
         """Render the true view at an odometry-frame pose: rgb, depth, semantic, instance."""
@@ -171,6 +227,9 @@ class Agent(Protocol):
 
     name: str
     privileged: list[str]
+
+    # optional: ``privileged_for(task) -> list[str]``, the privileges on one task (the runner grants
+    # exactly these before ``reset``); without it ``privileged`` counts for every task
 
     def reset(self, goal: Goal, sensors: Sensors, privileged: Privileged | None = None) -> None: ...
 

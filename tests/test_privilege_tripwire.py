@@ -1,0 +1,266 @@
+"""Privileged information is enforced, not promised.
+
+The runner gives an agent exactly what its components declare (``episode_inputs``): observations
+without the true pose and without label maps, panoramas of RGB and depth only, a goal without the
+instance id (and, on InsINav, without the category text), and a privileged handle that raises on
+any use. The tripwire runs EVERY configuration of the CLI's choices whose privileged list is empty
+through ``run_episode`` with a spy that records what reached the agent; each must finish its
+episode and must have seen nothing more. Before the enforcement the runner handed every agent the
+raw observation (``pose``, ``semantic``, ``instance``), full panoramas and a working simulator
+handle, whatever it declared.
+"""
+
+import itertools
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+from vlm_fake_server import FakeVLMServer, answer
+
+from cli import app
+from imaginenav_eval.agent.agent import build_agent
+from imaginenav_eval.agent.sim_bridge import NoPrivilegedAccess, PrivilegeError, SimPrivileged
+from imaginenav_eval.agent.types import PRIV_GOAL_CATEGORY, PRIV_INSTANCE_DETECTOR, AgentSpec, privileged_for
+from imaginenav_eval.baselines import make_agent
+from imaginenav_eval.runner import CHOICES, run_episode
+from imaginenav_eval.sim.env import NavEnv
+from imaginenav_eval.sim.episodes import generate_episodes, generate_split_episodes, save_episodes
+from imaginenav_eval.sim.house import generate_house
+
+SIZE = 64
+PRIVILEGED_KEYS = {"pose", "semantic", "instance"}
+
+
+@pytest.fixture(scope="module")
+def world():
+    house = generate_house(31)
+    eps = {"objectnav": generate_episodes(house, 1, seed=2, task="objectnav")[0],
+           "insinav": generate_episodes(house, 1, seed=2, task="insinav")[0]}
+    env = NavEnv(width=SIZE, height=SIZE, max_steps=5)
+    env.load_house(house)
+    yield eps, env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def vlm_url():
+    with FakeVLMServer(default=answer(2, "the hallway looks open")) as srv:
+        yield srv.base_url
+
+
+class Spy:
+    """Wraps an agent and records what the runner hands it."""
+
+    def __init__(self, agent):
+        self.agent = agent
+        self.name = agent.name
+        self.obs_keys: set = set()
+        self.pano_keys: set = set()
+        self.goal = None
+        self.handle = None
+
+    @property
+    def privileged(self):
+        return self.agent.privileged
+
+    def privileged_for(self, task):
+        return privileged_for(self.agent, task)
+
+    def seed(self, s):
+        if callable(getattr(self.agent, "seed", None)):
+            self.agent.seed(s)
+
+    def reset(self, goal, sensors, privileged=None):
+        self.goal, self.handle = goal, privileged
+        render = sensors.panorama
+
+        def panorama():
+            p = render()
+            self.pano_keys |= set(p)
+            return p
+
+        sensors.panorama = panorama
+        self.agent.reset(goal, sensors, privileged)
+
+    def act(self, obs):
+        self.obs_keys |= set(obs)
+        return self.agent.act(obs)
+
+    def episode_info(self):
+        return self.agent.episode_info()
+
+
+@pytest.fixture(scope="module")
+def small_models(models):
+    """The untrained models, Where2Imagine at 32 px input: the sweep's ~250 backbone passes stay cheap."""
+    from imaginenav_train.inference import Where2ImaginePredictor
+
+    pred, runner = models
+    return Where2ImaginePredictor(pred.model, {**pred.config, "input_size": 32}), runner
+
+
+def _build(spec, models):
+    pred, runner = models
+    if spec.agent != "imaginenav":
+        return make_agent(spec)
+    return build_agent(spec, predictor=pred, pointnav=runner() if spec.controller == "learned" else None)
+
+
+def _configs(vlm_url):
+    """(task, spec) for every combination of the CLI's choices (the oracle agent aside; on InsINav
+    detector auto is sift, so sift is not repeated)."""
+    vlm = {"base_url": vlm_url, "model": "fake-vlm", "api_key_env": None, "timeout_s": 5, "retries": 0}
+    for task, detector in (("objectnav", "auto"), ("insinav", "auto"), ("insinav", "instance-oracle")):
+        for agent in ("random", "fbe"):
+            yield task, AgentSpec(agent=agent, detector=detector)
+        for imag, nvs, mem, planner, ctrl in itertools.product(
+                CHOICES["imagination"], CHOICES["nvs"], CHOICES["memory"], CHOICES["planner"], CHOICES["controller"]):
+            yield task, AgentSpec(imagination=imag, nvs=nvs, memory=mem, planner=planner, controller=ctrl,
+                                  detector=detector, memory_encoder="w2i", cycle_steps=4,
+                                  vlm=vlm if planner == "vlm" else {})
+
+
+def _declared(spec, task, vlm_url, cache={}):
+    """The union of the components' own declarations on ``task`` (each kind built once, by the same
+    factories the agent uses), so that only the unprivileged configurations need a whole agent."""
+    from imaginenav_eval.agent.controller import make_controller
+    from imaginenav_eval.agent.detector import make_detector
+    from imaginenav_eval.agent.nvs import make_nvs
+    from imaginenav_eval.agent.planner import make_planner
+
+    if spec.agent != "imaginenav":
+        return None  # baselines are cheap to build: ask the agent itself
+    makers = {"nvs": lambda k: make_nvs(k),
+              "planner": lambda k: make_planner(k, **({"base_url": vlm_url, "model": "m", "api_key_env": None}
+                                                      if k == "vlm" else {})),
+              "controller": lambda k: make_controller(k, pointnav=None) if k != "learned" else None,
+              "detector": lambda k: make_detector(task, k)}
+    out = set()
+    for role, make in makers.items():
+        kind = getattr(spec, role)
+        key = (role, kind, task)
+        if key not in cache:
+            cache[key] = set(privileged_for(make(kind), task))
+        out |= cache[key]
+    return out
+
+
+def _unprivileged(models, vlm_url):
+    out = []
+    for task, spec in _configs(vlm_url):
+        declared = _declared(spec, task, vlm_url)
+        if declared:
+            continue
+        agent = _build(spec, models)
+        if not privileged_for(agent, task):
+            out.append((task, spec, agent))
+        else:
+            assert declared is None, (task, spec, privileged_for(agent, task))  # the components agree with the agent
+    return out
+
+
+def test_every_unprivileged_configuration_runs_on_stripped_inputs(world, small_models, vlm_url):
+    eps, env = world
+    configs = _unprivileged(small_models, vlm_url)
+    # the framework with warp/none NVS, the vlm/random planners and a non-oracle controller on InsINav
+    # (SIFT detector), and the random agent and FBE with SIFT: all must be in the sweep
+    # 3 imaginations x 2 NVS x 5 memories x 2 planners x 2 controllers on InsINav; random on ObjectNav and
+    # on InsINav (under either detector option: it uses none), FBE with SIFT on InsINav
+    assert len(configs) == 124, len(configs)
+    assert {s.agent for _, s, _ in configs} == {"imaginenav", "random", "fbe"}
+    for task, spec, agent in configs:
+        spy = Spy(agent)
+        rec = run_episode(env, spy, eps[task], 0, spec_seed=0)
+        what = f"{task} {spec.to_json()}"
+        assert rec["privileged"] == [], what
+        assert rec["steps"] >= 1, what
+        assert not spy.obs_keys & PRIVILEGED_KEYS, (what, spy.obs_keys)
+        assert {"rgb", "depth", "gps", "compass"} <= spy.obs_keys, what
+        assert spy.pano_keys <= {"rgb", "depth"}, (what, spy.pano_keys)
+        assert isinstance(spy.handle, NoPrivilegedAccess), what
+        assert spy.goal.instance_id is None, what
+        if task == "insinav":
+            assert spy.goal.category is None and "objectgoal" not in spy.obs_keys, what
+            assert spy.goal.image is not None, what
+
+
+def test_a_component_that_declares_nothing_cannot_reach_the_simulator(world):
+    """An agent that lies about its privileges fails loudly instead of reading simulator state."""
+    eps, env = world
+
+    class Sneaky:
+        name = "sneaky"
+        privileged: list = []
+
+        def __init__(self, reach):
+            self.reach = reach
+
+        def reset(self, goal, sensors, privileged=None):
+            self.handle, self.sensors = privileged, sensors
+
+        def act(self, obs):
+            return self.reach(self, obs)
+
+        def episode_info(self):
+            return {}
+
+    with pytest.raises(PrivilegeError):
+        run_episode(env, Sneaky(lambda a, obs: a.handle.render_odom([0.0, 0.0, 0.0])), eps["objectnav"], 0, 0)
+    with pytest.raises(PrivilegeError):
+        run_episode(env, Sneaky(lambda a, obs: a.handle.shortest_path_action([1.0, 0.0])), eps["objectnav"], 0, 0)
+    with pytest.raises(KeyError):
+        run_episode(env, Sneaky(lambda a, obs: int(obs["semantic"].max() > 0)), eps["objectnav"], 0, 0)
+    with pytest.raises(KeyError):
+        run_episode(env, Sneaky(lambda a, obs: int(obs["pose"][0] > 0)), eps["objectnav"], 0, 0)
+    with pytest.raises(KeyError):
+        run_episode(env, Sneaky(lambda a, obs: int(a.sensors.panorama()["instance"].max() > 0)),
+                    eps["insinav"], 0, 0)
+    # the rig holds no reference to the env as an attribute
+    sneaky = Sneaky(lambda a, obs: 0)
+    run_episode(env, sneaky, eps["objectnav"], 0, 0)
+    assert not any(v is env for v in vars(sneaky.sensors).values())
+
+
+def test_declared_privileges_open_exactly_their_inputs(world, models, vlm_url):
+    """instance-oracle opens the instance maps and the goal's instance id (not the semantic map, not
+    the simulator); the offline planner on InsINav declares the goal's category text and gets it."""
+    eps, env = world
+    spec = AgentSpec(imagination="uniform", nvs="warp", memory="none", planner="random", controller="geometric",
+                     detector="instance-oracle", cycle_steps=4)
+    spy = Spy(_build(spec, models))
+    rec = run_episode(env, spy, eps["insinav"], 0, spec_seed=0)
+    assert rec["privileged"] == [PRIV_INSTANCE_DETECTOR]
+    assert "instance" in spy.obs_keys and not spy.obs_keys & {"semantic", "pose"}
+    assert spy.pano_keys == {"rgb", "depth", "instance"}
+    assert spy.goal.instance_id == eps["insinav"].goal_object_id and spy.goal.category is None
+    assert isinstance(spy.handle, NoPrivilegedAccess)
+
+    spec = AgentSpec(imagination="uniform", nvs="oracle", memory="none", planner="offline", controller="geometric",
+                     cycle_steps=4)
+    spy = Spy(_build(spec, models))
+    rec = run_episode(env, spy, eps["insinav"], 0, spec_seed=0)
+    assert PRIV_GOAL_CATEGORY in rec["privileged"]
+    assert spy.goal.category == eps["insinav"].object_category and "objectgoal" in spy.obs_keys
+    assert isinstance(spy.handle, SimPrivileged) and spy.pano_keys == {"rgb", "depth", "semantic"}
+    assert set(spy.handle.render_odom([0.0, 0.0, 1.57])) == {"rgb", "depth", "semantic"}
+
+
+def test_instance_oracle_detector_through_imaginenav_eval(tmp_path):
+    """``--detector instance-oracle`` once failed in every episode run through the runner (the goal
+    lacked its instance id) while the summary said "privileged: none"."""
+    eps, houses, _ = generate_split_episodes([3], {"insinav": 2}, 0, progress=False)
+    path = tmp_path / "eps.json.gz"
+    save_episodes(path, eps, houses)
+    out = tmp_path / "run"
+    res = CliRunner().invoke(app, [str(a) for a in (
+        "eval", "--episodes", path, "--agent", "imaginenav", "--imagination", "uniform", "--nvs", "warp",
+        "--memory", "none", "--planner", "random", "--controller", "oracle", "--detector", "instance-oracle",
+        "--size", SIZE, "--max-steps", "60", "--no-progress", "--maps", "0", "--out", out)], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    assert not (out / "errors.jsonl").read_text().strip()
+    recs = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
+    assert len(recs) == 2 and all(PRIV_INSTANCE_DETECTOR in r["privileged"] for r in recs)
+    s = json.loads((out / "summary.json").read_text())
+    assert PRIV_INSTANCE_DETECTOR in s["privileged"]
+    assert "instance-detector" in Path(out / "summary.md").read_text()
