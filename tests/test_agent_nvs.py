@@ -95,20 +95,60 @@ def test_warp_forward_motion_has_no_pinholes_on_surfaces(sim):
         assert np.median(err) <= 12, o.index
 
 
-def test_oracle_equals_render_at(sim):
-    env, sensors, priv, pano = sim
+def floor_pose_by_hand(start, ahead, left, turn):
+    """Where "``ahead`` m ahead, ``left`` m to the left, turned ``turn`` rad left" of a floor-frame
+    start pose lies in the floor frame: plain trig, independent of the toolkit's frame maths."""
+    sx, sy, yaw = start
+    return np.array([sx + ahead * math.cos(yaw) - left * math.sin(yaw),
+                     sy + ahead * math.sin(yaw) + left * math.cos(yaw), yaw + turn])
+
+
+# (floor-frame start pose, metres ahead, metres left, turn left in rad) on free floor of house 0
+ORACLE_CASES = [
+    ((9.0, 2.5, 0.0), 1.0, 0.5, math.radians(30)),  # facing +x: ahead is +x, left is +y
+    ((5.3, 2.3, 2.5), 0.8, -0.6, math.radians(-45)),  # an odd heading; 0.6 m right, turned right
+]
+OUTPUTS = ("rgb", "depth", "semantic", "instance")
+
+
+def test_floor_pose_by_hand():
+    assert np.allclose(floor_pose_by_hand((9.0, 2.5, 0.0), 1.0, 0.5, math.radians(30)),
+                       (10.0, 3.0, math.radians(30)))
+    assert np.allclose(floor_pose_by_hand((1.0, 2.0, math.pi / 2), 1.0, 0.5, 0.0), (0.5, 3.0, math.pi / 2))
+
+
+@pytest.mark.parametrize("start_floor, ahead, left, turn", ORACLE_CASES, ids=["facing+x", "odd-heading"])
+def test_oracle_renders_the_true_view_at_a_hand_worked_pose(sim, start_floor, ahead, left, turn):
+    """The oracle's view of an odometry-frame option equals a direct render at the floor-frame pose
+    worked out by hand, so a sign or frame error in the odometry -> floor conversion (left / right,
+    the turn's sign, the start heading) fails here."""
+    env, sensors, priv, _ = sim
     intr = sensors.intrinsics
-    opts = make_imagination("uniform").propose(pano, START, intr)
+    # the odometry frame (agent/types.py): start at (0, 0) facing +y, x to the start's right
+    option_odom = np.array([-left, ahead, math.pi / 2 + turn])
+    option_floor = floor_pose_by_hand(start_floor, ahead, left, turn)
+    for p in (start_floor, option_floor):
+        assert env.house.navgrid.is_navigable(p[0], p[1]), f"house 0 changed: {p[:2]} is not free floor any more"
     nvs = make_nvs("oracle")
     assert nvs.privileged == [PRIV_ORACLE_NVS]
-    nvs.fill(opts, pano, START, intr, privileged=priv)
-    for o in opts:
-        true = env.render_at(priv.to_floor(o.pose), outputs=("rgb", "depth", "semantic", "instance"))
-        for k in ("rgb", "depth", "semantic", "instance"):
-            assert np.array_equal(getattr(o, k), true[k])
-        assert o.hole_fraction == 0.0
-    with pytest.raises(ValueError):
-        make_nvs("oracle").fill(make_imagination("uniform").propose(pano, START, intr), pano, START, intr)
+    try:
+        env.reset(env.episode, start_pose=np.array(start_floor))
+        pano = sensors.panorama()
+        opt = Option(index=0, rel=np.zeros(3), pose=option_odom)
+        nvs.fill([opt], pano, START, intr, privileged=priv)
+        true = env.render_at(option_floor, outputs=OUTPUTS)
+        for k in OUTPUTS:
+            assert np.array_equal(getattr(opt, k), true[k]), k
+        assert opt.hole_fraction == 0.0
+        # and the poses a frame error would give render other views here, so the check can fail
+        for what, pose in (("left/right swapped", floor_pose_by_hand(start_floor, ahead, -left, turn)),
+                           ("turn sign flipped", floor_pose_by_hand(start_floor, ahead, left, -turn))):
+            other = env.render_at(pose, outputs=("rgb",))["rgb"]
+            assert np.abs(other.astype(np.int16) - true["rgb"].astype(np.int16)).mean() > 10, what
+        with pytest.raises(ValueError, match="privileged"):
+            make_nvs("oracle").fill([Option(index=0, rel=np.zeros(3), pose=option_odom)], pano, START, intr)
+    finally:
+        env.reset(env.episode)
 
 
 def test_none_and_prefilled_options_pass_through(sim):
