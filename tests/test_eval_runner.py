@@ -114,31 +114,75 @@ def test_resume_after_kill_gives_the_uninterrupted_summary(episodes_file, tmp_pa
     assert len(recs) == 10 and len({r["episode_id"] + r["scene_id"] for r in recs}) == 10
 
 
+# The CLI with a hook: the first env step after the first result line is on disk sends HOOK_SIGNAL to the
+# run itself, so the signal always lands in the middle of an episode with episodes left to run (a
+# signal sent from outside can lose the race against a run that finishes first).
+HOOKED_EXE = [sys.executable, "-c", """
+import os, sys, time
+from pathlib import Path
+from imaginenav_eval.sim.env import NavEnv
+
+sig, results, step = int(os.environ["HOOK_SIGNAL"]), Path(os.environ["HOOK_RESULTS"]), NavEnv.step
+
+def hooked(self, *args, **kwargs):
+    if results.exists() and results.read_bytes().count(b"\\n") >= 1:
+        NavEnv.step = step
+        os.kill(os.getpid(), sig)
+        time.sleep(60)  # the signal ends this sleep at once; if it does not, fail loudly
+        print("hook: the signal did not stop the run", file=sys.stderr, flush=True)
+        os._exit(99)
+    return step(self, *args, **kwargs)
+
+NavEnv.step = hooked
+sys.argv[0] = "imaginenav"
+from cli import main
+main()
+"""]
+
+
+def _three_args(episodes_file):
+    return ["eval", "--episodes", str(episodes_file), *BASE, "--maps", "0", "--limit", "3"]
+
+
+@pytest.fixture(scope="module")
+def three_episodes_run(episodes_file, tmp_path_factory):
+    """An uninterrupted run of the first three episodes."""
+    ref = tmp_path_factory.mktemp("eval") / "ref3"
+    assert _run(*_three_args(episodes_file), "--out", ref).exit_code == 0
+    return ref
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
-def test_ctrl_c_ends_with_a_valid_partial_summary(episodes_file, tmp_path, sig):
-    """Ctrl-C, and SIGTERM (what Slurm and other schedulers send on cancel), end with a valid summary."""
+def test_ctrl_c_ends_with_a_valid_partial_summary(episodes_file, three_episodes_run, tmp_path, sig):
+    """Ctrl-C, and SIGTERM (what Slurm and other schedulers send on cancel), in the middle of the second
+    of three episodes end with a valid partial summary of the first; the same command then finishes it."""
+    args, ref = _three_args(episodes_file), three_episodes_run
     run = tmp_path / "interrupted"
-    cmd = EXE + ["eval", "--episodes", str(episodes_file), *BASE, "--maps", "0", "--max-steps", "300",
-                 "--out", str(run)]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    results = run / "results.jsonl"
-    deadline = time.time() + 60
-    while time.time() < deadline and proc.poll() is None:
-        if results.exists() and results.read_bytes().count(b"\n") >= 1:
-            break
-        time.sleep(0.02)
-    if proc.poll() is not None:
-        pytest.skip("the run finished before it could be interrupted")
-    proc.send_signal(sig)
-    out, err = proc.communicate(timeout=60)
+    env = {**os.environ, "HOOK_SIGNAL": str(int(sig)), "HOOK_RESULTS": str(run / "results.jsonl")}
+    proc = subprocess.run(HOOKED_EXE + args + ["--out", str(run)], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 130, proc.stderr
     s = json.loads((run / "summary.json").read_text())
-    n = len(_lines(run))
-    assert s["episodes"]["finished"] == n
-    if n < 10:
-        assert proc.returncode == 130, err
-        assert not s["complete"] and s["interrupted"]
-        assert "not finished" in err and "rerun the same command" in err
-        assert "INCOMPLETE" in (run / "summary.md").read_text()
+    assert s["interrupted"] and not s["complete"]
+    assert s["episodes"] == {"selected": 3, "finished": 1, "errors": 0, "missing": 2}
+    # the finished episode's result is whole and the same as in the uninterrupted run
+    recs, ref_recs = _lines(run), {r["index"]: r for r in _lines(ref)}
+    timing = ("wall_s", "cpu_s")
+    assert len(recs) == 1
+    assert {k: v for k, v in recs[0].items() if k not in timing} == \
+        {k: v for k, v in ref_recs[recs[0]["index"]].items() if k not in timing}
+    assert s["overall"]["spl"]["mean"] == pytest.approx(recs[0]["spl"])
+    assert not (run / "errors.jsonl").exists() or not (run / "errors.jsonl").read_text().strip()
+    assert proc.stdout.startswith("1/3 episodes: SR")
+    assert "2 of 3 episodes not finished (interrupted); rerun the same command" in proc.stderr
+    assert "INCOMPLETE: 2 of 3 episodes not finished" in (run / "summary.md").read_text()
+    # the same command resumes: the finished episode is kept, the rest run, the summary is the full one
+    first = (run / "results.jsonl").read_bytes()
+    res = _run(*args, "--out", run)
+    assert res.exit_code == 0, res.output
+    assert "3/3 episodes" in res.output
+    assert (run / "results.jsonl").read_bytes().startswith(first) and len(_lines(run)) == 3
+    assert (run / "summary.json").read_bytes() == (ref / "summary.json").read_bytes()
 
 
 def test_shards_merge_to_the_unsharded_summary(episodes_file, tmp_path):
