@@ -9,6 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cli import app
+from imaginenav_eval.agent.types import PRIV_SEMANTIC_DETECTOR
 
 runner = CliRunner()
 
@@ -323,6 +324,13 @@ def test_baselines_end_to_end(episodes_file, tmp_path, agent):
     assert all(len(r["path"]) == r["steps"] + 1 <= 31 for r in recs)
     s = json.loads((out / "summary.json").read_text())
     assert s["agent"] == agent and s["complete"]
-    if agent == "random":
-        assert s["privileged"] == []  # random actions use nothing a robot lacks
-    assert "privileged:" in (out / "summary.md").read_text()
+    assert sorted(r["task"] for r in recs) == ["insinav", "objectnav", "objectnav"]
+    # random actions use nothing a robot lacks; fbe only its detector, which is --detector auto here:
+    # the ground-truth semantic sensor on ObjectNav, sift (not privileged) on InsINav
+    for r in recs:
+        want = [PRIV_SEMANTIC_DETECTOR] if agent == "fbe" and r["task"] == "objectnav" else []
+        assert r["privileged"] == want, (r["task"], r["privileged"])
+    want = [PRIV_SEMANTIC_DETECTOR] if agent == "fbe" else []
+    assert s["privileged"] == want
+    md = (out / "summary.md").read_text()
+    assert md.count(f"privileged: {PRIV_SEMANTIC_DETECTOR if want else 'none'}") >= 2  # the line, the table
