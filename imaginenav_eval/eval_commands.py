@@ -6,6 +6,7 @@ The component defaults below are :class:`imaginenav_eval.agent.types.AgentSpec`'
 
 from __future__ import annotations
 
+import re
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
@@ -47,8 +48,9 @@ def eval_run(
     vlm_url: Annotated[Optional[str], typer.Option("--vlm-url", help="vlm planner: OpenAI-compatible base URL, e.g. http://localhost:8000/v1.")] = None,
     vlm_server: Annotated[Optional[str], typer.Option("--vlm-server", help="vlm planner: auto, openai, vllm, ollama, or sglang (request shapes differ).")] = None,
     vlm_model: Annotated[Optional[str], typer.Option("--vlm-model", help="vlm planner: model name.")] = None,
-    vlm_api_key_env: Annotated[Optional[str], typer.Option("--vlm-api-key-env", help="vlm planner: environment variable holding the API key (never saved).")] = None,
+    vlm_api_key_env: Annotated[Optional[str], typer.Option("--vlm-api-key-env", help="vlm planner: NAME of the environment variable holding the API key (its value is never saved). Default: OPENAI_API_KEY for https://api.openai.com only, no key for any other server.")] = None,
     vlm_images: Annotated[Optional[str], typer.Option("--vlm-images", help="vlm planner: stitched or separate.")] = None,
+    vlm_single_image: Annotated[Optional[str], typer.Option("--vlm-single-image", help="vlm planner: auto, on, or off: options, goal image and memory in ONE image per request (for servers that take one image). auto: on for vllm and ollama, and from the first refusal of several images on.")] = None,
     vlm_json: Annotated[Optional[str], typer.Option("--vlm-json", help="vlm planner: JSON enforcement auto, schema, or none.")] = None,
     vlm_max_calls: Annotated[Optional[int], typer.Option("--vlm-max-calls", help="vlm planner: call budget for the run.")] = None,
     vlm_timeout: Annotated[Optional[float], typer.Option("--vlm-timeout", help="vlm planner: seconds per request.")] = None,
@@ -78,8 +80,14 @@ def eval_run(
         from imaginenav_eval.runner import (RunConfig, build_agent, limit_indices, parse_shard, run_eval,
                                             select_episodes, shard_indices, validate_spec)
 
+        if vlm_single_image is not None and vlm_single_image not in ("auto", "on", "off"):
+            raise UserError(f"--vlm-single-image {vlm_single_image!r}: choose auto, on or off")
+        if vlm_single_image == "on" and vlm_images == "separate":
+            raise UserError("--vlm-single-image on: puts every image into one, so it needs --vlm-images stitched")
+        single = {"auto": "auto", "on": True, "off": False}.get(vlm_single_image)
         vlm = {k: v for k, v in (("base_url", vlm_url), ("server", vlm_server), ("model", vlm_model), ("api_key_env", vlm_api_key_env),
-                                 ("images", vlm_images), ("json_mode", vlm_json), ("max_calls", vlm_max_calls),
+                                 ("images", vlm_images), ("single_image", single), ("json_mode", vlm_json),
+                                 ("max_calls", vlm_max_calls),
                                  ("timeout_s", vlm_timeout),
                                  ("prompt_file", str(vlm_prompt) if vlm_prompt else None),
                                  ("rate_limit", vlm_rate)) if v is not None}
@@ -93,6 +101,10 @@ def eval_run(
             raise UserError(f"--vlm-json {vlm_json!r}: choose auto, schema or none")
         if vlm_rate is not None and not vlm_rate > 0:
             raise UserError(f"--vlm-rate {vlm_rate}: must be a positive number of requests per second")
+        if vlm_api_key_env is not None and not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", vlm_api_key_env):
+            # not echoed: it may be the key itself, given by mistake
+            raise UserError("--vlm-api-key-env: give the NAME of the environment variable holding the key "
+                            "(letters, digits, _), not the key")
         if vlm_max_calls is not None and vlm_max_calls < 0:
             raise UserError(f"--vlm-max-calls {vlm_max_calls}: must be >= 0")
         if vlm_prompt is not None and not vlm_prompt.is_file():
@@ -121,15 +133,31 @@ def eval_run(
         if not indices:
             raise UserError(f"--shard {shard}: gets no episodes of the {len(eps)} selected")
         built = build_agent(spec)  # options the agent refuses fail here, before anything is written
+        _preflight(built)  # a VLM server refusing the key, the model or the path: one line, nothing written
         cfg = RunConfig(spec=spec.to_json(), source=source, size=size, max_steps=max_steps, shard=sh)
         res = run_eval(out, cfg, eps, indices, workers=workers, concurrency=concurrency, overwrite=overwrite,
                        progress=_progress(progress), maps=maps, video=maps if video else 0,
                        agent=built if workers == 1 and concurrency == 1 else None)
+        if res.stopped:  # a fatal error (the server refused the key, the model or the images): what finished is kept
+            raise UserError(f"{res.stopped}; the run stopped: {res.finished} of {res.selected} episodes finished "
+                            f"(summary: {out}/summary.md)")
         _report(res, out)
         if res.interrupted:
             raise SystemExit(130)
         if res.errors:
             raise SystemExit(1)
+
+
+def _preflight(agent) -> None:
+    """Ask the agent's planner to check its service once (the VLM server: GET /models or a one-token
+    request); raises its VLMConfigError (a UserError) on 401/403/404. Planners without a service skip it."""
+    pl = getattr(agent, "planner", None)
+    check = getattr(pl, "preflight", None)
+    got = check() if callable(check) else None
+    if isinstance(got, dict) and got.get("ok") is None:
+        print(f"imaginenav: warning: could not confirm the VLM server before the run ({got.get('url')}: "
+              f"{got.get('detail') or 'no answer'}); going on (planning calls it does not answer fall back, "
+              "recorded)", file=sys.stderr)
 
 
 def _report(res, out) -> None:

@@ -25,14 +25,14 @@ CHOICE_COLOR = (230, 0, 120)
 
 
 def write_run_report(out, cfg, records: list[dict], *, total: int, errors: int, interrupted: bool, maps: int = 6,
-                     timing: dict | None = None) -> dict:
+                     timing: dict | None = None, stopped: str | None = None) -> dict:
     """Write summary.json, summary.md, card.json, summary.png and maps/ into ``out``; returns the summary."""
     from imaginenav_data.cards import make_card, write_json
     from imaginenav_eval.results import summarize, summary_markdown
 
     out = Path(out)
     records = sorted(records, key=lambda r: r["index"])
-    summary = summarize(records, spec=cfg.spec, total=total, errors=errors, interrupted=interrupted)
+    summary = summarize(records, spec=cfg.spec, total=total, errors=errors, interrupted=interrupted, stopped=stopped)
     write_json(out / "summary.json", summary)
     title = f"imaginenav eval — {_source_text(cfg.source)}" + (f", shard {cfg.shard[0]}/{cfg.shard[1]}" if cfg.shard else "")
     md = summary_markdown(summary, title=title)

@@ -31,9 +31,23 @@ def _mean(records, key) -> float | None:
     return round(sum(vals) / len(vals), 4) if vals else None
 
 
-def summarize(records: list[dict], *, spec: dict, total: int, errors: int = 0, interrupted: bool = False) -> dict:
+def _vlm_facts(records: list[dict]) -> dict | None:
+    """The VLM planner's key and image facts over the episodes (None: no VLM planner)."""
+    vlm = [ps for r in records if (ps := (r.get("info") or {}).get("planner") or {}).get("planner") == "vlm"]
+    if not vlm:
+        return None
+    keys = sorted({p.get("api_key_env") for p in vlm} - {None})
+    adapted = next((p["single_image_adapted"] for p in vlm if p.get("single_image_adapted")), None)
+    return {"api_key_env": ", ".join(keys) or None,  # the variable's NAME (never the key); None: no key sent
+            "single_image": any(bool(p.get("single_image")) for p in vlm),
+            "single_image_adapted": adapted}
+
+
+def summarize(records: list[dict], *, spec: dict, total: int, errors: int = 0, interrupted: bool = False,
+              stopped: str | None = None) -> dict:
     """The run's summary: SR/SPL/SoftSPL/DTG (+ steps, collisions) with 95 % CIs, overall, per task and
-    per category, the agent's components, and the privileged list. Deterministic in ``records``."""
+    per category, the agent's components, the privileged list and the VLM planner's key and image facts.
+    Deterministic in ``records``; ``stopped``: why the run stopped early (recorded only then)."""
     records = sorted(records, key=lambda r: r["index"])
     priv = sorted({p for r in records for p in (r.get("privileged") or [])})
     per_task, per_cat = {}, {}
@@ -56,7 +70,8 @@ def summarize(records: list[dict], *, spec: dict, total: int, errors: int = 0, i
         "called_stop_rate": _mean(records, "called_stop"),
     }
     finished = len(records)
-    return {
+    vlm = _vlm_facts(records)
+    out = {
         "agent": spec.get("agent"),
         "spec": spec,
         "privileged": priv,
@@ -70,6 +85,11 @@ def summarize(records: list[dict], *, spec: dict, total: int, errors: int = 0, i
         "extras": extras,
         "episode_keys_sha256": _keys_digest(records),
     }
+    if vlm is not None:
+        out["vlm"] = vlm
+    if stopped:
+        out["stopped"] = stopped
+    return out
 
 
 def _keys_digest(records) -> str:
@@ -103,10 +123,19 @@ def summary_markdown(summary: dict, title: str = "") -> str:
     lines.append("")
     lines.append(privileged_line(summary["privileged"]))
     lines.append("")
+    vlm = summary.get("vlm")
+    if vlm:
+        lines.append("VLM: " + (f"API key from ${vlm['api_key_env']}" if vlm["api_key_env"] else "no API key sent")
+                     + ("; one stitched image per request" if vlm["single_image"] else "")
+                     + (f" (adapted after the server refused several: {vlm['single_image_adapted'][:160]})"
+                        if vlm["single_image_adapted"] else ""))
+        lines.append("")
     state = "complete" if summary["complete"] else (
         f"INCOMPLETE: {ep['missing']} of {ep['selected']} episodes not finished"
         + (f" ({ep['errors']} raised errors, see errors.jsonl)" if ep["errors"] else "")
-        + (" — interrupted" if summary.get("interrupted") else "") + "; rerun the same command to continue")
+        + (" — interrupted" if summary.get("interrupted") else "")
+        + (f" — stopped: {summary['stopped']}" if summary.get("stopped") else "")
+        + "; rerun the same command to continue")
     lines.append(f"{ep['finished']} of {ep['selected']} episodes — {state}")
     lines.append("")
     lines.append(f"| set ({privileged_line(summary['privileged'])}) | episodes | SR | SPL | SoftSPL | DTG (m) |")

@@ -610,8 +610,11 @@ def _run_key(key: str) -> dict:
     except Exception as exc:  # an agent bug must not end the run: recorded, retried by a rerun
         import traceback
 
-        return {"error": f"{type(exc).__name__}: {first_line(exc)}", "index": index, "scene_id": ep.scene_id,
-                "episode_id": ep.episode_id, "traceback": traceback.format_exc()[-4000:]}
+        rec = {"error": f"{type(exc).__name__}: {first_line(exc)}", "index": index, "scene_id": ep.scene_id,
+               "episode_id": ep.episode_id, "traceback": traceback.format_exc()[-4000:]}
+        if getattr(exc, "fatal", False):  # every episode would fail alike (a VLM server refusing the key): stop
+            rec["fatal"] = True
+        return rec
 
 
 # ====================================================================== results files
@@ -721,6 +724,7 @@ class RunOutcome:
     interrupted: bool
     wall_s: float
     ran: int
+    stopped: str | None = None  # why the run stopped early (an episode's fatal error)
 
 
 def run_eval(out, cfg: RunConfig, episodes, indices: list[int], *, workers: int = 1, concurrency: int = 1,
@@ -761,14 +765,18 @@ def run_eval(out, cfg: RunConfig, episodes, indices: list[int], *, workers: int 
     if done:
         bar.set_postfix(SR=f"{n_ok / len(done):.2f}")
     ran = 0
+    stopped = None
 
     def handle(rec):
-        nonlocal n_ok, ran
+        nonlocal n_ok, ran, stopped
         k = episode_key(rec["scene_id"], rec["episode_id"])
         if "error" in rec:
             errors[k] = rec
             err_app.write(rec)
-            bar.write(f"imaginenav: warning: episode {rec['episode_id']} ({rec['scene_id']}): {rec['error']}")
+            if rec.get("fatal"):  # the run stops (RunOutcome.stopped: the caller reports it, once)
+                stopped = stopped or rec["error"]
+            else:
+                bar.write(f"imaginenav: warning: episode {rec['episode_id']} ({rec['scene_id']}): {rec['error']}")
         else:
             appender.write(rec)
             done[k] = rec
@@ -799,6 +807,8 @@ def run_eval(out, cfg: RunConfig, episodes, indices: list[int], *, workers: int 
                                   "agent": agent, "seed": cfg.spec["seed"]}
                 for k in todo:
                     handle(_run_key(k))
+                    if stopped:
+                        break
             else:
                 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolExecutor, wait
 
@@ -826,9 +836,11 @@ def run_eval(out, cfg: RunConfig, episodes, indices: list[int], *, workers: int 
                     fin, pending = wait(pending, return_when=FIRST_COMPLETED)
                     for f in fin:
                         handle(f.result())
-                        nxt = next(it, None)
+                        nxt = None if stopped else next(it, None)
                         if nxt is not None:
                             pending.add(pool.submit(_run_key, nxt))
+                    if stopped:  # submit nothing more, cancel what has not started, keep what finishes
+                        pending = {f for f in pending if not f.cancel()}
     except KeyboardInterrupt:
         interrupted = True
     except BrokenProcessPoolError as exc:  # a worker died (killed, out of memory): keep what finished
@@ -851,10 +863,10 @@ def run_eval(out, cfg: RunConfig, episodes, indices: list[int], *, workers: int 
 
     done = {k: r for k, r in read_results(out).items() if k in index_of}  # the file is the truth (Ctrl-C mid-update)
     summary = write_run_report(out, cfg, [done[k] for k in keys if k in done], total=len(keys),
-                               errors=len(errors), interrupted=interrupted, maps=maps,
+                               errors=len(errors), interrupted=interrupted, maps=maps, stopped=stopped,
                                timing={"wall_s": round(wall, 2), "episodes_run": ran, "workers": workers,
                                        "concurrency": concurrency, "resumed": resumed})
-    return RunOutcome(summary, len(done), len(keys), len(errors), interrupted, wall, ran)
+    return RunOutcome(summary, len(done), len(keys), len(errors), interrupted, wall, ran, stopped)
 
 
 # ====================================================================== bench eval

@@ -447,9 +447,90 @@ def test_too_many_images_is_a_configuration_error_with_a_hint():
     body = '{"object": "error", "message": "At most 1 image(s) may be provided in one request.", "code": 400}'
     with FakeVLMServer([status(400, body=body)]) as srv:
         p = _vlm(srv, server="vllm", images="separate")
-        with pytest.raises(VLMConfigError, match="single_image"):
+        with pytest.raises(VLMConfigError, match="--vlm-single-image on"):
             p.choose(_options(), _keyframes(), _goal(), step=0)
         assert p.client.json_downgraded is False
+
+
+def test_single_image_auto_adapts_on_the_first_refusal_of_several_images():
+    """A one-image server (vLLM's default, Llama-3.2-Vision or Gemma 3 on Ollama) behind an URL that auto
+    does not recognise: the refused request is re-sent as one stitched image, and every later one is."""
+    goal = _goal("chair", task="insinav", image=np.full((H, W, 3), 200, np.uint8))
+    with FakeVLMServer(max_images=1, default=answer(4)) as srv:
+        p = _vlm(srv)  # server auto on a random port: the OpenAI shape, several images
+        assert p.single_image is False
+        d = p.choose(_options(), _keyframes(), goal, step=0)
+        first, again = srv.requests
+        assert len(first.images()) == 3 and len(again.images()) == 1
+        assert d.choice == 3 and not d.fallback and p.log[-1]["single_image_adapted"] and p.log[-1]["requests"] == 2
+        p.choose(_options(), _keyframes(), goal, step=1)
+        assert len(srv.requests) == 3 and len(srv.requests[-1].images()) == 1  # no second refusal
+        st = p.stats()
+        assert st["single_image"] is True and "At most 1 image" in st["single_image_adapted"]
+        assert st["single_image_adaptations"] == 1 and st["fallbacks"] == 0
+        # single_image given explicitly: no adaptation, the refusal is a configuration error
+        off = _vlm(srv, single_image=False)
+        with pytest.raises(VLMConfigError, match="--vlm-single-image"):
+            off.choose(_options(), _keyframes(), goal, step=0)
+        assert off.stats()["single_image_adapted"] is None
+
+
+def test_api_key_goes_to_openai_by_default_and_to_other_servers_only_when_named(monkeypatch):
+    from imaginenav_eval.agent.vlm import default_api_key_env
+
+    assert default_api_key_env("https://api.openai.com/v1") == "OPENAI_API_KEY"
+    for url in ("http://api.openai.com/v1", "https://api.openai.com:8443/v1", "https://api.openai.com.evil.org/v1",
+                "https://evil-api.openai.com.example/v1", "http://localhost:8000/v1", "https://lab.example.edu/v1"):
+        assert default_api_key_env(url) is None, url
+    monkeypatch.setenv("OPENAI_API_KEY", "sk-openai-SECRET")
+    monkeypatch.setenv("LAB_KEY", "lab-SECRET")
+    with FakeVLMServer() as srv:
+        p = make_planner("vlm", base_url=srv.base_url, model="fake", tile=64, memory_tile=48)  # api_key_env auto
+        p.choose(_options(), [], _goal(), step=0)
+        assert "authorization" not in srv.requests[-1].headers
+        assert p.stats()["api_key_env"] is None and p.stats()["client"]["api_key_sent"] is False
+        named = _vlm(srv, api_key_env="LAB_KEY")
+        named.choose(_options(), [], _goal(), step=0)
+        assert srv.requests[-1].headers["authorization"] == "Bearer lab-SECRET"
+        assert named.stats()["api_key_env"] == "LAB_KEY"
+    assert make_planner("vlm", model="gpt-4o-mini").client.api_key_env == "OPENAI_API_KEY"
+    with pytest.raises(UserError, match="NAME of an environment variable") as exc:
+        _vlm(srv, api_key_env="sk-openai-SECRET")  # the key itself by mistake: refused, never echoed
+    assert "SECRET" not in str(exc.value)
+
+
+def test_authorization_is_not_forwarded_on_a_redirect_to_another_host(monkeypatch):
+    monkeypatch.setenv("LAB_KEY", "lab-SECRET")
+    with FakeVLMServer() as other, FakeVLMServer(redirect_to=other.base_url_native, redirect_code=307) as srv:
+        p = _vlm(srv, api_key_env="LAB_KEY", model="fake-vlm")
+        assert p.preflight()["ok"] is True  # GET /v1/models -> 307 -> the other host's listing
+        (first,) = srv.requests
+        (moved,) = other.requests
+        assert first.headers["authorization"] == "Bearer lab-SECRET"
+        assert moved.method == "GET" and moved.path == "/v1/models" and "authorization" not in moved.headers
+        srv.redirect_code = 302  # a POST answered 302: urllib follows it as a GET, still without the key
+        p.choose(_options(), [], _goal(), step=0)
+        assert other.requests[-1].path == "/v1/chat/completions" and "authorization" not in other.requests[-1].headers
+
+
+def test_preflight_names_the_url_and_status_of_a_wrong_key_model_or_path():
+    with FakeVLMServer(api_key="lab-secret") as srv:
+        with pytest.raises(VLMConfigError, match=r"/v1/models: HTTP 401.*--vlm-api-key-env") as exc:
+            _vlm(srv).preflight()
+        assert srv.requests[-1].method == "GET" and "\n" not in str(exc.value)
+    with FakeVLMServer(models=["served-model"], list_models=False) as srv:  # no /models: a one-token request
+        with pytest.raises(VLMConfigError, match=r"/v1/chat/completions: HTTP 404.*model"):
+            _vlm(srv, model="wrong-model").preflight()
+        got = _vlm(srv, model="served-model").preflight()
+        assert got["ok"] is True and got["via"] == "chat"
+        assert srv.requests[-1].body["max_tokens"] == 1 and srv.requests[-1].images() == []
+    with FakeVLMServer(models=["served-model"]) as srv:  # listed: no chat request at all
+        assert _vlm(srv, model="served-model").preflight()["via"] == "models"
+        assert [r.method for r in srv.requests] == ["GET"]
+    with FakeVLMServer(default=status(503), list_models=False) as srv:
+        got = _vlm(srv).preflight()  # a 503 proves nothing about the configuration: the run goes on
+        assert got["ok"] is None and "HTTP 503" in got["detail"]
+    assert make_planner("offline").preflight() is None and make_planner("random").preflight() is None
 
 
 def test_unauthorised_is_a_configuration_error_not_a_fallback():

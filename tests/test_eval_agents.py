@@ -9,6 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cli import app
+from vlm_fake_server import FakeVLMServer
 
 runner = CliRunner()
 
@@ -87,7 +88,7 @@ def test_vlm_planner_against_the_loopback_server_with_concurrency(episodes_file,
         res = _run("eval", "--episodes", episodes_file, *FRAMEWORK, "--planner", "vlm", "--vlm-url", srv.base_url,
                    "--vlm-model", "fake-vlm", "--vlm-rate", "200", "--concurrency", "2", *TINY, "--out", out)
         assert res.exit_code == 0, res.output
-        n_requests = len(srv.requests)
+        n_requests = len(srv.chats())  # the chat requests (the run's check before it is a GET /models)
     recs = _lines(out)
     assert len(recs) == 3
     calls = sum(r["planner_calls"] for r in recs)
@@ -113,7 +114,7 @@ def test_vlm_max_calls_is_the_whole_runs_budget_with_workers(episodes_file, tmp_
         res = _run("eval", "--episodes", episodes_file, *FRAMEWORK, "--planner", "vlm", "--vlm-url", srv.base_url,
                    "--vlm-model", "fake-vlm", "--vlm-max-calls", "3", "-j", "2", *TINY, "--out", out)
         assert res.exit_code == 0, res.output
-        n_requests = len(srv.requests)
+        n_requests = len(srv.chats())
     recs = _lines(out)
     cycles = sum(r["planning_cycles"] for r in recs)
     assert cycles > 3 and n_requests <= 3
@@ -145,6 +146,141 @@ def test_memory_thresholds_option(episodes_file, tmp_path):
         res = _run("eval", "--episodes", episodes_file, "--limit", "1", *FRAMEWORK, "--memory-thresholds", bad,
                    *TINY, "--out", tmp_path / "bad")
         assert res.exit_code == 2 and "--memory-thresholds" in res.output and len(res.output.strip().splitlines()) == 1
+
+
+VLM = ["--planner", "vlm", "--vlm-model", "fake-vlm"]
+
+
+def _one_line(res, code=2):
+    lines = res.output.strip().splitlines()
+    assert res.exit_code == code and len(lines) == 1, res.output
+    assert lines[0].startswith("imaginenav: error:"), lines[0]
+    return lines[0]
+
+
+def test_vlm_key_goes_to_openai_only_named_keys_to_the_named_server_and_never_across_hosts(episodes_file, tmp_path,
+                                                                                         monkeypatch):
+    """--vlm-url at a lab server with $OPENAI_API_KEY set sends no key (it sent the OpenAI key); a named
+    variable is sent to that server only, not to the host a redirect points at; the summary names the
+    variable (never its value)."""
+    monkeypatch.setenv("OPENAI_API_KEY", "sk-openai-SECRET")
+    monkeypatch.setenv("LAB_KEY", "lab-SECRET")
+    common = ["eval", "--episodes", episodes_file, "--limit", "1", *FRAMEWORK, *VLM, *TINY]
+    with FakeVLMServer() as srv:
+        res = _run(*common, "--vlm-url", srv.base_url, "--out", tmp_path / "lab")
+        assert res.exit_code == 0, res.output
+        assert srv.chats() and not any("authorization" in r.headers for r in srv.requests)
+    s = json.loads((tmp_path / "lab" / "summary.json").read_text())
+    assert s["vlm"]["api_key_env"] is None and "no API key sent" in (tmp_path / "lab" / "summary.md").read_text()
+    assert _lines(tmp_path / "lab")[0]["info"]["planner"]["client"]["api_key_env"] is None
+    with FakeVLMServer(api_key="lab-SECRET") as srv:  # the lab server wants its own key: name it
+        res = _run(*common, "--vlm-url", srv.base_url, "--vlm-api-key-env", "LAB_KEY", "--out", tmp_path / "named")
+        assert res.exit_code == 0, res.output
+        assert all(r.headers.get("authorization") == "Bearer lab-SECRET" for r in srv.requests)
+    s = json.loads((tmp_path / "named" / "summary.json").read_text())
+    assert s["vlm"]["api_key_env"] == "LAB_KEY" and s["extras"]["planner_fallbacks_total"] == 0
+    assert "$LAB_KEY" in (tmp_path / "named" / "summary.md").read_text()
+    for f in (tmp_path / "named").rglob("*"):
+        if f.is_file() and f.suffix in (".json", ".jsonl", ".md"):
+            assert "SECRET" not in f.read_text(), f
+    with FakeVLMServer() as other, FakeVLMServer(redirect_to=other.base_url_native) as srv:
+        res = _run(*common, "--vlm-url", srv.base_url, "--vlm-api-key-env", "LAB_KEY", "--out", tmp_path / "moved")
+        assert res.exit_code == 0, res.output
+        assert srv.requests and all(r.headers.get("authorization") == "Bearer lab-SECRET" for r in srv.requests)
+        assert other.requests and not any("authorization" in r.headers for r in other.requests)
+    bad = _run(*common, "--vlm-url", "http://127.0.0.1:9/v1", "--vlm-api-key-env", "sk-openai-SECRET",
+               "--out", tmp_path / "bad")
+    assert "--vlm-api-key-env" in _one_line(bad) and "SECRET" not in bad.output
+
+
+@pytest.mark.parametrize("mode", ["key", "model"])
+def test_vlm_wrong_key_or_model_fails_before_the_first_episode(episodes_file, tmp_path, mode):
+    """A 401 (wrong key) or a 404 (wrong model) used to error every episode one by one; the check before
+    the run exits 2 with one line naming the URL and the status, and writes no run folder."""
+    srv = FakeVLMServer(api_key="lab-SECRET") if mode == "key" else FakeVLMServer(models=["served"],
+                                                                                          list_models=False)
+    with srv:
+        out = tmp_path / "run"
+        res = _run("eval", "--episodes", episodes_file, *FRAMEWORK, *VLM, "--vlm-url", srv.base_url, *TINY,
+                   "--out", out)
+        line = _one_line(res)
+        assert srv.base_url in line and ("HTTP 401" in line if mode == "key" else "HTTP 404" in line), line
+        assert len(srv.chats()) <= 1  # the one-token check at most, no planning request
+    assert not out.exists()
+
+
+def _mixed_episodes(folder):
+    """Eight ObjectNav episodes with one InsINav episode in second place (the server refuses InsINav's)."""
+    from imaginenav_eval.sim.episodes import generate_split_episodes, save_episodes
+
+    eps, houses, _ = generate_split_episodes([3, 4], {"objectnav": 4, "insinav": 1}, 0, progress=False)
+    obj = [e for e in eps if e.task == "objectnav"]
+    ins = [e for e in eps if e.task == "insinav"][0]
+    path = folder / "mixed.json.gz"
+    save_episodes(path, [obj[0], ins] + obj[1:], houses)
+    return path, [(e.scene_id, e.episode_id) for e in [obj[0], ins] + obj[1:]]
+
+
+@pytest.mark.parametrize("par", [["-j", "1"], ["--concurrency", "2"], ["-j", "2"]],
+                         ids=["serial", "threads", "workers"])
+def test_vlm_config_error_during_the_run_stops_it_with_a_partial_summary(tmp_path, par):
+    """The server starts refusing (401) mid-run: the run stops at the first such episode instead of erroring
+    every other one, keeps what finished with a valid summary that says why it stopped, and exits 2 with one
+    line; with threads and worker processes too (nothing more is submitted, the rest is cancelled)."""
+    from vlm_fake_server import answer, status
+
+    path, keys = _mixed_episodes(tmp_path)
+
+    def respond(rec):  # the InsINav episode's requests (they carry a goal image) are refused
+        return status(401) if any("goal image" in t.lower() for t in rec.texts()) else answer(1)
+
+    out = tmp_path / "run"
+    with FakeVLMServer(default=respond) as srv:
+        res = _run("eval", "--episodes", path, *FRAMEWORK, *VLM, "--vlm-url", srv.base_url, *par, *TINY,
+                   "--maps", "0", "--out", out)
+    line = _one_line(res)
+    assert "HTTP 401" in line and "the run stopped" in line and "summary.md" in line
+    s = json.loads((out / "summary.json").read_text())
+    done = {(r["scene_id"], r["episode_id"]) for r in _lines(out)}
+    errs = [json.loads(l) for l in (out / "errors.jsonl").read_text().splitlines()]
+    assert "HTTP 401" in s["stopped"] and not s["complete"] and s["episodes"]["finished"] == len(done) >= 1
+    assert any(e["fatal"] and (e["scene_id"], e["episode_id"]) == keys[1] for e in errs)
+    ran = done | {(e["scene_id"], e["episode_id"]) for e in errs}
+    assert not ran & set(keys[5:]), "episodes after the stop were run"
+    assert "stopped: VLMConfigError" in (out / "summary.md").read_text()
+
+
+def test_one_image_server_adapts_and_the_single_image_option(episodes_file, tmp_path):
+    """A server that takes one image per request, with --vlm-server auto: every episode errored (the
+    hint named a setting the CLI lacked); now the planner re-sends one stitched image and keeps that,
+    recorded; --vlm-single-image on|off|auto is an option."""
+    common = ["eval", "--episodes", episodes_file, *FRAMEWORK, *VLM, *TINY]
+    with FakeVLMServer(max_images=1) as srv:
+        res = _run(*common, "--vlm-url", srv.base_url, "--out", tmp_path / "auto")
+        assert res.exit_code == 0, res.output
+        chats = srv.chats()
+    refused = [r for r in chats if len(r.images()) > 1]
+    assert len(refused) == 1 and len(chats) > 1 and all(len(r.images()) == 1 for r in chats if r not in refused)
+    recs = _lines(tmp_path / "auto")
+    assert len(recs) == 3 and sum(r["planner_fallbacks"] for r in recs) == 0
+    assert all(r["info"]["planner"]["single_image"] for r in recs)
+    s = json.loads((tmp_path / "auto" / "summary.json").read_text())
+    assert s["vlm"]["single_image"] and "At most 1 image" in s["vlm"]["single_image_adapted"]
+    assert "adapted after the server refused several" in (tmp_path / "auto" / "summary.md").read_text()
+    with FakeVLMServer(max_images=1) as srv:
+        res = _run(*common, "--limit", "1", "--vlm-url", srv.base_url, "--vlm-single-image", "on",
+                   "--out", tmp_path / "on")
+        assert res.exit_code == 0, res.output
+        assert all(len(r.images()) == 1 for r in srv.chats())
+    assert json.loads((tmp_path / "on" / "summary.json").read_text())["spec"]["vlm"]["single_image"] is True
+    with FakeVLMServer(max_images=1) as srv:
+        res = _run(*common, "--vlm-url", srv.base_url, "--vlm-single-image", "off", "--out", tmp_path / "off")
+        assert "--vlm-single-image" in _one_line(res) and len(srv.chats()) == 1  # stopped at the first refusal
+    for bad in (["--vlm-single-image", "yes"], ["--vlm-single-image", "on", "--vlm-images", "separate"]):
+        res = _run(*common, "--vlm-url", "http://127.0.0.1:9/v1", *bad, "--out", tmp_path / "bad")
+        assert "--vlm-single-image" in _one_line(res)
+    assert not (tmp_path / "bad").exists()
+    assert "--vlm-single-image" in _run("eval", "--help").output
 
 
 def test_vlm_endpoint_down_is_recorded_as_fallbacks(episodes_file, tmp_path):

@@ -16,8 +16,17 @@ Usage (``tests/`` is on ``sys.path`` under pytest, so import it by its module na
   ``close()`` stops it.
 * Each POST takes the next scripted response; when the script is empty, ``default`` answers (a
   response, or a callable ``request -> response``). ``push(*responses)`` appends to the script.
-* ``requests``: every request received, in order, as :class:`Recorded` (``path``, ``headers`` as a
-  lower-cased dict, ``body`` parsed JSON or None, ``raw`` bytes).
+* ``GET .../models`` (and Ollama's ``/api/tags``) lists ``models`` (default: ``[model]``); ``list_models=
+  False`` answers 404 there, as servers that do not serve the listing. Other GETs answer 405.
+* Modes (keyword arguments), checked before the script: ``api_key="sk-..."`` answers 401 to every
+  request without ``Authorization: Bearer sk-...``; ``models=[...]`` answers 404 ("model does not
+  exist", as vLLM) to a chat request for another model; ``max_images=1`` answers 400 "At most 1
+  image(s) may be provided in one request." (vLLM's words) to a chat request with more images;
+  ``redirect_to="http://other:port"`` answers every request with ``redirect_code`` (302) to the same
+  path there.
+* ``requests``: every request received, in order, as :class:`Recorded` (``method``, ``path``,
+  ``headers`` as a lower-cased dict, ``body`` parsed JSON or None, ``raw`` bytes); ``chats()``: the
+  POSTs only (the planner's chat requests, without the GET /models of a run's check).
 * Responses: ``reply(content, prompt_tokens=120, completion_tokens=30, usage=True)`` a 200 chat
   completion (Ollama's native shape when the path is ``/api/chat``); ``answer(choice, reason)`` a
   valid ``{"Reason", "Choice"}`` reply; ``fenced(choice)``, ``single_quoted(choice)``,
@@ -106,6 +115,7 @@ class Recorded:
     raw: bytes
     body: dict | None
     time: float
+    method: str = "POST"
 
     def images(self) -> list[str]:
         """Image payloads in the request: data URLs (OpenAI shape) or base64 strings (Ollama native)."""
@@ -135,11 +145,15 @@ def decode_image(url_or_b64: str) -> bytes:
 
 
 class FakeVLMServer:
-    def __init__(self, script=(), default=None, host: str = "127.0.0.1", port: int = 0, model: str = "fake-vlm"):
+    def __init__(self, script=(), default=None, host: str = "127.0.0.1", port: int = 0, model: str = "fake-vlm", *,
+                 api_key: str | None = None, models: list[str] | None = None, list_models: bool = True,
+                 max_images: int | None = None, redirect_to: str | None = None, redirect_code: int = 302):
         self.script = list(script)
         self.default = default if default is not None else answer(1)
         self.requests: list[Recorded] = []
         self.model = model
+        self.api_key, self.models, self.list_models = api_key, models, list_models
+        self.max_images, self.redirect_to, self.redirect_code = max_images, redirect_to, redirect_code
         self._lock = threading.Lock()
         outer = self
 
@@ -149,17 +163,43 @@ class FakeVLMServer:
             def log_message(self, *args):  # quiet
                 pass
 
-            def do_POST(self):  # noqa: N802
+            def _record(self, method: str) -> Recorded:
                 n = int(self.headers.get("Content-Length") or 0)
                 data = self.rfile.read(n) if n else b""
                 try:
-                    body = json.loads(data)
+                    body = json.loads(data) if data else None
                 except (json.JSONDecodeError, UnicodeDecodeError):
                     body = None
-                rec = Recorded(self.path, {k.lower(): v for k, v in self.headers.items()}, data, body, time.time())
+                rec = Recorded(self.path, {k.lower(): v for k, v in self.headers.items()}, data, body, time.time(),
+                               method)
                 with outer._lock:
                     outer.requests.append(rec)
-                    resp = outer.script.pop(0) if outer.script else outer.default
+                return rec
+
+            def do_GET(self):  # noqa: N802
+                rec = self._record("GET")
+                resp = outer._mode_response(rec)
+                if resp is None:
+                    path = rec.path.rstrip("/")
+                    if path.endswith("/models") or path.endswith("/api/tags"):
+                        ids = outer.models or [outer.model]
+                        listing = ({"models": [{"name": m, "model": m} for m in ids]} if path.endswith("/api/tags")
+                                   else {"object": "list", "data": [{"id": m, "object": "model"} for m in ids]})
+                        resp = (raw(json.dumps(listing)) if outer.list_models
+                                else status(404, body='{"detail": "Not Found"}'))
+                    else:
+                        resp = status(405, body='{"detail": "Method Not Allowed"}')
+                self._send(resp, rec)
+
+            def do_POST(self):  # noqa: N802
+                rec = self._record("POST")
+                resp = outer._mode_response(rec)
+                if resp is None:
+                    with outer._lock:
+                        resp = outer.script.pop(0) if outer.script else outer.default
+                self._send(resp, rec)
+
+            def _send(self, resp, rec):
                 if callable(resp):
                     resp = resp(rec)
                 if resp.delay_s:
@@ -189,6 +229,29 @@ class FakeVLMServer:
         self.base_url_native = f"http://{host}:{self.port}"
         self._thread = threading.Thread(target=self._httpd.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
         self._thread.start()
+
+    def _mode_response(self, rec: Recorded) -> Response | None:
+        """The response a mode gives before the script (None: no mode applies)."""
+        if self.redirect_to is not None:
+            r = Response(self.redirect_code, body=b"", headers={"Location": self.redirect_to.rstrip("/") + rec.path})
+            return r
+        if self.api_key is not None and rec.headers.get("authorization") != f"Bearer {self.api_key}":
+            return status(401, body=json.dumps({"error": {"message": "Incorrect API key provided",
+                                                          "type": "invalid_request_error", "code": "invalid_api_key"}}))
+        if rec.method != "POST":
+            return None
+        if self.models is not None and (rec.body or {}).get("model") not in self.models:
+            name = (rec.body or {}).get("model")
+            return status(404, body=json.dumps({"object": "error", "message": f"The model `{name}` does not exist.",
+                                                "type": "NotFoundError", "code": 404}))
+        if self.max_images is not None and len(rec.images()) > self.max_images:
+            return status(400, body=json.dumps({"object": "error", "message": f"At most {self.max_images} image(s) "
+                                                "may be provided in one request.", "code": 400}))
+        return None
+
+    def chats(self) -> list[Recorded]:
+        """The POSTs (chat requests) received, in order."""
+        return [r for r in self.requests if r.method == "POST"]
 
     def _completion(self, r: Response, rec: Recorded) -> bytes:
         if rec.path.rstrip("/").endswith("/api/chat"):

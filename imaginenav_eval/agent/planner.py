@@ -129,6 +129,10 @@ class Planner:
     def _choose(self, options, keyframes, goal, *, step, embed) -> Decision:
         raise NotImplementedError
 
+    def preflight(self) -> dict | None:
+        """Check the planner's service once before a run (the VLM server); None: nothing to check."""
+        return None
+
     def stats(self) -> dict:
         """Counters since the last :meth:`reset` (the episode; everything if never reset): calls,
         failures, fallbacks, tokens, ``est_cost_usd``, latency sum/mean/max; ``run`` holds the same
@@ -504,10 +508,12 @@ class VLMPlanner(Planner):
     """The paper's VLM planner over an OpenAI-compatible chat-completions server.
 
     Options (all keyword): ``base_url``, ``model``, ``server`` (auto|openai|vllm|ollama|sglang),
-    ``api_key_env`` (name of the environment variable holding the key), ``images``
+    ``api_key_env`` (name of the environment variable holding the key; ``auto``: ``OPENAI_API_KEY`` for
+    https://api.openai.com only, no key for other servers; None: never a key), ``images``
     (stitched|separate), ``single_image`` (auto|True|False: put options, goal image and memory into
-    ONE image; auto = True for vllm and ollama with stitched images), ``json_mode``
-    (auto|schema|none), ``timeout_s``, ``retries``, ``backoff_s``, ``max_backoff_s``,
+    ONE image; auto = True for vllm and ollama with stitched images, and for any server from its first
+    refusal of several images on: the refused request is re-sent as one image, ``stats()`` records
+    it), ``json_mode`` (auto|schema|none), ``timeout_s``, ``retries``, ``backoff_s``, ``max_backoff_s``,
     ``max_retry_after_s``, ``max_calls`` (HTTP requests for the whole run, retries and re-asks
     included; then every call falls back), ``reask`` (re-asks after an unusable answer),
     ``fallback`` (random|offline), ``prompt`` (template file; default the packaged one for the
@@ -521,7 +527,7 @@ class VLMPlanner(Planner):
     name = "vlm"
 
     def __init__(self, base_url: str = "https://api.openai.com/v1", model: str = "gpt-4o-mini", *,
-                 server: str = "auto", api_key_env: str | None = "OPENAI_API_KEY", images: str = "stitched",
+                 server: str = "auto", api_key_env: str | None = "auto", images: str = "stitched",
                  single_image="auto", json_mode: str = "auto", timeout_s: float = 60.0, retries: int = 4,
                  backoff_s: float = 1.0, max_backoff_s: float = 30.0, max_retry_after_s: float = 120.0,
                  max_calls: int | None = None, reask: int = 1, fallback: str = "random", prompt: str | None = None,
@@ -562,10 +568,13 @@ class VLMPlanner(Planner):
                          ("max_memory", max_memory, 0), ("jpeg_quality", jpeg_quality, 1)):
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise ValueError(f"{k}: expected an integer >= {lo}, got {v!r}")
-        if self.client.host_is_openai and api_key_env and not _env_has(api_key_env):
-            raise ValueError(f"api_key_env: ${api_key_env} is not set (the OpenAI API needs a key)")
+        key_env = self.client.api_key_env
+        if self.client.host_is_openai and key_env and not _env_has(key_env):
+            raise ValueError(f"api_key_env: ${key_env} is not set (the OpenAI API needs a key)")
         self.images = images
         self.single_image = single
+        self._single_opt = single_image
+        self.single_image_adapted: str | None = None  # why auto switched to one image (the server's refusal)
         self.reask = reask
         self.fallback = fallback
         self.tile, self.memory_tile, self.max_memory = tile, memory_tile, max_memory
@@ -588,7 +597,7 @@ class VLMPlanner(Planner):
         self.privileged = [PRIV_OFFLINE_PLANNER] if fallback == "offline" else []
         self._v = {"vlm_decisions": 0, "requests": 0, "retries": 0, "reasks": 0, "repaired": 0,
                    "budget_exhausted": 0, "usage_missing": 0, "http_errors": 0, "wait_s": 0.0, "rate_wait_s": 0.0,
-                   "encode_s": 0.0}
+                   "encode_s": 0.0, "single_image_adaptations": 0}
 
     def reset(self, seed: int | None = None) -> None:
         super().reset(seed)
@@ -628,6 +637,20 @@ class VLMPlanner(Planner):
             return []
         idx = np.unique(np.round(np.linspace(0, len(kfs) - 1, self.max_memory)).astype(int))
         return [kfs[i] for i in idx]
+
+    def preflight(self) -> dict:
+        """The client's :meth:`~imaginenav_eval.agent.vlm.ChatClient.check`: raises ``VLMConfigError``
+        when the server refuses the key, the model or the path."""
+        return self.client.check()
+
+    def _adapt_single_image(self, why: str) -> bool:
+        """``single_image="auto"`` and stitched images: from now on one image per request (True)."""
+        if self._single_opt != "auto" or self.images != "stitched" or self.single_image:
+            return False
+        self.single_image = True
+        self.single_image_adapted = why[:300]
+        self._v["single_image_adaptations"] += 1
+        return True
 
     def build_request(self, options: list[Option], keyframes: list[Keyframe], goal: Goal, *, step: int):
         """(messages, schema, images as arrays) for one planning call; the same inputs give the same bytes."""
@@ -725,7 +748,8 @@ class VLMPlanner(Planner):
         return k, f"fallback (seeded random choice) after: {why}"
 
     def _choose(self, options, keyframes, goal, *, step, embed) -> Decision:
-        from imaginenav_eval.agent.vlm import VLMBudgetExceeded, VLMConfigError, VLMError, parse_answer
+        from imaginenav_eval.agent.vlm import (VLMBudgetExceeded, VLMConfigError, VLMError, VLMTooManyImages,
+                                               parse_answer)
 
         messages, schema, arrays = self.build_request(options, keyframes, goal, step=step)
         if self.dump_dir is not None:
@@ -737,9 +761,22 @@ class VLMPlanner(Planner):
         text = None
         why = None
         budget = False
-        for attempt in range(self.reask + 1):
+        attempt = 0
+        while attempt <= self.reask:
             try:
                 res = self.client.chat(messages, schema)
+            except VLMTooManyImages as exc:
+                if attempt > 0 or not self._adapt_single_image(str(exc)):
+                    raise
+                # the server takes one image per request: the same request as one stitched image
+                if getattr(exc, "result", None) is not None:
+                    self._add_result(rec, exc.result)
+                messages, schema, arrays = self.build_request(options, keyframes, goal, step=step)
+                if self.dump_dir is not None:
+                    self._dump(arrays, step)
+                rec["images"] = len(arrays)
+                rec["single_image_adapted"] = True
+                continue
             except VLMConfigError:
                 raise
             except VLMBudgetExceeded as exc:
@@ -762,7 +799,8 @@ class VLMPlanner(Planner):
                 break
             why = f"unusable answer: {parsed.error}"
             rec["errors"].append(why)
-            if attempt < self.reask:
+            attempt += 1
+            if attempt <= self.reask:
                 rec["reasks"] += 1
                 self._v["reasks"] += 1
                 messages = messages + [
@@ -830,6 +868,9 @@ class VLMPlanner(Planner):
         s["json_downgraded"] = self.client.json_downgraded
         s["images"] = self.images
         s["single_image"] = self.single_image
+        s["single_image_option"] = self._single_opt
+        s["single_image_adapted"] = self.single_image_adapted
+        s["api_key_env"] = self.client.api_key_env if self.client.key_sent else None  # the NAME, never the key
         s["fallback_kind"] = self.fallback
         s["client"] = self.client.describe()
         s["prompt"] = self._prompt_opt or "packaged"

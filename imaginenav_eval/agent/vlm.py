@@ -21,8 +21,16 @@ Request shapes by ``server`` (see :func:`json_constraint`):
 port 30000 → sglang, port 8000 → vllm, anything else → openai (the most widely accepted shape).
 
 Images travel as base64 data URLs (``data:image/jpeg;base64,...``); older Ollama versions refuse
-remote image URLs. The API key is read from the environment variable named by ``api_key_env`` at
-each request and never stored, logged or written anywhere.
+remote image URLs.
+
+The API key is read from the environment variable named by ``api_key_env`` at each request and never
+stored, logged or written anywhere (only the variable's NAME is recorded). ``api_key_env="auto"`` (the
+default) sends ``$OPENAI_API_KEY`` to OpenAI's own API only (``https``, host ``api.openai.com``) and no key
+to any other server: a lab server needs its variable named. A redirect to another origin (scheme, host
+or port) never carries the ``Authorization`` header.
+
+:meth:`ChatClient.check` asks the server once before a run (``GET {base}/models``, else a one-token chat
+request) so that a wrong key, model or path (401, 403, 404) fails the run before it starts.
 """
 
 from __future__ import annotations
@@ -51,6 +59,8 @@ _CONSTRAINT_WORDS = ("response_format", "structured_output", "json_schema", "for
 _TOO_MANY_IMAGES = re.compile(r"at most \d+ image|limit[-_]mm[-_]per[-_]prompt|only (?:supports? )?one image|"
                               r"too many images|more than \d+ images?")
 JSON_MODES = ("auto", "schema", "none")
+OPENAI_KEY_ENV = "OPENAI_API_KEY"
+_ENV_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _LOOPBACK = {"localhost", "127.0.0.1", "::1", "[::1]"}
 
 
@@ -69,7 +79,60 @@ class VLMBudgetExceeded(VLMError):
 
 class VLMConfigError(VLMError, UserError):
     """The server refuses us for a reason no retry fixes (401, 403, 404, too many images): a
-    misconfigured run. A ``UserError`` too, so the CLI prints it as one line and exits 2."""
+    misconfigured run. A ``UserError`` too, so the CLI prints it as one line and exits 2. ``fatal``:
+    the runner stops the run at the first episode that raises it (every other episode would too)."""
+
+    fatal = True
+
+
+class VLMTooManyImages(VLMConfigError):
+    """A 400 saying the server takes fewer images per request (vLLM's "At most 1 image(s) may be
+    provided in one request"); the planner with ``single_image="auto"`` re-sends one stitched image."""
+
+
+def default_api_key_env(base_url: str) -> str | None:
+    """``api_key_env="auto"``: ``OPENAI_API_KEY`` for OpenAI's own API (https, host api.openai.com, port
+    443), else None (no key is sent to other servers unless their variable is named)."""
+    u = urllib.parse.urlsplit(base_url)
+    try:
+        port = u.port
+    except ValueError:
+        return None
+    if u.scheme.lower() == "https" and (u.hostname or "").lower() == "api.openai.com" and port in (None, 443):
+        return OPENAI_KEY_ENV
+    return None
+
+
+def _origin(url: str) -> tuple:
+    u = urllib.parse.urlsplit(url)
+    scheme = u.scheme.lower()
+    try:
+        port = u.port
+    except ValueError:
+        port = None
+    return scheme, (u.hostname or "").lower(), port or {"http": 80, "https": 443}.get(scheme)
+
+
+class _NoAuthAcrossOrigins(urllib.request.HTTPRedirectHandler):
+    """urllib's redirect handler copies every header to the new URL; this one drops ``Authorization``
+    when the redirect leaves the origin (scheme, host or port), so a key never reaches another host."""
+
+    def redirect_request(self, req, fp, code, msg, headers, newurl):
+        new = super().redirect_request(req, fp, code, msg, headers, newurl)
+        if new is not None and _origin(req.full_url) != _origin(new.full_url):
+            for d in (new.headers, new.unredirected_hdrs):
+                for k in [k for k in d if k.lower() == "authorization"]:
+                    del d[k]
+        return new
+
+
+def _config_hint(status: int, key_env: str | None) -> str:
+    if status == 401:
+        if key_env and os.environ.get(key_env):
+            return f"check the API key in ${key_env}"
+        return (f"${key_env} is not set" if key_env else
+                "no API key was sent: name the environment variable holding it with --vlm-api-key-env")
+    return {403: "the key may lack access", 404: "check the base URL and model name"}[status]
 
 
 def choice_schema(n_options: int) -> dict:
@@ -231,7 +294,7 @@ class ChatClient:
     the client writes them in the server's shape.
     """
 
-    def __init__(self, base_url: str, model: str, *, server: str = "auto", api_key_env: str | None = "OPENAI_API_KEY",
+    def __init__(self, base_url: str, model: str, *, server: str = "auto", api_key_env: str | None = "auto",
                  json_mode: str = "auto", timeout_s: float = 60.0, retries: int = 4, backoff_s: float = 1.0,
                  max_backoff_s: float = 30.0, max_retry_after_s: float = 120.0, max_requests: int | None = None,
                  temperature: float | None = 0.0, max_tokens: int | None = 400, detail: str | None = None,
@@ -253,11 +316,16 @@ class ChatClient:
             raise ValueError(f"retries: expected an integer >= 0, got {retries!r}")
         if max_requests is not None and (not isinstance(max_requests, int) or max_requests < 0):
             raise ValueError(f"max_requests: expected an integer >= 0, got {max_requests!r}")
+        if api_key_env is not None and not (isinstance(api_key_env, str) and _ENV_NAME.match(api_key_env)):
+            # never echo the value: it may be the key itself, given by mistake
+            raise ValueError("api_key_env: expected the NAME of an environment variable (letters, digits, _), "
+                             "not the key itself")
         self.base_url = base_url.rstrip("/")
         self.model = model
         self.server = detect_server(base_url) if server == "auto" else server
         self.native_ollama = self.server == "ollama" and not self.base_url.endswith("/v1")
-        self.api_key_env = api_key_env
+        # the variable whose value is sent (None: no key); "auto" names OPENAI_API_KEY for api.openai.com only
+        self.api_key_env = default_api_key_env(self.base_url) if api_key_env == "auto" else api_key_env
         self.json_mode = json_mode
         self.timeout_s = float(timeout_s)
         self.retries = retries
@@ -289,7 +357,8 @@ class ChatClient:
         host = (urllib.parse.urlsplit(self.base_url).hostname or "").lower()
         # loopback servers never go through an environment proxy
         proxies = {} if host in _LOOPBACK else None
-        self._opener = urllib.request.build_opener(urllib.request.ProxyHandler(proxies))
+        self._opener = urllib.request.build_opener(urllib.request.ProxyHandler(proxies), _NoAuthAcrossOrigins())
+        self.preflight: dict | None = None  # what check() found
 
     # ------------------------------------------------------------------ request shape
     @property
@@ -304,7 +373,7 @@ class ChatClient:
         """What a result records about the client (never the key itself)."""
         return {"base_url": self.base_url, "model": self.model, "server": self.server,
                 "protocol": "ollama-native" if self.native_ollama else "openai-chat",
-                "api_key_env": self.api_key_env, "json_mode": self.json_mode,
+                "api_key_env": self.api_key_env, "api_key_sent": self.key_sent, "json_mode": self.json_mode,
                 "timeout_s": self.timeout_s, "retries": self.retries, "max_requests": self.max_requests,
                 "temperature": self.temperature, "max_tokens": self.max_tokens, "rate_limit": self.rate_limit}
 
@@ -358,12 +427,80 @@ class ChatClient:
         body.update(self.extra_body)
         return body
 
-    def _headers(self) -> dict:
-        h = {"Content-Type": "application/json", "Accept": "application/json"}
+    @property
+    def key_sent(self) -> bool:
+        """Whether requests carry a key now (the named variable is set)."""
+        return bool(self.api_key_env and os.environ.get(self.api_key_env))
+
+    def _headers(self, json_body: bool = True) -> dict:
+        h = {"Accept": "application/json"}
+        if json_body:
+            h["Content-Type"] = "application/json"
         key = os.environ.get(self.api_key_env) if self.api_key_env else None
         if key:
             h["Authorization"] = "Bearer " + key
         return h
+
+    # ------------------------------------------------------------------ the check before a run
+    def _probe(self, url: str, body: dict | None) -> tuple[int | None, bytes | str]:
+        """One request, no retries: (HTTP status, body) or (None, why it failed)."""
+        data = None if body is None else json.dumps(body).encode("utf-8")
+        req = urllib.request.Request(url, data=data, headers=self._headers(json_body=body is not None),
+                                     method="GET" if body is None else "POST")
+        try:
+            with self._opener.open(req, timeout=self.timeout_s) as resp:
+                return resp.status, resp.read()
+        except urllib.error.HTTPError as exc:
+            try:
+                detail = exc.read(400).decode("utf-8", "replace").strip().replace("\n", " ")
+            except Exception:  # noqa: BLE001 - the body is only for the message
+                detail = ""
+            return exc.code, detail
+        except (TimeoutError, socket.timeout):
+            return None, f"timed out after {self.timeout_s:g} s"
+        except (urllib.error.URLError, ConnectionError, OSError, http.client.HTTPException) as exc:
+            return None, str(getattr(exc, "reason", None) or f"{type(exc).__name__}: {exc}")
+
+    def _listed(self, raw) -> bool:
+        try:
+            body = json.loads(raw)
+            if self.native_ollama:
+                names = {m.get(k) for m in body.get("models", []) for k in ("name", "model")}
+            else:
+                names = {m.get("id") for m in body.get("data", [])}
+        except (ValueError, TypeError, AttributeError):
+            return False
+        return self.model in names
+
+    def check(self) -> dict:
+        """Ask the server once before a run: ``GET {base}/models`` (Ollama's native API: ``/api/tags``);
+        when that is not served (404/405 there is no proof of a bad URL) or does not list the model, one
+        chat request with a one-token answer. A 401 or 403 anywhere, or a 404 of the chat request, raises
+        :class:`VLMConfigError` (one line naming the URL and the status). Anything else (unreachable, 5xx,
+        429, another 4xx) proves nothing about the configuration: returned with ``ok`` None, and the run's
+        planner falls back while it lasts. Not counted in ``requests_sent`` nor taken from the budget."""
+        models_url = self.base_url + ("/api/tags" if self.native_ollama else "/models")
+        st, got = self._probe(models_url, None)
+        if st in (401, 403):
+            raise VLMConfigError(f"{models_url}: HTTP {st}" + (f": {str(got)[:160]}" if got else "")
+                                 + f" ({_config_hint(st, self.api_key_env)})", status=st)
+        if st == 200 and self._listed(got):
+            self.preflight = {"ok": True, "via": "models", "url": models_url, "status": st}
+            return self.preflight
+        ping = {"role": "user", "parts": ["Reply with the single word OK."]}
+        body = self.build_body([ping], None, constrain=False)
+        if self.native_ollama:
+            body["options"]["num_predict"] = 1
+        else:
+            body["max_tokens"] = 1
+        st, got = self._probe(self.endpoint, body)
+        if st in (401, 403, 404):
+            raise VLMConfigError(f"{self.endpoint}: HTTP {st}" + (f": {str(got)[:160]}" if got else "")
+                                 + f" ({_config_hint(st, self.api_key_env)})", status=st)
+        ok = True if st == 200 else None
+        why = "" if st == 200 else (f"HTTP {st}" + (f": {str(got)[:160]}" if got else "") if st else str(got))
+        self.preflight = {"ok": ok, "via": "chat", "url": self.endpoint, "status": st, "detail": why}
+        return self.preflight
 
     # ------------------------------------------------------------------ answer shape
     def _parse_response(self, raw: bytes) -> tuple[str, int, int, bool]:
@@ -442,14 +579,13 @@ class ChatClient:
                 line = f"HTTP {status}" + (f": {detail[:160]}" if detail else "")
                 res.errors.append(line)
                 if status in (401, 403, 404):
-                    hint = {401: f"check the API key in ${self.api_key_env}", 403: "the key may lack access",
-                            404: "check the base URL and model name"}[status]
-                    raise VLMConfigError(f"{self.endpoint}: {line} ({hint})", status=status) from None
+                    raise VLMConfigError(f"{self.endpoint}: {line} ({_config_hint(status, self.api_key_env)})",
+                                         status=status) from None
                 low = detail.lower()
                 if status in (400, 413, 422) and _TOO_MANY_IMAGES.search(low):
-                    raise VLMConfigError(f"{self.endpoint}: {line} (the server takes fewer images per prompt: use "
-                                         f"images=stitched with single_image, or start vLLM with "
-                                         f"--limit-mm-per-prompt)", status=status) from None
+                    raise VLMTooManyImages(f"{self.endpoint}: {line} (the server takes fewer images per request: "
+                                           f"--vlm-single-image on or auto with --vlm-images stitched, or start "
+                                           f"vLLM with --limit-mm-per-prompt)", status=status) from None
                 if (status in (400, 422) and constrain and self.json_mode == "auto" and not self.json_downgraded
                         and any(k in low for k in _CONSTRAINT_WORDS)):
                     # the server does not take this JSON constraint: ask again with the prompt alone
