@@ -38,6 +38,7 @@ def eval_run(
     memory_encoder: Annotated[str, typer.Option("--memory-encoder", help="w2i, stats, or a path to local DINOv2 weights.")] = "w2i",
     memory_thresholds: Annotated[Optional[str], typer.Option("--memory-thresholds", help="uniform/global/incremental memory: tau_r,tau_m,tau_d, paper (0.8,0.73,0.6, the default), or a JSON file from `imaginenav memory calibrate` (fit them to your encoder).")] = None,
     planner: Annotated[str, typer.Option("--planner", help="offline (privileged semantics), vlm, or random.")] = "offline",
+    planner_inputs: Annotated[str, typer.Option("--planner-inputs", help="offline planner: full (all it can use: imagined depth, every keyframe's embedding, the keyframes' poses) or vlm (only what the vlm planner is shown, for a like-for-like row).")] = "full",
     controller: Annotated[str, typer.Option("--controller", help="learned, geometric, or oracle (privileged).")] = "geometric",
     detector: Annotated[str, typer.Option("--detector", help="auto, semantic (privileged), sift, or instance-oracle (privileged).")] = "auto",
     w2i: Annotated[Optional[Path], typer.Option("--w2i", help="Where2Imagine checkpoint (run folder or .safetensors).")] = None,
@@ -119,7 +120,7 @@ def eval_run(
 
         spec = AgentSpec(agent=agent, imagination=imagination, nvs=nvs, memory=memory, memory_encoder=memory_encoder,
                          memory_thresholds=thresholds_option(memory_thresholds),
-                         planner=planner, controller=controller, detector=detector,
+                         planner=planner, planner_inputs=planner_inputs, controller=controller, detector=detector,
                          w2i=str(w2i) if w2i else None, pointnav=str(pointnav) if pointnav else None,
                          cycle_steps=cycle_steps, uniform_distance=uniform_distance, vlm=vlm, seed=seed)
         validate_spec(spec)

@@ -31,23 +31,31 @@ def _mean(records, key) -> float | None:
     return round(sum(vals) / len(vals), 4) if vals else None
 
 
-def _vlm_facts(records: list[dict]) -> dict | None:
-    """The VLM planner's key and image facts over the episodes (None: no VLM planner)."""
-    vlm = [ps for r in records if (ps := (r.get("info") or {}).get("planner") or {}).get("planner") == "vlm"]
+def _planner_facts(records: list[dict]) -> tuple[list[str], dict | None]:
+    """(the planner's inputs over the episodes, in first-seen order; the VLM planner's key and image facts)."""
+    inputs: list[str] = []
+    vlm = []
+    for r in records:
+        ps = (r.get("info") or {}).get("planner") or {}
+        for x in ps.get("inputs") or []:
+            if x not in inputs:
+                inputs.append(x)
+        if ps.get("planner") == "vlm":
+            vlm.append(ps)
     if not vlm:
-        return None
+        return inputs, None
     keys = sorted({p.get("api_key_env") for p in vlm} - {None})
     adapted = next((p["single_image_adapted"] for p in vlm if p.get("single_image_adapted")), None)
-    return {"api_key_env": ", ".join(keys) or None,  # the variable's NAME (never the key); None: no key sent
-            "single_image": any(bool(p.get("single_image")) for p in vlm),
-            "single_image_adapted": adapted}
+    return inputs, {"api_key_env": ", ".join(keys) or None,  # the variable's NAME (never the key); None: no key sent
+                    "single_image": any(bool(p.get("single_image")) for p in vlm),
+                    "single_image_adapted": adapted}
 
 
 def summarize(records: list[dict], *, spec: dict, total: int, errors: int = 0, interrupted: bool = False,
               stopped: str | None = None) -> dict:
     """The run's summary: SR/SPL/SoftSPL/DTG (+ steps, collisions) with 95 % CIs, overall, per task and
-    per category, the agent's components, the privileged list and the VLM planner's key and image facts.
-    Deterministic in ``records``; ``stopped``: why the run stopped early (recorded only then)."""
+    per category, the agent's components, the privileged list and the planner's inputs. Deterministic in
+    ``records``; ``stopped``: why the run stopped early (recorded only then)."""
     records = sorted(records, key=lambda r: r["index"])
     priv = sorted({p for r in records for p in (r.get("privileged") or [])})
     per_task, per_cat = {}, {}
@@ -70,11 +78,12 @@ def summarize(records: list[dict], *, spec: dict, total: int, errors: int = 0, i
         "called_stop_rate": _mean(records, "called_stop"),
     }
     finished = len(records)
-    vlm = _vlm_facts(records)
+    inputs, vlm = _planner_facts(records)
     out = {
         "agent": spec.get("agent"),
         "spec": spec,
         "privileged": priv,
+        "planner_inputs": inputs,
         "components": comps[0] if comps else None,
         "episodes": {"selected": total, "finished": finished, "errors": errors, "missing": total - finished},
         "complete": finished == total,
@@ -123,6 +132,10 @@ def summary_markdown(summary: dict, title: str = "") -> str:
     lines.append("")
     lines.append(privileged_line(summary["privileged"]))
     lines.append("")
+    inputs = summary.get("planner_inputs")
+    if inputs or (inputs is not None and spec.get("agent") == "imaginenav"):
+        lines.append("planner inputs: " + (", ".join(inputs) or "none"))
+        lines.append("")
     vlm = summary.get("vlm")
     if vlm:
         lines.append("VLM: " + (f"API key from ${vlm['api_key_env']}" if vlm["api_key_env"] else "no API key sent")
@@ -164,7 +177,9 @@ def summary_markdown(summary: dict, title: str = "") -> str:
 
 def _components_text(spec: dict) -> str:
     keys = ("imagination", "nvs", "memory", "planner", "controller", "detector")
-    return " (" + ", ".join(f"{k} {spec.get(k)}" for k in keys) + f", T={spec.get('cycle_steps')})"
+    text = ", ".join(f"{k} {spec.get(k)}" + (" with the VLM's inputs" if k == "planner" and
+                                              spec.get("planner_inputs") == "vlm" else "") for k in keys)
+    return f" ({text}, T={spec.get('cycle_steps')})"
 
 
 # ====================================================================== compare
@@ -216,6 +231,7 @@ def compare_markdown(runs: list, names: list[str] | None = None) -> str:
         out.append(f"- **{n}**: agent `{s['spec'].get('agent')}`"
                    + (_components_text(s["spec"]) if s["spec"].get("agent") == "imaginenav" else "")
                    + f"; {privileged_line(s['privileged'])}"
+                   + (f"; planner inputs: {', '.join(s['planner_inputs'])}" if s.get("planner_inputs") else "")
                    + ("" if s["complete"] else " (INCOMPLETE)"))
     digests = {s.get("episode_keys_sha256") for s in sums}
     if len(digests) > 1:

@@ -122,6 +122,11 @@ def validate_spec(spec) -> None:
         raise UserError(f"--uniform-distance {spec.uniform_distance}: must be a positive number of metres")
     if spec.seed < 0:
         raise UserError(f"--seed {spec.seed}: seeds are non-negative integers")
+    if spec.planner_inputs not in ("full", "vlm"):
+        raise UserError(f"--planner-inputs {spec.planner_inputs!r}: choose full or vlm")
+    if spec.planner_inputs != "full" and spec.planner != "offline":
+        raise UserError(f"--planner-inputs {spec.planner_inputs}: an option of the offline planner "
+                        f"(--planner is {spec.planner})")
     if spec.agent == "imaginenav":
         if spec.imagination == "where2imagine" and not spec.w2i:
             raise UserError("--w2i: --imagination where2imagine needs a Where2Imagine checkpoint "

@@ -184,6 +184,44 @@ def test_novelty_prefers_views_unlike_the_memory_keyframes():
         p.choose(opts, bad, _goal("plant"), step=2, embed=_embed)
 
 
+def test_offline_planner_restricted_to_the_vlm_planners_inputs():
+    """inputs="vlm": no depth (open space off, co-occurrence counts every pixel), no keyframe poses (no
+    unexplored term), novelty only against the keyframes the VLM planner would be shown."""
+    from imaginenav_eval.agent.planner import memory_subset
+
+    opts = _options()
+    for i, o in enumerate(opts):
+        o.depth[:] = 1.0 + 0.5 * i  # the deeper, the more open
+        o.pose = np.array([float(i), 0.0, 0.0])
+    kfs = [Keyframe(step=i, pose=np.array([5.0, 0.0, 0.0]), tier="recent", rgb=opts[0].rgb if i == 3 else
+                    np.random.default_rng(100 + i).integers(0, 255, (H, W, 3), dtype=np.uint8)) for i in range(14)]
+    for k in kfs:
+        k.embedding = _embed(k.rgb[None])[0]
+    shown = memory_subset(kfs, 12)
+    assert len(shown) == 12 and kfs[3] not in shown  # the keyframe that looks like option 0 is not shown
+    full, vlm = OfflinePlanner(), OfflinePlanner(inputs="vlm")
+    f = full.score(opts, kfs, _goal("plant"), embed=_embed)
+    v = vlm.score(opts, kfs, _goal("plant"), embed=_embed)
+    assert f["terms"][:, 2].tolist() == sorted(f["terms"][:, 2].tolist()) and f["terms"][5, 2] > f["terms"][0, 2]
+    assert np.all(v["terms"][:, 2] == 0.0)  # open space off
+    assert f["unexplored_used"] and not v["unexplored_used"] and np.all(v["terms"][:, 4] == 0.0)
+    assert f["terms"][0, 3] == pytest.approx(0.0, abs=1e-9) and v["terms"][0, 3] > 0.5  # novelty vs the shown ones
+    assert full.inputs() == ["imagined-rgb", "imagined-semantic", "imagined-depth", "option-waypoints",
+                             "keyframe-poses", "keyframe-embeddings(all)", "goal-category-text"]
+    assert vlm.inputs() == ["imagined-rgb", "imagined-semantic", "keyframe-rgb(<=12)", "goal-category-text"]
+    assert vlm.stats()["inputs"] == vlm.inputs()
+    # the default is today's planner: the same scores as before the option
+    assert np.array_equal(OfflinePlanner(inputs="full").score(opts, kfs, _goal("plant"), embed=_embed)["total"],
+                          f["total"])
+    with pytest.raises(UserError, match="inputs"):
+        make_planner("offline", inputs="some")
+    with FakeVLMServer() as srv:
+        p = _vlm(srv, max_memory=4)
+        assert p.inputs() == ["imagined-rgb", "option-directions", "keyframe-rgb(<=4)", "goal-category-text"]
+        p.choose(_options(), [], _goal("chair", task="insinav", image=np.zeros((H, W, 3), np.uint8)), step=0)
+        assert "goal-image" in p.stats()["inputs"]
+
+
 def test_offline_ties_are_broken_by_a_seeded_draw():
     opts = _options()  # all identical scores
     picks = [make_planner("offline", seed=s).choose(opts, [], _goal("sofa"), step=7) for s in range(12)]

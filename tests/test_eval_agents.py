@@ -267,6 +267,7 @@ def test_one_image_server_adapts_and_the_single_image_option(episodes_file, tmp_
     s = json.loads((tmp_path / "auto" / "summary.json").read_text())
     assert s["vlm"]["single_image"] and "At most 1 image" in s["vlm"]["single_image_adapted"]
     assert "adapted after the server refused several" in (tmp_path / "auto" / "summary.md").read_text()
+    assert "goal-image" in s["planner_inputs"] and "imagined-depth" not in s["planner_inputs"]
     with FakeVLMServer(max_images=1) as srv:
         res = _run(*common, "--limit", "1", "--vlm-url", srv.base_url, "--vlm-single-image", "on",
                    "--out", tmp_path / "on")
@@ -281,6 +282,28 @@ def test_one_image_server_adapts_and_the_single_image_option(episodes_file, tmp_
         assert "--vlm-single-image" in _one_line(res)
     assert not (tmp_path / "bad").exists()
     assert "--vlm-single-image" in _run("eval", "--help").output
+
+
+def test_planner_inputs_are_recorded_and_the_offline_planner_can_take_the_vlms(episodes_file, tmp_path):
+    common = ["eval", "--episodes", episodes_file, "--limit", "1", *FRAMEWORK, *TINY]
+    assert _run(*common, "--out", tmp_path / "full").exit_code == 0
+    s = json.loads((tmp_path / "full" / "summary.json").read_text())
+    assert "planner_inputs" not in s["spec"]  # the default keeps existing run digests
+    assert s["planner_inputs"] == ["imagined-rgb", "imagined-semantic", "imagined-depth", "option-waypoints",
+                                   "keyframe-poses", "keyframe-embeddings(all)", "goal-category-text"]
+    assert _lines(tmp_path / "full")[0]["info"]["planner"]["inputs"] == s["planner_inputs"]
+    md = (tmp_path / "full" / "summary.md").read_text()
+    assert "planner inputs: imagined-rgb, imagined-semantic, imagined-depth" in md
+    res = _run(*common, "--planner-inputs", "vlm", "--out", tmp_path / "vlm")
+    assert res.exit_code == 0, res.output
+    s = json.loads((tmp_path / "vlm" / "summary.json").read_text())
+    assert s["spec"]["planner_inputs"] == "vlm"
+    assert s["planner_inputs"] == ["imagined-rgb", "imagined-semantic", "keyframe-rgb(<=12)", "goal-category-text"]
+    assert "with the VLM's inputs" in (tmp_path / "vlm" / "summary.md").read_text()
+    res = _run(*common, "--planner-inputs", "vlm", "--out", tmp_path / "full")  # another spec: refused, not mixed
+    assert res.exit_code == 2 and "planner_inputs" in res.output
+    for bad in (["--planner-inputs", "some"], ["--planner", "random", "--planner-inputs", "vlm"]):
+        assert "--planner-inputs" in _one_line(_run(*common, *bad, "--out", tmp_path / "bad"))
 
 
 def test_vlm_endpoint_down_is_recorded_as_fallbacks(episodes_file, tmp_path):

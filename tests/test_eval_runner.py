@@ -210,8 +210,8 @@ def test_cli_defaults_are_the_agent_spec_defaults():
 
     spec = AgentSpec()
     params = inspect.signature(eval_run).parameters
-    for field in ("agent", "imagination", "nvs", "memory", "memory_encoder", "planner", "controller", "detector",
-                  "cycle_steps", "uniform_distance", "seed"):
+    for field in ("agent", "imagination", "nvs", "memory", "memory_encoder", "planner", "planner_inputs", "controller",
+                  "detector", "cycle_steps", "uniform_distance", "seed"):
         assert params[field].default == getattr(spec, field), field
 
 

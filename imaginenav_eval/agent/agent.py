@@ -420,6 +420,8 @@ def build_agent(spec: AgentSpec, *, predictor=None, pointnav=None, encoder=None,
     popts = {"seed": spec.seed}
     if spec.planner == "vlm":
         popts.update(spec.vlm or {})
+    if spec.planner == "offline" and spec.planner_inputs != "full":
+        popts["inputs"] = spec.planner_inputs
     planner = make_planner(spec.planner, **popts)
     controller = make_controller(spec.controller, pointnav=pointnav if pointnav is not None else spec.pointnav)
 

@@ -14,12 +14,17 @@ Three planners share one interface (:class:`Planner`):
   depth, and novelty against the memory keyframes.
 * ``random`` (:class:`RandomPlanner`): a seeded uniform choice, for the ablations.
 
+Each planner names what it reads in ``inputs()`` (in every result's ``info.planner.inputs`` and the
+summary's ``planner_inputs``): the offline planner reads more than the VLM is shown (imagined depth,
+every keyframe's embedding, the keyframes' poses) unless made with ``inputs="vlm"``.
+
 ``Decision.choice`` is the chosen option's ``Option.index`` (its panorama view index, 0..5); the VLM
 sees the options labelled 1..n in list order. Details and options: ``docs/planner.md``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import string
 import time
@@ -31,6 +36,19 @@ import numpy as np
 from imaginenav_eval.agent.types import PRIV_OFFLINE_PLANNER, VIEW_STEP, Decision, Goal, Keyframe, Option
 
 PLANNERS = ("offline", "vlm", "random")
+INPUT_SETS = ("full", "vlm")  # the offline planner's inputs: all it can use, or only what the VLM planner is shown
+MAX_MEMORY = 12  # keyframes the VLM planner is shown by default (evenly spaced over the memory)
+
+
+def memory_subset(keyframes: list[Keyframe], max_memory: int) -> list[Keyframe]:
+    """The keyframes (with an image) the VLM planner is shown: all, or ``max_memory`` evenly spaced."""
+    kfs = [k for k in keyframes if k.rgb is not None]
+    if len(kfs) <= max_memory:
+        return kfs
+    if max_memory == 0:
+        return []
+    idx = np.unique(np.round(np.linspace(0, len(kfs) - 1, max_memory)).astype(int))
+    return [kfs[i] for i in idx]
 
 
 def make_planner(kind: str, **opts) -> "Planner":
@@ -129,6 +147,10 @@ class Planner:
     def _choose(self, options, keyframes, goal, *, step, embed) -> Decision:
         raise NotImplementedError
 
+    def inputs(self) -> list[str]:
+        """Names of what the planner reads to decide (``imagined-rgb``, ``keyframe-poses``, ...)."""
+        return []
+
     def preflight(self) -> dict | None:
         """Check the planner's service once before a run (the VLM server); None: nothing to check."""
         return None
@@ -145,7 +167,7 @@ class Planner:
                     "latency_s_mean": c["latency_s_sum"] / c["calls"] if c["calls"] else 0.0}
 
         return {"planner": self.name, **block(ep, self._lat_max_ep), "privileged": list(self.privileged),
-                "run": {**block(cur, self._lat_max), "episodes": self._episodes}}
+                "inputs": self.inputs(), "run": {**block(cur, self._lat_max), "episodes": self._episodes}}
 
 
 # ---------------------------------------------------------------------------- random
@@ -189,6 +211,12 @@ class OfflinePlanner(Planner):
 
     Ties (within 1e-9) are broken by a draw seeded with (seed, step). The reason string names the
     term with the largest lead over the runner-up ("decided by ...").
+
+    ``inputs``: ``full`` (the default, all of the above) or ``vlm``: only what the VLM planner is shown,
+    for a like-for-like row beside it: no depth (``open`` is 0 for every option and ``cooc`` counts every
+    pixel), no ``unexplored`` (no poses), and ``novelty`` against the ``max_memory`` keyframes the VLM
+    planner would be shown (:func:`memory_subset`), not against every keyframe. The semantic maps stay
+    (they stand for what the VLM reads off the imagined RGB; still privileged).
     """
 
     name = "offline"
@@ -197,8 +225,15 @@ class OfflinePlanner(Planner):
     def __init__(self, seed: int = 0, w_target: float = 10.0, w_cooc: float = 0.5, w_open: float = 1.0,
                  w_novel: float = 0.75, min_target_share: float = 0.001, min_share: float = 0.002,
                  cooc_min_depth: float = 2.5, cooccurrence=None, depth_range: tuple[float, float] = (0.5, 5.0),
-                 w_unexplored: float = 1.5, unexplored_radius: float = 2.0):
+                 w_unexplored: float = 1.5, unexplored_radius: float = 2.0, inputs: str = "full",
+                 max_memory: int = MAX_MEMORY):
         super().__init__(seed)
+        if inputs not in INPUT_SETS:
+            raise ValueError(f"inputs: expected full or vlm, got {inputs!r}")
+        if isinstance(max_memory, bool) or not isinstance(max_memory, int) or max_memory < 0:
+            raise ValueError(f"max_memory: expected an integer >= 0, got {max_memory!r}")
+        self.input_set = inputs
+        self.max_memory = max_memory
         from imaginenav_eval.agent import cooccurrence as co
 
         for k, v in (("w_target", w_target), ("w_cooc", w_cooc), ("w_open", w_open), ("w_novel", w_novel),
@@ -312,8 +347,26 @@ class OfflinePlanner(Planner):
         d = np.sqrt(((W[:, None, :] - P[None, :, :]) ** 2).sum(-1)).min(axis=1)
         return np.clip(d / self.unexplored_radius, 0.0, 1.0)
 
+    def inputs(self) -> list[str]:
+        w, vlm = self.w, self.input_set == "vlm"
+        out = []
+        if w["novelty"] > 0:
+            out.append("imagined-rgb")  # embedded for novelty
+        out.append("imagined-semantic")
+        if not vlm and (w["open_space"] > 0 or (w["cooccurrence"] > 0 and self.cooc_min_depth > 0)):
+            out.append("imagined-depth")
+        if not vlm and w["unexplored"] > 0:
+            out += ["option-waypoints", "keyframe-poses"]
+        if w["novelty"] > 0:
+            out.append(f"keyframe-rgb(<={self.max_memory})" if vlm else "keyframe-embeddings(all)")
+        return out + ["goal-category-text"]
+
     def score(self, options, keyframes, goal: Goal, *, embed=None) -> dict:
         """Every option's terms and total (what :meth:`choose` decides on); for reports and tests."""
+        like_vlm = self.input_set == "vlm"
+        if like_vlm:  # only what the VLM planner is shown: no depth, no poses, its keyframes
+            options = [dataclasses.replace(o, depth=None) for o in options]
+            keyframes = [dataclasses.replace(k, pose=None) for k in memory_subset(keyframes, self.max_memory)]
         n = len(options)
         T = np.zeros((n, 5))
         unexp = self._unexplored(options, keyframes)
@@ -325,6 +378,8 @@ class OfflinePlanner(Planner):
             T[i] = (target, cooc, 0.5 if op is None else op, 0.0 if nov is None else nov[i],
                     0.0 if unexp is None else unexp[i])
             info.append({"target_share": t_share, "seen": seen, "open_known": op is not None})
+        if like_vlm:
+            T[:, 2] = 0.0  # the open-space term is off, not "unknown depth" (0.5)
         W = np.array([self.w[t] for t in self.TERMS])
         C = T * W
         return {"terms": T, "contrib": C, "total": C.sum(axis=1), "info": info, "novelty_used": nov is not None,
@@ -531,7 +586,7 @@ class VLMPlanner(Planner):
                  single_image="auto", json_mode: str = "auto", timeout_s: float = 60.0, retries: int = 4,
                  backoff_s: float = 1.0, max_backoff_s: float = 30.0, max_retry_after_s: float = 120.0,
                  max_calls: int | None = None, reask: int = 1, fallback: str = "random", prompt: str | None = None,
-                 tile: int = 256, memory_tile: int = 160, max_memory: int = 12, image_format: str = "jpeg",
+                 tile: int = 256, memory_tile: int = 160, max_memory: int = MAX_MEMORY, image_format: str = "jpeg",
                  jpeg_quality: int = 90, detail: str | None = None, temperature: float | None = 0.0,
                  max_tokens: int | None = 400, price_prompt_per_mtok: float | None = None,
                  price_completion_per_mtok: float | None = None, extra_body: dict | None = None,
@@ -575,6 +630,7 @@ class VLMPlanner(Planner):
         self.single_image = single
         self._single_opt = single_image
         self.single_image_adapted: str | None = None  # why auto switched to one image (the server's refusal)
+        self._goal_image = False  # this episode's goal came with an image (InsINav)
         self.reask = reask
         self.fallback = fallback
         self.tile, self.memory_tile, self.max_memory = tile, memory_tile, max_memory
@@ -601,6 +657,7 @@ class VLMPlanner(Planner):
 
     def reset(self, seed: int | None = None) -> None:
         super().reset(seed)
+        self._goal_image = False
         if seed is not None:
             self.client.seed = self.seed  # local servers sample with the episode's seed
             if self._offline is not None:
@@ -630,13 +687,18 @@ class VLMPlanner(Planner):
         return Image(buf.tobytes(), mime)
 
     def _memory_subset(self, keyframes: list[Keyframe]) -> list[Keyframe]:
-        kfs = [k for k in keyframes if k.rgb is not None]
-        if len(kfs) <= self.max_memory:
-            return kfs
-        if self.max_memory == 0:
-            return []
-        idx = np.unique(np.round(np.linspace(0, len(kfs) - 1, self.max_memory)).astype(int))
-        return [kfs[i] for i in idx]
+        return memory_subset(keyframes, self.max_memory)
+
+    def inputs(self) -> list[str]:
+        out = ["imagined-rgb", "option-directions"]
+        if self.max_memory > 0:
+            out.append(f"keyframe-rgb(<={self.max_memory})")
+        if self._goal_image:
+            out.append("goal-image")
+        out.append("goal-category-text")
+        if self._offline is not None:  # what the recorded fallback reads when it chooses
+            out += [f"fallback:{x}" for x in self._offline.inputs()]
+        return out
 
     def preflight(self) -> dict:
         """The client's :meth:`~imaginenav_eval.agent.vlm.ChatClient.check`: raises ``VLMConfigError``
@@ -751,6 +813,7 @@ class VLMPlanner(Planner):
         from imaginenav_eval.agent.vlm import (VLMBudgetExceeded, VLMConfigError, VLMError, VLMTooManyImages,
                                                parse_answer)
 
+        self._goal_image = self._goal_image or (goal.task == "insinav" and goal.image is not None)
         messages, schema, arrays = self.build_request(options, keyframes, goal, step=step)
         if self.dump_dir is not None:
             self._dump(arrays, step)

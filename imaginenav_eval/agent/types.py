@@ -211,9 +211,13 @@ class AgentSpec:
     # fit your encoder's with `imaginenav memory calibrate`); the values, not a file, so the run's
     # digest covers them
     memory_thresholds: str | None = None
+    # the offline planner's inputs: "full" (all it can use) or "vlm" (only what the VLM planner is shown)
+    planner_inputs: str = "full"
 
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
         if d.get("memory_thresholds") is None:  # absent = the paper's: older runs keep their digest
             d.pop("memory_thresholds", None)
+        if d.get("planner_inputs") == "full":  # absent = full, as before the option: older runs keep their digest
+            d.pop("planner_inputs", None)
         return d
