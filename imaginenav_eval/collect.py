@@ -144,7 +144,7 @@ def _run_unit(unit):
 def load_given_episodes(path, demonstrator: str):
     """Episodes of an episode file, checked against their regenerated houses."""
     from imaginenav_eval.sim.episodes import check_episode_in_house, load_episodes
-    from imaginenav_eval.sim.house import generate_house
+    from imaginenav_eval.sim.house_generator import generate_house
 
     eps = load_episodes(path)
     if not eps:
@@ -163,7 +163,8 @@ def _save_previews(path, previews):
     """Top-down maps of the first recorded episodes (a picture of what the demonstrator does)."""
     import cv2
 
-    from imaginenav_eval.sim.house import generate_house, seed_from_scene_id
+    from imaginenav_eval.sim.house import seed_from_scene_id
+    from imaginenav_eval.sim.house_generator import generate_house
     from imaginenav_eval.sim.topdown import panel_grid, trajectory_panel
 
     if not previews:

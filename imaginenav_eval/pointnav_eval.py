@@ -213,7 +213,8 @@ def trajectory_map(path, results: list[dict], max_panels: int = 6) -> int:
     """Top-down maps of the given episodes (path, start, goal circle, final pose); returns the count drawn."""
     import cv2
 
-    from imaginenav_eval.sim.house import generate_house, seed_from_scene_id
+    from imaginenav_eval.sim.house import seed_from_scene_id
+    from imaginenav_eval.sim.house_generator import generate_house
     from imaginenav_eval.sim.topdown import panel_grid, trajectory_panel
 
     pick = results[:max_panels]

@@ -126,7 +126,8 @@ def episode_map(rec: dict, house=None, px_per_m: float = 40.0) -> np.ndarray:
     """Top-down map of one finished episode (RGB uint8): path, options, chosen waypoints, keyframes."""
     import cv2
 
-    from imaginenav_eval.sim.house import generate_house, seed_from_scene_id
+    from imaginenav_eval.sim.house import seed_from_scene_id
+    from imaginenav_eval.sim.house_generator import generate_house
     from imaginenav_eval.sim.topdown import MapCanvas
 
     house = house or generate_house(seed_from_scene_id(rec["scene_id"]))
@@ -172,7 +173,8 @@ def episode_maps(records: list[dict], folder, cols: int = 3) -> int:
     """One PNG per episode in ``folder`` and a grid of them as ``folder/../maps.png``."""
     import cv2
 
-    from imaginenav_eval.sim.house import generate_house, seed_from_scene_id
+    from imaginenav_eval.sim.house import seed_from_scene_id
+    from imaginenav_eval.sim.house_generator import generate_house
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)

@@ -12,7 +12,7 @@ from imaginenav_eval.agent.sim_bridge import SimPrivileged, SimSensors, floor_to
 from imaginenav_eval.agent.types import PRIV_ORACLE_CONTROLLER, odom_pose
 from imaginenav_eval.sim.env import NavEnv
 from imaginenav_eval.sim.episodes import generate_episodes
-from imaginenav_eval.sim.house import generate_house
+from imaginenav_eval.sim.house_generator import generate_house
 
 
 @pytest.fixture(scope="module")

@@ -54,7 +54,7 @@ def insinav():
 
 def _episode(env, k=0):
     from imaginenav_eval.sim.episodes import generate_episodes
-    from imaginenav_eval.sim.house import generate_house
+    from imaginenav_eval.sim.house_generator import generate_house
 
     # houses 0 and 3: the second episode looks for a plant (chairs, thin and plain, match worse)
     return generate_episodes(generate_house(k), 2, seed=0, task="insinav")[1]

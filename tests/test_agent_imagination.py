@@ -175,7 +175,7 @@ def test_pull_back_in_the_simulator_matches_the_free_distance(env_episode):
 def env_episode():
     from imaginenav_eval.sim.env import NavEnv
     from imaginenav_eval.sim.episodes import generate_episodes
-    from imaginenav_eval.sim.house import generate_house
+    from imaginenav_eval.sim.house_generator import generate_house
 
     env = NavEnv(width=96, height=96)
     eps = generate_episodes(generate_house(0), 4, seed=1) + generate_episodes(generate_house(1), 4, seed=2)

@@ -14,7 +14,7 @@ from imaginenav_eval.agent.types import (PRIV_GOAL_CATEGORY, PRIV_OFFLINE_PLANNE
                                          PRIV_ORACLE_NVS, PRIV_SEMANTIC_DETECTOR, AgentSpec, Goal)
 from imaginenav_eval.sim.env import NavEnv
 from imaginenav_eval.sim.episodes import generate_episodes
-from imaginenav_eval.sim.house import generate_house
+from imaginenav_eval.sim.house_generator import generate_house
 from imaginenav_eval.sim.objects import CATEGORY_INDEX
 
 SIZE = 64

@@ -18,7 +18,7 @@ START = np.array([0.0, 0.0, math.pi / 2])
 def sim():
     from imaginenav_eval.sim.env import NavEnv
     from imaginenav_eval.sim.episodes import generate_episodes
-    from imaginenav_eval.sim.house import generate_house
+    from imaginenav_eval.sim.house_generator import generate_house
 
     env = NavEnv(width=96, height=96)
     ep = generate_episodes(generate_house(0), 1, seed=3)[0]

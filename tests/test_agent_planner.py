@@ -76,7 +76,7 @@ def test_offline_picks_the_view_showing_the_target_over_priors_and_open_space():
 def test_offline_on_a_rendered_panorama_picks_a_view_showing_the_goal_category():
     from imaginenav_eval.sim.env import NavEnv
     from imaginenav_eval.sim.episodes import generate_episodes
-    from imaginenav_eval.sim.house import generate_house
+    from imaginenav_eval.sim.house_generator import generate_house
 
     h = generate_house(0)
     ep = generate_episodes(h, 3, seed=0, task="insinav")[0]

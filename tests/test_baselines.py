@@ -9,7 +9,7 @@ from imaginenav_eval.agent.types import PRIV_SEMANTIC_DETECTOR, AgentSpec, Goal
 from imaginenav_eval.baselines import FBEAgent, RandomAgent, make_agent
 from imaginenav_eval.sim.env import NavEnv
 from imaginenav_eval.sim.episodes import generate_episodes
-from imaginenav_eval.sim.house import generate_house
+from imaginenav_eval.sim.house_generator import generate_house
 from imaginenav_eval.sim.objects import CATEGORY_INDEX
 
 

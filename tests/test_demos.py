@@ -9,7 +9,7 @@ from imaginenav_eval.collect import CollectConfig, collect_demos
 from imaginenav_eval.demonstrators import make_demonstrator
 from imaginenav_eval.sim.env import NavEnv
 from imaginenav_eval.sim.episodes import generate_episodes
-from imaginenav_eval.sim.house import generate_house
+from imaginenav_eval.sim.house_generator import generate_house
 from imaginenav_eval.splits import load_split
 
 

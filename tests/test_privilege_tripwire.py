@@ -26,7 +26,7 @@ from imaginenav_eval.baselines import make_agent
 from imaginenav_eval.runner import CHOICES, run_episode
 from imaginenav_eval.sim.env import NavEnv
 from imaginenav_eval.sim.episodes import generate_episodes, generate_split_episodes, save_episodes
-from imaginenav_eval.sim.house import generate_house
+from imaginenav_eval.sim.house_generator import generate_house
 
 SIZE = 64
 PRIVILEGED_KEYS = {"pose", "semantic", "instance"}

@@ -6,7 +6,7 @@ import numpy as np
 
 from imaginenav_eval.sim.env import NavEnv
 from imaginenav_eval.sim.episodes import generate_episodes
-from imaginenav_eval.sim.house import generate_house
+from imaginenav_eval.sim.house_generator import generate_house
 from imaginenav_eval.sim.renderer import Renderer
 
 

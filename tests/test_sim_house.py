@@ -3,13 +3,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from imaginenav_eval.sim.house import (
-    MAX_ROOM,
-    MIN_ROOM,
-    generate_house,
-    scene_id_for_seed,
-    seed_from_scene_id,
-)
+from imaginenav_eval.sim.house import scene_id_for_seed, seed_from_scene_id
+from imaginenav_eval.sim.house_generator import MAX_ROOM, MIN_ROOM, generate_house
 from imaginenav_eval.sim.objects import GOAL_CATEGORIES
 
 SEEDS = range(40)
@@ -149,3 +144,70 @@ def test_seeds_at_floating_point_boundaries_generate():
             x0, y0, x1, y1 = r.rect
             if r.type != "hallway":
                 assert min(x1 - x0, y1 - y0) >= MIN_ROOM - 1e-6
+
+
+def _sim_imports() -> dict[str, set[str]]:
+    """``imaginenav_eval.sim`` module -> the sim modules it imports, function-level imports included."""
+    import ast
+    from pathlib import Path
+
+    import imaginenav_eval.sim as sim
+
+    folder = Path(sim.__file__).parent
+    names = {p.stem for p in folder.glob("*.py") if p.stem != "__init__"}
+    out = {}
+    for name in names:
+        deps = set()
+        for node in ast.walk(ast.parse((folder / f"{name}.py").read_text())):
+            if isinstance(node, ast.ImportFrom):
+                mod = node.module or ""
+                if node.level == 1:  # from .mesh import ... / from . import mesh
+                    mod = f"imaginenav_eval.sim.{mod}" if mod else "imaginenav_eval.sim"
+                cands = [mod] + [f"{mod}.{a.name}" for a in node.names]
+            elif isinstance(node, ast.Import):
+                cands = [a.name for a in node.names]
+            else:
+                continue
+            for c in cands:
+                if c.startswith("imaginenav_eval.sim.") and c.split(".")[2] in names:
+                    deps.add(c.split(".")[2])
+        out[name] = deps - {name}
+    return out
+
+
+def test_sim_modules_import_no_circle_and_house_data_stands_alone():
+    g = _sim_imports()
+    assert "navgrid" not in g["house"] and "house_generator" not in g["house"], g["house"]
+
+    def reaches(a, b):
+        todo, seen = [a], set()
+        while todo:
+            for d in g[todo.pop()]:
+                if d == b:
+                    return True
+                if d not in seen:
+                    seen.add(d)
+                    todo.append(d)
+        return False
+
+    circles = sorted(m for m in g if reaches(m, m))
+    assert not circles, f"modules on an import circle: {circles}"
+
+
+def test_generated_house_carries_the_grid_of_its_final_layout():
+    from imaginenav_eval.sim.house import House
+    from imaginenav_eval.sim.navgrid import NavGrid
+
+    for seed in (0, 5):
+        h = generate_house(seed)
+        fresh = NavGrid.from_house(h)
+        for f in ("walls", "obstacles", "navigable", "component"):
+            assert np.array_equal(getattr(h.navgrid, f), getattr(fresh, f)), (seed, f)
+        assert h.navgrid.main_component == fresh.main_component
+    # a house built by hand has no grid until one is attached; the message says how
+    bare = House(h.seed, h.rooms, h.doors, h.walls, h.objects, h.bounds)
+    assert bare == h  # the grid is not part of the data
+    with pytest.raises(AttributeError, match="no navigation grid attached"):
+        bare.navgrid
+    bare.navgrid = fresh
+    assert bare.navgrid is fresh

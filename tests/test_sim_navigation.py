@@ -6,7 +6,8 @@ import pytest
 from imaginenav_data.schema import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, LOOK_UP, LOOK_DOWN
 from imaginenav_eval.sim.env import NavEnv
 from imaginenav_eval.sim.episodes import NavEpisode, generate_episodes, goal_distance_field
-from imaginenav_eval.sim.house import generate_house, wall_pieces
+from imaginenav_eval.sim.house import wall_pieces
+from imaginenav_eval.sim.house_generator import generate_house
 from imaginenav_eval.sim.shortest_path import ShortestPathFollower
 
 
@@ -208,7 +209,7 @@ def test_out_of_range_pose_rejected(house):
 
 
 def test_is_navigable_off_the_grid_is_false_for_scalars_and_arrays():
-    from imaginenav_eval.sim.house import generate_house
+    from imaginenav_eval.sim.house_generator import generate_house
 
     grid = generate_house(0).navgrid
     x0, y0 = grid.origin[0], grid.origin[1]

@@ -142,7 +142,7 @@ def run_agent_bench(size: int = 128, cycles: int = 20, episodes: int = 1, episod
     from imaginenav_eval.sim.bench import one_core
     from imaginenav_eval.sim.env import NavEnv
     from imaginenav_eval.sim.episodes import generate_episodes
-    from imaginenav_eval.sim.house import generate_house
+    from imaginenav_eval.sim.house_generator import generate_house
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch

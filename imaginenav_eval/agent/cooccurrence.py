@@ -3,7 +3,7 @@
 ``PRIOR[target][seen]`` in [0, 1] is a hand-written guess at "if I see ``seen`` in a view, the
 target is probably in that direction", the kind of commonsense a VLM brings (a sink suggests the
 bathroom, so a toilet; a sofa suggests the living room, so a TV). The numbers follow ordinary
-houses and agree with the simulator's furniture templates (``imaginenav_eval/sim/house.py``:
+houses and agree with the simulator's furniture templates (``imaginenav_eval/sim/house_generator.py``:
 toilets with sinks and bathtubs, beds with wardrobes, TVs on cabinets in front of sofas and
 monitors on desks, chairs around tables and at desks, plants in many rooms' corners). They are not
 fitted to the benchmark: the offline planner must not learn the test houses.

@@ -24,7 +24,7 @@ def bench_nvs(seeds=(0, 1, 2), cycles: int = 10, width: int = 128, height: int =
     from imaginenav_eval.sim.bench import one_core
     from imaginenav_eval.sim.env import NavEnv
     from imaginenav_eval.sim.episodes import generate_episodes
-    from imaginenav_eval.sim.house import generate_house
+    from imaginenav_eval.sim.house_generator import generate_house
 
     start = np.array([0.0, 0.0, math.pi / 2])
     env = NavEnv(width=width, height=height)
@@ -93,7 +93,7 @@ def nvs_figure(out_png, seed: int = 0, episode: int = 0, size: int = 128) -> dic
     from imaginenav_eval.agent.sim_bridge import SimPrivileged, SimSensors
     from imaginenav_eval.sim.env import NavEnv
     from imaginenav_eval.sim.episodes import generate_episodes
-    from imaginenav_eval.sim.house import generate_house
+    from imaginenav_eval.sim.house_generator import generate_house
 
     start = np.array([0.0, 0.0, math.pi / 2])
     env = NavEnv(width=size, height=size)

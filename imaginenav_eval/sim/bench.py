@@ -37,7 +37,7 @@ def pin_to_one_core(core: int | None = None) -> int:
 def time_house_generation(seeds) -> dict:
     """Seconds per house for generation + navigation grid + every goal category's distance field."""
     from imaginenav_eval.sim.episodes import objects_distance_field
-    from imaginenav_eval.sim.house import generate_house
+    from imaginenav_eval.sim.house_generator import generate_house
     from imaginenav_eval.sim.objects import GOAL_CATEGORIES
 
     times = []
@@ -57,7 +57,7 @@ def time_steps(seed: int, n_steps: int, size: int) -> dict:
     """Agent steps per second through ``NavEnv.step`` with RGB+depth+semantic rendering."""
     from imaginenav_eval.sim.env import NavEnv
     from imaginenav_eval.sim.episodes import generate_episodes
-    from imaginenav_eval.sim.house import generate_house
+    from imaginenav_eval.sim.house_generator import generate_house
     from imaginenav_eval.sim.shortest_path import ShortestPathFollower
 
     house = generate_house(seed)
@@ -91,7 +91,7 @@ def run_sim_bench(frames=3000, panoramas=500, steps=3000, houses=20, size=128, s
 
 
 def _run_sim_bench(frames, panoramas, steps, houses, size, seed, core_used) -> dict:
-    from imaginenav_eval.sim.house import generate_house
+    from imaginenav_eval.sim.house_generator import generate_house
     from imaginenav_eval.sim.render_bench import measure_render
 
     house = generate_house(seed)

@@ -28,7 +28,8 @@ import numpy as np
 from imaginenav_data.poses import relative_pose, wrap_angle
 from imaginenav_data.schema import ACTION_NAMES, LOOK_DOWN, LOOK_UP, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
 from imaginenav_eval.sim import CAMERA_HEIGHT, DEPTH_RANGE, HFOV_DEG
-from imaginenav_eval.sim.house import House, generate_house, seed_from_scene_id
+from imaginenav_eval.sim.house import House, seed_from_scene_id
+from imaginenav_eval.sim.house_generator import generate_house
 
 
 @dataclasses.dataclass

@@ -457,7 +457,7 @@ def generate_split_episodes(seeds, episodes_per_scene: dict[str, int], episode_s
     """Episodes for many houses; returns (episodes, houses, per-task counts)."""
     from tqdm import tqdm
 
-    from imaginenav_eval.sim.house import generate_house
+    from imaginenav_eval.sim.house_generator import generate_house
 
     tasks = [t for t in episodes_per_scene if (tasks is None or t in tasks)]
     episodes: list[NavEpisode] = []

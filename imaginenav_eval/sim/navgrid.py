@@ -18,6 +18,8 @@ import math
 
 import numpy as np
 
+from imaginenav_eval.sim.house import wall_pieces
+
 RESOLUTION = 0.05
 AGENT_RADIUS = 0.18
 VIEW_POINT_RADIUS = 1.0
@@ -39,8 +41,6 @@ class NavGrid:
     @classmethod
     def from_house(cls, house, resolution: float = RESOLUTION, agent_radius: float = AGENT_RADIUS) -> "NavGrid":
         from scipy import ndimage
-
-        from imaginenav_eval.sim.house import wall_pieces
 
         bx0, by0, bx1, by1 = house.bounds
         margin = 0.3

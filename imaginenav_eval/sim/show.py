@@ -129,7 +129,7 @@ def panorama_figure(views: dict, path, *, depth_range=(0.5, 5.0), heading_deg: f
 def show_house(seed: int, out, width: int = 128, height: int = 128, overwrite: bool = False,
                sample_seed: int = 0) -> dict:
     from imaginenav_data.cards import atomic_output_dir, make_card, write_json
-    from imaginenav_eval.sim.house import generate_house
+    from imaginenav_eval.sim.house_generator import generate_house
     from imaginenav_eval.sim.renderer import Renderer
     from imaginenav_eval.sim.topdown import MapCanvas
 
@@ -199,7 +199,7 @@ def export_houses(seeds, out, overwrite: bool = False, progress: bool = True) ->
     from tqdm import tqdm
 
     from imaginenav_data.cards import atomic_output_dir, make_card, write_json
-    from imaginenav_eval.sim.house import generate_house
+    from imaginenav_eval.sim.house_generator import generate_house
     from imaginenav_eval.sim.topdown import MapCanvas
 
     seeds = list(seeds)
@@ -223,7 +223,7 @@ def render_views(seed: int, pose, pitch_deg: float, size: int, out, panorama: bo
     """Render RGB | depth | semantic at any pose of house ``seed`` into one PNG."""
     from imaginenav_data.cards import atomic_output_file
     from imaginenav_data.errors import UserError
-    from imaginenav_eval.sim.house import generate_house
+    from imaginenav_eval.sim.house_generator import generate_house
     from imaginenav_eval.sim.renderer import Renderer
 
     house = generate_house(seed)
