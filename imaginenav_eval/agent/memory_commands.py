@@ -3,8 +3,9 @@
 The paper set tau_r / tau_m / tau_d = 0.8 / 0.73 / 0.6 for DINOv2; another encoder's similarities
 live on another scale. This command embeds every frame of recorded trajectories, plays the
 episodes one after another, and fits the three thresholds to the paper's keyframe density
-(:func:`imaginenav_eval.agent.memory.fit_thresholds` says exactly how). It writes a thresholds JSON
-(also the artifact's card) that ``make_memory(..., thresholds=FILE)`` loads, and a plot beside it.
+(:func:`imaginenav_eval.agent.memory_calibration.fit_thresholds` says exactly how). It writes a
+thresholds JSON (also the artifact's card) that ``make_memory(..., thresholds=FILE)`` loads, and a
+plot beside it.
 Module-level imports stay light so ``imaginenav --help`` is fast.
 """
 
@@ -43,6 +44,7 @@ def calibrate_thresholds(trajectories, encoder_spec: str, out=None, *, n_recent:
     from imaginenav_data.errors import UserError
     from imaginenav_data.trajectories import list_episodes, read_episode
     from imaginenav_eval.agent import memory as M
+    from imaginenav_eval.agent import memory_calibration as C
     from imaginenav_eval.agent.encoders import make_encoder
 
     for name, v in (("--n-recent", n_recent), ("--n-medium", n_medium)):
@@ -94,7 +96,7 @@ def calibrate_thresholds(trajectories, encoder_spec: str, out=None, *, n_recent:
             last = emb[-1]
             lengths.append(ep.num_frames)
     stream = np.concatenate(sims_parts) if sims_parts else np.zeros(0)
-    fit = M.fit_thresholds(stream, n_recent=n_recent, n_medium=n_medium, episode_frames=episode_frames,
+    fit = C.fit_thresholds(stream, n_recent=n_recent, n_medium=n_medium, episode_frames=episode_frames,
                            uniform_keyframes=uniform_keyframes, target_keyframes=target_keyframes)
     th = fit["thresholds"]
     # per-episode check: the global memory at the end of each recorded episode
@@ -103,7 +105,7 @@ def calibrate_thresholds(trajectories, encoder_spec: str, out=None, *, n_recent:
     for n in lengths:
         s = stream[pos:pos + n - 1]
         pos += n  # skip the join similarity
-        c = M.tier_counts(s, th, n_recent, n_medium)["keyframes"]
+        c = C.tier_counts(s, th, n_recent, n_medium)["keyframes"]
         per_ep.append(sum(c.values()))
     card = make_card(
         "memory-thresholds",
