@@ -307,7 +307,7 @@ def row_label(row: Row, spec: dict | None) -> str:
     mem = spec.get("memory")
     if not text or mem not in PAPER_THRESHOLDS_TEXT:
         return row.label
-    from imaginenav_eval.agent.agent import parse_thresholds
+    from imaginenav_eval.agent.memory import parse_thresholds
 
     r, m, d = (f"{v:.3f}" for v in parse_thresholds(text).values())
     ours = f"{r}/{r}/{r}" if mem == "uniform" else f"{r}/{m}/{d}"

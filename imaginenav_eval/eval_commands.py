@@ -116,7 +116,7 @@ def eval_run(
             raise UserError(f"--max-steps {max_steps}: must be at least 1")
         if maps < 0:
             raise UserError(f"--maps {maps}: must be >= 0")
-        from imaginenav_eval.agent.agent import thresholds_option
+        from imaginenav_eval.agent.memory import thresholds_option
 
         spec = AgentSpec(agent=agent, imagination=imagination, nvs=nvs, memory=memory, memory_encoder=memory_encoder,
                          memory_thresholds=thresholds_option(memory_thresholds),
@@ -318,7 +318,7 @@ def eval_ablation(
 
     with cli_errors():
         from imaginenav_eval.ablation import PRESETS, run_ablation
-        from imaginenav_eval.agent.agent import thresholds_option
+        from imaginenav_eval.agent.memory import thresholds_option
         from imaginenav_eval.agent.types import AgentSpec
         from imaginenav_eval.runner import limit_indices, select_episodes
 

@@ -46,16 +46,27 @@ ERRORS = "errors.jsonl"
 CONFIG = "config.json"
 EPISODES = "episodes.json.gz"
 
-CHOICES = {
-    "agent": ("imaginenav", "random", "fbe", "oracle"),
-    "imagination": ("where2imagine", "uniform", "none"),
-    "nvs": ("oracle", "warp", "none"),  # or module:callable
-    "memory": ("none", "full", "uniform", "global", "incremental"),
-    "planner": ("offline", "vlm", "random"),
-    "controller": ("learned", "geometric", "oracle"),
-    "detector": ("auto", "semantic", "sift", "instance-oracle"),
-    "memory_encoder": ("w2i", "stats"),  # or a path to local DINOv2 weights
-}
+def choices() -> dict:
+    """Every option's values, read from the component families' tables (live: an entry added to a
+    table is a choice at once)."""
+    from imaginenav_eval.agent.controller import CONTROLLERS
+    from imaginenav_eval.agent.detector import DETECTORS
+    from imaginenav_eval.agent.imagination import IMAGINATIONS
+    from imaginenav_eval.agent.memory import MEMORIES
+    from imaginenav_eval.agent.nvs import NVS_KINDS
+    from imaginenav_eval.agent.planners import PLANNERS
+
+    return {
+        "agent": ("imaginenav", "random", "fbe", "oracle"),
+        "imagination": tuple(IMAGINATIONS),
+        "nvs": tuple(NVS_KINDS),  # or module:callable
+        "memory": tuple(MEMORIES),
+        "planner": tuple(PLANNERS),
+        "controller": tuple(CONTROLLERS),
+        "detector": tuple(DETECTORS),
+        "memory_encoder": ("w2i", "stats"),  # or a path to local DINOv2 weights
+    }
+
 EVAL_TASKS = ("objectnav", "insinav")
 
 
@@ -104,17 +115,20 @@ def validate_spec(spec) -> None:
     names = {"agent": "--agent", "imagination": "--imagination", "nvs": "--nvs", "memory": "--memory",
              "planner": "--planner", "controller": "--controller", "detector": "--detector",
              "memory_encoder": "--memory-encoder"}
+    allowed = choices()
     for field, opt in names.items():
         v = getattr(spec, field)
-        if v in CHOICES[field]:
+        if v in allowed[field]:
             continue
         if field == "nvs" and ":" in v:
-            _check_plugin(v)
+            from imaginenav_eval.agent.nvs import load_plugin
+
+            load_plugin(v)  # the import the NVS will make: a one-line error if it fails
             continue
         if field == "memory_encoder" and Path(v).exists():
             continue
         extra = {"nvs": " or module:callable", "memory_encoder": " or a path to local DINOv2 weights"}.get(field, "")
-        raise UserError(f"{opt} {v!r}: choose one of {', '.join(CHOICES[field])}{extra}")
+        raise UserError(f"{opt} {v!r}: choose one of {', '.join(allowed[field])}{extra}")
     if spec.cycle_steps < 1:
         raise UserError(f"--cycle-steps {spec.cycle_steps}: must be at least 1")
     if not (spec.uniform_distance > 0 and math.isfinite(spec.uniform_distance)):
@@ -139,18 +153,6 @@ def validate_spec(spec) -> None:
     for opt, path, kind in (("--w2i", spec.w2i, "where2imagine"), ("--pointnav", spec.pointnav, "pointnav")):
         if path:
             check_checkpoint(path, kind, opt)
-
-
-def _check_plugin(target: str) -> None:
-    import importlib
-
-    mod, _, fn = target.partition(":")
-    try:
-        obj = getattr(importlib.import_module(mod), fn)
-    except (ImportError, AttributeError) as exc:
-        raise UserError(f"--nvs {target!r}: cannot import it ({first_line(exc)})") from None
-    if not callable(obj):
-        raise UserError(f"--nvs {target!r}: is not callable")
 
 
 def check_checkpoint(path: str, kind: str, option: str) -> None:

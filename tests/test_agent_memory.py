@@ -234,7 +234,7 @@ def test_thresholds_options_and_bad_input(tmp_path):
 
     with pytest.raises(UserError, match="fitted for the 'stats' encoder"):
         make_memory("global", Other(), thresholds=f)
-    with pytest.raises(UserError, match="unknown memory"):
+    with pytest.raises(UserError, match="--memory 'lru': choose one of"):
         make_memory("lru")
     with pytest.raises(UserError, match="takes no option"):
         make_memory("full", n_recent=3)

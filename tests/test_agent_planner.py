@@ -10,7 +10,7 @@ import pytest
 
 from imaginenav_data.errors import UserError
 from imaginenav_eval.agent import cooccurrence as co
-from imaginenav_eval.agent.planner import OfflinePlanner, PromptTemplate, make_planner
+from imaginenav_eval.agent.planners import OfflinePlanner, PromptTemplate, make_planner
 from imaginenav_eval.agent.types import PRIV_OFFLINE_PLANNER, Goal, Keyframe, Option
 from imaginenav_eval.agent.vlm import VLMConfigError, choice_schema, detect_server, parse_answer, parse_retry_after
 from imaginenav_eval.sim.objects import CATEGORY_INDEX
@@ -187,7 +187,7 @@ def test_novelty_prefers_views_unlike_the_memory_keyframes():
 def test_offline_planner_restricted_to_the_vlm_planners_inputs():
     """inputs="vlm": no depth (open space off, co-occurrence counts every pixel), no keyframe poses (no
     unexplored term), novelty only against the keyframes the VLM planner would be shown."""
-    from imaginenav_eval.agent.planner import memory_subset
+    from imaginenav_eval.agent.planners import memory_subset
 
     opts = _options()
     for i, o in enumerate(opts):

@@ -23,7 +23,7 @@ from imaginenav_eval.agent.agent import build_agent
 from imaginenav_eval.agent.sim_bridge import NoPrivilegedAccess, PrivilegeError, SimPrivileged
 from imaginenav_eval.agent.types import PRIV_GOAL_CATEGORY, PRIV_INSTANCE_DETECTOR, AgentSpec, privileged_for
 from imaginenav_eval.baselines import make_agent
-from imaginenav_eval.runner import CHOICES, run_episode
+from imaginenav_eval.runner import choices, run_episode
 from imaginenav_eval.sim.env import NavEnv
 from imaginenav_eval.sim.episodes import generate_episodes, generate_split_episodes, save_episodes
 from imaginenav_eval.sim.house_generator import generate_house
@@ -115,7 +115,7 @@ def _configs(vlm_url):
         for agent in ("random", "fbe"):
             yield task, AgentSpec(agent=agent, detector=detector)
         for imag, nvs, mem, planner, ctrl in itertools.product(
-                CHOICES["imagination"], CHOICES["nvs"], CHOICES["memory"], CHOICES["planner"], CHOICES["controller"]):
+                *(choices()[k] for k in ("imagination", "nvs", "memory", "planner", "controller"))):
             yield task, AgentSpec(imagination=imag, nvs=nvs, memory=mem, planner=planner, controller=ctrl,
                                   detector=detector, memory_encoder="w2i", cycle_steps=4,
                                   vlm=vlm if planner == "vlm" else {})
@@ -127,7 +127,7 @@ def _declared(spec, task, vlm_url, cache={}):
     from imaginenav_eval.agent.controller import make_controller
     from imaginenav_eval.agent.detector import make_detector
     from imaginenav_eval.agent.nvs import make_nvs
-    from imaginenav_eval.agent.planner import make_planner
+    from imaginenav_eval.agent.planners import make_planner
 
     if spec.agent != "imaginenav":
         return None  # baselines are cheap to build: ask the agent itself

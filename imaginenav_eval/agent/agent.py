@@ -364,41 +364,6 @@ class ImagineNavAgent:
 
 
 # ---------------------------------------------------------------------------------------- factory
-def parse_thresholds(text: str) -> dict:
-    """``"tau_r,tau_m,tau_d"`` -> the memory's thresholds dict (one-line error otherwise)."""
-    from imaginenav_data.errors import UserError
-
-    try:
-        vals = [float(v) for v in str(text).split(",")]
-    except ValueError:
-        vals = []
-    if len(vals) != 3 or not all(-1.0 <= v <= 1.0 for v in vals):
-        raise UserError(f"--memory-thresholds {text!r}: expected tau_r,tau_m,tau_d (cosine similarities in -1..1) "
-                        "or a JSON file from `imaginenav memory calibrate`")
-    return {"tau_r": vals[0], "tau_m": vals[1], "tau_d": vals[2]}
-
-
-def thresholds_option(value: str | None) -> str | None:
-    """The CLI's ``--memory-thresholds``: ``paper`` / None, ``R,M,D``, or a calibration JSON file, as the
-    ``R,M,D`` string the spec keeps."""
-    from pathlib import Path
-
-    from imaginenav_data.errors import UserError
-
-    if value is None or value == "paper":
-        return None
-    if Path(value).is_file():
-        from imaginenav_eval.agent.memory import load_thresholds
-
-        t = load_thresholds(Path(value))
-        value = f"{t['tau_r']:.6g},{t['tau_m']:.6g},{t['tau_d']:.6g}"
-    elif "," not in value:
-        raise UserError(f"--memory-thresholds {value}: no such file (give tau_r,tau_m,tau_d, paper, or a JSON file "
-                        "from `imaginenav memory calibrate`)")
-    parse_thresholds(value)
-    return value
-
-
 def _load_predictor(spec: AgentSpec):
     from imaginenav_data.errors import UserError
 
@@ -416,36 +381,34 @@ def build_agent(spec: AgentSpec, *, predictor=None, pointnav=None, encoder=None,
     PointNavRunner or checkpoint) and ``encoder`` (a memory encoder) override what the spec names
     (tests pass freshly initialised models); otherwise checkpoints load from ``spec.w2i`` /
     ``spec.pointnav``."""
-    from imaginenav_eval.agent.controller import make_controller
+    from imaginenav_eval.agent.controller import CONTROLLERS
     from imaginenav_eval.agent.detector import make_detector
-    from imaginenav_eval.agent.imagination import make_imagination
-    from imaginenav_eval.agent.memory import make_memory
+    from imaginenav_eval.agent.imagination import IMAGINATIONS
+    from imaginenav_eval.agent.memory import MEMORIES, make_memory
     from imaginenav_eval.agent.nvs import make_nvs
-    from imaginenav_eval.agent.planner import make_planner
+    from imaginenav_eval.agent.planners import PLANNERS, make_planner
+    from imaginenav_eval.agent.types import choose_variant
 
+    # every component comes from its family's table; the parts they need are built once here
+    imag_v = choose_variant(IMAGINATIONS, spec.imagination, "--imagination")
+    mem_v = choose_variant(MEMORIES, spec.memory, "--memory")
     # every memory but none gets the encoder: the selective ones choose keyframes with it, and the
     # planner's novelty term compares the imagined views with the keyframes through it (full too)
-    needs_w2i = spec.imagination == "where2imagine" or (
+    needs_w2i = "predictor" in imag_v.needs or (
         encoder is None and spec.memory != "none" and spec.memory_encoder == "w2i")
     if predictor is None and needs_w2i:
         predictor = _load_predictor(spec)
-    imagination = make_imagination(spec.imagination, predictor=predictor, distance=spec.uniform_distance)
+    imagination = imag_v.build(spec, predictor=predictor)
     nvs = make_nvs(spec.nvs)
     if encoder is None and spec.memory != "none":
         from imaginenav_eval.agent.encoders import make_encoder
 
         encoder = make_encoder(spec.memory_encoder, checkpoint=spec.w2i, predictor=predictor)
-    mem_opts = {}
-    if spec.memory_thresholds and spec.memory in ("uniform", "global", "incremental"):
-        mem_opts["thresholds"] = parse_thresholds(spec.memory_thresholds)
-    memory = make_memory(spec.memory, encoder, **mem_opts)
-    popts = {"seed": spec.seed}
-    if spec.planner == "vlm":
-        popts.update(spec.vlm or {})
-    if spec.planner == "offline" and spec.planner_inputs != "full":
-        popts["inputs"] = spec.planner_inputs
-    planner = make_planner(spec.planner, **popts)
-    controller = make_controller(spec.controller, pointnav=pointnav if pointnav is not None else spec.pointnav)
+    memory = make_memory(spec.memory, encoder, **(mem_v.spec_options(spec) if mem_v.spec_options else {}))
+    plan_v = choose_variant(PLANNERS, spec.planner, "--planner")
+    planner = make_planner(spec.planner, **(plan_v.spec_options(spec) if plan_v.spec_options else {}))
+    controller = choose_variant(CONTROLLERS, spec.controller, "--controller").build(
+        spec, pointnav=pointnav if pointnav is not None else spec.pointnav)
 
     def detector_factory(task: str):
         return make_detector(task, spec.detector)

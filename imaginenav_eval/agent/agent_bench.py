@@ -46,7 +46,7 @@ def bench_cycle(predictor, env, episodes, cycles: int) -> dict:
     from imaginenav_eval.agent.imagination import make_imagination
     from imaginenav_eval.agent.memory import make_memory
     from imaginenav_eval.agent.nvs import make_nvs
-    from imaginenav_eval.agent.planner import make_planner
+    from imaginenav_eval.agent.planners import make_planner
     from imaginenav_eval.agent.sim_bridge import SimPrivileged, SimSensors
     from imaginenav_eval.agent.types import Goal, odom_pose
     from imaginenav_eval.sim.objects import CATEGORY_INDEX

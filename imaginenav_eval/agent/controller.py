@@ -32,9 +32,8 @@ import math
 import numpy as np
 
 from imaginenav_data.schema import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
-from imaginenav_eval.agent.types import PRIV_ORACLE_CONTROLLER, Intrinsics
+from imaginenav_eval.agent.types import PRIV_ORACLE_CONTROLLER, Intrinsics, Variant, choose_variant
 
-CONTROLLERS = ("learned", "geometric", "oracle")
 ENDED = ("reached", "budget", "unreachable", "stuck")
 
 
@@ -333,24 +332,30 @@ class OracleController(Controller):
 
 
 # ---------------------------------------------------------------------------------------- factory
+def _learned(pointnav=None, **opts) -> LearnedController:
+    if pointnav is None:
+        from imaginenav_data.errors import UserError
+
+        raise UserError("--controller learned: needs a PointNav checkpoint (--pointnav CKPT)")
+    runner = pointnav
+    if not hasattr(runner, "act"):
+        from imaginenav_train.pointnav import PointNavRunner
+
+        runner = PointNavRunner.from_checkpoint(pointnav)
+    return LearnedController(runner, **opts)
+
+
+# the family's table (see :class:`imaginenav_eval.agent.types.Variant`)
+CONTROLLERS = {
+    "learned": Variant(_learned, "the trained PointNav policy (--pointnav)", needs=("pointnav",)),
+    "geometric": Variant(GeometricController, "occupancy grid from depth + odometry and a fast-marching planner"),
+    "oracle": Variant(OracleController, "simulator shortest paths", privileged=(PRIV_ORACLE_CONTROLLER,)),
+}
+
+
 def make_controller(kind: str, pointnav=None, **opts) -> Controller:
     """``learned`` (``pointnav`` = a checkpoint path or a runner with ``reset()`` / ``act(depth,
-    goal_rel)``), ``geometric`` or ``oracle``. ``opts`` go to the controller (reach_distance, ...)."""
-    if kind == "geometric":
-        return GeometricController(**opts)
-    if kind == "oracle":
-        return OracleController(**opts)
-    if kind == "learned":
-        if pointnav is None:
-            from imaginenav_data.errors import UserError
-
-            raise UserError("--controller learned: needs a PointNav checkpoint (--pointnav CKPT)")
-        runner = pointnav
-        if not hasattr(runner, "act"):
-            from imaginenav_train.pointnav import PointNavRunner
-
-            runner = PointNavRunner.from_checkpoint(pointnav)
-        return LearnedController(runner, **opts)
-    from imaginenav_data.errors import UserError
-
-    raise UserError(f"--controller {kind}: choose one of {', '.join(CONTROLLERS)}")
+    goal_rel)``), ``geometric`` or ``oracle`` (:data:`CONTROLLERS`). ``opts`` go to the controller
+    (reach_distance, ...)."""
+    v = choose_variant(CONTROLLERS, kind, "--controller")
+    return v.factory(**opts, **({"pointnav": pointnav} if "pointnav" in v.needs else {}))

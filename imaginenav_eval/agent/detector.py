@@ -43,9 +43,9 @@ from imaginenav_eval.agent.types import (
     Detection,
     Goal,
     Intrinsics,
+    Variant,
+    choose_variant,
 )
-
-KINDS = ("auto", "semantic", "sift", "instance-oracle")
 
 
 def unproject_to_odom(rows, cols, depth_values, agent_pose, intr: Intrinsics, pitch: float = 0.0) -> np.ndarray:
@@ -226,26 +226,44 @@ class SiftDetector(Detector):
         return self._locate(rows, cols, obs, agent_pose, intr, n_in, n_in / len(good))
 
 
+def _mask(key: str, tasks: tuple[str, ...]):
+    def make(task: str, min_pixels: int = 50, **options) -> MaskDetector:
+        name = "semantic" if key == "semantic" else "instance-oracle"
+        if task not in tasks:
+            raise ValueError(f"detector '{name}' needs an InsINav goal instance")
+        if options:
+            raise ValueError(f"detector '{name}' takes no options {sorted(options)}")
+        return MaskDetector(key, min_pixels)
+
+    return make
+
+
+def _sift(task: str, min_pixels: int = 50, **options) -> SiftDetector:
+    if task != "insinav":
+        raise ValueError("detector 'sift' needs a goal image (InsINav)")
+    return SiftDetector(**options)
+
+
+def _auto(task: str, min_pixels: int = 50, **options) -> Detector:
+    return DETECTORS["semantic" if task == "objectnav" else "sift"].factory(task, min_pixels, **options)
+
+
+# the family's table (see :class:`imaginenav_eval.agent.types.Variant`); a detector is built per task
+DETECTORS = {
+    "auto": Variant(_auto, "semantic for ObjectNav, sift for InsINav", privileged=(PRIV_SEMANTIC_DETECTOR,)),
+    "semantic": Variant(_mask("semantic", ("objectnav", "insinav")), "the goal category's pixels in the "
+                        "ground-truth semantic map", privileged=(PRIV_SEMANTIC_DETECTOR,)),
+    "sift": Variant(_sift, "the goal image matched by OpenCV SIFT + RANSAC (InsINav)"),
+    "instance-oracle": Variant(_mask("instance", ("insinav",)), "the goal instance's pixels in the ground-truth "
+                               "instance map (InsINav)", privileged=(PRIV_INSTANCE_DETECTOR,)),
+}
+KINDS = tuple(DETECTORS)
+
+
 def make_detector(task: str, kind: str = "auto", min_pixels: int = 50, **options) -> Detector:
     """``auto`` (``semantic`` for ObjectNav, ``sift`` for InsINav) | ``semantic`` | ``sift`` |
-    ``instance-oracle``; ``options`` go to the SIFT detector (ratio, min_matches, min_inliers,
-    ransac_px, center_fraction, max_scale)."""
+    ``instance-oracle`` (:data:`DETECTORS`); ``options`` go to the SIFT detector (ratio, min_matches,
+    min_inliers, ransac_px, center_fraction, max_scale)."""
     if task not in ("objectnav", "insinav"):
         raise ValueError(f"unknown task {task!r}; the detector serves objectnav and insinav")
-    if kind == "auto":
-        kind = "semantic" if task == "objectnav" else "sift"
-    if kind == "semantic":
-        if options:
-            raise ValueError(f"detector 'semantic' takes no options {sorted(options)}")
-        return MaskDetector("semantic", min_pixels)
-    if kind == "instance-oracle":
-        if task != "insinav":
-            raise ValueError("detector 'instance-oracle' needs an InsINav goal instance")
-        if options:
-            raise ValueError(f"detector 'instance-oracle' takes no options {sorted(options)}")
-        return MaskDetector("instance", min_pixels)
-    if kind == "sift":
-        if task != "insinav":
-            raise ValueError("detector 'sift' needs a goal image (InsINav)")
-        return SiftDetector(**options)
-    raise ValueError(f"unknown detector {kind!r}; choose from {KINDS}")
+    return choose_variant(DETECTORS, kind, "--detector").factory(task, min_pixels, **options)

@@ -53,9 +53,8 @@ import math
 import numpy as np
 
 from imaginenav_data.poses import compose_pose, wrap_angle
-from imaginenav_eval.agent.types import N_VIEWS, VIEW_STEP, Intrinsics, Option, view_pose
+from imaginenav_eval.agent.types import N_VIEWS, VIEW_STEP, Intrinsics, Option, Variant, choose_variant, view_pose
 
-KINDS = ("where2imagine", "uniform", "none")
 AGENT_RADIUS = 0.18
 
 
@@ -223,12 +222,24 @@ class NoImagination(UniformImagination):
         return options
 
 
+def _distance(spec) -> dict:
+    return {"distance": spec.uniform_distance}
+
+
+# the family's table (see :class:`imaginenav_eval.agent.types.Variant`)
+IMAGINATIONS = {
+    "where2imagine": Variant(Where2ImagineImagination, "the trained Where2Imagine ResNet-18: one waypoint per view",
+                             needs=("predictor",)),
+    "uniform": Variant(UniformImagination, "--uniform-distance metres along each view (the no-Where2Imagine row)",
+                       spec_options=_distance),
+    "none": Variant(NoImagination, "the current views, --uniform-distance ahead (the no-imagination row)",
+                    spec_options=_distance),
+}
+KINDS = tuple(IMAGINATIONS)
+
+
 def make_imagination(kind: str, predictor=None, distance: float = 2.0, margin: float = AGENT_RADIUS) -> Imagination:
-    """``where2imagine`` (needs ``predictor``) | ``uniform`` | ``none``."""
-    if kind == "where2imagine":
-        return Where2ImagineImagination(predictor, margin=margin)
-    if kind == "uniform":
-        return UniformImagination(distance, margin=margin)
-    if kind == "none":
-        return NoImagination(distance, margin=margin)
-    raise ValueError(f"unknown imagination {kind!r}; choose from {KINDS}")
+    """``where2imagine`` (needs ``predictor``) | ``uniform`` | ``none`` (:data:`IMAGINATIONS`)."""
+    v = choose_variant(IMAGINATIONS, kind, "--imagination")
+    opts = {"predictor": predictor} if "predictor" in v.needs else {"distance": distance}
+    return v.factory(**opts, margin=margin)

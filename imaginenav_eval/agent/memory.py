@@ -57,7 +57,7 @@ from pathlib import Path
 import numpy as np
 
 from imaginenav_data.errors import UserError
-from imaginenav_eval.agent.types import Keyframe
+from imaginenav_eval.agent.types import Keyframe, Variant, choose_variant
 
 PAPER_THRESHOLDS = {"tau_r": 0.8, "tau_m": 0.73, "tau_d": 0.6}
 # Tier sizes (not given by the paper). 8 recent keyframes at the paper's uniform density (58.3
@@ -69,7 +69,6 @@ DEFAULT_N_MEDIUM = 8
 DEFAULT_MAX_SEGMENT = 64
 DEFAULT_MAX_GROUP = 64
 DEFAULT_MAX_DISTANT = 32
-KINDS = ("none", "full", "uniform", "global", "incremental")
 TIERS = ("distant", "medium", "recent")
 
 
@@ -597,22 +596,61 @@ def make_memory(kind: str, encoder=None, **opts) -> Memory:
     ``keep_history``, ``keep_rgb``.
     """
     common = {k: opts.pop(k) for k in ("keep_history", "keep_rgb") if k in opts}
-    if kind == "none":
-        cls, allowed = NoMemory, set()
-    elif kind == "full":
-        cls, allowed = FullMemory, set()
-    elif kind == "uniform":
-        cls, allowed = GlobalMemory, {"thresholds"}
-        opts = {**opts, "uniform": True}
-        allowed |= {"uniform"}
-    elif kind == "global":
-        cls, allowed = GlobalMemory, {"thresholds", "n_recent", "n_medium"}
-    elif kind == "incremental":
-        cls, allowed = IncrementalMemory, {"thresholds", "n_recent", "n_medium", "max_segment", "max_group",
-                                           "max_distant"}
-    else:
-        raise UserError(f"unknown memory {kind!r} (choose {', '.join(KINDS)})")
-    extra = sorted(set(opts) - allowed)
+    v = choose_variant(MEMORIES, kind, "--memory")
+    extra = sorted(set(opts) - set(_MEMORY_OPTIONS[kind]))
     if extra:
         raise UserError(f"memory {kind!r} takes no option {', '.join(extra)}")
-    return cls(encoder, **opts, **common)
+    return v.factory(encoder, **opts, **common)
+
+
+def parse_thresholds(text: str) -> dict:
+    """``"tau_r,tau_m,tau_d"`` -> the memory's thresholds dict (one-line error otherwise)."""
+    try:
+        vals = [float(v) for v in str(text).split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) != 3 or not all(-1.0 <= v <= 1.0 for v in vals):
+        raise UserError(f"--memory-thresholds {text!r}: expected tau_r,tau_m,tau_d (cosine similarities in -1..1) "
+                        "or a JSON file from `imaginenav memory calibrate`")
+    return {"tau_r": vals[0], "tau_m": vals[1], "tau_d": vals[2]}
+
+
+def thresholds_option(value: str | None) -> str | None:
+    """The CLI's ``--memory-thresholds``: ``paper`` / None, ``R,M,D``, or a calibration JSON file, as the
+    ``R,M,D`` string the spec keeps."""
+    if value is None or value == "paper":
+        return None
+    if Path(value).is_file():
+        t = load_thresholds(Path(value))
+        value = f"{t['tau_r']:.6g},{t['tau_m']:.6g},{t['tau_d']:.6g}"
+    elif "," not in value:
+        raise UserError(f"--memory-thresholds {value}: no such file (give tau_r,tau_m,tau_d, paper, or a JSON file "
+                        "from `imaginenav memory calibrate`)")
+    parse_thresholds(value)
+    return value
+
+
+def _uniform_memory(encoder=None, **opts) -> GlobalMemory:
+    return GlobalMemory(encoder, uniform=True, **opts)
+
+
+def _thresholds(spec) -> dict:
+    """``--memory-thresholds`` of the run (absent: the paper's)."""
+    if not spec.memory_thresholds:
+        return {}
+    return {"thresholds": parse_thresholds(spec.memory_thresholds)}
+
+
+# the family's table (see :class:`imaginenav_eval.agent.types.Variant`); all take the memory encoder
+MEMORIES = {
+    "none": Variant(NoMemory, "no memory (the w/o row)", needs=("encoder",)),
+    "full": Variant(FullMemory, "every frame", needs=("encoder",)),
+    "uniform": Variant(_uniform_memory, "tau_r everywhere", spec_options=_thresholds, needs=("encoder",)),
+    "global": Variant(GlobalMemory, "Selective Foveation Memory, tau_r / tau_m / tau_d walking back from now",
+                      spec_options=_thresholds, needs=("encoder",)),
+    "incremental": Variant(IncrementalMemory, "the paper's O(1) streaming variant", spec_options=_thresholds,
+                           needs=("encoder",)),
+}
+_MEMORY_OPTIONS = {"none": (), "full": (), "uniform": ("thresholds",), "global": ("thresholds", "n_recent", "n_medium"),
+                   "incremental": ("thresholds", "n_recent", "n_medium", "max_segment", "max_group", "max_distant")}
+KINDS = tuple(MEMORIES)

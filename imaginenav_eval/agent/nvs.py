@@ -39,9 +39,17 @@ import numpy as np
 
 from imaginenav_data.errors import UserError
 from imaginenav_data.poses import relative_pose
-from imaginenav_eval.agent.types import N_VIEWS, PRIV_ORACLE_NVS, VIEW_STEP, Intrinsics, Option, view_pose
+from imaginenav_eval.agent.types import (
+    N_VIEWS,
+    PRIV_ORACLE_NVS,
+    VIEW_STEP,
+    Intrinsics,
+    Option,
+    Variant,
+    choose_variant,
+    view_pose,
+)
 
-KINDS = ("warp", "oracle", "none", "module:callable")
 HOLE_COLOR = (255, 0, 255)
 # neighbouring source pixels farther apart than this (metres, + per metre of depth) are on
 # different surfaces: a depth edge, where the warp must leave a hole rather than stretch
@@ -310,14 +318,19 @@ def load_plugin(spec: str):
     return obj
 
 
+# the family's table (see :class:`imaginenav_eval.agent.types.Variant`); besides these, any
+# ``module:callable`` is a plugin (:class:`PluginNVS`, docs/nvs.md)
+NVS_KINDS = {
+    "warp": Variant(WarpNVS, "forward-warps the 6 RGB-D views into the imagined camera (holes magenta)"),
+    "oracle": Variant(OracleNVS, "renders the true view at the imagined pose", privileged=(PRIV_ORACLE_NVS,)),
+    "none": Variant(PassThroughNVS, "the current view (no synthesis)"),
+}
+PLUGIN = "module:callable"
+KINDS = (*NVS_KINDS, PLUGIN)
+
+
 def make_nvs(kind: str) -> NVS:
-    """``warp`` | ``oracle`` | ``none`` | ``module:callable``."""
-    if kind == "warp":
-        return WarpNVS()
-    if kind == "oracle":
-        return OracleNVS()
-    if kind == "none":
-        return PassThroughNVS()
-    if ":" in kind:
+    """``warp`` | ``oracle`` | ``none`` (:data:`NVS_KINDS`) | ``module:callable`` (a plugin)."""
+    if ":" in kind and kind not in NVS_KINDS:
         return PluginNVS(kind, load_plugin(kind))
-    raise UserError(f"--nvs {kind}: unknown; choose warp, oracle, none or a plugin module:callable")
+    return choose_variant(NVS_KINDS, kind, "--nvs", PLUGIN).factory()

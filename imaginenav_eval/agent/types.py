@@ -244,6 +244,49 @@ RenderFn = Callable[[np.ndarray], dict]
 Json = dict[str, Any]
 
 
+# ---------------------------------------------------------------------------------- component tables
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    """One entry of a component family's table (a plain dict ``name -> Variant`` in the family's module:
+    ``imagination.IMAGINATIONS``, ``nvs.NVS_KINDS``, ``memory.MEMORIES``, ``planners.PLANNERS``,
+    ``controller.CONTROLLERS``, ``detector.DETECTORS``). The agent factory, validation and the CLI's
+    help all read the table, so a new variant is one class and one entry.
+
+    ``factory(**options)`` builds it; ``spec_options(spec)`` gives the options it takes from the run's
+    :class:`AgentSpec` (none by default); ``needs`` names the parts built once per agent that it takes
+    (``predictor``: the Where2Imagine model, ``encoder``: the memory encoder, ``pointnav``: the
+    PointNav checkpoint or runner); ``privileged`` what it uses that a real robot lacks (the names
+    above; a component may add task-dependent ones through ``privileged_for``)."""
+
+    factory: Callable[..., Any]
+    help: str
+    privileged: tuple[str, ...] = ()
+    spec_options: Callable[[Any], dict] | None = None
+    needs: tuple[str, ...] = ()
+
+    def build(self, spec=None, **parts):
+        """The component for ``spec``, with the built ``parts`` it needs (others are ignored)."""
+        opts = dict(self.spec_options(spec)) if self.spec_options is not None and spec is not None else {}
+        for n in self.needs:
+            opts[n] = parts.get(n)
+        return self.factory(**opts)
+
+
+def variants_help(table: dict, extra: str = "") -> str:
+    """``"warp, oracle (privileged), none"`` for ``--help``: the table's names in order, privileged marked."""
+    names = [f"{k} (privileged)" if v.privileged else k for k, v in table.items()]
+    return ", ".join(names) + (f", {extra}" if extra else "")
+
+
+def choose_variant(table: dict, kind: str, option: str, extra: str = ""):
+    """``table[kind]``, or a one-line error naming the option and the choices."""
+    if kind in table:
+        return table[kind]
+    from imaginenav_data.errors import UserError
+
+    raise UserError(f"{option} {kind!r}: choose one of {', '.join(table)}" + (f" or {extra}" if extra else ""))
+
+
 @dataclasses.dataclass
 class AgentSpec:
     """Every option of an agent run; one row of an ablation. Saved in every result.

@@ -1,0 +1,262 @@
+"""``offline``: scores each imagined view from its ground-truth semantic map (privileged semantics),
+a co-occurrence prior, open space, novelty and how unexplored its waypoint is; no network."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from imaginenav_eval.agent.planners.base import MAX_MEMORY, Planner, _unit, memory_subset
+from imaginenav_eval.agent.types import PRIV_GOAL_CATEGORY, PRIV_OFFLINE_PLANNER, Decision, Goal
+
+INPUT_SETS = ("full", "vlm")  # the offline planner's inputs: all it can use, or only what the VLM planner is shown
+
+class OfflinePlanner(Planner):
+    """Scores each imagined view; privileged: it reads the views' ground-truth semantic maps.
+
+    score = w_target · target + w_cooc · cooc + w_open · open + w_novel · novelty, where
+
+    * ``target`` = 0 unless the goal category covers at least ``min_target_share`` of the view's
+      known pixels, then 1 + min(1, share / 0.05) (1..2): with the default weight 10 a view showing
+      the target beats any view that does not; a bigger share wins among those that do;
+    * ``cooc`` = noisy-or over the other categories seen at least ``cooc_min_depth`` (2.5 m) away:
+      1 − Π(1 − prior(target, c) · p_c), with p_c = min(1, share_c / 0.02) for categories covering at
+      least ``min_share`` of the view that far. Nearer objects are in the room the view already shows
+      (had the target been there it would be visible); a related object farther away hints at a
+      region not explored yet. (On ObjectNav episode starts, one decision over the current views,
+      this beat counting every pixel: docs/planner.md has the figures.) Without depth, every pixel counts;
+    * ``open`` = mean of the imagined depth normalised to the sensor range over the central third of
+      the columns (known pixels only; holes and missing depth give 0.5, no preference);
+    * ``novelty`` = 1 − max cosine similarity between the view's embedding and the memory keyframes'
+      (only with an ``embed`` callable and keyframes; else 0 for every option);
+    * ``unexplored`` = min(1, d / ``unexplored_radius``), d = the distance from the option's waypoint to
+      the nearest memory keyframe's pose (odometry: what the agent itself recorded, not privileged); 0 for
+      every option without keyframes. A mapless agent that compares views one by one otherwise keeps
+      choosing waypoints it has already stood at (the quickstart's maps: it circled in the start room);
+      the memory is what tells it where it has been, as in the paper's memory ablation.
+
+    Ties (within 1e-9) are broken by a draw seeded with (seed, step). The reason string names the
+    term with the largest lead over the runner-up ("decided by ...").
+
+    ``inputs``: ``full`` (the default, all of the above) or ``vlm``: only what the VLM planner is shown,
+    for a like-for-like row beside it: no depth (``open`` is 0 for every option and ``cooc`` counts every
+    pixel), no ``unexplored`` (no poses), and ``novelty`` against the ``max_memory`` keyframes the VLM
+    planner would be shown (:func:`memory_subset`), not against every keyframe. The semantic maps stay
+    (they stand for what the VLM reads off the imagined RGB; still privileged).
+    """
+
+    name = "offline"
+    TERMS = ("target", "cooccurrence", "open_space", "novelty", "unexplored")
+
+    def __init__(self, seed: int = 0, w_target: float = 10.0, w_cooc: float = 0.5, w_open: float = 1.0,
+                 w_novel: float = 0.75, min_target_share: float = 0.001, min_share: float = 0.002,
+                 cooc_min_depth: float = 2.5, cooccurrence=None, depth_range: tuple[float, float] = (0.5, 5.0),
+                 w_unexplored: float = 1.5, unexplored_radius: float = 2.0, inputs: str = "full",
+                 max_memory: int = MAX_MEMORY):
+        super().__init__(seed)
+        if inputs not in INPUT_SETS:
+            raise ValueError(f"inputs: expected full or vlm, got {inputs!r}")
+        if isinstance(max_memory, bool) or not isinstance(max_memory, int) or max_memory < 0:
+            raise ValueError(f"max_memory: expected an integer >= 0, got {max_memory!r}")
+        self.input_set = inputs
+        self.max_memory = max_memory
+        from imaginenav_eval.agent import cooccurrence as co
+
+        for k, v in (("w_target", w_target), ("w_cooc", w_cooc), ("w_open", w_open), ("w_novel", w_novel),
+                     ("min_target_share", min_target_share), ("min_share", min_share),
+                     ("cooc_min_depth", cooc_min_depth), ("w_unexplored", w_unexplored),
+                     ("unexplored_radius", unexplored_radius)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"{k}: expected a number >= 0, got {v!r}")
+        self.w = {"target": float(w_target), "cooccurrence": float(w_cooc), "open_space": float(w_open),
+                  "novelty": float(w_novel), "unexplored": float(w_unexplored)}
+        if unexplored_radius <= 0:
+            raise ValueError(f"unexplored_radius: expected a number > 0, got {unexplored_radius!r}")
+        self.unexplored_radius = float(unexplored_radius)
+        self.min_target_share = float(min_target_share)
+        self.min_share = float(min_share)
+        self.cooc_min_depth = float(cooc_min_depth)
+        if cooccurrence is None:
+            self.prior = co.PRIOR
+        elif isinstance(cooccurrence, dict):
+            self.prior = co.check_prior(cooccurrence)
+        else:
+            self.prior = co.load_prior(cooccurrence)
+        lo, hi = (float(x) for x in depth_range)
+        if not 0 <= lo < hi:
+            raise ValueError(f"depth_range: expected 0 <= near < far, got {depth_range!r}")
+        self.depth_range = (lo, hi)
+        self.privileged = [PRIV_OFFLINE_PLANNER]
+
+    def privileged_for(self, task: str) -> list[str]:
+        """On InsINav the semantic terms need the goal instance's category as text (the task gives
+        only the goal image): one more privilege there."""
+        return self.privileged + ([PRIV_GOAL_CATEGORY] if task == "insinav" else [])
+
+    # -- terms
+    def _semantic_terms(self, sem, depth, goal: Goal) -> tuple[float, float, float, list]:
+        """(target term, target share, cooc term, [(category, far share, weight), ...])."""
+        from imaginenav_eval.sim.objects import CATEGORIES
+
+        if sem is None:
+            return 0.0, 0.0, 0.0, []
+        s = np.asarray(sem).reshape(-1)
+        known = (s >= 0) & (s < len(CATEGORIES))  # holes of a warped view (-1) are unknown, not background
+        if not known.any():
+            return 0.0, 0.0, 0.0, []
+        n_known = int(known.sum())
+        share = np.bincount(s[known].astype(np.int64), minlength=len(CATEGORIES)) / n_known
+        d = None if depth is None else np.asarray(depth, np.float64).reshape(-1)
+        if d is not None and d.shape == s.shape and self.cooc_min_depth > 0:
+            far = known & np.isfinite(d) & (d >= self.cooc_min_depth)
+            far_share = np.bincount(s[far].astype(np.int64), minlength=len(CATEGORIES)) / n_known
+        else:
+            far_share = share
+        ci_goal = goal.category_index if goal.category_index is not None else -1
+        t_share = float(share[ci_goal]) if 0 < ci_goal < len(share) else 0.0
+        target = (1.0 + min(1.0, t_share / 0.05)) if t_share >= self.min_target_share and t_share > 0 else 0.0
+        keep = 1.0
+        seen = []
+        for ci in np.nonzero(far_share >= max(self.min_share, 1e-12))[0]:
+            name = CATEGORIES[int(ci)]
+            if ci == 0 or name == goal.category or goal.category is None:
+                continue
+            from imaginenav_eval.agent.cooccurrence import weight
+
+            w = weight(goal.category, name, self.prior)
+            if w <= 0:
+                continue
+            p = min(1.0, float(far_share[ci]) / 0.02)
+            keep *= 1.0 - w * p
+            seen.append((name, float(far_share[ci]), w))
+        seen.sort(key=lambda x: -x[1] * x[2])
+        return target, t_share, 1.0 - keep, seen
+
+    def _open(self, depth) -> float | None:
+        if depth is None:
+            return None
+        d = np.asarray(depth, np.float64)
+        if d.ndim != 2:
+            return None
+        w = d.shape[1]
+        c = d[:, w // 3: w - w // 3]
+        ok = np.isfinite(c) & (c > 0)
+        if not ok.any():
+            return None
+        lo, hi = self.depth_range
+        return float(np.clip((c[ok] - lo) / (hi - lo), 0.0, 1.0).mean())
+
+    def _novelty(self, options, keyframes, embed) -> np.ndarray | None:
+        if embed is None or not keyframes:
+            return None
+        kf = []
+        need = []
+        for k in keyframes:
+            if k.embedding is not None:
+                kf.append(np.asarray(k.embedding, np.float64).reshape(-1))
+            elif k.rgb is not None:
+                need.append(k.rgb)
+        if need:
+            kf.extend(np.asarray(embed(np.stack(need)), np.float64).reshape(len(need), -1))
+        if not kf:
+            return None
+        rgbs = [o.rgb for o in options]
+        if any(r is None for r in rgbs):
+            return None
+        e = np.asarray(embed(np.stack(rgbs)), np.float64).reshape(len(options), -1)
+        K = np.stack(kf)
+        if K.shape[1] != e.shape[1]:
+            raise ValueError(f"novelty: keyframe embeddings have {K.shape[1]} dims, embed() gives {e.shape[1]}")
+        sim = _unit(e) @ _unit(K).T
+        return np.clip(1.0 - sim.max(axis=1), 0.0, 1.0)
+
+    def _unexplored(self, options, keyframes) -> np.ndarray | None:
+        poses = [np.asarray(k.pose, np.float64).reshape(-1)[:2] for k in keyframes if k.pose is not None]
+        if not poses:
+            return None
+        P = np.stack(poses)
+        W = np.stack([np.asarray(o.pose, np.float64).reshape(-1)[:2] for o in options])
+        d = np.sqrt(((W[:, None, :] - P[None, :, :]) ** 2).sum(-1)).min(axis=1)
+        return np.clip(d / self.unexplored_radius, 0.0, 1.0)
+
+    def inputs(self) -> list[str]:
+        w, vlm = self.w, self.input_set == "vlm"
+        out = []
+        if w["novelty"] > 0:
+            out.append("imagined-rgb")  # embedded for novelty
+        out.append("imagined-semantic")
+        if not vlm and (w["open_space"] > 0 or (w["cooccurrence"] > 0 and self.cooc_min_depth > 0)):
+            out.append("imagined-depth")
+        if not vlm and w["unexplored"] > 0:
+            out += ["option-waypoints", "keyframe-poses"]
+        if w["novelty"] > 0:
+            out.append(f"keyframe-rgb(<={self.max_memory})" if vlm else "keyframe-embeddings(all)")
+        return out + (["goal-category-text"] if self._goal_text else [])
+
+    def score(self, options, keyframes, goal: Goal, *, embed=None) -> dict:
+        """Every option's terms and total (what :meth:`choose` decides on); for reports and tests."""
+        like_vlm = self.input_set == "vlm"
+        if like_vlm:  # only what the VLM planner is shown: no depth, no poses, its keyframes
+            options = [dataclasses.replace(o, depth=None) for o in options]
+            keyframes = [dataclasses.replace(k, pose=None) for k in memory_subset(keyframes, self.max_memory)]
+        n = len(options)
+        T = np.zeros((n, 5))
+        unexp = self._unexplored(options, keyframes)
+        info = []
+        nov = self._novelty(options, keyframes, embed)
+        for i, o in enumerate(options):
+            target, t_share, cooc, seen = self._semantic_terms(o.semantic, o.depth, goal)
+            op = self._open(o.depth)
+            T[i] = (target, cooc, 0.5 if op is None else op, 0.0 if nov is None else nov[i],
+                    0.0 if unexp is None else unexp[i])
+            info.append({"target_share": t_share, "seen": seen, "open_known": op is not None})
+        if like_vlm:
+            T[:, 2] = 0.0  # the open-space term is off, not "unknown depth" (0.5)
+        W = np.array([self.w[t] for t in self.TERMS])
+        C = T * W
+        return {"terms": T, "contrib": C, "total": C.sum(axis=1), "info": info, "novelty_used": nov is not None,
+                "unexplored_used": unexp is not None,
+                "semantic_used": any(o.semantic is not None for o in options)}
+
+    def _choose(self, options, keyframes, goal, *, step, embed) -> Decision:
+        sc = self.score(options, keyframes, goal, embed=embed)
+        total = sc["total"]
+        best = np.flatnonzero(total >= total.max() - 1e-9)
+        tie = len(best) > 1
+        k = int(best[self._rng(step).integers(len(best))]) if tie else int(best[0])
+        reason = self._reason(options, goal, sc, k, best)
+        self.log.append({"step": int(step), "choice": int(options[k].index),
+                         "scores": [round(float(x), 4) for x in total],
+                         "terms": {t: [round(float(x), 4) for x in sc["terms"][:, j]] for j, t in enumerate(self.TERMS)},
+                         "reason": reason})
+        return Decision(choice=int(options[k].index), reason=reason)
+
+    def _reason(self, options, goal, sc, k, best) -> str:
+        C, total, info = sc["contrib"], sc["total"], sc["info"]
+        label = lambda i: f"view {options[i].index}"  # noqa: E731
+        parts = []
+        if info[k]["target_share"] > 0 and sc["terms"][k, 0] > 0:
+            parts.append(f"{goal.category} visible ({100 * info[k]['target_share']:.1f}% of pixels)")
+        if info[k]["seen"]:
+            parts.append(f"co-occurrence (objects >= {self.cooc_min_depth:g} m) " + ", ".join(f"{c} {100 * s:.1f}%×{w:.2f}" for c, s, w in info[k]["seen"][:3])
+                         + f" = {sc['terms'][k, 1]:.2f}")
+        parts.append(f"open space {sc['terms'][k, 2]:.2f}" + ("" if info[k]["open_known"] else " (no depth)"))
+        if sc["novelty_used"]:
+            parts.append(f"novelty {sc['terms'][k, 3]:.2f}")
+        if sc.get("unexplored_used"):
+            parts.append(f"unexplored {sc['terms'][k, 4]:.2f}")
+        others = [i for i in range(len(options)) if i != k]
+        if len(best) > 1:
+            decided = "a seeded tie-break between " + ", ".join(label(int(i)) for i in best)
+        elif not others:
+            decided = "the only option"
+        else:
+            r = max(others, key=lambda i: total[i])
+            lead = C[k] - C[r]
+            j = int(np.argmax(lead))
+            decided = f"{self.TERMS[j].replace('_', ' ')} (+{lead[j]:.2f} over {label(r)}, total {total[k]:.2f} vs {total[r]:.2f})"
+        if not sc["semantic_used"]:
+            parts.append("no semantic maps")
+        return f"{label(k)}: " + "; ".join(parts) + f"; decided by {decided}"
