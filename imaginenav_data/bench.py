@@ -49,7 +49,8 @@ def _read(path: Path) -> tuple[float, int]:
 
 
 def _build(src: Path, out: Path, workers: int, image_size=None) -> dict:
-    from imaginenav_data.pairs import BuildOptions, PairConfig, build_pair_dataset
+    from imaginenav_data.pair_rule import PairConfig
+    from imaginenav_data.pairs import BuildOptions, build_pair_dataset
 
     t = time.perf_counter()
     card = build_pair_dataset(src, out, BuildOptions(pair=PairConfig(image_size=image_size), workers=workers),

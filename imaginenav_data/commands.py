@@ -212,7 +212,8 @@ def _run_build(*, input, out, horizon, resample, step_distance, step_turn, horiz
     import sys
 
     with cli_errors():
-        from imaginenav_data.pairs import BuildOptions, PairConfig, build_pair_dataset
+        from imaginenav_data.pair_rule import PairConfig
+        from imaginenav_data.pairs import BuildOptions, build_pair_dataset
         from imaginenav_data.trajectories import ReadOptions
 
         if out is None and not dry_run:

@@ -14,7 +14,7 @@ options + seed → the same bytes):
     height, width       int32    size of the stored image
     src_height, src_width int32  size of the source frame (for the camera model: HFOV spans the width)
     dx, dy, dtheta      float32  target P_t+T: dx lateral (+ right, m), dy forward (m), dtheta (+ left, rad)
-    mean_depth          float32  mean normalised depth of O_t (see pairs.mean_normalised_depth)
+    mean_depth          float32  mean normalised depth of O_t (see pair_rule.mean_normalised_depth)
     target_rgb          binary   PNG of O_t+T, same size as rgb — ONLY with --with-target-image (the last
                                  column; files without it are read as before)
 

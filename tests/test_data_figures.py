@@ -10,7 +10,8 @@ import pytest
 import test_data_helpers as h
 
 from imaginenav_data import figures
-from imaginenav_data.pairs import BuildOptions, PairConfig, build_pair_dataset
+from imaginenav_data.pair_rule import PairConfig
+from imaginenav_data.pairs import BuildOptions, build_pair_dataset
 from imaginenav_data.schema import MOVE_FORWARD, TURN_LEFT, TURN_RIGHT, Episode
 from imaginenav_data.trajectories import open_trajectory_writer
 

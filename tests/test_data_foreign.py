@@ -26,7 +26,7 @@ import test_data_helpers as h
 
 from imaginenav_data import encoding, poses
 from imaginenav_data.pair_datasets import PAIR_SCHEMA, read_pair_table
-from imaginenav_data.pairs import PairConfig, select_pairs
+from imaginenav_data.pair_rule import PairConfig, select_pairs
 from imaginenav_data.schema import TrajectoryError
 from imaginenav_data.trajectories import list_episodes, read_trajectories
 

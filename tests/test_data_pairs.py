@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from imaginenav_data import camera
-from imaginenav_data.pairs import PairConfig, Reservoir, RunningStats, mean_normalised_depth, select_pairs, split_scenes
+from imaginenav_data.pair_rule import PairConfig, mean_normalised_depth, select_pairs
+from imaginenav_data.pairs import Reservoir, RunningStats, split_scenes
 
 UP = math.pi / 2
 
