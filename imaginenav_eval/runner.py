@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from imaginenav_data.errors import UserError, first_line
-from imaginenav_eval.agent.types import PRIV_ORACLE_AGENT
+
 
 RESULTS = "results.jsonl"
 ERRORS = "errors.jsonl"
@@ -51,13 +51,14 @@ def choices() -> dict:
     table is a choice at once)."""
     from imaginenav_eval.agent.controller import CONTROLLERS
     from imaginenav_eval.agent.detector import DETECTORS
+    from imaginenav_eval.agents import AGENTS
     from imaginenav_eval.agent.imagination import IMAGINATIONS
     from imaginenav_eval.agent.memory import MEMORIES
     from imaginenav_eval.agent.nvs import NVS_KINDS
     from imaginenav_eval.agent.planners import PLANNERS
 
     return {
-        "agent": ("imaginenav", "random", "fbe", "oracle"),
+        "agent": tuple(AGENTS),
         "imagination": tuple(IMAGINATIONS),
         "nvs": tuple(NVS_KINDS),  # or module:callable
         "memory": tuple(MEMORIES),
@@ -278,49 +279,11 @@ def episode_seed(seed: int, scene_id: str, episode_id: str) -> int:
 # ====================================================================== agents
 
 
-class OracleAgent:
-    """Upper-bound agent: follows the simulator's shortest path to the goal and stops (privileged).
-
-    Not an ImagineNav++ component — a sanity check of the runner and the metrics (SR ≈ 1, SPL ≈ 1).
-    """
-
-    name = "oracle"
-
-    def __init__(self, spec=None):
-        self.privileged = [PRIV_ORACLE_AGENT]
-        self._follower = None
-
-    def reset(self, goal, sensors, privileged=None):
-        if privileged is None:
-            raise RuntimeError("the oracle agent needs privileged access")
-        self._privileged = privileged
-        self._odom = []
-
-    def act(self, obs) -> int:
-        from imaginenav_eval.agent.types import odom_pose
-
-        self._odom.append(odom_pose(obs).round(4).tolist())
-        return self._privileged.goal_action(stop_distance=0.05)
-
-    def episode_info(self) -> dict:
-        return {"components": {"agent": "oracle"}, "planning_cycles": 0,
-                "trace": {"path": self._odom, "cycles": [], "keyframes": []}}
-
-
 def build_agent(spec):
-    """The agent of ``spec`` (an AgentSpec): the built-in oracle, or the toolkit's agents/baselines."""
-    if spec.agent == "oracle":
-        return OracleAgent(spec)
-    try:
-        from imaginenav_eval.baselines import make_agent
-    except ModuleNotFoundError as exc:
-        if spec.agent == "imaginenav" and exc.name == "imaginenav_eval.baselines":  # the framework alone
-            from imaginenav_eval.agent.agent import build_agent as build_imaginenav
+    """The agent of ``spec`` (:func:`imaginenav_eval.agents.make_agent`)."""
+    from imaginenav_eval.agents import make_agent
 
-            return build_imaginenav(spec)
-        raise UserError(f"--agent {spec.agent}: the agents are not available in this installation "
-                        f"(imaginenav_eval.baselines: {first_line(exc)})") from None
-    return make_agent(spec, privileged_ok=True)
+    return make_agent(spec)
 
 
 def spec_from_json(d: dict):

@@ -8,7 +8,7 @@ from http.server import BaseHTTPRequestHandler, HTTPServer
 import numpy as np
 import pytest
 
-from imaginenav_eval.agent.agent import build_agent
+from imaginenav_eval.agent.agent import build_imaginenav
 from imaginenav_eval.agent.sim_bridge import SimPrivileged, SimSensors, episode_inputs
 from imaginenav_eval.agent.types import (PRIV_GOAL_CATEGORY, PRIV_OFFLINE_PLANNER, PRIV_ORACLE_CONTROLLER,
                                          PRIV_ORACLE_NVS, PRIV_SEMANTIC_DETECTOR, AgentSpec, Goal)
@@ -112,13 +112,13 @@ def test_every_memory_gives_the_planner_its_embeddings(world, models, memory):
     pred, _ = models
     spec = AgentSpec(imagination="uniform", nvs="oracle", memory=memory, planner="offline", controller="oracle",
                      memory_encoder="stats", cycle_steps=6)
-    agent = build_agent(spec, predictor=pred)
+    agent = build_imaginenav(spec, predictor=pred)
     assert agent.embed is not None
     run(env, agent, eps["objectnav"][0])
     kfs = agent.keyframes()
     assert kfs and all(k.embedding is not None for k in kfs)
     assert agent.episode_info()["components"]["memory_encoder"] is not None
-    none = build_agent(dataclasses.replace(spec, memory="none"), predictor=pred)
+    none = build_imaginenav(dataclasses.replace(spec, memory="none"), predictor=pred)
     assert none.embed is None
 
 
@@ -132,7 +132,7 @@ def test_episode_with_each_option(world, models, vlm_server, k):
     spec = AgentSpec(**cfg, memory_encoder="stats", cycle_steps=6,
                      vlm={"base_url": url, "model": "test-vlm", "api_key_env": None, "timeout_s": 5, "retries": 0}
                      if cfg["planner"] == "vlm" else {})
-    agent = build_agent(spec, predictor=pred, pointnav=runner() if cfg["controller"] == "learned" else None)
+    agent = build_imaginenav(spec, predictor=pred, pointnav=runner() if cfg["controller"] == "learned" else None)
     ep = eps[task][0]
     actions, info, m = run(env, agent, ep)
     assert 1 <= len(actions) <= 24 and all(0 <= a <= 3 for a in actions)
@@ -160,7 +160,7 @@ def test_episode_with_each_option(world, models, vlm_server, k):
     if k not in (1, 2):
         return
     # the same spec and episode repeat exactly
-    agent2 = build_agent(spec, predictor=pred, pointnav=runner() if cfg["controller"] == "learned" else None)
+    agent2 = build_imaginenav(spec, predictor=pred, pointnav=runner() if cfg["controller"] == "learned" else None)
     actions2, _, _ = run(env, agent2, ep)
     assert actions2 == actions
 
@@ -171,7 +171,7 @@ def test_agent_finds_the_target_and_stops(models):
     ep = generate_episodes(house, 1, seed=1, task="objectnav")[0]
     env = NavEnv(width=SIZE, height=SIZE, max_steps=150)
     env.load_house(house)
-    agent = build_agent(AgentSpec(imagination="uniform", nvs="none", memory="none", planner="offline",
+    agent = build_imaginenav(AgentSpec(imagination="uniform", nvs="none", memory="none", planner="offline",
                                   controller="geometric"))
     actions, info, m = run(env, agent, ep)
     env.close()
@@ -183,9 +183,9 @@ def test_missing_checkpoint_is_a_user_error():
     from imaginenav_data.errors import UserError
 
     with pytest.raises(UserError, match="--w2i"):
-        build_agent(AgentSpec(imagination="where2imagine", memory_encoder="stats"))
+        build_imaginenav(AgentSpec(imagination="where2imagine", memory_encoder="stats"))
     with pytest.raises(UserError, match="--pointnav"):
-        build_agent(AgentSpec(imagination="uniform", memory_encoder="stats", controller="learned"))
+        build_imaginenav(AgentSpec(imagination="uniform", memory_encoder="stats", controller="learned"))
 
 
 def test_feature_cache_and_batched_memory_match_the_plain_path(world, models):
@@ -199,14 +199,14 @@ def test_feature_cache_and_batched_memory_match_the_plain_path(world, models):
     pred, _ = models
     spec = AgentSpec(imagination="where2imagine", nvs="warp", memory="global", planner="offline",
                      controller="geometric", memory_encoder="w2i")
-    fast = build_agent(spec, predictor=pred)
+    fast = build_imaginenav(spec, predictor=pred)
     assert fast._defer_memory and fast.feature_caches == [pred]
     ep = eps["objectnav"][0]
     a_fast, info_fast, _ = run(env, fast, ep)
     assert pred.cache_hits > 0 and pred.cache_misses > 0
 
     plain_pred = Where2ImaginePredictor(pred.model, pred.config)  # the same weights, no cache
-    plain = build_agent(spec, predictor=plain_pred)
+    plain = build_imaginenav(spec, predictor=plain_pred)
     plain.feature_caches = []
     plain._defer_memory = False  # one forward pass per step, as before
     plain_pred._cache = None

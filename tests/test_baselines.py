@@ -6,7 +6,8 @@ import pytest
 from imaginenav_data.errors import UserError
 from imaginenav_eval.agent.sim_bridge import SimPrivileged, SimSensors
 from imaginenav_eval.agent.types import PRIV_SEMANTIC_DETECTOR, AgentSpec, Goal
-from imaginenav_eval.baselines import FBEAgent, RandomAgent, make_agent
+from imaginenav_eval.agents import make_agent
+from imaginenav_eval.baselines import FBEAgent, RandomAgent
 from imaginenav_eval.sim.env import NavEnv
 from imaginenav_eval.sim.episodes import generate_episodes
 from imaginenav_eval.sim.house_generator import generate_house

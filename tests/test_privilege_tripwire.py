@@ -19,10 +19,10 @@ from typer.testing import CliRunner
 from vlm_fake_server import FakeVLMServer, answer
 
 from cli import app
-from imaginenav_eval.agent.agent import build_agent
+from imaginenav_eval.agent.agent import build_imaginenav
 from imaginenav_eval.agent.sim_bridge import NoPrivilegedAccess, PrivilegeError, SimPrivileged
 from imaginenav_eval.agent.types import PRIV_GOAL_CATEGORY, PRIV_INSTANCE_DETECTOR, AgentSpec, privileged_for
-from imaginenav_eval.baselines import make_agent
+from imaginenav_eval.agents import make_agent
 from imaginenav_eval.runner import choices, run_episode
 from imaginenav_eval.sim.env import NavEnv
 from imaginenav_eval.sim.episodes import generate_episodes, generate_split_episodes, save_episodes
@@ -104,7 +104,7 @@ def _build(spec, models):
     pred, runner = models
     if spec.agent != "imaginenav":
         return make_agent(spec)
-    return build_agent(spec, predictor=pred, pointnav=runner() if spec.controller == "learned" else None)
+    return build_imaginenav(spec, predictor=pred, pointnav=runner() if spec.controller == "learned" else None)
 
 
 def _configs(vlm_url):

@@ -1,6 +1,6 @@
 """The ImagineNav++ agent: one readable loop composing the components (the paper's Fig. 2).
 
-    agent = build_agent(AgentSpec(imagination="uniform", nvs="warp", planner="offline",
+    agent = build_imaginenav(AgentSpec(imagination="uniform", nvs="warp", planner="offline",
                                   controller="geometric", memory="global", memory_encoder="stats"))
     agent.reset(goal, sensors, privileged)       # SimSensors / SimPrivileged on the runner's side
     while not done:
@@ -45,10 +45,7 @@ import numpy as np
 
 from imaginenav_data.schema import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
 from imaginenav_eval.agent.types import AgentSpec, Goal, odom_pose, privileged_for, uses_simulator
-
-
-def _r(v, nd=3):
-    return [round(float(x), nd) for x in np.asarray(v, np.float64).ravel()]
+from imaginenav_eval.agent.types import rounded as _r
 
 
 def _union(lists) -> list[str]:
@@ -375,7 +372,7 @@ def _load_predictor(spec: AgentSpec):
     return Where2ImaginePredictor.from_checkpoint(spec.w2i)
 
 
-def build_agent(spec: AgentSpec, *, predictor=None, pointnav=None, encoder=None, timing: bool = False,
+def build_imaginenav(spec: AgentSpec, *, predictor=None, pointnav=None, encoder=None, timing: bool = False,
                 stop_distance: float = 0.9) -> ImagineNavAgent:
     """The ImagineNav++ agent of ``spec``. ``predictor`` (a Where2ImaginePredictor), ``pointnav`` (a
     PointNavRunner or checkpoint) and ``encoder`` (a memory encoder) override what the spec names

@@ -100,7 +100,7 @@ def bench_episodes(predictor, env, episodes, n: int, nvs: str = "warp", progress
     """Agent steps per second over ``n`` whole episodes of the full agent (``env``'s step limit)."""
     from tqdm import tqdm
 
-    from imaginenav_eval.agent.agent import build_agent
+    from imaginenav_eval.agent.agent import build_imaginenav
     from imaginenav_eval.agent.sim_bridge import episode_inputs
     from imaginenav_eval.agent.types import AgentSpec
 
@@ -109,7 +109,7 @@ def bench_episodes(predictor, env, episodes, n: int, nvs: str = "warp", progress
     trained = bool(getattr(predictor, "_bench_trained", False))
     spec = AgentSpec(imagination="where2imagine" if trained else "uniform", nvs=nvs, memory="global", memory_encoder="w2i", planner="offline",
                      controller="geometric")
-    agent = build_agent(spec, predictor=predictor)
+    agent = build_imaginenav(spec, predictor=predictor)
     steps = cycles = 0
     wall = cpu = 0.0
     bar = tqdm(total=n * env.config.max_steps, desc="agent steps", disable=not progress, leave=False)

@@ -93,6 +93,11 @@ def odom_pose(obs: dict) -> np.ndarray:
     return np.array([float(g[0]), float(g[1]), math.pi / 2 + float(obs["compass"])], np.float64)
 
 
+def rounded(v, nd: int = 3) -> list[float]:
+    """A pose or vector as a list of rounded floats (for traces and result lines)."""
+    return [round(float(x), nd) for x in np.asarray(v, np.float64).ravel()]
+
+
 def view_pose(agent_pose, i: int) -> np.ndarray:
     """Pose of panorama view ``i`` (agent pose turned left by 60°·i), same frame as ``agent_pose``."""
     from imaginenav_data.poses import wrap_angle

@@ -1,70 +1,13 @@
-"""Baselines beside the ImagineNav++ agent, all behind the same Agent protocol and sensors.
-
-* ``random``: a random action each step (MOVE_FORWARD / TURN_LEFT / TURN_RIGHT), STOP with
-  probability ``stop_probability`` per step (0.005: a 200-step mean). Seeded: the runner's
-  per-episode seed (``seed()``), else ``spec.seed`` and the episode count, so a rerun repeats it.
-* ``fbe``: frontier-based exploration (Yamauchi 1997; the paper's FBE row, a mapped method) on
-  the odometry-frame occupancy map from depth + pose (:mod:`imaginenav_eval.agent.occupancy`),
-  with the agent's detector and stopping rule: on each new exploration target it takes the
-  6-view panorama into the map (the same free sensor the agent gets), picks the frontier cluster
-  (free cells next to unknown ones) nearest by path, and drives to it with the geometric
-  controller; once the detector sees the goal it drives there and STOPs within ``stop_distance``.
-  A frontier it fails to reach is blacklisted. Privileged only through the detector it uses.
-
-``make_agent(spec)`` dispatches ``imaginenav`` / ``random`` / ``fbe``.
-"""
+"""``fbe``: frontier-based exploration on the odometry-frame occupancy map (Yamauchi 1997; the paper's
+mapped FBE row), with the agent's detector and stopping rule."""
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
-from imaginenav_data.schema import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
+from imaginenav_data.schema import STOP, TURN_LEFT
 from imaginenav_eval.agent.types import AgentSpec, Goal, odom_pose, privileged_for
-
-AGENTS = ("imaginenav", "random", "fbe")
-
-
-def _r(v, nd=3):
-    return [round(float(x), nd) for x in np.asarray(v, np.float64).ravel()]
-
-
-class RandomAgent:
-    name = "random"
-    privileged: list[str] = []
-
-    def __init__(self, spec: AgentSpec, stop_probability: float = 0.005):
-        if not 0.0 <= stop_probability <= 1.0:
-            raise ValueError(f"stop_probability {stop_probability}: must be within 0..1")
-        self.spec = spec
-        self.stop_probability = float(stop_probability)
-        self._episodes = 0
-        self._seed = None
-        self.rng = np.random.default_rng(spec.seed)
-
-    def seed(self, s: int) -> None:
-        self._seed = int(s)
-
-    def reset(self, goal: Goal, sensors=None, privileged=None) -> None:
-        s = self._seed if self._seed is not None else [int(self.spec.seed) & 0xFFFFFFFF, self._episodes]
-        self.rng = np.random.default_rng(s)
-        self._seed = None
-        self._episodes += 1
-        self.steps = 0
-        self.path: list[list[float]] = []
-
-    def act(self, obs: dict) -> int:
-        self.steps += 1
-        self.path.append(_r(odom_pose(obs), 4))
-        if self.rng.random() < self.stop_probability:
-            return STOP
-        return int(self.rng.choice((MOVE_FORWARD, TURN_LEFT, TURN_RIGHT)))
-
-    def episode_info(self) -> dict:
-        return {"components": {"agent": "random", "stop_probability": self.stop_probability},
-                "planning_cycles": 0, "keyframes": 0, "privileged": [],
-                "trace": {"path": self.path, "cycles": [], "keyframes": []}}
+from imaginenav_eval.agent.types import rounded as _r
 
 
 class FBEAgent:
@@ -214,34 +157,3 @@ class FBEAgent:
                 "map": self.controller.map.counts(), "privileged": self.privileged,
                 "trace": {"path": self.path, "cycles": self.cycles, "keyframes": [], "detections": self.detections,
                           "subgoals": self.controller.records}}
-
-
-def make_agent(spec: AgentSpec, privileged_ok: bool = True, **kwargs):
-    """The agent ``spec.agent`` names: ``imaginenav`` (:func:`imaginenav_eval.agent.agent.build_agent`;
-    ``kwargs`` go there), ``random`` or ``fbe``. With ``privileged_ok=False`` an agent whose components
-    use privileged information (known before the first episode) is refused."""
-    from imaginenav_data.errors import UserError
-
-    if spec.agent == "imaginenav":
-        from imaginenav_eval.agent.agent import build_agent
-
-        agent = build_agent(spec, **kwargs)
-    elif spec.agent == "random":
-        agent = RandomAgent(spec, **kwargs)
-    elif spec.agent == "fbe":
-        agent = FBEAgent(spec, **kwargs)
-    else:
-        raise UserError(f"--agent {spec.agent}: choose one of {', '.join(AGENTS)}")
-    if not privileged_ok:
-        priv = list(agent.privileged)
-        if spec.agent != "random" and spec.detector in ("auto", "semantic", "instance-oracle"):
-            from imaginenav_eval.agent.types import PRIV_INSTANCE_DETECTOR, PRIV_SEMANTIC_DETECTOR
-
-            extra = {"semantic": PRIV_SEMANTIC_DETECTOR, "instance-oracle": PRIV_INSTANCE_DETECTOR,
-                     "auto": PRIV_SEMANTIC_DETECTOR + " on ObjectNav (detector auto; choose sift for none)"}
-            if spec.detector in extra:
-                priv.append(extra[spec.detector])
-        if priv:
-            raise UserError(f"--agent {spec.agent}: uses privileged information ({'; '.join(priv)}) "
-                            "but privileged components were not allowed")
-    return agent
