@@ -19,11 +19,15 @@ privileged list of every row, and ``OUT/ablation.png`` charts them.
 (the same agent spec, image size, step limit and episode source, that run's task filter covering this
 one's) takes that run's episode results instead of running them again — the memory table's w/o and
 Selective (Global) rows are Table 2's rows 6 and 7 on ObjectNav. The card lists what was reused.
+A run whose episodes other code or checkpoints made (:mod:`imaginenav_eval.provenance`) is refused
+before any row runs, as is a row folder holding such episodes; ``--accept-stale`` uses and keeps them,
+and ablation.md, the card and the row's summary say so.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 from imaginenav_data.errors import UserError
@@ -94,23 +98,23 @@ def _covers(run_source: dict, source: dict) -> bool:
     return a == b and (run_source.get("task") in ("all", source.get("task")) or source.get("task") == "all")
 
 
-def seed_from_reuse(row_dir: Path, cfg, episodes, indices, reuse_dirs) -> dict | None:
-    """Copy the finished episodes of runs with the same options as ``cfg`` into ``row_dir`` (its
-    results then count as this row's; the runner resumes from them). Several runs may each cover a
-    part (e.g. an ObjectNav-only run and an all-task run for an all-task row). Returns what was
-    reused (``from``: the runs that gave episodes, ``episodes``: how many)."""
-    import json
-
-    from imaginenav_eval.runner import CONFIG, RESULTS, _Appender, episode_key, prepare_run_dir, read_results
+def _reuse_sources(row_dir: Path, cfg, episodes, indices, reuse_dirs) -> list[tuple[Path, dict, list[str], int]]:
+    """The runs among ``reuse_dirs`` with the options of ``cfg`` that have episodes for this row:
+    (folder, its results, what differs in the code/checkpoints that made them — empty when nothing
+    does —, how many episodes it would give)."""
+    from imaginenav_eval.provenance import provenance_changes, run_provenance
+    from imaginenav_eval.runner import CONFIG, episode_key, read_results
 
     want = cfg.to_json()
-    given: dict[str, int] = {}
-    mine = None
+    mine = set(read_results(row_dir)) if Path(row_dir).exists() else set()
+    keys = [episode_key(episodes[i].scene_id, episodes[i].episode_id) for i in indices]
+    found = []
     for d in reuse_dirs:
         try:
-            other = json.loads((d / CONFIG).read_text()).get("config", {})
+            rec = json.loads((d / CONFIG).read_text())
         except (OSError, ValueError):
             continue
+        other = rec.get("config", {})
         if other.get("spec") != want["spec"] or other.get("size") != want["size"] or \
                 other.get("max_steps") != want["max_steps"] or other.get("shard") or \
                 not _covers(other.get("source", {}), want["source"]):
@@ -118,8 +122,48 @@ def seed_from_reuse(row_dir: Path, cfg, episodes, indices, reuse_dirs) -> dict |
         if d.resolve() == Path(row_dir).resolve():
             continue
         theirs = read_results(d)
+        n = sum(k in theirs and k not in mine for k in keys)
+        if not n:
+            continue
+        changes = provenance_changes(rec.get("provenance"), run_provenance(cfg.spec))
+        if not changes and rec.get("stale_accepted"):  # it kept older results itself
+            from imaginenav_eval.provenance import stale_text
+
+            changes = [f"it holds {stale_text(rec['stale_accepted'])}"]
+        found.append((d, theirs, changes, n))
+    return found
+
+
+def check_reuse(row_dir: Path, cfg, episodes, indices, reuse_dirs) -> None:
+    """A one-line error for the first ``--reuse`` run whose episodes for this row other code or
+    checkpoints made (checked for every row before any row runs)."""
+    for d, _theirs, changes, n in _reuse_sources(row_dir, cfg, episodes, indices, reuse_dirs):
+        if changes:
+            from imaginenav_eval.provenance import stale_line
+
+            raise UserError(stale_line(f"--reuse {d}", n, changes, "leave it out to run the row afresh, or pass "
+                                                                  "--accept-stale to use them"))
+
+
+def seed_from_reuse(row_dir: Path, cfg, episodes, indices, reuse_dirs, accept_stale: bool = False) -> dict | None:
+    """Copy the finished episodes of runs with the same options as ``cfg`` into ``row_dir`` (its
+    results then count as this row's; the runner resumes from them). Several runs may each cover a
+    part (e.g. an ObjectNav-only run and an all-task run for an all-task row). A run made by other
+    code or checkpoints is refused, or with ``accept_stale`` used and recorded in the row's
+    config.json (its summary shows it). Returns what was reused (``from``: the runs that gave
+    episodes, ``episodes``: how many, ``stale``: the runs other code made and what changed)."""
+    from imaginenav_data.cards import write_json
+    from imaginenav_eval.provenance import stale_record
+    from imaginenav_eval.runner import CONFIG, RESULTS, _Appender, episode_key, prepare_run_dir, read_results
+
+    given: dict[str, int] = {}
+    stale: dict[str, str] = {}
+    mine = None
+    for d, theirs, changes, _n in _reuse_sources(row_dir, cfg, episodes, indices, reuse_dirs):
+        if changes and not accept_stale:
+            check_reuse(row_dir, cfg, episodes, indices, [d])
         if mine is None:
-            prepare_run_dir(row_dir, cfg, overwrite=False)
+            prepare_run_dir(row_dir, cfg, overwrite=False, accept_stale=accept_stale)
             mine = read_results(row_dir)
         app = _Appender(Path(row_dir) / RESULTS)
         n = 0
@@ -136,15 +180,24 @@ def seed_from_reuse(row_dir: Path, cfg, episodes, indices, reuse_dirs) -> dict |
             app.close()
         if n:
             given[str(d)] = n
+        if n and changes:
+            stale[str(d)] = "; ".join(changes)
+            path = Path(row_dir) / CONFIG
+            rec = json.loads(path.read_text())
+            rec.setdefault("stale_accepted", []).append(stale_record(changes, n, **{"from": str(d)}))
+            write_json(path, rec)
     if not given:
         return None
-    return {"from": ", ".join(given), "episodes": sum(given.values()), "per_run": given}
+    return {"from": ", ".join(given), "episodes": sum(given.values()), "per_run": given,
+            **({"stale": stale} if stale else {})}
 
 
 def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size: int, max_steps: int,
                  workers: int, overwrite: bool, progress: bool, rows: list[str] | None = None,
-                 reuse=None, report_only: bool = False) -> dict:
-    """Run every row of ``preset`` into ``out/rows/<row>`` (resuming), then write the table and chart."""
+                 reuse=None, report_only: bool = False, accept_stale: bool = False) -> dict:
+    """Run every row of ``preset`` into ``out/rows/<row>`` (resuming), then write the table and chart.
+    Finished episodes (a row's own, or a ``--reuse`` run's) that other code or checkpoints made are
+    refused before any row runs, unless ``accept_stale`` (then kept, and said so in ablation.md)."""
     import shutil
 
     from imaginenav_data.cards import make_card, write_json
@@ -176,28 +229,53 @@ def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size
         if not report_only:
             build_agent(spec)
         specs.append(spec)
+    if not report_only and not accept_stale:  # stale results stop the ablation before any row runs
+        from imaginenav_eval.runner import CONFIG, stale_results
+
+        for r, spec in zip(chosen, specs):
+            cfg = RunConfig(spec=spec.to_json(), source=source, size=size, max_steps=max_steps)
+            row_dir = out / "rows" / r.name
+            if (row_dir / CONFIG).exists():
+                try:
+                    same = json.loads((row_dir / CONFIG).read_text()).get("digest") == cfg.digest()
+                except (OSError, ValueError):
+                    same = False  # the runner names the unreadable file
+                stale = stale_results(row_dir, cfg) if same else None
+                if stale and stale[1]:
+                    from imaginenav_eval.provenance import stale_line
+
+                    raise UserError(stale_line(row_dir, stale[1], stale[2], "pass --overwrite to start afresh or "
+                                                                            "--accept-stale to keep them"))
+            if reuse_dirs:
+                check_reuse(row_dir, cfg, episodes, indices, reuse_dirs)
     out.mkdir(parents=True, exist_ok=True)
     if not report_only:
         write_json(marker, {"preset": preset, "rows": [r.name for r in chosen]})
     results, reused = [], {}
     for r, spec in zip(chosen, specs):
         cfg = RunConfig(spec=spec.to_json(), source=source, size=size, max_steps=max_steps)
-        got = seed_from_reuse(out / "rows" / r.name, cfg, episodes, indices, reuse_dirs) \
+        got = seed_from_reuse(out / "rows" / r.name, cfg, episodes, indices, reuse_dirs, accept_stale) \
             if reuse_dirs and not report_only else None
         if got:
             reused[r.name] = got
         if progress:
             extra = f"; {got['episodes']} episodes reused from {got['from']}" if got else ""
+            if got and got.get("stale"):
+                extra += f" (other code/checkpoints made those of {', '.join(got['stale'])}: kept, --accept-stale)"
             print(f"ablation {preset}: row {r.name} ({row_label(r, spec.to_json())}){extra}")
         if report_only:  # what has finished so far (another process may still be running the rows)
+            from imaginenav_eval.report import run_config_json
             from imaginenav_eval.results import summarize
             from imaginenav_eval.runner import episode_key, read_results
 
             wanted = {episode_key(episodes[i].scene_id, episodes[i].episode_id) for i in indices}
             recs = [v for k, v in read_results(out / "rows" / r.name).items() if k in wanted]
-            results.append((r, summarize(recs, spec=cfg.spec, total=len(indices))))
+            summary = summarize(recs, spec=cfg.spec, total=len(indices))
+            kept = run_config_json(out / "rows" / r.name).get("stale_accepted")
+            results.append((r, {**summary, "stale_accepted": kept} if kept else summary))
             continue
-        res = run_eval(out / "rows" / r.name, cfg, episodes, indices, workers=workers, progress=progress, maps=3)
+        res = run_eval(out / "rows" / r.name, cfg, episodes, indices, workers=workers, progress=progress, maps=3,
+                       accept_stale=accept_stale)
         results.append((r, res.summary))
     from imaginenav_eval.runner import read_results
 
@@ -212,7 +290,8 @@ def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size
     card = make_card("eval-ablation", config={"preset": preset, "base_spec": base_spec.to_json(), "source": source,
                                               "size": size, "max_steps": max_steps},
                      rows={r.name: {"overrides": r.overrides, "episodes": s["episodes"], "privileged": s["privileged"],
-                                    "reused": reused.get(r.name)}
+                                    "reused": reused.get(r.name),
+                                    **({"stale_accepted": s["stale_accepted"]} if s.get("stale_accepted") else {})}
                            for r, s in results})
     write_json(out / "card.json", card)
     return {"rows": [(r.name, s) for r, s in results], "markdown": md}
@@ -364,6 +443,12 @@ def ablation_markdown(preset: str, results, records: dict | None = None) -> str:
     incomplete = [r.name for r, s in results if not s["complete"]]
     if incomplete:
         lines += ["", f"INCOMPLETE rows (rerun the same command to continue): {', '.join(incomplete)}"]
+    stale = [(r.name, s["stale_accepted"]) for r, s in results if s.get("stale_accepted")]
+    if stale:
+        from imaginenav_eval.provenance import stale_text
+
+        lines += ["", "STALE rows (results of other code/checkpoints, kept with --accept-stale): "
+                  + "; ".join(f"{name}: {stale_text(recs)}" for name, recs in stale)]
     lines += ["", "Each row is a run folder in `rows/` (results.jsonl, summary.md, maps); compare any two with "
                   "`imaginenav eval compare rows/A rows/B`.", ""]
     return "\n".join(lines)

@@ -61,11 +61,12 @@ def eval_run(
     maps: Annotated[int, typer.Option("--maps", help="Top-down maps of the first N episodes.")] = 6,
     video: Annotated[bool, typer.Option("--video", help="Also write mp4s (observations + imagined options) of the --maps episodes.")] = False,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace the run folder instead of resuming it.")] = False,
+    accept_stale: Annotated[bool, typer.Option("--accept-stale", help="Resume even though other code or checkpoints made the finished episodes (kept, and said so in the summary).")] = False,
     progress: Annotated[Optional[bool], _PROGRESS] = None,
 ) -> None:
     """Evaluate an agent or baseline on an episode set (run with no subcommand).
 
-    Results go to RUN/results.jsonl as episodes finish (a rerun skips finished episodes; other options into the same folder are refused); RUN/summary.json and summary.md give SR, SPL, SoftSPL and DTG with 95 % bootstrap CIs, overall, per task and per category, and list the privileged information the agent used.
+    Results go to RUN/results.jsonl as episodes finish (a rerun skips finished episodes; other options into the same folder are refused, and so are finished episodes that other code or checkpoints made, unless --accept-stale); RUN/summary.json and summary.md give SR, SPL, SoftSPL and DTG with 95 % bootstrap CIs, overall, per task and per category, and list the privileged information the agent used.
     """
     if ctx.invoked_subcommand is not None:
         return
@@ -124,7 +125,7 @@ def eval_run(
         cfg = RunConfig(spec=spec.to_json(), source=source, size=size, max_steps=max_steps, shard=sh)
         res = run_eval(out, cfg, eps, indices, workers=workers, concurrency=concurrency, overwrite=overwrite,
                        progress=_progress(progress), maps=maps, video=maps if video else 0,
-                       agent=built if workers == 1 and concurrency == 1 else None)
+                       agent=built if workers == 1 and concurrency == 1 else None, accept_stale=accept_stale)
         _report(res, out)
         if res.interrupted:
             raise SystemExit(130)
@@ -282,6 +283,7 @@ def eval_ablation(
     w2i_image_size: Annotated[int, typer.Option("--w2i-image-size", help="horizon: input size of each retrained Where2Imagine.")] = 64,
     report_only: Annotated[bool, typer.Option("--report-only", help="table2/memory: write ablation.md from the episodes finished so far and run nothing (e.g. while the ablation runs in another terminal).")] = False,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace the ablation folder instead of resuming it.")] = False,
+    accept_stale: Annotated[bool, typer.Option("--accept-stale", help="table2/memory: keep (and --reuse) finished episodes that other code or checkpoints made, said so in ablation.md and the rows' summaries.")] = False,
     progress: Annotated[Optional[bool], _PROGRESS] = None,
 ) -> None:
     """Run the rows of one of the paper's ablation tables on the chosen episodes (every row on the same episodes) and write ablation.md with the paper's numbers beside ours, and ablation.png."""
@@ -306,6 +308,9 @@ def eval_ablation(
                                 "(a rerun reports and resumes)")
             if w2i is not None:
                 raise UserError("--w2i: the horizon study trains its own Where2Imagine for every T")
+            if accept_stale:
+                raise UserError("--accept-stale: the horizon study redoes the stages other code made "
+                                "(it never keeps them)")
             hs = parse_horizons(horizons)
             if w2i_epochs < 1 or not 16 <= w2i_image_size <= 512 or not 16 <= pair_size <= 1024:
                 raise UserError("--w2i-epochs must be >= 1, --w2i-image-size 16..512, --pair-size 16..1024")
@@ -338,7 +343,8 @@ def eval_ablation(
             return
         res = run_ablation(preset, out, base, eps, source, indices, size=size, max_steps=max_steps, workers=workers,
                            overwrite=overwrite, progress=_progress(progress), rows=list(row) if row else None,
-                           reuse=[str(r) for r in reuse] if reuse else None, report_only=report_only)
+                           reuse=[str(r) for r in reuse] if reuse else None, report_only=report_only,
+                           accept_stale=accept_stale)
         typer.echo(res["markdown"], nl=False)
         typer.echo(f"-> {out}/ablation.md")
 

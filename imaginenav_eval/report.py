@@ -33,6 +33,9 @@ def write_run_report(out, cfg, records: list[dict], *, total: int, errors: int, 
     out = Path(out)
     records = sorted(records, key=lambda r: r["index"])
     summary = summarize(records, spec=cfg.spec, total=total, errors=errors, interrupted=interrupted)
+    recorded = run_config_json(out)
+    if recorded.get("stale_accepted"):  # episodes other code/checkpoints made, kept with --accept-stale
+        summary["stale_accepted"] = recorded["stale_accepted"]
     write_json(out / "summary.json", summary)
     title = f"imaginenav eval — {_source_text(cfg.source)}" + (f", shard {cfg.shard[0]}/{cfg.shard[1]}" if cfg.shard else "")
     md = summary_markdown(summary, title=title)
@@ -58,10 +61,22 @@ def write_run_report(out, cfg, records: list[dict], *, total: int, errors: int, 
                      episodes=summary["episodes"], complete=summary["complete"],
                      headline={k: summary["overall"].get(k, {}).get("mean") for k in ("success", "spl", "soft_spl",
                                                                                       "distance_to_goal")},
-                     timing=timing, files=["config.json", "episodes.json.gz", "results.jsonl", "summary.json",
-                                           "summary.md", *pictures])
+                     timing=timing, provenance=recorded.get("provenance"),
+                     **({"stale_accepted": summary["stale_accepted"]} if "stale_accepted" in summary else {}),
+                     files=["config.json", "episodes.json.gz", "results.jsonl", "summary.json", "summary.md",
+                            *pictures])
     write_json(out / "card.json", card)
     return summary
+
+
+def run_config_json(out) -> dict:
+    """The run folder's config.json ({} when missing or unreadable)."""
+    from imaginenav_eval.runner import CONFIG
+
+    try:
+        return json.loads((Path(out) / CONFIG).read_text())
+    except (OSError, ValueError):
+        return {}
 
 
 def _source_text(source: dict) -> str:

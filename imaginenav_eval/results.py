@@ -109,6 +109,10 @@ def summary_markdown(summary: dict, title: str = "") -> str:
         + (" — interrupted" if summary.get("interrupted") else "") + "; rerun the same command to continue")
     lines.append(f"{ep['finished']} of {ep['selected']} episodes — {state}")
     lines.append("")
+    if summary.get("stale_accepted"):
+        from imaginenav_eval.provenance import stale_text
+
+        lines += [f"STALE: {stale_text(summary['stale_accepted'])}.", ""]
     lines.append(f"| set ({privileged_line(summary['privileged'])}) | episodes | SR | SPL | SoftSPL | DTG (m) |")
     lines.append("| --- | ---: | --- | --- | --- | --- |")
 
@@ -187,7 +191,9 @@ def compare_markdown(runs: list, names: list[str] | None = None) -> str:
         out.append(f"- **{n}**: agent `{s['spec'].get('agent')}`"
                    + (_components_text(s["spec"]) if s["spec"].get("agent") == "imaginenav" else "")
                    + f"; {privileged_line(s['privileged'])}"
-                   + ("" if s["complete"] else " (INCOMPLETE)"))
+                   + ("" if s["complete"] else " (INCOMPLETE)")
+                   + (" (STALE: results of other code/checkpoints kept with --accept-stale)"
+                      if s.get("stale_accepted") else ""))
     digests = {s.get("episode_keys_sha256") for s in sums}
     if len(digests) > 1:
         out.append("")
@@ -232,6 +238,16 @@ def merge_runs(shard_dirs: list, out, overwrite: bool = False, maps: int = 6) ->
     missing = sorted(set(range(n)) - set(have))
     if missing:
         raise UserError(f"shards {', '.join(f'{i}/{n}' for i in missing)} are missing (need all {n})")
+    from imaginenav_eval.provenance import provenance_changes
+
+    for d, c in zip(shard_dirs[1:], cfgs[1:]):  # one run: every shard made by the same code and checkpoints
+        a, b = cfgs[0].get("provenance"), c.get("provenance")
+        what = "; ".join(provenance_changes(a, b)) if a and b else "" if a == b else \
+            f"no code or checkpoint digests recorded in {d if a else shard_dirs[0]}"
+        if what:
+            raise UserError(f"{d}: was made by other code/checkpoints than {shard_dirs[0]} ({what}); rerun the "
+                            "stale shards with the current code (--overwrite), then merge")
+    stale = [{**r, "shard": str(d)} for d, c in zip(shard_dirs, cfgs) for r in c.get("stale_accepted") or []]
     c0 = cfgs[0]["config"]
     cfg = RunConfig(spec=c0["spec"], source=c0["source"], size=c0["size"], max_steps=c0["max_steps"], shard=None)
     records, episodes, index = [], [], {}
@@ -257,7 +273,9 @@ def merge_runs(shard_dirs: list, out, overwrite: bool = False, maps: int = 6) ->
 
     with atomic_output_dir(out, overwrite=overwrite, inputs=shard_dirs) as tmp:
         write_json(tmp / CONFIG, {"digest": cfg.digest(), "base_digest": cfg.digest(with_shard=False),
-                                  "config": cfg.to_json(), "merged_from": [str(d) for d in shard_dirs]})
+                                  "config": cfg.to_json(), "merged_from": [str(d) for d in shard_dirs],
+                                  **({"provenance": cfgs[0]["provenance"]} if cfgs[0].get("provenance") else {}),
+                                  **({"stale_accepted": stale} if stale else {})})
         save_episodes(tmp / EPISODES, episodes, split=cfg.source.get("split"))
         write_json(tmp / ".index.json", {f"{e.scene_id}::{e.episode_id}": index[f"{e.scene_id}::{e.episode_id}"]
                                          for e in episodes})

@@ -3,7 +3,10 @@
 A run folder ``RUN/`` holds
 
 * ``config.json``   — the run's configuration (agent spec, episode source, simulator settings, shard)
-  and its digest; a rerun with other options into the same folder is refused;
+  and its digest; a rerun with other options into the same folder is refused; and its provenance
+  (toolkit version, code digest, SHA-256 of the checkpoints it reads: :mod:`provenance`): finished
+  episodes that other code or checkpoints made are refused too, or kept with ``--accept-stale``,
+  which config.json records (``stale_accepted``) and every summary then shows;
 * ``episodes.json.gz`` — the episodes this run evaluates (the selection, after ``--limit`` and
   ``--shard``); workers read it once and then get episode *ids* only;
 * ``results.jsonl`` — one JSON line per finished episode, appended (flush + fsync) as episodes finish,
@@ -668,11 +671,14 @@ except ImportError:  # pragma: no cover
     BrokenProcessPoolError = RuntimeError
 
 
-def prepare_run_dir(out, cfg: RunConfig, overwrite: bool) -> bool:
-    """Create or reopen ``out``; returns True when resuming. Other options in ``out`` are refused."""
+def prepare_run_dir(out, cfg: RunConfig, overwrite: bool, accept_stale: bool = False) -> bool:
+    """Create or reopen ``out``; returns True when resuming. Other options in ``out`` are refused, and
+    so are finished episodes that other code or checkpoints made (:mod:`provenance`), unless
+    ``accept_stale``: then they are kept, and config.json records that (the summaries show it)."""
     import shutil
 
     from imaginenav_data.cards import write_json
+    from imaginenav_eval.provenance import run_provenance
 
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -689,13 +695,41 @@ def prepare_run_dir(out, cfg: RunConfig, overwrite: bool) -> bool:
             diff = _config_diff(old.get("config", {}), cfg.to_json())
             raise UserError(f"{out}: holds a run with other options (differs in {diff}); choose another --out, "
                             "or pass --overwrite to replace it")
+        stale = stale_results(out, cfg, old)
+        if stale is not None:
+            prov, n, changes = stale
+            from imaginenav_eval.provenance import stale_line, stale_record
+
+            if n and not accept_stale:
+                raise UserError(stale_line(out, n, changes, "pass --overwrite to start afresh or --accept-stale "
+                                                            "to keep them"))
+            if n:
+                old.setdefault("stale_accepted", []).append(stale_record(changes, n))
+            write_json(cfg_path, {**old, "provenance": prov})  # what makes the episodes from now on
         return True
     elif out.exists() and any(out.iterdir()):
         raise UserError(f"{out}: exists and is not an eval run folder (pass --overwrite to replace it)")
     out.mkdir(parents=True, exist_ok=True)
     write_json(cfg_path, {"digest": cfg.digest(), "base_digest": cfg.digest(with_shard=False),
-                          "config": cfg.to_json()})
+                          "config": cfg.to_json(), "provenance": run_provenance(cfg.spec)})
     return False
+
+
+def stale_results(out, cfg: RunConfig, recorded: dict | None = None):
+    """None when the run folder ``out``'s recorded provenance is the current one for ``cfg``; else
+    (current provenance, finished episodes in the folder, what changed)."""
+    from imaginenav_eval.provenance import provenance_changes, run_provenance
+
+    if recorded is None:
+        try:
+            recorded = json.loads((Path(out) / CONFIG).read_text())
+        except (OSError, json.JSONDecodeError):
+            recorded = {}
+    prov = run_provenance(cfg.spec)
+    changes = provenance_changes(recorded.get("provenance"), prov)
+    if not changes:
+        return None
+    return prov, len(read_results(out)), changes
 
 
 def _config_diff(a: dict, b: dict, prefix: str = "") -> str:
@@ -725,9 +759,10 @@ class RunOutcome:
 
 def run_eval(out, cfg: RunConfig, episodes, indices: list[int], *, workers: int = 1, concurrency: int = 1,
              overwrite: bool = False, progress: bool = True, maps: int = 6, video: int = 0,
-             agent=None) -> RunOutcome:
+             agent=None, accept_stale: bool = False) -> RunOutcome:
     """Evaluate ``episodes[i] for i in indices`` into the run folder ``out`` (resuming when it holds
-    this run). Always ends by writing the summary of what finished (Ctrl-C included)."""
+    this run; ``accept_stale``: even when other code or checkpoints made its finished episodes, see
+    :func:`prepare_run_dir`). Always ends by writing the summary of what finished (Ctrl-C included)."""
     from tqdm import tqdm
 
     from imaginenav_data.cards import write_json
@@ -741,7 +776,7 @@ def run_eval(out, cfg: RunConfig, episodes, indices: list[int], *, workers: int 
     if concurrency > 1 and workers > 1:
         raise UserError("--concurrency K runs K episodes in threads of one process (for a VLM server); "
                         "use it with -j 1")
-    resumed = prepare_run_dir(out, cfg, overwrite)
+    resumed = prepare_run_dir(out, cfg, overwrite, accept_stale)
     selected = [episodes[i] for i in indices]
     keys = [episode_key(e.scene_id, e.episode_id) for e in selected]
     index_of = {k: i for k, i in zip(keys, indices)}

@@ -187,7 +187,41 @@ def test_checkpoints_are_checked_before_anything_starts(episodes_file, tmp_path)
     assert not out.exists()
 
 
-def test_ablation_rows_share_episodes_and_sit_beside_the_paper(episodes_file, tmp_path):
+def test_resume_after_the_checkpoint_changed_is_refused(episodes_file, tmp_path):
+    """The run folder records the SHA-256 of the checkpoint file it reads; a retrained checkpoint at the
+    same path makes the finished episodes stale: refused in one line, kept with --accept-stale."""
+    import hashlib
+
+    import torch
+
+    torch.manual_seed(0)
+    w2i = _fresh_w2i(tmp_path / "w2i")
+    out = tmp_path / "run"
+    args = ["eval", "--episodes", episodes_file, "--limit", "1", *FRAMEWORK, "--imagination", "where2imagine",
+            "--memory", "none", "--w2i", w2i, *TINY, "--out", out]
+    res = _run(*args)
+    assert res.exit_code == 0, res.output
+    entry = json.loads((out / "config.json").read_text())["provenance"]["inputs"]["--w2i"]
+    old = hashlib.sha256((w2i / "best.safetensors").read_bytes()).hexdigest()
+    assert entry["file"] == str(w2i / "best.safetensors") and entry["sha256"] == old  # the file it loads
+    assert _run(*args).exit_code == 0  # the same checkpoint: resumed (nothing left to do)
+    torch.manual_seed(1)
+    _fresh_w2i(w2i)  # retrained into the same folder
+    new = hashlib.sha256((w2i / "best.safetensors").read_bytes()).hexdigest()
+    assert new != old
+    res = _run(*args)
+    lines = res.output.strip().splitlines()
+    assert res.exit_code == 2 and len(lines) == 1, res.output
+    assert f"its 1 finished episode was made by other code/checkpoints (--w2i sha256 {old[:12]} -> {new[:12]})" \
+        in lines[0] and "--overwrite" in lines[0] and "--accept-stale" in lines[0]
+    res = _run(*args, "--accept-stale")
+    assert res.exit_code == 0, res.output
+    (kept,) = json.loads((out / "summary.json").read_text())["stale_accepted"]
+    assert kept["what"] == f"--w2i sha256 {old[:12]} -> {new[:12]}" and kept["episodes"] == 1
+    assert "STALE: 1 episode made by other code/checkpoints (--w2i sha256" in (out / "summary.md").read_text()
+
+
+def test_ablation_rows_share_episodes_and_sit_beside_the_paper(episodes_file, tmp_path, monkeypatch):
     w2i = _fresh_w2i(tmp_path / "w2i")
     out = tmp_path / "ablation"
     res = _run("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--limit", "1", "--w2i", w2i,
@@ -267,6 +301,37 @@ def test_ablation_rows_share_episodes_and_sit_beside_the_paper(episodes_file, tm
     bad = _run("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--out", tmp_path / "x",
                "--reuse", tmp_path / "nowhere")
     assert bad.exit_code == 2 and "--reuse" in bad.output
+
+    # after a code change, --reuse of a run the old code made is refused before any row runs ...
+    from imaginenav_eval import provenance
+
+    real = provenance.code_digest()
+    monkeypatch.setattr(provenance, "code_digest", lambda: "e" * 64)
+    stale = tmp_path / "stale"
+    reuse_args = ["eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--limit", "1", "--w2i", w2i,
+                  "--controller", "oracle", "--row", "memory-none", "--row", "memory-global", "--size", "64",
+                  "--max-steps", "15", "--no-progress", "--out", stale, "--reuse", out]
+    bad = _run(*reuse_args)
+    lines = bad.output.strip().splitlines()
+    assert bad.exit_code == 2 and len(lines) == 1, bad.output
+    assert f"--reuse {out / 'rows' / 'memory-none'}: its 1 finished episode was made by other code" in lines[0]
+    assert f"code digest {real[:12]} -> eeeeeeeeeeee" in lines[0] and "--accept-stale" in lines[0]
+    assert not (stale / "rows").exists()
+    # ... and so is resuming the ablation's own rows
+    bad = _run("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--limit", "1", "--w2i", w2i,
+               "--controller", "oracle", "--row", "memory-none", "--row", "memory-global", "--size", "64",
+               "--max-steps", "15", "--no-progress", "--out", out)
+    assert bad.exit_code == 2 and "memory-none: its 1 finished episode was made by other code" in bad.output
+    # --accept-stale takes them, and the row's summary, ablation.md and the card say so
+    res = _run(*reuse_args, "--accept-stale")
+    assert res.exit_code == 0, res.output
+    assert _lines(stale / "rows" / "memory-global")[0]["reused_from"] == str(out / "rows" / "memory-global")
+    (kept,) = json.loads((stale / "rows" / "memory-global" / "summary.json").read_text())["stale_accepted"]
+    assert kept["from"] == str(out / "rows" / "memory-global") and "code digest" in kept["what"]
+    md = (stale / "ablation.md").read_text()
+    assert "STALE rows" in md and "memory-global: 1 episode from" in md and "memory-none: 1 episode from" in md
+    card = json.loads((stale / "card.json").read_text())
+    assert "code digest" in card["rows"]["memory-global"]["reused"]["stale"][str(out / "rows" / "memory-global")]
 
 
 def test_horizon_preset_rebuilds_retrains_and_evaluates(episodes_file, tmp_path, monkeypatch):

@@ -164,10 +164,60 @@ def test_shards_merge_to_the_unsharded_summary(episodes_file, tmp_path):
     _one_line_error(_run("eval", "merge", shards[0], shards[1], "--out", tmp_path / "m2"), "2/3", "missing")
     _one_line_error(_run("eval", "merge", shards[0], shards[0], shards[1], "--out", tmp_path / "m3"), "twice")
     _one_line_error(_run("eval", "merge", full, shards[1], "--out", tmp_path / "m4"), "not a shard")
+    # shards that other code made are not one run
+    assert json.loads((merged / "config.json").read_text())["provenance"]["code_digest"]
+    cfg = json.loads((shards[2] / "config.json").read_text())
+    cfg["provenance"]["code_digest"] = "0" * 64
+    (shards[2] / "config.json").write_text(json.dumps(cfg))
+    _one_line_error(_run("eval", "merge", *shards, "--out", tmp_path / "m5"), str(shards[2]), "other code",
+                    "code digest")
+    assert not (tmp_path / "m5").exists()
     # compare: side by side, CIs, overlap marks, privileged line
     res = _run("eval", "compare", full, merged, shards[0])
     assert res.exit_code == 0, res.output
     assert "≈" in res.output and "privileged: oracle-agent" in res.output and "not finish the same" in res.output
+
+
+def test_resume_refuses_episodes_that_other_code_made(episodes_file, tmp_path, monkeypatch):
+    """Finished episodes are resumed only when the current code made them: after a code change, and in a
+    folder from before the provenance records, a rerun is refused in one line naming what changed;
+    --accept-stale keeps them, and the summaries say so from then on."""
+    from imaginenav_eval import provenance
+
+    out = tmp_path / "run"
+    args = ["eval", "--episodes", episodes_file, *BASE, "--maps", "0", "--limit", "2", "--out", out]
+    assert _run(*args).exit_code == 0
+    real = provenance.code_digest()
+    prov = json.loads((out / "config.json").read_text())["provenance"]
+    assert prov["code_digest"] == real and prov["toolkit_version"] and prov["inputs"] == {}
+    assert json.loads((out / "card.json").read_text())["provenance"] == prov
+    before = (out / "summary.json").read_bytes()
+    monkeypatch.setattr(provenance, "code_digest", lambda: "f" * 64)  # the code changed since
+    _one_line_error(_run(*args), f"{out}: its 2 finished episodes were made by other code/checkpoints",
+                    f"code digest {real[:12]} -> ffffffffffff", "--overwrite", "--accept-stale")
+    _one_line_error(_run(*args, "--limit", "4"), "its 2 finished episodes")  # extending it too
+    assert (out / "summary.json").read_bytes() == before and len(_lines(out)) == 2  # nothing was touched
+    res = _run(*args, "--accept-stale")
+    assert res.exit_code == 0, res.output
+    s = json.loads((out / "summary.json").read_text())
+    (kept,) = s["stale_accepted"]
+    assert kept["episodes"] == 2 and kept["what"] == f"code digest {real[:12]} -> ffffffffffff" and kept["at"]
+    assert "STALE: 2 episodes made by other code/checkpoints" in (out / "summary.md").read_text()
+    assert json.loads((out / "card.json").read_text())["stale_accepted"] == s["stale_accepted"]
+    # the folder now records the current code: the next rerun resumes, and the summary keeps the record
+    res = _run(*args)
+    assert res.exit_code == 0, res.output
+    assert json.loads((out / "summary.json").read_text())["stale_accepted"] == s["stale_accepted"]
+    assert "STALE" in _run("eval", "compare", out, out).output
+    # a folder made before the provenance records counts as stale
+    cfg = json.loads((out / "config.json").read_text())
+    del cfg["provenance"]
+    (out / "config.json").write_text(json.dumps(cfg))
+    _one_line_error(_run(*args), "its 2 finished episodes", "no code or checkpoint digests recorded")
+    res = _run(*args, "--overwrite")  # starts afresh: nothing stale left to mention
+    assert res.exit_code == 0, res.output
+    assert "stale_accepted" not in json.loads((out / "summary.json").read_text())
+    assert json.loads((out / "config.json").read_text())["provenance"]["code_digest"] == "f" * 64
 
 
 def test_bad_options_are_one_line_errors_before_anything_starts(episodes_file, tmp_path):
