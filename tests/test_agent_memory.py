@@ -351,7 +351,7 @@ def tiny_trajectories(tmp_path_factory):
 def _cli(*args):
     from typer.testing import CliRunner
 
-    from cli import app
+    from imaginenav_eval.cli import app
 
     return CliRunner().invoke(app, list(args), catch_exceptions=False)
 

@@ -8,9 +8,9 @@ import sys
 import pytest
 from typer.testing import CliRunner
 
-from cli import app
+from imaginenav_eval.cli import app
 from imaginenav_eval.sim.episodes import load_episodes
-from imaginenav_eval.splits import load_split
+from imaginenav_eval.evaluation.splits import load_split
 
 runner = CliRunner()
 
@@ -30,7 +30,7 @@ def _one_line_error(res, *needles):
 
 
 def test_help_is_fast_and_lists_commands():
-    out = subprocess.run([sys.executable, "-X", "importtime", "-c", "import cli"], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-X", "importtime", "-c", "import imaginenav_eval.cli"], capture_output=True, text=True)
     loaded = {line.rsplit("|", 1)[-1].strip() for line in out.stderr.splitlines() if "|" in line}
     heavy = [m for m in ("torch", "lerobot", "moderngl", "cv2", "pandas", "pyarrow", "scipy", "numpy") if m in loaded]
     assert heavy == [], f"imported at start-up: {heavy}"
@@ -215,7 +215,7 @@ def test_bench_sim_bad_options(args, needle):
     (["build-dataset"], "INPUT"),
 ])
 def test_usage_errors_are_one_line_through_the_entry_point(args, needle):
-    res = subprocess.run([sys.executable, "-c", "import cli; cli.main()", *args], capture_output=True, text=True)
+    res = subprocess.run([sys.executable, "-c", "from imaginenav_eval.cli import main; main()", *args], capture_output=True, text=True)
     assert res.returncode == 2
     lines = [l for l in res.stderr.strip().splitlines() if l.strip()]
     assert len(lines) == 1 and lines[0].startswith("imaginenav: error:") and needle in lines[0], res.stderr

@@ -318,7 +318,7 @@ def test_inspect_and_dry_run_print_the_plan_and_write_nothing(robot_log, tmp_pat
 
 def test_build_dataset_help_is_readable_in_80_columns():
     env = {**os.environ, "COLUMNS": "80", "PYTHONPATH": str(h.REPO_DIR)}
-    code = "import sys; sys.argv = ['imaginenav', 'build-dataset', '--help']; import cli; cli.main()"
+    code = "import sys; sys.argv = ['imaginenav', 'build-dataset', '--help']; from imaginenav_eval.cli import main; main()"
     res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stderr
     text = res.stdout
@@ -340,7 +340,7 @@ def test_no_library_traceback_when_opening_a_lerobot_dataset(robot_log):
 
 
 def test_collect_demos_summary_says_one_house_and_what_it_means():
-    from imaginenav_eval.collect import houses_text, summary_line
+    from imaginenav_eval.demonstrators.collect import houses_text, summary_line
 
     s = {"episodes": 4, "frames": 300, "houses": 1, "success_rate": 1.0, "spl_mean": 0.5, "frames_per_s": 99.6}
     line = summary_line(s, "demos")

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from cli import app
+from imaginenav_eval.cli import app
 from vlm_fake_server import FakeVLMServer
 
 from imaginenav_eval.agent.types import PRIV_SEMANTIC_DETECTOR
@@ -464,7 +464,7 @@ def test_ablation_rows_share_episodes_and_sit_beside_the_paper(episodes_file, tm
     assert bad.exit_code == 2 and "--reuse" in bad.output
 
     # after a code change, --reuse of a run the old code made is refused before any row runs ...
-    from imaginenav_eval import provenance
+    from imaginenav_eval.evaluation import provenance
 
     real = provenance.code_digest()
     monkeypatch.setattr(provenance, "code_digest", lambda: "e" * 64)

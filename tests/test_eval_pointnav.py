@@ -14,7 +14,7 @@ def test_goal_from_gps_compass_matches_the_floor_frame():
     """What the policy is given (start-frame goal + GPS+compass) equals the true goal in the agent's frame."""
     from imaginenav_data.poses import relative_pose
     from imaginenav_eval.agent.types import odom_pose
-    from imaginenav_eval.pointnav_eval import _goal_in_start_frame, pointnav_episodes
+    from imaginenav_eval.evaluation.pointnav import _goal_in_start_frame, pointnav_episodes
     from imaginenav_eval.sim.env import NavEnv
     from imaginenav_train.pointnav import goal_in_frame
 
@@ -33,7 +33,7 @@ def test_goal_from_gps_compass_matches_the_floor_frame():
 
 
 def test_failure_kinds():
-    from imaginenav_eval.pointnav_eval import classify
+    from imaginenav_eval.evaluation.pointnav import classify
 
     base = {"success": 0.0, "called_stop": False, "steps": 40, "collisions": 0}
     spin = np.array([[1.0, 1.0, i * math.pi / 6] for i in range(41)])
@@ -46,7 +46,7 @@ def test_failure_kinds():
 
 
 def test_summary_breakdowns():
-    from imaginenav_eval.pointnav_eval import summarise
+    from imaginenav_eval.evaluation.pointnav import summarise
 
     rows = []
     for i in range(6):

@@ -14,11 +14,11 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from cli import app
+from imaginenav_eval.cli import app
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[1]
-EXE = [sys.executable, "-c", "import sys; sys.argv[0] = 'imaginenav'; from cli import main; main()"]
+EXE = [sys.executable, "-c", "import sys; sys.argv[0] = 'imaginenav'; from imaginenav_eval.cli import main; main()"]
 
 
 def _run(*args):
@@ -135,7 +135,7 @@ def hooked(self, *args, **kwargs):
 
 NavEnv.step = hooked
 sys.argv[0] = "imaginenav"
-from cli import main
+from imaginenav_eval.cli import main
 main()
 """]
 
@@ -226,7 +226,7 @@ def test_resume_refuses_episodes_that_other_code_made(episodes_file, tmp_path, m
     """Finished episodes are resumed only when the current code made them: after a code change, and in a
     folder from before the provenance records, a rerun is refused in one line naming what changed;
     --accept-stale keeps them, and the summaries say so from then on."""
-    from imaginenav_eval import provenance
+    from imaginenav_eval.evaluation import provenance
 
     out = tmp_path / "run"
     args = ["eval", "--episodes", episodes_file, *BASE, "--maps", "0", "--limit", "2", "--out", out]
@@ -300,7 +300,7 @@ def test_bad_options_are_one_line_errors_before_anything_starts(episodes_file, t
 
 def test_cli_defaults_are_the_agent_spec_defaults():
     from imaginenav_eval.agent.types import AgentSpec
-    from imaginenav_eval.eval_commands import eval_run
+    from imaginenav_eval.cli.evaluation import eval_run
 
     spec = AgentSpec()
     params = inspect.signature(eval_run).parameters
@@ -310,7 +310,8 @@ def test_cli_defaults_are_the_agent_spec_defaults():
 
 
 def test_limit_and_shard_are_deterministic_and_cover_everything():
-    from imaginenav_eval.runner import limit_indices, parse_shard, shard_indices
+    from imaginenav_eval.evaluation.run_config import parse_shard
+    from imaginenav_eval.evaluation.selection import limit_indices, shard_indices
 
     assert limit_indices(10, 5) == [0, 2, 4, 6, 8] and limit_indices(3, 9) == [0, 1, 2]
     idx = limit_indices(295, 40)

@@ -18,12 +18,13 @@ import pytest
 from typer.testing import CliRunner
 from vlm_fake_server import FakeVLMServer, answer
 
-from cli import app
+from imaginenav_eval.cli import app
 from imaginenav_eval.agent.agent import build_imaginenav
 from imaginenav_eval.agent.sim_bridge import NoPrivilegedAccess, PrivilegeError, SimPrivileged
 from imaginenav_eval.agent.types import PRIV_GOAL_CATEGORY, PRIV_INSTANCE_DETECTOR, AgentSpec, privileged_for
 from imaginenav_eval.agents import make_agent
-from imaginenav_eval.runner import choices, run_episode
+from imaginenav_eval.evaluation.episode import run_episode
+from imaginenav_eval.evaluation.run_config import choices
 from imaginenav_eval.sim.env import NavEnv
 from imaginenav_eval.sim.episodes import generate_episodes, generate_split_episodes, save_episodes
 from imaginenav_eval.sim.house_generator import generate_house

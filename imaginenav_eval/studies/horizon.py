@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 from imaginenav_data.errors import UserError
-from imaginenav_eval.quickstart import _invoke, _stage_key
+from imaginenav_eval.studies.stages import run_stage, stage_key
 
 PAPER_BEST_T = 11
 
@@ -108,10 +108,11 @@ def _val_mae(w2i_dir: Path) -> dict | None:
 
 
 def run_horizon(out, settings: HorizonSettings, base_spec, episodes, source, indices, *, size: int,
-                max_steps: int, workers: int, overwrite: bool, progress: bool) -> dict:
-    """Run the study into ``out`` (resuming); returns ``{"rows": [(T, summary)], "markdown": md}``."""
+                max_steps: int, workers: int, overwrite: bool, progress: bool, run_command) -> dict:
+    """Run the study into ``out`` (resuming; its stages through ``run_command(argv)``, the CLI's app); returns ``{"rows": [(T, summary)], "markdown": md}``."""
     from imaginenav_data.cards import make_card, write_json
-    from imaginenav_eval.runner import RunConfig, run_eval, validate_spec
+    from imaginenav_eval.evaluation.run_config import RunConfig, validate_spec
+    from imaginenav_eval.evaluation.runner import run_eval
 
     # absolute paths in every stage's command, so that a rerun from another folder, or with relative
     # instead of absolute paths, recognises its finished stages (it redid them)
@@ -154,7 +155,7 @@ def run_horizon(out, settings: HorizonSettings, base_spec, episodes, source, ind
         retrained = False
         for k, (name, folder, argv) in enumerate(stages):
             argv = argv() if callable(argv) else argv
-            if (folder / "card.json").exists() and _stage_key(finished.get(name)) == _stage_key(argv) \
+            if (folder / "card.json").exists() and stage_key(finished.get(name)) == stage_key(argv) \
                     and not retrained:
                 log.append((name, folder, argv, "reused", 0.0))
                 continue
@@ -165,7 +166,7 @@ def run_horizon(out, settings: HorizonSettings, base_spec, episodes, source, ind
                 if later.exists():
                     shutil.rmtree(later)
             t0 = time.perf_counter()
-            _invoke(argv, name, who="horizon")
+            run_stage(run_command, argv, name, who="horizon")
             finished[name] = argv
             save_state()
             retrained = True
@@ -199,7 +200,7 @@ def run_horizon(out, settings: HorizonSettings, base_spec, episodes, source, ind
 
 
 def horizon_markdown(results, settings: HorizonSettings, log) -> str:
-    from imaginenav_eval.results import privileged_line
+    from imaginenav_eval.evaluation.results import privileged_line
 
     def cell(s, key):
         m = s["overall"].get(key)

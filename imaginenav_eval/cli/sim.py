@@ -28,7 +28,7 @@ def _check_size(size: int, lo: int = 16, hi: int = 2048) -> None:
 
 
 def _seeds(text: Optional[str]):
-    from imaginenav_eval.splits import parse_seed_range
+    from imaginenav_eval.evaluation.splits import parse_seed_range
 
     return None if text is None else parse_seed_range(text)
 
@@ -142,9 +142,9 @@ def sim_episodes(
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():
+        from imaginenav_eval.evaluation.splits import episodes_checksum, load_split
         from imaginenav_eval.sim import GENERATOR_VERSION
         from imaginenav_eval.sim.episodes import TASKS, generate_split_episodes, save_episodes, write_goal_images
-        from imaginenav_eval.splits import episodes_checksum, load_split
 
         if split is None and seeds is None:
             raise UserError("give --split NAME or --seeds A..B")
@@ -222,8 +222,9 @@ def collect_demos(
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():
-        from imaginenav_eval.collect import CollectConfig, collect_demos as run, load_given_episodes
-        from imaginenav_eval.splits import load_split
+        from imaginenav_eval.demonstrators.collect import CollectConfig, load_given_episodes
+        from imaginenav_eval.demonstrators.collect import collect_demos as run
+        from imaginenav_eval.evaluation.splits import load_split
 
         if out.exists() and not out.is_dir():
             raise UserError(f"{out}: is a file, not a folder")
@@ -252,7 +253,7 @@ def collect_demos(
                             max_steps=max_steps)
         summary = run(out, cfg, house_seeds=house_seeds, given=given, fmt=fmt, workers=workers, overwrite=overwrite,
                       video=video, progress=_progress(progress), source=source)
-        from imaginenav_eval.collect import summary_line
+        from imaginenav_eval.demonstrators.collect import summary_line
 
         typer.echo(summary_line(summary, out))
 
@@ -299,7 +300,7 @@ def bench_demos(
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():
-        from imaginenav_eval.collect import bench_collect
+        from imaginenav_eval.demonstrators.collect import bench_collect
 
         if fmt not in ("parquet", "lerobot"):
             raise UserError(f"--format {fmt!r}: choose parquet or lerobot")

@@ -37,8 +37,8 @@ DETOUR_BINS = (("straight (ratio < 1.1)", 0.0, 1.1), ("detour 1.1-1.5", 1.1, 1.5
 def pointnav_episodes(split: str | None = None, episodes_file=None, per_scene: int = 10, limit: int | None = None,
                       progress: bool = False, seeds=None, allow_train: bool = False):
     """PointNav episodes of a split (generated; ``seeds`` overrides its houses) or of an episode file."""
+    from imaginenav_eval.evaluation.splits import load_split
     from imaginenav_eval.sim.episodes import generate_split_episodes, load_episodes
-    from imaginenav_eval.splits import load_split
 
     if episodes_file is not None:
         eps = [e for e in load_episodes(episodes_file) if e.task == "pointnav"]
@@ -275,8 +275,8 @@ def evaluate_pointnav(ckpt, out, *, split: str | None = "grid-val", episodes_fil
     trajectory dataset for the next round of training."""
     import contextlib
 
-    from imaginenav_data.trajectories import open_trajectory_writer
     from imaginenav_data.cards import atomic_output_dir, check_output_not_input, make_card, write_json
+    from imaginenav_data.trajectories import open_trajectory_writer
     from imaginenav_train.checkpoints import read_checkpoint_meta
     from imaginenav_train.pointnav import PointNavRunner
 

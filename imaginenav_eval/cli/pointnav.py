@@ -147,8 +147,7 @@ def finish_run(res: dict, *, eval_episodes: int, progress: bool, log=print) -> d
 
 def quick_eval(run_path: Path, n: int, progress: bool = False) -> dict:
     """A few closed-loop grid-val episodes for the run folder's eval map (the full eval is `eval pointnav`)."""
-    from imaginenav_eval.pointnav_eval import (headline, pointnav_episodes, run_episodes, summarise, trajectory_map,
-                                               write_results)
+    from imaginenav_eval.evaluation.pointnav import headline, pointnav_episodes, run_episodes, summarise, trajectory_map, write_results
     from imaginenav_train.pointnav import PointNavRunner
 
     runner = PointNavRunner.from_checkpoint(run_path)
@@ -201,10 +200,10 @@ def eval_pointnav(
         import torch
 
         torch.set_num_threads(threads)
-        from imaginenav_eval.pointnav_eval import evaluate_pointnav
+        from imaginenav_eval.evaluation.pointnav import evaluate_pointnav
         from imaginenav_train.runs import resolve_device
 
-        from imaginenav_eval.splits import parse_seed_range
+        from imaginenav_eval.evaluation.splits import parse_seed_range
 
         dev = resolve_device(device)
         card = evaluate_pointnav(ckpt, out, split=split, episodes_file=episodes_file, per_scene=per_scene,

@@ -298,7 +298,7 @@ def bench_collect(episodes: int = 30, size: int = 128, demonstrator: str = "huma
     from pathlib import Path
 
     from imaginenav_eval.sim.bench import one_core
-    from imaginenav_eval.splits import load_split
+    from imaginenav_eval.evaluation.splits import load_split
 
     cfg = CollectConfig(demonstrator=demonstrator, task="pointnav" if demonstrator == "shortest-path" else "objectnav",
                         episodes=episodes, episodes_per_house=10, size=size)

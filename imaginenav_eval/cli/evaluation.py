@@ -79,8 +79,10 @@ def eval_run(
         if out is None:
             raise UserError("--out: give the run folder (imaginenav eval --split grid-val --out RUN ...)")
         from imaginenav_eval.agent.types import AgentSpec
-        from imaginenav_eval.runner import (RunConfig, build_agent, limit_indices, parse_shard, run_eval,
-                                            select_episodes, shard_indices, validate_spec)
+        from imaginenav_eval.agents import make_agent as build_agent
+        from imaginenav_eval.evaluation.run_config import RunConfig, parse_shard, validate_spec
+        from imaginenav_eval.evaluation.runner import run_eval
+        from imaginenav_eval.evaluation.selection import limit_indices, select_episodes, shard_indices
 
         if vlm_single_image is not None and vlm_single_image not in ("auto", "on", "off"):
             raise UserError(f"--vlm-single-image {vlm_single_image!r}: choose auto, on or off")
@@ -163,7 +165,7 @@ def _preflight(agent) -> None:
 
 
 def _report(res, out) -> None:
-    from imaginenav_eval.results import fmt_ci, privileged_line
+    from imaginenav_eval.evaluation.results import fmt_ci, privileged_line
 
     s = res.summary
     o = s["overall"]
@@ -195,7 +197,7 @@ def eval_compare(
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():
-        from imaginenav_eval.results import compare_markdown
+        from imaginenav_eval.evaluation.results import compare_markdown
 
         if len(runs) < 2:
             raise UserError("eval compare: give at least two run folders")
@@ -218,7 +220,8 @@ def eval_merge(
     from imaginenav_data.errors import cli_errors
 
     with cli_errors():
-        from imaginenav_eval.results import fmt_ci, merge_runs, privileged_line
+        from imaginenav_eval.evaluation.merge import merge_runs
+        from imaginenav_eval.evaluation.results import fmt_ci, privileged_line
 
         s = merge_runs([str(d) for d in shards], out, overwrite=overwrite, maps=maps)
         ep = s["episodes"]
@@ -247,7 +250,7 @@ def bench_eval(
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():
-        from imaginenav_eval.runner import bench_eval as run
+        from imaginenav_eval.evaluation.bench import bench_eval as run
 
         if episodes < 1 or workers < 1:
             raise UserError("--episodes and -j must be at least 1")
@@ -279,7 +282,19 @@ def bench_eval(
         typer.echo(res["note"])
 
 
+def _app_runner(ctx: typer.Context):
+    """Runs an ``imaginenav`` command line in this process through the app that is running now (the
+    studies' stages), without the studies importing the CLI."""
+    root = ctx.find_root().command
+
+    def run(argv: list[str]):
+        return root.main(args=list(argv), prog_name="imaginenav", standalone_mode=False)
+
+    return run
+
+
 def eval_ablation(
+    ctx: typer.Context,
     preset: Annotated[str, typer.Option("--preset", help="table2 (the paper's Table 2), memory (its memory table) or horizon (its T = 8..15 study: rebuild pairs, retrain, evaluate; needs --demos).")],
     out: Annotated[Path, typer.Option("--out", help="Ablation folder: rows/<row>/ run folders, ablation.md, ablation.png.")],
     episodes: Annotated[Optional[Path], typer.Option("--episodes", help="Episode file (from `sim episodes`).")] = None,
@@ -319,15 +334,15 @@ def eval_ablation(
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():
-        from imaginenav_eval.ablation import PRESETS, run_ablation
         from imaginenav_eval.agent.memory import thresholds_option
         from imaginenav_eval.agent.types import AgentSpec
-        from imaginenav_eval.runner import limit_indices, select_episodes
+        from imaginenav_eval.evaluation.selection import limit_indices, select_episodes
+        from imaginenav_eval.studies.ablation import PRESETS, run_ablation
 
         if preset not in PRESETS:
             raise UserError(f"--preset {preset!r}: choose {', '.join(PRESETS)}")
         if preset == "horizon":
-            from imaginenav_eval.horizon import parse_horizons
+            from imaginenav_eval.studies.horizon import parse_horizons
 
             if demos is None:
                 raise UserError("--preset horizon: give --demos (the demonstrations the pairs are rebuilt from, "
@@ -361,12 +376,13 @@ def eval_ablation(
         eps, source = select_episodes(episodes, split, seeds, task, per_scene, progress=_progress(progress))
         indices = limit_indices(len(eps), limit)
         if preset == "horizon":
-            from imaginenav_eval.horizon import HorizonSettings, run_horizon
+            from imaginenav_eval.studies.horizon import HorizonSettings, run_horizon
 
             settings = HorizonSettings(demos=str(demos), horizons=tuple(hs), pair_size=pair_size,
                                        w2i_epochs=w2i_epochs, w2i_image_size=w2i_image_size, seed=seed)
             res = run_horizon(out, settings, base, eps, source, indices, size=size, max_steps=max_steps,
-                              workers=workers, overwrite=overwrite, progress=_progress(progress))
+                              workers=workers, overwrite=overwrite, progress=_progress(progress),
+                              run_command=_app_runner(ctx))
             typer.echo(res["markdown"], nl=False)
             typer.echo(f"-> {out}/horizon.md")
             return
@@ -379,6 +395,7 @@ def eval_ablation(
 
 
 def quickstart(
+    ctx: typer.Context,
     out: Annotated[Path, typer.Option("--out", help="Folder for every stage's output and report.md.")] = Path("runs/quickstart"),
     tiny: Annotated[bool, typer.Option("--tiny", help="CI size: a few demos, one epoch each, two episodes per row (a few minutes).")] = False,
     workers: Annotated[int, typer.Option("-j", "--workers", help="Worker processes for demos, dataset and eval.")] = 2,
@@ -388,9 +405,9 @@ def quickstart(
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():
-        from imaginenav_eval.quickstart import run_quickstart
+        from imaginenav_eval.studies.quickstart import run_quickstart
 
         if workers < 1:
             raise UserError(f"-j {workers}: must be at least 1")
-        report = run_quickstart(out, tiny=tiny, workers=workers, overwrite=overwrite)
+        report = run_quickstart(out, _app_runner(ctx), tiny=tiny, workers=workers, overwrite=overwrite)
         typer.echo(f"quickstart done: the report is {report}")

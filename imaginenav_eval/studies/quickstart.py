@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 from imaginenav_data.errors import UserError
+from imaginenav_eval.studies.stages import run_stage, stage_key
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,37 +90,8 @@ def plan(out: Path, s: Sizes, workers: int) -> tuple[list, list]:
     return train, evals
 
 
-def _stage_key(argv) -> list | None:
-    """A stage's command without what does not change its output (``-j N``): what stage reuse compares
-    (the quickstart's and the horizon study's)."""
-    if not argv:
-        return None
-    out, skip = [], False
-    for a in argv:
-        if skip:
-            skip = False
-        elif a == "-j":
-            skip = True
-        else:
-            out.append(a)
-    return out
-
-
-def _invoke(argv: list[str], name: str, who: str = "quickstart") -> None:
-    """Run one stage as the ordinary ``imaginenav`` command (also the horizon study's stages)."""
-    from cli import app
-
-    print(f"{who}: {name}: imaginenav {' '.join(argv)}", flush=True)
-    try:
-        rv = app(argv, standalone_mode=False)
-    except SystemExit as exc:
-        rv = exc.code
-    if isinstance(rv, int) and rv:
-        raise UserError(f"{who}: stage {name} failed (exit {rv}; its error is above); fix it and rerun — finished "
-                        "stages are reused")
-
-
-def run_quickstart(out, *, tiny: bool = False, workers: int = 2, overwrite: bool = False) -> Path:
+def run_quickstart(out, run_command, *, tiny: bool = False, workers: int = 2, overwrite: bool = False) -> Path:
+    """Every stage through ``run_command(argv)`` (the CLI's app), then report.md."""
     from imaginenav_data.cards import make_card, write_json
 
     out = Path(out)
@@ -146,7 +118,7 @@ def run_quickstart(out, *, tiny: bool = False, workers: int = 2, overwrite: bool
     log = []
     t_all = time.perf_counter()
     for name, folder, argv in train:
-        if (folder / "card.json").exists() and _stage_key(finished.get(name)) == _stage_key(argv):
+        if (folder / "card.json").exists() and stage_key(finished.get(name)) == stage_key(argv):
             log.append((name, folder, argv, "reused", 0.0))
             continue
         if folder.exists():  # interrupted, or made with other settings (--tiny or not): redo it
@@ -154,7 +126,7 @@ def run_quickstart(out, *, tiny: bool = False, workers: int = 2, overwrite: bool
         for later, *_ in train[[n for n, *_ in train].index(name):]:
             finished.pop(later, None)  # what was built on it is stale
         t0 = time.perf_counter()
-        _invoke(argv, name)
+        run_stage(run_command, argv, name)
         finished[name] = argv
         write_json(state_path, {"tiny": tiny, "sizes": dataclasses.asdict(sizes), "finished": finished})
         log.append((name, folder, argv, "ran", time.perf_counter() - t0))
@@ -166,7 +138,7 @@ def run_quickstart(out, *, tiny: bool = False, workers: int = 2, overwrite: bool
         done = (folder / "summary.json").exists() and _complete(folder)
         t0 = time.perf_counter()
         if not done:
-            _invoke(argv, f"eval {name}")
+            run_stage(run_command, argv, f"eval {name}")
         log.append((name, folder, argv, "reused" if done else "ran", time.perf_counter() - t0))
     total = time.perf_counter() - t_all
     report = write_report(out, log, evals, sizes, tiny, total)
@@ -189,7 +161,7 @@ def _complete(folder: Path) -> bool:
 
 
 def write_report(out: Path, log, evals, sizes: Sizes, tiny: bool, total: float) -> Path:
-    from imaginenav_eval.results import compare_markdown
+    from imaginenav_eval.evaluation.results import compare_markdown
 
     runs = [str(f) for _, f, _ in evals]
     lines = [f"# imaginenav quickstart{' (--tiny)' if tiny else ''}", "",

@@ -28,7 +28,7 @@ def write_run_report(out, cfg, records: list[dict], *, total: int, errors: int, 
                      timing: dict | None = None, stopped: str | None = None) -> dict:
     """Write summary.json, summary.md, card.json, summary.png and maps/ into ``out``; returns the summary."""
     from imaginenav_data.cards import make_card, write_json
-    from imaginenav_eval.results import summarize, summary_markdown
+    from imaginenav_eval.evaluation.results import summarize, summary_markdown
 
     out = Path(out)
     records = sorted(records, key=lambda r: r["index"])
@@ -71,7 +71,7 @@ def write_run_report(out, cfg, records: list[dict], *, total: int, errors: int, 
 
 def run_config_json(out) -> dict:
     """The run folder's config.json ({} when missing or unreadable)."""
-    from imaginenav_eval.runner import CONFIG
+    from imaginenav_eval.evaluation.run_folder import CONFIG
 
     try:
         return json.loads((Path(out) / CONFIG).read_text())
@@ -99,7 +99,7 @@ def summary_chart(summary: dict, path, title: str = "") -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from imaginenav_eval.results import privileged_line
+    from imaginenav_eval.evaluation.results import privileged_line
 
     sets = [("all", summary["overall"])] + list(summary["per_task"].items())
     keys = [("SR", "success"), ("SPL", "spl"), ("SoftSPL", "soft_spl")]
@@ -221,7 +221,7 @@ def episode_maps(records: list[dict], folder, cols: int = 3) -> int:
 
 
 def load_records(run) -> list[dict]:
-    from imaginenav_eval.runner import read_results
+    from imaginenav_eval.evaluation.run_folder import read_results
 
     return sorted(read_results(run).values(), key=lambda r: r["index"])
 

@@ -76,7 +76,7 @@ PRESETS = {"table2": (TABLE2, "all"), "memory": (MEMORY, "objectnav"), "horizon"
 
 def _run_dirs(paths) -> list[Path]:
     """Run folders under ``paths`` (a run folder itself, or an ablation folder's ``rows/*``)."""
-    from imaginenav_eval.runner import CONFIG
+    from imaginenav_eval.evaluation.run_folder import CONFIG
 
     found = []
     for p in paths or []:
@@ -102,8 +102,9 @@ def _reuse_sources(row_dir: Path, cfg, episodes, indices, reuse_dirs) -> list[tu
     """The runs among ``reuse_dirs`` with the options of ``cfg`` that have episodes for this row:
     (folder, its results, what differs in the code/checkpoints that made them — empty when nothing
     does —, how many episodes it would give)."""
-    from imaginenav_eval.provenance import provenance_changes, run_provenance
-    from imaginenav_eval.runner import CONFIG, episode_key, read_results
+    from imaginenav_eval.evaluation.provenance import provenance_changes, run_provenance
+    from imaginenav_eval.evaluation.run_folder import CONFIG, read_results
+    from imaginenav_eval.evaluation.selection import episode_key
 
     want = cfg.to_json()
     mine = set(read_results(row_dir)) if Path(row_dir).exists() else set()
@@ -127,7 +128,7 @@ def _reuse_sources(row_dir: Path, cfg, episodes, indices, reuse_dirs) -> list[tu
             continue
         changes = provenance_changes(rec.get("provenance"), run_provenance(cfg.spec))
         if not changes and rec.get("stale_accepted"):  # it kept older results itself
-            from imaginenav_eval.provenance import stale_text
+            from imaginenav_eval.evaluation.provenance import stale_text
 
             changes = [f"it holds {stale_text(rec['stale_accepted'])}"]
         found.append((d, theirs, changes, n))
@@ -139,7 +140,7 @@ def check_reuse(row_dir: Path, cfg, episodes, indices, reuse_dirs) -> None:
     checkpoints made (checked for every row before any row runs)."""
     for d, _theirs, changes, n in _reuse_sources(row_dir, cfg, episodes, indices, reuse_dirs):
         if changes:
-            from imaginenav_eval.provenance import stale_line
+            from imaginenav_eval.evaluation.provenance import stale_line
 
             raise UserError(stale_line(f"--reuse {d}", n, changes, "leave it out to run the row afresh, or pass "
                                                                   "--accept-stale to use them"))
@@ -153,8 +154,9 @@ def seed_from_reuse(row_dir: Path, cfg, episodes, indices, reuse_dirs, accept_st
     config.json (its summary shows it). Returns what was reused (``from``: the runs that gave
     episodes, ``episodes``: how many, ``stale``: the runs other code made and what changed)."""
     from imaginenav_data.cards import write_json
-    from imaginenav_eval.provenance import stale_record
-    from imaginenav_eval.runner import CONFIG, RESULTS, _Appender, episode_key, prepare_run_dir, read_results
+    from imaginenav_eval.evaluation.provenance import stale_record
+    from imaginenav_eval.evaluation.run_folder import CONFIG, RESULTS, _Appender, prepare_run_dir, read_results
+    from imaginenav_eval.evaluation.selection import episode_key
 
     given: dict[str, int] = {}
     stale: dict[str, str] = {}
@@ -201,7 +203,9 @@ def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size
     import shutil
 
     from imaginenav_data.cards import make_card, write_json
-    from imaginenav_eval.runner import RunConfig, build_agent, run_eval, validate_spec
+    from imaginenav_eval.agents import make_agent as build_agent
+    from imaginenav_eval.evaluation.run_config import RunConfig, validate_spec
+    from imaginenav_eval.evaluation.runner import run_eval
 
     table, _ = PRESETS[preset]
     reuse_dirs = _run_dirs(reuse)
@@ -230,7 +234,7 @@ def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size
             build_agent(spec)
         specs.append(spec)
     if not report_only and not accept_stale:  # stale results stop the ablation before any row runs
-        from imaginenav_eval.runner import CONFIG, stale_results
+        from imaginenav_eval.evaluation.run_folder import CONFIG, stale_results
 
         for r, spec in zip(chosen, specs):
             cfg = RunConfig(spec=spec.to_json(), source=source, size=size, max_steps=max_steps)
@@ -242,7 +246,7 @@ def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size
                     same = False  # the runner names the unreadable file
                 stale = stale_results(row_dir, cfg) if same else None
                 if stale and stale[1]:
-                    from imaginenav_eval.provenance import stale_line
+                    from imaginenav_eval.evaluation.provenance import stale_line
 
                     raise UserError(stale_line(row_dir, stale[1], stale[2], "pass --overwrite to start afresh or "
                                                                             "--accept-stale to keep them"))
@@ -264,9 +268,10 @@ def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size
                 extra += f" (other code/checkpoints made those of {', '.join(got['stale'])}: kept, --accept-stale)"
             print(f"ablation {preset}: row {r.name} ({row_label(r, spec.to_json())}){extra}")
         if report_only:  # what has finished so far (another process may still be running the rows)
-            from imaginenav_eval.report import run_config_json
-            from imaginenav_eval.results import summarize
-            from imaginenav_eval.runner import episode_key, read_results
+            from imaginenav_eval.evaluation.report import run_config_json
+            from imaginenav_eval.evaluation.results import summarize
+            from imaginenav_eval.evaluation.run_folder import read_results
+            from imaginenav_eval.evaluation.selection import episode_key
 
             wanted = {episode_key(episodes[i].scene_id, episodes[i].episode_id) for i in indices}
             recs = [v for k, v in read_results(out / "rows" / r.name).items() if k in wanted]
@@ -277,7 +282,7 @@ def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size
         res = run_eval(out / "rows" / r.name, cfg, episodes, indices, workers=workers, progress=progress, maps=3,
                        accept_stale=accept_stale)
         results.append((r, res.summary))
-    from imaginenav_eval.runner import read_results
+    from imaginenav_eval.evaluation.run_folder import read_results
 
     records = {r.name: list(read_results(out / "rows" / r.name).values()) for r in chosen}
     md = ablation_markdown(preset, results, records)
@@ -298,7 +303,7 @@ def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size
 
 
 def _cell(summary, task, key):
-    from imaginenav_eval.results import fmt_ci
+    from imaginenav_eval.evaluation.results import fmt_ci
 
     m = summary["per_task"].get(task)
     if not m:
@@ -316,7 +321,7 @@ def paired_delta(a: list[dict], b: list[dict], key: str, task: str | None = None
     own difficulty from the comparison (far tighter than comparing two CIs)."""
     import numpy as np
 
-    from imaginenav_eval.runner import episode_key
+    from imaginenav_eval.evaluation.selection import episode_key
 
     def table(recs):
         return {episode_key(r["scene_id"], r["episode_id"]): r for r in recs if task is None or r["task"] == task}
@@ -402,7 +407,7 @@ def _keyframes_text(summary) -> str:
 
 
 def ablation_markdown(preset: str, results, records: dict | None = None) -> str:
-    from imaginenav_eval.results import privileged_line
+    from imaginenav_eval.evaluation.results import privileged_line
 
     lines = [f"# Ablation `{preset}`", ""]
     counts = []
@@ -445,7 +450,7 @@ def ablation_markdown(preset: str, results, records: dict | None = None) -> str:
         lines += ["", f"INCOMPLETE rows (rerun the same command to continue): {', '.join(incomplete)}"]
     stale = [(r.name, s["stale_accepted"]) for r, s in results if s.get("stale_accepted")]
     if stale:
-        from imaginenav_eval.provenance import stale_text
+        from imaginenav_eval.evaluation.provenance import stale_text
 
         lines += ["", "STALE rows (results of other code/checkpoints, kept with --accept-stale): "
                   + "; ".join(f"{name}: {stale_text(recs)}" for name, recs in stale)]

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from imaginenav_data.errors import UserError
 
+
 def _datasets_dir() -> Path:
     """The split files: the checkout's top-level datasets/ folder, shipped as the package data
     ``imaginenav_eval.datasets`` in a wheel; ``IMAGINENAV_DATASETS`` overrides both."""
@@ -22,11 +23,11 @@ def _datasets_dir() -> Path:
     env = os.environ.get("IMAGINENAV_DATASETS")
     if env:
         return Path(env)
-    here = Path(__file__).resolve().parent
-    for cand in (here.parent / "datasets", here / "datasets"):  # checkout, then installed wheel
+    pkg = Path(__file__).resolve().parents[1]  # imaginenav_eval/
+    for cand in (pkg.parent / "datasets", pkg / "datasets"):  # checkout, then installed wheel
         if (cand / "grid-val.json").exists():
             return cand
-    return here.parent / "datasets"
+    return pkg.parent / "datasets"
 
 
 DATASETS_DIR = _datasets_dir()

@@ -1,0 +1,142 @@
+"""A run's configuration: the agent spec's choices (read from the component tables), its validation,
+the checkpoints it names, and :class:`RunConfig` (what the run folder's digest covers)."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from pathlib import Path
+
+from imaginenav_data.errors import UserError, first_line
+
+
+def choices() -> dict:
+    """Every option's values, read from the component families' tables (live: an entry added to a
+    table is a choice at once)."""
+    from imaginenav_eval.agent.controller import CONTROLLERS
+    from imaginenav_eval.agent.detector import DETECTORS
+    from imaginenav_eval.agent.imagination import IMAGINATIONS
+    from imaginenav_eval.agent.memory import MEMORIES
+    from imaginenav_eval.agent.nvs import NVS_KINDS
+    from imaginenav_eval.agent.planners import PLANNERS
+    from imaginenav_eval.agents import AGENTS
+
+    return {
+        "agent": tuple(AGENTS),
+        "imagination": tuple(IMAGINATIONS),
+        "nvs": tuple(NVS_KINDS),  # or module:callable
+        "memory": tuple(MEMORIES),
+        "planner": tuple(PLANNERS),
+        "controller": tuple(CONTROLLERS),
+        "detector": tuple(DETECTORS),
+        "memory_encoder": ("w2i", "stats"),  # or a path to local DINOv2 weights
+    }
+
+
+
+@dataclasses.dataclass
+class RunConfig:
+    """Everything that decides an episode's outcome (the digest covers exactly this)."""
+
+    spec: dict  # AgentSpec.to_json()
+    source: dict  # where the episodes come from (file + sha256, split, seeds; task filter)
+    size: int = 128
+    max_steps: int = 500
+    shard: tuple[int, int] | None = None  # (i, n), 0 <= i < n
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["shard"] = list(self.shard) if self.shard else None
+        return d
+
+    def digest(self, with_shard: bool = True) -> str:
+        d = self.to_json()
+        if not with_shard:
+            d["shard"] = None
+        return hashlib.sha256(json.dumps(d, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def parse_shard(text: str | None) -> tuple[int, int] | None:
+    """``"i/n"`` with 0 <= i < n (Slurm's 0-based array index), e.g. ``--shard 0/4``."""
+    if text is None:
+        return None
+    import re
+
+    m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", text)
+    if not m:
+        raise UserError(f"--shard {text!r}: expected I/N with 0 <= I < N, e.g. 0/4")
+    i, n = int(m.group(1)), int(m.group(2))
+    if n < 1 or not 0 <= i < n:
+        raise UserError(f"--shard {text!r}: need 0 <= I < N (shards are numbered from 0, like Slurm array ids)")
+    return (i, n)
+
+
+def validate_spec(spec) -> None:
+    """One-line errors for unknown option values (before anything starts)."""
+    names = {"agent": "--agent", "imagination": "--imagination", "nvs": "--nvs", "memory": "--memory",
+             "planner": "--planner", "controller": "--controller", "detector": "--detector",
+             "memory_encoder": "--memory-encoder"}
+    allowed = choices()
+    for field, opt in names.items():
+        v = getattr(spec, field)
+        if v in allowed[field]:
+            continue
+        if field == "nvs" and ":" in v:
+            from imaginenav_eval.agent.nvs import load_plugin
+
+            load_plugin(v)  # the import the NVS will make: a one-line error if it fails
+            continue
+        if field == "memory_encoder" and Path(v).exists():
+            continue
+        extra = {"nvs": " or module:callable", "memory_encoder": " or a path to local DINOv2 weights"}.get(field, "")
+        raise UserError(f"{opt} {v!r}: choose one of {', '.join(allowed[field])}{extra}")
+    if spec.cycle_steps < 1:
+        raise UserError(f"--cycle-steps {spec.cycle_steps}: must be at least 1")
+    if not (spec.uniform_distance > 0 and math.isfinite(spec.uniform_distance)):
+        raise UserError(f"--uniform-distance {spec.uniform_distance}: must be a positive number of metres")
+    if spec.seed < 0:
+        raise UserError(f"--seed {spec.seed}: seeds are non-negative integers")
+    if spec.planner_inputs not in ("full", "vlm"):
+        raise UserError(f"--planner-inputs {spec.planner_inputs!r}: choose full or vlm")
+    if spec.planner_inputs != "full" and spec.planner != "offline":
+        raise UserError(f"--planner-inputs {spec.planner_inputs}: an option of the offline planner "
+                        f"(--planner is {spec.planner})")
+    if spec.agent == "imaginenav":
+        if spec.imagination == "where2imagine" and not spec.w2i:
+            raise UserError("--w2i: --imagination where2imagine needs a Where2Imagine checkpoint "
+                            "(imaginenav train where2imagine), or choose --imagination uniform|none")
+        if not spec.w2i and spec.memory != "none" and spec.memory_encoder == "w2i":
+            raise UserError("--w2i: --memory-encoder w2i (the default) embeds with the Where2Imagine backbone and "
+                            "needs its checkpoint, or choose --memory-encoder stats or a DINOv2 path")
+        if spec.controller == "learned" and not spec.pointnav:
+            raise UserError("--pointnav: --controller learned needs a PointNav checkpoint "
+                            "(imaginenav train pointnav), or choose --controller geometric|oracle")
+    for opt, path, kind in (("--w2i", spec.w2i, "where2imagine"), ("--pointnav", spec.pointnav, "pointnav")):
+        if path:
+            check_checkpoint(path, kind, opt)
+
+
+def check_checkpoint(path: str, kind: str, option: str) -> None:
+    """A missing checkpoint, or one of the other model kind, is a one-line error naming the option."""
+    p = Path(path)
+    if not p.exists():
+        raise UserError(f"{option} {path}: no such checkpoint (a run folder or a .safetensors file)")
+    try:
+        from imaginenav_train.checkpoints import load_checkpoint
+    except ImportError:
+        raise UserError(f"{option} {path}: cannot read checkpoints: imaginenav_train.checkpoints is not "
+                        "available in this installation") from None
+    try:
+        load_checkpoint(p, kind)
+    except UserError as exc:
+        msg = first_line(exc)
+        raise UserError(msg if msg.startswith(str(path)) else f"{option} {path}: {msg}") from None
+
+
+def spec_from_json(d: dict):
+    from imaginenav_eval.agent.types import AgentSpec
+
+    fields = {f.name for f in dataclasses.fields(AgentSpec)}
+    return AgentSpec(**{k: v for k, v in d.items() if k in fields})

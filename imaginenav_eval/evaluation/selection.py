@@ -1,0 +1,111 @@
+"""Which episodes a run evaluates: the source (file, split or seeds), ``--limit``, ``--shard``, and the
+per-episode seed."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+from imaginenav_data.errors import UserError
+
+EVAL_TASKS = ("objectnav", "insinav")
+
+
+def select_episodes(episodes_file=None, split=None, seeds=None, task: str = "all", per_scene: int | None = None,
+                    progress: bool = False):
+    """The full episode list of a source, filtered by task; returns (episodes, source dict).
+
+    ``task``: objectnav | insinav | all (= objectnav + insinav; PointNav episodes belong to
+    ``imaginenav eval pointnav``). The list order is the file's (or the split's) order; an episode's
+    index in it is its canonical place in every summary.
+    """
+    from imaginenav_eval.sim import GENERATOR_VERSION
+    from imaginenav_eval.sim.episodes import generate_split_episodes, load_episodes
+
+    if task not in (*EVAL_TASKS, "all"):
+        raise UserError(f"--task {task!r}: choose objectnav, insinav or all")
+    given = [n for n, v in (("--episodes", episodes_file), ("--split", split), ("--seeds", seeds)) if v is not None]
+    if len(given) != 1:
+        raise UserError("give exactly one episode source: --episodes FILE, --split NAME or --seeds A..B"
+                        + (f" (got {' and '.join(given)})" if given else ""))
+    tasks = EVAL_TASKS if task == "all" else (task,)
+    if episodes_file is not None:
+        path = Path(episodes_file)
+        eps = load_episodes(path)
+        sha = hashlib.sha256(path.read_bytes()).hexdigest()
+        source = {"episodes_file": str(path), "sha256": sha}
+        kept = [e for e in eps if e.task in tasks]
+        if not kept:
+            have = sorted({e.task for e in eps})
+            raise UserError(f"{path}: no {'/'.join(tasks)} episodes (the file holds {', '.join(have) or 'none'})")
+    else:
+        from imaginenav_eval.evaluation.splits import episodes_checksum, load_split, parse_seed_range
+
+        if split is not None:
+            sp = load_split(split)
+            if sp.generator_version != GENERATOR_VERSION:
+                raise UserError(f"{sp.path}: field 'generator_version' is {sp.generator_version!r} but the simulator "
+                                f"is {GENERATOR_VERSION!r}")
+            house_seeds, per = sp.seeds, dict(sp.episodes_per_scene)
+            ep_seed = sp.episode_seed
+            source = {"split": sp.name}
+        else:
+            house_seeds = parse_seed_range(seeds)
+            per = {"objectnav": 10, "insinav": 5}
+            ep_seed = 0
+            source = {"seeds": seeds}
+        if per_scene is not None:
+            if per_scene < 1:
+                raise UserError(f"--per-scene {per_scene}: must be positive")
+            per = {t: per_scene for t in per}
+            source["per_scene"] = per_scene
+        gen_tasks = {t: per.get(t, 10 if split is None else 0) for t in tasks}
+        gen_tasks = {t: n for t, n in gen_tasks.items() if n > 0}
+        if not gen_tasks:
+            raise UserError(f"--split {split}: has no {'/'.join(tasks)} episodes")
+        full_split = split is not None and per_scene is None
+        if full_split:  # generate every task of the split, so its checksum can be checked
+            gen_tasks_all = dict(per)
+        else:
+            gen_tasks_all = gen_tasks
+        eps, houses, _ = generate_split_episodes(house_seeds, gen_tasks_all, ep_seed, progress=progress)
+        if full_split and sp.checksums.get("episodes"):
+            checksum = episodes_checksum([e.to_json(houses[e.seed]) for e in eps])
+            if checksum != sp.checksums["episodes"]:
+                raise UserError(f"{sp.path}: the generator now gives different episodes than the split recorded "
+                                f"(sha256 {checksum[:12]} != {sp.checksums['episodes'][:12]})")
+        kept = [e for e in eps if e.task in gen_tasks]
+        source["episode_seed"] = ep_seed
+        source["generator_version"] = GENERATOR_VERSION
+    source["task"] = task
+    keys = [(e.scene_id, e.episode_id) for e in kept]
+    if len(set(keys)) != len(keys):
+        dup = next(k for k in keys if keys.count(k) > 1)
+        raise UserError(f"{source.get('episodes_file', 'episodes')}: episode {dup[1]} of {dup[0]} appears twice")
+    return kept, source
+
+
+def limit_indices(n_total: int, limit: int | None) -> list[int]:
+    """``--limit N``: N indices spread evenly over the list (so a subset covers houses and tasks)."""
+    if limit is None or limit >= n_total:
+        return list(range(n_total))
+    if limit < 1:
+        raise UserError(f"--limit {limit}: must be positive")
+    return sorted({int(i * n_total // limit) for i in range(limit)})
+
+
+def shard_indices(indices: list[int], shard) -> list[int]:
+    """``--shard i/n``: every n-th episode of the (limited) list starting at i — deterministic, balanced."""
+    if shard is None:
+        return list(indices)
+    i, n = shard
+    return [idx for k, idx in enumerate(indices) if k % n == i]
+
+
+def episode_key(scene_id: str, episode_id: str) -> str:
+    return f"{scene_id}::{episode_id}"
+
+
+def episode_seed(seed: int, scene_id: str, episode_id: str) -> int:
+    h = hashlib.sha256(f"{seed}|{scene_id}|{episode_id}".encode()).digest()
+    return int.from_bytes(h[:4], "little")
