@@ -6,27 +6,10 @@ import subprocess
 import sys
 
 import pytest
-from typer.testing import CliRunner
+from clitools import one_line_error, run_cli
 
-from imaginenav_eval.cli import app
-from imaginenav_eval.sim.episodes import load_episodes
 from imaginenav_eval.evaluation.splits import load_split
-
-runner = CliRunner()
-
-
-def _run(*args):
-    return runner.invoke(app, list(args), catch_exceptions=False)
-
-
-def _one_line_error(res, *needles):
-    assert res.exit_code != 0
-    err = res.stderr if hasattr(res, "stderr") else res.output
-    lines = [l for l in err.strip().splitlines() if l.strip()]
-    assert len(lines) == 1, err
-    assert lines[0].startswith("imaginenav: error:")
-    for n in needles:
-        assert n in lines[0], lines[0]
+from imaginenav_eval.sim.episodes import load_episodes
 
 
 def test_help_is_fast_and_lists_commands():
@@ -34,14 +17,14 @@ def test_help_is_fast_and_lists_commands():
     loaded = {line.rsplit("|", 1)[-1].strip() for line in out.stderr.splitlines() if "|" in line}
     heavy = [m for m in ("torch", "lerobot", "moderngl", "cv2", "pandas", "pyarrow", "scipy", "numpy") if m in loaded]
     assert heavy == [], f"imported at start-up: {heavy}"
-    res = _run("--help")
+    res = run_cli("--help")
     for cmd in ("sim", "bench", "collect-demos", "build-dataset"):
         assert cmd in res.output
 
 
 def test_sim_show_writes_pictures_and_glb(tmp_path):
     out = tmp_path / "house"
-    res = _run("sim", "show", "--seed", "2", "--out", str(out), "--size", "64")
+    res = run_cli("sim", "show", "--seed", "2", "--out", str(out), "--size", "64")
     assert res.exit_code == 0, res.output
     names = {p.name for p in out.iterdir()}
     assert {"map.png", "panorama.png", "rgb_level.png", "depth_level.png", "semantic_level.png", "card.json",
@@ -49,14 +32,14 @@ def test_sim_show_writes_pictures_and_glb(tmp_path):
     card = json.loads((out / "card.json").read_text())
     assert card["scene_id"] == "grid/house_000002.glb" and card["triangles"] > 100
     # refuses to overwrite without --overwrite, leaving the old output intact
-    res = _run("sim", "show", "--seed", "2", "--out", str(out))
-    _one_line_error(res, str(out), "--overwrite")
+    res = run_cli("sim", "show", "--seed", "2", "--out", str(out))
+    one_line_error(res, str(out), "--overwrite", code=None)
     assert (out / "map.png").exists()
 
 
 def test_sim_episodes_split_and_seed_range(tmp_path):
     f = tmp_path / "eps.json.gz"
-    res = _run("sim", "episodes", "--seeds", "3..4", "--task", "objectnav", "--task", "pointnav", "--per-scene", "2",
+    res = run_cli("sim", "episodes", "--seeds", "3..4", "--task", "objectnav", "--task", "pointnav", "--per-scene", "2",
                "--out", str(f))
     assert res.exit_code == 0, res.output
     eps = load_episodes(f)
@@ -72,7 +55,7 @@ def test_sim_episodes_split_and_seed_range(tmp_path):
 def test_grid_val_matches_its_recorded_checksum(tmp_path):
     sp = load_split("grid-val")
     assert len(sp.seeds) == 20 and sp.episodes_per_scene["objectnav"] == 10
-    res = _run("sim", "episodes", "--split", "grid-val", "--out", str(tmp_path / "val.json"))
+    res = run_cli("sim", "episodes", "--split", "grid-val", "--out", str(tmp_path / "val.json"))
     assert res.exit_code == 0, res.output
     assert sp.checksums["episodes"][:12] in res.output
     assert len(load_episodes(tmp_path / "val.json")) == sum(json.loads(sp.path.read_text())["episode_counts"].values())
@@ -87,8 +70,8 @@ def test_grid_val_matches_its_recorded_checksum(tmp_path):
 ])
 def test_sim_episodes_bad_options(tmp_path, args, needles):
     out = tmp_path / "x.json"
-    res = _run("sim", "episodes", *args, "--out", str(out))
-    _one_line_error(res, *needles)
+    res = run_cli("sim", "episodes", *args, "--out", str(out))
+    one_line_error(res, *needles, code=None)
     assert not out.exists()
 
 
@@ -96,7 +79,7 @@ def test_episode_file_errors_name_file_episode_and_field(tmp_path):
     from imaginenav_data.errors import UserError
 
     good = tmp_path / "good.json"
-    assert _run("sim", "episodes", "--seeds", "1", "--per-scene", "1", "--out", str(good)).exit_code == 0
+    assert run_cli("sim", "episodes", "--seeds", "1", "--per-scene", "1", "--out", str(good)).exit_code == 0
     body = json.loads(good.read_text())
 
     def bad(mutate, needle):
@@ -126,7 +109,7 @@ def test_episode_file_errors_name_file_episode_and_field(tmp_path):
 
 
 def test_bench_sim_json_reports_measurements():
-    res = _run("bench", "sim", "--json", "--frames", "100", "--panoramas", "20", "--steps", "100", "--houses", "2",
+    res = run_cli("bench", "sim", "--json", "--frames", "100", "--panoramas", "20", "--steps", "100", "--houses", "2",
                "--size", "32")
     assert res.exit_code == 0, res.output
     d = json.loads(res.output.strip().splitlines()[-1])
@@ -150,14 +133,14 @@ def test_bench_sim_json_reports_measurements():
 ])
 def test_collect_demos_bad_options(tmp_path, args, needle):
     out = tmp_path / "demos"
-    _one_line_error(_run("collect-demos", "--out", str(out), *args), needle)
+    one_line_error(run_cli("collect-demos", "--out", str(out), *args), needle, code=None)
     assert not out.exists()
 
 
 @pytest.fixture(scope="module")
 def episode_body(tmp_path_factory):
     f = tmp_path_factory.mktemp("eps") / "good.json"
-    assert _run("sim", "episodes", "--seeds", "1000", "--per-scene", "1", "--task", "insinav", "--out", str(f)).exit_code == 0
+    assert run_cli("sim", "episodes", "--seeds", "1000", "--per-scene", "1", "--task", "insinav", "--out", str(f)).exit_code == 0
     return json.loads(f.read_text())
 
 
@@ -178,15 +161,15 @@ def test_collect_demos_bad_episode_files(tmp_path, episode_body, mutate, needle)
     f = tmp_path / "bad.json"
     f.write_text(json.dumps(body).replace("NaN", "NaN"))
     out = tmp_path / "demos"
-    res = _run("collect-demos", "--episodes-file", str(f), "--out", str(out))
-    _one_line_error(res, str(f), needle)
+    res = run_cli("collect-demos", "--episodes-file", str(f), "--out", str(out))
+    one_line_error(res, str(f), needle, code=None)
     assert not out.exists()
 
 
 def test_collect_demos_output_is_a_file(tmp_path):
     f = tmp_path / "x.json"
     f.write_text("{}")
-    _one_line_error(_run("collect-demos", "--out", str(f), "--overwrite"), "is a file")
+    one_line_error(run_cli("collect-demos", "--out", str(f), "--overwrite"), "is a file", code=None)
     assert f.read_text() == "{}"
 
 
@@ -194,9 +177,9 @@ def test_episode_file_count_checks(tmp_path, episode_body):
     f = tmp_path / "e.json"
     f.write_text(json.dumps(episode_body))
     n = len(episode_body["episodes"])
-    _one_line_error(_run("collect-demos", "--episodes-file", str(f), "-n", str(n + 5), "--out", str(tmp_path / "o")),
+    one_line_error(run_cli("collect-demos", "--episodes-file", str(f), "-n", str(n + 5), "--out", str(tmp_path / "o")),
                     "holds only")
-    _one_line_error(_run("sim", "episodes", "--seeds", "1", "--out", str(f)), "--overwrite")
+    one_line_error(run_cli("sim", "episodes", "--seeds", "1", "--out", str(f)), "--overwrite", code=None)
 
 
 @pytest.mark.parametrize("args,needle", [
@@ -205,7 +188,7 @@ def test_episode_file_count_checks(tmp_path, episode_body):
     (("--houses", "0"), "--houses"),
 ])
 def test_bench_sim_bad_options(args, needle):
-    _one_line_error(_run("bench", "sim", *args), needle)
+    one_line_error(run_cli("bench", "sim", *args), needle, code=None)
 
 
 @pytest.mark.parametrize("args,needle", [
@@ -225,20 +208,20 @@ def test_sim_episodes_goal_images_failure_leaves_no_episode_file(tmp_path):
     gi = tmp_path / "gi"
     gi.mkdir()
     out = tmp_path / "e.json"
-    _one_line_error(_run("sim", "episodes", "--seeds", "0", "--task", "insinav", "--per-scene", "1",
+    one_line_error(run_cli("sim", "episodes", "--seeds", "0", "--task", "insinav", "--per-scene", "1",
                          "--goal-images", str(gi), "--out", str(out)), str(gi))
     assert not out.exists()
-    res = _run("sim", "episodes", "--seeds", "0", "--task", "insinav", "--per-scene", "2",
+    res = run_cli("sim", "episodes", "--seeds", "0", "--task", "insinav", "--per-scene", "2",
                "--goal-images", str(tmp_path / "gi2"), "--out", str(out))
     assert res.exit_code == 0, res.output
     assert len(list((tmp_path / "gi2").glob("*.png"))) == 2
 
 
 def test_negative_seeds_and_overwriting_files_are_refused(tmp_path):
-    _one_line_error(_run("sim", "episodes", "--seeds", "1", "--episode-seed", "-1", "--out", str(tmp_path / "e.json")),
+    one_line_error(run_cli("sim", "episodes", "--seeds", "1", "--episode-seed", "-1", "--out", str(tmp_path / "e.json")),
                     "--episode-seed")
-    _one_line_error(_run("collect-demos", "--seed", "-1", "--out", str(tmp_path / "d")), "--seed")
+    one_line_error(run_cli("collect-demos", "--seed", "-1", "--out", str(tmp_path / "d")), "--seed", code=None)
     f = tmp_path / "file.json"
     f.write_text("keep")
-    _one_line_error(_run("sim", "show", "--seed", "1", "--out", str(f), "--overwrite"), "is a file")
+    one_line_error(run_cli("sim", "show", "--seed", "1", "--out", str(f), "--overwrite"), "is a file", code=None)
     assert f.read_text() == "keep" and not [p for p in tmp_path.iterdir() if p.name.startswith(".file")]

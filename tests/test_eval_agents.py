@@ -3,12 +3,10 @@ dozen steps), the VLM planner against the loopback fake server with --concurrenc
 independence (an episode's result does not depend on what its worker ran before), videos."""
 
 import json
-from pathlib import Path
 
 import pytest
+from clitools import result_lines, run_cli
 from typer.testing import CliRunner
-
-from imaginenav_eval.cli import app
 from vlm_fake_server import FakeVLMServer
 
 from imaginenav_eval.agent.types import PRIV_SEMANTIC_DETECTOR
@@ -18,14 +16,6 @@ runner = CliRunner()
 TINY = ["--size", "64", "--max-steps", "30", "--no-progress", "--maps", "1"]
 FRAMEWORK = ["--agent", "imaginenav", "--imagination", "uniform", "--nvs", "oracle", "--memory", "global",
              "--memory-encoder", "stats", "--controller", "oracle"]
-
-
-def _run(*args):
-    return runner.invoke(app, [str(a) for a in args], catch_exceptions=False)
-
-
-def _lines(run):
-    return [json.loads(l) for l in (Path(run) / "results.jsonl").read_text().splitlines()]
 
 
 @pytest.fixture(scope="module")
@@ -40,10 +30,10 @@ def episodes_file(tmp_path_factory):
 
 def test_framework_end_to_end_with_trace_maps_and_video(episodes_file, tmp_path):
     out = tmp_path / "run"
-    res = _run("eval", "--episodes", episodes_file, *FRAMEWORK, "--planner", "offline", *TINY, "--video",
+    res = run_cli("eval", "--episodes", episodes_file, *FRAMEWORK, "--planner", "offline", *TINY, "--video",
                "--out", out)
     assert res.exit_code == 0, res.output
-    recs = _lines(out)
+    recs = result_lines(out)
     assert len(recs) == 3
     for r in recs:
         assert r["components"]["imagination"] == "uniform" and r["components"]["planner"] == "offline"
@@ -72,11 +62,11 @@ def test_an_episode_does_not_depend_on_what_ran_before(episodes_file, tmp_path):
     """The random planner's choices for an episode are the same whether its worker ran other episodes
     before it or not (resume, -j and shards rely on this)."""
     common = ["--episodes", episodes_file, *FRAMEWORK, "--planner", "random", *TINY, "--maps", "0"]
-    assert _run("eval", *common, "--out", tmp_path / "all").exit_code == 0
-    assert _run("eval", *common, "--shard", "1/2", "--out", tmp_path / "one").exit_code == 0
-    alone = _lines(tmp_path / "one")
+    assert run_cli("eval", *common, "--out", tmp_path / "all").exit_code == 0
+    assert run_cli("eval", *common, "--shard", "1/2", "--out", tmp_path / "one").exit_code == 0
+    alone = result_lines(tmp_path / "one")
     assert [r["index"] for r in alone] == [1]
-    after_another = {r["index"]: r for r in _lines(tmp_path / "all")}[1]
+    after_another = {r["index"]: r for r in result_lines(tmp_path / "all")}[1]
     for k in ("steps", "success", "spl", "path", "planning_cycles", "planner_calls"):
         assert alone[0][k] == after_another[k], k
     assert [c["choice"] for c in alone[0]["trace"]["cycles"]] == [c["choice"] for c in after_another["trace"]["cycles"]]
@@ -87,11 +77,11 @@ def test_vlm_planner_against_the_loopback_server_with_concurrency(episodes_file,
 
     with FakeVLMServer(script=[prose(2)], default=answer(1, "a door ahead")) as srv:
         out = tmp_path / "vlm"
-        res = _run("eval", "--episodes", episodes_file, *FRAMEWORK, "--planner", "vlm", "--vlm-url", srv.base_url,
+        res = run_cli("eval", "--episodes", episodes_file, *FRAMEWORK, "--planner", "vlm", "--vlm-url", srv.base_url,
                    "--vlm-model", "fake-vlm", "--vlm-rate", "200", "--concurrency", "2", *TINY, "--out", out)
         assert res.exit_code == 0, res.output
         n_requests = len(srv.chats())  # the chat requests (the run's check before it is a GET /models)
-    recs = _lines(out)
+    recs = result_lines(out)
     assert len(recs) == 3
     calls = sum(r["planner_calls"] for r in recs)
     assert calls == sum(r["planning_cycles"] for r in recs) >= 3
@@ -113,11 +103,11 @@ def test_vlm_max_calls_is_the_whole_runs_budget_with_workers(episodes_file, tmp_
 
     with FakeVLMServer(default=answer(1)) as srv:
         out = tmp_path / "budget"
-        res = _run("eval", "--episodes", episodes_file, *FRAMEWORK, "--planner", "vlm", "--vlm-url", srv.base_url,
+        res = run_cli("eval", "--episodes", episodes_file, *FRAMEWORK, "--planner", "vlm", "--vlm-url", srv.base_url,
                    "--vlm-model", "fake-vlm", "--vlm-max-calls", "3", "-j", "2", *TINY, "--out", out)
         assert res.exit_code == 0, res.output
         n_requests = len(srv.chats())
-    recs = _lines(out)
+    recs = result_lines(out)
     cycles = sum(r["planning_cycles"] for r in recs)
     assert cycles > 3 and n_requests <= 3
     assert sum(r["planner_fallbacks"] for r in recs) >= cycles - 3
@@ -128,10 +118,10 @@ def test_memory_thresholds_option(episodes_file, tmp_path):
     calibration JSON gives the same run as its values; bad values are one-line errors."""
     def run(name, value):
         out = tmp_path / name
-        res = _run("eval", "--episodes", episodes_file, "--limit", "1", *FRAMEWORK, "--memory-thresholds", value,
+        res = run_cli("eval", "--episodes", episodes_file, "--limit", "1", *FRAMEWORK, "--memory-thresholds", value,
                    *TINY, "--out", out)
         assert res.exit_code == 0, res.output
-        return json.loads((out / "summary.json").read_text()), _lines(out)[0]
+        return json.loads((out / "summary.json").read_text()), result_lines(out)[0]
 
     never, r_never = run("never", "-1,-1,-1")  # no frame starts a new segment: one keyframe
     always, r_always = run("always", "1,1,1")  # every frame does
@@ -141,11 +131,11 @@ def test_memory_thresholds_option(episodes_file, tmp_path):
     calib.write_text(json.dumps({"thresholds": {"tau_r": 1.0, "tau_m": 1.0, "tau_d": 1.0}}))
     from_file, r_file = run("file", str(calib))
     assert from_file["spec"]["memory_thresholds"] == "1,1,1" and r_file["keyframes"] == r_always["keyframes"]
-    default = _run("eval", "--episodes", episodes_file, "--limit", "1", *FRAMEWORK, *TINY, "--out", tmp_path / "d")
+    default = run_cli("eval", "--episodes", episodes_file, "--limit", "1", *FRAMEWORK, *TINY, "--out", tmp_path / "d")
     assert default.exit_code == 0
     assert "memory_thresholds" not in json.loads((tmp_path / "d" / "summary.json").read_text())["spec"]
     for bad in ("0.8,0.7", "a,b,c", "2,0,0", str(tmp_path / "missing.json")):
-        res = _run("eval", "--episodes", episodes_file, "--limit", "1", *FRAMEWORK, "--memory-thresholds", bad,
+        res = run_cli("eval", "--episodes", episodes_file, "--limit", "1", *FRAMEWORK, "--memory-thresholds", bad,
                    *TINY, "--out", tmp_path / "bad")
         assert res.exit_code == 2 and "--memory-thresholds" in res.output and len(res.output.strip().splitlines()) == 1
 
@@ -169,14 +159,14 @@ def test_vlm_key_goes_to_openai_only_named_keys_to_the_named_server_and_never_ac
     monkeypatch.setenv("LAB_KEY", "lab-SECRET")
     common = ["eval", "--episodes", episodes_file, "--limit", "1", *FRAMEWORK, *VLM, *TINY]
     with FakeVLMServer() as srv:
-        res = _run(*common, "--vlm-url", srv.base_url, "--out", tmp_path / "lab")
+        res = run_cli(*common, "--vlm-url", srv.base_url, "--out", tmp_path / "lab")
         assert res.exit_code == 0, res.output
         assert srv.chats() and not any("authorization" in r.headers for r in srv.requests)
     s = json.loads((tmp_path / "lab" / "summary.json").read_text())
     assert s["vlm"]["api_key_env"] is None and "no API key sent" in (tmp_path / "lab" / "summary.md").read_text()
-    assert _lines(tmp_path / "lab")[0]["info"]["planner"]["client"]["api_key_env"] is None
+    assert result_lines(tmp_path / "lab")[0]["info"]["planner"]["client"]["api_key_env"] is None
     with FakeVLMServer(api_key="lab-SECRET") as srv:  # the lab server wants its own key: name it
-        res = _run(*common, "--vlm-url", srv.base_url, "--vlm-api-key-env", "LAB_KEY", "--out", tmp_path / "named")
+        res = run_cli(*common, "--vlm-url", srv.base_url, "--vlm-api-key-env", "LAB_KEY", "--out", tmp_path / "named")
         assert res.exit_code == 0, res.output
         assert all(r.headers.get("authorization") == "Bearer lab-SECRET" for r in srv.requests)
     s = json.loads((tmp_path / "named" / "summary.json").read_text())
@@ -186,11 +176,11 @@ def test_vlm_key_goes_to_openai_only_named_keys_to_the_named_server_and_never_ac
         if f.is_file() and f.suffix in (".json", ".jsonl", ".md"):
             assert "SECRET" not in f.read_text(), f
     with FakeVLMServer() as other, FakeVLMServer(redirect_to=other.base_url_native) as srv:
-        res = _run(*common, "--vlm-url", srv.base_url, "--vlm-api-key-env", "LAB_KEY", "--out", tmp_path / "moved")
+        res = run_cli(*common, "--vlm-url", srv.base_url, "--vlm-api-key-env", "LAB_KEY", "--out", tmp_path / "moved")
         assert res.exit_code == 0, res.output
         assert srv.requests and all(r.headers.get("authorization") == "Bearer lab-SECRET" for r in srv.requests)
         assert other.requests and not any("authorization" in r.headers for r in other.requests)
-    bad = _run(*common, "--vlm-url", "http://127.0.0.1:9/v1", "--vlm-api-key-env", "sk-openai-SECRET",
+    bad = run_cli(*common, "--vlm-url", "http://127.0.0.1:9/v1", "--vlm-api-key-env", "sk-openai-SECRET",
                "--out", tmp_path / "bad")
     assert "--vlm-api-key-env" in _one_line(bad) and "SECRET" not in bad.output
 
@@ -203,7 +193,7 @@ def test_vlm_wrong_key_or_model_fails_before_the_first_episode(episodes_file, tm
                                                                                           list_models=False)
     with srv:
         out = tmp_path / "run"
-        res = _run("eval", "--episodes", episodes_file, *FRAMEWORK, *VLM, "--vlm-url", srv.base_url, *TINY,
+        res = run_cli("eval", "--episodes", episodes_file, *FRAMEWORK, *VLM, "--vlm-url", srv.base_url, *TINY,
                    "--out", out)
         line = _one_line(res)
         assert srv.base_url in line and ("HTTP 401" in line if mode == "key" else "HTTP 404" in line), line
@@ -238,12 +228,12 @@ def test_vlm_config_error_during_the_run_stops_it_with_a_partial_summary(tmp_pat
 
     out = tmp_path / "run"
     with FakeVLMServer(default=respond) as srv:
-        res = _run("eval", "--episodes", path, *FRAMEWORK, *VLM, "--vlm-url", srv.base_url, *par, *TINY,
+        res = run_cli("eval", "--episodes", path, *FRAMEWORK, *VLM, "--vlm-url", srv.base_url, *par, *TINY,
                    "--maps", "0", "--out", out)
     line = _one_line(res)
     assert "HTTP 401" in line and "the run stopped" in line and "summary.md" in line
     s = json.loads((out / "summary.json").read_text())
-    done = {(r["scene_id"], r["episode_id"]) for r in _lines(out)}
+    done = {(r["scene_id"], r["episode_id"]) for r in result_lines(out)}
     errs = [json.loads(l) for l in (out / "errors.jsonl").read_text().splitlines()]
     assert "HTTP 401" in s["stopped"] and not s["complete"] and s["episodes"]["finished"] == len(done) >= 1
     assert any(e["fatal"] and (e["scene_id"], e["episode_id"]) == keys[1] for e in errs)
@@ -258,12 +248,12 @@ def test_one_image_server_adapts_and_the_single_image_option(episodes_file, tmp_
     recorded; --vlm-single-image on|off|auto is an option."""
     common = ["eval", "--episodes", episodes_file, *FRAMEWORK, *VLM, *TINY]
     with FakeVLMServer(max_images=1) as srv:
-        res = _run(*common, "--vlm-url", srv.base_url, "--out", tmp_path / "auto")
+        res = run_cli(*common, "--vlm-url", srv.base_url, "--out", tmp_path / "auto")
         assert res.exit_code == 0, res.output
         chats = srv.chats()
     refused = [r for r in chats if len(r.images()) > 1]
     assert len(refused) == 1 and len(chats) > 1 and all(len(r.images()) == 1 for r in chats if r not in refused)
-    recs = _lines(tmp_path / "auto")
+    recs = result_lines(tmp_path / "auto")
     assert len(recs) == 3 and sum(r["planner_fallbacks"] for r in recs) == 0
     assert all(r["info"]["planner"]["single_image"] for r in recs)
     s = json.loads((tmp_path / "auto" / "summary.json").read_text())
@@ -271,41 +261,41 @@ def test_one_image_server_adapts_and_the_single_image_option(episodes_file, tmp_
     assert "adapted after the server refused several" in (tmp_path / "auto" / "summary.md").read_text()
     assert "goal-image" in s["planner_inputs"] and "imagined-depth" not in s["planner_inputs"]
     with FakeVLMServer(max_images=1) as srv:
-        res = _run(*common, "--limit", "1", "--vlm-url", srv.base_url, "--vlm-single-image", "on",
+        res = run_cli(*common, "--limit", "1", "--vlm-url", srv.base_url, "--vlm-single-image", "on",
                    "--out", tmp_path / "on")
         assert res.exit_code == 0, res.output
         assert all(len(r.images()) == 1 for r in srv.chats())
     assert json.loads((tmp_path / "on" / "summary.json").read_text())["spec"]["vlm"]["single_image"] is True
     with FakeVLMServer(max_images=1) as srv:
-        res = _run(*common, "--vlm-url", srv.base_url, "--vlm-single-image", "off", "--out", tmp_path / "off")
+        res = run_cli(*common, "--vlm-url", srv.base_url, "--vlm-single-image", "off", "--out", tmp_path / "off")
         assert "--vlm-single-image" in _one_line(res) and len(srv.chats()) == 1  # stopped at the first refusal
     for bad in (["--vlm-single-image", "yes"], ["--vlm-single-image", "on", "--vlm-images", "separate"]):
-        res = _run(*common, "--vlm-url", "http://127.0.0.1:9/v1", *bad, "--out", tmp_path / "bad")
+        res = run_cli(*common, "--vlm-url", "http://127.0.0.1:9/v1", *bad, "--out", tmp_path / "bad")
         assert "--vlm-single-image" in _one_line(res)
     assert not (tmp_path / "bad").exists()
-    assert "--vlm-single-image" in _run("eval", "--help").output
+    assert "--vlm-single-image" in run_cli("eval", "--help").output
 
 
 def test_planner_inputs_are_recorded_and_the_offline_planner_can_take_the_vlms(episodes_file, tmp_path):
     common = ["eval", "--episodes", episodes_file, "--limit", "1", *FRAMEWORK, *TINY]
-    assert _run(*common, "--out", tmp_path / "full").exit_code == 0
+    assert run_cli(*common, "--out", tmp_path / "full").exit_code == 0
     s = json.loads((tmp_path / "full" / "summary.json").read_text())
     assert "planner_inputs" not in s["spec"]  # the default keeps existing run digests
     assert s["planner_inputs"] == ["imagined-rgb", "imagined-semantic", "imagined-depth", "option-waypoints",
                                    "keyframe-poses", "keyframe-embeddings(all)", "goal-category-text"]
-    assert _lines(tmp_path / "full")[0]["info"]["planner"]["inputs"] == s["planner_inputs"]
+    assert result_lines(tmp_path / "full")[0]["info"]["planner"]["inputs"] == s["planner_inputs"]
     md = (tmp_path / "full" / "summary.md").read_text()
     assert "planner inputs: imagined-rgb, imagined-semantic, imagined-depth" in md
-    res = _run(*common, "--planner-inputs", "vlm", "--out", tmp_path / "vlm")
+    res = run_cli(*common, "--planner-inputs", "vlm", "--out", tmp_path / "vlm")
     assert res.exit_code == 0, res.output
     s = json.loads((tmp_path / "vlm" / "summary.json").read_text())
     assert s["spec"]["planner_inputs"] == "vlm"
     assert s["planner_inputs"] == ["imagined-rgb", "imagined-semantic", "keyframe-rgb(<=12)", "goal-category-text"]
     assert "with the VLM's inputs" in (tmp_path / "vlm" / "summary.md").read_text()
-    res = _run(*common, "--planner-inputs", "vlm", "--out", tmp_path / "full")  # another spec: refused, not mixed
+    res = run_cli(*common, "--planner-inputs", "vlm", "--out", tmp_path / "full")  # another spec: refused, not mixed
     assert res.exit_code == 2 and "planner_inputs" in res.output
     for bad in (["--planner-inputs", "some"], ["--planner", "random", "--planner-inputs", "vlm"]):
-        assert "--planner-inputs" in _one_line(_run(*common, *bad, "--out", tmp_path / "bad"))
+        assert "--planner-inputs" in _one_line(run_cli(*common, *bad, "--out", tmp_path / "bad"))
 
 
 def test_vlm_endpoint_down_is_recorded_as_fallbacks(episodes_file, tmp_path):
@@ -315,11 +305,11 @@ def test_vlm_endpoint_down_is_recorded_as_fallbacks(episodes_file, tmp_path):
         sk.bind(("127.0.0.1", 0))
         port = sk.getsockname()[1]
     out = tmp_path / "down"
-    res = _run("eval", "--episodes", episodes_file, "--limit", "1", *FRAMEWORK, "--planner", "vlm",
+    res = run_cli("eval", "--episodes", episodes_file, "--limit", "1", *FRAMEWORK, "--planner", "vlm",
                "--vlm-url", f"http://127.0.0.1:{port}/v1", "--vlm-model", "x", "--vlm-timeout", "1",
                "--vlm-max-calls", "2", *TINY, "--out", out)
     assert res.exit_code == 0, res.output
-    (r,) = _lines(out)
+    (r,) = result_lines(out)
     assert r["planning_cycles"] >= 1 and r["planner_fallbacks"] == r["planning_cycles"]
 
 
@@ -337,12 +327,12 @@ def _fresh_w2i(folder):
 def test_checkpoints_are_checked_before_anything_starts(episodes_file, tmp_path):
     w2i = _fresh_w2i(tmp_path / "w2i")
     out = tmp_path / "run"
-    res = _run("eval", "--episodes", episodes_file, *FRAMEWORK, "--controller", "learned", "--pointnav", w2i,
+    res = run_cli("eval", "--episodes", episodes_file, *FRAMEWORK, "--controller", "learned", "--pointnav", w2i,
                *TINY, "--out", out)
     lines = res.output.strip().splitlines()
     assert res.exit_code == 2 and len(lines) == 1, res.output
     assert lines[0].startswith("imaginenav: error:") and "is a where2imagine checkpoint, not a pointnav one" in lines[0]
-    res = _run("eval", "--episodes", episodes_file, *FRAMEWORK, "--imagination", "where2imagine", "--w2i",
+    res = run_cli("eval", "--episodes", episodes_file, *FRAMEWORK, "--imagination", "where2imagine", "--w2i",
                tmp_path / "nothing", *TINY, "--out", out)
     assert res.exit_code == 2 and "--w2i" in res.output and "no such checkpoint" in res.output
     assert not out.exists()
@@ -360,22 +350,22 @@ def test_resume_after_the_checkpoint_changed_is_refused(episodes_file, tmp_path)
     out = tmp_path / "run"
     args = ["eval", "--episodes", episodes_file, "--limit", "1", *FRAMEWORK, "--imagination", "where2imagine",
             "--memory", "none", "--w2i", w2i, *TINY, "--out", out]
-    res = _run(*args)
+    res = run_cli(*args)
     assert res.exit_code == 0, res.output
     entry = json.loads((out / "config.json").read_text())["provenance"]["inputs"]["--w2i"]
     old = hashlib.sha256((w2i / "best.safetensors").read_bytes()).hexdigest()
     assert entry["file"] == str(w2i / "best.safetensors") and entry["sha256"] == old  # the file it loads
-    assert _run(*args).exit_code == 0  # the same checkpoint: resumed (nothing left to do)
+    assert run_cli(*args).exit_code == 0  # the same checkpoint: resumed (nothing left to do)
     torch.manual_seed(1)
     _fresh_w2i(w2i)  # retrained into the same folder
     new = hashlib.sha256((w2i / "best.safetensors").read_bytes()).hexdigest()
     assert new != old
-    res = _run(*args)
+    res = run_cli(*args)
     lines = res.output.strip().splitlines()
     assert res.exit_code == 2 and len(lines) == 1, res.output
     assert f"its 1 finished episode was made by other code/checkpoints (--w2i sha256 {old[:12]} -> {new[:12]})" \
         in lines[0] and "--overwrite" in lines[0] and "--accept-stale" in lines[0]
-    res = _run(*args, "--accept-stale")
+    res = run_cli(*args, "--accept-stale")
     assert res.exit_code == 0, res.output
     (kept,) = json.loads((out / "summary.json").read_text())["stale_accepted"]
     assert kept["what"] == f"--w2i sha256 {old[:12]} -> {new[:12]}" and kept["episodes"] == 1
@@ -385,7 +375,7 @@ def test_resume_after_the_checkpoint_changed_is_refused(episodes_file, tmp_path)
 def test_ablation_rows_share_episodes_and_sit_beside_the_paper(episodes_file, tmp_path, monkeypatch):
     w2i = _fresh_w2i(tmp_path / "w2i")
     out = tmp_path / "ablation"
-    res = _run("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--limit", "1", "--w2i", w2i,
+    res = run_cli("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--limit", "1", "--w2i", w2i,
                "--controller", "oracle", "--row", "memory-none", "--row", "memory-global", "--size", "64",
                "--max-steps", "15", "--no-progress", "--out", out)
     assert res.exit_code == 0, res.output
@@ -398,28 +388,28 @@ def test_ablation_rows_share_episodes_and_sit_beside_the_paper(episodes_file, tm
     assert (out / "ablation.png").exists() and (out / "card.json").exists()
     assert "| memory-global | memory-none |" in md and "(+6.1)" in md  # paired difference, the paper's beside it
     (out / "ablation.md").unlink()
-    res = _run("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--limit", "1", "--w2i", w2i,
+    res = run_cli("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--limit", "1", "--w2i", w2i,
                "--controller", "oracle", "--row", "memory-none", "--row", "memory-global", "--size", "64",
                "--max-steps", "15", "--no-progress", "--out", out, "--report-only")
     assert res.exit_code == 0, res.output
     assert (out / "ablation.md").read_text() == md  # the same table from the finished rows, nothing run
-    bad = _run("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--out", tmp_path / "none",
+    bad = run_cli("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--out", tmp_path / "none",
                "--report-only")
     assert bad.exit_code == 2 and "no ablation here" in bad.output
-    bad = _run("eval", "ablation", "--preset", "horizon", "--episodes", episodes_file, "--out", tmp_path / "h")
+    bad = run_cli("eval", "ablation", "--preset", "horizon", "--episodes", episodes_file, "--out", tmp_path / "h")
     assert bad.exit_code == 2 and "--demos" in bad.output
-    bad = _run("eval", "ablation", "--preset", "tabel2", "--episodes", episodes_file, "--out", tmp_path / "h")
+    bad = run_cli("eval", "ablation", "--preset", "tabel2", "--episodes", episodes_file, "--out", tmp_path / "h")
     assert bad.exit_code == 2 and "--preset" in bad.output and "horizon" in bad.output
 
     # --reuse: a row with the same options takes the finished results instead of running them again
     again = tmp_path / "again"
-    res = _run("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--limit", "1", "--w2i", w2i,
+    res = run_cli("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--limit", "1", "--w2i", w2i,
                "--controller", "oracle", "--row", "memory-global", "--size", "64", "--max-steps", "15",
                "--no-progress", "--out", again, "--reuse", out)
     assert res.exit_code == 0, res.output
-    got = _lines(again / "rows" / "memory-global")
+    got = result_lines(again / "rows" / "memory-global")
     assert len(got) == 1 and got[0]["reused_from"].endswith("memory-global")
-    theirs = _lines(out / "rows" / "memory-global")[0]
+    theirs = result_lines(out / "rows" / "memory-global")[0]
     assert {k: v for k, v in got[0].items() if k != "reused_from"} == theirs
     s_again = json.loads((again / "rows" / "memory-global" / "summary.json").read_text())
     assert s_again["overall"] == rows[1]["overall"]
@@ -427,14 +417,14 @@ def test_ablation_rows_share_episodes_and_sit_beside_the_paper(episodes_file, tm
     assert card["rows"]["memory-global"]["reused"]["episodes"] == 1
     # other options (here the step limit) are not reused: the row runs
     other = tmp_path / "other"
-    res = _run("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--limit", "1", "--w2i", w2i,
+    res = run_cli("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--limit", "1", "--w2i", w2i,
                "--controller", "oracle", "--row", "memory-global", "--size", "64", "--max-steps", "12",
                "--no-progress", "--out", other, "--reuse", out)
     assert res.exit_code == 0, res.output
-    assert "reused_from" not in _lines(other / "rows" / "memory-global")[0]
+    assert "reused_from" not in result_lines(other / "rows" / "memory-global")[0]
     # rows run with other thresholds are labelled with them, not with the paper's (and are not reused)
     cal = tmp_path / "cal"
-    res = _run("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--limit", "1", "--w2i", w2i,
+    res = run_cli("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--limit", "1", "--w2i", w2i,
                "--controller", "oracle", "--row", "memory-uniform", "--row", "memory-global", "--size", "64",
                "--max-steps", "15", "--memory-thresholds", "0.9,0.85,0.7", "--no-progress", "--out", cal,
                "--reuse", out)
@@ -443,23 +433,23 @@ def test_ablation_rows_share_episodes_and_sit_beside_the_paper(episodes_file, tm
     assert "| Uniform 0.900/0.900/0.900 (--memory-thresholds) |" in md_cal
     assert "| Selective (Global) 0.900/0.850/0.700 (--memory-thresholds) |" in md_cal
     assert "0.8/0.73/0.6" not in md_cal and "0.8/0.8/0.8" not in md_cal
-    assert "reused_from" not in _lines(cal / "rows" / "memory-global")[0]
+    assert "reused_from" not in result_lines(cal / "rows" / "memory-global")[0]
     # --task all: the memory table on both tasks; an ObjectNav-only run seeds its ObjectNav episodes
     common = ["eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--w2i", w2i, "--controller",
               "oracle", "--row", "memory-global", "--size", "64", "--max-steps", "15", "--no-progress"]
     on = tmp_path / "objectnav-only"
-    assert _run(*common, "--out", on).exit_code == 0
+    assert run_cli(*common, "--out", on).exit_code == 0
     both = tmp_path / "both"
-    res = _run(*common, "--task", "all", "--out", both, "--reuse", on)
+    res = run_cli(*common, "--task", "all", "--out", both, "--reuse", on)
     assert res.exit_code == 0, res.output
-    got = _lines(both / "rows" / "memory-global")
+    got = result_lines(both / "rows" / "memory-global")
     assert sorted(r["task"] for r in got) == ["insinav", "objectnav", "objectnav"]
     assert sorted(r["task"] for r in got if "reused_from" in r) == ["objectnav", "objectnav"]
     md_both = (both / "ablation.md").read_text()
     assert "| ObjectNav SR (paper) | ObjectNav SPL (paper) | InsINav SR | InsINav SPL |" in md_both
-    bad = _run(*common, "--task", "both", "--out", tmp_path / "t")
+    bad = run_cli(*common, "--task", "both", "--out", tmp_path / "t")
     assert bad.exit_code == 2 and "--task" in bad.output
-    bad = _run("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--out", tmp_path / "x",
+    bad = run_cli("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--out", tmp_path / "x",
                "--reuse", tmp_path / "nowhere")
     assert bad.exit_code == 2 and "--reuse" in bad.output
 
@@ -472,21 +462,21 @@ def test_ablation_rows_share_episodes_and_sit_beside_the_paper(episodes_file, tm
     reuse_args = ["eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--limit", "1", "--w2i", w2i,
                   "--controller", "oracle", "--row", "memory-none", "--row", "memory-global", "--size", "64",
                   "--max-steps", "15", "--no-progress", "--out", stale, "--reuse", out]
-    bad = _run(*reuse_args)
+    bad = run_cli(*reuse_args)
     lines = bad.output.strip().splitlines()
     assert bad.exit_code == 2 and len(lines) == 1, bad.output
     assert f"--reuse {out / 'rows' / 'memory-none'}: its 1 finished episode was made by other code" in lines[0]
     assert f"code digest {real[:12]} -> eeeeeeeeeeee" in lines[0] and "--accept-stale" in lines[0]
     assert not (stale / "rows").exists()
     # ... and so is resuming the ablation's own rows
-    bad = _run("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--limit", "1", "--w2i", w2i,
+    bad = run_cli("eval", "ablation", "--preset", "memory", "--episodes", episodes_file, "--limit", "1", "--w2i", w2i,
                "--controller", "oracle", "--row", "memory-none", "--row", "memory-global", "--size", "64",
                "--max-steps", "15", "--no-progress", "--out", out)
     assert bad.exit_code == 2 and "memory-none: its 1 finished episode was made by other code" in bad.output
     # --accept-stale takes them, and the row's summary, ablation.md and the card say so
-    res = _run(*reuse_args, "--accept-stale")
+    res = run_cli(*reuse_args, "--accept-stale")
     assert res.exit_code == 0, res.output
-    assert _lines(stale / "rows" / "memory-global")[0]["reused_from"] == str(out / "rows" / "memory-global")
+    assert result_lines(stale / "rows" / "memory-global")[0]["reused_from"] == str(out / "rows" / "memory-global")
     (kept,) = json.loads((stale / "rows" / "memory-global" / "summary.json").read_text())["stale_accepted"]
     assert kept["from"] == str(out / "rows" / "memory-global") and "code digest" in kept["what"]
     md = (stale / "ablation.md").read_text()
@@ -499,14 +489,14 @@ def test_horizon_preset_rebuilds_retrains_and_evaluates(episodes_file, tmp_path,
     """--preset horizon: pairs rebuilt with --horizon T, Where2Imagine retrained, the memory-free framework
     with oracle views and --cycle-steps T evaluated, for every T; a rerun reuses every stage."""
     demos = tmp_path / "demos"
-    res = _run("collect-demos", "--out", demos, "-n", "6", "--episodes-per-house", "3", "--size", "32",
+    res = run_cli("collect-demos", "--out", demos, "-n", "6", "--episodes-per-house", "3", "--size", "32",
                "--no-progress")
     assert res.exit_code == 0, res.output
     out = tmp_path / "horizon"
     args = ["eval", "ablation", "--preset", "horizon", "--demos", demos, "--horizons", "6,9", "--pair-size", "32",
             "--w2i-epochs", "1", "--w2i-image-size", "32", "--episodes", episodes_file, "--limit", "1",
             "--controller", "oracle", "--size", "64", "--max-steps", "15", "--no-progress", "--out", out]
-    res = _run(*args)
+    res = run_cli(*args)
     assert res.exit_code == 0, res.output
     for T in (6, 9):
         pairs = json.loads((out / "pairs" / f"T{T}" / "card.json").read_text())
@@ -521,7 +511,7 @@ def test_horizon_preset_rebuilds_retrains_and_evaluates(episodes_file, tmp_path,
     assert "| 6 |" in md and "| 9 |" in md and "T = 11" in md and "privileged:" in md
     assert (out / "horizon.png").exists()
     mtime = (out / "w2i" / "T6" / "best.safetensors").stat().st_mtime_ns
-    res = _run(*args)
+    res = run_cli(*args)
     assert res.exit_code == 0, res.output
     assert (out / "w2i" / "T6" / "best.safetensors").stat().st_mtime_ns == mtime  # reused, not retrained
     card = json.loads((out / "card.json").read_text())
@@ -531,10 +521,10 @@ def test_horizon_preset_rebuilds_retrains_and_evaluates(episodes_file, tmp_path,
     rel = [a for a in args if a not in (out, demos)]
     rel[rel.index("--demos") + 1:rel.index("--demos") + 1] = ["demos"]
     rel[rel.index("--out") + 1:rel.index("--out") + 1] = ["horizon"]
-    res = _run(*rel, "-j", "2")
+    res = run_cli(*rel, "-j", "2")
     assert res.exit_code == 0, res.output
     assert (out / "w2i" / "T6" / "best.safetensors").stat().st_mtime_ns == mtime
-    bad = _run("eval", "ablation", "--preset", "horizon", "--demos", demos, "--horizons", "9..6",
+    bad = run_cli("eval", "ablation", "--preset", "horizon", "--demos", demos, "--horizons", "9..6",
                "--episodes", episodes_file, "--out", tmp_path / "h2")
     assert bad.exit_code == 2 and "--horizons" in bad.output
 
@@ -542,9 +532,9 @@ def test_horizon_preset_rebuilds_retrains_and_evaluates(episodes_file, tmp_path,
 @pytest.mark.parametrize("agent", ["random", "fbe"])
 def test_baselines_end_to_end(episodes_file, tmp_path, agent):
     out = tmp_path / agent
-    res = _run("eval", "--episodes", episodes_file, "--agent", agent, "--controller", "geometric", *TINY, "--out", out)
+    res = run_cli("eval", "--episodes", episodes_file, "--agent", agent, "--controller", "geometric", *TINY, "--out", out)
     assert res.exit_code == 0, res.output
-    recs = _lines(out)
+    recs = result_lines(out)
     assert len(recs) == 3 and all(r["components"] for r in recs)
     assert all(len(r["path"]) == r["steps"] + 1 <= 31 for r in recs)
     s = json.loads((out / "summary.json").read_text())

@@ -12,27 +12,12 @@ import time
 from pathlib import Path
 
 import pytest
+from clitools import one_line_error, result_lines, run_cli
 from typer.testing import CliRunner
-
-from imaginenav_eval.cli import app
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[1]
 EXE = [sys.executable, "-c", "import sys; sys.argv[0] = 'imaginenav'; from imaginenav_eval.cli import main; main()"]
-
-
-def _run(*args):
-    return runner.invoke(app, [str(a) for a in args], catch_exceptions=False)
-
-
-def _one_line_error(res, *needles):
-    assert res.exit_code == 2, res.output
-    err = res.stderr if hasattr(res, "stderr") else res.output
-    lines = [l for l in err.strip().splitlines() if l.strip()]
-    assert len(lines) == 1, err
-    assert lines[0].startswith("imaginenav: error:")
-    for n in needles:
-        assert n in lines[0], lines[0]
 
 
 @pytest.fixture(scope="module")
@@ -48,16 +33,12 @@ def episodes_file(tmp_path_factory):
 BASE = ["--agent", "oracle", "--size", "64", "--max-steps", "120", "--no-progress"]
 
 
-def _lines(run):
-    return [json.loads(l) for l in (Path(run) / "results.jsonl").read_text().splitlines()]
-
-
 def test_end_to_end_oracle_run(episodes_file, tmp_path):
     out = tmp_path / "run"
-    res = _run("eval", "--episodes", episodes_file, *BASE, "--maps", "2", "--out", out)
+    res = run_cli("eval", "--episodes", episodes_file, *BASE, "--maps", "2", "--out", out)
     assert res.exit_code == 0, res.output
     assert "10/10 episodes" in res.output and "privileged: oracle-agent" in res.output
-    recs = _lines(out)
+    recs = result_lines(out)
     assert len(recs) == 10 and sorted(r["index"] for r in recs) == list(range(10))
     for r in recs:  # the metric definitions hold on every line
         assert r["success"] == float(r["called_stop"] and r["distance_to_goal"] <= 0.1)
@@ -81,14 +62,14 @@ def test_end_to_end_oracle_run(episodes_file, tmp_path):
     assert card["artifact"] == "eval-run" and card["privileged"] == s["privileged"]
     # a rerun of the same command has nothing left to do and leaves the summary as it was
     before = (out / "summary.json").read_bytes()
-    res = _run("eval", "--episodes", episodes_file, *BASE, "--maps", "2", "--out", out)
+    res = run_cli("eval", "--episodes", episodes_file, *BASE, "--maps", "2", "--out", out)
     assert res.exit_code == 0 and (out / "summary.json").read_bytes() == before
-    assert len(_lines(out)) == 10
+    assert len(result_lines(out)) == 10
 
 
 def test_resume_after_kill_gives_the_uninterrupted_summary(episodes_file, tmp_path):
     ref = tmp_path / "ref"
-    assert _run("eval", "--episodes", episodes_file, *BASE, "--maps", "0", "--out", ref).exit_code == 0
+    assert run_cli("eval", "--episodes", episodes_file, *BASE, "--maps", "0", "--out", ref).exit_code == 0
     run = tmp_path / "killed"
     cmd = EXE + ["eval", "--episodes", str(episodes_file), *BASE, "--maps", "0", "--max-steps", "120",
                  "--out", str(run)]
@@ -107,10 +88,10 @@ def test_resume_after_kill_gives_the_uninterrupted_summary(episodes_file, tmp_pa
     # a torn last line, as a kill in the middle of a write leaves it
     with open(results, "ab") as fh:
         fh.write(b'{"index": 9, "scene_id": "grid/hou')
-    res = _run("eval", "--episodes", episodes_file, *BASE, "--maps", "0", "--out", run)
+    res = run_cli("eval", "--episodes", episodes_file, *BASE, "--maps", "0", "--out", run)
     assert res.exit_code == 0, res.output
     assert (run / "summary.json").read_bytes() == (ref / "summary.json").read_bytes()
-    recs = _lines(run)  # every line parses again, no episode twice
+    recs = result_lines(run)  # every line parses again, no episode twice
     assert len(recs) == 10 and len({r["episode_id"] + r["scene_id"] for r in recs}) == 10
 
 
@@ -148,7 +129,7 @@ def _three_args(episodes_file):
 def three_episodes_run(episodes_file, tmp_path_factory):
     """An uninterrupted run of the first three episodes."""
     ref = tmp_path_factory.mktemp("eval") / "ref3"
-    assert _run(*_three_args(episodes_file), "--out", ref).exit_code == 0
+    assert run_cli(*_three_args(episodes_file), "--out", ref).exit_code == 0
     return ref
 
 
@@ -166,7 +147,7 @@ def test_ctrl_c_ends_with_a_valid_partial_summary(episodes_file, three_episodes_
     assert s["interrupted"] and not s["complete"]
     assert s["episodes"] == {"selected": 3, "finished": 1, "errors": 0, "missing": 2}
     # the finished episode's result is whole and the same as in the uninterrupted run
-    recs, ref_recs = _lines(run), {r["index"]: r for r in _lines(ref)}
+    recs, ref_recs = result_lines(run), {r["index"]: r for r in result_lines(ref)}
     timing = ("wall_s", "cpu_s")
     assert len(recs) == 1
     assert {k: v for k, v in recs[0].items() if k not in timing} == \
@@ -178,46 +159,46 @@ def test_ctrl_c_ends_with_a_valid_partial_summary(episodes_file, three_episodes_
     assert "INCOMPLETE: 2 of 3 episodes not finished" in (run / "summary.md").read_text()
     # the same command resumes: the finished episode is kept, the rest run, the summary is the full one
     first = (run / "results.jsonl").read_bytes()
-    res = _run(*args, "--out", run)
+    res = run_cli(*args, "--out", run)
     assert res.exit_code == 0, res.output
     assert "3/3 episodes" in res.output
-    assert (run / "results.jsonl").read_bytes().startswith(first) and len(_lines(run)) == 3
+    assert (run / "results.jsonl").read_bytes().startswith(first) and len(result_lines(run)) == 3
     assert (run / "summary.json").read_bytes() == (ref / "summary.json").read_bytes()
 
 
 def test_shards_merge_to_the_unsharded_summary(episodes_file, tmp_path):
     full = tmp_path / "full"
-    assert _run("eval", "--episodes", episodes_file, *BASE, "--maps", "0", "--limit", "7", "--out", full).exit_code == 0
+    assert run_cli("eval", "--episodes", episodes_file, *BASE, "--maps", "0", "--limit", "7", "--out", full).exit_code == 0
     shards = []
     for i in range(3):
         d = tmp_path / f"shard{i}"
         extra = ["-j", "2"] if i == 0 else []  # worker processes give the same results
-        res = _run("eval", "--episodes", episodes_file, *BASE, "--maps", "0", "--limit", "7", "--shard", f"{i}/3",
+        res = run_cli("eval", "--episodes", episodes_file, *BASE, "--maps", "0", "--limit", "7", "--shard", f"{i}/3",
                    *extra, "--out", d)
         assert res.exit_code == 0, res.output
         shards.append(d)
-    counts = [len(_lines(d)) for d in shards]
+    counts = [len(result_lines(d)) for d in shards]
     assert counts == [3, 2, 2]
     merged = tmp_path / "merged"
-    res = _run("eval", "merge", *shards, "--out", merged, "--maps", "0")
+    res = run_cli("eval", "merge", *shards, "--out", merged, "--maps", "0")
     assert res.exit_code == 0, res.output
     assert (merged / "summary.json").read_bytes() == (full / "summary.json").read_bytes()
     # the merged folder is the unsharded run: rerunning that command there has nothing to do
-    res = _run("eval", "--episodes", episodes_file, *BASE, "--maps", "0", "--limit", "7", "--out", merged)
+    res = run_cli("eval", "--episodes", episodes_file, *BASE, "--maps", "0", "--limit", "7", "--out", merged)
     assert res.exit_code == 0 and "7/7 episodes" in res.output
-    _one_line_error(_run("eval", "merge", shards[0], shards[1], "--out", tmp_path / "m2"), "2/3", "missing")
-    _one_line_error(_run("eval", "merge", shards[0], shards[0], shards[1], "--out", tmp_path / "m3"), "twice")
-    _one_line_error(_run("eval", "merge", full, shards[1], "--out", tmp_path / "m4"), "not a shard")
+    one_line_error(run_cli("eval", "merge", shards[0], shards[1], "--out", tmp_path / "m2"), "2/3", "missing")
+    one_line_error(run_cli("eval", "merge", shards[0], shards[0], shards[1], "--out", tmp_path / "m3"), "twice")
+    one_line_error(run_cli("eval", "merge", full, shards[1], "--out", tmp_path / "m4"), "not a shard")
     # shards that other code made are not one run
     assert json.loads((merged / "config.json").read_text())["provenance"]["code_digest"]
     cfg = json.loads((shards[2] / "config.json").read_text())
     cfg["provenance"]["code_digest"] = "0" * 64
     (shards[2] / "config.json").write_text(json.dumps(cfg))
-    _one_line_error(_run("eval", "merge", *shards, "--out", tmp_path / "m5"), str(shards[2]), "other code",
+    one_line_error(run_cli("eval", "merge", *shards, "--out", tmp_path / "m5"), str(shards[2]), "other code",
                     "code digest")
     assert not (tmp_path / "m5").exists()
     # compare: side by side, CIs, overlap marks, privileged line
-    res = _run("eval", "compare", full, merged, shards[0])
+    res = run_cli("eval", "compare", full, merged, shards[0])
     assert res.exit_code == 0, res.output
     assert "≈" in res.output and "privileged: oracle-agent" in res.output and "not finish the same" in res.output
 
@@ -230,18 +211,18 @@ def test_resume_refuses_episodes_that_other_code_made(episodes_file, tmp_path, m
 
     out = tmp_path / "run"
     args = ["eval", "--episodes", episodes_file, *BASE, "--maps", "0", "--limit", "2", "--out", out]
-    assert _run(*args).exit_code == 0
+    assert run_cli(*args).exit_code == 0
     real = provenance.code_digest()
     prov = json.loads((out / "config.json").read_text())["provenance"]
     assert prov["code_digest"] == real and prov["toolkit_version"] and prov["inputs"] == {}
     assert json.loads((out / "card.json").read_text())["provenance"] == prov
     before = (out / "summary.json").read_bytes()
     monkeypatch.setattr(provenance, "code_digest", lambda: "f" * 64)  # the code changed since
-    _one_line_error(_run(*args), f"{out}: its 2 finished episodes were made by other code/checkpoints",
+    one_line_error(run_cli(*args), f"{out}: its 2 finished episodes were made by other code/checkpoints",
                     f"code digest {real[:12]} -> ffffffffffff", "--overwrite", "--accept-stale")
-    _one_line_error(_run(*args, "--limit", "4"), "its 2 finished episodes")  # extending it too
-    assert (out / "summary.json").read_bytes() == before and len(_lines(out)) == 2  # nothing was touched
-    res = _run(*args, "--accept-stale")
+    one_line_error(run_cli(*args, "--limit", "4"), "its 2 finished episodes")  # extending it too
+    assert (out / "summary.json").read_bytes() == before and len(result_lines(out)) == 2  # nothing was touched
+    res = run_cli(*args, "--accept-stale")
     assert res.exit_code == 0, res.output
     s = json.loads((out / "summary.json").read_text())
     (kept,) = s["stale_accepted"]
@@ -249,16 +230,16 @@ def test_resume_refuses_episodes_that_other_code_made(episodes_file, tmp_path, m
     assert "STALE: 2 episodes made by other code/checkpoints" in (out / "summary.md").read_text()
     assert json.loads((out / "card.json").read_text())["stale_accepted"] == s["stale_accepted"]
     # the folder now records the current code: the next rerun resumes, and the summary keeps the record
-    res = _run(*args)
+    res = run_cli(*args)
     assert res.exit_code == 0, res.output
     assert json.loads((out / "summary.json").read_text())["stale_accepted"] == s["stale_accepted"]
-    assert "STALE" in _run("eval", "compare", out, out).output
+    assert "STALE" in run_cli("eval", "compare", out, out).output
     # a folder made before the provenance records counts as stale
     cfg = json.loads((out / "config.json").read_text())
     del cfg["provenance"]
     (out / "config.json").write_text(json.dumps(cfg))
-    _one_line_error(_run(*args), "its 2 finished episodes", "no code or checkpoint digests recorded")
-    res = _run(*args, "--overwrite")  # starts afresh: nothing stale left to mention
+    one_line_error(run_cli(*args), "its 2 finished episodes", "no code or checkpoint digests recorded")
+    res = run_cli(*args, "--overwrite")  # starts afresh: nothing stale left to mention
     assert res.exit_code == 0, res.output
     assert "stale_accepted" not in json.loads((out / "summary.json").read_text())
     assert json.loads((out / "config.json").read_text())["provenance"]["code_digest"] == "f" * 64
@@ -267,27 +248,27 @@ def test_resume_refuses_episodes_that_other_code_made(episodes_file, tmp_path, m
 def test_bad_options_are_one_line_errors_before_anything_starts(episodes_file, tmp_path):
     out = tmp_path / "bad"
     src = ["--episodes", episodes_file, "--out", out]
-    _one_line_error(_run("eval", *src, "--planner", "gpt"), "--planner 'gpt'", "offline")
-    _one_line_error(_run("eval", *src, "--memory", "huge"), "--memory 'huge'")
-    _one_line_error(_run("eval", *src, "--nvs", "nosuchmodule:fn"), "--nvs")
-    _one_line_error(_run("eval", *src, "--imagination", "where2imagine"), "--w2i")  # no checkpoint given
-    _one_line_error(_run("eval", *src, "--imagination", "uniform", "--w2i", tmp_path / "none.safetensors"),
+    one_line_error(run_cli("eval", *src, "--planner", "gpt"), "--planner 'gpt'", "offline")
+    one_line_error(run_cli("eval", *src, "--memory", "huge"), "--memory 'huge'")
+    one_line_error(run_cli("eval", *src, "--nvs", "nosuchmodule:fn"), "--nvs")
+    one_line_error(run_cli("eval", *src, "--imagination", "where2imagine"), "--w2i")  # no checkpoint given
+    one_line_error(run_cli("eval", *src, "--imagination", "uniform", "--w2i", tmp_path / "none.safetensors"),
                     "--w2i", "no such checkpoint")
-    _one_line_error(_run("eval", *src, *BASE, "--shard", "3/3"), "--shard")
-    _one_line_error(_run("eval", *src, *BASE, "--task", "pointnav"), "--task")
-    _one_line_error(_run("eval", *src, *BASE, "--planner", "offline", "--vlm-model", "x"), "--vlm")
-    _one_line_error(_run("eval", "--episodes", tmp_path / "missing.json", *BASE, "--out", out), "missing.json")
-    _one_line_error(_run("eval", "--split", "grid-val", "--seeds", "0..1", *BASE, "--out", out), "exactly one")
-    _one_line_error(_run("eval", "--split", "grid-nope", *BASE, "--out", out), "grid-nope")
+    one_line_error(run_cli("eval", *src, *BASE, "--shard", "3/3"), "--shard")
+    one_line_error(run_cli("eval", *src, *BASE, "--task", "pointnav"), "--task")
+    one_line_error(run_cli("eval", *src, *BASE, "--planner", "offline", "--vlm-model", "x"), "--vlm")
+    one_line_error(run_cli("eval", "--episodes", tmp_path / "missing.json", *BASE, "--out", out), "missing.json")
+    one_line_error(run_cli("eval", "--split", "grid-val", "--seeds", "0..1", *BASE, "--out", out), "exactly one")
+    one_line_error(run_cli("eval", "--split", "grid-nope", *BASE, "--out", out), "grid-nope")
     assert not out.exists()  # nothing was started
     # another run's folder is refused; a folder that is no run is refused; a file is refused
-    assert _run("eval", *src, *BASE, "--limit", "1", "--maps", "0").exit_code == 0
-    _one_line_error(_run("eval", *src, *BASE, "--limit", "1", "--seed", "3"), "other options", "seed")
+    assert run_cli("eval", *src, *BASE, "--limit", "1", "--maps", "0").exit_code == 0
+    one_line_error(run_cli("eval", *src, *BASE, "--limit", "1", "--seed", "3"), "other options", "seed")
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "x.txt").write_text("x")
-    _one_line_error(_run("eval", "--episodes", episodes_file, *BASE, "--out", tmp_path / "other"), "not an eval run")
+    one_line_error(run_cli("eval", "--episodes", episodes_file, *BASE, "--out", tmp_path / "other"), "not an eval run")
     (tmp_path / "f").write_text("x")
-    _one_line_error(_run("eval", "--episodes", episodes_file, *BASE, "--out", tmp_path / "f"), "is a file")
+    one_line_error(run_cli("eval", "--episodes", episodes_file, *BASE, "--out", tmp_path / "f"), "is a file")
     # an episode file of another generator version
     import gzip
 
@@ -295,7 +276,7 @@ def test_bad_options_are_one_line_errors_before_anything_starts(episodes_file, t
     body["generator_version"] = "grid-house-0"
     old = tmp_path / "old.json"
     old.write_text(json.dumps(body))
-    _one_line_error(_run("eval", "--episodes", old, *BASE, "--out", tmp_path / "o"), "generator_version")
+    one_line_error(run_cli("eval", "--episodes", old, *BASE, "--out", tmp_path / "o"), "generator_version")
 
 
 def test_cli_defaults_are_the_agent_spec_defaults():

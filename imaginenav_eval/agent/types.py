@@ -292,6 +292,74 @@ def choose_variant(table: dict, kind: str, option: str, extra: str = ""):
     raise UserError(f"{option} {kind!r}: choose one of {', '.join(table)}" + (f" or {extra}" if extra else ""))
 
 
+VLM_SERVERS = ("auto", "openai", "vllm", "ollama", "sglang")
+
+
+@dataclasses.dataclass
+class VLMOptions:
+    """The vlm planner's options (the CLI's ``--vlm-*``; :class:`~imaginenav_eval.agent.planners.VLMPlanner`
+    takes them as keyword arguments). Only the options given are kept (:meth:`to_json`), so a run's
+    digest covers what was set and nothing else. :meth:`validate` gives one-line errors."""
+
+    base_url: str | None = None
+    server: str | None = None  # auto | openai | vllm | ollama | sglang (request shapes differ)
+    model: str | None = None
+    api_key_env: str | None = None  # the NAME of the variable (default: OPENAI_API_KEY for OpenAI's host only)
+    images: str | None = None  # stitched | separate
+    single_image: str | bool | None = None  # "auto" | True | False
+    json_mode: str | None = None  # auto | schema | none
+    max_calls: int | None = None  # the run's call budget
+    timeout_s: float | None = None
+    prompt_file: str | None = None
+    rate_limit: float | None = None  # requests per second, for the whole run
+    retries: int | None = None  # per request (Python API; the CLI keeps the client's default)
+
+    @classmethod
+    def from_json(cls, d: dict | None) -> "VLMOptions":
+        from imaginenav_data.errors import UserError
+
+        d = dict(d or {})
+        known = {f.name for f in dataclasses.fields(cls)}
+        extra = sorted(set(d) - known)
+        if extra:
+            raise UserError(f"vlm options: unknown {', '.join(extra)} (known: {', '.join(sorted(known))})")
+        return cls(**d)
+
+    def to_json(self) -> dict:
+        return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
+
+    def __bool__(self) -> bool:
+        return bool(self.to_json())
+
+    def validate(self) -> None:
+        """One-line errors naming the CLI option."""
+        import re
+        from pathlib import Path
+
+        from imaginenav_data.errors import UserError
+
+        if self.single_image not in (None, "auto", True, False):
+            raise UserError(f"--vlm-single-image {self.single_image!r}: choose auto, on or off")
+        if self.single_image is True and self.images == "separate":
+            raise UserError("--vlm-single-image on: puts every image into one, so it needs --vlm-images stitched")
+        if self.images is not None and self.images not in ("stitched", "separate"):
+            raise UserError(f"--vlm-images {self.images!r}: choose stitched or separate")
+        if self.server is not None and self.server not in VLM_SERVERS:
+            raise UserError(f"--vlm-server {self.server!r}: choose {', '.join(VLM_SERVERS[:-1])} or {VLM_SERVERS[-1]}")
+        if self.json_mode is not None and self.json_mode not in ("auto", "schema", "none"):
+            raise UserError(f"--vlm-json {self.json_mode!r}: choose auto, schema or none")
+        if self.rate_limit is not None and not self.rate_limit > 0:
+            raise UserError(f"--vlm-rate {self.rate_limit}: must be a positive number of requests per second")
+        if self.api_key_env is not None and not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", self.api_key_env):
+            # not echoed: it may be the key itself, given by mistake
+            raise UserError("--vlm-api-key-env: give the NAME of the environment variable holding the key "
+                            "(letters, digits, _), not the key")
+        if self.max_calls is not None and self.max_calls < 0:
+            raise UserError(f"--vlm-max-calls {self.max_calls}: must be >= 0")
+        if self.prompt_file is not None and not Path(self.prompt_file).is_file():
+            raise UserError(f"{self.prompt_file}: no such prompt template file")
+
+
 @dataclasses.dataclass
 class AgentSpec:
     """Every option of an agent run; one row of an ablation. Saved in every result.
@@ -312,7 +380,7 @@ class AgentSpec:
     pointnav: str | None = None  # PointNav checkpoint (run folder or .safetensors)
     cycle_steps: int = 11  # the T-step rule: steps the controller gets per sub-goal
     uniform_distance: float = 2.0  # metres, for imagination uniform / none
-    vlm: dict = dataclasses.field(default_factory=dict)  # base_url, model, api_key_env, images, json_mode, ...
+    vlm: VLMOptions = dataclasses.field(default_factory=VLMOptions)  # the vlm planner's (a dict is converted)
     seed: int = 0
     # "tau_r,tau_m,tau_d" for the uniform/global/incremental memory (None: the paper's 0.8/0.73/0.6;
     # fit your encoder's with `imaginenav memory calibrate`); the values, not a file, so the run's
@@ -321,8 +389,13 @@ class AgentSpec:
     # the offline planner's inputs: "full" (all it can use) or "vlm" (only what the VLM planner is shown)
     planner_inputs: str = "full"
 
+    def __post_init__(self) -> None:
+        if not isinstance(self.vlm, VLMOptions):
+            self.vlm = VLMOptions.from_json(self.vlm)
+
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
+        d["vlm"] = self.vlm.to_json()  # only the options given (what the CLI always wrote)
         if d.get("memory_thresholds") is None:  # absent = the paper's: older runs keep their digest
             d.pop("memory_thresholds", None)
         if d.get("planner_inputs") == "full":  # absent = full, as before the option: older runs keep their digest

@@ -16,6 +16,7 @@ from imaginenav_data import commands as data_commands
 from imaginenav_eval.cli import agent as _agent
 from imaginenav_eval.cli import evaluation as _evaluation
 from imaginenav_eval.cli import memory as _memory
+from imaginenav_eval.cli import options as _options
 from imaginenav_eval.cli import pointnav as _pointnav
 from imaginenav_eval.cli import sim as _sim
 from imaginenav_train import commands as train_commands
@@ -29,7 +30,8 @@ app = typer.Typer(
 sim_app = typer.Typer(help="The grid-mesh simulator: look at houses, write episode files.", no_args_is_help=True)
 bench_app = typer.Typer(help="Benchmarks (speed is measured here, never in tests).", no_args_is_help=True)
 train_app = typer.Typer(help="Train the Where2Imagine model and the PointNav policy.", no_args_is_help=True)
-eval_app = typer.Typer(help="Evaluate agents and baselines on episode sets; ablations; reports.", no_args_is_help=True)
+eval_app = typer.Typer(help="Evaluate agents and baselines on episode sets; ablations; reports.", no_args_is_help=True,
+                       cls=_options.TableHelpGroup)
 memory_app = typer.Typer(help="Selective Foveation Memory tools (threshold calibration).", no_args_is_help=True)
 
 
@@ -79,7 +81,7 @@ bench_app.command("agent")(_agent.bench_agent)
 eval_app.callback(invoke_without_command=True)(_evaluation.eval_run)  # `imaginenav eval --split ... --out RUN`
 eval_app.command("compare")(_evaluation.eval_compare)
 eval_app.command("merge")(_evaluation.eval_merge)
-eval_app.command("ablation")(_evaluation.eval_ablation)
+eval_app.command("ablation", cls=_options.TableHelpCommand)(_evaluation.eval_ablation)
 bench_app.command("eval")(_evaluation.bench_eval)
 app.command("quickstart")(_evaluation.quickstart)
 

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+
+from imaginenav_eval.cli.options import check_size, progress_flag
 
 
 def bench_agent(
@@ -37,15 +38,14 @@ def bench_agent(
                 raise UserError(f"{name} {v}: must be at least 1")
         if seed < 0:
             raise UserError(f"--seed {seed}: house seeds are non-negative integers")
-        if not 16 <= size <= 1024:
-            raise UserError(f"--size {size}: choose 16..1024 pixels")
+        check_size(size)
         if w2i is not None and not w2i.exists():
             raise UserError(f"--w2i {w2i}: no such checkpoint")
         from imaginenav_eval.agent.agent_bench import run_agent_bench
 
         res = run_agent_bench(size=size, cycles=cycles, episodes=episodes, episode_steps=episode_steps, seed=seed,
                               w2i=None if w2i is None else str(w2i), core=core, memory=memory, nvs=nvs,
-                              progress=sys.stderr.isatty() if progress is None else progress)
+                              progress=progress_flag(progress))
         if as_json:
             typer.echo(json.dumps(res))
             return

@@ -6,19 +6,14 @@ The component defaults below are :class:`imaginenav_eval.agent.types.AgentSpec`'
 
 from __future__ import annotations
 
-import re
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
-_PROGRESS = typer.Option("--progress/--no-progress", help="Progress bar (default: when stderr is a terminal).",
-                         show_default=False)
-
-
-def _progress(flag: Optional[bool]) -> bool:
-    return sys.stderr.isatty() if flag is None else flag
+from imaginenav_eval.cli import options as O
+from imaginenav_eval.cli.options import progress_flag as _progress
 
 
 def eval_run(
@@ -31,32 +26,32 @@ def eval_run(
     per_scene: Annotated[Optional[int], typer.Option("--per-scene", help="--split/--seeds: episodes per house and task instead of the split's.")] = None,
     limit: Annotated[Optional[int], typer.Option("--limit", help="Only N episodes, spread evenly over the list (houses and tasks).")] = None,
     shard: Annotated[Optional[str], typer.Option("--shard", help="I/N: this job's share (every N-th episode from I, 0 <= I < N); join with `eval merge`.")] = None,
-    agent: Annotated[str, typer.Option("--agent", help="imaginenav, random, fbe, or oracle (privileged shortest path: an upper bound).")] = "imaginenav",
-    imagination: Annotated[str, typer.Option("--imagination", help="where2imagine, uniform, or none.")] = "where2imagine",
-    nvs: Annotated[str, typer.Option("--nvs", help="oracle (privileged), warp, none, or module:callable.")] = "warp",
-    memory: Annotated[str, typer.Option("--memory", help="none, full, uniform, global, or incremental.")] = "global",
-    memory_encoder: Annotated[str, typer.Option("--memory-encoder", help="w2i, stats, or a path to local DINOv2 weights.")] = "w2i",
-    memory_thresholds: Annotated[Optional[str], typer.Option("--memory-thresholds", help="uniform/global/incremental memory: tau_r,tau_m,tau_d, paper (0.8,0.73,0.6, the default), or a JSON file from `imaginenav memory calibrate` (fit them to your encoder).")] = None,
-    planner: Annotated[str, typer.Option("--planner", help="offline (privileged semantics), vlm, or random.")] = "offline",
-    planner_inputs: Annotated[str, typer.Option("--planner-inputs", help="offline planner: full (all it can use: imagined depth, every keyframe's embedding, the keyframes' poses) or vlm (only what the vlm planner is shown, for a like-for-like row).")] = "full",
-    controller: Annotated[str, typer.Option("--controller", help="learned, geometric, or oracle (privileged).")] = "geometric",
-    detector: Annotated[str, typer.Option("--detector", help="auto, semantic (privileged), sift, or instance-oracle (privileged).")] = "auto",
-    w2i: Annotated[Optional[Path], typer.Option("--w2i", help="Where2Imagine checkpoint (run folder or .safetensors).")] = None,
-    pointnav: Annotated[Optional[Path], typer.Option("--pointnav", help="PointNav checkpoint (run folder or .safetensors).")] = None,
-    cycle_steps: Annotated[int, typer.Option("--cycle-steps", help="T-step rule: controller steps per sub-goal.")] = 11,
-    uniform_distance: Annotated[float, typer.Option("--uniform-distance", help="Metres ahead for --imagination uniform/none.")] = 2.0,
-    seed: Annotated[int, typer.Option("--seed", help="Agent seed (each episode is seeded from it and its ids).")] = 0,
-    vlm_url: Annotated[Optional[str], typer.Option("--vlm-url", help="vlm planner: OpenAI-compatible base URL, e.g. http://localhost:8000/v1.")] = None,
-    vlm_server: Annotated[Optional[str], typer.Option("--vlm-server", help="vlm planner: auto, openai, vllm, ollama, or sglang (request shapes differ).")] = None,
-    vlm_model: Annotated[Optional[str], typer.Option("--vlm-model", help="vlm planner: model name.")] = None,
-    vlm_api_key_env: Annotated[Optional[str], typer.Option("--vlm-api-key-env", help="vlm planner: NAME of the environment variable holding the API key (its value is never saved). Default: OPENAI_API_KEY for https://api.openai.com only, no key for any other server.")] = None,
-    vlm_images: Annotated[Optional[str], typer.Option("--vlm-images", help="vlm planner: stitched or separate.")] = None,
-    vlm_single_image: Annotated[Optional[str], typer.Option("--vlm-single-image", help="vlm planner: auto, on, or off: options, goal image and memory in ONE image per request (for servers that take one image). auto: on for vllm and ollama, and from the first refusal of several images on.")] = None,
-    vlm_json: Annotated[Optional[str], typer.Option("--vlm-json", help="vlm planner: JSON enforcement auto, schema, or none.")] = None,
-    vlm_max_calls: Annotated[Optional[int], typer.Option("--vlm-max-calls", help="vlm planner: call budget for the run.")] = None,
-    vlm_timeout: Annotated[Optional[float], typer.Option("--vlm-timeout", help="vlm planner: seconds per request.")] = None,
-    vlm_prompt: Annotated[Optional[Path], typer.Option("--vlm-prompt", help="vlm planner: prompt template file.")] = None,
-    vlm_rate: Annotated[Optional[float], typer.Option("--vlm-rate", help="vlm planner: at most this many requests per second.")] = None,
+    agent: O.Agent = "imaginenav",
+    imagination: O.Imagination = "where2imagine",
+    nvs: O.NVS = "warp",
+    memory: O.Memory = "global",
+    memory_encoder: O.MemoryEncoder = "w2i",
+    memory_thresholds: O.MemoryThresholds = None,
+    planner: O.Planner = "offline",
+    planner_inputs: O.PlannerInputs = "full",
+    controller: O.Controller = "geometric",
+    detector: O.Detector = "auto",
+    w2i: O.W2I = None,
+    pointnav: O.PointNav = None,
+    cycle_steps: O.CycleSteps = 11,
+    uniform_distance: O.UniformDistance = 2.0,
+    seed: O.Seed = 0,
+    vlm_url: O.VlmUrl = None,
+    vlm_server: O.VlmServer = None,
+    vlm_model: O.VlmModel = None,
+    vlm_api_key_env: O.VlmApiKeyEnv = None,
+    vlm_images: O.VlmImages = None,
+    vlm_single_image: O.VlmSingleImage = None,
+    vlm_json: O.VlmJson = None,
+    vlm_max_calls: O.VlmMaxCalls = None,
+    vlm_timeout: O.VlmTimeout = None,
+    vlm_prompt: O.VlmPrompt = None,
+    vlm_rate: O.VlmRate = None,
     concurrency: Annotated[int, typer.Option("--concurrency", help="Episodes in flight (threads) against a VLM server; with -j 1.")] = 1,
     workers: Annotated[int, typer.Option("-j", "--workers", help="Worker processes (the results do not depend on it).")] = 1,
     size: Annotated[int, typer.Option("--size", help="Image width and height.")] = 128,
@@ -65,7 +60,7 @@ def eval_run(
     video: Annotated[bool, typer.Option("--video", help="Also write mp4s (observations + imagined options) of the --maps episodes.")] = False,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace the run folder instead of resuming it.")] = False,
     accept_stale: Annotated[bool, typer.Option("--accept-stale", help="Resume even though other code or checkpoints made the finished episodes (kept, and said so in the summary).")] = False,
-    progress: Annotated[Optional[bool], _PROGRESS] = None,
+    progress: O.Progress = None,
 ) -> None:
     """Evaluate an agent or baseline on an episode set (run with no subcommand).
 
@@ -84,37 +79,10 @@ def eval_run(
         from imaginenav_eval.evaluation.runner import run_eval
         from imaginenav_eval.evaluation.selection import limit_indices, select_episodes, shard_indices
 
-        if vlm_single_image is not None and vlm_single_image not in ("auto", "on", "off"):
-            raise UserError(f"--vlm-single-image {vlm_single_image!r}: choose auto, on or off")
-        if vlm_single_image == "on" and vlm_images == "separate":
-            raise UserError("--vlm-single-image on: puts every image into one, so it needs --vlm-images stitched")
-        single = {"auto": "auto", "on": True, "off": False}.get(vlm_single_image)
-        vlm = {k: v for k, v in (("base_url", vlm_url), ("server", vlm_server), ("model", vlm_model), ("api_key_env", vlm_api_key_env),
-                                 ("images", vlm_images), ("single_image", single), ("json_mode", vlm_json),
-                                 ("max_calls", vlm_max_calls),
-                                 ("timeout_s", vlm_timeout),
-                                 ("prompt_file", str(vlm_prompt) if vlm_prompt else None),
-                                 ("rate_limit", vlm_rate)) if v is not None}
-        if vlm and planner != "vlm":
-            raise UserError(f"--vlm-*: options of the vlm planner, but --planner is {planner!r}")
-        if vlm_images is not None and vlm_images not in ("stitched", "separate"):
-            raise UserError(f"--vlm-images {vlm_images!r}: choose stitched or separate")
-        if vlm_server is not None and vlm_server not in ("auto", "openai", "vllm", "ollama", "sglang"):
-            raise UserError(f"--vlm-server {vlm_server!r}: choose auto, openai, vllm, ollama or sglang")
-        if vlm_json is not None and vlm_json not in ("auto", "schema", "none"):
-            raise UserError(f"--vlm-json {vlm_json!r}: choose auto, schema or none")
-        if vlm_rate is not None and not vlm_rate > 0:
-            raise UserError(f"--vlm-rate {vlm_rate}: must be a positive number of requests per second")
-        if vlm_api_key_env is not None and not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", vlm_api_key_env):
-            # not echoed: it may be the key itself, given by mistake
-            raise UserError("--vlm-api-key-env: give the NAME of the environment variable holding the key "
-                            "(letters, digits, _), not the key")
-        if vlm_max_calls is not None and vlm_max_calls < 0:
-            raise UserError(f"--vlm-max-calls {vlm_max_calls}: must be >= 0")
-        if vlm_prompt is not None and not vlm_prompt.is_file():
-            raise UserError(f"{vlm_prompt}: no such prompt template file")
-        if not 16 <= size <= 1024:
-            raise UserError(f"--size {size}: choose 16..1024 pixels")
+        vlm = O.vlm_options(planner, url=vlm_url, server=vlm_server, model=vlm_model, api_key_env=vlm_api_key_env,
+                            images=vlm_images, single_image=vlm_single_image, json_mode=vlm_json,
+                            max_calls=vlm_max_calls, timeout=vlm_timeout, prompt=vlm_prompt, rate=vlm_rate)
+        O.check_size(size)
         if max_steps < 1:
             raise UserError(f"--max-steps {max_steps}: must be at least 1")
         if maps < 0:
@@ -244,7 +212,7 @@ def bench_eval(
     size: Annotated[int, typer.Option("--size", help="Image width and height.")] = 128,
     vlm_latency: Annotated[float, typer.Option("--vlm-latency", help="Seconds per remote VLM call for the cost estimate.")] = 2.0,
     keep: Annotated[Optional[Path], typer.Option("--keep", help="Keep the bench runs in this folder (one per controller).")] = None,
-    progress: Annotated[Optional[bool], _PROGRESS] = None,
+    progress: O.Progress = None,
 ) -> None:
     """Evaluation throughput (episodes/minute, worker start-up included) for the offline planner + oracle NVS, and what a 1,000-episode run costs here and with a remote VLM."""
     from imaginenav_data.errors import UserError, cli_errors
@@ -305,17 +273,26 @@ def eval_ablation(
     task: Annotated[Optional[str], typer.Option("--task", help="objectnav, insinav, or all (default: the paper's: all for table2, objectnav for memory and horizon).")] = None,
     row: Annotated[Optional[list[str]], typer.Option("--row", help="Only these rows (by name; default: all).")] = None,
     w2i: Annotated[Optional[Path], typer.Option("--w2i", help="Where2Imagine checkpoint (rows with Where2Imagine, and the w2i memory encoder).")] = None,
-    pointnav: Annotated[Optional[Path], typer.Option("--pointnav", help="PointNav checkpoint (for --controller learned).")] = None,
-    planner: Annotated[str, typer.Option("--planner", help="offline (privileged semantics), vlm, or random.")] = "offline",
-    controller: Annotated[str, typer.Option("--controller", help="learned, geometric, or oracle (privileged).")] = "geometric",
-    detector: Annotated[str, typer.Option("--detector", help="auto, semantic (privileged), sift, or instance-oracle.")] = "auto",
-    memory_encoder: Annotated[str, typer.Option("--memory-encoder", help="w2i, stats, or a path to local DINOv2 weights.")] = "w2i",
-    memory_thresholds: Annotated[Optional[str], typer.Option("--memory-thresholds", help="uniform/global/incremental memory: tau_r,tau_m,tau_d, paper (0.8,0.73,0.6, the default), or a JSON file from `imaginenav memory calibrate` (fit them to your encoder).")] = None,
-    cycle_steps: Annotated[int, typer.Option("--cycle-steps", help="T-step rule: controller steps per sub-goal.")] = 11,
-    seed: Annotated[int, typer.Option("--seed", help="Agent seed.")] = 0,
-    vlm_url: Annotated[Optional[str], typer.Option("--vlm-url", help="vlm planner: base URL.")] = None,
-    vlm_model: Annotated[Optional[str], typer.Option("--vlm-model", help="vlm planner: model name.")] = None,
-    vlm_api_key_env: Annotated[Optional[str], typer.Option("--vlm-api-key-env", help="vlm planner: API key variable.")] = None,
+    pointnav: O.PointNav = None,
+    planner: O.Planner = "offline",
+    planner_inputs: O.PlannerInputs = "full",
+    controller: O.Controller = "geometric",
+    detector: O.Detector = "auto",
+    memory_encoder: O.MemoryEncoder = "w2i",
+    memory_thresholds: O.MemoryThresholds = None,
+    cycle_steps: O.CycleSteps = 11,
+    seed: O.Seed = 0,
+    vlm_url: O.VlmUrl = None,
+    vlm_model: O.VlmModel = None,
+    vlm_api_key_env: O.VlmApiKeyEnv = None,
+    vlm_server: O.VlmServer = None,
+    vlm_images: O.VlmImages = None,
+    vlm_single_image: O.VlmSingleImage = None,
+    vlm_json: O.VlmJson = None,
+    vlm_max_calls: O.VlmMaxCalls = None,
+    vlm_timeout: O.VlmTimeout = None,
+    vlm_prompt: O.VlmPrompt = None,
+    vlm_rate: O.VlmRate = None,
     workers: Annotated[int, typer.Option("-j", "--workers", help="Worker processes.")] = 1,
     size: Annotated[int, typer.Option("--size", help="Image width and height.")] = 128,
     max_steps: Annotated[int, typer.Option("--max-steps", help="Step limit per episode.")] = 500,
@@ -328,7 +305,7 @@ def eval_ablation(
     report_only: Annotated[bool, typer.Option("--report-only", help="table2/memory: write ablation.md from the episodes finished so far and run nothing (e.g. while the ablation runs in another terminal).")] = False,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace the ablation folder instead of resuming it.")] = False,
     accept_stale: Annotated[bool, typer.Option("--accept-stale", help="table2/memory: keep (and --reuse) finished episodes that other code or checkpoints made, said so in ablation.md and the rows' summaries.")] = False,
-    progress: Annotated[Optional[bool], _PROGRESS] = None,
+    progress: O.Progress = None,
 ) -> None:
     """Run the rows of one of the paper's ablation tables on the chosen episodes (every row on the same episodes) and write ablation.md with the paper's numbers beside ours, and ablation.png."""
     from imaginenav_data.errors import UserError, cli_errors
@@ -360,15 +337,14 @@ def eval_ablation(
                 raise UserError("--w2i-epochs must be >= 1, --w2i-image-size 16..512, --pair-size 16..1024")
         elif demos is not None:
             raise UserError(f"--demos: only the horizon preset rebuilds pairs (this is {preset})")
-        vlm = {k: v for k, v in (("base_url", vlm_url), ("model", vlm_model), ("api_key_env", vlm_api_key_env))
-               if v is not None}
-        if vlm and planner != "vlm":
-            raise UserError(f"--vlm-*: options of the vlm planner, but --planner is {planner!r}")
-        if not 16 <= size <= 1024:
-            raise UserError(f"--size {size}: choose 16..1024 pixels")
+        vlm = O.vlm_options(planner, url=vlm_url, server=vlm_server, model=vlm_model, api_key_env=vlm_api_key_env,
+                            images=vlm_images, single_image=vlm_single_image, json_mode=vlm_json,
+                            max_calls=vlm_max_calls, timeout=vlm_timeout, prompt=vlm_prompt, rate=vlm_rate)
+        O.check_size(size)
         if max_steps < 1 or workers < 1:
             raise UserError("--max-steps and -j must be at least 1")
-        base = AgentSpec(agent="imaginenav", planner=planner, controller=controller, detector=detector,
+        base = AgentSpec(agent="imaginenav", planner=planner, planner_inputs=planner_inputs, controller=controller,
+                         detector=detector,
                          memory_encoder=memory_encoder, w2i=str(w2i) if w2i else None,
                          memory_thresholds=thresholds_option(memory_thresholds),
                          pointnav=str(pointnav) if pointnav else None, cycle_steps=cycle_steps, seed=seed, vlm=vlm)

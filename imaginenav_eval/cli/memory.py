@@ -11,11 +11,12 @@ Module-level imports stay light so ``imaginenav --help`` is fast.
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+
+from imaginenav_eval.cli.options import progress_flag as _progress
 
 OBJECTIVE = (
     "tau_r: the uniform memory at tau_r keeps U keyframes per L frames (boundary rate b_r = (U-1)/(L-1), "
@@ -25,10 +26,6 @@ OBJECTIVE = (
     "trajectories played one after another. Defaults U=58.3, L=122.3, K=21.8: the paper's memory table "
     "(Uniform 0.8: 58.3 keyframes; Full: 122.3 frames, the average episode; Selective: 21.8)."
 )
-
-
-def _progress(flag: Optional[bool]) -> bool:
-    return sys.stderr.isatty() if flag is None else flag
 
 
 def calibrate_thresholds(trajectories, encoder_spec: str, out=None, *, n_recent: int = 8, n_medium: int = 8,

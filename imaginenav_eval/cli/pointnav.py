@@ -11,12 +11,8 @@ from typing import Annotated, Optional
 
 import typer
 
-_PROGRESS = typer.Option("--progress/--no-progress", help="Progress bars (default: when stderr is a terminal).",
-                         show_default=False)
-
-
-def _progress(flag: Optional[bool]) -> bool:
-    return sys.stderr.isatty() if flag is None else flag
+from imaginenav_eval.cli.options import PROGRESS as _PROGRESS
+from imaginenav_eval.cli.options import progress_flag as _progress
 
 
 def plot_curves(path, history: list[dict]) -> None:
@@ -101,7 +97,8 @@ def train_pointnav(
 
         if threads is not None:
             torch.set_num_threads(threads)
-        from imaginenav_train.pointnav import TrainConfig, train_pointnav as run_training
+        from imaginenav_train.pointnav import TrainConfig
+        from imaginenav_train.pointnav import train_pointnav as run_training
 
         cfg = TrainConfig(epochs=epochs or TrainConfig.epochs, batch_size=batch_size, lr=lr,
                           weight_decay=weight_decay, bptt=bptt, depth_size=depth_size, hidden=hidden,
@@ -147,7 +144,14 @@ def finish_run(res: dict, *, eval_episodes: int, progress: bool, log=print) -> d
 
 def quick_eval(run_path: Path, n: int, progress: bool = False) -> dict:
     """A few closed-loop grid-val episodes for the run folder's eval map (the full eval is `eval pointnav`)."""
-    from imaginenav_eval.evaluation.pointnav import headline, pointnav_episodes, run_episodes, summarise, trajectory_map, write_results
+    from imaginenav_eval.evaluation.pointnav import (
+        headline,
+        pointnav_episodes,
+        run_episodes,
+        summarise,
+        trajectory_map,
+        write_results,
+    )
     from imaginenav_train.pointnav import PointNavRunner
 
     runner = PointNavRunner.from_checkpoint(run_path)
@@ -201,9 +205,8 @@ def eval_pointnav(
 
         torch.set_num_threads(threads)
         from imaginenav_eval.evaluation.pointnav import evaluate_pointnav
-        from imaginenav_train.runs import resolve_device
-
         from imaginenav_eval.evaluation.splits import parse_seed_range
+        from imaginenav_train.runs import resolve_device
 
         dev = resolve_device(device)
         card = evaluate_pointnav(ckpt, out, split=split, episodes_file=episodes_file, per_scene=per_scene,

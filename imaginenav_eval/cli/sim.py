@@ -12,19 +12,9 @@ from typing import Annotated, Optional
 
 import typer
 
-_PROGRESS = typer.Option("--progress/--no-progress", help="Progress bar (default: when stderr is a terminal).",
-                         show_default=False)
-
-
-def _progress(flag: Optional[bool]) -> bool:
-    return sys.stderr.isatty() if flag is None else flag
-
-
-def _check_size(size: int, lo: int = 16, hi: int = 2048) -> None:
-    from imaginenav_data.errors import UserError
-
-    if not lo <= size <= hi:
-        raise UserError(f"--size {size}: choose {lo}..{hi} pixels")
+from imaginenav_eval.cli.options import PROGRESS as _PROGRESS
+from imaginenav_eval.cli.options import check_size
+from imaginenav_eval.cli.options import progress_flag as _progress
 
 
 def _seeds(text: Optional[str]):
@@ -58,7 +48,7 @@ def sim_show(
     with cli_errors():
         if seed < 0:
             raise UserError(f"--seed {seed}: house seeds are non-negative integers")
-        _check_size(size)
+        check_size(size, hi=2048)
         from imaginenav_eval.sim.show import show_house
 
         card = show_house(seed, out, width=size, height=size, overwrite=overwrite)
@@ -119,7 +109,7 @@ def sim_render(
             raise UserError(f"{out}: output already exists (pass --overwrite to replace it)")
         if seed < 0:
             raise UserError(f"--seed {seed}: house seeds are non-negative integers")
-        _check_size(size)
+        check_size(size, hi=2048)
         render_views(seed, _parse_pose(pose), pitch, size, out, panorama=panorama)
         typer.echo(f"-> {out}")
 
@@ -282,7 +272,7 @@ def bench_sim(
                 raise UserError(f"{name} {v}: must be at least 1")
         if seed < 0:
             raise UserError(f"--seed {seed}: house seeds are non-negative integers")
-        _check_size(size)
+        check_size(size, hi=2048)
         res = run_sim_bench(frames=frames, panoramas=panoramas, steps=steps, houses=houses, size=size, seed=seed,
                             core=core)
         _print_table(res, as_json)

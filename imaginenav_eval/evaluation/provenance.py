@@ -8,7 +8,7 @@ stage reuse can tell results the current code and checkpoints made from older on
 * ``toolkit_version`` — ``imaginenav_data.__version__`` (0.1.0 for a long time: on its own it would
   not catch a code change);
 * ``code_digest`` — SHA-256 over the source files (``*.py`` and the VLM prompt templates ``*.txt``)
-  of the ``imaginenav_data``, ``imaginenav_train`` and ``imaginenav_eval`` packages and ``cli.py``,
+  of the ``imaginenav_data``, ``imaginenav_train`` and ``imaginenav_eval`` packages (the CLI included),
   by relative path and contents, in sorted order (``__pycache__`` left out). Any edit of the toolkit
   changes it, a docstring included: a result is "made by this code" only if it was;
 * ``inputs`` — for every file the options name (``--w2i``, ``--pointnav``, a weights path given as
@@ -82,9 +82,6 @@ def _code_files() -> list[tuple[str, Path]]:
             rel = f.relative_to(root)
             if f.suffix in CODE_SUFFIXES and f.is_file() and "__pycache__" not in rel.parts:
                 files.append((f"{pkg}/{rel.as_posix()}", f))
-    cli = importlib.util.find_spec("cli")
-    if cli is not None and cli.origin:
-        files.append(("cli.py", Path(cli.origin)))
     return sorted(files)
 
 

@@ -40,7 +40,7 @@ def _offline_options(spec) -> dict:
 
 
 def _vlm_options(spec) -> dict:
-    return {"seed": spec.seed, **(spec.vlm or {})}
+    return {"seed": spec.seed, **spec.vlm.to_json()}
 
 
 def _seed(spec) -> dict:
