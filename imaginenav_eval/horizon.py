@@ -13,7 +13,10 @@ For every T the study
 ``OUT/horizon.md`` tables SR / SPL (95 % CIs) and the Where2Imagine val MAE against T, with the paper's
 finding beside it (its figure has no printed numbers: best SR and SPL at T = 11), and
 ``OUT/horizon.png`` plots them. Every stage is an ordinary ``imaginenav`` command (listed in the
-report); a stage whose folder holds its card is reused, so an interrupted study resumes.
+report); a stage whose folder holds its card and was made by the same command, the same code and
+(the pairs) the same demonstrations is reused, so an interrupted study resumes; a stage other code
+made is redone with everything after it, and so is an eval row whose episodes other code or another
+checkpoint made (:mod:`imaginenav_eval.provenance`; the log line and the report say so).
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ import time
 from pathlib import Path
 
 from imaginenav_data.errors import UserError
-from imaginenav_eval.quickstart import _invoke, _stage_key
+from imaginenav_eval.quickstart import _invoke, _redone, _reusable
 
 PAPER_BEST_T = 11
 
@@ -143,33 +146,45 @@ def run_horizon(out, settings: HorizonSettings, base_spec, episodes, source, ind
         except (OSError, ValueError):
             state = {}
     finished = dict(state.get("finished", {}))
+    made_by = dict(state.get("provenance", {}))  # stage -> the code (and the demos) that made it
 
     def save_state():
-        write_json(marker, {"settings": dataclasses.asdict(settings), "finished": finished})
+        write_json(marker, {"settings": dataclasses.asdict(settings), "finished": finished, "provenance": made_by})
 
     save_state()
+    from imaginenav_eval.provenance import code_provenance, tree_fingerprint
+    from imaginenav_eval.runner import stale_results
+
+    code = code_provenance()
+    # the pairs are built from --demos: recollected demonstrations in the same folder make them stale
+    with_demos = {**code, "inputs": {"--demos": {"file": str(demos), "sha256": tree_fingerprint(demos)}}}
     log, results = [], []
     for T in settings.horizons:
         stages = _stages(out, settings, T, workers)
         retrained = False
         for k, (name, folder, argv) in enumerate(stages):
             argv = argv() if callable(argv) else argv
-            if (folder / "card.json").exists() and _stage_key(finished.get(name)) == _stage_key(argv) \
-                    and not retrained:
+            current = with_demos if k == 0 else code
+            ok, stale = _reusable(name, folder, argv, finished, made_by, current)
+            if ok and not retrained:
                 log.append((name, folder, argv, "reused", 0.0))
                 continue
-            if folder.exists():  # interrupted, or made with other settings: redo it and what depends on it
+            if stale:
+                print(f"horizon: {name}: made by other code or demos ({stale}): redoing it", flush=True)
+            if folder.exists():  # interrupted, other settings or other code: redo it and what depends on it
                 shutil.rmtree(folder)
             for _n, later, _a in stages[k + 1:]:
                 finished.pop(_n, None)
+                made_by.pop(_n, None)
                 if later.exists():
                     shutil.rmtree(later)
             t0 = time.perf_counter()
             _invoke(argv, name, who="horizon")
             finished[name] = argv
+            made_by[name] = current
             save_state()
             retrained = True
-            log.append((name, folder, argv, "ran", time.perf_counter() - t0))
+            log.append((name, folder, argv, _redone(stale), time.perf_counter() - t0))
         row = out / "rows" / f"T{T}"
         if retrained and row.exists():  # evaluated with an older checkpoint
             shutil.rmtree(row)
@@ -177,11 +192,16 @@ def run_horizon(out, settings: HorizonSettings, base_spec, episodes, source, ind
             print(f"ablation horizon: T={T}")
         validate_spec(specs[T])
         cfg = RunConfig(spec=specs[T].to_json(), source=source, size=size, max_steps=max_steps)
+        stale = stale_results(row, cfg) if (row / "config.json").exists() else None
+        stale = "; ".join(stale[2]) if stale and stale[1] else None
+        if stale:  # the same options, but other code or another checkpoint behind them
+            print(f"horizon: eval T={T}: made by other code/checkpoints ({stale}): redoing it", flush=True)
+            shutil.rmtree(row)
         t0 = time.perf_counter()
         res = run_eval(row, cfg, episodes, indices, workers=workers, progress=progress, maps=3)
         log.append((f"eval T={T}", row, ["eval", "(the study's episodes)", "--imagination", "where2imagine", "--nvs",
                                           "oracle", "--memory", "none", "--w2i", specs[T].w2i, "--cycle-steps", str(T),
-                                          "--out", str(row)], "ran" if res.ran else "reused",
+                                          "--out", str(row)], _redone(stale) if res.ran else "reused",
                     time.perf_counter() - t0))
         results.append((T, res.summary, _val_mae(out / "w2i" / f"T{T}")))
     md = horizon_markdown(results, settings, log)

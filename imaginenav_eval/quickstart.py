@@ -8,7 +8,10 @@ CIs), a chart and episode maps.
 
 Every stage is an ordinary ``imaginenav`` command writing its own folder under OUT, so each stays
 reachable alone (the report lists the exact commands). A stage whose folder holds its ``card.json``
-is finished and reused; eval stages resume. ``--overwrite`` redoes everything.
+is finished and reused when the same command and the same code made it (``quickstart.json`` records
+each stage's code digest, :mod:`imaginenav_eval.provenance`); a stage other code made is redone, and
+so is everything after it, and an eval stage whose episodes other code or checkpoints made is redone
+too (the log line and the report say so). Eval stages resume. ``--overwrite`` redoes everything.
 """
 
 from __future__ import annotations
@@ -105,6 +108,41 @@ def _stage_key(argv) -> list | None:
     return out
 
 
+def _reusable(name: str, folder: Path, argv, finished: dict, made_by: dict, current: dict) -> tuple[bool, str | None]:
+    """Whether a stage's folder can be reused (the quickstart's and the horizon study's stages): it holds
+    its card, was made by this command (:func:`_stage_key`) and by the current code and inputs
+    (``current``: :mod:`provenance`, recorded per stage in ``made_by``). Returns (reuse it?, what
+    changed in the code/inputs when only that stops the reuse; a record from before these records
+    counts as a change)."""
+    from imaginenav_eval.provenance import provenance_changes
+
+    if not (folder / "card.json").exists() or _stage_key(finished.get(name)) != _stage_key(argv):
+        return False, None
+    changes = provenance_changes(made_by.get(name), current)
+    return (False, "; ".join(changes)) if changes else (True, None)
+
+
+def _stale_eval(folder: Path) -> str | None:
+    """What changed in the code/checkpoints since the eval run folder's finished episodes were made
+    (None: nothing, or nothing finished), for a stage that must be redone rather than reused."""
+    import json
+
+    from imaginenav_eval.runner import CONFIG, RunConfig, stale_results
+
+    try:
+        c = json.loads((folder / CONFIG).read_text())["config"]
+        cfg = RunConfig(spec=c["spec"], source=c["source"], size=c["size"], max_steps=c["max_steps"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None  # not a run folder (yet): the eval command decides
+    stale = stale_results(folder, cfg)
+    return "; ".join(stale[2]) if stale and stale[1] else None
+
+
+def _redone(stale: str | None) -> str:
+    """A stage's status in the reports: ran, or redone because other code/checkpoints made it."""
+    return f"redone (other code/checkpoints made it: {stale})" if stale else "ran"
+
+
 def _invoke(argv: list[str], name: str, who: str = "quickstart") -> None:
     """Run one stage as the ordinary ``imaginenav`` command (also the horizon study's stages)."""
     from cli import app
@@ -141,33 +179,51 @@ def run_quickstart(out, *, tiny: bool = False, workers: int = 2, overwrite: bool
         except (OSError, ValueError):
             state = {}
     finished = dict(state.get("finished", {}))  # stage -> the command that made its folder
-    write_json(state_path, {"tiny": tiny, "sizes": dataclasses.asdict(sizes), "finished": finished})
+    made_by = dict(state.get("provenance", {}))  # stage -> the code that made it (provenance.code_provenance)
+
+    def save_state():
+        write_json(state_path, {"tiny": tiny, "sizes": dataclasses.asdict(sizes), "finished": finished,
+                                "provenance": made_by})
+
+    save_state()
+    from imaginenav_eval.provenance import code_provenance
+
+    current = code_provenance()
     train, evals = plan(out, sizes, workers)
     log = []
     t_all = time.perf_counter()
     for name, folder, argv in train:
-        if (folder / "card.json").exists() and _stage_key(finished.get(name)) == _stage_key(argv):
+        ok, stale = _reusable(name, folder, argv, finished, made_by, current)
+        if ok:
             log.append((name, folder, argv, "reused", 0.0))
             continue
-        if folder.exists():  # interrupted, or made with other settings (--tiny or not): redo it
+        if stale:
+            print(f"quickstart: {name}: made by other code ({stale}): redoing it", flush=True)
+        if folder.exists():  # interrupted, made with other settings (--tiny or not) or by other code: redo it
             shutil.rmtree(folder)
         for later, *_ in train[[n for n, *_ in train].index(name):]:
             finished.pop(later, None)  # what was built on it is stale
+            made_by.pop(later, None)
         t0 = time.perf_counter()
         _invoke(argv, name)
         finished[name] = argv
-        write_json(state_path, {"tiny": tiny, "sizes": dataclasses.asdict(sizes), "finished": finished})
-        log.append((name, folder, argv, "ran", time.perf_counter() - t0))
-    write_json(state_path, {"tiny": tiny, "sizes": dataclasses.asdict(sizes), "finished": finished})
-    retrained = any(st == "ran" for *_, st, _ in log)
+        made_by[name] = current
+        save_state()
+        log.append((name, folder, argv, _redone(stale), time.perf_counter() - t0))
+    save_state()
+    retrained = any(st != "reused" for *_, st, _ in log)
     for name, folder, argv in evals:
         if retrained and folder.exists():  # evaluated with older checkpoints
+            shutil.rmtree(folder)
+        stale = _stale_eval(folder) if folder.exists() else None
+        if stale:  # the same checkpoints' paths, but other code or other files behind them
+            print(f"quickstart: eval {name}: made by other code/checkpoints ({stale}): redoing it", flush=True)
             shutil.rmtree(folder)
         done = (folder / "summary.json").exists() and _complete(folder)
         t0 = time.perf_counter()
         if not done:
             _invoke(argv, f"eval {name}")
-        log.append((name, folder, argv, "reused" if done else "ran", time.perf_counter() - t0))
+        log.append((name, folder, argv, "reused" if done else _redone(stale), time.perf_counter() - t0))
     total = time.perf_counter() - t_all
     report = write_report(out, log, evals, sizes, tiny, total)
     write_json(out / "card.json", make_card("quickstart", config={"tiny": tiny, "workers": workers,

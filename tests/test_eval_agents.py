@@ -373,6 +373,31 @@ def test_horizon_preset_rebuilds_retrains_and_evaluates(episodes_file, tmp_path,
     res = _run(*rel, "-j", "2")
     assert res.exit_code == 0, res.output
     assert (out / "w2i" / "T6" / "best.safetensors").stat().st_mtime_ns == mtime
+    # an eval row whose episodes another checkpoint made is redone; the trained stages stay
+    cfg_path = out / "rows" / "T9" / "config.json"
+    cfg = json.loads(cfg_path.read_text())
+    cfg["provenance"]["inputs"]["--w2i"]["sha256"] = "0" * 64
+    cfg_path.write_text(json.dumps(cfg))
+    res = _run(*args)
+    assert res.exit_code == 0, res.output
+    assert "horizon: eval T=9: made by other code/checkpoints (--w2i sha256 000000000000 ->" in res.output
+    stages = {st["stage"]: st["status"] for st in json.loads((out / "card.json").read_text())["stages"]}
+    assert stages["eval T=9"].startswith("redone") and stages["eval T=6"] == "reused"
+    assert {stages[f"{k} T={T}"] for k in ("pairs", "train") for T in (6, 9)} == {"reused"}
+    # after a code change the stages are redone, not reused (the log line says why)
+    from imaginenav_eval import provenance
+
+    real = provenance.code_digest()
+    monkeypatch.setattr(provenance, "code_digest", lambda: "d" * 64)
+    only6 = list(args)
+    only6[only6.index("--horizons") + 1] = "6"
+    res = _run(*only6)
+    assert res.exit_code == 0, res.output
+    assert f"horizon: pairs T=6: made by other code or demos (code digest {real[:12]} -> dddddddddddd)" in res.output
+    assert (out / "w2i" / "T6" / "best.safetensors").stat().st_mtime_ns != mtime  # retrained
+    stages = {st["stage"]: st["status"] for st in json.loads((out / "card.json").read_text())["stages"]}
+    assert stages["pairs T=6"].startswith("redone") and stages["train T=6"] == "ran"
+    assert json.loads((out / "rows" / "T6" / "config.json").read_text())["provenance"]["code_digest"] == "d" * 64
     bad = _run("eval", "ablation", "--preset", "horizon", "--demos", demos, "--horizons", "9..6",
                "--episodes", episodes_file, "--out", tmp_path / "h2")
     assert bad.exit_code == 2 and "--horizons" in bad.output

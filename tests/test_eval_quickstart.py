@@ -1,6 +1,9 @@
-"""``imaginenav quickstart --tiny`` end to end (every stage, the report, reuse on a rerun), as CI runs it.
+"""``imaginenav quickstart --tiny`` end to end (every stage, the report, reuse on a rerun, and stages other
+code made redone rather than reused), as CI runs it.
 
-About 80 s on 2 idle cores; ``IMAGINENAV_SKIP_QUICKSTART=1`` skips it during quick local iterations."""
+The first run takes about 80 s on 2 idle cores, the three reruns (one retrains PointNav and reruns every
+eval) roughly half that again (10.5 min in all was measured on 2 cores shared with other jobs, where the
+first run took 7); ``IMAGINENAV_SKIP_QUICKSTART=1`` skips it during quick local iterations."""
 
 import json
 import os
@@ -35,3 +38,33 @@ def test_tiny_quickstart_runs_every_stage_and_reuses_them(tmp_path):
     assert res.exit_code == 0, res.output
     card = json.loads((out / "card.json").read_text())
     assert {s["status"] for s in card["stages"]} == {"reused"}
+
+    def mtimes(folder):
+        return {f.name: f.stat().st_mtime_ns for f in (out / folder).glob("*.safetensors")}
+
+    w2i, pointnav = mtimes("where2imagine"), mtimes("pointnav")
+    assert w2i and pointnav
+    # a stage that other code made is redone, with everything built on it (the log line says so) ...
+    state = json.loads((out / "quickstart.json").read_text())
+    state["provenance"]["train-pointnav"]["code_digest"] = "0" * 64
+    (out / "quickstart.json").write_text(json.dumps(state))
+    # ... and so is an eval row whose episodes other code made, even where no stage before it changed
+    res = CliRunner().invoke(app, ["quickstart", "--out", str(out), "--tiny"], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    assert "quickstart: train-pointnav: made by other code (code digest 000000000000 -> " in res.output
+    stages = {s["stage"]: s["status"] for s in json.loads((out / "card.json").read_text())["stages"]}
+    assert stages["train-pointnav"].startswith("redone (other code/checkpoints made it: code digest 000000000000")
+    assert all(stages[n] == "reused" for n in ("demos", "where2imagine-pairs", "train-where2imagine", "pointnav-demos"))
+    assert mtimes("where2imagine") == w2i and mtimes("pointnav") != pointnav  # only the stale stage retrained
+    assert all(stages[n] == "ran" for n in ("imaginenav-oracle-nvs", "random", "fbe"))  # built on a retrained stage
+    assert "redone (other code" in (out / "report.md").read_text()
+    cfg_path = out / "eval" / "random" / "config.json"
+    cfg = json.loads(cfg_path.read_text())
+    cfg["provenance"]["code_digest"] = "1" * 64
+    cfg_path.write_text(json.dumps(cfg))
+    res = CliRunner().invoke(app, ["quickstart", "--out", str(out), "--tiny"], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    assert "quickstart: eval random: made by other code/checkpoints (code digest 111111111111 -> " in res.output
+    stages = {s["stage"]: s["status"] for s in json.loads((out / "card.json").read_text())["stages"]}
+    assert stages["random"].startswith("redone") and stages["fbe"] == stages["train-pointnav"] == "reused"
+    assert json.loads(cfg_path.read_text())["provenance"]["code_digest"] != "1" * 64
