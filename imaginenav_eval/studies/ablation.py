@@ -19,7 +19,7 @@ privileged list of every row, and ``OUT/ablation.png`` charts them.
 (the same agent spec, image size, step limit and episode source, that run's task filter covering this
 one's) takes that run's episode results instead of running them again — the memory table's w/o and
 Selective (Global) rows are Table 2's rows 6 and 7 on ObjectNav. The card lists what was reused.
-A run whose episodes other code or checkpoints made (:mod:`imaginenav_eval.provenance`) is refused
+A run whose episodes other code or checkpoints made (:mod:`imaginenav_eval.evaluation.provenance`) is refused
 before any row runs, as is a row folder holding such episodes; ``--accept-stale`` uses and keeps them,
 and ablation.md, the card and the row's summary say so.
 """

@@ -8,7 +8,10 @@ CIs), a chart and episode maps.
 
 Every stage is an ordinary ``imaginenav`` command writing its own folder under OUT, so each stays
 reachable alone (the report lists the exact commands). A stage whose folder holds its ``card.json``
-is finished and reused; eval stages resume. ``--overwrite`` redoes everything.
+is finished and reused when the same command and the same code made it (``quickstart.json`` records
+each stage's code digest, :mod:`imaginenav_eval.evaluation.provenance`); a stage other code made is redone, and
+so is everything after it, and an eval stage whose episodes other code or checkpoints made is redone
+too (the log line and the report say so). Eval stages resume. ``--overwrite`` redoes everything.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ import time
 from pathlib import Path
 
 from imaginenav_data.errors import UserError
-from imaginenav_eval.studies.stages import run_stage, stage_key
+from imaginenav_eval.studies.stages import redone, reusable, run_stage, stale_eval
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,33 +116,51 @@ def run_quickstart(out, run_command, *, tiny: bool = False, workers: int = 2, ov
         except (OSError, ValueError):
             state = {}
     finished = dict(state.get("finished", {}))  # stage -> the command that made its folder
-    write_json(state_path, {"tiny": tiny, "sizes": dataclasses.asdict(sizes), "finished": finished})
+    made_by = dict(state.get("provenance", {}))  # stage -> the code that made it (provenance.code_provenance)
+
+    def save_state():
+        write_json(state_path, {"tiny": tiny, "sizes": dataclasses.asdict(sizes), "finished": finished,
+                                "provenance": made_by})
+
+    save_state()
+    from imaginenav_eval.evaluation.provenance import code_provenance
+
+    current = code_provenance()
     train, evals = plan(out, sizes, workers)
     log = []
     t_all = time.perf_counter()
     for name, folder, argv in train:
-        if (folder / "card.json").exists() and stage_key(finished.get(name)) == stage_key(argv):
+        ok, stale = reusable(name, folder, argv, finished, made_by, current)
+        if ok:
             log.append((name, folder, argv, "reused", 0.0))
             continue
-        if folder.exists():  # interrupted, or made with other settings (--tiny or not): redo it
+        if stale:
+            print(f"quickstart: {name}: made by other code ({stale}): redoing it", flush=True)
+        if folder.exists():  # interrupted, made with other settings (--tiny or not) or by other code: redo it
             shutil.rmtree(folder)
         for later, *_ in train[[n for n, *_ in train].index(name):]:
             finished.pop(later, None)  # what was built on it is stale
+            made_by.pop(later, None)
         t0 = time.perf_counter()
         run_stage(run_command, argv, name)
         finished[name] = argv
-        write_json(state_path, {"tiny": tiny, "sizes": dataclasses.asdict(sizes), "finished": finished})
-        log.append((name, folder, argv, "ran", time.perf_counter() - t0))
-    write_json(state_path, {"tiny": tiny, "sizes": dataclasses.asdict(sizes), "finished": finished})
-    retrained = any(st == "ran" for *_, st, _ in log)
+        made_by[name] = current
+        save_state()
+        log.append((name, folder, argv, redone(stale), time.perf_counter() - t0))
+    save_state()
+    retrained = any(st != "reused" for *_, st, _ in log)
     for name, folder, argv in evals:
         if retrained and folder.exists():  # evaluated with older checkpoints
+            shutil.rmtree(folder)
+        stale = stale_eval(folder) if folder.exists() else None
+        if stale:  # the same checkpoints' paths, but other code or other files behind them
+            print(f"quickstart: eval {name}: made by other code/checkpoints ({stale}): redoing it", flush=True)
             shutil.rmtree(folder)
         done = (folder / "summary.json").exists() and _complete(folder)
         t0 = time.perf_counter()
         if not done:
             run_stage(run_command, argv, f"eval {name}")
-        log.append((name, folder, argv, "reused" if done else "ran", time.perf_counter() - t0))
+        log.append((name, folder, argv, "reused" if done else redone(stale), time.perf_counter() - t0))
     total = time.perf_counter() - t_all
     report = write_report(out, log, evals, sizes, tiny, total)
     write_json(out / "card.json", make_card("quickstart", config={"tiny": tiny, "workers": workers,
