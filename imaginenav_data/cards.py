@@ -80,7 +80,8 @@ def check_output_not_input(out, inputs, *, option: str = "--out", allow_inside: 
             why = f"contains the input {inp}"
         else:
             continue
-        raise UserError(f"{out_p}: {option} {why}; writing it would replace or change the input (choose another {option})")
+        raise UserError(f"{out_p}: {option} {why}; "
+                        f"writing it would replace or change the input (choose another {option})")
 
 
 def _prepare_parent(out: Path) -> None:

@@ -98,9 +98,11 @@ def _parse_index(text: str | None) -> tuple[int, ...] | None:
 
 
 def build_dataset(
-    input: Annotated[Path, typer.Argument(metavar="INPUT", help="Trajectories: our parquet folder/file, a LeRobot dataset root "
-                                               "(ours or foreign), or a Habitat-Web folder / *.json.gz.",
-                                          show_default=False)],
+    input: Annotated[Path, typer.Argument(
+        metavar="INPUT",
+        help="Trajectories: our parquet folder/file, a LeRobot dataset root "
+             "(ours or foreign), or a Habitat-Web folder / *.json.gz.",
+        show_default=False)],
     out: Annotated[Optional[Path], typer.Option(
         "--out", "-o", help="Output folder (train/, val/, card.json, plots); required unless --dry-run.",
         show_default=False)] = None,
@@ -146,11 +148,13 @@ def build_dataset(
     seed: Annotated[int, typer.Option(help="Seed of the scene split and of the plotted samples.")] = 0,
     workers: Annotated[int, typer.Option("--workers", "-j", help="Worker processes.")] = 1,
     skip_bad_episodes: Annotated[bool, typer.Option(
-        "--skip-bad-episodes", help="Skip unreadable/invalid episodes (listed in the card) instead of failing.")] = False,
-    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace OUT if it exists (once the new one is complete).")]
-    = False,
+        "--skip-bad-episodes",
+        help="Skip unreadable/invalid episodes (listed in the card) instead of failing.")] = False,
+    overwrite: Annotated[bool, typer.Option(
+        "--overwrite", help="Replace OUT if it exists (once the new one is complete).")] = False,
     input_format: Annotated[InFormat, typer.Option(help="Input layout; auto-detected by default.")] = InFormat.auto,
-    rgb_key: Annotated[Optional[str], typer.Option(help="LeRobot input: RGB camera feature.", show_default=False)] = None,
+    rgb_key: Annotated[Optional[str], typer.Option(
+        help="LeRobot input: RGB camera feature.", show_default=False)] = None,
     depth_key: Annotated[Optional[str], typer.Option(help="LeRobot input: depth camera feature.", show_default=False)]
     = None,
     pose_key: Annotated[Optional[str], typer.Option(
@@ -193,14 +197,17 @@ def build_dataset(
     json_out: Annotated[bool, typer.Option("--json", help="Print the dataset card as JSON instead of a summary.")]
     = False,
 ) -> None:
-    """Build (O_t, P_t+T) Where2Imagine pairs from trajectories.
-
-    For each frame t with t+T inside its episode, the target is the pose of frame t+T in the frame of O_t. Target: dx right, dy forward (metres), dtheta heading change, + left (radians). For a continuous recording (a 10 Hz robot log) pass --resample steps or --horizon-m so that T keeps the paper's meaning (eleven 0.25 m / 30 deg steps).
-
-    Filters, counted in this order: horizon (t+T past the end), depth (mean normalised depth of O_t below --min-mean-depth), dtheta (|dtheta| above --max-dtheta, dtheta wrapped to +-180 degrees), displacement (target nearer than --min-displacement; off by default).
-
-    Output: OUT/train and OUT/val (split by scene), OUT/card.json (options, counts, train target mean/std), target_distribution.png and examples.png. Look first with --dry-run (or 'imaginenav inspect INPUT').
-    """
+    # the --help text: typer's rich help keeps line breaks, so each paragraph is one line
+    ("Build (O_t, P_t+T) Where2Imagine pairs from trajectories.\n\n"
+     "For each frame t with t+T inside its episode, the target is the pose of frame t+T in the frame of O_t. Target: "
+     "dx right, dy forward (metres), dtheta heading change, + left (radians). For a continuous recording (a 10 Hz "
+     "robot log) pass --resample steps or --horizon-m so that T keeps the paper's meaning (eleven 0.25 m / 30 deg "
+     "steps).\n\n"
+     "Filters, counted in this order: horizon (t+T past the end), depth (mean normalised depth of O_t below "
+     "--min-mean-depth), dtheta (|dtheta| above --max-dtheta, dtheta wrapped to +-180 degrees), displacement (target "
+     "nearer than --min-displacement; off by default).\n\n"
+     "Output: OUT/train and OUT/val (split by scene), OUT/card.json (options, counts, train target mean/std), "
+     "target_distribution.png and examples.png. Look first with --dry-run (or 'imaginenav inspect INPUT').")
     _run_build(**locals())
 
 
@@ -341,10 +348,10 @@ def _make_inspect():
     params = [p for name, p in sig.parameters.items() if name not in _INSPECT_DROPPED]
 
     def inspect_input(**kw) -> None:
-        """Look at INPUT before a long build: resolved keys, pose layout, camera, scenes, the train/val split, warnings and how many pairs each filter would leave (nothing is written).
-
-        Takes build-dataset's input, pair-rule and split options.
-        """
+        # the --help text: typer's rich help keeps line breaks, so each paragraph is one line
+        ("Look at INPUT before a long build: resolved keys, pose layout, camera, scenes, the train/val split, "
+         "warnings and how many pairs each filter would leave (nothing is written).\n\n"
+         "Takes build-dataset's input, pair-rule and split options.")
         full = {name: p.default for name, p in sig.parameters.items()}
         full.update(kw)
         full.update(out=None, dry_run=True, format=OutFormat.parquet, overwrite=False, workers=1, examples=0,
@@ -371,10 +378,10 @@ def bench_dataset(
     keep: Annotated[Optional[Path], typer.Option(help="Keep the benchmark files in this folder.",
                                                  show_default=False)] = None,
 ) -> None:
-    """Measure trajectory I/O and build-dataset speed on a synthetic trajectory set (never run in tests).
-
-    Writes the set as parquet and as LeRobot (image mode) and reads both back; builds pairs parquet to parquet on 1 worker (as stored, and resized) and on -j workers, and LeRobot to parquet.
-    """
+    # the --help text: typer's rich help keeps line breaks, so each paragraph is one line
+    ("Measure trajectory I/O and build-dataset speed on a synthetic trajectory set (never run in tests).\n\n"
+     "Writes the set as parquet and as LeRobot (image mode) and reads both back; builds pairs parquet to parquet on 1 "
+     "worker (as stored, and resized) and on -j workers, and LeRobot to parquet.")
     import sys
 
     with cli_errors():
@@ -383,7 +390,8 @@ def bench_dataset(
         for name, value, low in (("--episodes", episodes, 1), ("--frames", frames, 12), ("--size", size, 8),
                                  ("-j/--workers", workers, 1), ("--lerobot-episodes", lerobot_episodes, 0)):
             if value is not None and value < low:
-                why = " (the build uses horizon 11: an episode needs 12 frames to give a pair)" if name == "--frames" else ""
+                why = (" (the build uses horizon 11: an episode needs 12 frames to give a pair)"
+                       if name == "--frames" else "")
                 raise UserError(f"{name} must be >= {low}, got {value}{why}")
         if keep is not None and keep.exists():
             raise FileExistsError(f"{keep}: already exists")

@@ -439,7 +439,8 @@ def resolve_keys(root, features: dict, depth_keys: list[str], camera_keys: list[
             depth = cands[0]
     need(depth, "depth camera", "--depth-key")
     dshape = tuple(features[depth].get("shape") or ())
-    if depth not in depth_keys and len(dshape) == 3 and 3 in (dshape[0], dshape[-1]) and 1 not in (dshape[0], dshape[-1]):
+    if (depth not in depth_keys and len(dshape) == 3
+            and 3 in (dshape[0], dshape[-1]) and 1 not in (dshape[0], dshape[-1])):
         depth_cands = list(depth_keys) or [k for k in camera_keys if k != rgb and "depth" in k.lower()]
         raise UserError(
             f"{root}: {'--depth-key' if keys.depth_key else 'the depth camera'} {depth!r} is an RGB camera "

@@ -22,7 +22,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Iterator
+from typing import Callable, Iterable
 
 import numpy as np
 
@@ -84,7 +84,8 @@ def _frame_pitch(info: dict, n: int, where: str) -> np.ndarray:
     except (TypeError, ValueError):
         raise TrajectoryError(f"{where}: info.camera_pitch_deg must be a list of numbers") from None
     if len(arr) != n or not np.isfinite(arr).all():
-        raise TrajectoryError(f"{where}: info.camera_pitch_deg has {len(arr)} values for {n} frames (or non-finite ones)")
+        raise TrajectoryError(f"{where}: info.camera_pitch_deg has {len(arr)} values for {n} frames "
+                              "(or non-finite ones)")
     return arr
 
 
@@ -444,7 +445,7 @@ def effective_camera(hfov_deg: float, src_w: int, src_h: int, out_w: int, out_h:
     return math.degrees(2 * math.atan(math.tan(math.radians(hfov_deg) / 2) * rw / src_w)), (rw, rh)
 
 
-def inspect_input(input_path, options: BuildOptions = BuildOptions(), read_options: ReadOptions = ReadOptions(),
+def inspect_input(input_path, options: BuildOptions = BuildOptions(), read_options: ReadOptions | None = None,
                   *, progress: bool | None = None) -> dict:
     """What ``build-dataset`` would do with ``input_path``, without writing anything: resolved
     keys, pose layout, camera, scenes, the split, warnings and the pair counts of every filter."""
@@ -452,17 +453,19 @@ def inspect_input(input_path, options: BuildOptions = BuildOptions(), read_optio
 
 
 def build_pair_dataset(input_path, out, options: BuildOptions = BuildOptions(),
-                       read_options: ReadOptions = ReadOptions(), *, progress: bool | None = None,
+                       read_options: ReadOptions | None = None, *, progress: bool | None = None,
                        dry_run: bool = False) -> dict:
     """Build the Where2Imagine pair dataset of ``input_path`` into the folder ``out``; return its card.
 
     The output appears under its final name only when complete. ``out`` must not be, lie inside
     or contain the input (or the Habitat-Web frames folder). A build whose train split (or
     whole output) has no pairs is an error. ``progress``: show a tqdm bar (``None``: only when
-    stderr is a terminal).
+    stderr is a terminal). ``read_options``: how to read the input (``None``: the defaults).
     """
     from imaginenav_data.cards import check_output_not_input
 
+    if read_options is None:
+        read_options = ReadOptions()
     started = time.time()
     options.check()
     rgb_output = "none" if dry_run else ("array" if options.format == "lerobot" else "png")
@@ -659,7 +662,8 @@ def build_pair_dataset(input_path, out, options: BuildOptions = BuildOptions(),
             filter_order=list(pair_cfg.filter_order()),
             warnings=warnings,
             splits=splits,
-            target_stats={"split": "train", "units": ["m", "m", "rad"], **stats["train"].summary(("dx", "dy", "dtheta"))},
+            target_stats={"split": "train", "units": ["m", "m", "rad"],
+                          **stats["train"].summary(("dx", "dy", "dtheta"))},
             skipped=skipped,
             camera=cam,
             files={"card": "card.json", "target_distribution": "target_distribution.png",

@@ -105,7 +105,8 @@ def plot_examples(examples: list[dict], path, *, hfov_deg: float = camera.HFOV_D
     handles = [
         Line2D([], [], marker="o", markersize=9, markerfacecolor="none", markeredgecolor="yellow", mew=2, ls="none",
                label="waypoint P_t+T: the floor point (Δx, Δy) where the agent is T steps later"),
-        Line2D([], [], color="red", lw=2, label="its heading change Δθ (tick straight up = same heading, tilted left = turned left)"),
+        Line2D([], [], color="red", lw=2,
+               label="its heading change Δθ (tick straight up = same heading, tilted left = turned left)"),
         Line2D([], [], marker=r"$\rightarrow$", markersize=12, color="yellow", markeredgecolor="black", mew=0.3,
                ls="none", label="arrow at the border: the waypoint is off-screen (behind or beside the camera), "
                                 "in this direction"),
