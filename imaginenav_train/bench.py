@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import statistics
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -159,7 +158,9 @@ def _pointnav(steps: int, pointnav_data, log) -> dict | None:
         eps = list(range(data.num_episodes))
         batches = pn.epoch_batches(np.diff(data.offsets), eps, B, 0, 0)
 
-        def real_step(i=[0]):
+        i = [0]  # the next batch (real_step's counter)
+
+        def real_step():
             e, f = batches[i[0] % len(batches)]
             i[0] += 1
             depth, goal, prev, label, mask = pn.make_batch(data, e, f)  # padded to the longest; first T steps used
@@ -210,15 +211,18 @@ def format_table(res: dict) -> str:
         ("  loader decode + augment, one worker", f"{w['decode_pairs_per_s_one_worker']:.0f} pairs/s"),
     ]
     if w.get("decode_pairs_per_s_all_workers"):
-        rows.append((f"  loader decode + augment, {w['workers']} workers", f"{w['decode_pairs_per_s_all_workers']:.0f} pairs/s"))
-    rows.append((f"panorama: 6 views at {p['input_size']}x{p['input_size']}, one core", f"{p['median_ms']:.1f} ms (median)"))
+        rows.append((f"  loader decode + augment, {w['workers']} workers",
+                     f"{w['decode_pairs_per_s_all_workers']:.0f} pairs/s"))
+    rows.append((f"panorama: 6 views at {p['input_size']}x{p['input_size']}, one core",
+                 f"{p['median_ms']:.1f} ms (median)"))
     if "skipped" in n:
         rows.append(("PointNav", n["skipped"]))
     elif n:
         rows.append((f"PointNav train, in-memory ({n['batch']})", f"{n['train_frames_per_s_in_memory']:.0f} frames/s"))
         if "loader_frames_per_s" in n:
             rows.append(("PointNav trajectory loader", f"{n['loader_frames_per_s']:.0f} frames/s"))
-            rows.append(("PointNav train, batches from loaded episodes", f"{n['train_frames_per_s_real_batches']:.0f} frames/s "
+            rows.append(("PointNav train, batches from loaded episodes",
+                         f"{n['train_frames_per_s_real_batches']:.0f} frames/s "
                          f"(ratio {n['ratio_real_to_in_memory']:.2f})"))
     width = max(len(r[0]) for r in rows)
     head = (f"bench train ({w['threads']} torch threads, ResNet-18 {w['image_size']}x{w['image_size']}, "

@@ -164,11 +164,13 @@ def load_checkpoint(path, kind: str | None = None, device="cpu"):
     except UserError as exc:
         raise UserError(f"{weights.with_suffix('.json')}: bad checkpoint config ({first_line(exc)})") from None
     except (KeyError, TypeError, ValueError) as exc:
-        raise UserError(f"{weights.with_suffix('.json')}: bad checkpoint config ({type(exc).__name__}: {first_line(exc)})") from None
+        raise UserError(f"{weights.with_suffix('.json')}: bad checkpoint config "
+                        f"({type(exc).__name__}: {first_line(exc)})") from None
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as exc:
-        raise UserError(f"{weights}: weights do not fit the {meta['kind']} model of its config ({first_line(exc)})") from None
+        raise UserError(f"{weights}: weights do not fit the {meta['kind']} model of its config "
+                        f"({first_line(exc)})") from None
     model.to(device)
     model.eval()
     return model, config

@@ -18,19 +18,23 @@ def train_where2imagine(
     data: Annotated[Optional[Path], typer.Option(
         "--data", help="Pair dataset from build-dataset (parquet or LeRobot: train/, val/, card.json).",
         show_default=False)] = None,
-    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Run folder to create.", show_default=False)] = None,
+    out: Annotated[Optional[Path], typer.Option(
+        "--out", "-o", help="Run folder to create.", show_default=False)] = None,
     resume: Annotated[Optional[Path], typer.Option(
         "--resume", metavar="RUN", help="Continue an interrupted run (kill -9 included) from its last finished epoch; "
         "the run's own data and options are used.", show_default=False)] = None,
-    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace --out if it exists (after every input is checked).")]
-    = False,
-    epochs: Annotated[Optional[int], typer.Option(help=f"Epochs \\[default: {_DEF['epochs']}].", show_default=False)] = None,
+    overwrite: Annotated[bool, typer.Option(
+        "--overwrite", help="Replace --out if it exists (after every input is checked).")] = False,
+    epochs: Annotated[Optional[int], typer.Option(
+        help=f"Epochs \\[default: {_DEF['epochs']}].", show_default=False)] = None,
     batch_size: Annotated[Optional[int], typer.Option(
-        help=f"Global batch size (split over torchrun processes) \\[default: {_DEF['batch_size']}].", show_default=False)] = None,
+        help=f"Global batch size (split over torchrun processes) \\[default: {_DEF['batch_size']}].",
+        show_default=False)] = None,
     lr: Annotated[Optional[float], typer.Option(help=f"AdamW peak learning rate \\[default: {_DEF['lr']:g}].",
                                                 show_default=False)] = None,
     weight_decay: Annotated[Optional[float], typer.Option(
-        help=f"AdamW weight decay (conv/linear weights only) \\[default: {_DEF['weight_decay']:g}].", show_default=False)] = None,
+        help=f"AdamW weight decay (conv/linear weights only) \\[default: {_DEF['weight_decay']:g}].",
+        show_default=False)] = None,
     warmup: Annotated[Optional[float], typer.Option(
         "--warmup", metavar="EPOCHS", help=f"Linear warm-up length in epochs before the cosine decay "
         f"\\[default: {_DEF['warmup_epochs']:g}].", show_default=False)] = None,
@@ -98,7 +102,8 @@ def bench_train(
     workers: Annotated[int, typer.Option(help="DataLoader workers of the real loader.")] = 2,
     threads: Annotated[int, typer.Option(help="torch threads for training (the issue's reference: 2).")] = 2,
     pointnav_data: Annotated[Optional[Path], typer.Option(
-        help="PointNav trajectories for its loader measurement \\[default: in-memory only].", show_default=False)] = None,
+        help="PointNav trajectories for its loader measurement \\[default: in-memory only].",
+        show_default=False)] = None,
     checkpoint: Annotated[Optional[Path], typer.Option(
         "--ckpt", help="Where2Imagine run for the panorama latency \\[default: a fresh model at --image-size].",
         show_default=False)] = None,
@@ -115,5 +120,6 @@ def bench_train(
             if v < lo:
                 raise UserError(f"{name}: must be >= {lo}, got {v}")
         res = run_bench(data=data, image_size=image_size, batch_size=batch_size, steps=steps, workers=workers,
-                        threads=threads, pointnav_data=pointnav_data, checkpoint=checkpoint, log=lambda m: print(m, file=sys.stderr))
+                        threads=threads, pointnav_data=pointnav_data, checkpoint=checkpoint,
+                        log=lambda m: print(m, file=sys.stderr))
     typer.echo(json.dumps(res) if json_out else format_table(res))

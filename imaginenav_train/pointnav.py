@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
 import math
 import time
 from pathlib import Path
@@ -250,7 +249,8 @@ class PointNavData:
 
     def subset(self, episodes) -> "PointNavData":
         idx = [int(e) for e in episodes]
-        rows = np.concatenate([np.arange(self.offsets[e], self.offsets[e + 1]) for e in idx]) if idx else np.zeros(0, int)
+        rows = (np.concatenate([np.arange(self.offsets[e], self.offsets[e + 1]) for e in idx]) if idx
+                else np.zeros(0, int))
         lens = np.array([self.offsets[e + 1] - self.offsets[e] for e in idx], np.int64)
         return PointNavData(self.depth[rows], self.goal_rel[rows], self.prev[rows], self.label[rows],
                             np.concatenate([[0], np.cumsum(lens)]).astype(np.int64),
@@ -282,7 +282,8 @@ def _episode_arrays(ref, size: int):
     except TrajectoryError:
         raise
     except (KeyError, ValueError) as exc:  # e.g. a parquet file without a column the reader needs
-        raise UserError(f"{where}: unreadable ({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") from None
+        raise UserError(f"{where}: unreadable "
+                        f"({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") from None
     n = len(pose)
     if not np.isfinite(depth).all():
         raise UserError(f"{where}: depth has NaN or infinite values")
@@ -558,8 +559,8 @@ def describe_data(data: PointNavData) -> dict:
 
 def train_pointnav(data_path, out, cfg: TrainConfig, *, device: str = "auto", workers: int = 1, resume: bool = False,
                    overwrite: bool = False, progress: bool = True, data: PointNavData | None = None,
-                   stop_after_epochs: int | None = None, command: dict | None = None, epochs_override: int | None = None,
-                   log=print) -> dict:
+                   stop_after_epochs: int | None = None, command: dict | None = None,
+                   epochs_override: int | None = None, log=print) -> dict:
     """Train the policy into the run folder ``out``; returns a summary dict.
 
     With ``resume`` the run continues from its last finished epoch with the options stored in its
@@ -672,7 +673,8 @@ def train_pointnav(data_path, out, cfg: TrainConfig, *, device: str = "auto", wo
             bar.set_postfix(loss=f"{tl / max(tw, 1e-12):.3f}", acc=f"{ok / max(nf, 1):.3f}")
         bar.close()
         if world > 1:
-            tl, tw, ok, nf = (float(v) for v in runs.all_reduce_sum(torch.tensor([tl, tw, ok, nf], dtype=torch.float64)))
+            sums = runs.all_reduce_sum(torch.tensor([tl, tw, ok, nf], dtype=torch.float64))
+            tl, tw, ok, nf = (float(v) for v in sums)
         secs = time.perf_counter() - t0
         row = {"epoch": epoch + 1, "lr": lr, "train_loss": tl / max(tw, 1e-12), "train_accuracy": ok / max(nf, 1),
                "val_loss": math.nan, "val_accuracy": math.nan, "val_stop_recall": math.nan,

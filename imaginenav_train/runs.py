@@ -275,14 +275,16 @@ class RunDir:
             if not (p / "config.json").is_file():
                 raise UserError(f"{p}: not a run folder (no config.json)")
             if not self.state_path.is_file():
-                raise UserError(f"{p}: nothing to resume (no {STATE_DIR}/{STATE_FILE}: the run stopped before its first epoch ended)")
+                raise UserError(f"{p}: nothing to resume (no {STATE_DIR}/{STATE_FILE}: "
+                                "the run stopped before its first epoch ended)")
         else:
             from imaginenav_data.cards import check_output_not_input  # noqa: F401 (callers check inputs)
 
             if p.exists() and not p.is_dir():
                 raise UserError(f"{p}: is a file, not a folder ({option} is a run folder)")
             if p.exists() and not overwrite:
-                raise UserError(f"{p}: output already exists (pass --overwrite to replace it, or --resume {p} to continue it)")
+                raise UserError(f"{p}: output already exists "
+                                f"(pass --overwrite to replace it, or --resume {p} to continue it)")
 
     @property
     def state_path(self) -> Path:

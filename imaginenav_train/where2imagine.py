@@ -20,7 +20,7 @@ import hashlib
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -125,7 +125,9 @@ def _read_parquet_split(folder: Path) -> PairSplit:
         raise UserError(f"{f}: null images in column rgb")
     targets = np.stack([t.column(c).to_numpy(zero_copy_only=False).astype(np.float64) for c in TARGET_NAMES], 1)
     targets = _check_targets(targets, f)
-    hw = (t.column("height").to_pylist(), t.column("width").to_pylist()) if "height" in t.column_names and "width" in t.column_names else (None, None)
+    hw = (None, None)
+    if "height" in t.column_names and "width" in t.column_names:
+        hw = (t.column("height").to_pylist(), t.column("width").to_pylist())
     size = _check_images(images, f, *hw) if images else None
     src = None
     if "src_width" in t.column_names and "src_height" in t.column_names and t.num_rows:
@@ -153,7 +155,8 @@ def _read_lerobot_split(folder: Path) -> PairSplit:
     if feats[rgb_key].get("dtype") == "video":
         raise UserError(f"{info_path}: {rgb_key!r} is stored as video; build the pairs in image mode")
     if tuple(feats[tgt_key].get("shape", ())) != (3,):
-        raise UserError(f"{info_path}: feature {tgt_key!r} has shape {feats[tgt_key].get('shape')}, expected (3,) = dx, dy, dtheta")
+        raise UserError(f"{info_path}: feature {tgt_key!r} has shape {feats[tgt_key].get('shape')}, "
+                        "expected (3,) = dx, dy, dtheta")
     images, targets = [], []
     for f in sorted((folder / "data").glob("**/*.parquet")):
         try:
@@ -190,7 +193,8 @@ def load_pair_data(data) -> PairData:
             if name == "val" and not folder.exists():
                 raise UserError(f"{root}: empty val split (no val/ folder: build-dataset found no val scenes; "
                                 f"rebuild with a larger --val-fraction or more scenes)")
-            raise UserError(f"{root}: not a Where2Imagine pair dataset (no {name}/pairs.parquet or {name}/meta/info.json)")
+            raise UserError(f"{root}: not a Where2Imagine pair dataset "
+                            f"(no {name}/pairs.parquet or {name}/meta/info.json)")
         if fmt is not None and f != fmt:
             raise UserError(f"{root}: train is {fmt} but val is {f}")
         fmt = f
@@ -216,7 +220,8 @@ def load_pair_data(data) -> PairData:
                             f"(card and data disagree)")
     else:
         mean, std = tr.mean(0), tr.std(0)
-        source = f"computed from the {len(tr)} train targets ({'no card.json' if card is None else 'card has no train target_stats'})"
+        source = (f"computed from the {len(tr)} train targets "
+                  f"({'no card.json' if card is None else 'card has no train target_stats'})")
     if not (np.isfinite(mean).all() and np.isfinite(std).all()):
         raise UserError(f"{card_path}: non-finite train target statistics")
     std = np.where(std > 1e-6, std, 1.0)
@@ -498,7 +503,7 @@ def train(o: TrainOptions, *, resume: bool = False, overwrite: bool = False) -> 
 
     import torch
 
-    from imaginenav_data.cards import check_output_not_input, make_card
+    from imaginenav_data.cards import check_output_not_input
     from imaginenav_train import runs
     from imaginenav_train.checkpoints import save_checkpoint
     from imaginenav_train.models import build_where2imagine
@@ -519,7 +524,8 @@ def train(o: TrainOptions, *, resume: bool = False, overwrite: bool = False) -> 
     device = runs.resolve_device(o.device)
     rank, world_size = runs.ddp_setup(device)
     if o.batch_size % world_size:
-        raise UserError(f"--batch-size: {o.batch_size} is not divisible by the {world_size} processes (it is the global batch)")
+        raise UserError(f"--batch-size: {o.batch_size} is not divisible by the {world_size} processes "
+                        "(it is the global batch)")
     if o.threads:
         torch.set_num_threads(o.threads)
     data = load_pair_data(o.data)
@@ -559,7 +565,8 @@ def train(o: TrainOptions, *, resume: bool = False, overwrite: bool = False) -> 
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": o.weight_decay},
                              {"params": no_decay, "weight_decay": 0.0}], lr=o.lr)
     per_rank = o.batch_size // world_size
-    train_ds = PairTorchDataset(data.train, o.image_size, data.target_mean, data.target_std, augment=o.augment, seed=o.seed)
+    train_ds = PairTorchDataset(data.train, o.image_size, data.target_mean, data.target_std, augment=o.augment,
+                                seed=o.seed)
     val_ds = PairTorchDataset(data.val, o.image_size, data.target_mean, data.target_std, augment=False)
     sampler = runs.make_sampler(len(train_ds), shuffle=True, seed=o.seed, drop_last=True)
     steps_per_epoch = len(sampler) // per_rank
@@ -592,7 +599,6 @@ def train(o: TrainOptions, *, resume: bool = False, overwrite: bool = False) -> 
     loss_fn = torch.nn.MSELoss()
     t_start = time.perf_counter()
     samples_done = 0
-    last_row = None
     ddp_model.train()
     for epoch in range(start_epoch, o.epochs + 1):
         sampler.set_epoch(epoch)
@@ -630,13 +636,15 @@ def train(o: TrainOptions, *, resume: bool = False, overwrite: bool = False) -> 
             "epoch": epoch, "step": step, "lr": float(sched.get_last_lr()[0]), "train_loss": float(train_loss),
             "val_mse": float(mse_per.mean()), "val_mse_dx": float(mse_per[0]), "val_mse_dy": float(mse_per[1]),
             "val_mse_dtheta": float(mse_per[2]), "baseline_val_mse": base["mse"],
-            "val_mae_dx_m": float(mae[0]), "val_mae_dy_m": float(mae[1]), "val_mae_dtheta_deg": float(np.degrees(mae[2])),
+            "val_mae_dx_m": float(mae[0]), "val_mae_dy_m": float(mae[1]),
+            "val_mae_dtheta_deg": float(np.degrees(mae[2])),
             "baseline_mae_dx_m": base["mae_dx_m"], "baseline_mae_dy_m": base["mae_dy_m"],
             "baseline_mae_dtheta_deg": base["mae_dtheta_deg"],
             "gain_dx": 1 - float(mae[0]) / base["mae_dx_m"] if base["mae_dx_m"] else 0.0,
             "gain_dy": 1 - float(mae[1]) / base["mae_dy_m"] if base["mae_dy_m"] else 0.0,
             "gain_dtheta": 1 - float(np.degrees(mae[2])) / base["mae_dtheta_deg"] if base["mae_dtheta_deg"] else 0.0,
-            "train_seconds": round(secs, 3), "train_samples_per_s": round(n_batches * o.batch_size / max(secs, 1e-9), 2),
+            "train_seconds": round(secs, 3),
+            "train_samples_per_s": round(n_batches * o.batch_size / max(secs, 1e-9), 2),
         }
         if rundir.writer:
             if row["val_mse"] < best["val_mse"]:
@@ -647,12 +655,12 @@ def train(o: TrainOptions, *, resume: bool = False, overwrite: bool = False) -> 
             rundir.save_state(model=model, optimizer=opt, scheduler=sched, scaler=scaler, epoch=epoch, step=step,
                               extra={"best": best})
             print(f"epoch {epoch}/{o.epochs}: train loss {row['train_loss']:.4f}  val MSE {row['val_mse']:.4f} "
-                  f"(mean baseline {base['mse']:.4f})  MAE dx {row['val_mae_dx_m']:.3f} m, dy {row['val_mae_dy_m']:.3f} m, "
+                  f"(mean baseline {base['mse']:.4f})  MAE dx {row['val_mae_dx_m']:.3f} m, "
+                  f"dy {row['val_mae_dy_m']:.3f} m, "
                   f"dtheta {row['val_mae_dtheta_deg']:.1f} deg  ({row['train_samples_per_s']:.0f} samples/s)",
                   file=sys.stderr, flush=True)
         _maybe_kill_for_test(epoch)
         runs.barrier()
-        last_row = row
     summary = _finish(rundir, o, config, data, model, val_ds, device, channels_last, autocast, best, base,
                       time.perf_counter() - t_start, samples_done)
     runs.ddp_cleanup()
