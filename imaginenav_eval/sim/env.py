@@ -162,7 +162,8 @@ class NavEnv:
             self.collisions += int(collided)
         elif action in (TURN_LEFT, TURN_RIGHT):
             sign = 1.0 if action == TURN_LEFT else -1.0
-            self.pose = np.array([self.pose[0], self.pose[1], wrap_angle(self.pose[2] + sign * math.radians(c.turn_deg))])
+            self.pose = np.array([self.pose[0], self.pose[1],
+                                  wrap_angle(self.pose[2] + sign * math.radians(c.turn_deg))])
         elif action in (LOOK_UP, LOOK_DOWN):
             sign = 1.0 if action == LOOK_UP else -1.0
             lim = math.radians(c.max_pitch_deg)

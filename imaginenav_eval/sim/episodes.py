@@ -87,7 +87,8 @@ class NavEpisode:
                 raise UserError(f"{where}: missing field '{key}'")
             v = d[key]
             if kind is not None and not isinstance(v, kind):
-                raise UserError(f"{where}: field '{key}' must be {getattr(kind, '__name__', kind)}, got {type(v).__name__}")
+                raise UserError(f"{where}: field '{key}' must be {getattr(kind, '__name__', kind)}, "
+                                f"got {type(v).__name__}")
             return v
 
         def vec(key, n, src=None, label=None):
@@ -137,7 +138,8 @@ class NavEpisode:
         for k, g in enumerate(goals):
             if task == "pointnav":
                 break
-            if not isinstance(g, dict) or not isinstance(g.get("object_id"), int) or isinstance(g.get("object_id"), bool):
+            if (not isinstance(g, dict) or not isinstance(g.get("object_id"), int)
+                    or isinstance(g.get("object_id"), bool)):
                 raise UserError(f"{where}: field 'goals[{k}].object_id' must be an integer")
             ids.append(int(g["object_id"]))
         if task != "pointnav" and not ids:

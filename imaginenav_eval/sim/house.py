@@ -209,7 +209,8 @@ def wall_pieces(house: House):
     for seg in house.walls:
         openings = []
         for d in house.doors:
-            if d.vertical == seg.vertical and abs(d.coord - seg.coord) < _EPS and d.span[0] < seg.span[1] and d.span[1] > seg.span[0]:
+            if (d.vertical == seg.vertical and abs(d.coord - seg.coord) < _EPS
+                    and d.span[0] < seg.span[1] and d.span[1] > seg.span[0]):
                 openings.append((max(d.span[0], seg.span[0]), min(d.span[1], seg.span[1]), d.height))
         openings.sort()
         cur = seg.span[0]

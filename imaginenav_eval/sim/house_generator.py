@@ -113,7 +113,8 @@ def _shared_edges(rects):
     for i in range(len(rects)):
         for j in range(i + 1, len(rects)):
             a, b = rects[i], rects[j]
-            for vertical, (ca, cb) in ((True, (a[2], b[0])), (True, (b[2], a[0])), (False, (a[3], b[1])), (False, (b[3], a[1]))):
+            for vertical, (ca, cb) in ((True, (a[2], b[0])), (True, (b[2], a[0])),
+                                       (False, (a[3], b[1])), (False, (b[3], a[1]))):
                 if abs(ca - cb) > _EPS:
                     continue
                 if vertical:
@@ -294,7 +295,7 @@ class _Placer:
         parts = O.model(category, size)
         variant = self._variant(category)
         lx0, ly0, lx1, ly1, _ = O.footprint(parts)
-        w, d = lx1 - lx0, ly1 - ly0
+        w = lx1 - lx0
         ix0, iy0, ix1, iy1 = room.interior(0.02)
         for _ in range(tries):
             side = int(self.rng.integers(4))
@@ -474,7 +475,8 @@ def _ensure_connected(house: House) -> None:
             return
         victim = removable[-1]
         house.objects = [o for o in house.objects if o.id != victim.id]
-        house.objects = [dataclasses.replace(o, id=i + 1, support=_remap(o.support, house.objects)) for i, o in enumerate(house.objects)]
+        house.objects = [dataclasses.replace(o, id=i + 1, support=_remap(o.support, house.objects))
+                         for i, o in enumerate(house.objects)]
 
 
 def _remap(support, objs):

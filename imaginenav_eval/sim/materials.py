@@ -163,8 +163,10 @@ MATERIAL_INDEX: dict[str, int] = {name: i for i, name in enumerate(MATERIAL_NAME
 
 # What each room type may use (floor options, wall options).
 ROOM_MATERIALS = {
-    "living_room": (("floor_wood_oak", "floor_wood_dark", "floor_carpet_beige"), ("wall_cream", "wall_stripes", "wall_sage")),
-    "kitchen": (("floor_tile_white", "floor_checker", "floor_tile_blue"), ("wall_white", "wall_tile_white", "wall_sky")),
+    "living_room": (("floor_wood_oak", "floor_wood_dark", "floor_carpet_beige"),
+                    ("wall_cream", "wall_stripes", "wall_sage")),
+    "kitchen": (("floor_tile_white", "floor_checker", "floor_tile_blue"),
+                ("wall_white", "wall_tile_white", "wall_sky")),
     "bedroom": (("floor_carpet_beige", "floor_carpet_grey", "floor_wood_oak"), ("wall_sky", "wall_rose", "wall_sage")),
     "bathroom": (("floor_tile_blue", "floor_tile_white", "floor_checker"), ("wall_tile_white", "wall_white")),
     "hallway": (("floor_wood_dark", "floor_concrete", "floor_wood_oak"), ("wall_grey", "wall_white", "wall_cream")),

@@ -84,7 +84,8 @@ class MapCanvas:
         x0, y0, x1, y1 = rect
         p0 = self.to_px(x0, y1)
         p1 = self.to_px(x1, y0)
-        self.cv2.rectangle(img, (int(p0[0]), int(p0[1])), (int(p1[0]), int(p1[1])), tuple(int(c) for c in color), thickness)
+        self.cv2.rectangle(img, (int(p0[0]), int(p0[1])), (int(p1[0]), int(p1[1])), tuple(int(c) for c in color),
+                           thickness)
 
     def label(self, img, s, spots, color, scale=0.4, avoid=None):
         """Text with a white halo at the first of ``spots`` (world points, or one point) where it
@@ -139,7 +140,8 @@ class MapCanvas:
         r = max(3, int(radius_m * self.s))
         self.cv2.circle(self.img, (int(px), int(py)), r, tuple(int(c) for c in color), 2, self.cv2.LINE_AA)
         ex, ey = self.to_px(x + np.cos(yaw) * radius_m * 2, y + np.sin(yaw) * radius_m * 2)
-        self.cv2.line(self.img, (int(px), int(py)), (int(ex), int(ey)), tuple(int(c) for c in color), 2, self.cv2.LINE_AA)
+        self.cv2.line(self.img, (int(px), int(py)), (int(ex), int(ey)), tuple(int(c) for c in color), 2,
+                      self.cv2.LINE_AA)
         return self
 
     def marker(self, xy, color=(255, 0, 0), radius_px=5, filled=True):
