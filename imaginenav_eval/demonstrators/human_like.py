@@ -24,7 +24,7 @@ import math
 import numpy as np
 
 from imaginenav_data.poses import wrap_angle
-from imaginenav_data.schema import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
+from imaginenav_data.schema import STOP, TURN_LEFT, TURN_RIGHT
 from imaginenav_eval.sim.episodes import objects_distance_field
 from imaginenav_eval.sim.shortest_path import ShortestPathFollower
 
@@ -90,7 +90,6 @@ class HumanLikeDemonstrator:
     def run(self, env, episode, rng) -> dict:
         obs = env.reset(episode)
         house = env.house
-        grid = house.navgrid
         frames, labels = [obs], []
         entries = self._door_entries(house)
         visited = set()
@@ -99,7 +98,6 @@ class HumanLikeDemonstrator:
         # 2. look around at the start
         n_look = 12 if rng.random() < 0.7 else 6
         plan.append(("turn", n_look, TURN_LEFT if rng.random() < 0.5 else TURN_RIGHT))
-        follower = None
         done = False
         info = {}
         idle = 0
@@ -113,7 +111,6 @@ class HumanLikeDemonstrator:
                 if seen is not None:
                     target = seen
                     plan = [("approach", seen), ("face", seen), ("stop",)]
-                    follower = None
             if not plan:
                 plan = self._next_exploration(env, rng, entries, visited, room)
             action = self._act(env, plan)

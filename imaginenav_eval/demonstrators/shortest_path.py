@@ -8,8 +8,6 @@ learn recoveries. The executed actions are kept in ``info["executed_actions"]``.
 
 from __future__ import annotations
 
-import numpy as np
-
 from imaginenav_data.schema import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
 from imaginenav_eval.sim.shortest_path import ShortestPathFollower
 
