@@ -186,7 +186,8 @@ class ImagineNavAgent:
             det = self.detector.detect(obs, self.goal, pose, intr)
             self._tick("detector", t0)
         if det is not None:
-            self.detections.append({"step": self.step, "position": _r(det.position), "distance": round(float(det.distance), 3),
+            self.detections.append({"step": self.step, "position": _r(det.position),
+                                    "distance": round(float(det.distance), 3),
                                     "pixels": int(det.pixels), "score": round(float(det.score), 3)})
             if det.distance <= self.stop_distance:
                 return self._stop("detected within stop distance", pose)
@@ -326,7 +327,8 @@ class ImagineNavAgent:
         # a waypoint the depth pull-back left next to the agent leads nowhere (the controller would
         # report it reached at once): the planner chooses among the others; with none left the
         # cycle ends "no-option" and the agent turns to look elsewhere
-        offered = [o for o in options if float(np.hypot(*(np.asarray(o.pose[:2]) - pose[:2]))) >= self.min_option_distance]
+        offered = [o for o in options
+                   if float(np.hypot(*(np.asarray(o.pose[:2]) - pose[:2]))) >= self.min_option_distance]
         self._cycle = {"step": self.step, "pose": _r(pose, 4), "options": [_r(o.pose) for o in options],
                        "pulled_back": [bool(o.pulled_back) for o in options],
                        "hole_fraction": [None] * len(options), "offered": [],

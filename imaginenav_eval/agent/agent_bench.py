@@ -107,8 +107,8 @@ def bench_episodes(predictor, env, episodes, n: int, nvs: str = "warp", progress
     # a fresh (untrained) Where2Imagine puts every waypoint next to the agent, which would only
     # turn on the spot: without a checkpoint the episodes use the uniform 2 m imagination instead
     trained = bool(getattr(predictor, "_bench_trained", False))
-    spec = AgentSpec(imagination="where2imagine" if trained else "uniform", nvs=nvs, memory="global", memory_encoder="w2i", planner="offline",
-                     controller="geometric")
+    spec = AgentSpec(imagination="where2imagine" if trained else "uniform", nvs=nvs, memory="global",
+                     memory_encoder="w2i", planner="offline", controller="geometric")
     agent = build_imaginenav(spec, predictor=predictor)
     steps = cycles = 0
     wall = cpu = 0.0
@@ -129,12 +129,14 @@ def bench_episodes(predictor, env, episodes, n: int, nvs: str = "warp", progress
         steps += env.steps
         cycles += agent.episode_info()["planning_cycles"]
     bar.close()
-    return {"episode_imagination": spec.imagination, f"episode_steps_per_s_{nvs}": steps / wall, f"episode_steps_per_cpu_s_{nvs}": steps / cpu,
-            f"episode_steps_{nvs}": steps, f"episode_cycles_{nvs}": cycles}
+    return {"episode_imagination": spec.imagination, f"episode_steps_per_s_{nvs}": steps / wall,
+            f"episode_steps_per_cpu_s_{nvs}": steps / cpu, f"episode_steps_{nvs}": steps,
+            f"episode_cycles_{nvs}": cycles}
 
 
-def run_agent_bench(size: int = 128, cycles: int = 20, episodes: int = 1, episode_steps: int = 200, seed: int = 0, w2i=None,
-                    core: int | None = None, memory: bool = True, nvs: bool = True, progress: bool = False) -> dict:
+def run_agent_bench(size: int = 128, cycles: int = 20, episodes: int = 1, episode_steps: int = 200, seed: int = 0,
+                    w2i=None, core: int | None = None, memory: bool = True, nvs: bool = True,
+                    progress: bool = False) -> dict:
     import os
 
     from tqdm import tqdm

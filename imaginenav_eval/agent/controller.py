@@ -120,7 +120,8 @@ class Controller:
         counts = {s: 0 for s in ENDED + ("replaced",)}
         for r in self.records:
             counts[r["status"]] = counts.get(r["status"], 0) + 1
-        return {"controller": self.name, "subgoals": len(self.records), **{f"subgoals_{k}": v for k, v in counts.items()},
+        return {"controller": self.name, "subgoals": len(self.records),
+                **{f"subgoals_{k}": v for k, v in counts.items()},
                 "failures": counts["unreachable"] + counts["stuck"] + counts["budget"]}
 
 

@@ -89,7 +89,8 @@ class W2IEncoder:
                 p = resolve_checkpoint(p)
             except (ImportError, UserError):
                 pass
-            self.thresholds_path = p.with_name(p.stem + THRESHOLDS_SUFFIX) if p.suffix else p / ("w2i" + THRESHOLDS_SUFFIX)
+            self.thresholds_path = (p.with_name(p.stem + THRESHOLDS_SUFFIX) if p.suffix
+                                    else p / ("w2i" + THRESHOLDS_SUFFIX))
 
     @classmethod
     def from_checkpoint(cls, path, device="cpu") -> "W2IEncoder":

@@ -52,7 +52,7 @@ import math
 
 import numpy as np
 
-from imaginenav_data.poses import compose_pose, wrap_angle
+from imaginenav_data.poses import compose_pose
 from imaginenav_eval.agent.types import N_VIEWS, VIEW_STEP, Intrinsics, Option, Variant, choose_variant, view_pose
 
 AGENT_RADIUS = 0.18

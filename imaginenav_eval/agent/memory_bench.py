@@ -3,12 +3,13 @@
 One update = ``mem.add(rgb, pose, step, embedding=e)``: everything the memory does with a new
 observation (``global`` recomputes its tiers over the whole history there). Reading the memory out
 (``mem.keyframes()``, once per planning cycle in the agent) is timed on its own (``read_ms``). The
-embedding is given, so the encoder's cost is measured separately (``embed_ms``). The stream: 512-d unit embeddings (the size of the
-Where2Imagine features) whose consecutive cosine similarities follow Beta(8, 2) - a distribution
-for which ``imaginenav memory calibrate`` fits thresholds close to the paper's (0.81 / 0.69 / 0.60),
-so the paper's thresholds give a paper-like keyframe density. Latency at step k is the median over
-``repeats`` streams of the updates at steps k-5..k+5, in wall-clock time and in the thread's CPU
-time (which other processes on a busy machine do not inflate). Measured on one core; never asserted in tests.
+embedding is given, so the encoder's cost is measured separately (``embed_ms``). The stream: 512-d
+unit embeddings (the size of the Where2Imagine features) whose consecutive cosine similarities
+follow Beta(8, 2) - a distribution for which ``imaginenav memory calibrate`` fits thresholds close
+to the paper's (0.81 / 0.69 / 0.60), so the paper's thresholds give a paper-like keyframe density.
+Latency at step k is the median over ``repeats`` streams of the updates at steps k-5..k+5, in
+wall-clock time and in the thread's CPU time (which other processes on a busy machine do not
+inflate). Measured on one core; never asserted in tests.
 """
 
 from __future__ import annotations
@@ -130,7 +131,8 @@ def format_memory_bench(res: dict) -> str:
     s0, s1 = res["steps"][0], res["steps"][-1]
     lines = [f"memory update per step (one core; {res['what']})"]
     for kind, r in res["kinds"].items():
-        lines.append(f"  {kind:12s} step {s0}: {r['latency_ms'][s0]:.3f} ms   step {s1}: {r['latency_ms'][s1]:.3f} ms   "
+        lines.append(f"  {kind:12s} step {s0}: {r['latency_ms'][s0]:.3f} ms   "
+                     f"step {s1}: {r['latency_ms'][s1]:.3f} ms   "
                      f"ratio {r['ratio']:.2f}   (CPU time {r['cpu_ms'][s0]:.3f} / {r['cpu_ms'][s1]:.3f} ms, "
                      f"ratio {r['cpu_ratio']:.2f})   read-out {r['read_ms'][s0]:.3f} / {r['read_ms'][s1]:.3f} ms   "
                      f"[{r['keyframes_at_end']} keyframes, {r['stored_frames']} stored]")

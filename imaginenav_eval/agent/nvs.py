@@ -11,12 +11,13 @@ Kinds (``make_nvs(kind)``):
   the distance in the new image to the projections of its right and lower neighbours when they
   lie on the same surface (nearer than ``SURFACE_GAP + SURFACE_GAP_PER_M * z`` in 3D; farther is
   a depth edge, which stays a hole instead of being stretched over) — so surfaces approached or
-  seen at a new angle show no pinholes. Pixels no point lands on are **holes**: ``hole_color`` (magenta) in rgb, depth 0, semantic and instance -1;
-  ``Option.hole_fraction`` is their share of the image. Source pixels reading the far clip (5.0 m:
-  "at least 5 m", true distance unknown) are treated as unknown and not splatted, so they make
-  holes, not fake walls at 5 m. Warped depth is z-depth in the new camera clipped to the sensor
-  range like the real sensor. Semantic and instance maps are warped with the same winners (the
-  offline planner reads them; they are privileged only insofar as it uses them).
+  seen at a new angle show no pinholes. Pixels no point lands on are **holes**: ``hole_color``
+  (magenta) in rgb, depth 0, semantic and instance -1; ``Option.hole_fraction`` is their share of
+  the image. Source pixels reading the far clip (5.0 m: "at least 5 m", true distance unknown) are
+  treated as unknown and not splatted, so they make holes, not fake walls at 5 m. Warped depth is
+  z-depth in the new camera clipped to the sensor range like the real sensor. Semantic and instance
+  maps are warped with the same winners (the offline planner reads them; they are privileged only
+  insofar as it uses them).
 * ``oracle`` — renders the true view at the imagined pose (``privileged.render_odom``); the
   paper's "Oracle" row. Privileged: :data:`PRIV_ORACLE_NVS`.
 * ``none`` — each option shows its current panorama view unchanged.

@@ -1,9 +1,10 @@
 """Speed of the novel-view synthesis options (``bench_nvs``; wired into ``imaginenav bench agent``).
 
 Measures, on one CPU core (the caller's affinity comes back after), wall-clock and CPU (process
-time: steadier on a shared, busy machine) milliseconds per imagined option of ``warp`` (point cloud of the 6-view panorama built once per cycle, included, then one
-z-buffered warp per option) and ``oracle`` (one render per option), plus the depth pull-back of
-the 6 ``uniform`` options, over real panoramas of grid houses at 128x128.
+time: steadier on a shared, busy machine) milliseconds per imagined option of ``warp`` (point cloud
+of the 6-view panorama built once per cycle, included, then one z-buffered warp per option) and
+``oracle`` (one render per option), plus the depth pull-back of the 6 ``uniform`` options, over real
+panoramas of grid houses at 128x128.
 """
 
 from __future__ import annotations

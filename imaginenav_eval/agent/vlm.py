@@ -622,8 +622,10 @@ class ChatClient:
 
 _THINK = re.compile(r"<think>.*?</think>", re.S | re.I)
 _FENCE = re.compile(r"```[ \t]*([A-Za-z0-9_-]*)[ \t]*\n?(.*?)```", re.S)
-_CHOICE_TEXT = re.compile(r"^\s*(?:option|choice|direction|view|image|no\.?|number)?\s*[#:(\[]?\s*(\d+)\s*[)\].:]?\s*$", re.I)
-_CHOICE_RE = re.compile(r"""["']?\bchoice["']?\s*[:=]\s*["'\[(]?\s*(?:option|direction|view|image)?\s*[#:]?\s*(\d+)""", re.I)
+_CHOICE_TEXT = re.compile(r"^\s*(?:option|choice|direction|view|image|no\.?|number)?"
+                          r"\s*[#:(\[]?\s*(\d+)\s*[)\].:]?\s*$", re.I)
+_CHOICE_RE = re.compile(r"""["']?\bchoice["']?\s*[:=]\s*["'\[(]?"""
+                        r"""\s*(?:option|direction|view|image)?\s*[#:]?\s*(\d+)""", re.I)
 _REASON_RE = re.compile(r"""["']?\breason(?:ing)?["']?\s*[:=]\s*(["'])(.*?)\1\s*(?:[,}\n]|$)""", re.I | re.S)
 _BARE = re.compile(r"^\W*(?:option|choice|direction|view)?\s*(\d+)\W*$", re.I)
 _CHOICE_KEYS = ("choice", "option", "answer", "selected_option", "selection", "direction")

@@ -150,7 +150,8 @@ class FBEAgent:
 
     def episode_info(self) -> dict:
         cs = self.controller.stats()
-        return {"components": {"agent": "fbe", "controller": "geometric", "detector": getattr(self.detector, "name", None)},
+        return {"components": {"agent": "fbe", "controller": "geometric",
+                               "detector": getattr(self.detector, "name", None)},
                 "planning_cycles": len(self.cycles), "keyframes": 0, "controller": cs,
                 "controller_failures": cs.get("failures", 0), "detections": len(self.detections),
                 "approach_failures": self.approach_failures, "stop_reason": self.stop_reason,

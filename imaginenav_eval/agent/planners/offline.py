@@ -229,7 +229,8 @@ class OfflinePlanner(Planner):
         reason = self._reason(options, goal, sc, k, best)
         self.log.append({"step": int(step), "choice": int(options[k].index),
                          "scores": [round(float(x), 4) for x in total],
-                         "terms": {t: [round(float(x), 4) for x in sc["terms"][:, j]] for j, t in enumerate(self.TERMS)},
+                         "terms": {t: [round(float(x), 4) for x in sc["terms"][:, j]]
+                                   for j, t in enumerate(self.TERMS)},
                          "reason": reason})
         return Decision(choice=int(options[k].index), reason=reason)
 
@@ -240,7 +241,8 @@ class OfflinePlanner(Planner):
         if info[k]["target_share"] > 0 and sc["terms"][k, 0] > 0:
             parts.append(f"{goal.category} visible ({100 * info[k]['target_share']:.1f}% of pixels)")
         if info[k]["seen"]:
-            parts.append(f"co-occurrence (objects >= {self.cooc_min_depth:g} m) " + ", ".join(f"{c} {100 * s:.1f}%×{w:.2f}" for c, s, w in info[k]["seen"][:3])
+            parts.append(f"co-occurrence (objects >= {self.cooc_min_depth:g} m) "
+                         + ", ".join(f"{c} {100 * s:.1f}%×{w:.2f}" for c, s, w in info[k]["seen"][:3])
                          + f" = {sc['terms'][k, 1]:.2f}")
         parts.append(f"open space {sc['terms'][k, 2]:.2f}" + ("" if info[k]["open_known"] else " (no depth)"))
         if sc["novelty_used"]:
@@ -256,7 +258,8 @@ class OfflinePlanner(Planner):
             r = max(others, key=lambda i: total[i])
             lead = C[k] - C[r]
             j = int(np.argmax(lead))
-            decided = f"{self.TERMS[j].replace('_', ' ')} (+{lead[j]:.2f} over {label(r)}, total {total[k]:.2f} vs {total[r]:.2f})"
+            decided = (f"{self.TERMS[j].replace('_', ' ')} (+{lead[j]:.2f} over {label(r)}, "
+                       f"total {total[k]:.2f} vs {total[r]:.2f})")
         if not sc["semantic_used"]:
             parts.append("no semantic maps")
         return f"{label(k)}: " + "; ".join(parts) + f"; decided by {decided}"

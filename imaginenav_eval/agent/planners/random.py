@@ -5,6 +5,7 @@ from __future__ import annotations
 from imaginenav_eval.agent.planners.base import Planner
 from imaginenav_eval.agent.types import Decision
 
+
 class RandomPlanner(Planner):
     """A seeded uniform choice among the options (the ablations' random planner)."""
 

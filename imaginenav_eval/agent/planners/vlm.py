@@ -74,7 +74,8 @@ class PromptTemplate:
     def load(cls, path_or_task: str) -> "PromptTemplate":
         """A template file, or the packaged one for a task name (``objectnav`` / ``insinav``)."""
         if path_or_task in ("objectnav", "insinav"):
-            text = resources.files("imaginenav_eval.agent").joinpath("prompts", f"{path_or_task}.txt").read_text("utf-8")
+            prompt = resources.files("imaginenav_eval.agent").joinpath("prompts", f"{path_or_task}.txt")
+            text = prompt.read_text("utf-8")
             return cls(text, f"prompts/{path_or_task}.txt")
         p = Path(path_or_task)
         try:
@@ -400,8 +401,13 @@ class VLMPlanner(Planner):
         return k, f"fallback (seeded random choice) after: {why}"
 
     def _choose(self, options, keyframes, goal, *, step, embed) -> Decision:
-        from imaginenav_eval.agent.vlm import (VLMBudgetExceeded, VLMConfigError, VLMError, VLMTooManyImages,
-                                               parse_answer)
+        from imaginenav_eval.agent.vlm import (
+            VLMBudgetExceeded,
+            VLMConfigError,
+            VLMError,
+            VLMTooManyImages,
+            parse_answer,
+        )
 
         self._goal_image = self._goal_image or (goal.task == "insinav" and goal.image is not None)
         messages, schema, arrays = self.build_request(options, keyframes, goal, step=step)
