@@ -20,16 +20,18 @@ def bench_agent(
     seed: Annotated[int, typer.Option("--seed", help="House seed.")] = 0,
     w2i: Annotated[Optional[Path], typer.Option("--w2i", help="Where2Imagine checkpoint (default: a fresh ResNet-18, "
                                                 "the same computation).")] = None,
-    memory: Annotated[bool, typer.Option("--memory/--no-memory", help="Memory update latency at step 50 vs 500.")] = True,
+    memory: Annotated[bool, typer.Option("--memory/--no-memory",
+                                         help="Memory update latency at step 50 vs 500.")] = True,
     nvs: Annotated[bool, typer.Option("--nvs/--no-nvs", help="The NVS benchmark's per-option figures.")] = True,
-    core: Annotated[Optional[int], typer.Option("--core", help="Pin to this CPU core (default: the first allowed).")] = None,
+    core: Annotated[Optional[int], typer.Option("--core",
+                                                help="Pin to this CPU core (default: the first allowed).")] = None,
     progress: Annotated[Optional[bool], typer.Option("--progress/--no-progress", help="Progress bar (default: when "
                                                      "stderr is a terminal).", show_default=False)] = None,
 ) -> None:
     """Measure the ImagineNav++ agent on one core.
 
     One planning cycle per component (panorama, 6 Where2Imagine inferences, NVS warp and oracle, memory update, offline planner; goal <= 100 ms), memory update latency at step 50 vs 500 (incremental vs global), and agent steps/s over whole episodes. Wall and CPU milliseconds both: on a busy machine the CPU figure is the agent's own cost.
-    """
+    """  # noqa: E501
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():

@@ -20,12 +20,17 @@ def eval_run(
     ctx: typer.Context,
     out: Annotated[Optional[Path], typer.Option("--out", help="Run folder (resumed when it holds this run).")] = None,
     episodes: Annotated[Optional[Path], typer.Option("--episodes", help="Episode file (from `sim episodes`).")] = None,
-    split: Annotated[Optional[str], typer.Option("--split", help="Split name (grid-val, grid-test) or split JSON path.")] = None,
-    seeds: Annotated[Optional[str], typer.Option("--seeds", help="House seeds A..B (inclusive), A, or A,B,C: 10 ObjectNav + 5 InsINav episodes each.")] = None,
+    split: Annotated[Optional[str], typer.Option("--split",
+                                                 help="Split name (grid-val, grid-test) or split JSON path.")] = None,
+    seeds: Annotated[Optional[str], typer.Option("--seeds", help="House seeds A..B (inclusive), A, or A,B,C: 10 "
+                                                 "ObjectNav + 5 InsINav episodes each.")] = None,
     task: Annotated[str, typer.Option("--task", help="objectnav, insinav, or all.")] = "all",
-    per_scene: Annotated[Optional[int], typer.Option("--per-scene", help="--split/--seeds: episodes per house and task instead of the split's.")] = None,
-    limit: Annotated[Optional[int], typer.Option("--limit", help="Only N episodes, spread evenly over the list (houses and tasks).")] = None,
-    shard: Annotated[Optional[str], typer.Option("--shard", help="I/N: this job's share (every N-th episode from I, 0 <= I < N); join with `eval merge`.")] = None,
+    per_scene: Annotated[Optional[int], typer.Option("--per-scene", help="--split/--seeds: episodes per house and task "
+                                                     "instead of the split's.")] = None,
+    limit: Annotated[Optional[int], typer.Option("--limit", help="Only N episodes, spread evenly over the list (houses "
+                                                 "and tasks).")] = None,
+    shard: Annotated[Optional[str], typer.Option("--shard", help="I/N: this job's share (every N-th episode from I, 0 "
+                                                 "<= I < N); join with `eval merge`.")] = None,
     agent: O.Agent = "imaginenav",
     imagination: O.Imagination = "where2imagine",
     nvs: O.NVS = "warp",
@@ -52,20 +57,26 @@ def eval_run(
     vlm_timeout: O.VlmTimeout = None,
     vlm_prompt: O.VlmPrompt = None,
     vlm_rate: O.VlmRate = None,
-    concurrency: Annotated[int, typer.Option("--concurrency", help="Episodes in flight (threads) against a VLM server; with -j 1.")] = 1,
-    workers: Annotated[int, typer.Option("-j", "--workers", help="Worker processes (the results do not depend on it).")] = 1,
+    concurrency: Annotated[int, typer.Option("--concurrency",
+                                             help="Episodes in flight (threads) against a VLM server; with -j 1.")] = 1,
+    workers: Annotated[int, typer.Option("-j", "--workers",
+                                         help="Worker processes (the results do not depend on it).")] = 1,
     size: Annotated[int, typer.Option("--size", help="Image width and height.")] = 128,
     max_steps: Annotated[int, typer.Option("--max-steps", help="Step limit per episode.")] = 500,
     maps: Annotated[int, typer.Option("--maps", help="Top-down maps of the first N episodes.")] = 6,
-    video: Annotated[bool, typer.Option("--video", help="Also write mp4s (observations + imagined options) of the --maps episodes.")] = False,
-    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace the run folder instead of resuming it.")] = False,
-    accept_stale: Annotated[bool, typer.Option("--accept-stale", help="Resume even though other code or checkpoints made the finished episodes (kept, and said so in the summary).")] = False,
+    video: Annotated[bool, typer.Option("--video", help="Also write mp4s (observations + imagined options) of the "
+                                        "--maps episodes.")] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite",
+                                            help="Replace the run folder instead of resuming it.")] = False,
+    accept_stale: Annotated[bool, typer.Option("--accept-stale", help="Resume even though other code or checkpoints "
+                                               "made the finished episodes (kept, and said so in the "
+                                               "summary).")] = False,
     progress: O.Progress = None,
 ) -> None:
     """Evaluate an agent or baseline on an episode set (run with no subcommand).
 
     Results go to RUN/results.jsonl as episodes finish (a rerun skips finished episodes; other options into the same folder are refused, and so are finished episodes that other code or checkpoints made, unless --accept-stale); RUN/summary.json and summary.md give SR, SPL, SoftSPL and DTG with 95 % bootstrap CIs, overall, per task and per category, and list the privileged information the agent used.
-    """
+    """  # noqa: E501
     if ctx.invoked_subcommand is not None:
         return
     from imaginenav_data.errors import UserError, cli_errors
@@ -204,17 +215,23 @@ def eval_merge(
 
 def bench_eval(
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
-    episodes: Annotated[int, typer.Option("--episodes", "-n", help="grid-val episodes (spread evenly over the split).")] = 20,
+    episodes: Annotated[int, typer.Option("--episodes", "-n",
+                                          help="grid-val episodes (spread evenly over the split).")] = 20,
     workers: Annotated[int, typer.Option("-j", "--workers", help="Worker processes.")] = 2,
-    w2i: Annotated[Optional[Path], typer.Option("--w2i", help="Where2Imagine checkpoint (else uniform imagination).")] = None,
-    pointnav: Annotated[Optional[Path], typer.Option("--pointnav", help="PointNav checkpoint (the learned controller row needs it).")] = None,
-    controller: Annotated[Optional[list[str]], typer.Option("--controller", help="Controllers to time (default: learned and geometric).")] = None,
+    w2i: Annotated[Optional[Path], typer.Option("--w2i",
+                                                help="Where2Imagine checkpoint (else uniform imagination).")] = None,
+    pointnav: Annotated[Optional[Path], typer.Option("--pointnav", help="PointNav checkpoint (the learned controller "
+                                                     "row needs it).")] = None,
+    controller: Annotated[Optional[list[str]], typer.Option("--controller", help="Controllers to time (default: "
+                                                            "learned and geometric).")] = None,
     size: Annotated[int, typer.Option("--size", help="Image width and height.")] = 128,
-    vlm_latency: Annotated[float, typer.Option("--vlm-latency", help="Seconds per remote VLM call for the cost estimate.")] = 2.0,
-    keep: Annotated[Optional[Path], typer.Option("--keep", help="Keep the bench runs in this folder (one per controller).")] = None,
+    vlm_latency: Annotated[float, typer.Option("--vlm-latency",
+                                               help="Seconds per remote VLM call for the cost estimate.")] = 2.0,
+    keep: Annotated[Optional[Path], typer.Option("--keep", help="Keep the bench runs in this folder (one per "
+                                                 "controller).")] = None,
     progress: O.Progress = None,
 ) -> None:
-    """Evaluation throughput (episodes/minute, worker start-up included) for the offline planner + oracle NVS, and what a 1,000-episode run costs here and with a remote VLM."""
+    """Evaluation throughput (episodes/minute, worker start-up included) for the offline planner + oracle NVS, and what a 1,000-episode run costs here and with a remote VLM."""  # noqa: E501
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():
@@ -244,8 +261,9 @@ def bench_eval(
                        f"(wall; {r['cpu_s_per_episode']:.2f} CPU-s/episode, {r['cpu_ms_per_step']:.1f} ms/step = "
                        f"{r['episodes_per_minute_idle_cores']:.1f} episodes/min on {r['workers']} idle cores) "
                        f"({r['steps_per_episode']:.0f} steps, {r['planning_cycles_per_episode']:.1f} planner calls "
-                       f"per episode, SR {r['success_rate']}); 1,000 episodes: {r['minutes_per_1000_episodes_here']:.0f} "
-                       f"min here, ~{r['vlm_minutes_per_1000_episodes_serial']:.0f} min with a remote VLM at "
+                       f"per episode, SR {r['success_rate']}); 1,000 episodes: "
+                       f"{r['minutes_per_1000_episodes_here']:.0f} min here, "
+                       f"~{r['vlm_minutes_per_1000_episodes_serial']:.0f} min with a remote VLM at "
                        f"{r['vlm_assumed_latency_s']} s/call (one episode in flight)")
         typer.echo(res["note"])
 
@@ -263,16 +281,23 @@ def _app_runner(ctx: typer.Context):
 
 def eval_ablation(
     ctx: typer.Context,
-    preset: Annotated[str, typer.Option("--preset", help="table2 (the paper's Table 2), memory (its memory table) or horizon (its T = 8..15 study: rebuild pairs, retrain, evaluate; needs --demos).")],
-    out: Annotated[Path, typer.Option("--out", help="Ablation folder: rows/<row>/ run folders, ablation.md, ablation.png.")],
+    preset: Annotated[str, typer.Option("--preset", help="table2 (the paper's Table 2), memory (its memory table) or "
+                                        "horizon (its T = 8..15 study: rebuild pairs, retrain, evaluate; needs "
+                                        "--demos).")],
+    out: Annotated[Path, typer.Option("--out",
+                                      help="Ablation folder: rows/<row>/ run folders, ablation.md, ablation.png.")],
     episodes: Annotated[Optional[Path], typer.Option("--episodes", help="Episode file (from `sim episodes`).")] = None,
     split: Annotated[Optional[str], typer.Option("--split", help="Split name or split JSON path.")] = None,
     seeds: Annotated[Optional[str], typer.Option("--seeds", help="House seeds A..B (inclusive), A, or A,B,C.")] = None,
-    per_scene: Annotated[Optional[int], typer.Option("--per-scene", help="--split/--seeds: episodes per house and task.")] = None,
-    limit: Annotated[Optional[int], typer.Option("--limit", help="Only N episodes, spread evenly over the list.")] = None,
-    task: Annotated[Optional[str], typer.Option("--task", help="objectnav, insinav, or all (default: the paper's: all for table2, objectnav for memory and horizon).")] = None,
+    per_scene: Annotated[Optional[int], typer.Option("--per-scene",
+                                                     help="--split/--seeds: episodes per house and task.")] = None,
+    limit: Annotated[Optional[int], typer.Option("--limit",
+                                                 help="Only N episodes, spread evenly over the list.")] = None,
+    task: Annotated[Optional[str], typer.Option("--task", help="objectnav, insinav, or all (default: the paper's: all "
+                                                "for table2, objectnav for memory and horizon).")] = None,
     row: Annotated[Optional[list[str]], typer.Option("--row", help="Only these rows (by name; default: all).")] = None,
-    w2i: Annotated[Optional[Path], typer.Option("--w2i", help="Where2Imagine checkpoint (rows with Where2Imagine, and the w2i memory encoder).")] = None,
+    w2i: Annotated[Optional[Path], typer.Option("--w2i", help="Where2Imagine checkpoint (rows with Where2Imagine, and "
+                                                "the w2i memory encoder).")] = None,
     pointnav: O.PointNav = None,
     planner: O.Planner = "offline",
     planner_inputs: O.PlannerInputs = "full",
@@ -296,18 +321,32 @@ def eval_ablation(
     workers: Annotated[int, typer.Option("-j", "--workers", help="Worker processes.")] = 1,
     size: Annotated[int, typer.Option("--size", help="Image width and height.")] = 128,
     max_steps: Annotated[int, typer.Option("--max-steps", help="Step limit per episode.")] = 500,
-    reuse: Annotated[Optional[list[Path]], typer.Option("--reuse", help="table2/memory: take the results of rows with the same options from this ablation or run folder (e.g. the memory table's w/o and Selective rows from a table2 folder).")] = None,
-    demos: Annotated[Optional[Path], typer.Option("--demos", help="horizon: the demonstrations to rebuild the pairs from (collect-demos output or a LeRobot dataset), e.g. runs/quickstart/demos.")] = None,
-    horizons: Annotated[str, typer.Option("--horizons", help="horizon: the values of T, A..B or a comma list.")] = "8..15",
-    pair_size: Annotated[int, typer.Option("--pair-size", help="horizon: build-dataset --image-size of the rebuilt pairs.")] = 128,
-    w2i_epochs: Annotated[int, typer.Option("--w2i-epochs", help="horizon: epochs of each Where2Imagine retraining.")] = 6,
-    w2i_image_size: Annotated[int, typer.Option("--w2i-image-size", help="horizon: input size of each retrained Where2Imagine.")] = 64,
-    report_only: Annotated[bool, typer.Option("--report-only", help="table2/memory: write ablation.md from the episodes finished so far and run nothing (e.g. while the ablation runs in another terminal).")] = False,
-    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace the ablation folder instead of resuming it.")] = False,
-    accept_stale: Annotated[bool, typer.Option("--accept-stale", help="table2/memory: keep (and --reuse) finished episodes that other code or checkpoints made, said so in ablation.md and the rows' summaries.")] = False,
+    reuse: Annotated[Optional[list[Path]], typer.Option("--reuse", help="table2/memory: take the results of rows with "
+                                                        "the same options from this ablation or run folder (e.g. the "
+                                                        "memory table's w/o and Selective rows from a table2 "
+                                                        "folder).")] = None,
+    demos: Annotated[Optional[Path], typer.Option("--demos", help="horizon: the demonstrations to rebuild the pairs "
+                                                  "from (collect-demos output or a LeRobot dataset), e.g. "
+                                                  "runs/quickstart/demos.")] = None,
+    horizons: Annotated[str, typer.Option("--horizons",
+                                          help="horizon: the values of T, A..B or a comma list.")] = "8..15",
+    pair_size: Annotated[int, typer.Option("--pair-size",
+                                           help="horizon: build-dataset --image-size of the rebuilt pairs.")] = 128,
+    w2i_epochs: Annotated[int, typer.Option("--w2i-epochs",
+                                            help="horizon: epochs of each Where2Imagine retraining.")] = 6,
+    w2i_image_size: Annotated[int, typer.Option("--w2i-image-size",
+                                                help="horizon: input size of each retrained Where2Imagine.")] = 64,
+    report_only: Annotated[bool, typer.Option("--report-only", help="table2/memory: write ablation.md from the "
+                                              "episodes finished so far and run nothing (e.g. while the ablation runs "
+                                              "in another terminal).")] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite",
+                                            help="Replace the ablation folder instead of resuming it.")] = False,
+    accept_stale: Annotated[bool, typer.Option("--accept-stale", help="table2/memory: keep (and --reuse) finished "
+                                               "episodes that other code or checkpoints made, said so in ablation.md "
+                                               "and the rows' summaries.")] = False,
     progress: O.Progress = None,
 ) -> None:
-    """Run the rows of one of the paper's ablation tables on the chosen episodes (every row on the same episodes) and write ablation.md with the paper's numbers beside ours, and ablation.png."""
+    """Run the rows of one of the paper's ablation tables on the chosen episodes (every row on the same episodes) and write ablation.md with the paper's numbers beside ours, and ablation.png."""  # noqa: E501
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():
@@ -325,8 +364,8 @@ def eval_ablation(
                 raise UserError("--preset horizon: give --demos (the demonstrations the pairs are rebuilt from, "
                                 "e.g. runs/quickstart/demos)")
             if row or reuse or report_only:
-                raise UserError("--row, --reuse and --report-only are for table2/memory; the horizon rows are --horizons "
-                                "(a rerun reports and resumes)")
+                raise UserError("--row, --reuse and --report-only are for table2/memory; the horizon rows are "
+                                "--horizons (a rerun reports and resumes)")
             if w2i is not None:
                 raise UserError("--w2i: the horizon study trains its own Where2Imagine for every T")
             if accept_stale:
@@ -372,12 +411,15 @@ def eval_ablation(
 
 def quickstart(
     ctx: typer.Context,
-    out: Annotated[Path, typer.Option("--out", help="Folder for every stage's output and report.md.")] = Path("runs/quickstart"),
-    tiny: Annotated[bool, typer.Option("--tiny", help="CI size: a few demos, one epoch each, two episodes per row (a few minutes).")] = False,
+    out: Annotated[Path, typer.Option("--out",
+                                      help="Folder for every stage's output and report.md.")] = Path("runs/quickstart"),
+    tiny: Annotated[bool, typer.Option("--tiny", help="CI size: a few demos, one epoch each, two episodes per row (a "
+                                       "few minutes).")] = False,
     workers: Annotated[int, typer.Option("-j", "--workers", help="Worker processes for demos, dataset and eval.")] = 2,
-    overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo every stage instead of reusing finished ones.")] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite",
+                                            help="Redo every stage instead of reusing finished ones.")] = False,
 ) -> None:
-    """The whole pipeline at CPU size: demos -> Where2Imagine pairs -> train Where2Imagine and PointNav -> evaluate the framework (oracle and warp NVS), the no-imagination variant and the baselines on grid-val -> report.md."""
+    """The whole pipeline at CPU size: demos -> Where2Imagine pairs -> train Where2Imagine and PointNav -> evaluate the framework (oracle and warp NVS), the no-imagination variant and the baselines on grid-val -> report.md."""  # noqa: E501
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():

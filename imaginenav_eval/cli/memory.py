@@ -79,7 +79,8 @@ def calibrate_thresholds(trajectories, encoder_spec: str, out=None, *, n_recent:
     total = sum(r.num_frames for r in refs)
     sims_parts, lengths = [], []
     last = None
-    with tqdm(total=total, unit="frame", desc=f"embed ({encoder.kind})", disable=not progress, dynamic_ncols=True) as bar:
+    with tqdm(total=total, unit="frame", desc=f"embed ({encoder.kind})", disable=not progress,
+              dynamic_ncols=True) as bar:
         for ref in refs:
             ep = read_episode(ref)
             embs = []
@@ -121,7 +122,8 @@ def calibrate_thresholds(trajectories, encoder_spec: str, out=None, *, n_recent:
         fit={k: v for k, v in fit.items() if k != "thresholds"},
         data={"episodes": len(lengths), "frames": int(sum(lengths)), "similarities": int(len(stream)),
               "mean_episode_frames": float(np.mean(lengths)),
-              "similarity_quantiles": {str(q): float(np.quantile(stream, q)) for q in (0.01, 0.1, 0.25, 0.5, 0.75, 0.9)}},
+              "similarity_quantiles": {str(q): float(np.quantile(stream, q))
+                                       for q in (0.01, 0.1, 0.25, 0.5, 0.75, 0.9)}},
         per_episode={"mean_keyframes": float(np.mean(per_ep)), "min": int(min(per_ep)), "max": int(max(per_ep)),
                      "mean_frames": float(np.mean(lengths))},
         plot=plot.name,
@@ -191,13 +193,14 @@ def memory_calibrate(
     encoder: Annotated[str, typer.Option("--encoder", help="Encoder spec: stats | w2i:RUN | dinov2:PATH | PATH (local "
                                          "weights).", show_default=False)],
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Thresholds JSON (a plot .png goes beside it) "
-                                                "\\[default: next to the encoder's weights].", show_default=False)] = None,
+                                                "\\[default: next to the encoder's weights].",
+                                                show_default=False)] = None,
     n_recent: Annotated[int, typer.Option("--n-recent", help="N_r: keyframes of the recent tier.")] = 8,
     n_medium: Annotated[int, typer.Option("--n-medium", help="N_m: keyframes of the medium tier.")] = 8,
     episode_frames: Annotated[float, typer.Option("--episode-frames", help="L: window length in frames (the paper's "
                                                   "average episode, its Full-memory row).")] = 122.3,
-    uniform_keyframes: Annotated[float, typer.Option("--uniform-keyframes", help="U: keyframes of the uniform memory at "
-                                                     "tau_r per L frames (the paper's Uniform row).")] = 58.3,
+    uniform_keyframes: Annotated[float, typer.Option("--uniform-keyframes", help="U: keyframes of the uniform memory "
+                                                     "at tau_r per L frames (the paper's Uniform row).")] = 58.3,
     target_keyframes: Annotated[float, typer.Option("--target-keyframes", help="K: keyframes of the global memory per "
                                                     "L frames (the paper's Selective row).")] = 21.8,
     episodes: Annotated[int, typer.Option("--episodes", help="Use the first N episodes (0: all).")] = 0,

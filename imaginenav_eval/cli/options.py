@@ -92,7 +92,8 @@ PlannerInputs = Annotated[str, typer.Option(
 Controller = Annotated[str, typer.Option("--controller", help="Controller: {choices}.")]
 Detector = Annotated[str, typer.Option("--detector", help="Detector: {choices}.")]
 W2I = Annotated[Optional[Path], typer.Option("--w2i", help="Where2Imagine checkpoint (run folder or .safetensors).")]
-PointNav = Annotated[Optional[Path], typer.Option("--pointnav", help="PointNav checkpoint (run folder or .safetensors).")]
+PointNav = Annotated[Optional[Path], typer.Option("--pointnav",
+                                                  help="PointNav checkpoint (run folder or .safetensors).")]
 CycleSteps = Annotated[int, typer.Option("--cycle-steps", help="T-step rule: controller steps per sub-goal.")]
 UniformDistance = Annotated[float, typer.Option("--uniform-distance",
                                                 help="Metres ahead for --imagination uniform/none.")]

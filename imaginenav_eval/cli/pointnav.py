@@ -42,30 +42,42 @@ def plot_curves(path, history: list[dict]) -> None:
 
 
 def train_pointnav(
-    data: Annotated[Optional[list[Path]], typer.Option("--data", help="PointNav trajectories (collect-demos --demonstrator shortest-path --task pointnav --noise P; eval pointnav --dagger-out). Repeat to train on several.")] = None,
-    out: Annotated[Optional[Path], typer.Option("--out", help="Run folder (must not exist unless --overwrite).")] = None,
-    epochs: Annotated[Optional[int], typer.Option("--epochs", help="Epochs over the training episodes (default 10; with --resume: the run's own).", show_default=False)] = None,
-    batch_size: Annotated[int, typer.Option("--batch-size", help="Episodes (sequences) per batch, over all processes.")] = 16,
+    data: Annotated[Optional[list[Path]], typer.Option("--data", help="PointNav trajectories (collect-demos "
+                                                       "--demonstrator shortest-path --task pointnav --noise P; eval "
+                                                       "pointnav --dagger-out). Repeat to train on several.")] = None,
+    out: Annotated[Optional[Path], typer.Option("--out",
+                                                help="Run folder (must not exist unless --overwrite).")] = None,
+    epochs: Annotated[Optional[int], typer.Option("--epochs", help="Epochs over the training episodes (default 10; "
+                                                  "with --resume: the run's own).", show_default=False)] = None,
+    batch_size: Annotated[int, typer.Option("--batch-size",
+                                            help="Episodes (sequences) per batch, over all processes.")] = 16,
     lr: Annotated[float, typer.Option("--lr", help="Peak AdamW learning rate (cosine schedule over epochs).")] = 1e-3,
     weight_decay: Annotated[float, typer.Option("--weight-decay", help="AdamW weight decay.")] = 1e-4,
     bptt: Annotated[int, typer.Option("--bptt", help="Truncated back-propagation window (steps).")] = 32,
-    depth_size: Annotated[int, typer.Option("--depth-size", help="Depth input size (pixels; depth is area-downscaled).")] = 64,
+    depth_size: Annotated[int, typer.Option("--depth-size",
+                                            help="Depth input size (pixels; depth is area-downscaled).")] = 64,
     hidden: Annotated[int, typer.Option("--hidden", help="GRU state size.")] = 128,
-    val_fraction: Annotated[float, typer.Option("--val-fraction", help="Fraction of scenes held out for teacher-forced validation.")] = 0.05,
+    val_fraction: Annotated[float, typer.Option("--val-fraction", help="Fraction of scenes held out for teacher-forced "
+                                                "validation.")] = 0.05,
     seed: Annotated[int, typer.Option("--seed", help="Seed of initialisation, data order and augmentation.")] = 0,
     device: Annotated[str, typer.Option("--device", help="auto, cpu, cuda or mps.")] = "auto",
-    workers: Annotated[int, typer.Option("--workers", "-j", help="Processes that read and preprocess the trajectories.")] = 1,
-    threads: Annotated[Optional[int], typer.Option("--threads", help="torch CPU threads (default: torch's; 1 is fastest on a busy 2-core machine).", show_default=False)] = None,
-    eval_episodes: Annotated[int, typer.Option("--eval-episodes", help="After training: closed-loop episodes in grid-val houses for eval_map.png (0: skip).")] = 12,
-    init: Annotated[Optional[Path], typer.Option("--init", help="Start from this PointNav checkpoint (run folder or .safetensors; same architecture), e.g. for a DAgger round.")] = None,
-    resume: Annotated[Optional[Path], typer.Option("--resume", help="Continue this interrupted run folder (same options; the result equals an uninterrupted run).")] = None,
+    workers: Annotated[int, typer.Option("--workers", "-j",
+                                         help="Processes that read and preprocess the trajectories.")] = 1,
+    threads: Annotated[Optional[int], typer.Option("--threads", help="torch CPU threads (default: torch's; 1 is "
+                                                   "fastest on a busy 2-core machine).", show_default=False)] = None,
+    eval_episodes: Annotated[int, typer.Option("--eval-episodes", help="After training: closed-loop episodes in "
+                                               "grid-val houses for eval_map.png (0: skip).")] = 12,
+    init: Annotated[Optional[Path], typer.Option("--init", help="Start from this PointNav checkpoint (run folder or "
+                                                 ".safetensors; same architecture), e.g. for a DAgger round.")] = None,
+    resume: Annotated[Optional[Path], typer.Option("--resume", help="Continue this interrupted run folder (same "
+                                                   "options; the result equals an uninterrupted run).")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing run folder.")] = False,
     progress: Annotated[Optional[bool], _PROGRESS] = None,
 ) -> None:
     """Train the PointNav policy by behaviour cloning (depth + GPS+compass goal + previous action -> CNN + GRU -> action).
 
     Writes the run folder: config.json, metrics.csv, best/last checkpoints (safetensors + JSON), loss_curves.png, eval_map.png (closed-loop episodes in unseen grid-val houses) and card.json. Works under torchrun --nproc-per-node N (DDP).
-    """
+    """  # noqa: E501
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():
@@ -104,8 +116,8 @@ def train_pointnav(
                           weight_decay=weight_decay, bptt=bptt, depth_size=depth_size, hidden=hidden,
                           val_fraction=val_fraction, seed=seed, init=str(init) if init is not None else None)
         cmd = {"command_line": " ".join(["imaginenav", *sys.argv[1:]])}
-        res = run_training(list(data) if data else None, out, cfg, device=device, workers=workers, resume=resume is not None,
-                           overwrite=overwrite, progress=_progress(progress), command=cmd,
+        res = run_training(list(data) if data else None, out, cfg, device=device, workers=workers,
+                           resume=resume is not None, overwrite=overwrite, progress=_progress(progress), command=cmd,
                            epochs_override=epochs if resume is not None else None, log=typer.echo)
         finish_run(res, eval_episodes=eval_episodes, progress=_progress(progress), log=typer.echo)
 
@@ -172,24 +184,33 @@ def quick_eval(run_path: Path, n: int, progress: bool = False) -> dict:
 
 def eval_pointnav(
     ckpt: Annotated[Path, typer.Option("--ckpt", help="PointNav run folder (best checkpoint) or .safetensors file.")],
-    split: Annotated[str, typer.Option("--split", help="Split whose houses to use (grid-val, grid-test, or a path).")] = "grid-val",
-    episodes_file: Annotated[Optional[Path], typer.Option("--episodes-file", help="Play the pointnav episodes of this file instead of sampling.")] = None,
-    per_scene: Annotated[int, typer.Option("--per-scene", help="Point-goal episodes sampled per house (split's episode seed).")] = 10,
-    seeds: Annotated[Optional[str], typer.Option("--seeds", help="Only these houses of the split: A..B (inclusive), A, or A,B,C.")] = None,
-    dagger_out: Annotated[Optional[Path], typer.Option("--dagger-out", help="With --split grid-train: record the rollouts with the shortest-path expert's labels (DAgger data for train pointnav --data).")] = None,
-    episodes: Annotated[Optional[int], typer.Option("--episodes", "-n", help="Only the first N episodes.", show_default=False)] = None,
+    split: Annotated[str, typer.Option("--split", help="Split whose houses to use (grid-val, grid-test, or a "
+                                       "path).")] = "grid-val",
+    episodes_file: Annotated[Optional[Path], typer.Option("--episodes-file", help="Play the pointnav episodes of this "
+                                                          "file instead of sampling.")] = None,
+    per_scene: Annotated[int, typer.Option("--per-scene",
+                                           help="Point-goal episodes sampled per house (split's episode seed).")] = 10,
+    seeds: Annotated[Optional[str], typer.Option("--seeds", help="Only these houses of the split: A..B (inclusive), A, "
+                                                 "or A,B,C.")] = None,
+    dagger_out: Annotated[Optional[Path], typer.Option("--dagger-out", help="With --split grid-train: record the "
+                                                       "rollouts with the shortest-path expert's labels (DAgger data "
+                                                       "for train pointnav --data).")] = None,
+    episodes: Annotated[Optional[int], typer.Option("--episodes", "-n",
+                                                    help="Only the first N episodes.", show_default=False)] = None,
     max_steps: Annotated[int, typer.Option("--max-steps", help="Step limit per episode.")] = 500,
-    out: Annotated[Optional[Path], typer.Option("--out", help="Output folder (default: CKPT/eval-SPLIT when CKPT is a run folder).", show_default=False)] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", help="Output folder (default: CKPT/eval-SPLIT when CKPT is a "
+                                                "run folder).", show_default=False)] = None,
     device: Annotated[str, typer.Option("--device", help="cpu, cuda, mps or auto.")] = "cpu",
     seed: Annotated[int, typer.Option("--seed", help="Seed of the bootstrap confidence intervals.")] = 0,
-    threads: Annotated[int, typer.Option("--threads", help="torch CPU threads (one step at a time gains nothing from more).")] = 1,
+    threads: Annotated[int, typer.Option("--threads",
+                                         help="torch CPU threads (one step at a time gains nothing from more).")] = 1,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output folder.")] = False,
     progress: Annotated[Optional[bool], _PROGRESS] = None,
 ) -> None:
     """Run a PointNav policy on point-goal episodes (1-8 m) in unseen houses: SR and SPL with bootstrap CIs.
 
     Writes summary.json (the card: metrics with 95 % CIs, failure breakdown - early stops, stuck on collisions, loops, timeouts - and results by start bearing and distance), episodes.csv and failures.png (top-down maps of failures).
-    """
+    """  # noqa: E501
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():

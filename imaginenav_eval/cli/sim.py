@@ -35,14 +35,15 @@ def _print_table(res: dict, as_json: bool) -> None:
 
 def sim_show(
     seed: Annotated[int, typer.Option("--seed", help="House seed (any non-negative integer).")] = 0,
-    out: Annotated[Path, typer.Option("--out", help="Output folder (must not exist unless --overwrite).")] = Path("out/house"),
+    out: Annotated[Path, typer.Option("--out",
+                                      help="Output folder (must not exist unless --overwrite).")] = Path("out/house"),
     size: Annotated[int, typer.Option("--size", help="Image width and height in pixels.")] = 128,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output folder.")] = False,
 ) -> None:
     """Write pictures of one house and the house itself.
 
     Top-down map (rooms, objects), a 6-view panorama strip (RGB, depth, semantic), RGB/depth/semantic samples looking down, level and up, the scene as .glb, house.json and card.json.
-    """
+    """  # noqa: E501
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():
@@ -92,7 +93,8 @@ def _parse_pose(text: str) -> tuple[float, float, float]:
 
 def sim_render(
     out: Annotated[Path, typer.Option("--out", help="PNG file to write.")],
-    pose: Annotated[str, typer.Option("--pose", help="X,Y,YAW_DEG in the floor frame (yaw counter-clockwise from +x).")],
+    pose: Annotated[str, typer.Option("--pose",
+                                      help="X,Y,YAW_DEG in the floor frame (yaw counter-clockwise from +x).")],
     seed: Annotated[int, typer.Option("--seed", help="House seed.")] = 0,
     pitch: Annotated[float, typer.Option("--pitch", help="Camera pitch in degrees (+ looks up).")] = 0.0,
     size: Annotated[int, typer.Option("--size", help="Image width and height.")] = 256,
@@ -116,19 +118,25 @@ def sim_render(
 
 def sim_episodes(
     out: Annotated[Path, typer.Option("--out", help="Episode file to write (.json or .json.gz).")],
-    split: Annotated[Optional[str], typer.Option("--split", help="Split name in datasets/ (grid-train, grid-val, grid-test) or a split JSON path.")] = None,
-    seeds: Annotated[Optional[str], typer.Option("--seeds", help="House seeds instead of the split's: A..B (inclusive), A, or A,B,C.")] = None,
-    task: Annotated[Optional[list[str]], typer.Option("--task", help="Only these tasks (objectnav, insinav, pointnav); default: the split's.")] = None,
-    per_scene: Annotated[Optional[int], typer.Option("--per-scene", help="Episodes per house and task (default: the split's, or 10).")] = None,
-    episode_seed: Annotated[Optional[int], typer.Option("--episode-seed", help="Seed of the episode sampler (default: the split's, or 0).")] = None,
-    goal_images: Annotated[Optional[Path], typer.Option("--goal-images", help="Also write each InsINav goal image as PNG into this folder.")] = None,
+    split: Annotated[Optional[str], typer.Option("--split", help="Split name in datasets/ (grid-train, grid-val, "
+                                                 "grid-test) or a split JSON path.")] = None,
+    seeds: Annotated[Optional[str], typer.Option("--seeds", help="House seeds instead of the split's: A..B "
+                                                 "(inclusive), A, or A,B,C.")] = None,
+    task: Annotated[Optional[list[str]], typer.Option("--task", help="Only these tasks (objectnav, insinav, pointnav); "
+                                                      "default: the split's.")] = None,
+    per_scene: Annotated[Optional[int], typer.Option("--per-scene", help="Episodes per house and task (default: the "
+                                                     "split's, or 10).")] = None,
+    episode_seed: Annotated[Optional[int], typer.Option("--episode-seed", help="Seed of the episode sampler (default: "
+                                                        "the split's, or 0).")] = None,
+    goal_images: Annotated[Optional[Path], typer.Option("--goal-images", help="Also write each InsINav goal image as "
+                                                        "PNG into this folder.")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing file.")] = False,
     progress: Annotated[Optional[bool], _PROGRESS] = None,
 ) -> None:
     """Write ObjectNav / InsINav / PointNav episode files (Habitat ObjectNav-v1-like JSON).
 
     With --split and no overrides, the episodes are checked against the checksum recorded in the split file, so a change of the generator is reported instead of silently giving new episodes.
-    """
+    """  # noqa: E501
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():
@@ -186,19 +194,31 @@ def sim_episodes(
 
 def collect_demos(
     out: Annotated[Path, typer.Option("--out", help="Output trajectory dataset folder.")],
-    split: Annotated[str, typer.Option("--split", help="Split whose houses to use (datasets/NAME.json or a path).")] = "grid-train",
-    seeds: Annotated[Optional[str], typer.Option("--seeds", help="House seeds instead of the split's: A..B (inclusive), A, or A,B,C.")] = None,
-    episodes_file: Annotated[Optional[Path], typer.Option("--episodes-file", help="Play the episodes of this file (from `sim episodes`), in file order, instead of sampling.")] = None,
-    episodes: Annotated[Optional[int], typer.Option("--episodes", "-n", help="Episodes to record (default: 100, or all of --episodes-file). Houses are taken in split order.", show_default=False)] = None,
+    split: Annotated[str, typer.Option("--split", help="Split whose houses to use (datasets/NAME.json or a "
+                                       "path).")] = "grid-train",
+    seeds: Annotated[Optional[str], typer.Option("--seeds", help="House seeds instead of the split's: A..B "
+                                                 "(inclusive), A, or A,B,C.")] = None,
+    episodes_file: Annotated[Optional[Path], typer.Option("--episodes-file", help="Play the episodes of this file "
+                                                          "(from `sim episodes`), in file order, instead of "
+                                                          "sampling.")] = None,
+    episodes: Annotated[Optional[int], typer.Option("--episodes", "-n", help="Episodes to record (default: 100, or all "
+                                                    "of --episodes-file). Houses are taken in split "
+                                                    "order.", show_default=False)] = None,
     per_house: Annotated[int, typer.Option("--episodes-per-house", help="Episodes sampled per house.")] = 10,
-    episode_seed: Annotated[Optional[int], typer.Option("--episode-seed", help="Seed of the episode sampler (default: the split's episode_seed, or 0 with --seeds).", show_default=False)] = None,
-    demonstrator: Annotated[str, typer.Option("--demonstrator", help="human-like (explores like Habitat-Web humans) or shortest-path (oracle expert).")] = "human-like",
-    task: Annotated[str, typer.Option("--task", help="objectnav, insinav, or pointnav (shortest-path only; 1-8 m goals).")] = "objectnav",
-    noise: Annotated[float, typer.Option("--noise", help="shortest-path: probability of executing a random action while recording the expert's label.")] = 0.0,
+    episode_seed: Annotated[Optional[int], typer.Option("--episode-seed", help="Seed of the episode sampler (default: "
+                                                        "the split's episode_seed, or 0 with "
+                                                        "--seeds).", show_default=False)] = None,
+    demonstrator: Annotated[str, typer.Option("--demonstrator", help="human-like (explores like Habitat-Web humans) or "
+                                              "shortest-path (oracle expert).")] = "human-like",
+    task: Annotated[str, typer.Option("--task", help="objectnav, insinav, or pointnav (shortest-path only; 1-8 m "
+                                      "goals).")] = "objectnav",
+    noise: Annotated[float, typer.Option("--noise", help="shortest-path: probability of executing a random action "
+                                         "while recording the expert's label.")] = 0.0,
     size: Annotated[int, typer.Option("--size", help="Image width and height in pixels.")] = 128,
     fmt: Annotated[str, typer.Option("--format", help="parquet (fast) or lerobot (LeRobot v3.0 dataset).")] = "parquet",
     video: Annotated[bool, typer.Option("--video", help="lerobot only: store RGB/depth as (lossy) videos.")] = False,
-    workers: Annotated[int, typer.Option("-j", "--workers", help="Worker processes (the output is identical for any -j).")] = 1,
+    workers: Annotated[int, typer.Option("-j", "--workers",
+                                         help="Worker processes (the output is identical for any -j).")] = 1,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the demonstrator's own randomness.")] = 0,
     max_steps: Annotated[int, typer.Option("--max-steps", help="Step limit per episode.")] = 500,
     only_successful: Annotated[bool, typer.Option("--only-successful", help="Keep successful episodes only.")] = False,
@@ -208,7 +228,7 @@ def collect_demos(
     """Record demonstration trajectories in the simulator.
 
     Per frame: RGB, depth, pose and the action taken; per episode: scene, goal, success. Written as a parquet or LeRobot dataset with card.json and trajectories.png (maps of the first episodes). The demonstrators see the target through the simulator's semantic map (privileged semantics).
-    """
+    """  # noqa: E501
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():
@@ -256,12 +276,13 @@ def bench_sim(
     houses: Annotated[int, typer.Option("--houses", help="Houses to generate for the generation timing.")] = 20,
     size: Annotated[int, typer.Option("--size", help="Image width and height.")] = 128,
     seed: Annotated[int, typer.Option("--seed", help="House seed used for rendering and steps.")] = 0,
-    core: Annotated[Optional[int], typer.Option("--core", help="Pin to this CPU core (default: the first allowed).")] = None,
+    core: Annotated[Optional[int], typer.Option("--core",
+                                                help="Pin to this CPU core (default: the first allowed).")] = None,
 ) -> None:
     """Measure the simulator on one core.
 
     Frames/s for RGB+depth+semantic single views, 6-view panoramas/s, agent steps/s, and seconds per house for generation + navigation grid + goal distance fields.
-    """
+    """  # noqa: E501
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():
@@ -284,7 +305,8 @@ def bench_demos(
     size: Annotated[int, typer.Option("--size", help="Image width and height.")] = 128,
     demonstrator: Annotated[str, typer.Option("--demonstrator", help="human-like or shortest-path.")] = "human-like",
     fmt: Annotated[str, typer.Option("--format", help="parquet or lerobot.")] = "parquet",
-    core: Annotated[Optional[int], typer.Option("--core", help="Pin to this CPU core (default: the first allowed).")] = None,
+    core: Annotated[Optional[int], typer.Option("--core",
+                                                help="Pin to this CPU core (default: the first allowed).")] = None,
 ) -> None:
     """Measure collect-demos end to end (render + demonstrator + write) on one core."""
     from imaginenav_data.errors import UserError, cli_errors
