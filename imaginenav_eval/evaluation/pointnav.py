@@ -51,8 +51,8 @@ def pointnav_episodes(split: str | None = None, episodes_file=None, per_scene: i
             raise UserError(f"--per-scene {per_scene}: must be positive")
         sp = load_split(split)
         if sp.name == "grid-train" and not allow_train:
-            raise UserError("--split grid-train: the policy was trained in these houses; evaluate on grid-val or grid-test "
-                            "(or record DAgger data there with --dagger-out)")
+            raise UserError("--split grid-train: the policy was trained in these houses; evaluate on grid-val or "
+                            "grid-test (or record DAgger data there with --dagger-out)")
         if sp.name != "grid-train" and allow_train:
             raise UserError(f"--dagger-out records training data: use --split grid-train, not {sp.name}")
         houses = sp.seeds if seeds is None else list(seeds)
@@ -129,7 +129,8 @@ def run_episodes(runner, episodes, *, max_steps: int = 500, size: int = 128, pro
             done = False
             info = {}
             frames, labels = [], []
-            follower = (ShortestPathFollower(env.house.navgrid, env.goal_field, stop_distance=env.success_distance * 0.5)
+            follower = (ShortestPathFollower(env.house.navgrid, env.goal_field,
+                                             stop_distance=env.success_distance * 0.5)
                         if record is not None else None)
             while not done:
                 rel = relative_pose(odom_pose(obs), np.array([goal[0], goal[1], 0.0]))[:2]
@@ -164,7 +165,8 @@ def run_episodes(runner, episodes, *, max_steps: int = 500, size: int = 128, pro
                 "goal_position": list(ep.goal_position),
             })
             bar.update(1)
-            bar.set_postfix(SR=f"{ok / len(results):.2f}", steps_per_s=f"{steps_total / (time.perf_counter() - t0):.0f}")
+            bar.set_postfix(SR=f"{ok / len(results):.2f}",
+                            steps_per_s=f"{steps_total / (time.perf_counter() - t0):.0f}")
     finally:
         bar.close()
         env.close()

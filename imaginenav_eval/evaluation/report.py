@@ -37,7 +37,8 @@ def write_run_report(out, cfg, records: list[dict], *, total: int, errors: int, 
     if recorded.get("stale_accepted"):  # episodes other code/checkpoints made, kept with --accept-stale
         summary["stale_accepted"] = recorded["stale_accepted"]
     write_json(out / "summary.json", summary)
-    title = f"imaginenav eval — {_source_text(cfg.source)}" + (f", shard {cfg.shard[0]}/{cfg.shard[1]}" if cfg.shard else "")
+    title = (f"imaginenav eval — {_source_text(cfg.source)}"
+             + (f", shard {cfg.shard[0]}/{cfg.shard[1]}" if cfg.shard else ""))
     md = summary_markdown(summary, title=title)
     pictures = []
     if records:

@@ -205,7 +205,8 @@ def run_eval(out, cfg: RunConfig, episodes, indices: list[int], *, workers: int 
                     if wcfg["spec"].get("vlm", {}).get("rate_limit"):  # --vlm-rate is for the whole run
                         wcfg["spec"]["vlm"]["rate_limit"] = wcfg["spec"]["vlm"]["rate_limit"] / workers
                     if wcfg["spec"].get("vlm", {}).get("max_calls") is not None:  # so is --vlm-max-calls:
-                        wcfg["spec"]["vlm"]["max_calls"] = int(wcfg["spec"]["vlm"]["max_calls"]) // workers  # never more in all
+                        # never more in all
+                        wcfg["spec"]["vlm"]["max_calls"] = int(wcfg["spec"]["vlm"]["max_calls"]) // workers
                     pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                                                initializer=_worker_init, initargs=(str(out), wcfg, video_keys))
                     n_flight = 2 * workers

@@ -64,7 +64,8 @@ def load_split(name_or_path: str) -> Split:
             raise UserError(f"{p}: missing field '{key}'")
     ss = d["scene_seeds"]
     if isinstance(ss, dict):
-        if not all(isinstance(ss.get(k), int) for k in ("start", "stop")) or ss["stop"] <= ss["start"] or ss["start"] < 0:
+        if (not all(isinstance(ss.get(k), int) for k in ("start", "stop"))
+                or ss["stop"] <= ss["start"] or ss["start"] < 0):
             raise UserError(f"{p}: field 'scene_seeds' must be {{'start': a, 'stop': b}} with 0 <= a < b")
         seeds = list(range(ss["start"], ss["stop"]))
     elif isinstance(ss, list) and ss and all(isinstance(s, int) and s >= 0 for s in ss):
