@@ -49,13 +49,17 @@ TABLE2 = [
         {"objectnav_sr": 55.0, "objectnav_spl": 27.6, "insinav_sr": 47.2, "insinav_spl": 34.4}, vs="no-imagination"),
     Row("w2i-oracle", "✓ / ✓ / Oracle / ✗", {"imagination": "where2imagine", "nvs": "oracle", "memory": "none"},
         {"objectnav_sr": 64.0, "objectnav_spl": 28.3, "insinav_sr": 50.3, "insinav_spl": 36.7}, vs="uniform-oracle"),
-    Row("w2i-oracle-memory", "✓ / ✓ / Oracle / ✓", {"imagination": "where2imagine", "nvs": "oracle", "memory": "global"},
+    Row("w2i-oracle-memory", "✓ / ✓ / Oracle / ✓",
+        {"imagination": "where2imagine", "nvs": "oracle", "memory": "global"},
         {"objectnav_sr": 70.0, "objectnav_spl": 36.9, "insinav_sr": 51.9, "insinav_spl": 38.2}, vs="w2i-oracle"),
-    Row("uniform-warp", "✓ / ✗ / warp (paper: PolyOculus) / ✗", {"imagination": "uniform", "nvs": "warp", "memory": "none"},
+    Row("uniform-warp", "✓ / ✗ / warp (paper: PolyOculus) / ✗",
+        {"imagination": "uniform", "nvs": "warp", "memory": "none"},
         {"objectnav_sr": 49.0, "objectnav_spl": 23.3, "insinav_sr": 37.2, "insinav_spl": 23.0}, vs="uniform-oracle"),
-    Row("w2i-warp", "✓ / ✓ / warp (paper: PolyOculus) / ✗", {"imagination": "where2imagine", "nvs": "warp", "memory": "none"},
+    Row("w2i-warp", "✓ / ✓ / warp (paper: PolyOculus) / ✗",
+        {"imagination": "where2imagine", "nvs": "warp", "memory": "none"},
         {"objectnav_sr": 56.0, "objectnav_spl": 24.3, "insinav_sr": 43.4, "insinav_spl": 30.3}, vs="uniform-warp"),
-    Row("w2i-warp-memory", "✓ / ✓ / warp (paper: PolyOculus) / ✓", {"imagination": "where2imagine", "nvs": "warp", "memory": "global"},
+    Row("w2i-warp-memory", "✓ / ✓ / warp (paper: PolyOculus) / ✓",
+        {"imagination": "where2imagine", "nvs": "warp", "memory": "global"},
         {"objectnav_sr": 67.0, "objectnav_spl": 30.4, "insinav_sr": 48.8, "insinav_spl": 33.1}, vs="w2i-warp"),
 ]
 MEMORY = [
@@ -65,7 +69,8 @@ MEMORY = [
         {"objectnav_sr": 56.0, "objectnav_spl": 26.2, "keyframes": 122.3}, vs="memory-none"),
     Row("memory-uniform", "Uniform 0.8/0.8/0.8", {"imagination": "where2imagine", "nvs": "warp", "memory": "uniform"},
         {"objectnav_sr": 65.0, "objectnav_spl": 28.2, "keyframes": 58.3}, vs="memory-none"),
-    Row("memory-global", "Selective (Global) 0.8/0.73/0.6", {"imagination": "where2imagine", "nvs": "warp", "memory": "global"},
+    Row("memory-global", "Selective (Global) 0.8/0.73/0.6",
+        {"imagination": "where2imagine", "nvs": "warp", "memory": "global"},
         {"objectnav_sr": 67.0, "objectnav_spl": 30.4, "keyframes": 21.8}, vs="memory-none"),
     Row("memory-incremental", "Selective (Incremental) 0.8/0.73/0.6",
         {"imagination": "where2imagine", "nvs": "warp", "memory": "incremental"},
@@ -85,7 +90,8 @@ def _run_dirs(paths) -> list[Path]:
             raise UserError(f"--reuse {p}: no such folder")
         cands = [p] if (p / CONFIG).exists() else sorted(d for d in (p / "rows").glob("*") if (d / CONFIG).exists())
         if not cands:
-            raise UserError(f"--reuse {p}: neither a run folder (config.json) nor an ablation folder (rows/*/config.json)")
+            raise UserError(f"--reuse {p}: neither a run folder (config.json) nor an ablation folder "
+                            "(rows/*/config.json)")
         found += cands
     return found
 
@@ -415,8 +421,8 @@ def ablation_markdown(preset: str, results, records: dict | None = None) -> str:
         ns = sorted({s["per_task"][t]["episodes"] for _, s in results if t in s["per_task"]})
         if ns:
             counts.append(f"{name} {'/'.join(map(str, ns))}")
-    lines.append(f"Ours: percent with 95 % bootstrap CIs, every row on the same episodes ({', '.join(counts) or 'none'} "
-                 "finished); the paper's HM3D numbers in parentheses.")
+    lines.append("Ours: percent with 95 % bootstrap CIs, every row on the same episodes "
+                 f"({', '.join(counts) or 'none'} finished); the paper's HM3D numbers in parentheses.")
     lines.append("")
     if preset == "table2":
         lines.append("| row | imagination / Where2Imagine / NVS / memory | ObjectNav SR | ObjectNav SPL | InsINav SR | "
@@ -424,13 +430,15 @@ def ablation_markdown(preset: str, results, records: dict | None = None) -> str:
         lines.append("| --- | --- | --- | --- | --- | --- | --- |")
         for k, (r, s) in enumerate(results, 1):
             p = r.paper
-            lines.append(f"| {k} {r.name} | {row_label(r, s.get('spec'))} | {_cell(s, 'objectnav', 'success')} ({p['objectnav_sr']}) | "
+            lines.append(f"| {k} {r.name} | {row_label(r, s.get('spec'))} | "
+                         f"{_cell(s, 'objectnav', 'success')} ({p['objectnav_sr']}) | "
                          f"{_cell(s, 'objectnav', 'spl')} ({p['objectnav_spl']}) | {_cell(s, 'insinav', 'success')} "
                          f"({p['insinav_sr']}) | {_cell(s, 'insinav', 'spl')} ({p['insinav_spl']}) | "
                          f"{privileged_line(s['privileged'])} |")
     else:
         tasks = _tasks(preset, results)
-        head = " | ".join(f"{n} SR{' (paper)' if t == 'objectnav' else ''} | {n} SPL{' (paper)' if t == 'objectnav' else ''}"
+        head = " | ".join(f"{n} SR{' (paper)' if t == 'objectnav' else ''} | "
+                          f"{n} SPL{' (paper)' if t == 'objectnav' else ''}"
                           for t, n in tasks)
         lines.append(f"| memory | avg. keyframes (paper) | {head} | privileged |")
         lines.append("| --- | --- | " + " | ".join("---" for _ in range(2 * len(tasks))) + " | --- |")

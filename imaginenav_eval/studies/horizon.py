@@ -112,7 +112,8 @@ def _val_mae(w2i_dir: Path) -> dict | None:
 
 def run_horizon(out, settings: HorizonSettings, base_spec, episodes, source, indices, *, size: int,
                 max_steps: int, workers: int, overwrite: bool, progress: bool, run_command) -> dict:
-    """Run the study into ``out`` (resuming; its stages through ``run_command(argv)``, the CLI's app); returns ``{"rows": [(T, summary)], "markdown": md}``."""
+    """Run the study into ``out`` (resuming; its stages through ``run_command(argv)``, the CLI's app); returns
+    ``{"rows": [(T, summary)], "markdown": md}``."""
     from imaginenav_data.cards import make_card, write_json
     from imaginenav_eval.evaluation.run_config import RunConfig, validate_spec
     from imaginenav_eval.evaluation.runner import run_eval
@@ -278,7 +279,8 @@ def horizon_chart(results, path) -> Path:
     for key, label, mk in (("success", "SR", "o"), ("spl", "SPL", "s")):
         ms = [s["overall"].get(key) or {"mean": 0, "ci_low": 0, "ci_high": 0} for _, s, _ in results]
         ax.errorbar(Ts, [100 * m["mean"] for m in ms],
-                    yerr=[[100 * (m["mean"] - m["ci_low"]) for m in ms], [100 * (m["ci_high"] - m["mean"]) for m in ms]],
+                    yerr=[[100 * (m["mean"] - m["ci_low"]) for m in ms],
+                          [100 * (m["ci_high"] - m["mean"]) for m in ms]],
                     marker=mk, capsize=3, label=f"ours {label} (95 % CI)")
     ax.axvline(PAPER_BEST_T, color="gray", ls="--", lw=1, label=f"paper's best T = {PAPER_BEST_T}")
     ax.set_xlabel("imagination horizon T (steps)")

@@ -165,7 +165,8 @@ def run_quickstart(out, run_command, *, tiny: bool = False, workers: int = 2, ov
     report = write_report(out, log, evals, sizes, tiny, total)
     write_json(out / "card.json", make_card("quickstart", config={"tiny": tiny, "workers": workers,
                                                                   "sizes": dataclasses.asdict(sizes)},
-                                            stages=[{"stage": n, "folder": str(f), "command": "imaginenav " + " ".join(a),
+                                            stages=[{"stage": n, "folder": str(f),
+                                                     "command": "imaginenav " + " ".join(a),
                                                      "status": st, "seconds": round(sec, 1)}
                                                     for n, f, a, st, sec in log],
                                             seconds=round(total, 1), baselines=baselines_available()))
