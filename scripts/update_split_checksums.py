@@ -10,9 +10,9 @@ published with the old one, so old episode files are refused instead of silently
 import json
 import sys
 
+from imaginenav_eval.evaluation.splits import episodes_checksum, load_split
 from imaginenav_eval.sim import GENERATOR_VERSION
 from imaginenav_eval.sim.episodes import generate_split_episodes
-from imaginenav_eval.evaluation.splits import episodes_checksum, load_split
 
 for name in sys.argv[1:] or ["grid-val", "grid-test"]:
     sp = load_split(name)
