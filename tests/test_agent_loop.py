@@ -10,8 +10,15 @@ import pytest
 
 from imaginenav_eval.agent.agent import build_imaginenav
 from imaginenav_eval.agent.sim_bridge import SimPrivileged, SimSensors, episode_inputs
-from imaginenav_eval.agent.types import (PRIV_GOAL_CATEGORY, PRIV_OFFLINE_PLANNER, PRIV_ORACLE_CONTROLLER,
-                                         PRIV_ORACLE_NVS, PRIV_SEMANTIC_DETECTOR, AgentSpec, Goal)
+from imaginenav_eval.agent.types import (
+    PRIV_GOAL_CATEGORY,
+    PRIV_OFFLINE_PLANNER,
+    PRIV_ORACLE_CONTROLLER,
+    PRIV_ORACLE_NVS,
+    PRIV_SEMANTIC_DETECTOR,
+    AgentSpec,
+    Goal,
+)
 from imaginenav_eval.sim.env import NavEnv
 from imaginenav_eval.sim.episodes import generate_episodes
 from imaginenav_eval.sim.house_generator import generate_house
@@ -79,11 +86,14 @@ def run(env, agent, ep):
 # every option of every component (imagination, nvs, memory, planner, controller) runs; each nvs,
 # planner and controller option once per task
 CONFIGS = [
-    ("objectnav", dict(imagination="where2imagine", nvs="warp", memory="global", planner="offline", controller="geometric")),
-    ("objectnav", dict(imagination="uniform", nvs="oracle", memory="incremental", planner="random", controller="oracle")),
+    ("objectnav", dict(imagination="where2imagine", nvs="warp", memory="global", planner="offline",
+                       controller="geometric")),
+    ("objectnav", dict(imagination="uniform", nvs="oracle", memory="incremental", planner="random",
+                       controller="oracle")),
     ("objectnav", dict(imagination="none", nvs="none", memory="none", planner="vlm", controller="learned")),
     ("insinav", dict(imagination="uniform", nvs="none", memory="full", planner="offline", controller="oracle")),
-    ("insinav", dict(imagination="where2imagine", nvs="warp", memory="uniform", planner="random", controller="learned")),
+    ("insinav", dict(imagination="where2imagine", nvs="warp", memory="uniform", planner="random",
+                     controller="learned")),
     ("insinav", dict(imagination="none", nvs="oracle", memory="global", planner="vlm", controller="geometric")),
 ]
 

@@ -272,11 +272,11 @@ def test_stats_encoder_separates_scenes():
 
 
 def test_w2i_encoder_from_a_checkpoint(tmp_path):
+    import torch
+
     from imaginenav_eval.agent.encoders import make_encoder
     from imaginenav_train.checkpoints import save_checkpoint
     from imaginenav_train.models import build_where2imagine
-
-    import torch
 
     torch.manual_seed(0)
     cfg = {"kind": "where2imagine", "arch": "resnet18", "input_size": 32}
@@ -321,7 +321,8 @@ def test_dinov2_encoder_from_local_weights(tmp_path):
     # the class token of the model itself, at the same preprocessing
     x = torch.nn.functional.interpolate(torch.from_numpy(rgb).permute(0, 3, 1, 2).float() / 255, size=(28, 28),
                                         mode="bicubic", align_corners=False, antialias=True).clamp(0, 1)
-    x = (x - torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)) / torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+    x = ((x - torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1))
+         / torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1))
     with torch.inference_mode():
         np.testing.assert_allclose(ea, tiny.eval()(x).numpy(), rtol=1e-4, atol=1e-5)
     with pytest.raises(UserError, match="not a multiple of the patch"):

@@ -7,6 +7,20 @@ import math
 import cv2
 import numpy as np
 import pytest
+from vlm_fake_server import (
+    FakeVLMServer,
+    answer,
+    decode_image,
+    fenced,
+    option_text,
+    prose,
+    raw,
+    reply,
+    single_quoted,
+    slow,
+    status,
+    truncated,
+)
 
 from imaginenav_data.errors import UserError
 from imaginenav_eval.agent import cooccurrence as co
@@ -14,8 +28,6 @@ from imaginenav_eval.agent.planners import OfflinePlanner, PromptTemplate, make_
 from imaginenav_eval.agent.types import PRIV_OFFLINE_PLANNER, Goal, Keyframe, Option
 from imaginenav_eval.agent.vlm import VLMConfigError, choice_schema, detect_server, parse_answer, parse_retry_after
 from imaginenav_eval.sim.objects import CATEGORY_INDEX
-from vlm_fake_server import (FakeVLMServer, answer, decode_image, fenced, option_text, prose, raw, reply,
-                             single_quoted, slow, status, truncated)
 
 H = W = 32
 

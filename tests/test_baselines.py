@@ -1,6 +1,5 @@
 """Baselines: random (seeded, reproducible) and FBE (frontier exploration), and make_agent."""
 
-import numpy as np
 import pytest
 
 from imaginenav_data.errors import UserError
@@ -49,7 +48,8 @@ def test_random_is_reproducible_and_stops_at_random(small_house):
     b2, _, _ = run(env, RandomAgent(AgentSpec(agent="random", seed=9)), eps[0], seed=77)
     assert b1 == b2
     # stopping: with a high stop probability every episode ends with STOP well before the limit
-    stops = [run(env, RandomAgent(AgentSpec(agent="random", seed=s), stop_probability=0.2), eps[0])[0] for s in range(5)]
+    stops = [run(env, RandomAgent(AgentSpec(agent="random", seed=s), stop_probability=0.2), eps[0])[0]
+             for s in range(5)]
     assert all(a[-1] == 0 and len(a) < 200 for a in stops) and len({len(a) for a in stops}) > 1
     _, _, info = run(env, RandomAgent(AgentSpec(agent="random")), eps[0])
     assert info["privileged"] == [] and len(info["trace"]["path"]) >= 1

@@ -13,7 +13,8 @@ from imaginenav_eval.sim.episodes import load_episodes
 
 
 def test_help_is_fast_and_lists_commands():
-    out = subprocess.run([sys.executable, "-X", "importtime", "-c", "import imaginenav_eval.cli"], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-X", "importtime", "-c", "import imaginenav_eval.cli"],
+                         capture_output=True, text=True)
     loaded = {line.rsplit("|", 1)[-1].strip() for line in out.stderr.splitlines() if "|" in line}
     heavy = [m for m in ("torch", "lerobot", "moderngl", "cv2", "pandas", "pyarrow", "scipy", "numpy") if m in loaded]
     assert heavy == [], f"imported at start-up: {heavy}"
@@ -140,7 +141,8 @@ def test_collect_demos_bad_options(tmp_path, args, needle):
 @pytest.fixture(scope="module")
 def episode_body(tmp_path_factory):
     f = tmp_path_factory.mktemp("eps") / "good.json"
-    assert run_cli("sim", "episodes", "--seeds", "1000", "--per-scene", "1", "--task", "insinav", "--out", str(f)).exit_code == 0
+    res = run_cli("sim", "episodes", "--seeds", "1000", "--per-scene", "1", "--task", "insinav", "--out", str(f))
+    assert res.exit_code == 0
     return json.loads(f.read_text())
 
 
@@ -198,7 +200,8 @@ def test_bench_sim_bad_options(args, needle):
     (["build-dataset"], "INPUT"),
 ])
 def test_usage_errors_are_one_line_through_the_entry_point(args, needle):
-    res = subprocess.run([sys.executable, "-c", "from imaginenav_eval.cli import main; main()", *args], capture_output=True, text=True)
+    res = subprocess.run([sys.executable, "-c", "from imaginenav_eval.cli import main; main()", *args],
+                         capture_output=True, text=True)
     assert res.returncode == 2
     lines = [l for l in res.stderr.strip().splitlines() if l.strip()]
     assert len(lines) == 1 and lines[0].startswith("imaginenav: error:") and needle in lines[0], res.stderr
@@ -218,8 +221,8 @@ def test_sim_episodes_goal_images_failure_leaves_no_episode_file(tmp_path):
 
 
 def test_negative_seeds_and_overwriting_files_are_refused(tmp_path):
-    one_line_error(run_cli("sim", "episodes", "--seeds", "1", "--episode-seed", "-1", "--out", str(tmp_path / "e.json")),
-                    "--episode-seed")
+    one_line_error(run_cli("sim", "episodes", "--seeds", "1", "--episode-seed", "-1",
+                           "--out", str(tmp_path / "e.json")), "--episode-seed")
     one_line_error(run_cli("collect-demos", "--seed", "-1", "--out", str(tmp_path / "d")), "--seed", code=None)
     f = tmp_path / "file.json"
     f.write_text("keep")

@@ -23,7 +23,8 @@ def _episodes(n=3, frames=14, h=24, w=32):
 
 
 def _assert_same(a: Episode, b: Episode):
-    assert (a.episode_id, a.scene_id, a.goal, a.success, a.info) == (b.episode_id, b.scene_id, b.goal, b.success, b.info)
+    assert ((a.episode_id, a.scene_id, a.goal, a.success, a.info)
+            == (b.episode_id, b.scene_id, b.goal, b.success, b.info))
     assert a.rgb.dtype == b.rgb.dtype == np.uint8 and np.array_equal(a.rgb, b.rgb)
     assert b.depth.dtype == np.float32 and np.array_equal(a.depth, b.depth)
     assert b.pose.dtype == np.float64 and np.array_equal(a.pose, b.pose)
@@ -110,7 +111,8 @@ def test_lerobot_round_trip_through_lerobots_own_reader(tmp_path):
     for e in eps:
         for t in range(e.num_frames):
             item = ds[k]
-            rgb = np.clip(np.rint(item["observation.images.rgb"].permute(1, 2, 0).numpy() * 255), 0, 255).astype(np.uint8)
+            rgb = np.clip(np.rint(item["observation.images.rgb"].permute(1, 2, 0).numpy() * 255), 0, 255)
+            rgb = rgb.astype(np.uint8)
             assert np.array_equal(rgb, e.rgb[t])
             assert np.array_equal(item["observation.images.depth"].numpy()[0], e.depth[t])
             assert np.array_equal(np.asarray(numeric["observation.state"][k], np.float64), e.pose[t])
@@ -250,7 +252,8 @@ def test_lerobot_outputs_are_byte_deterministic(tmp_path):
 
     ds = LeRobotDataset("x/traj", root=a / "traj", depth_output_unit="m")
     e = synthetic_episode(0, n_frames=16, height=12, width=12, seed=1, scenes=3)
-    assert len(ds) == 48 and np.array_equal(np.asarray(ds.hf_dataset.with_format(None)[3]["observation.state"]), e.pose[3])
+    assert len(ds) == 48
+    assert np.array_equal(np.asarray(ds.hf_dataset.with_format(None)[3]["observation.state"]), e.pose[3])
     stats = json.loads((a / "traj" / "meta" / "stats.json").read_text())
     assert list(stats) == sorted(stats)
 

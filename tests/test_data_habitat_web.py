@@ -197,7 +197,8 @@ def test_small_tilt_and_near_unit_quaternions_are_accepted(tmp_path):
     # 0.5 degrees of tilt (float noise of a real replay is far below) and a norm of 1.005
     t = math.radians(0.25)
     ep["reference_replay"][1]["agent_state"]["rotation"] = [math.sin(t), 0, 0, math.cos(t)]
-    ep["reference_replay"][3]["agent_state"]["rotation"] = [1.005 * v for v in ep["reference_replay"][3]["agent_state"]["rotation"]]
+    state = ep["reference_replay"][3]["agent_state"]
+    state["rotation"] = [1.005 * v for v in state["rotation"]]
     demos, frames = make_fixture(tmp_path, [ep])
     (e,) = list(read_trajectories(demos, habitat_frames=frames))
     np.testing.assert_allclose(e.pose[3, 2], math.radians(120), atol=1e-9)  # normalised before the heading

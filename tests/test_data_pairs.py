@@ -171,7 +171,8 @@ def test_look_around_wraps_and_min_displacement_drops_it():
     assert c["dropped_horizon"] + c["dropped_depth"] + c["dropped_dtheta"] + c["dropped_displacement"] + c["kept"] == 24
     # inclusive threshold: exactly 0.25 m kept at 0.25
     one = np.array([(0.0, 0.0, UP), (0.0, 0.25, UP)])
-    assert select_pairs(one, np.full((2, 2, 2), 4.0, np.float32), PairConfig(horizon=1, min_displacement_m=0.25)).counts["kept"] == 1
+    sel = select_pairs(one, np.full((2, 2, 2), 4.0, np.float32), PairConfig(horizon=1, min_displacement_m=0.25))
+    assert sel.counts["kept"] == 1
 
 
 def test_examples_are_drawn_with_each_frames_pitch(tmp_path, monkeypatch):

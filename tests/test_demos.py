@@ -5,12 +5,12 @@ import pytest
 
 from imaginenav_data.poses import relative_pose
 from imaginenav_data.schema import STOP
-from imaginenav_eval.demonstrators.collect import CollectConfig, collect_demos
 from imaginenav_eval.demonstrators import make_demonstrator
+from imaginenav_eval.demonstrators.collect import CollectConfig, collect_demos
+from imaginenav_eval.evaluation.splits import load_split
 from imaginenav_eval.sim.env import NavEnv
 from imaginenav_eval.sim.episodes import generate_episodes
 from imaginenav_eval.sim.house_generator import generate_house
-from imaginenav_eval.evaluation.splits import load_split
 
 
 @pytest.fixture(scope="module")

@@ -557,7 +557,8 @@ def test_horizon_preset_rebuilds_retrains_and_evaluates(episodes_file, tmp_path,
 @pytest.mark.parametrize("agent", ["random", "fbe"])
 def test_baselines_end_to_end(episodes_file, tmp_path, agent):
     out = tmp_path / agent
-    res = run_cli("eval", "--episodes", episodes_file, "--agent", agent, "--controller", "geometric", *TINY, "--out", out)
+    res = run_cli("eval", "--episodes", episodes_file, "--agent", agent, "--controller", "geometric", *TINY,
+                  "--out", out)
     assert res.exit_code == 0, res.output
     recs = result_lines(out)
     assert len(recs) == 3 and all(r["components"] for r in recs)

@@ -168,7 +168,8 @@ def test_ctrl_c_ends_with_a_valid_partial_summary(episodes_file, three_episodes_
 
 def test_shards_merge_to_the_unsharded_summary(episodes_file, tmp_path):
     full = tmp_path / "full"
-    assert run_cli("eval", "--episodes", episodes_file, *BASE, "--maps", "0", "--limit", "7", "--out", full).exit_code == 0
+    res = run_cli("eval", "--episodes", episodes_file, *BASE, "--maps", "0", "--limit", "7", "--out", full)
+    assert res.exit_code == 0
     shards = []
     for i in range(3):
         d = tmp_path / f"shard{i}"
@@ -326,7 +327,8 @@ def test_workers_exit_when_the_run_is_killed(episodes_file, tmp_path):
     deadline = time.time() + 90
     workers = []
     while time.time() < deadline and proc.poll() is None:
-        workers = [c for c in _children(proc.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes().decode(errors="replace")]
+        workers = [c for c in _children(proc.pid)
+                   if "spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes().decode(errors="replace")]
         if len(workers) >= 2 and (run / "results.jsonl").exists() and (run / "results.jsonl").read_bytes():
             break
         time.sleep(0.05)

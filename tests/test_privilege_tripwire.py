@@ -18,11 +18,11 @@ import pytest
 from typer.testing import CliRunner
 from vlm_fake_server import FakeVLMServer, answer
 
-from imaginenav_eval.cli import app
 from imaginenav_eval.agent.agent import build_imaginenav
 from imaginenav_eval.agent.sim_bridge import NoPrivilegedAccess, PrivilegeError, SimPrivileged
 from imaginenav_eval.agent.types import PRIV_GOAL_CATEGORY, PRIV_INSTANCE_DETECTOR, AgentSpec, privileged_for
 from imaginenav_eval.agents import make_agent
+from imaginenav_eval.cli import app
 from imaginenav_eval.evaluation.episode import run_episode
 from imaginenav_eval.evaluation.run_config import choices
 from imaginenav_eval.sim.env import NavEnv
@@ -122,9 +122,13 @@ def _configs(vlm_url):
                                   vlm=vlm if planner == "vlm" else {})
 
 
-def _declared(spec, task, vlm_url, cache={}):
+_DECLARED_CACHE: dict = {}  # (role, kind, task) -> that component's declaration, shared by all _declared calls
+
+
+def _declared(spec, task, vlm_url, cache=None):
     """The union of the components' own declarations on ``task`` (each kind built once, by the same
     factories the agent uses), so that only the unprivileged configurations need a whole agent."""
+    cache = _DECLARED_CACHE if cache is None else cache
     from imaginenav_eval.agent.controller import make_controller
     from imaginenav_eval.agent.detector import make_detector
     from imaginenav_eval.agent.nvs import make_nvs

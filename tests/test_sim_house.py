@@ -77,7 +77,8 @@ def test_objects_follow_room_priors(houses):
         floor = [o for o in h.objects if o.support is None]
         for i, a in enumerate(floor):
             for b in floor[i + 1:]:
-                ov = min(a.bbox[2], b.bbox[2]) - max(a.bbox[0], b.bbox[0]), min(a.bbox[3], b.bbox[3]) - max(a.bbox[1], b.bbox[1])
+                ov = (min(a.bbox[2], b.bbox[2]) - max(a.bbox[0], b.bbox[0]),
+                      min(a.bbox[3], b.bbox[3]) - max(a.bbox[1], b.bbox[1]))
                 assert not (ov[0] > 1e-6 and ov[1] > 1e-6), (h.scene_id, a.category, b.category)
 
 
@@ -208,6 +209,6 @@ def test_generated_house_carries_the_grid_of_its_final_layout():
     bare = House(h.seed, h.rooms, h.doors, h.walls, h.objects, h.bounds)
     assert bare == h  # the grid is not part of the data
     with pytest.raises(AttributeError, match="no navigation grid attached"):
-        bare.navgrid
+        _ = bare.navgrid
     bare.navgrid = fresh
     assert bare.navgrid is fresh

@@ -3,9 +3,9 @@ import math
 import numpy as np
 import pytest
 
-from imaginenav_data.schema import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, LOOK_UP, LOOK_DOWN
+from imaginenav_data.schema import LOOK_DOWN, LOOK_UP, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
 from imaginenav_eval.sim.env import NavEnv
-from imaginenav_eval.sim.episodes import NavEpisode, generate_episodes, goal_distance_field
+from imaginenav_eval.sim.episodes import NavEpisode, generate_episodes
 from imaginenav_eval.sim.house import wall_pieces
 from imaginenav_eval.sim.house_generator import generate_house
 from imaginenav_eval.sim.shortest_path import ShortestPathFollower

@@ -1,7 +1,6 @@
 """Training infrastructure shared by both trainers: checkpoints, run folders and state, devices, samplers."""
 
 import json
-import os
 
 import numpy as np
 import pytest
@@ -98,7 +97,8 @@ def test_state_round_trip_restores_rng_and_optimizer(model, tmp_path):
     rd = runs.RunDir(tmp_path / "run")
     rd.start({"kind": "where2imagine"})
     runs.seed_everything(5)
-    rd.save_state(model=m, optimizer=opt, scheduler=sched, epoch=2, step=7, extra={"best": {"val_mse": 0.5, "epoch": 2}})
+    rd.save_state(model=m, optimizer=opt, scheduler=sched, epoch=2, step=7,
+                  extra={"best": {"val_mse": 0.5, "epoch": 2}})
     expect = (torch.rand(3), np.random.rand(), __import__("random").random())
     m2 = build_where2imagine(CFG)
     opt2 = torch.optim.AdamW(m2.parameters(), lr=1e-3)

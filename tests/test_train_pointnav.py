@@ -321,8 +321,8 @@ def test_bad_checkpoints(trained, tmp_path):
     wfile = cut / "best.safetensors"
     wfile.write_bytes(wfile.read_bytes()[:100])
     h.assert_clean_failure(h.run_cli("eval", "pointnav", "--ckpt", cut, "--out", out), out, str(wfile), "truncated")
-    from imaginenav_train.pointnav import PointNavRunner
     from imaginenav_data.errors import UserError
+    from imaginenav_train.pointnav import PointNavRunner
 
     with pytest.raises(UserError, match="not a pointnav one"):
         PointNavRunner.from_checkpoint(other)

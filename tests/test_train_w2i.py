@@ -248,8 +248,8 @@ def test_bad_pair_datasets(pairs, trajectories, tmp_path):
     f.write_bytes(orig)
     small = encode_png_rgb(np.zeros((20, 20, 3), np.uint8))
     _rewrite(f, lambda t: t.set_column(t.schema.get_field_index("rgb"), "rgb",
-                                       pa.array(t.column("rgb").to_pylist()[:2] + [small] + t.column("rgb").to_pylist()[3:],
-                                                pa.binary())))
+                                       pa.array(t.column("rgb").to_pylist()[:2] + [small]
+                                                + t.column("rgb").to_pylist()[3:], pa.binary())))
     _fail(tmp_path, "--data", d, needles=[f, "row 2", "20x20"])
     f.write_bytes(orig)
     _rewrite(f, lambda t: t.slice(0, 0))
@@ -273,7 +273,8 @@ def test_bad_options_and_checkpoints(pairs, uninterrupted, tmp_path):
     _fail(tmp_path, "--data", pairs, "--init", "https://example.com/r18.safetensors", needles=["--init", "local file"])
     other = tmp_path / "other"
     save_checkpoint(other, "best", build_where2imagine({}), {"kind": "pointnav"})
-    _fail(tmp_path, "--data", pairs, "--init", other, needles=["best.safetensors", "pointnav checkpoint, not a where2imagine"])
+    _fail(tmp_path, "--data", pairs, "--init", other,
+          needles=["best.safetensors", "pointnav checkpoint, not a where2imagine"])
     cut = tmp_path / "cut"
     shutil.copytree(uninterrupted, cut, ignore=shutil.ignore_patterns("state", "*.png"))
     w = cut / "best.safetensors"

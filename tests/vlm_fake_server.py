@@ -105,7 +105,8 @@ def truncated(then: Response | None = None) -> Response:
 
 
 def raw(data: bytes | str, status: int = 200, content_type: str = "application/json") -> Response:
-    return Response(status, body=data.encode() if isinstance(data, str) else data, headers={"Content-Type": content_type})
+    return Response(status, body=data.encode() if isinstance(data, str) else data,
+                    headers={"Content-Type": content_type})
 
 
 @dataclasses.dataclass
