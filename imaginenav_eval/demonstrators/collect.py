@@ -40,7 +40,8 @@ class CollectConfig:
         if self.task not in TASKS:
             raise UserError(f"--task {self.task!r}: choose objectnav, insinav or pointnav")
         if self.task == "pointnav" and self.demonstrator == "human-like":
-            raise UserError("--task pointnav needs --demonstrator shortest-path (the human-like one searches for objects)")
+            raise UserError("--task pointnav needs --demonstrator shortest-path "
+                            "(the human-like one searches for objects)")
         if not 0.0 <= self.noise < 1.0:
             raise UserError(f"--noise {self.noise}: must be a probability in [0, 1)")
         if self.noise and self.demonstrator != "shortest-path":
@@ -297,8 +298,8 @@ def bench_collect(episodes: int = 30, size: int = 128, demonstrator: str = "huma
     import tempfile
     from pathlib import Path
 
-    from imaginenav_eval.sim.bench import one_core
     from imaginenav_eval.evaluation.splits import load_split
+    from imaginenav_eval.sim.bench import one_core
 
     cfg = CollectConfig(demonstrator=demonstrator, task="pointnav" if demonstrator == "shortest-path" else "objectnav",
                         episodes=episodes, episodes_per_house=10, size=size)
