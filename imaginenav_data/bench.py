@@ -49,11 +49,11 @@ def _read(path: Path) -> tuple[float, int]:
 
 
 def _build(src: Path, out: Path, workers: int, image_size=None) -> dict:
-    from imaginenav_data.pair_rule import PairConfig
+    from imaginenav_data.pair_rule import PairOptions
     from imaginenav_data.pairs import BuildOptions, build_pair_dataset
 
     t = time.perf_counter()
-    card = build_pair_dataset(src, out, BuildOptions(pair=PairConfig(image_size=image_size), workers=workers),
+    card = build_pair_dataset(src, out, BuildOptions(pair=PairOptions(image_size=image_size), workers=workers),
                               progress=False)
     wall = time.perf_counter() - t
     return {

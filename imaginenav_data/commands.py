@@ -219,7 +219,7 @@ def _run_build(*, input, out, horizon, resample, step_distance, step_turn, horiz
     import sys
 
     with cli_errors():
-        from imaginenav_data.pair_rule import PairConfig
+        from imaginenav_data.pair_rule import PairOptions
         from imaginenav_data.pairs import BuildOptions, build_pair_dataset
         from imaginenav_data.trajectories import ReadOptions
 
@@ -229,7 +229,7 @@ def _run_build(*, input, out, horizon, resample, step_distance, step_turn, horiz
             raise UserError(f"{input}: no such file or folder")
         if habitat_frames is not None and not habitat_frames.is_dir():
             raise UserError(f"{habitat_frames}: --habitat-frames must be an existing folder")
-        pair = PairConfig(
+        pair = PairOptions(
             horizon=horizon,
             min_mean_depth=min_mean_depth,
             depth_range=_parse_range(depth_range),

@@ -19,7 +19,7 @@ The pair rule (paper, "Future-View Imagination"), for every frame ``t`` of an ep
 Filters are applied and counted in that order, each frame in exactly one bucket:
 ``frames = dropped_horizon + dropped_depth + dropped_dtheta + dropped_displacement + kept``.
 
-:func:`select_pairs` applies it to one episode (``pose``, ``depth``) under a :class:`PairConfig`;
+:func:`select_pairs` applies it to one episode (``pose``, ``depth``) under a :class:`PairOptions`;
 the dataset builder that runs it over a whole input is :mod:`imaginenav_data.pairs`.
 """
 
@@ -40,7 +40,7 @@ DROP_KEYS = tuple(f"dropped_{f}" for f in FILTER_ORDER)
 
 
 @dataclass(frozen=True)
-class PairConfig:
+class PairOptions:
     """The pair rule and how pair images are stored."""
 
     horizon: int = 11
@@ -68,7 +68,7 @@ class PairConfig:
     def filter_order(self) -> tuple[str, ...]:
         return (("resample",) if self.resample == "steps" else ()) + FILTER_ORDER
 
-    def check(self) -> "PairConfig":
+    def check(self) -> "PairOptions":
         if self.horizon < 1:
             raise UserError(f"--horizon must be >= 1, got {self.horizon}")
         if self.resample not in ("none", "steps"):
@@ -171,7 +171,7 @@ def keyframes(pose, step_distance_m: float = 0.25, step_turn_deg: float = 30.0) 
     return np.asarray(out, np.int64)
 
 
-def pair_indices(pose, cfg: PairConfig) -> tuple[np.ndarray, np.ndarray, dict]:
+def pair_indices(pose, cfg: PairOptions) -> tuple[np.ndarray, np.ndarray, dict]:
     """(t, target frame, drop counts before the depth filter) under the config's horizon rule."""
     pose = np.asarray(pose, np.float64)
     n = len(pose)
@@ -191,7 +191,7 @@ def pair_indices(pose, cfg: PairConfig) -> tuple[np.ndarray, np.ndarray, dict]:
     return t, t + T, {"dropped_horizon": n - m}
 
 
-def select_pairs(pose, depth, cfg: PairConfig) -> PairSelection:
+def select_pairs(pose, depth, cfg: PairOptions) -> PairSelection:
     """Apply the pair rule to one episode (``pose`` (n, 3), ``depth`` (n, H, W)).
 
     Only the depth of candidate frames is looked at (``t < n - T`` without resampling).

@@ -29,7 +29,7 @@ import numpy as np
 from imaginenav_data import encoding, parquet_trajectories
 from imaginenav_data.cards import atomic_output_dir, make_card, write_json
 from imaginenav_data.errors import UserError, first_line
-from imaginenav_data.pair_rule import DROP_KEYS, PairConfig, select_pairs
+from imaginenav_data.pair_rule import DROP_KEYS, PairOptions, select_pairs
 from imaginenav_data.parallel import ordered_map
 from imaginenav_data.schema import TrajectoryError
 from imaginenav_data.trajectories import EpisodeRef, ReadOptions, list_episodes, read_episode
@@ -61,7 +61,7 @@ class EpisodeResult:
     user_error: bool = False
 
 
-def process_episode(ref: EpisodeRef, opts: ReadOptions, cfg: PairConfig) -> EpisodeResult:
+def process_episode(ref: EpisodeRef, opts: ReadOptions, cfg: PairOptions) -> EpisodeResult:
     """Read one episode, apply the pair rule, prepare the kept images. Errors come back in ``.error``."""
     try:
         return _process(ref, opts, cfg)
@@ -89,7 +89,7 @@ def _frame_pitch(info: dict, n: int, where: str) -> np.ndarray:
     return arr
 
 
-def _process(ref: EpisodeRef, opts: ReadOptions, cfg: PairConfig) -> EpisodeResult:
+def _process(ref: EpisodeRef, opts: ReadOptions, cfg: PairOptions) -> EpisodeResult:
     T = int(cfg.horizon)
     if ref.format == "parquet":
         # Fast path: depth only where the rule needs it, RGB stays PNG bytes unless resized.
@@ -249,7 +249,7 @@ class Reservoir:
 class BuildOptions:
     """Everything ``imaginenav build-dataset`` takes besides the input and output paths."""
 
-    pair: PairConfig = PairConfig()
+    pair: PairOptions = PairOptions()
     val_fraction: float = 0.1
     seed: int = 0
     format: str = "parquet"  # parquet | lerobot

@@ -2,22 +2,22 @@
 
 ``imaginenav`` is the framework (:func:`imaginenav_eval.agent.agent.build_imaginenav`, from the
 component tables); the baselines live in :mod:`imaginenav_eval.baselines`. Every entry is a
-:class:`~imaginenav_eval.agent.types.Variant` whose factory takes the run's :class:`AgentSpec`.
+:class:`~imaginenav_eval.agent.types.Variant` whose factory takes the run's :class:`AgentOptions`.
 """
 
 from __future__ import annotations
 
-from imaginenav_eval.agent.types import PRIV_ORACLE_AGENT, AgentSpec, Variant, choose_variant, privileged_for
+from imaginenav_eval.agent.types import PRIV_ORACLE_AGENT, AgentOptions, Variant, choose_variant, privileged_for
 
 
-def _imaginenav(spec: AgentSpec, **parts):
+def _imaginenav(spec: AgentOptions, **parts):
     from imaginenav_eval.agent.agent import build_imaginenav
 
     return build_imaginenav(spec, **parts)
 
 
 def _baseline(name: str):
-    def make(spec: AgentSpec, **opts):
+    def make(spec: AgentOptions, **opts):
         import imaginenav_eval.baselines as b
 
         return getattr(b, name)(spec, **opts)
@@ -34,7 +34,7 @@ AGENTS = {
 }
 
 
-def make_agent(spec: AgentSpec, privileged_ok: bool = True, **parts):
+def make_agent(spec: AgentOptions, privileged_ok: bool = True, **parts):
     """The agent ``spec.agent`` names (:data:`AGENTS`); ``parts`` go to its factory (the framework takes
     ``predictor``, ``pointnav``, ``encoder``, ``timing``, ``stop_distance``). With ``privileged_ok=False``
     an agent that declares privileged information on any task it serves is refused."""

@@ -63,7 +63,7 @@ def train_where2imagine(
     `torchrun --nproc-per-node N` it trains with DistributedDataParallel.
     """
     with cli_errors():
-        from imaginenav_train.where2imagine import TrainOptions, train
+        from imaginenav_train.where2imagine import Where2ImagineTrainOptions, train
 
         given = dict(epochs=epochs, batch_size=batch_size, lr=lr, weight_decay=weight_decay, warmup_epochs=warmup,
                      image_size=image_size, seed=seed, augment=augment)
@@ -78,8 +78,8 @@ def train_where2imagine(
                 names = ", ".join("--" + ("warmup" if k == "warmup_epochs" else k.replace("_", "-")) for k in clash)
                 raise UserError(f"{names}: fixed by the run being resumed ({resume}/config.json); "
                                 f"only --workers, --device, --threads, --amp, --examples may change")
-            o = TrainOptions(data="", out=str(resume), workers=workers, device=device, amp=amp, examples=examples,
-                             threads=threads)
+            o = Where2ImagineTrainOptions(data="", out=str(resume), workers=workers, device=device, amp=amp,
+                                          examples=examples, threads=threads)
             train(o, resume=True)
             return
         if data is None:
@@ -87,7 +87,7 @@ def train_where2imagine(
         if out is None:
             raise UserError("--out: missing (the run folder to create)")
         opts = {k: (v if v is not None else _DEF[k]) for k, v in given.items()}
-        o = TrainOptions(data=str(data), out=str(out), workers=workers, device=device, init=init, amp=amp,
+        o = Where2ImagineTrainOptions(data=str(data), out=str(out), workers=workers, device=device, init=init, amp=amp,
                          examples=examples, threads=threads, **opts)
         train(o, overwrite=overwrite)
 

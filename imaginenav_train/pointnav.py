@@ -429,7 +429,7 @@ def make_batch(data: PointNavData, episodes, flips, pad_to: int | None = None):
 
 
 @dataclasses.dataclass
-class TrainConfig:
+class PointNavTrainOptions:
     epochs: int = 10
     batch_size: int = 16  # episodes (sequences) per batch, over all processes
     lr: float = 1e-3
@@ -473,7 +473,7 @@ class TrainConfig:
                 "hidden": self.hidden}
 
 
-def _lr_at(cfg: TrainConfig, epoch: int) -> float:
+def _lr_at(cfg: PointNavTrainOptions, epoch: int) -> float:
     """Cosine schedule over epochs with a one-epoch linear warm-up from 10 % (epochs counted from 0)."""
     if cfg.epochs > 2 and epoch == 0:
         return cfg.lr * 0.3
@@ -523,7 +523,7 @@ def _sequence_loss(model, batch, weights, bptt, device, optimizer=None, grad_cli
     return tot_loss, tot_w, correct, frames, cls_ok, cls_n
 
 
-def evaluate_data(model, data: PointNavData, weights, cfg: TrainConfig, device) -> dict:
+def evaluate_data(model, data: PointNavData, weights, cfg: PointNavTrainOptions, device) -> dict:
     """Teacher-forced loss / accuracy / STOP recall on held-out episodes (no mirroring)."""
     import torch
 
@@ -557,9 +557,9 @@ def describe_data(data: PointNavData) -> dict:
             "goal_behind_at_start_fraction": float(behind.mean()) if len(behind) else 0.0}
 
 
-def train_pointnav(data_path, out, cfg: TrainConfig, *, device: str = "auto", workers: int = 1, resume: bool = False,
-                   overwrite: bool = False, progress: bool = True, data: PointNavData | None = None,
-                   stop_after_epochs: int | None = None, command: dict | None = None,
+def train_pointnav(data_path, out, cfg: PointNavTrainOptions, *, device: str = "auto", workers: int = 1,
+                   resume: bool = False, overwrite: bool = False, progress: bool = True,
+                   data: PointNavData | None = None, stop_after_epochs: int | None = None, command: dict | None = None,
                    epochs_override: int | None = None, log=print) -> dict:
     """Train the policy into the run folder ``out``; returns a summary dict.
 
@@ -580,7 +580,7 @@ def train_pointnav(data_path, out, cfg: TrainConfig, *, device: str = "auto", wo
         train_cfg = dict(stored.get("train") or {})
         train_cfg["channels"] = tuple(train_cfg.get("channels", cfg.channels))
         try:
-            cfg = TrainConfig(**{**train_cfg, **({"epochs": epochs_override} if epochs_override else {})})
+            cfg = PointNavTrainOptions(**{**train_cfg, **({"epochs": epochs_override} if epochs_override else {})})
         except TypeError as exc:
             raise UserError(f"{Path(out) / 'config.json'}: bad training options ({exc})") from None
         stored_data = (stored.get("data") or {}).get("paths")

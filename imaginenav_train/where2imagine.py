@@ -327,7 +327,7 @@ def make_loader(ds, batch_size: int, *, sampler=None, workers: int = 0, drop_las
 
 
 @dataclass
-class TrainOptions:
+class Where2ImagineTrainOptions:
     data: str
     out: str
     epochs: int = 6
@@ -351,7 +351,7 @@ RUN_DEFINING = ("data", "epochs", "batch_size", "lr", "weight_decay", "warmup_ep
                 "init", "augment")
 
 
-def check_options(o: TrainOptions) -> None:
+def check_options(o: Where2ImagineTrainOptions) -> None:
     def bad(opt, why):
         raise UserError(f"{opt}: {why}")
 
@@ -470,7 +470,7 @@ def baseline_metrics(train_targets: np.ndarray, val_targets: np.ndarray, mean, s
             "mae_dx_m": float(mae[0]), "mae_dy_m": float(mae[1]), "mae_dtheta_deg": float(np.degrees(mae[2]))}
 
 
-def run_config(o: TrainOptions, data: PairData, device) -> dict:
+def run_config(o: Where2ImagineTrainOptions, data: PairData, device) -> dict:
     from imaginenav_data import __version__
     from imaginenav_train.inference import IMAGE_MEAN, IMAGE_STD
 
@@ -497,7 +497,7 @@ def run_config(o: TrainOptions, data: PairData, device) -> dict:
     }
 
 
-def train(o: TrainOptions, *, resume: bool = False, overwrite: bool = False) -> dict:
+def train(o: Where2ImagineTrainOptions, *, resume: bool = False, overwrite: bool = False) -> dict:
     """Train (or resume) a Where2Imagine run; returns the final summary dict."""
     import sys
 

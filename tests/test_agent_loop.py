@@ -16,7 +16,7 @@ from imaginenav_eval.agent.types import (
     PRIV_ORACLE_CONTROLLER,
     PRIV_ORACLE_NVS,
     PRIV_SEMANTIC_DETECTOR,
-    AgentSpec,
+    AgentOptions,
     Goal,
 )
 from imaginenav_eval.sim.env import NavEnv
@@ -120,7 +120,7 @@ def test_every_memory_gives_the_planner_its_embeddings(world, models, memory):
     selective rows it is compared with)."""
     house, eps, env = world
     pred, _ = models
-    spec = AgentSpec(imagination="uniform", nvs="oracle", memory=memory, planner="offline", controller="oracle",
+    spec = AgentOptions(imagination="uniform", nvs="oracle", memory=memory, planner="offline", controller="oracle",
                      memory_encoder="stats", cycle_steps=6)
     agent = build_imaginenav(spec, predictor=pred)
     assert agent.embed is not None
@@ -139,7 +139,7 @@ def test_episode_with_each_option(world, models, vlm_server, k):
     task, cfg = CONFIGS[k]
     cfg = dict(cfg)
     url, calls = vlm_server
-    spec = AgentSpec(**cfg, memory_encoder="stats", cycle_steps=6,
+    spec = AgentOptions(**cfg, memory_encoder="stats", cycle_steps=6,
                      vlm={"base_url": url, "model": "test-vlm", "api_key_env": None, "timeout_s": 5, "retries": 0}
                      if cfg["planner"] == "vlm" else {})
     agent = build_imaginenav(spec, predictor=pred, pointnav=runner() if cfg["controller"] == "learned" else None)
@@ -181,7 +181,7 @@ def test_agent_finds_the_target_and_stops(models):
     ep = generate_episodes(house, 1, seed=1, task="objectnav")[0]
     env = NavEnv(width=SIZE, height=SIZE, max_steps=150)
     env.load_house(house)
-    agent = build_imaginenav(AgentSpec(imagination="uniform", nvs="none", memory="none", planner="offline",
+    agent = build_imaginenav(AgentOptions(imagination="uniform", nvs="none", memory="none", planner="offline",
                                   controller="geometric"))
     actions, info, m = run(env, agent, ep)
     env.close()
@@ -193,9 +193,9 @@ def test_missing_checkpoint_is_a_user_error():
     from imaginenav_data.errors import UserError
 
     with pytest.raises(UserError, match="--w2i"):
-        build_imaginenav(AgentSpec(imagination="where2imagine", memory_encoder="stats"))
+        build_imaginenav(AgentOptions(imagination="where2imagine", memory_encoder="stats"))
     with pytest.raises(UserError, match="--pointnav"):
-        build_imaginenav(AgentSpec(imagination="uniform", memory_encoder="stats", controller="learned"))
+        build_imaginenav(AgentOptions(imagination="uniform", memory_encoder="stats", controller="learned"))
 
 
 def test_feature_cache_and_batched_memory_match_the_plain_path(world, models):
@@ -207,7 +207,7 @@ def test_feature_cache_and_batched_memory_match_the_plain_path(world, models):
 
     house, eps, env = world
     pred, _ = models
-    spec = AgentSpec(imagination="where2imagine", nvs="warp", memory="global", planner="offline",
+    spec = AgentOptions(imagination="where2imagine", nvs="warp", memory="global", planner="offline",
                      controller="geometric", memory_encoder="w2i")
     fast = build_imaginenav(spec, predictor=pred)
     assert fast._defer_memory and fast.feature_caches == [pred]

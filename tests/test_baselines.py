@@ -4,7 +4,7 @@ import pytest
 
 from imaginenav_data.errors import UserError
 from imaginenav_eval.agent.sim_bridge import SimPrivileged, SimSensors
-from imaginenav_eval.agent.types import PRIV_SEMANTIC_DETECTOR, AgentSpec, Goal
+from imaginenav_eval.agent.types import PRIV_SEMANTIC_DETECTOR, AgentOptions, Goal
 from imaginenav_eval.agents import make_agent
 from imaginenav_eval.baselines import FBEAgent, RandomAgent
 from imaginenav_eval.sim.env import NavEnv
@@ -38,20 +38,20 @@ def test_random_is_reproducible_and_stops_at_random(small_house):
     house, eps = small_house
     env = NavEnv(render=False, max_steps=200)
     env.load_house(house)
-    a1, _, _ = run(env, RandomAgent(AgentSpec(agent="random", seed=3)), eps[0])
-    a2, _, _ = run(env, RandomAgent(AgentSpec(agent="random", seed=3)), eps[0])
-    a3, _, _ = run(env, RandomAgent(AgentSpec(agent="random", seed=4)), eps[0])
+    a1, _, _ = run(env, RandomAgent(AgentOptions(agent="random", seed=3)), eps[0])
+    a2, _, _ = run(env, RandomAgent(AgentOptions(agent="random", seed=3)), eps[0])
+    a3, _, _ = run(env, RandomAgent(AgentOptions(agent="random", seed=4)), eps[0])
     assert a1 == a2 and a1 != a3
     assert set(a1) <= {0, 1, 2, 3} and {1, 2, 3} <= set(a1)
     # the runner's per-episode seed wins over the spec's
-    b1, _, _ = run(env, RandomAgent(AgentSpec(agent="random", seed=3)), eps[0], seed=77)
-    b2, _, _ = run(env, RandomAgent(AgentSpec(agent="random", seed=9)), eps[0], seed=77)
+    b1, _, _ = run(env, RandomAgent(AgentOptions(agent="random", seed=3)), eps[0], seed=77)
+    b2, _, _ = run(env, RandomAgent(AgentOptions(agent="random", seed=9)), eps[0], seed=77)
     assert b1 == b2
     # stopping: with a high stop probability every episode ends with STOP well before the limit
-    stops = [run(env, RandomAgent(AgentSpec(agent="random", seed=s), stop_probability=0.2), eps[0])[0]
+    stops = [run(env, RandomAgent(AgentOptions(agent="random", seed=s), stop_probability=0.2), eps[0])[0]
              for s in range(5)]
     assert all(a[-1] == 0 and len(a) < 200 for a in stops) and len({len(a) for a in stops}) > 1
-    _, _, info = run(env, RandomAgent(AgentSpec(agent="random")), eps[0])
+    _, _, info = run(env, RandomAgent(AgentOptions(agent="random")), eps[0])
     assert info["privileged"] == [] and len(info["trace"]["path"]) >= 1
 
 
@@ -59,7 +59,7 @@ def test_fbe_finds_the_target_in_a_small_house(small_house):
     house, eps = small_house
     env = NavEnv(width=64, height=64, max_steps=200)
     env.load_house(house)
-    agent = make_agent(AgentSpec(agent="fbe"))
+    agent = make_agent(AgentOptions(agent="fbe"))
     assert isinstance(agent, FBEAgent)
     for ep in eps:
         actions, m, info = run(env, agent, ep)
@@ -72,16 +72,16 @@ def test_fbe_finds_the_target_in_a_small_house(small_house):
 
 
 def test_make_agent_dispatch_and_errors():
-    assert isinstance(make_agent(AgentSpec(agent="random")), RandomAgent)
+    assert isinstance(make_agent(AgentOptions(agent="random")), RandomAgent)
     with pytest.raises(UserError, match="--agent"):
-        make_agent(AgentSpec(agent="teleporter"))
+        make_agent(AgentOptions(agent="teleporter"))
     # FBE with the semantic detector uses ground truth: refused where privileged components are not allowed
     with pytest.raises(UserError, match="privileged"):
-        make_agent(AgentSpec(agent="fbe", detector="semantic"), privileged_ok=False)
-    assert make_agent(AgentSpec(agent="fbe", detector="sift"), privileged_ok=False).privileged == []
+        make_agent(AgentOptions(agent="fbe", detector="semantic"), privileged_ok=False)
+    assert make_agent(AgentOptions(agent="fbe", detector="sift"), privileged_ok=False).privileged == []
     with pytest.raises(UserError, match="privileged"):
-        make_agent(AgentSpec(agent="imaginenav", imagination="uniform", nvs="oracle", memory="none",
+        make_agent(AgentOptions(agent="imaginenav", imagination="uniform", nvs="oracle", memory="none",
                              planner="random", controller="geometric", detector="sift"), privileged_ok=False)
-    a = make_agent(AgentSpec(agent="imaginenav", imagination="uniform", nvs="warp", memory="none",
+    a = make_agent(AgentOptions(agent="imaginenav", imagination="uniform", nvs="warp", memory="none",
                              planner="random", controller="geometric", detector="sift"), privileged_ok=False)
     assert a.privileged == []

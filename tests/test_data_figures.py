@@ -10,7 +10,7 @@ import pytest
 import test_data_helpers as h
 
 from imaginenav_data import figures
-from imaginenav_data.pair_rule import PairConfig
+from imaginenav_data.pair_rule import PairOptions
 from imaginenav_data.pairs import BuildOptions, build_pair_dataset
 from imaginenav_data.schema import MOVE_FORWARD, TURN_LEFT, TURN_RIGHT, Episode
 from imaginenav_data.trajectories import open_trajectory_writer
@@ -36,7 +36,7 @@ def test_figures_count_the_look_around_by_direction(tmp_path):
         w.write(_episode("right", 13, TURN_RIGHT))  # 2 pairs: +30
         w.write(_episode("fwd", 20, MOVE_FORWARD))  # 9 pairs, 2.75 m ahead
     build_pair_dataset(tmp_path / "traj", tmp_path / "pairs",
-                       BuildOptions(pair=PairConfig(min_mean_depth=0.0), val_fraction=0.0, examples=0),
+                       BuildOptions(pair=PairOptions(min_mean_depth=0.0), val_fraction=0.0, examples=0),
                        progress=False)
     f = figures.pipeline_figures(tmp_path / "pairs")
     assert (f["kept"], f["on_the_spot"], f["on_the_spot_minus"], f["on_the_spot_plus"]) == (14, 5, 3, 2)

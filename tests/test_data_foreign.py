@@ -26,7 +26,7 @@ import test_data_helpers as h
 
 from imaginenav_data import encoding, poses
 from imaginenav_data.pair_datasets import PAIR_SCHEMA, read_pair_table
-from imaginenav_data.pair_rule import PairConfig, select_pairs
+from imaginenav_data.pair_rule import PairOptions, select_pairs
 from imaginenav_data.schema import TrajectoryError
 from imaginenav_data.trajectories import list_episodes, read_trajectories
 
@@ -202,7 +202,7 @@ def test_resample_steps_counts_the_horizon_in_keyframes(robot_log, tmp_path):
     row = t[t["episode_id"] == f"episode_{ep}"].iloc[3]  # 15 -> 23: 0.25 m forward, then 30 deg on the spot
     np.testing.assert_allclose([row.dx, row.dy, row.dtheta], poses.relative_pose(pose[15], pose[23]), atol=1e-6)
     # thresholds are options
-    cfg = PairConfig(horizon=1, resample="steps", step_distance_m=0.5, step_turn_deg=60, max_dtheta_deg=180)
+    cfg = PairOptions(horizon=1, resample="steps", step_distance_m=0.5, step_turn_deg=60, max_dtheta_deg=180)
     sel = select_pairs(pose, np.full((N, 2, 2), 3.0, np.float32), cfg)
     assert sel.frames.tolist() == [0, 10, 20, 26] and sel.target_frames.tolist() == [10, 20, 26, 36]
 
@@ -211,13 +211,13 @@ def test_horizon_in_metres(robot_log):
     _, truth = robot_log
     pose = truth[0][0]
     sel = select_pairs(pose, np.full((N, 2, 2), 3.0, np.float32),
-                       PairConfig(horizon_m=1.0, max_dtheta_deg=180).check())
+                       PairOptions(horizon_m=1.0, max_dtheta_deg=180).check())
     assert sel.frames.tolist() == list(range(14))
     assert sel.target_frames.tolist() == [20] + list(range(27, 40))
     assert sel.counts["dropped_horizon"] == N - 14
-    assert PairConfig(horizon_m=1.0).as_dict()["horizon_unit"].startswith("metres")
+    assert PairOptions(horizon_m=1.0).as_dict()["horizon_unit"].startswith("metres")
     with pytest.raises(Exception, match="pass one"):
-        PairConfig(horizon_m=1.0, resample="steps").check()
+        PairOptions(horizon_m=1.0, resample="steps").check()
 
 
 # ----------------------------------------------------------------- target images, resize

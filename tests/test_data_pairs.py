@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from imaginenav_data import camera
-from imaginenav_data.pair_rule import PairConfig, mean_normalised_depth, select_pairs
+from imaginenav_data.pair_rule import PairOptions, mean_normalised_depth, select_pairs
 from imaginenav_data.pairs import Reservoir, RunningStats, split_scenes
 
 UP = math.pi / 2
@@ -33,7 +33,7 @@ def test_exact_filter_counts_and_order():
     pose = np.column_stack([np.zeros(8), 0.25 * np.arange(8), yaw])
     depth = np.full((8, 6, 6), 4.0, np.float32)
     depth[[0, 2, 4]] = 0.6  # low mean depth at frames 0, 2, 4
-    cfg = PairConfig(horizon=2)
+    cfg = PairOptions(horizon=2)
     sel = select_pairs(pose, depth, cfg)
     # dtheta(t) = yaw[t+2] - yaw[t]: 0, 60, 60, 0, 0, 0 for t = 0..5
     # frame 2 fails both depth and dtheta: counted once, as depth (depth is checked first)
@@ -54,17 +54,17 @@ def test_thresholds_are_inclusive():
     yaw = np.array([0.7, 0.7 + math.radians(30), 0.7 + math.radians(30) + math.radians(30.01), 0.0])
     pose = np.column_stack([np.zeros(n), np.zeros(n), yaw])
     depth = np.full((n, 2, 2), 3.0, np.float32)  # range (0, 10): exactly 0.3
-    sel = select_pairs(pose, depth, PairConfig(horizon=T, depth_range=(0.0, 10.0), min_mean_depth=0.3))
+    sel = select_pairs(pose, depth, PairOptions(horizon=T, depth_range=(0.0, 10.0), min_mean_depth=0.3))
     assert sel.frames.tolist() == [0]
     assert sel.counts["dropped_dtheta"] == 2  # 30.01 deg, and 0 - 60.01 deg
     assert sel.counts["dropped_depth"] == 0
-    sel = select_pairs(pose, depth, PairConfig(horizon=T, depth_range=(0.0, 10.0), min_mean_depth=0.3001))
+    sel = select_pairs(pose, depth, PairOptions(horizon=T, depth_range=(0.0, 10.0), min_mean_depth=0.3001))
     assert sel.counts["dropped_depth"] == 3
 
 
 def test_horizon_at_the_episode_end():
     for n in (0, 1, 5, 11, 12, 30):
-        sel = select_pairs(_straight(n), np.full((n, 2, 2), 4.0, np.float32), PairConfig())  # T = 11
+        sel = select_pairs(_straight(n), np.full((n, 2, 2), 4.0, np.float32), PairOptions())  # T = 11
         assert sel.counts["dropped_horizon"] == min(n, 11)
         assert sel.counts["kept"] == max(n - 11, 0)
         if n > 11:
@@ -76,7 +76,7 @@ def test_depth_of_the_tail_is_never_looked_at():
     n = 14
     depth = np.full((n, 2, 2), 4.0, np.float32)
     depth[n - 11:] = np.nan  # frames without a target may hold anything
-    sel = select_pairs(_straight(n), depth, PairConfig())
+    sel = select_pairs(_straight(n), depth, PairOptions())
     assert sel.counts["kept"] == 3
 
 
@@ -84,7 +84,7 @@ def test_targets_in_the_frame_of_o_t():
     # the agent turns left 90 degrees on the spot (to face -x), then walks 1 m: it ends at (-1, 0),
     # on the LEFT of where it started (dx = -1, dy = 0) and turned left (dtheta = +90 degrees)
     pose = np.array([(0, 0, UP), (0, 0, UP + math.pi / 4), (0, 0, math.pi), (-0.5, 0, math.pi), (-1, 0, math.pi)])
-    sel = select_pairs(pose, np.full((5, 2, 2), 4.0, np.float32), PairConfig(horizon=4, max_dtheta_deg=180))
+    sel = select_pairs(pose, np.full((5, 2, 2), 4.0, np.float32), PairOptions(horizon=4, max_dtheta_deg=180))
     np.testing.assert_allclose(sel.targets[0], (-1.0, 0.0, math.pi / 2), atol=1e-12)
 
 
@@ -153,7 +153,7 @@ def test_look_around_wraps_and_min_displacement_drops_it():
     f = np.array([math.cos(turns[-1]), math.sin(turns[-1])])
     pose = np.column_stack([x + (y * f[0]), y * f[1], yaw])  # walk along the final heading
     depth = np.full((24, 2, 2), 4.0, np.float32)
-    sel = select_pairs(pose, depth, PairConfig())  # T = 11, displacement filter off
+    sel = select_pairs(pose, depth, PairOptions())  # T = 11, displacement filter off
     # t = 0: frames 0 -> 11 turned 330 degrees, wrapped to -30: kept, zero displacement;
     # t = 1..9 end facing 330 - 30 t (wrapped -60 ... -300 -> +60): dropped by |dtheta|;
     # t = 10 (+30), 11, 12 (0): kept, having walked
@@ -161,17 +161,17 @@ def test_look_around_wraps_and_min_displacement_drops_it():
     np.testing.assert_allclose(sel.targets[0], [0.0, 0.0, -math.radians(30)], atol=1e-12)
     stay = np.hypot(sel.targets[:, 0], sel.targets[:, 1]) < 1e-9
     assert stay.sum() == 1
-    sel2 = select_pairs(pose, depth, PairConfig(min_displacement_m=0.05))
+    sel2 = select_pairs(pose, depth, PairOptions(min_displacement_m=0.05))
     assert sel2.counts == {**sel.counts, "dropped_displacement": 1, "kept": 3}
     assert 0 not in sel2.frames.tolist()
     # the displacement filter comes after |dtheta|: a pair dropped by both counts as dtheta
-    sel3 = select_pairs(pose, depth, PairConfig(min_displacement_m=0.05, max_dtheta_deg=20))
+    sel3 = select_pairs(pose, depth, PairOptions(min_displacement_m=0.05, max_dtheta_deg=20))
     assert sel3.counts["dropped_dtheta"] >= 1 and sel3.counts["dropped_displacement"] == 0
     c = sel3.counts
     assert c["dropped_horizon"] + c["dropped_depth"] + c["dropped_dtheta"] + c["dropped_displacement"] + c["kept"] == 24
     # inclusive threshold: exactly 0.25 m kept at 0.25
     one = np.array([(0.0, 0.0, UP), (0.0, 0.25, UP)])
-    sel = select_pairs(one, np.full((2, 2, 2), 4.0, np.float32), PairConfig(horizon=1, min_displacement_m=0.25))
+    sel = select_pairs(one, np.full((2, 2, 2), 4.0, np.float32), PairOptions(horizon=1, min_displacement_m=0.25))
     assert sel.counts["kept"] == 1
 
 

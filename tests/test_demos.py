@@ -6,7 +6,7 @@ import pytest
 from imaginenav_data.poses import relative_pose
 from imaginenav_data.schema import STOP
 from imaginenav_eval.demonstrators import make_demonstrator
-from imaginenav_eval.demonstrators.collect import CollectConfig, collect_demos
+from imaginenav_eval.demonstrators.collect import CollectOptions, collect_demos
 from imaginenav_eval.evaluation.splits import load_split
 from imaginenav_eval.sim.env import NavEnv
 from imaginenav_eval.sim.episodes import generate_episodes
@@ -85,7 +85,7 @@ def _bytes(path):
 
 
 def test_collect_is_deterministic_and_independent_of_workers(tmp_path):
-    cfg = CollectConfig(demonstrator="shortest-path", task="pointnav", episodes=4, episodes_per_house=2, size=64,
+    cfg = CollectOptions(demonstrator="shortest-path", task="pointnav", episodes=4, episodes_per_house=2, size=64,
                         noise=0.1)
     seeds = load_split("grid-train").seeds[:3]
     a = collect_demos(tmp_path / "a", cfg, seeds, progress=False)
@@ -100,7 +100,7 @@ def test_collect_is_deterministic_and_independent_of_workers(tmp_path):
 def test_collect_reads_back_as_trajectories(tmp_path):
     from imaginenav_data.trajectories import read_trajectories
 
-    cfg = CollectConfig(episodes=2, episodes_per_house=2, size=64)
+    cfg = CollectOptions(episodes=2, episodes_per_house=2, size=64)
     collect_demos(tmp_path / "d", cfg, load_split("grid-train").seeds[:1], progress=False)
     eps = list(read_trajectories(tmp_path / "d"))
     assert len(eps) == 2
@@ -114,7 +114,7 @@ def test_collect_reads_back_as_trajectories(tmp_path):
 def test_collect_fails_cleanly_without_output(tmp_path):
     from imaginenav_data.errors import UserError
 
-    cfg = CollectConfig(episodes=50, episodes_per_house=1, size=32)
+    cfg = CollectOptions(episodes=50, episodes_per_house=1, size=32)
     with pytest.raises(UserError, match="only 1 of 50"):
         collect_demos(tmp_path / "e", cfg, [1000], progress=False)
     assert not (tmp_path / "e").exists()
@@ -130,7 +130,7 @@ def test_collect_plays_an_episode_file_in_file_order(tmp_path):
     eps = [eps[0], eps[2], eps[1]]  # interleave houses
     f = save_episodes(tmp_path / "e.json", eps, houses)
     given = load_given_episodes(f, "human-like")
-    s = collect_demos(tmp_path / "d", CollectConfig(episodes=3, size=32), given=given, progress=False)
+    s = collect_demos(tmp_path / "d", CollectOptions(episodes=3, size=32), given=given, progress=False)
     from imaginenav_data.trajectories import list_episodes
 
     assert [r.episode_id for r in list_episodes(tmp_path / "d")] == [e.episode_id for e in eps]

@@ -68,10 +68,10 @@ def test_eval_end_to_end_in_unseen_houses(tmp_path):
     import torch
 
     from imaginenav_train.checkpoints import save_checkpoint
-    from imaginenav_train.pointnav import TrainConfig, build_policy
+    from imaginenav_train.pointnav import PointNavTrainOptions, build_policy
 
     torch.manual_seed(0)
-    cfg = TrainConfig(depth_size=16, channels=(4, 4), hidden=8, feature_dim=8, goal_embed=4, action_embed=4)
+    cfg = PointNavTrainOptions(depth_size=16, channels=(4, 4), hidden=8, feature_dim=8, goal_embed=4, action_embed=4)
     conf = {**cfg.model_config(), "data": {"path": "synthetic"}}
     save_checkpoint(tmp_path / "run", "best", build_policy(conf), conf)
     out = tmp_path / "ev"
@@ -100,10 +100,10 @@ def test_dagger_recording_in_training_houses(tmp_path):
     import torch
 
     from imaginenav_train.checkpoints import save_checkpoint
-    from imaginenav_train.pointnav import START_TOKEN, TrainConfig, build_policy, load_pointnav_data
+    from imaginenav_train.pointnav import START_TOKEN, PointNavTrainOptions, build_policy, load_pointnav_data
 
     torch.manual_seed(1)
-    cfg = TrainConfig(depth_size=16, channels=(4, 4), hidden=8, feature_dim=8, goal_embed=4, action_embed=4)
+    cfg = PointNavTrainOptions(depth_size=16, channels=(4, 4), hidden=8, feature_dim=8, goal_embed=4, action_embed=4)
     conf = {**cfg.model_config(), "data": {"path": "synthetic"}}
     save_checkpoint(tmp_path / "run", "best", build_policy(conf), conf)
     rec, ev = tmp_path / "dagger", tmp_path / "ev"

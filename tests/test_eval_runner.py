@@ -281,10 +281,10 @@ def test_bad_options_are_one_line_errors_before_anything_starts(episodes_file, t
 
 
 def test_cli_defaults_are_the_agent_spec_defaults():
-    from imaginenav_eval.agent.types import AgentSpec
+    from imaginenav_eval.agent.types import AgentOptions
     from imaginenav_eval.cli.evaluation import eval_run
 
-    spec = AgentSpec()
+    spec = AgentOptions()
     params = inspect.signature(eval_run).parameters
     for field in ("agent", "imagination", "nvs", "memory", "memory_encoder", "planner", "planner_inputs", "controller",
                   "detector", "cycle_steps", "uniform_distance", "seed"):

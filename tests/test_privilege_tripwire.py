@@ -20,7 +20,7 @@ from vlm_fake_server import FakeVLMServer, answer
 
 from imaginenav_eval.agent.agent import build_imaginenav
 from imaginenav_eval.agent.sim_bridge import NoPrivilegedAccess, PrivilegeError, SimPrivileged
-from imaginenav_eval.agent.types import PRIV_GOAL_CATEGORY, PRIV_INSTANCE_DETECTOR, AgentSpec, privileged_for
+from imaginenav_eval.agent.types import PRIV_GOAL_CATEGORY, PRIV_INSTANCE_DETECTOR, AgentOptions, privileged_for
 from imaginenav_eval.agents import make_agent
 from imaginenav_eval.cli import app
 from imaginenav_eval.evaluation.episode import run_episode
@@ -114,10 +114,10 @@ def _configs(vlm_url):
     vlm = {"base_url": vlm_url, "model": "fake-vlm", "api_key_env": None, "timeout_s": 5, "retries": 0}
     for task, detector in (("objectnav", "auto"), ("insinav", "auto"), ("insinav", "instance-oracle")):
         for agent in ("random", "fbe"):
-            yield task, AgentSpec(agent=agent, detector=detector)
+            yield task, AgentOptions(agent=agent, detector=detector)
         for imag, nvs, mem, planner, ctrl in itertools.product(
                 *(choices()[k] for k in ("imagination", "nvs", "memory", "planner", "controller"))):
-            yield task, AgentSpec(imagination=imag, nvs=nvs, memory=mem, planner=planner, controller=ctrl,
+            yield task, AgentOptions(imagination=imag, nvs=nvs, memory=mem, planner=planner, controller=ctrl,
                                   detector=detector, memory_encoder="w2i", cycle_steps=4,
                                   vlm=vlm if planner == "vlm" else {})
 
@@ -231,7 +231,7 @@ def test_declared_privileges_open_exactly_their_inputs(world, models, vlm_url):
     """instance-oracle opens the instance maps and the goal's instance id (not the semantic map, not
     the simulator); the offline planner on InsINav declares the goal's category text and gets it."""
     eps, env = world
-    spec = AgentSpec(imagination="uniform", nvs="warp", memory="none", planner="random", controller="geometric",
+    spec = AgentOptions(imagination="uniform", nvs="warp", memory="none", planner="random", controller="geometric",
                      detector="instance-oracle", cycle_steps=4)
     spy = Spy(_build(spec, models))
     rec = run_episode(env, spy, eps["insinav"], 0, spec_seed=0)
@@ -241,7 +241,7 @@ def test_declared_privileges_open_exactly_their_inputs(world, models, vlm_url):
     assert spy.goal.instance_id == eps["insinav"].goal_object_id and spy.goal.category is None
     assert isinstance(spy.handle, NoPrivilegedAccess)
 
-    spec = AgentSpec(imagination="uniform", nvs="oracle", memory="none", planner="offline", controller="geometric",
+    spec = AgentOptions(imagination="uniform", nvs="oracle", memory="none", planner="offline", controller="geometric",
                      cycle_steps=4)
     spy = Spy(_build(spec, models))
     rec = run_episode(env, spy, eps["insinav"], 0, spec_seed=0)

@@ -122,11 +122,11 @@ def corridor_data(corridor):
 def trained(corridor, corridor_data, tmp_path_factory):
     import torch
 
-    from imaginenav_train.pointnav import TrainConfig, train_pointnav
+    from imaginenav_train.pointnav import PointNavTrainOptions, train_pointnav
 
     torch.set_num_threads(1)
     out = tmp_path_factory.mktemp("runs") / "corridor-run"
-    cfg = TrainConfig(epochs=14, batch_size=8, lr=4e-3, bptt=16, val_fraction=0.15, seed=3, **TINY)
+    cfg = PointNavTrainOptions(epochs=14, batch_size=8, lr=4e-3, bptt=16, val_fraction=0.15, seed=3, **TINY)
     res = train_pointnav(corridor, out, cfg, device="cpu", data=corridor_data, progress=False, log=lambda s: None)
     return out, res
 
@@ -229,16 +229,16 @@ def _weights(path):
 def test_resume_equals_uninterrupted(corridor, corridor_data, tmp_path):
     import torch
 
-    from imaginenav_train.pointnav import TrainConfig, train_pointnav
+    from imaginenav_train.pointnav import PointNavTrainOptions, train_pointnav
 
     torch.set_num_threads(1)
-    cfg = TrainConfig(epochs=3, batch_size=16, lr=3e-3, bptt=8, val_fraction=0.15, seed=5, **TINY)
+    cfg = PointNavTrainOptions(epochs=3, batch_size=16, lr=3e-3, bptt=8, val_fraction=0.15, seed=5, **TINY)
     kw = dict(device="cpu", data=corridor_data, progress=False, log=lambda s: None)
     train_pointnav(corridor, tmp_path / "a", cfg, **kw)
     r = train_pointnav(corridor, tmp_path / "b", cfg, stop_after_epochs=1, **kw)
     assert r["interrupted_after_epoch"] == 1
     assert len((tmp_path / "b" / "metrics.csv").read_text().splitlines()) == 2
-    train_pointnav(None, tmp_path / "b", TrainConfig(), resume=True, **kw)
+    train_pointnav(None, tmp_path / "b", PointNavTrainOptions(), resume=True, **kw)
     wa, wb = _weights(tmp_path / "a" / "last.safetensors"), _weights(tmp_path / "b" / "last.safetensors")
     assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
 
@@ -253,9 +253,9 @@ def test_resume_equals_uninterrupted(corridor, corridor_data, tmp_path):
 def test_same_seed_same_weights(corridor, corridor_data, tmp_path):
     import torch
 
-    from imaginenav_train.pointnav import TrainConfig, train_pointnav
+    from imaginenav_train.pointnav import PointNavTrainOptions, train_pointnav
 
-    cfg = TrainConfig(epochs=1, batch_size=16, bptt=8, val_fraction=0.15, seed=9, **TINY)
+    cfg = PointNavTrainOptions(epochs=1, batch_size=16, bptt=8, val_fraction=0.15, seed=9, **TINY)
     kw = dict(device="cpu", data=corridor_data, progress=False, log=lambda s: None)
     train_pointnav(corridor, tmp_path / "a", cfg, **kw)
     train_pointnav(corridor, tmp_path / "b", cfg, **kw)

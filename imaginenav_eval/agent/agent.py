@@ -1,6 +1,6 @@
 """The ImagineNav++ agent: one readable loop composing the components (the paper's Fig. 2).
 
-    agent = build_imaginenav(AgentSpec(imagination="uniform", nvs="warp", planner="offline",
+    agent = build_imaginenav(AgentOptions(imagination="uniform", nvs="warp", planner="offline",
                                   controller="geometric", memory="global", memory_encoder="stats"))
     agent.reset(goal, sensors, privileged)       # SimSensors / SimPrivileged on the runner's side
     while not done:
@@ -44,7 +44,7 @@ import time
 import numpy as np
 
 from imaginenav_data.schema import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
-from imaginenav_eval.agent.types import AgentSpec, Goal, odom_pose, privileged_for, uses_simulator
+from imaginenav_eval.agent.types import AgentOptions, Goal, odom_pose, privileged_for, uses_simulator
 from imaginenav_eval.agent.types import rounded as _r
 
 
@@ -62,7 +62,7 @@ class ImagineNavAgent:
 
     name = "imaginenav"
 
-    def __init__(self, spec: AgentSpec, imagination, nvs, memory, planner, controller, *,
+    def __init__(self, spec: AgentOptions, imagination, nvs, memory, planner, controller, *,
                  detector_factory=None, embed=None, stop_distance: float = 0.9, approach_budget: int = 80,
                  max_approach_failures: int = 3, min_option_distance: float = 0.5, approach_standoff: float = 0.6,
                  timing: bool = False, feature_caches=()):
@@ -363,7 +363,7 @@ class ImagineNavAgent:
 
 
 # ---------------------------------------------------------------------------------------- factory
-def _load_predictor(spec: AgentSpec):
+def _load_predictor(spec: AgentOptions):
     from imaginenav_data.errors import UserError
 
     if not spec.w2i:
@@ -374,7 +374,7 @@ def _load_predictor(spec: AgentSpec):
     return Where2ImaginePredictor.from_checkpoint(spec.w2i)
 
 
-def build_imaginenav(spec: AgentSpec, *, predictor=None, pointnav=None, encoder=None, timing: bool = False,
+def build_imaginenav(spec: AgentOptions, *, predictor=None, pointnav=None, encoder=None, timing: bool = False,
                 stop_distance: float = 0.9) -> ImagineNavAgent:
     """The ImagineNav++ agent of ``spec``. ``predictor`` (a Where2ImaginePredictor), ``pointnav`` (a
     PointNavRunner or checkpoint) and ``encoder`` (a memory encoder) override what the spec names

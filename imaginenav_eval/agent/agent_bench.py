@@ -102,12 +102,12 @@ def bench_episodes(predictor, env, episodes, n: int, nvs: str = "warp", progress
 
     from imaginenav_eval.agent.agent import build_imaginenav
     from imaginenav_eval.agent.sim_bridge import episode_inputs
-    from imaginenav_eval.agent.types import AgentSpec
+    from imaginenav_eval.agent.types import AgentOptions
 
     # a fresh (untrained) Where2Imagine puts every waypoint next to the agent, which would only
     # turn on the spot: without a checkpoint the episodes use the uniform 2 m imagination instead
     trained = bool(getattr(predictor, "_bench_trained", False))
-    spec = AgentSpec(imagination="where2imagine" if trained else "uniform", nvs=nvs, memory="global",
+    spec = AgentOptions(imagination="where2imagine" if trained else "uniform", nvs=nvs, memory="global",
                      memory_encoder="w2i", planner="offline", controller="geometric")
     agent = build_imaginenav(spec, predictor=predictor)
     steps = cycles = 0

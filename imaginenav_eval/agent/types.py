@@ -258,7 +258,7 @@ class Variant:
     help all read the table, so a new variant is one class and one entry.
 
     ``factory(**options)`` builds it; ``spec_options(spec)`` gives the options it takes from the run's
-    :class:`AgentSpec` (none by default); ``needs`` names the parts built once per agent that it takes
+    :class:`AgentOptions` (none by default); ``needs`` names the parts built once per agent that it takes
     (``predictor``: the Where2Imagine model, ``encoder``: the memory encoder, ``pointnav``: the
     PointNav checkpoint or runner); ``privileged`` what it uses that a real robot lacks (the names
     above; a component may add task-dependent ones through ``privileged_for``)."""
@@ -361,7 +361,7 @@ class VLMOptions:
 
 
 @dataclasses.dataclass
-class AgentSpec:
+class AgentOptions:
     """Every option of an agent run; one row of an ablation. Saved in every result.
 
     ``agent``: ``imaginenav`` (the framework) or a baseline (``random``, ``fbe``).

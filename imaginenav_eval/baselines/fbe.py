@@ -6,14 +6,14 @@ from __future__ import annotations
 import numpy as np
 
 from imaginenav_data.schema import STOP, TURN_LEFT
-from imaginenav_eval.agent.types import AgentSpec, Goal, odom_pose, privileged_for
+from imaginenav_eval.agent.types import AgentOptions, Goal, odom_pose, privileged_for
 from imaginenav_eval.agent.types import rounded as _r
 
 
 class FBEAgent:
     name = "fbe"
 
-    def __init__(self, spec: AgentSpec, stop_distance: float = 0.9, target_budget: int = 60,
+    def __init__(self, spec: AgentOptions, stop_distance: float = 0.9, target_budget: int = 60,
                  approach_budget: int = 80, min_frontier_cells: int = 6, min_frontier_distance: float = 0.6,
                  timing: bool = False):
         from imaginenav_eval.agent.controller import GeometricController

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from imaginenav_data.schema import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
-from imaginenav_eval.agent.types import AgentSpec, Goal, odom_pose
+from imaginenav_eval.agent.types import AgentOptions, Goal, odom_pose
 from imaginenav_eval.agent.types import rounded as _r
 
 
@@ -13,7 +13,7 @@ class RandomAgent:
     name = "random"
     privileged: list[str] = []
 
-    def __init__(self, spec: AgentSpec, stop_probability: float = 0.005):
+    def __init__(self, spec: AgentOptions, stop_probability: float = 0.005):
         if not 0.0 <= stop_probability <= 1.0:
             raise ValueError(f"stop_probability {stop_probability}: must be within 0..1")
         self.spec = spec

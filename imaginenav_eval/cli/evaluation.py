@@ -1,7 +1,7 @@
 """CLI of the evaluation: ``imaginenav eval`` (run), ``eval compare``, ``eval merge``, ``bench eval``.
 
 Module-level imports stay light (typer and the standard library) so ``imaginenav --help`` is fast.
-The component defaults below are :class:`imaginenav_eval.agent.types.AgentSpec`'s (a test checks).
+The component defaults below are :class:`imaginenav_eval.agent.types.AgentOptions`'s (a test checks).
 """
 
 from __future__ import annotations
@@ -84,9 +84,9 @@ def eval_run(
     with cli_errors():
         if out is None:
             raise UserError("--out: give the run folder (imaginenav eval --split grid-val --out RUN ...)")
-        from imaginenav_eval.agent.types import AgentSpec
+        from imaginenav_eval.agent.types import AgentOptions
         from imaginenav_eval.agents import make_agent as build_agent
-        from imaginenav_eval.evaluation.run_config import RunConfig, parse_shard, validate_spec
+        from imaginenav_eval.evaluation.run_config import RunOptions, parse_shard, validate_spec
         from imaginenav_eval.evaluation.runner import run_eval
         from imaginenav_eval.evaluation.selection import limit_indices, select_episodes, shard_indices
 
@@ -100,7 +100,7 @@ def eval_run(
             raise UserError(f"--maps {maps}: must be >= 0")
         from imaginenav_eval.agent.memory import thresholds_option
 
-        spec = AgentSpec(agent=agent, imagination=imagination, nvs=nvs, memory=memory, memory_encoder=memory_encoder,
+        spec = AgentOptions(agent=agent, imagination=imagination, nvs=nvs, memory=memory, memory_encoder=memory_encoder,
                          memory_thresholds=thresholds_option(memory_thresholds),
                          planner=planner, planner_inputs=planner_inputs, controller=controller, detector=detector,
                          w2i=str(w2i) if w2i else None, pointnav=str(pointnav) if pointnav else None,
@@ -117,7 +117,7 @@ def eval_run(
             raise UserError(f"--shard {shard}: gets no episodes of the {len(eps)} selected")
         built = build_agent(spec)  # options the agent refuses fail here, before anything is written
         _preflight(built)  # a VLM server refusing the key, the model or the path: one line, nothing written
-        cfg = RunConfig(spec=spec.to_json(), source=source, size=size, max_steps=max_steps, shard=sh)
+        cfg = RunOptions(spec=spec.to_json(), source=source, size=size, max_steps=max_steps, shard=sh)
         res = run_eval(out, cfg, eps, indices, workers=workers, concurrency=concurrency, overwrite=overwrite,
                        progress=_progress(progress), maps=maps, video=maps if video else 0,
                        agent=built if workers == 1 and concurrency == 1 else None, accept_stale=accept_stale)
@@ -351,7 +351,7 @@ def eval_ablation(
 
     with cli_errors():
         from imaginenav_eval.agent.memory import thresholds_option
-        from imaginenav_eval.agent.types import AgentSpec
+        from imaginenav_eval.agent.types import AgentOptions
         from imaginenav_eval.evaluation.selection import limit_indices, select_episodes
         from imaginenav_eval.studies.ablation import PRESETS, run_ablation
 
@@ -382,7 +382,7 @@ def eval_ablation(
         O.check_size(size)
         if max_steps < 1 or workers < 1:
             raise UserError("--max-steps and -j must be at least 1")
-        base = AgentSpec(agent="imaginenav", planner=planner, planner_inputs=planner_inputs, controller=controller,
+        base = AgentOptions(agent="imaginenav", planner=planner, planner_inputs=planner_inputs, controller=controller,
                          detector=detector,
                          memory_encoder=memory_encoder, w2i=str(w2i) if w2i else None,
                          memory_thresholds=thresholds_option(memory_thresholds),
@@ -391,9 +391,9 @@ def eval_ablation(
         eps, source = select_episodes(episodes, split, seeds, task, per_scene, progress=_progress(progress))
         indices = limit_indices(len(eps), limit)
         if preset == "horizon":
-            from imaginenav_eval.studies.horizon import HorizonSettings, run_horizon
+            from imaginenav_eval.studies.horizon import HorizonOptions, run_horizon
 
-            settings = HorizonSettings(demos=str(demos), horizons=tuple(hs), pair_size=pair_size,
+            settings = HorizonOptions(demos=str(demos), horizons=tuple(hs), pair_size=pair_size,
                                        w2i_epochs=w2i_epochs, w2i_image_size=w2i_image_size, seed=seed)
             res = run_horizon(out, settings, base, eps, source, indices, size=size, max_steps=max_steps,
                               workers=workers, overwrite=overwrite, progress=_progress(progress),

@@ -118,10 +118,10 @@ def train_pointnav(
 
         if threads is not None:
             torch.set_num_threads(threads)
-        from imaginenav_train.pointnav import TrainConfig
+        from imaginenav_train.pointnav import PointNavTrainOptions
         from imaginenav_train.pointnav import train_pointnav as run_training
 
-        cfg = TrainConfig(epochs=epochs or TrainConfig.epochs, batch_size=batch_size, lr=lr,
+        cfg = PointNavTrainOptions(epochs=epochs or PointNavTrainOptions.epochs, batch_size=batch_size, lr=lr,
                           weight_decay=weight_decay, bptt=bptt, depth_size=depth_size, hidden=hidden,
                           val_fraction=val_fraction, seed=seed, init=str(init) if init is not None else None)
         cmd = {"command_line": " ".join(["imaginenav", *sys.argv[1:]])}

@@ -232,7 +232,7 @@ def collect_demos(
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():
-        from imaginenav_eval.demonstrators.collect import CollectConfig, load_given_episodes
+        from imaginenav_eval.demonstrators.collect import CollectOptions, load_given_episodes
         from imaginenav_eval.demonstrators.collect import collect_demos as run
         from imaginenav_eval.evaluation.splits import load_split
 
@@ -258,7 +258,7 @@ def collect_demos(
             ep_seed = sp.episode_seed if episode_seed is None else episode_seed
             source = {"split": sp.name, "episode_seed": ep_seed}
         n = episodes if episodes is not None else (len(given) if given is not None else 100)
-        cfg = CollectConfig(demonstrator=demonstrator, task=task, episodes=n, episodes_per_house=per_house,
+        cfg = CollectOptions(demonstrator=demonstrator, task=task, episodes=n, episodes_per_house=per_house,
                             episode_seed=ep_seed, seed=seed, size=size, noise=noise, only_successful=only_successful,
                             max_steps=max_steps)
         summary = run(out, cfg, house_seeds=house_seeds, given=given, fmt=fmt, workers=workers, overwrite=overwrite,

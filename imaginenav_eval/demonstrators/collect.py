@@ -20,7 +20,7 @@ TASKS = ("objectnav", "insinav", "pointnav")
 
 
 @dataclasses.dataclass
-class CollectConfig:
+class CollectOptions:
     demonstrator: str = "human-like"
     task: str = "objectnav"  # for sampled episodes
     episodes: int = 100
@@ -63,7 +63,7 @@ class CollectConfig:
 _WORKER: dict = {}
 
 
-def _worker_init(cfg: CollectConfig, given=None, pre_encode: bool = False):
+def _worker_init(cfg: CollectOptions, given=None, pre_encode: bool = False):
     import os
 
     os.environ.setdefault("LP_NUM_THREADS", "0")
@@ -180,7 +180,7 @@ def _save_previews(path, previews):
     cv2.imwrite(str(path), panel_grid(panels)[..., ::-1])
 
 
-def collect_demos(out, cfg: CollectConfig, house_seeds=None, given=None, fmt: str = "parquet", workers: int = 1,
+def collect_demos(out, cfg: CollectOptions, house_seeds=None, given=None, fmt: str = "parquet", workers: int = 1,
                   overwrite: bool = False, video: bool = False, progress: bool = True,
                   source: dict | None = None) -> dict:
     """Record ``cfg.episodes`` demonstrations.
@@ -301,7 +301,7 @@ def bench_collect(episodes: int = 30, size: int = 128, demonstrator: str = "huma
     from imaginenav_eval.evaluation.splits import load_split
     from imaginenav_eval.sim.bench import one_core
 
-    cfg = CollectConfig(demonstrator=demonstrator, task="pointnav" if demonstrator == "shortest-path" else "objectnav",
+    cfg = CollectOptions(demonstrator=demonstrator, task="pointnav" if demonstrator == "shortest-path" else "objectnav",
                         episodes=episodes, episodes_per_house=10, size=size)
     cfg.validate()
     tmp = Path(tempfile.mkdtemp(prefix="imaginenav-bench-"))

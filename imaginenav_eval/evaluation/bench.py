@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from imaginenav_eval.evaluation.run_config import RunConfig, validate_spec
+from imaginenav_eval.evaluation.run_config import RunOptions, validate_spec
 from imaginenav_eval.evaluation.run_folder import read_results
 from imaginenav_eval.evaluation.runner import run_eval
 from imaginenav_eval.evaluation.selection import limit_indices, select_episodes
@@ -25,7 +25,7 @@ def bench_eval(*, episodes: int = 20, workers: int = 2, w2i=None, pointnav=None,
     import shutil
     import tempfile
 
-    from imaginenav_eval.agent.types import AgentSpec
+    from imaginenav_eval.agent.types import AgentOptions
 
     eps, source = select_episodes(split="grid-val", task="all")
     indices = limit_indices(len(eps), episodes)
@@ -35,11 +35,11 @@ def bench_eval(*, episodes: int = 20, workers: int = 2, w2i=None, pointnav=None,
             rows.append({"config": f"offline planner + oracle NVS + {ctrl} controller",
                          "skipped": "no --pointnav checkpoint given"})
             continue
-        spec = AgentSpec(imagination="where2imagine" if w2i else "uniform", nvs="oracle", planner="offline",
+        spec = AgentOptions(imagination="where2imagine" if w2i else "uniform", nvs="oracle", planner="offline",
                          controller=ctrl, memory="global", memory_encoder="w2i" if w2i else "stats",
                          w2i=str(w2i) if w2i else None, pointnav=str(pointnav) if pointnav else None)
         validate_spec(spec)
-        cfg = RunConfig(spec=spec.to_json(), source=source, size=size, max_steps=max_steps)
+        cfg = RunOptions(spec=spec.to_json(), source=source, size=size, max_steps=max_steps)
         tmp = Path(tempfile.mkdtemp(prefix="imaginenav-bench-eval-"))
         try:
             res = run_eval(tmp / "run", cfg, eps, indices, workers=workers, progress=progress, maps=0)

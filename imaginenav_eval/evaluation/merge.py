@@ -12,7 +12,7 @@ from imaginenav_data.errors import UserError
 def merge_runs(shard_dirs: list, out, overwrite: bool = False, maps: int = 6) -> dict:
     """Join the shards of one run (``--shard i/n`` for every i) into ``out``; returns its summary."""
     from imaginenav_data.cards import atomic_output_dir, write_json
-    from imaginenav_eval.evaluation.run_config import RunConfig
+    from imaginenav_eval.evaluation.run_config import RunOptions
     from imaginenav_eval.evaluation.run_folder import CONFIG, EPISODES, RESULTS, read_results
     from imaginenav_eval.sim.episodes import load_episodes, save_episodes
 
@@ -55,7 +55,7 @@ def merge_runs(shard_dirs: list, out, overwrite: bool = False, maps: int = 6) ->
                             "stale shards with the current code (--overwrite), then merge")
     stale = [{**r, "shard": str(d)} for d, c in zip(shard_dirs, cfgs) for r in c.get("stale_accepted") or []]
     c0 = cfgs[0]["config"]
-    cfg = RunConfig(spec=c0["spec"], source=c0["source"], size=c0["size"], max_steps=c0["max_steps"], shard=None)
+    cfg = RunOptions(spec=c0["spec"], source=c0["source"], size=c0["size"], max_steps=c0["max_steps"], shard=None)
     records, episodes, index = [], [], {}
     errors = 0
     for d in shard_dirs:

@@ -1,6 +1,6 @@
 """What made a result: the toolkit's version, a digest of its code and the SHA-256 of the files a run reads.
 
-A run folder's options digest (:meth:`imaginenav_eval.evaluation.run_config.RunConfig.digest`) says *which* run it
+A run folder's options digest (:meth:`imaginenav_eval.evaluation.run_config.RunOptions.digest`) says *which* run it
 holds; it does not change when the code or a checkpoint does. This module records the rest, so that
 a resume (``imaginenav eval``), an ablation's ``--reuse`` and the quickstart's and horizon study's
 stage reuse can tell results the current code and checkpoints made from older ones:
@@ -178,7 +178,7 @@ def input_files(spec: dict) -> dict:
 
 
 def run_provenance(spec: dict) -> dict:
-    """The provenance record of a run with agent options ``spec`` (an AgentSpec's JSON)."""
+    """The provenance record of a run with agent options ``spec`` (an AgentOptions's JSON)."""
     return {**code_provenance(), "inputs": input_files(spec)}
 
 

@@ -1,5 +1,5 @@
 """A run's configuration: the agent spec's choices (read from the component tables), its validation,
-the checkpoints it names, and :class:`RunConfig` (what the run folder's digest covers)."""
+the checkpoints it names, and :class:`RunOptions` (what the run folder's digest covers)."""
 
 from __future__ import annotations
 
@@ -37,10 +37,10 @@ def choices() -> dict:
 
 
 @dataclasses.dataclass
-class RunConfig:
+class RunOptions:
     """Everything that decides an episode's outcome (the digest covers exactly this)."""
 
-    spec: dict  # AgentSpec.to_json()
+    spec: dict  # AgentOptions.to_json()
     source: dict  # where the episodes come from (file + sha256, split, seeds; task filter)
     size: int = 128
     max_steps: int = 500
@@ -136,7 +136,7 @@ def check_checkpoint(path: str, kind: str, option: str) -> None:
 
 
 def spec_from_json(d: dict):
-    from imaginenav_eval.agent.types import AgentSpec
+    from imaginenav_eval.agent.types import AgentOptions
 
-    fields = {f.name for f in dataclasses.fields(AgentSpec)}
-    return AgentSpec(**{k: v for k, v in d.items() if k in fields})
+    fields = {f.name for f in dataclasses.fields(AgentOptions)}
+    return AgentOptions(**{k: v for k, v in d.items() if k in fields})

@@ -33,7 +33,7 @@ import os
 from pathlib import Path
 
 from imaginenav_data.errors import UserError
-from imaginenav_eval.evaluation.run_config import RunConfig
+from imaginenav_eval.evaluation.run_config import RunOptions
 from imaginenav_eval.evaluation.selection import episode_key
 
 RESULTS = "results.jsonl"
@@ -85,7 +85,7 @@ class _Appender:
         self.fh.close()
 
 
-def prepare_run_dir(out, cfg: RunConfig, overwrite: bool, accept_stale: bool = False) -> bool:
+def prepare_run_dir(out, cfg: RunOptions, overwrite: bool, accept_stale: bool = False) -> bool:
     """Create or reopen ``out``; returns True when resuming. Other options in ``out`` are refused, and
     so are finished episodes that other code or checkpoints made (:mod:`provenance`), unless
     ``accept_stale``: then they are kept, and config.json records that (the summaries show it)."""
@@ -129,7 +129,7 @@ def prepare_run_dir(out, cfg: RunConfig, overwrite: bool, accept_stale: bool = F
     return False
 
 
-def stale_results(out, cfg: RunConfig, recorded: dict | None = None):
+def stale_results(out, cfg: RunOptions, recorded: dict | None = None):
     """None when the run folder ``out``'s recorded provenance is the current one for ``cfg``; else
     (current provenance, finished episodes in the folder, what changed)."""
     from imaginenav_eval.evaluation.provenance import provenance_changes, run_provenance

@@ -14,7 +14,7 @@ from pathlib import Path
 from imaginenav_data.errors import UserError, first_line
 from imaginenav_eval.agents import make_agent as build_agent
 from imaginenav_eval.evaluation.episode import run_episode
-from imaginenav_eval.evaluation.run_config import RunConfig, spec_from_json
+from imaginenav_eval.evaluation.run_config import RunOptions, spec_from_json
 from imaginenav_eval.evaluation.run_folder import EPISODES, ERRORS, RESULTS, _Appender, prepare_run_dir, read_results
 from imaginenav_eval.evaluation.selection import episode_key
 
@@ -109,7 +109,7 @@ class RunOutcome:
     stopped: str | None = None  # why the run stopped early (an episode's fatal error)
 
 
-def run_eval(out, cfg: RunConfig, episodes, indices: list[int], *, workers: int = 1, concurrency: int = 1,
+def run_eval(out, cfg: RunOptions, episodes, indices: list[int], *, workers: int = 1, concurrency: int = 1,
              overwrite: bool = False, progress: bool = True, maps: int = 6, video: int = 0,
              agent=None, accept_stale: bool = False) -> RunOutcome:
     """Evaluate ``episodes[i] for i in indices`` into the run folder ``out`` (resuming when it holds

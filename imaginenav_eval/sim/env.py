@@ -33,7 +33,7 @@ from imaginenav_eval.sim.house_generator import generate_house
 
 
 @dataclasses.dataclass
-class SimConfig:
+class SimOptions:
     width: int = 128
     height: int = 128
     hfov_deg: float = HFOV_DEG
@@ -67,8 +67,8 @@ class HouseCache:
 
 
 class NavEnv:
-    def __init__(self, config: SimConfig | None = None, render: bool = True, **overrides):
-        self.config = dataclasses.replace(config or SimConfig(), **overrides)
+    def __init__(self, config: SimOptions | None = None, render: bool = True, **overrides):
+        self.config = dataclasses.replace(config or SimOptions(), **overrides)
         self.render_enabled = render
         self._houses = HouseCache()
         self._renderers: dict[int, object] = {}

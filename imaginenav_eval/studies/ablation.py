@@ -210,7 +210,7 @@ def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size
 
     from imaginenav_data.cards import make_card, write_json
     from imaginenav_eval.agents import make_agent as build_agent
-    from imaginenav_eval.evaluation.run_config import RunConfig, validate_spec
+    from imaginenav_eval.evaluation.run_config import RunOptions, validate_spec
     from imaginenav_eval.evaluation.runner import run_eval
 
     table, _ = PRESETS[preset]
@@ -243,7 +243,7 @@ def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size
         from imaginenav_eval.evaluation.run_folder import CONFIG, stale_results
 
         for r, spec in zip(chosen, specs):
-            cfg = RunConfig(spec=spec.to_json(), source=source, size=size, max_steps=max_steps)
+            cfg = RunOptions(spec=spec.to_json(), source=source, size=size, max_steps=max_steps)
             row_dir = out / "rows" / r.name
             if (row_dir / CONFIG).exists():
                 try:
@@ -263,7 +263,7 @@ def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size
         write_json(marker, {"preset": preset, "rows": [r.name for r in chosen]})
     results, reused = [], {}
     for r, spec in zip(chosen, specs):
-        cfg = RunConfig(spec=spec.to_json(), source=source, size=size, max_steps=max_steps)
+        cfg = RunOptions(spec=spec.to_json(), source=source, size=size, max_steps=max_steps)
         got = seed_from_reuse(out / "rows" / r.name, cfg, episodes, indices, reuse_dirs, accept_stale) \
             if reuse_dirs and not report_only else None
         if got:

@@ -55,7 +55,7 @@ def parse_horizons(text: str) -> list[int]:
 
 
 @dataclasses.dataclass(frozen=True)
-class HorizonSettings:
+class HorizonOptions:
     demos: str
     horizons: tuple[int, ...]
     pair_size: int = 128
@@ -72,7 +72,7 @@ def _train_pairs(pairs: Path) -> int | None:
         return None
 
 
-def _stages(out: Path, s: HorizonSettings, T: int, workers: int) -> list[tuple[str, Path, object]]:
+def _stages(out: Path, s: HorizonOptions, T: int, workers: int) -> list[tuple[str, Path, object]]:
     """(name, folder, argv) per stage; the train stage's argv is a function of the built pairs (the batch
     size is capped at the number of train pairs, which a longer T makes fewer)."""
     pairs, w2i = out / "pairs" / f"T{T}", out / "w2i" / f"T{T}"
@@ -110,12 +110,12 @@ def _val_mae(w2i_dir: Path) -> dict | None:
     return out
 
 
-def run_horizon(out, settings: HorizonSettings, base_spec, episodes, source, indices, *, size: int,
+def run_horizon(out, settings: HorizonOptions, base_spec, episodes, source, indices, *, size: int,
                 max_steps: int, workers: int, overwrite: bool, progress: bool, run_command) -> dict:
     """Run the study into ``out`` (resuming; its stages through ``run_command(argv)``, the CLI's app); returns
     ``{"rows": [(T, summary)], "markdown": md}``."""
     from imaginenav_data.cards import make_card, write_json
-    from imaginenav_eval.evaluation.run_config import RunConfig, validate_spec
+    from imaginenav_eval.evaluation.run_config import RunOptions, validate_spec
     from imaginenav_eval.evaluation.runner import run_eval
 
     # absolute paths in every stage's command, so that a rerun from another folder, or with relative
@@ -193,7 +193,7 @@ def run_horizon(out, settings: HorizonSettings, base_spec, episodes, source, ind
         if progress:
             print(f"ablation horizon: T={T}")
         validate_spec(specs[T])
-        cfg = RunConfig(spec=specs[T].to_json(), source=source, size=size, max_steps=max_steps)
+        cfg = RunOptions(spec=specs[T].to_json(), source=source, size=size, max_steps=max_steps)
         stale = stale_results(row, cfg) if (row / "config.json").exists() else None
         stale = "; ".join(stale[2]) if stale and stale[1] else None
         if stale:  # the same options, but other code or another checkpoint behind them
@@ -220,7 +220,7 @@ def run_horizon(out, settings: HorizonSettings, base_spec, episodes, source, ind
     return {"rows": [(T, s) for T, s, _ in results], "markdown": md}
 
 
-def horizon_markdown(results, settings: HorizonSettings, log) -> str:
+def horizon_markdown(results, settings: HorizonOptions, log) -> str:
     from imaginenav_eval.evaluation.results import privileged_line
 
     def cell(s, key):

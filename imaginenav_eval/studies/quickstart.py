@@ -26,7 +26,7 @@ from imaginenav_eval.studies.stages import redone, reusable, run_stage, stale_ev
 
 
 @dataclasses.dataclass(frozen=True)
-class Sizes:
+class QuickstartOptions:
     demos: int
     demo_size: int
     pair_size: int
@@ -39,9 +39,9 @@ class Sizes:
     max_steps: int
 
 
-FULL = Sizes(demos=200, demo_size=128, pair_size=128, w2i_epochs=6, w2i_input=64, pointnav_demos=800,
+FULL = QuickstartOptions(demos=200, demo_size=128, pair_size=128, w2i_epochs=6, w2i_input=64, pointnav_demos=800,
              pointnav_epochs=6, eval_episodes=12, eval_size=128, max_steps=500)
-TINY = Sizes(demos=20, demo_size=64, pair_size=64, w2i_epochs=1, w2i_input=32, pointnav_demos=16,
+TINY = QuickstartOptions(demos=20, demo_size=64, pair_size=64, w2i_epochs=1, w2i_input=32, pointnav_demos=16,
              pointnav_epochs=1, eval_episodes=2, eval_size=64, max_steps=40)
 
 
@@ -51,7 +51,7 @@ def baselines_available() -> bool:
     return importlib.util.find_spec("imaginenav_eval.baselines") is not None
 
 
-def plan(out: Path, s: Sizes, workers: int) -> tuple[list, list]:
+def plan(out: Path, s: QuickstartOptions, workers: int) -> tuple[list, list]:
     """(training stages, eval rows): each stage is (name, folder, argv)."""
     j = ["-j", str(workers)]
     train = [
@@ -182,7 +182,7 @@ def _complete(folder: Path) -> bool:
         return False
 
 
-def write_report(out: Path, log, evals, sizes: Sizes, tiny: bool, total: float) -> Path:
+def write_report(out: Path, log, evals, sizes: QuickstartOptions, tiny: bool, total: float) -> Path:
     from imaginenav_eval.evaluation.results import compare_markdown
 
     runs = [str(f) for _, f, _ in evals]

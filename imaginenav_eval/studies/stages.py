@@ -44,12 +44,12 @@ def stale_eval(folder: Path) -> str | None:
     (None: nothing, or nothing finished), for a stage that must be redone rather than reused."""
     import json
 
-    from imaginenav_eval.evaluation.run_config import RunConfig
+    from imaginenav_eval.evaluation.run_config import RunOptions
     from imaginenav_eval.evaluation.run_folder import CONFIG, stale_results
 
     try:
         c = json.loads((folder / CONFIG).read_text())["config"]
-        cfg = RunConfig(spec=c["spec"], source=c["source"], size=c["size"], max_steps=c["max_steps"])
+        cfg = RunOptions(spec=c["spec"], source=c["source"], size=c["size"], max_steps=c["max_steps"])
     except (OSError, ValueError, KeyError, TypeError):
         return None  # not a run folder (yet): the eval command decides
     stale = stale_results(folder, cfg)
