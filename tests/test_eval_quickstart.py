@@ -1,9 +1,8 @@
 """``imaginenav quickstart --tiny`` end to end (every stage, the report, reuse on a rerun, and stages other
 code made redone rather than reused), as CI runs it.
 
-The first run takes about 80 s on 2 idle cores, the three reruns (one retrains PointNav and reruns every
-eval) roughly half that again (10.5 min in all was measured on 2 cores shared with other jobs, where the
-first run took 7); ``IMAGINENAV_SKIP_QUICKSTART=1`` skips it during quick local iterations."""
+The first run takes about 80 s on 2 idle cores; the two reruns reuse every stage but one eval row.
+``IMAGINENAV_SKIP_QUICKSTART=1`` skips it during quick local iterations."""
 
 import json
 import os
@@ -44,20 +43,20 @@ def test_tiny_quickstart_runs_every_stage_and_reuses_them(tmp_path):
 
     w2i, pointnav = mtimes("where2imagine"), mtimes("pointnav")
     assert w2i and pointnav
-    # a stage that other code made is redone, with everything built on it (the log line says so) ...
+    # a stage that other code made is not reusable (the quickstart then redoes it and everything built on
+    # it: the horizon study's test retrains through that path end to end; here the decision, cheaply)
+    from imaginenav_eval.studies.stages import redone, reusable
+
     state = json.loads((out / "quickstart.json").read_text())
-    state["provenance"]["train-pointnav"]["code_digest"] = "0" * 64
-    (out / "quickstart.json").write_text(json.dumps(state))
-    # ... and so is an eval row whose episodes other code made, even where no stage before it changed
-    res = CliRunner().invoke(app, ["quickstart", "--out", str(out), "--tiny"], catch_exceptions=False)
-    assert res.exit_code == 0, res.output
-    assert "quickstart: train-pointnav: made by other code (code digest 000000000000 -> " in res.output
-    stages = {s["stage"]: s["status"] for s in json.loads((out / "card.json").read_text())["stages"]}
-    assert stages["train-pointnav"].startswith("redone (other code/checkpoints made it: code digest 000000000000")
-    assert all(stages[n] == "reused" for n in ("demos", "where2imagine-pairs", "train-where2imagine", "pointnav-demos"))
-    assert mtimes("where2imagine") == w2i and mtimes("pointnav") != pointnav  # only the stale stage retrained
-    assert all(stages[n] == "ran" for n in ("imaginenav-oracle-nvs", "random", "fbe"))  # built on a retrained stage
-    assert "redone (other code" in (out / "report.md").read_text()
+    made_by, finished = state["provenance"], state["finished"]
+    folder = out / "pointnav"
+    assert reusable("train-pointnav", folder, finished["train-pointnav"], finished, made_by,
+                    made_by["train-pointnav"]) == (True, None)
+    other = {**made_by["train-pointnav"], "code_digest": "0" * 64}
+    ok, why = reusable("train-pointnav", folder, finished["train-pointnav"], finished, made_by, other)
+    assert not ok and why.startswith("code digest ") and why.endswith("-> 000000000000")
+    assert redone(why).startswith("redone (other code/checkpoints made it: code digest")
+    # an eval row whose episodes other code made is redone end to end, the stages before it reused
     cfg_path = out / "eval" / "random" / "config.json"
     cfg = json.loads(cfg_path.read_text())
     cfg["provenance"]["code_digest"] = "1" * 64
@@ -68,3 +67,4 @@ def test_tiny_quickstart_runs_every_stage_and_reuses_them(tmp_path):
     stages = {s["stage"]: s["status"] for s in json.loads((out / "card.json").read_text())["stages"]}
     assert stages["random"].startswith("redone") and stages["fbe"] == stages["train-pointnav"] == "reused"
     assert json.loads(cfg_path.read_text())["provenance"]["code_digest"] != "1" * 64
+    assert mtimes("where2imagine") == w2i and mtimes("pointnav") == pointnav  # nothing retrained
