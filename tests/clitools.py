@@ -6,7 +6,7 @@ from pathlib import Path
 
 from typer.testing import CliRunner
 
-from imaginenav_eval.cli import app
+from imaginenav_eval.cli.app import app
 
 runner = CliRunner()
 

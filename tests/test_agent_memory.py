@@ -352,7 +352,7 @@ def tiny_trajectories(tmp_path_factory):
 def _cli(*args):
     from typer.testing import CliRunner
 
-    from imaginenav_eval.cli import app
+    from imaginenav_eval.cli.app import app
 
     return CliRunner().invoke(app, list(args), catch_exceptions=False)
 

@@ -13,7 +13,7 @@ from imaginenav_eval.sim.episodes import load_episodes
 
 
 def test_help_is_fast_and_lists_commands():
-    out = subprocess.run([sys.executable, "-X", "importtime", "-c", "import imaginenav_eval.cli"],
+    out = subprocess.run([sys.executable, "-X", "importtime", "-c", "import imaginenav_eval.cli.app"],
                          capture_output=True, text=True)
     loaded = {line.rsplit("|", 1)[-1].strip() for line in out.stderr.splitlines() if "|" in line}
     heavy = [m for m in ("torch", "lerobot", "moderngl", "cv2", "pandas", "pyarrow", "scipy", "numpy") if m in loaded]
@@ -200,7 +200,7 @@ def test_bench_sim_bad_options(args, needle):
     (["build-dataset"], "INPUT"),
 ])
 def test_usage_errors_are_one_line_through_the_entry_point(args, needle):
-    res = subprocess.run([sys.executable, "-c", "from imaginenav_eval.cli import main; main()", *args],
+    res = subprocess.run([sys.executable, "-c", "from imaginenav_eval.cli.app import main; main()", *args],
                          capture_output=True, text=True)
     assert res.returncode == 2
     lines = [l for l in res.stderr.strip().splitlines() if l.strip()]

@@ -319,7 +319,7 @@ def test_inspect_and_dry_run_print_the_plan_and_write_nothing(robot_log, tmp_pat
 def test_build_dataset_help_is_readable_in_80_columns():
     env = {**os.environ, "COLUMNS": "80", "PYTHONPATH": str(h.REPO_DIR)}
     code = ("import sys; sys.argv = ['imaginenav', 'build-dataset', '--help']; "
-            "from imaginenav_eval.cli import main; main()")
+            "from imaginenav_eval.cli.app import main; main()")
     res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stderr
     text = res.stdout

@@ -23,7 +23,7 @@ import pyarrow.parquet as pq  # noqa: E402
 def cli_app():
     """The real ``cli.app`` when it imports; otherwise an app with the same data commands."""
     try:
-        from imaginenav_eval.cli import app
+        from imaginenav_eval.cli.app import app
 
         return app
     except ImportError:  # another package's commands may not exist yet

@@ -10,7 +10,7 @@ import os
 import pytest
 from typer.testing import CliRunner
 
-from imaginenav_eval.cli import app
+from imaginenav_eval.cli.app import app
 
 pytestmark = pytest.mark.skipif(os.environ.get("IMAGINENAV_SKIP_QUICKSTART") == "1",
                                 reason="IMAGINENAV_SKIP_QUICKSTART=1")

@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[1]
-EXE = [sys.executable, "-c", "import sys; sys.argv[0] = 'imaginenav'; from imaginenav_eval.cli import main; main()"]
+EXE = [sys.executable, "-c", "import sys; sys.argv[0] = 'imaginenav'; from imaginenav_eval.cli.app import main; main()"]
 
 
 @pytest.fixture(scope="module")
@@ -116,7 +116,7 @@ def hooked(self, *args, **kwargs):
 
 NavEnv.step = hooked
 sys.argv[0] = "imaginenav"
-from imaginenav_eval.cli import main
+from imaginenav_eval.cli.app import main
 main()
 """]
 

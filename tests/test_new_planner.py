@@ -8,7 +8,7 @@ from typer.testing import CliRunner
 
 from imaginenav_eval.agent.planners import PLANNERS, Planner
 from imaginenav_eval.agent.types import Decision, Variant
-from imaginenav_eval.cli import app
+from imaginenav_eval.cli.app import app
 from imaginenav_eval.sim.episodes import generate_split_episodes, save_episodes
 
 

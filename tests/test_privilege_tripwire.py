@@ -22,7 +22,7 @@ from imaginenav_eval.agent.agent import build_imaginenav
 from imaginenav_eval.agent.sim_bridge import NoPrivilegedAccess, PrivilegeError, SimPrivileged
 from imaginenav_eval.agent.types import PRIV_GOAL_CATEGORY, PRIV_INSTANCE_DETECTOR, AgentOptions, privileged_for
 from imaginenav_eval.agents import make_agent
-from imaginenav_eval.cli import app
+from imaginenav_eval.cli.app import app
 from imaginenav_eval.evaluation.episode import run_episode
 from imaginenav_eval.evaluation.run_config import choices
 from imaginenav_eval.sim.env import NavEnv
