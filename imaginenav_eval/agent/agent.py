@@ -403,9 +403,9 @@ def build_imaginenav(spec: AgentOptions, *, predictor=None, pointnav=None, encod
         from imaginenav_eval.agent.encoders import make_encoder
 
         encoder = make_encoder(spec.memory_encoder, checkpoint=spec.w2i, predictor=predictor)
-    memory = make_memory(spec.memory, encoder, **(mem_v.spec_options(spec) if mem_v.spec_options else {}))
+    memory = make_memory(spec.memory, encoder, **mem_v.options(spec))
     plan_v = choose_variant(PLANNERS, spec.planner, "--planner")
-    planner = make_planner(spec.planner, **(plan_v.spec_options(spec) if plan_v.spec_options else {}))
+    planner = make_planner(spec.planner, **plan_v.options(spec))
     controller = choose_variant(CONTROLLERS, spec.controller, "--controller").build(
         spec, pointnav=pointnav if pointnav is not None else spec.pointnav)
 

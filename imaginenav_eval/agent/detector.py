@@ -257,7 +257,6 @@ DETECTORS = {
     "instance-oracle": Variant(_mask("instance", ("insinav",)), "the goal instance's pixels in the ground-truth "
                                "instance map (InsINav)", privileged=(PRIV_INSTANCE_DETECTOR,)),
 }
-KINDS = tuple(DETECTORS)
 
 
 def make_detector(task: str, kind: str = "auto", min_pixels: int = 50, **options) -> Detector:

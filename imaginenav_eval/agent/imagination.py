@@ -235,7 +235,6 @@ IMAGINATIONS = {
     "none": Variant(NoImagination, "the current views, --uniform-distance ahead (the no-imagination row)",
                     spec_options=_distance),
 }
-KINDS = tuple(IMAGINATIONS)
 
 
 def make_imagination(kind: str, predictor=None, distance: float = 2.0, margin: float = AGENT_RADIUS) -> Imagination:

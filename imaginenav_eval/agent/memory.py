@@ -653,4 +653,3 @@ MEMORIES = {
 }
 _MEMORY_OPTIONS = {"none": (), "full": (), "uniform": ("thresholds",), "global": ("thresholds", "n_recent", "n_medium"),
                    "incremental": ("thresholds", "n_recent", "n_medium", "max_segment", "max_group", "max_distant")}
-KINDS = tuple(MEMORIES)

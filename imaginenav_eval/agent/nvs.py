@@ -327,7 +327,6 @@ NVS_KINDS = {
     "none": Variant(PassThroughNVS, "the current view (no synthesis)"),
 }
 PLUGIN = "module:callable"
-KINDS = (*NVS_KINDS, PLUGIN)
 
 
 def make_nvs(kind: str) -> NVS:

@@ -269,9 +269,13 @@ class Variant:
     spec_options: Callable[[Any], dict] | None = None
     needs: tuple[str, ...] = ()
 
+    def options(self, spec) -> dict:
+        """The factory options this variant takes from ``spec`` (none without ``spec_options``)."""
+        return dict(self.spec_options(spec)) if self.spec_options is not None and spec is not None else {}
+
     def build(self, spec=None, **parts):
         """The component for ``spec``, with the built ``parts`` it needs (others are ignored)."""
-        opts = dict(self.spec_options(spec)) if self.spec_options is not None and spec is not None else {}
+        opts = self.options(spec)
         for n in self.needs:
             opts[n] = parts.get(n)
         return self.factory(**opts)
