@@ -23,20 +23,33 @@ def test_tiny_quickstart_runs_every_stage_and_reuses_them(tmp_path):
     assert f"the report is {out / 'report.md'}" in res.output
     card = json.loads((out / "card.json").read_text())
     stages = {s["stage"]: s for s in card["stages"]}
-    for name in ("demos", "where2imagine-pairs", "train-where2imagine", "pointnav-demos", "train-pointnav",
+    assert "quickstart: this machine: simulator " in res.output and " stage(s) to run, estimated " in res.output
+    for name in ("demos", "where2imagine-pairs", "train-where2imagine", "calibrate-memory", "pointnav-demos",
+                 "train-pointnav",
                  "imaginenav-oracle-nvs", "imaginenav-warp-nvs", "no-imagination", "random", "fbe"):
         assert stages[name]["status"] == "ran", name
     for row in ("imaginenav-oracle-nvs", "imaginenav-warp-nvs", "no-imagination"):
         s = json.loads((out / "eval" / row / "summary.json").read_text())
         assert s["complete"] and s["episodes"]["finished"] == 2
+        assert stages[name]["estimated_seconds"] > 0
+    # the framework rows' memory runs with the thresholds calibrated to the Where2Imagine encoder
+    th = json.loads((out / "memory-thresholds" / "thresholds.json").read_text())
+    assert th["encoder_kind"] == "w2i" and th["data"]["episodes"] == 4
+    for row in ("imaginenav-oracle-nvs", "imaginenav-warp-nvs"):
+        spec = json.loads((out / "eval" / row / "summary.json").read_text())["spec"]
+        assert spec["memory"] == "global"
+        assert spec["memory_thresholds"] == ",".join(f"{th['thresholds'][k]:.6g}" for k in ("tau_r", "tau_m", "tau_d"))
     md = (out / "report.md").read_text()
     assert "privileged:" in md and "imaginenav-warp-nvs" in md and "![chart](quickstart.png)" in md
+    assert "This machine: `bench sim` " in md and "calibrated to the Where2Imagine encoder on 4 demos" in md
+    assert "Paired differences: each run minus **imaginenav-oracle-nvs**" in md and "| no-imagination | 2 |" in md
     assert (out / "quickstart.png").exists()
     # a rerun reuses every finished stage
     res = CliRunner().invoke(app, ["quickstart", "--out", str(out), "--tiny"], catch_exceptions=False)
     assert res.exit_code == 0, res.output
     card = json.loads((out / "card.json").read_text())
     assert {s["status"] for s in card["stages"]} == {"reused"}
+    assert "this machine" not in res.output  # nothing to run: no probes
 
     def mtimes(folder):
         return {f.name: f.stat().st_mtime_ns for f in (out / folder).glob("*.safetensors")}

@@ -4,6 +4,7 @@ parquet + LeRobot input, resume after kill -9, DDP with two gloo processes, bad 
 import json
 import os
 import shutil
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -192,7 +193,10 @@ def test_resume_after_kill9_equals_uninterrupted(uninterrupted, pairs, tmp_path)
 def test_ddp_two_gloo_processes_match_one_process(uninterrupted, pairs, tmp_path):
     run = tmp_path / "run-ddp"
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    p = subprocess.run([str(EXE / "torchrun"), "--nproc-per-node", "2", "--master-port", "29517",
+    with socket.socket() as sock:  # a free port: parallel test workers or suites must not collide
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    p = subprocess.run([str(EXE / "torchrun"), "--nproc-per-node", "2", "--master-port", str(port),
                         str(EXE / "imaginenav"), "train", "where2imagine", "--data", str(pairs), "--out", str(run),
                         *TINY], env=env, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]

@@ -419,7 +419,9 @@ def quickstart(
     overwrite: Annotated[bool, typer.Option("--overwrite",
                                             help="Redo every stage instead of reusing finished ones.")] = False,
 ) -> None:
-    """The whole pipeline at CPU size: demos -> Where2Imagine pairs -> train Where2Imagine and PointNav -> evaluate the framework (oracle and warp NVS), the no-imagination variant and the baselines on grid-val -> report.md."""  # noqa: E501
+    """The whole pipeline at CPU size: demos -> Where2Imagine pairs -> train Where2Imagine -> calibrate the memory's thresholds to it; PointNav demos -> train PointNav -> evaluate the framework (oracle and warp NVS), the no-imagination variant and the baselines on grid-val -> report.md (CIs and paired differences).
+
+    A few seconds of probes first measure this machine and print every stage's estimated time."""  # noqa: E501
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():

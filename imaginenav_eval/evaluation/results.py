@@ -200,6 +200,36 @@ def load_summary(run) -> dict:
         raise UserError(f"{f}: unreadable summary ({exc})") from None
 
 
+def paired_delta(a: list[dict], b: list[dict], key: str, task: str | None = None, n_boot: int = 2000,
+                 seed: int = 0) -> dict | None:
+    """Mean of ``a[key] - b[key]`` over the episodes both finished (optionally one task), with a 95 %
+    paired percentile-bootstrap CI: rows run on the same episodes, so pairing removes the episodes'
+    own difficulty from the comparison (far tighter than comparing two CIs)."""
+    import numpy as np
+
+    from imaginenav_eval.evaluation.selection import episode_key
+
+    def table(recs):
+        return {episode_key(r["scene_id"], r["episode_id"]): r for r in recs if task is None or r["task"] == task}
+
+    ta, tb = table(a), table(b)
+    common = sorted(set(ta) & set(tb), key=lambda k: ta[k]["index"])
+    if not common:
+        return None
+    d = np.array([float(ta[k][key] or 0.0) - float(tb[k][key] or 0.0) for k in common])
+    rng = np.random.default_rng(seed)
+    boots = d[rng.integers(0, len(d), size=(n_boot, len(d)))].mean(axis=1)
+    lo, hi = np.percentile(boots, [2.5, 97.5])
+    return {"mean": float(d.mean()), "ci_low": float(lo), "ci_high": float(hi), "episodes": len(common)}
+
+
+def delta_cell(m: dict | None) -> str:
+    if m is None:
+        return "–"
+    mark = " ▲" if m["ci_low"] > 0 else " ▼" if m["ci_high"] < 0 else ""
+    return f"{100 * m['mean']:+.1f} [{100 * m['ci_low']:+.1f}, {100 * m['ci_high']:+.1f}]{mark}"
+
+
 def overlaps(a: dict, b: dict) -> bool:
     return not (a["ci_high"] < b["ci_low"] or b["ci_high"] < a["ci_low"])
 
@@ -243,7 +273,36 @@ def compare_markdown(runs: list, names: list[str] | None = None) -> str:
     if len(digests) > 1:
         out.append("")
         out.append("warning: the runs did not finish the same episodes; their numbers are not paired.")
-    return "\n".join(out + [""] + lines) + "\n"
+    return "\n".join(out + [""] + lines + paired_vs_first(runs, names, sums)) + "\n"
+
+
+def paired_vs_first(runs: list, names: list[str], sums: list[dict]) -> list[str]:
+    """Markdown lines: every run minus the first on the episodes both finished (ΔSR, ΔSPL overall and
+    per task, percentage points, 95 % paired bootstrap CI) — what separates rows whose CIs overlap.
+    Empty when fewer than two runs have per-episode records."""
+    from imaginenav_eval.evaluation.run_folder import read_results
+
+    if len(runs) < 2 or not Path(runs[0]).is_dir():
+        return []
+    recs = [list(read_results(r).values()) if Path(r).is_dir() else [] for r in runs]
+    if not recs[0] or not any(recs[1:]):
+        return []
+    sets = [None] + sorted({t for s in sums for t in s["per_task"]})
+    head = " | ".join(f"{st or 'all'} ΔSR | {st or 'all'} ΔSPL" for st in sets)
+    lines = ["", f"Paired differences: each run minus **{names[0]}** on the episodes both finished (percentage "
+                 "points, 95 % paired bootstrap CI; ▲/▼ where the CI excludes 0; n: the episodes paired).", "",
+             f"| run | n | {head} |", "| --- | ---: | " + " | ".join("---" for _ in range(2 * len(sets))) + " |"]
+    for name, r in zip(names[1:], recs[1:]):
+        if not r:
+            continue
+        cells, n = [], 0
+        for st in sets:
+            for key in ("success", "spl"):
+                m = paired_delta(r, recs[0], key, task=st)
+                n = max(n, m["episodes"]) if m else n
+                cells.append(delta_cell(m))
+        lines.append(f"| {name} | {n} | " + " | ".join(cells) + " |")
+    return lines
 
 
 # ====================================================================== merge

@@ -320,36 +320,6 @@ def _cell(summary, task, key):
     return fmt_ci(m, key)
 
 
-def paired_delta(a: list[dict], b: list[dict], key: str, task: str | None = None, n_boot: int = 2000,
-                 seed: int = 0) -> dict | None:
-    """Mean of ``a[key] - b[key]`` over the episodes both finished (optionally one task), with a 95 %
-    paired percentile-bootstrap CI: rows run on the same episodes, so pairing removes the episodes'
-    own difficulty from the comparison (far tighter than comparing two CIs)."""
-    import numpy as np
-
-    from imaginenav_eval.evaluation.selection import episode_key
-
-    def table(recs):
-        return {episode_key(r["scene_id"], r["episode_id"]): r for r in recs if task is None or r["task"] == task}
-
-    ta, tb = table(a), table(b)
-    common = sorted(set(ta) & set(tb), key=lambda k: ta[k]["index"])
-    if not common:
-        return None
-    d = np.array([float(ta[k][key] or 0.0) - float(tb[k][key] or 0.0) for k in common])
-    rng = np.random.default_rng(seed)
-    boots = d[rng.integers(0, len(d), size=(n_boot, len(d)))].mean(axis=1)
-    lo, hi = np.percentile(boots, [2.5, 97.5])
-    return {"mean": float(d.mean()), "ci_low": float(lo), "ci_high": float(hi), "episodes": len(common)}
-
-
-def _delta_cell(m: dict | None) -> str:
-    if m is None:
-        return "–"
-    mark = " ▲" if m["ci_low"] > 0 else " ▼" if m["ci_high"] < 0 else ""
-    return f"{100 * m['mean']:+.1f} [{100 * m['ci_low']:+.1f}, {100 * m['ci_high']:+.1f}]{mark}"
-
-
 TASK_NAMES = (("objectnav", "ObjectNav"), ("insinav", "InsINav"))
 
 
@@ -363,6 +333,8 @@ def _tasks(preset: str, results) -> list[tuple[str, str]]:
 
 
 def paired_markdown(preset: str, results, records: dict) -> list[str]:
+    from imaginenav_eval.evaluation.results import delta_cell, paired_delta
+
     tasks = _tasks(preset, results)
     names = {r.name for r, _ in results}
     rows = [(r, r.vs) for r, _ in results if r.vs in names]
@@ -381,7 +353,7 @@ def paired_markdown(preset: str, results, records: dict) -> list[str]:
                 m = paired_delta(records.get(r.name, []), records.get(vs, []), key, task=t)
                 pa, pb = r.paper.get(f"{t}_{pk}"), by[vs].paper.get(f"{t}_{pk}")
                 paper = f" ({pa - pb:+.1f})" if pa is not None and pb is not None else ""
-                cells.append(_delta_cell(m) + paper)
+                cells.append(delta_cell(m) + paper)
         lines.append(f"| {r.name} | {vs} | " + " | ".join(cells) + " |")
     return lines
 

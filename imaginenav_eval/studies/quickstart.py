@@ -1,10 +1,16 @@
 """``imaginenav quickstart --out runs/quickstart [--tiny]``: the whole pipeline at CPU size.
 
-demos (human-like, grid-train) → build-dataset → train Where2Imagine; PointNav demos (shortest-path
-with action noise) → train PointNav; then evaluate on a grid-val subset: the full framework (offline
-planner, geometric controller) with ``oracle`` and with ``warp`` NVS, the no-imagination variant, and the
-``random`` / ``fbe`` baselines where this installation has them → ``report.md`` with the table (95 %
-CIs), a chart and episode maps.
+demos (human-like, grid-train) → build-dataset → train Where2Imagine → fit the Selective Foveation
+Memory's thresholds to its encoder (``memory calibrate``: the paper's 0.8/0.73/0.6 were fitted to the
+paper's encoder and keep one keyframe with ours); PointNav demos (shortest-path with action noise) →
+train PointNav; then evaluate on a grid-val subset: the full framework (offline planner, geometric
+controller, calibrated memory) with ``oracle`` and with ``warp`` NVS, the no-imagination variant, and
+the ``random`` / ``fbe`` baselines where this installation has them → ``report.md`` with the table
+(95 % CIs), paired differences against the framework, a chart and episode maps.
+
+Before the first stage a few seconds of probes measure this machine (simulator frames/s, Where2Imagine
+training samples/s) and print every stage's estimated time from them (:func:`estimate`); the report
+states the machine's simulator speed.
 
 Every stage is an ordinary ``imaginenav`` command writing its own folder under OUT, so each stays
 reachable alone (the report lists the exact commands). A stage whose folder holds its ``card.json``
@@ -37,12 +43,22 @@ class QuickstartOptions:
     eval_episodes: int
     eval_size: int
     max_steps: int
+    calib_episodes: int
 
 
 FULL = QuickstartOptions(demos=200, demo_size=128, pair_size=128, w2i_epochs=6, w2i_input=64, pointnav_demos=800,
-             pointnav_epochs=6, eval_episodes=12, eval_size=128, max_steps=500)
+                         pointnav_epochs=6, eval_episodes=60, eval_size=128, max_steps=500, calib_episodes=60)
 TINY = QuickstartOptions(demos=20, demo_size=64, pair_size=64, w2i_epochs=1, w2i_input=32, pointnav_demos=16,
-             pointnav_epochs=1, eval_episodes=2, eval_size=64, max_steps=40)
+                         pointnav_epochs=1, eval_episodes=2, eval_size=64, max_steps=40, calib_episodes=4)
+
+
+THRESHOLDS = "thresholds.json"  # the calibrate-memory stage's output (its card: it marks the stage finished)
+
+
+def stage_done_marker(folder: Path) -> Path:
+    """The file whose presence says a stage finished: its folder's card.json (the thresholds file,
+    itself a card, for the calibration stage)."""
+    return folder / (THRESHOLDS if folder.name == "memory-thresholds" else "card.json")
 
 
 def baselines_available() -> bool:
@@ -65,6 +81,10 @@ def plan(out: Path, s: QuickstartOptions, workers: int) -> tuple[list, list]:
          ["train", "where2imagine", "--data", str(out / "where2imagine-pairs"), "--out", str(out / "where2imagine"),
           "--epochs", str(s.w2i_epochs), "--image-size", str(s.w2i_input), "--batch-size", str(min(64, s.demos)),
           "--workers", "0", "--device", "cpu"]),
+        ("calibrate-memory", out / "memory-thresholds",
+         ["memory", "calibrate", "--trajectories", str(out / "demos"), "--encoder", f"w2i:{out / 'where2imagine'}",
+          "--episodes", str(s.calib_episodes), "--out", str(out / "memory-thresholds" / THRESHOLDS),
+          "--no-progress"]),
         ("pointnav-demos", out / "pointnav-demos",
          ["collect-demos", "--demonstrator", "shortest-path", "--task", "pointnav", "--noise", "0.25", "-n",
           str(s.pointnav_demos), "--episodes-per-house", "2", "--size", str(s.demo_size), *j,
@@ -80,9 +100,10 @@ def plan(out: Path, s: QuickstartOptions, workers: int) -> tuple[list, list]:
     # compare planners with (its own SR/SPL is in the train-pointnav stage's card; `--controller learned`
     # runs it in the agent). Every row uses the same controller, so the rows differ only where the paper's do.
     ckpt = ["--w2i", str(out / "where2imagine"), "--controller", "geometric"]
+    memory = ["--memory", "global", "--memory-thresholds", str(out / "memory-thresholds" / THRESHOLDS)]
     rows = [
-        ("imaginenav-oracle-nvs", ["--agent", "imaginenav", "--nvs", "oracle", *ckpt]),
-        ("imaginenav-warp-nvs", ["--agent", "imaginenav", "--nvs", "warp", *ckpt]),
+        ("imaginenav-oracle-nvs", ["--agent", "imaginenav", "--nvs", "oracle", *memory, *ckpt]),
+        ("imaginenav-warp-nvs", ["--agent", "imaginenav", "--nvs", "warp", *memory, *ckpt]),
         ("no-imagination", ["--agent", "imaginenav", "--imagination", "none", "--nvs", "oracle", "--memory", "none",
                             *ckpt]),
     ]
@@ -120,17 +141,29 @@ def run_quickstart(out, run_command, *, tiny: bool = False, workers: int = 2, ov
 
     def save_state():
         write_json(state_path, {"tiny": tiny, "sizes": dataclasses.asdict(sizes), "finished": finished,
-                                "provenance": made_by})
+                                "provenance": made_by, "machine": state.get("machine")})
 
     save_state()
     from imaginenav_eval.evaluation.provenance import code_provenance
 
     current = code_provenance()
     train, evals = plan(out, sizes, workers)
+    todo = []  # the stages that will run: the first training stage not reusable and all after it, ...
+    for n, f, a in train:
+        if todo or not reusable(n, f, a, finished, made_by, current, marker=stage_done_marker(f).name)[0]:
+            todo.append(n)
+    retrain = bool(todo)  # ... then every eval row when anything was retrained, else the unfinished or stale ones
+    todo += [n for n, f, _ in evals
+             if retrain or not ((f / "summary.json").exists() and _complete(f)) or stale_eval(f)]
+    rates = probe_rates(log=print, quick=tiny) if todo else dict(state.get("machine") or {})
+    etas = estimate(sizes, rates, workers) if rates else {}
+    if todo:
+        state["machine"] = rates
+        print_plan(etas, todo)
     log = []
     t_all = time.perf_counter()
     for name, folder, argv in train:
-        ok, stale = reusable(name, folder, argv, finished, made_by, current)
+        ok, stale = reusable(name, folder, argv, finished, made_by, current, marker=stage_done_marker(folder).name)
         if ok:
             log.append((name, folder, argv, "reused", 0.0))
             continue
@@ -147,6 +180,7 @@ def run_quickstart(out, run_command, *, tiny: bool = False, workers: int = 2, ov
         made_by[name] = current
         save_state()
         log.append((name, folder, argv, redone(stale), time.perf_counter() - t0))
+        print_progress(log, etas, todo)
     save_state()
     retrained = any(st != "reused" for *_, st, _ in log)
     for name, folder, argv in evals:
@@ -161,16 +195,137 @@ def run_quickstart(out, run_command, *, tiny: bool = False, workers: int = 2, ov
         if not done:
             run_stage(run_command, argv, f"eval {name}")
         log.append((name, folder, argv, "reused" if done else redone(stale), time.perf_counter() - t0))
+        if not done:
+            print_progress(log, etas, todo)
     total = time.perf_counter() - t_all
-    report = write_report(out, log, evals, sizes, tiny, total)
+    report = write_report(out, log, evals, sizes, tiny, total, rates, etas)
     write_json(out / "card.json", make_card("quickstart", config={"tiny": tiny, "workers": workers,
                                                                   "sizes": dataclasses.asdict(sizes)},
+                                            machine=rates,
                                             stages=[{"stage": n, "folder": str(f),
                                                      "command": "imaginenav " + " ".join(a),
-                                                     "status": st, "seconds": round(sec, 1)}
+                                                     "status": st, "seconds": round(sec, 1),
+                                                     "estimated_seconds": round(etas.get(n, 0.0), 1)}
                                                     for n, f, a, st, sec in log],
                                             seconds=round(total, 1), baselines=baselines_available()))
     return report
+
+# ------------------------------------------------------------------------------ the machine and the ETA
+
+# What each stage cost on a reference run, per unit of its work, in seconds at the reference probe
+# rates below (measured together: `imaginenav quickstart` with -j 2 on 2 cores, see the README's speed
+# table). A stage's estimate scales the reference cost by reference rate / this machine's probe rate:
+# simulator-bound stages by the simulator probe, training/inference stages by the training probe.
+REF_SIM_FPS = 470.0
+REF_TRAIN_SPS = 120.0
+REF_COST = {  # stage: (probe it scales with, reference seconds per unit, the unit)
+    "demos": ("sim", 0.28, "demo"),
+    "where2imagine-pairs": ("sim", 0.10, "demo"),
+    "train-where2imagine": ("train", 0.40, "demo-epoch"),
+    "calibrate-memory": ("train", 0.50, "calibration episode"),
+    "pointnav-demos": ("sim", 0.30, "pointnav demo"),
+    "train-pointnav": ("train", 0.035, "pointnav demo-epoch"),
+    "imaginenav-oracle-nvs": ("sim", 3.0, "episode"),
+    "imaginenav-warp-nvs": ("sim", 3.5, "episode"),
+    "no-imagination": ("sim", 2.5, "episode"),
+    "random": ("sim", 0.5, "episode"),
+    "fbe": ("sim", 2.5, "episode"),
+}
+
+
+def probe_rates(log=print, quick: bool = False) -> dict:
+    """A few seconds measuring this machine: simulator frames/s (RGB-D-semantic 128x128 views, one
+    core, :func:`imaginenav_eval.sim.bench.run_sim_bench`) and Where2Imagine training samples/s
+    (ResNet-18 at 64 px, batch 32, this process's torch threads). ``quick``: fewer frames (--tiny)."""
+    import numpy as np
+    import torch
+
+    from imaginenav_eval.sim.bench import run_sim_bench
+    from imaginenav_train.models import build_where2imagine
+    from imaginenav_train.where2imagine import _normalise
+
+    t0 = time.perf_counter()
+    sim = run_sim_bench(frames=150 if quick else 600, panoramas=10, steps=50, houses=1 if quick else 2)
+    torch.manual_seed(0)
+    model = build_where2imagine({})
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    x = torch.from_numpy(np.random.default_rng(0).integers(0, 256, (32, 3, 64, 64), dtype=np.uint8))
+    z = torch.zeros(32, 3)
+
+    def step():
+        loss = ((model(_normalise(x, False)) - z) ** 2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    step()
+    t = time.perf_counter()
+    for _ in range(3):
+        step()
+    sps = 3 * 32 / (time.perf_counter() - t)
+    rates = {"sim_frames_per_s": round(float(sim["frames_per_s"]), 1), "house_s_mean": sim.get("house_s_mean"),
+             "train_samples_per_s": round(sps, 1), "torch_threads": torch.get_num_threads(),
+             "probe_seconds": round(time.perf_counter() - t0, 1)}
+    log(f"quickstart: this machine: simulator {rates['sim_frames_per_s']:.0f} frames/s (bench sim's figure, one "
+        f"core), Where2Imagine training {sps:.0f} samples/s ({rates['torch_threads']} threads); probes took "
+        f"{rates['probe_seconds']:.0f} s", flush=True)
+    return rates
+
+
+def stage_units(s: QuickstartOptions) -> dict:
+    """Each stage's work in the units of :data:`REF_COST`."""
+    u = {"demos": s.demos, "where2imagine-pairs": s.demos, "train-where2imagine": s.demos * s.w2i_epochs,
+         "calibrate-memory": s.calib_episodes, "pointnav-demos": s.pointnav_demos,
+         "train-pointnav": s.pointnav_demos * s.pointnav_epochs}
+    for row in ("imaginenav-oracle-nvs", "imaginenav-warp-nvs", "no-imagination", "random", "fbe"):
+        u[row] = s.eval_episodes
+    return u
+
+
+def estimate(s: QuickstartOptions, rates: dict, workers: int) -> dict:
+    """Estimated seconds of every stage on this machine (see :data:`REF_COST`). The tiny size's stages
+    are dominated by start-up and their images are smaller: its estimate is rougher. The reference
+    ran with -j 2; more workers are assumed to help the simulator stages up to the cores there are."""
+    import os
+
+    scale_sim = REF_SIM_FPS / max(1.0, rates["sim_frames_per_s"])
+    scale_train = REF_TRAIN_SPS / max(1.0, rates["train_samples_per_s"])
+    par = max(1, min(workers, os.cpu_count() or 1)) / 2
+    out = {}
+    for name, units in stage_units(s).items():
+        probe, cost, _ = REF_COST[name]
+        if probe == "sim":
+            secs = units * cost * scale_sim / par
+        else:
+            secs = units * cost * scale_train
+        out[name] = secs
+    return out
+
+
+def _mmss(seconds: float) -> str:
+    m, sec = divmod(int(round(seconds)), 60)
+    return f"{m}:{sec:02d}"
+
+
+def print_plan(etas: dict, todo: list) -> None:
+    total = sum(etas[n] for n in todo)
+    print(f"quickstart: {len(todo)} stage(s) to run, estimated {_mmss(total)} (min:s) here:", flush=True)
+    for n in etas:
+        print(f"  {n:<24} {'~' + _mmss(etas[n]) if n in todo else 'reused'}", flush=True)
+
+
+def print_progress(log: list, etas: dict, todo: list) -> None:
+    """After a stage (the last entry of ``log``): its time against its estimate, and the time left,
+    the estimates rescaled by how they have fared on the stages run so far."""
+    name, seconds = log[-1][0], log[-1][-1]
+    ran = {n: sec for n, *_, st, sec in log if st != "reused"}
+    left = [n for n in todo if n not in ran]
+    msg = f"quickstart: {name} took {_mmss(seconds)} (estimated {_mmss(etas[name])})"
+    if left:
+        est = sum(etas[n] for n in ran)
+        ratio = sum(ran.values()) / est if est > 0 else 1.0
+        msg += f"; {len(left)} stage(s) left, ~{_mmss(ratio * sum(etas[n] for n in left))}"
+    print(msg, flush=True)
 
 
 def _complete(folder: Path) -> bool:
@@ -182,17 +337,33 @@ def _complete(folder: Path) -> bool:
         return False
 
 
-def write_report(out: Path, log, evals, sizes: QuickstartOptions, tiny: bool, total: float) -> Path:
+def write_report(out: Path, log, evals, sizes: QuickstartOptions, tiny: bool, total: float, rates: dict,
+                 etas: dict) -> Path:
+    import json
+
     from imaginenav_eval.evaluation.results import compare_markdown
 
     runs = [str(f) for _, f, _ in evals]
+    th_text = "the paper's"
+    th_path = out / "memory-thresholds" / THRESHOLDS
+    if th_path.exists():
+        th = json.loads(th_path.read_text())
+        t = th["thresholds"]
+        th_text = (f"calibrated to the Where2Imagine encoder on {th['data']['episodes']} demos "
+                   f"(τ_r {t['tau_r']:.3f} / τ_m {t['tau_m']:.3f} / τ_d {t['tau_d']:.3f}, "
+                   f"{th['per_episode']['mean_keyframes']:.1f} keyframes per demo; `memory-thresholds/`)")
     lines = [f"# imaginenav quickstart{' (--tiny)' if tiny else ''}", "",
              f"{sizes.eval_episodes} grid-val episodes (spread over houses and both tasks), {sizes.eval_size}x"
              f"{sizes.eval_size} views, at most {sizes.max_steps} steps; offline planner (privileged semantics); "
              f"geometric controller in every row (the PointNav policy trained here on {sizes.pointnav_demos} "
              f"shortest-path demos is evaluated on its own in `pointnav/card.json`); Where2Imagine trained here on "
-             f"the pairs of {sizes.demos} human-like demos ({sizes.w2i_epochs} epochs at {sizes.w2i_input} px)."
-             + (" Tiny models and episodes: the numbers only show that the pipeline runs." if tiny else ""), ""]
+             f"the pairs of {sizes.demos} human-like demos ({sizes.w2i_epochs} epochs at {sizes.w2i_input} px); "
+             f"the framework rows' global memory uses thresholds {th_text}."
+             + (" Tiny models and episodes: the numbers only show that the pipeline runs." if tiny else ""), "",
+             (f"This machine: `bench sim` {rates['sim_frames_per_s']:.0f} frames/s (one core), Where2Imagine "
+              f"training {rates['train_samples_per_s']:.0f} samples/s at 64 px ({rates['torch_threads']} threads), "
+              "measured when the stages ran." if rates else "This machine's speed was not measured (every stage "
+              "was reused from a run before the probes were recorded)."), ""]
     if not baselines_available():
         lines += ["The `random` and `fbe` baselines are not in this installation (imaginenav_eval.baselines), "
                   "so their rows are missing.", ""]
@@ -203,9 +374,11 @@ def write_report(out: Path, log, evals, sizes: QuickstartOptions, tiny: bool, to
         if (f / "maps.png").exists():
             lines += [f"Episodes of `{n}` (path blue, imagined options grey, chosen waypoints pink, memory "
                       "keyframes by tier):", "", f"![maps]({(f / 'maps.png').relative_to(out)})", ""]
-    lines += ["## Stages", "", "| stage | folder | status | seconds | command |", "| --- | --- | --- | ---: | --- |"]
+    lines += ["## Stages", "", "| stage | folder | status | seconds | estimated | command |",
+              "| --- | --- | --- | ---: | ---: | --- |"]
     for n, f, a, st, sec in log:
-        lines.append(f"| {n} | `{Path(f).relative_to(out)}` | {st} | {sec:.0f} | `imaginenav {' '.join(a)}` |")
+        lines.append(f"| {n} | `{Path(f).relative_to(out)}` | {st} | {sec:.0f} | {etas.get(n, 0):.0f} | "
+                     f"`imaginenav {' '.join(a)}` |")
     lines += ["", f"Total {total / 60:.1f} min (stages that were reused cost nothing).", ""]
     path = out / "report.md"
     path.write_text("\n".join(lines))

@@ -25,15 +25,17 @@ def stage_key(argv) -> list | None:
     return out
 
 
-def reusable(name: str, folder: Path, argv, finished: dict, made_by: dict, current: dict) -> tuple[bool, str | None]:
+def reusable(name: str, folder: Path, argv, finished: dict, made_by: dict, current: dict,
+             marker: str = "card.json") -> tuple[bool, str | None]:
     """Whether a stage's folder can be reused (the quickstart's and the horizon study's stages): it holds
     its card, was made by this command (:func:`stage_key`) and by the current code and inputs
-    (``current``: :mod:`provenance`, recorded per stage in ``made_by``). Returns (reuse it?, what
+    (``current``: :mod:`provenance`, recorded per stage in ``made_by``); ``marker``: the file in the
+    folder that only a finished stage writes (its card). Returns (reuse it?, what
     changed in the code/inputs when only that stops the reuse; a record from before these records
     counts as a change)."""
     from imaginenav_eval.evaluation.provenance import provenance_changes
 
-    if not (folder / "card.json").exists() or stage_key(finished.get(name)) != stage_key(argv):
+    if not (folder / marker).exists() or stage_key(finished.get(name)) != stage_key(argv):
         return False, None
     changes = provenance_changes(made_by.get(name), current)
     return (False, "; ".join(changes)) if changes else (True, None)
