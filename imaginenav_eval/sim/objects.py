@@ -10,8 +10,6 @@ one category look different (instance-image-goal navigation needs that). Familie
 
 from __future__ import annotations
 
-import numpy as np
-
 # The 6 ObjectNav goal categories of Habitat's ObjectNav challenge, in a fixed order.
 GOAL_CATEGORIES = ("chair", "bed", "plant", "toilet", "tv_monitor", "sofa")
 DISTRACTOR_CATEGORIES = ("table", "cabinet", "counter", "shelf", "desk", "bathtub", "sink", "wardrobe")
@@ -137,24 +135,24 @@ def rotate_parts(parts, rot: int, position):
     ``rot`` = 0 means the object's front (+y local) faces world +y; 1 faces −x, 2 faces −y,
     3 faces +x.
     """
+    # plain float arithmetic (the house generator calls this thousands of times per house;
+    # numpy's per-call overhead on two-element arrays was most of its time)
     px, py, pz = position
+    r = rot % 4
     out = []
     for lo, hi, mat in parts:
-        xs = np.array([lo[0], hi[0]])
-        ys = np.array([lo[1], hi[1]])
-        r = rot % 4
         if r == 0:
-            wx, wy = xs, ys
+            wx, wy = (lo[0], hi[0]), (lo[1], hi[1])
         elif r == 1:
-            wx, wy = -ys, xs
+            wx, wy = (-lo[1], -hi[1]), (lo[0], hi[0])
         elif r == 2:
-            wx, wy = -xs, -ys
+            wx, wy = (-lo[0], -hi[0]), (-lo[1], -hi[1])
         else:
-            wx, wy = ys, -xs
+            wx, wy = (lo[1], hi[1]), (-lo[0], -hi[0])
         out.append(
             (
-                (px + wx.min(), py + wy.min(), pz + lo[2]),
-                (px + wx.max(), py + wy.max(), pz + hi[2]),
+                (px + min(wx), py + min(wy), pz + lo[2]),
+                (px + max(wx), py + max(wy), pz + hi[2]),
                 mat,
             )
         )
@@ -163,6 +161,7 @@ def rotate_parts(parts, rot: int, position):
 
 def footprint(parts) -> tuple[float, float, float, float, float]:
     """(x0, y0, x1, y1, height) bounding the world-coordinate parts."""
-    lo = np.min([p[0] for p in parts], axis=0)
-    hi = np.max([p[1] for p in parts], axis=0)
-    return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]), float(hi[2])
+    los = [p[0] for p in parts]
+    his = [p[1] for p in parts]
+    return (float(min(v[0] for v in los)), float(min(v[1] for v in los)),
+            float(max(v[0] for v in his)), float(max(v[1] for v in his)), float(max(v[2] for v in his)))
