@@ -33,8 +33,45 @@ _FACES = {
 ALL_FACES = tuple(_FACES)
 
 
+def _face_layout(name):
+    """For face ``name`` of a box: which corner components come from ``hi`` (else ``lo``), as a
+    (4 corners, 3 axes) bool array with the corners counter-clockwise seen from outside, the
+    normal, and the two corner components that become (u, v)."""
+    axis, sign = _FACES[name]
+    a, b = [i for i in range(3) if i != axis]
+    if axis == 2:
+        a, b = 0, 1
+    pts2 = [(False, False), (True, False), (True, True), (False, True)]  # (a from hi?, b from hi?)
+    # orientation check: (e_a x e_b) points along +axis for (a, b) cyclic order
+    cyc = (a, b) in ((0, 1), (1, 2), (2, 0))
+    if (sign > 0) != cyc:
+        pts2 = pts2[::-1]
+    sel = np.zeros((4, 3), bool)
+    for k, (ha, hb) in enumerate(pts2):
+        sel[k, axis] = sign > 0
+        sel[k, a] = ha
+        sel[k, b] = hb
+    normal = [0.0, 0.0, 0.0]
+    normal[axis] = sign
+    # texture axes: horizontal along the face, vertical = z for walls
+    uv = (0, 1) if axis == 2 else ((1 if axis == 0 else 0), 2)
+    return sel, normal, uv
+
+
+_FACE_INDEX = {name: i for i, name in enumerate(_FACES)}
+_LAYOUTS = [_face_layout(name) for name in _FACES]
+_FACE_SELECT = np.stack([lay[0] for lay in _LAYOUTS])  # (6, 4, 3)
+_FACE_NORMAL = np.asarray([lay[1] for lay in _LAYOUTS], np.float32)  # (6, 3)
+_FACE_UV = np.asarray([lay[2] for lay in _LAYOUTS], np.int64)  # (6, 2)
+_QUAD_TRIANGLES = [0, 1, 2, 0, 2, 3]
+
+
 class MeshBuilder:
-    """Accumulates quads/boxes, then :meth:`build` gives a :class:`SceneMesh`."""
+    """Accumulates quads/boxes, then :meth:`build` gives a :class:`SceneMesh`.
+
+    Boxes are kept as numbers and turned into triangles in one vectorised pass (at :meth:`build`,
+    or before the next :meth:`add_quad`, so the triangle order is the order of the calls).
+    """
 
     def __init__(self) -> None:
         self._pos: list[np.ndarray] = []
@@ -42,12 +79,14 @@ class MeshBuilder:
         self._uv: list[np.ndarray] = []
         self._mat: list[np.ndarray] = []
         self._inst: list[np.ndarray] = []
+        self._faces: list[tuple] = []  # pending box faces: (lo, hi, face index, material, instance, tile)
 
     def add_quad(self, corners, normal, uv, material: int, instance: int = 0) -> None:
         """Add a planar quad (4 corners, counter-clockwise seen from ``normal``) as 2 triangles."""
+        self._flush_boxes()
         c = np.asarray(corners, dtype=np.float32)
         u = np.asarray(uv, dtype=np.float32)
-        idx = [0, 1, 2, 0, 2, 3]
+        idx = _QUAD_TRIANGLES
         self._pos.append(c[idx])
         self._nrm.append(np.repeat(np.asarray(normal, np.float32)[None], 6, axis=0))
         self._uv.append(u[idx])
@@ -68,40 +107,37 @@ class MeshBuilder:
         ``faces`` picks which of ``-x +x -y +y -z +z`` to emit (skip hidden ones to save
         triangles). UVs are world coordinates in the face plane divided by ``tile`` metres.
         """
-        lo = np.asarray(lo, np.float64)
-        hi = np.asarray(hi, np.float64)
-        if np.any(hi <= lo):
+        lo = tuple(float(v) for v in lo)
+        hi = tuple(float(v) for v in hi)
+        if hi[0] <= lo[0] or hi[1] <= lo[1] or hi[2] <= lo[2]:
             return
+        tile = float(tile)
         for name in faces:
-            axis, sign = _FACES[name]
-            a, b = [i for i in range(3) if i != axis]
-            if axis == 2:
-                a, b = 0, 1
-            d = hi[axis] if sign > 0 else lo[axis]
-            # corners ordered counter-clockwise seen from the outside
-            pts2 = [(lo[a], lo[b]), (hi[a], lo[b]), (hi[a], hi[b]), (lo[a], hi[b])]
-            # orientation check: (e_a x e_b) points along +axis for (a, b) cyclic order
-            cyc = (a, b) in ((0, 1), (1, 2), (2, 0))
-            if (sign > 0) != cyc:
-                pts2 = pts2[::-1]
-            corners = []
-            for pa, pb in pts2:
-                p = [0.0, 0.0, 0.0]
-                p[axis] = d
-                p[a] = pa
-                p[b] = pb
-                corners.append(p)
-            normal = [0.0, 0.0, 0.0]
-            normal[axis] = sign
-            # texture axes: horizontal along the face, vertical = z for walls
-            if axis == 2:
-                uv = [(p[0] / tile, p[1] / tile) for p in corners]
-            else:
-                h = 1 if axis == 0 else 0
-                uv = [(p[h] / tile, p[2] / tile) for p in corners]
-            self.add_quad(corners, normal, uv, material, instance)
+            self._faces.append((lo, hi, _FACE_INDEX[name], material, instance, tile))
+
+    def _flush_boxes(self) -> None:
+        """Turn the pending box faces into triangles (the arithmetic of one quad per face, vectorised:
+        corners from ``lo``/``hi`` in float64, UVs = corner / tile, then float32)."""
+        if not self._faces:
+            return
+        lo, hi, face, material, instance, tile = zip(*self._faces)
+        self._faces = []
+        face = np.asarray(face, np.int64)
+        lo = np.asarray(lo, np.float64)[:, None, :]
+        hi = np.asarray(hi, np.float64)[:, None, :]
+        corners = np.where(_FACE_SELECT[face], hi, lo)  # (F, 4, 3)
+        uv = np.take_along_axis(corners, _FACE_UV[face][:, None, :], axis=2)  # (F, 4, 2)
+        uv = uv / np.asarray(tile, np.float64)[:, None, None]
+        n = len(face)
+        self._pos.append(corners[:, _QUAD_TRIANGLES].astype(np.float32).reshape(n * 6, 3))
+        self._nrm.append(np.repeat(_FACE_NORMAL[face], 6, axis=0))
+        self._uv.append(uv[:, _QUAD_TRIANGLES].astype(np.float32).reshape(n * 6, 2))
+        self._mat.append(np.repeat(np.asarray(material, np.int32), 6))
+        self._inst.append(np.repeat(np.asarray(instance, np.int32), 6))
 
     def build(self, textures: np.ndarray, material_names, instances) -> "SceneMesh":
+        self._flush_boxes()
+
         def cat(parts, shape, dtype):
             return np.concatenate(parts).astype(dtype) if parts else np.zeros(shape, dtype)
 
