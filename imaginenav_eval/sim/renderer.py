@@ -180,40 +180,125 @@ class _Target:
             obj.release()
 
 
+class _TargetPool:
+    """The render targets of one image size: one for single views, up to six for panoramas."""
+
+    def __init__(self, ctx, width: int, height: int):
+        self.ctx, self.size = ctx, (width, height)
+        self.targets = [_Target(ctx, width, height)]
+
+    def get(self, n: int) -> list:
+        while len(self.targets) < n:
+            self.targets.append(_Target(self.ctx, *self.size))
+        return self.targets[:n]
+
+    def release(self) -> None:
+        for target in self.targets:
+            target.release()
+
+
+def _make_textures(ctx, textures: np.ndarray, texture_filter: str):
+    import moderngl
+
+    n_layers, size = textures.shape[0], textures.shape[1]
+    # v = 0 is the bottom row of the image, as in trimesh/OpenGL (and so in the .glb export)
+    tex = ctx.texture_array((size, size, n_layers), 3, textures[:, ::-1].tobytes())
+    tex.repeat_x = tex.repeat_y = True
+    minify, magnify = TEXTURE_FILTERS[texture_filter]
+    if minify != "LINEAR":
+        tex.build_mipmaps()
+    tex.filter = (getattr(moderngl, minify), getattr(moderngl, magnify))
+    return tex
+
+
+class _Shared:
+    """GL objects that every renderer of one context can use, made once per context: the shader
+    program, and (reference counted, keyed by content) texture arrays and render targets.
+
+    Renderers of different houses use the same texture stack and image size, so a new house
+    only uploads its vertex and index buffers (no shader compile, texture upload or mipmaps).
+    Drawing is synchronous (each render clears, draws and reads back its targets within one
+    call), so renderers of one thread can share targets. Idle entries (no renderer using them)
+    are kept for the next renderer, up to ``KEEP_IDLE``, then released.
+    """
+
+    KEEP_IDLE = 4
+
+    def __init__(self, ctx):
+        self.ctx = ctx
+        self.program = ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
+        self.clip_uniform = self.program["u_clip_from_world"]
+        self.program["u_textures"].value = 0
+        self._entries: dict = {}  # key -> [GL object with .release(), number of users]
+
+    @staticmethod
+    def of(ctx) -> "_Shared":
+        shared = ctx.extra
+        if not isinstance(shared, _Shared):
+            shared = ctx.extra = _Shared(ctx)
+        return shared
+
+    def acquire(self, key, make):
+        entry = self._entries.pop(key, None) or [make(), 0]
+        entry[1] += 1
+        self._entries[key] = entry  # most recently used last
+        return entry[0]
+
+    def release(self, key) -> None:
+        entry = self._entries.get(key)
+        if entry is None:
+            return
+        entry[1] -= 1
+        idle = [k for k, (_, users) in self._entries.items() if users <= 0]
+        for k in idle[:max(0, len(idle) - self.KEEP_IDLE)]:
+            self._entries.pop(k)[0].release()
+
+
 class _Scene:
-    """The GL objects of one renderer inside the shared context of its process and thread."""
+    """The GL objects of one renderer inside the shared context of its process and thread: its
+    own vertex and index buffers, and the context's shared program, textures and targets."""
 
     def __init__(self, ctx, renderer: "Renderer"):
+        import hashlib
+
         import moderngl
 
         self.ctx = ctx
         self.flags = moderngl.DEPTH_TEST | moderngl.CULL_FACE
-        self.program = ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
-        self.clip_uniform = self.program["u_clip_from_world"]
-        self.program["u_textures"].value = 0
-        vertices, indices = renderer._vertices, renderer._order.indices
-        # GL buffers cannot be empty: an empty mesh gets a dummy vertex and index
+        self.shared = shared = _Shared.of(ctx)
+        self.program, self.clip_uniform = shared.program, shared.clip_uniform
+        vertices, order = renderer._vertices, renderer._order
+        self.order = order
+        # GL buffers cannot be empty: an empty mesh gets a dummy vertex and index. The index
+        # buffer has one slot per floor cell, filled when a camera first stands in that cell.
         self.vbo = ctx.buffer(vertices.tobytes() or bytes(_VERTEX_DTYPE.itemsize))
-        self.ibo = ctx.buffer(indices.tobytes() or bytes(4))
+        self.ibo = ctx.buffer(reserve=max(4, 4 * order.slot * order.n_cells))
+        self.uploaded: set[int] = set()
         self.vao = ctx.vertex_array(self.program, [(self.vbo, *_VERTEX_FORMAT)],
                                     index_buffer=self.ibo, index_element_size=4)
         textures = np.ascontiguousarray(renderer.mesh.textures, dtype=np.uint8)
         if len(textures) == 0:  # a mesh without materials: one white layer
             textures = np.full((1, 1, 1, 3), 255, np.uint8)
-        n_layers, size = textures.shape[0], textures.shape[1]
-        # v = 0 is the bottom row of the image, as in trimesh/OpenGL (and so in the .glb export)
-        self.textures = ctx.texture_array((size, size, n_layers), 3, textures[:, ::-1].tobytes())
-        self.textures.repeat_x = self.textures.repeat_y = True
-        minify, magnify = TEXTURE_FILTERS[renderer.texture_filter]
-        if minify != "LINEAR":
-            self.textures.build_mipmaps()
-        self.textures.filter = (getattr(moderngl, minify), getattr(moderngl, magnify))
-        self.targets = [_Target(ctx, renderer.width, renderer.height)]
+        digest = hashlib.blake2b(textures.data, digest_size=16).hexdigest()
+        self.keys = [("textures", textures.shape, digest, renderer.texture_filter),
+                     ("targets", renderer.width, renderer.height)]
+        self.textures = shared.acquire(self.keys[0],
+                                       lambda: _make_textures(ctx, textures, renderer.texture_filter))
+        self.pool = shared.acquire(self.keys[1], lambda: _TargetPool(ctx, renderer.width, renderer.height))
+        self.targets = self.pool.get(1)
 
     def panorama_targets(self, width, height):
-        while len(self.targets) < PANORAMA_VIEWS:
-            self.targets.append(_Target(self.ctx, width, height))
-        return self.targets
+        return self.pool.get(PANORAMA_VIEWS)
+
+    def cell_range(self, x: float, y: float) -> tuple[int, int]:
+        """(first index, count) of the draw list for a camera at (x, y), uploaded on first use."""
+        k = self.order.cell_of(x, y)
+        indices = self.order.cell_indices(k)
+        if k not in self.uploaded:
+            if len(indices):
+                self.ibo.write(indices.tobytes(), offset=4 * k * self.order.slot)
+            self.uploaded.add(k)
+        return k * self.order.slot, len(indices)
 
     def begin(self) -> None:
         """Set the context state this renderer needs (another renderer may have changed it)."""
@@ -231,10 +316,10 @@ class _Scene:
             self.vao.render(vertices=count, first=first)
 
     def release(self) -> None:
-        for target in self.targets:
-            target.release()
-        for obj in (self.vao, self.ibo, self.vbo, self.textures, self.program):
+        for obj in (self.vao, self.ibo, self.vbo):
             obj.release()
+        for key in self.keys:
+            self.shared.release(key)
 
 
 class Renderer:
@@ -399,7 +484,7 @@ class Renderer:
         x, y = float(x), float(y)
         out = self._allocate(outputs)
         scene.begin()
-        first, count = self._order.range(x, y)
+        first, count = scene.cell_range(x, y)
         target = scene.targets[0]
         scene.draw(target, self._clip_from_world(x, y, float(yaw), float(pitch), z), first, count)
         self._read(target, out, 0)
@@ -417,7 +502,7 @@ class Renderer:
         x, y, yaw, pitch = float(x), float(y), float(yaw), float(pitch)
         out = self._allocate(outputs, (PANORAMA_VIEWS,))
         scene.begin()
-        first, count = self._order.range(x, y)
+        first, count = scene.cell_range(x, y)
         targets = scene.panorama_targets(self.width, self.height)
         for i, target in enumerate(targets):
             heading = yaw + i * math.pi / 3
@@ -455,21 +540,25 @@ def _vertex_array(mesh: SceneMesh) -> np.ndarray:
 
 
 class _DrawOrder:
-    """Per floor cell, the triangles to draw and their order, in one index buffer.
+    """Per floor cell, the triangles to draw and their order (an index list), made on first use.
 
     For a camera anywhere in the cell, objects and walls come nearest first (distance from the
     cell centre to each triangle's bounding box), then the floor and ceiling (structure
     triangles facing ±z), which cover most of the screen but are mostly hidden, so early depth
     testing rejects them cheaply. Triangles that face away from every point of the cell (a cell
     on the grid's border reaches to infinity outwards; heights are unbounded) are left out:
-    back-face culling would drop them anyway, so the images do not change.
+    back-face culling would drop them anyway, so the images do not change. A cell's list is
+    computed when a camera first stands in it (an episode visits a few of a house's ~100 cells),
+    and lies at ``cell * slot`` in the renderer's index buffer (``slot``: 3 indices per triangle).
     """
 
     def __init__(self, vertices: np.ndarray, camera_height: float):
         n_tri = len(vertices) // 3
+        self.camera_height = camera_height
+        self._lists: dict[int, np.ndarray] = {}
         if n_tri == 0:
             self.origin, self.cell, self.shape = (0.0, 0.0), 1.0, (1, 1)
-            self.indices, self.offsets = np.zeros(0, np.uint32), np.zeros(2, np.int64)
+            self.slot, self._front = 0, None
             return
         corners = vertices["position"].reshape(n_tri, 3, 3).astype(np.float64)
         lo, hi = corners.min(axis=1), corners.max(axis=1)
@@ -484,36 +573,55 @@ class _DrawOrder:
         cell = max(SORT_CELL, math.sqrt(extent[0] * extent[1] * 12 * n_tri / SORT_MAX_BYTES))
         nx, ny = (max(1, math.ceil(e / cell)) for e in extent)
         self.origin, self.cell, self.shape = (float(x0), float(y0)), float(cell), (nx, ny)
+        self.slot = 3 * n_tri
+        self._x0, self._y0, self._cell = x0, y0, cell
+        self._front, self._back = front, back
+        self._lo_f, self._hi_f = lo[front], hi[front]
+        self._n_f = normal[front]
+        self._d_f = np.einsum("tk,tk->t", normal[front], corners[front, 0])
+        self._margin = 1e-3 * length[front]  # keep triangles within a millimetre of edge-on
 
-        big = 1e9  # stands for infinity in the cell boxes
-        lo_f, hi_f = lo[front], hi[front]
-        n_f, d_f = normal[front], np.einsum("tk,tk->t", normal[front], corners[front, 0])
-        margin = 1e-3 * length[front]  # keep triangles within a millimetre of edge-on
-        chunks, counts = [], []
-        for i in range(nx):
-            for j in range(ny):
-                centre = np.array([x0 + (i + 0.5) * cell, y0 + (j + 0.5) * cell, camera_height])
-                box_lo = np.array([x0 + i * cell if i else -big,
-                                   y0 + j * cell if j else -big, -big])
-                box_hi = np.array([x0 + (i + 1) * cell if i < nx - 1 else big,
-                                   y0 + (j + 1) * cell if j < ny - 1 else big, big])
-                # the most any camera in the box can be in front of each triangle's plane
-                ahead = np.where(n_f > 0, n_f * box_hi, np.where(n_f < 0, n_f * box_lo, 0.0))
-                visible = ahead.sum(axis=1) - d_f > -margin
-                gap = np.maximum(lo_f[visible] - centre, 0.0)
-                gap += np.maximum(centre - hi_f[visible], 0.0)
-                near_first = np.argsort(np.einsum("tk,tk->t", gap, gap), kind="stable")
-                order = np.concatenate([front[visible][near_first], back])
-                chunks.append((order[:, None] * 3 + np.arange(3)).reshape(-1))
-                counts.append(3 * len(order))
-        self.indices = np.concatenate(chunks).astype(np.uint32)
-        self.offsets = np.concatenate([[0], np.cumsum(counts)])
+    @property
+    def n_cells(self) -> int:
+        return self.shape[0] * self.shape[1]
 
-    def range(self, x: float, y: float) -> tuple[int, int]:
-        """(first index, count) of the draw list of the cell holding (x, y), clamped to the grid."""
+    def cell_of(self, x: float, y: float) -> int:
+        """The cell holding (x, y), clamped to the grid."""
         nx, ny = self.shape
         i = min(max(int((x - self.origin[0]) / self.cell), 0), nx - 1)
         j = min(max(int((y - self.origin[1]) / self.cell), 0), ny - 1)
-        k = i * ny + j
-        first = int(self.offsets[k])
-        return first, int(self.offsets[k + 1]) - first
+        return i * ny + j
+
+    def cell_indices(self, k: int) -> np.ndarray:
+        """The uint32 index list of cell ``k`` (computed once)."""
+        out = self._lists.get(k)
+        if out is not None:
+            return out
+        if self._front is None:
+            out = np.zeros(0, np.uint32)
+        else:
+            nx, ny = self.shape
+            i, j = divmod(k, ny)
+            x0, y0, cell, big = self._x0, self._y0, self._cell, 1e9  # big stands for infinity
+            centre = np.array([x0 + (i + 0.5) * cell, y0 + (j + 0.5) * cell, self.camera_height])
+            box_lo = np.array([x0 + i * cell if i else -big,
+                               y0 + j * cell if j else -big, -big])
+            box_hi = np.array([x0 + (i + 1) * cell if i < nx - 1 else big,
+                               y0 + (j + 1) * cell if j < ny - 1 else big, big])
+            n_f = self._n_f
+            # the most any camera in the box can be in front of each triangle's plane
+            ahead = np.where(n_f > 0, n_f * box_hi, np.where(n_f < 0, n_f * box_lo, 0.0))
+            visible = ahead.sum(axis=1) - self._d_f > -self._margin
+            gap = np.maximum(self._lo_f[visible] - centre, 0.0)
+            gap += np.maximum(centre - self._hi_f[visible], 0.0)
+            near_first = np.argsort(np.einsum("tk,tk->t", gap, gap), kind="stable")
+            order = np.concatenate([self._front[visible][near_first], self._back])
+            out = (order[:, None] * 3 + np.arange(3)).reshape(-1).astype(np.uint32)
+        self._lists[k] = out
+        return out
+
+    def range(self, x: float, y: float) -> tuple[int, int]:
+        """(first index, count) of the draw list of the cell holding (x, y) in an index buffer that
+        holds cell k's list at ``k * slot``."""
+        k = self.cell_of(x, y)
+        return k * self.slot, len(self.cell_indices(k))
