@@ -223,3 +223,65 @@ def test_is_navigable_off_the_grid_is_false_for_scalars_and_arrays():
     assert grid.is_navigable(float(xs), float(ys)) is True
     arr = grid.is_navigable(np.array([float(xs), x0 - 0.5, far_x]), np.array([float(ys), y0 + 1.0, y0 + 1.0]))
     assert arr.tolist() == [True, False, False]
+
+
+def _reference_distance_field(grid, sources):
+    """NavGrid.distance_field as it was written before its in-place rewrite (the same numbers)."""
+    import skfmm
+
+    src = sources & grid.navigable
+    out = np.full(grid.shape, np.inf)
+    comps = np.unique(grid.component[src])
+    allowed = np.isin(grid.component, comps) & grid.navigable
+    if not (allowed & ~src).any():
+        out[src] = 0.0
+        return out
+    d = skfmm.distance(np.ma.MaskedArray(np.where(src, -1.0, 1.0), mask=~allowed), dx=grid.resolution)
+    d = np.where(allowed, np.maximum(np.ma.filled(d, np.inf), 0.0), np.inf)
+    d[src] = 0.0
+    return np.where(src, 0.0, d + grid.resolution / 2)
+
+
+@pytest.mark.parametrize("seed", [4, 6])
+def test_distance_fields_and_reachability_without_fields(seed):
+    """Distance fields are bit-identical to the direct formula (point goals, a pocket region of
+    its own — house 6 has a one-cell one — and object view points), and ``goal_reachable`` (a
+    region-label test, no fast marching) is true exactly where the goal's field is finite."""
+    from imaginenav_eval.sim.episodes import goal_distance_field, goal_reachable
+
+    house = generate_house(seed)
+    g = house.navgrid
+    pocket = np.argwhere((g.component != g.main_component) & g.navigable)
+    assert len(pocket)  # these houses have a region apart from the main one
+    eps = generate_episodes(house, 2, seed=1, task="objectnav") + generate_episodes(house, 2, seed=1, task="pointnav")
+    px, py = g.cell_center(*pocket[0])
+    eps.append(NavEpisode("p", house.scene_id, "pointnav", (0, 0, 0), None, [], 0.0, 0.0,
+                          goal_position=(float(px), float(py))))
+    rng = np.random.default_rng(seed)
+    nav = np.argwhere(g.navigable)
+    cells = np.concatenate([nav[rng.choice(len(nav), 150)], pocket[:20], np.argwhere(~g.navigable)[:10]])
+    for ep in eps:
+        field = goal_distance_field(house, ep)
+        if ep.task == "pointnav":
+            src = np.zeros(g.shape, bool)
+            src[g._snap(*ep.goal_position)] = True
+        else:
+            src = np.zeros(g.shape, bool)
+            for i in ep.goal_object_ids:
+                src |= g.view_point_mask(house.object(i).bbox)
+        np.testing.assert_array_equal(field, _reference_distance_field(g, src))
+        xs, ys = g.cell_center(cells[:, 0], cells[:, 1])
+        finite = [math.isfinite(g.lookup(field, x, y)) for x, y in zip(xs, ys)]
+        assert [goal_reachable(house, ep, x, y) for x, y in zip(xs, ys)] == finite
+        assert any(finite) and not all(finite)
+
+
+def test_episode_files_are_the_same_bytes_wherever_written(tmp_path, house):
+    from imaginenav_eval.sim.episodes import load_episodes, save_episodes
+
+    eps = generate_episodes(house, 2, seed=0, task="pointnav")
+    a = save_episodes(tmp_path / "a" / "eps.json.gz", eps, {house.seed: house}).read_bytes()
+    b = save_episodes(tmp_path / "b" / "eps.json.gz", eps, {house.seed: house}).read_bytes()
+    assert a == b  # (the gzip header used to name a temporary file with a random part)
+    assert a[10:19] == b"eps.json\x00"
+    assert [e.episode_id for e in load_episodes(tmp_path / "a" / "eps.json.gz")] == [e.episode_id for e in eps]

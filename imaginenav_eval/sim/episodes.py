@@ -225,6 +225,27 @@ def goal_distance_field(house: House, episode: NavEpisode) -> np.ndarray:
     return objects_distance_field(house, ids)
 
 
+def goal_reachable(house: House, episode: NavEpisode, x: float, y: float) -> bool:
+    """Whether :func:`goal_distance_field` is finite at (x, y), without computing the field: a
+    distance field is finite exactly on the regions (connected navigable cells) holding its
+    sources, so this compares region labels instead of running the fast marching method."""
+    grid = house.navgrid
+    if episode.task == "pointnav":
+        r, c = grid._snap(*episode.goal_position)  # the source cell of point_field
+        sources = np.zeros(grid.shape, bool)
+        sources[r, c] = True
+    else:
+        ids = (episode.goal_object_id,) if episode.task == "insinav" else episode.goal_object_ids
+        sources = np.zeros(grid.shape, bool)
+        for i in ids:
+            sources |= object_view_points(house, int(i))
+        sources &= grid.navigable
+    r, c = grid.to_cell(x, y)
+    if not (grid.in_bounds(r, c) and grid.navigable[r, c]):
+        return False
+    return bool(sources.any()) and int(grid.component[r, c]) in set(np.unique(grid.component[sources]).tolist())
+
+
 # ------------------------------------------------------------------ generation
 
 
@@ -276,10 +297,10 @@ def generate_episodes(house: House, n: int, seed: int, task: str = "objectnav", 
     for k, (kind, target) in enumerate(targets):
         ep = None
         for _ in range(rules.max_tries):
-            sx, sy = grid.sample_navigable(rng, 1, main)[0]
+            sx, sy = grid.sample_navigable(rng, 1)[0]  # the main region
             yaw = float(rng.uniform(-math.pi, math.pi))
             if kind == "point":
-                gx, gy = grid.sample_navigable(rng, 1, main)[0]
+                gx, gy = grid.sample_navigable(rng, 1)[0]  # the main region
                 geo = grid.geodesic_distance((sx, sy), (gx, gy))
                 euc = math.hypot(gx - sx, gy - sy)
                 if not (rules.point_min <= geo <= rules.point_max):
@@ -380,7 +401,8 @@ def save_episodes(path, episodes: list[NavEpisode], houses: dict[int, House] | N
     data = json.dumps(body, separators=(",", ":")).encode()
     with atomic_output_file(path) as tmp:
         if path.name.endswith(".gz"):
-            with open(tmp, "wb") as fh, gzip.GzipFile(fileobj=fh, mode="wb", mtime=0) as gz:
+            # the header names the file (not the temporary one, whose name is random): same bytes each run
+            with open(tmp, "wb") as fh, gzip.GzipFile(path.name[:-3], "wb", fileobj=fh, mtime=0) as gz:
                 gz.write(data)
         else:
             tmp.write_bytes(data)
@@ -436,8 +458,7 @@ def check_episode_in_house(ep: NavEpisode, house: House, where: str = "") -> Non
         gx, gy = ep.goal_position
         if not (x0 <= gx <= x1 and y0 <= gy <= y1):
             raise UserError(f"{tag}field 'goal_position' lies outside {house.scene_id}'s bounds")
-    field = goal_distance_field(house, ep)
-    if not math.isfinite(grid.lookup(field, sx, sy)):
+    if not goal_reachable(house, ep, sx, sy):
         raise UserError(f"{tag}the goal cannot be reached from 'start_position' in {house.scene_id}")
 
 
@@ -448,6 +469,7 @@ __all__ = [
     "save_episodes",
     "load_episodes",
     "goal_distance_field",
+    "goal_reachable",
     "objects_distance_field",
     "object_view_points",
     "scene_id_for_seed",

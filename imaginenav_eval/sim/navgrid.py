@@ -179,12 +179,25 @@ class NavGrid:
         return None, None
 
     def main_region(self) -> np.ndarray:
-        return self.component == self.main_component
+        """bool (H, W): the cells of the main region (made once; read-only, copy it to change it)."""
+        return self._cached("main_region", lambda: self.component == self.main_component)
+
+    def _cached(self, key, make):
+        """A read-only array of this grid made once by ``make()`` (kept with the distance fields)."""
+        a = self._fields.get(key)
+        if a is None:
+            a = make()
+            a.setflags(write=False)
+            self._fields[key] = a
+        return a
 
     def sample_navigable(self, rng, n: int = 1, region: np.ndarray | None = None) -> np.ndarray:
         """``n`` random world points (x, y) at cell centres of ``region`` (default: main region)."""
-        mask = self.main_region() if region is None else region
-        rr, cc = np.nonzero(mask)
+        if region is None:  # the main region's cells, listed once (episode sampling draws thousands)
+            rr = self._cached("main_rows", lambda: np.nonzero(self.main_region())[0])
+            cc = self._cached("main_cols", lambda: np.nonzero(self.main_region())[1])
+        else:
+            rr, cc = np.nonzero(region)
         k = rng.integers(len(rr), size=n)
         x, y = self.cell_center(rr[k], cc[k])
         jitter = (rng.random((n, 2)) - 0.5) * self.resolution * 0.5
@@ -204,19 +217,27 @@ class NavGrid:
             return out
         phi = np.where(src, -1.0, 1.0)
         # restrict to the regions that hold a source: fmm needs them connected to the front
-        comps = np.unique(self.component[src])
-        allowed = np.isin(self.component, comps) & self.navigable
+        allowed = self.regions_of(src)
         if not (allowed & ~src).any():  # the sources fill their regions
             out[src] = 0.0
             return out
         phi_m = np.ma.MaskedArray(phi, mask=~allowed)
-        d = skfmm.distance(phi_m, dx=self.resolution)
-        d = np.ma.filled(d, np.inf)
-        d = np.where(allowed, np.maximum(d, 0.0), np.inf)
+        d = np.ma.filled(skfmm.distance(phi_m, dx=self.resolution), np.inf)
+        # outside the regions: inf; fmm measures from the zero contour half a cell outside the
+        # sources: add it back; the sources: 0
+        np.maximum(d, 0.0, out=d)
+        d[~allowed] = np.inf
+        d += self.resolution / 2
         d[src] = 0.0
-        # fmm measures from the zero contour half a cell outside the sources: add it back
-        d = np.where(src, 0.0, d + self.resolution / 2)
         return d
+
+    def regions_of(self, cells: np.ndarray) -> np.ndarray:
+        """bool (H, W): the navigable cells of the regions that hold any of ``cells`` (navigable)."""
+        comps = np.unique(self.component[cells])
+        comps = comps[comps != 0]
+        if len(comps) == 1 and comps[0] == self.main_component:
+            return self.main_region()
+        return np.isin(self.component, comps) & self.navigable
 
     def point_field(self, x: float, y: float) -> np.ndarray:
         return self._point_field(*self._snap(x, y))
