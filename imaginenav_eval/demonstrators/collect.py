@@ -1,13 +1,17 @@
 """``imaginenav collect-demos``: run a demonstrator over houses and record trajectories.
 
-Work is split into units — (house seed, episode index) when episodes are sampled, or the index
-of an episode given in a file — and each unit is seeded on its own, so the output does not depend
-on the number of workers (``-j``). Workers render and act; the parent process writes episodes in
-order through :func:`imaginenav_data.trajectories.open_trajectory_writer`.
+Work is split into units — episodes of one house (house seed, episode indices) when episodes are
+sampled, or the index of an episode given in a file — and each episode is seeded on its own, so
+the output does not depend on the number of workers (``-j``) or on how episodes are grouped into
+units. With several workers a unit holds up to ``HOUSE_CHUNK`` episodes of a house, so a house is
+generated and its episodes sampled by one worker instead of by every worker that plays one of
+them. Workers render and act; the parent process writes episodes in order through
+:func:`imaginenav_data.trajectories.open_trajectory_writer`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import time
 
@@ -17,6 +21,7 @@ from imaginenav_data.errors import UserError
 from imaginenav_eval.sim import CAMERA_HEIGHT, DEPTH_RANGE, HFOV_DEG
 
 TASKS = ("objectnav", "insinav", "pointnav")
+HOUSE_CHUNK = 4  # episodes of one house per work unit when -j > 1 (memory: a unit's episodes are held at once)
 
 
 @dataclasses.dataclass
@@ -75,30 +80,56 @@ def _worker_init(cfg: CollectOptions, given=None, pre_encode: bool = False):
                    demo=make_demonstrator(cfg.demonstrator, noise=cfg.noise))
 
 
-def _episode_for(unit):
-    """The NavEpisode of a unit and the seed list of its demonstrator rng (None: no such episode)."""
+def work_units(house_seeds, episodes_per_house: int, workers: int) -> list[tuple]:
+    """``("sample", house seed, episode indices)`` in house order: one episode per unit with one
+    worker (it keeps the house between units), up to ``HOUSE_CHUNK`` of a house with several."""
+    size = 1 if workers <= 1 else max(1, min(episodes_per_house, HOUSE_CHUNK))
+    return [("sample", int(s), tuple(range(k, min(k + size, episodes_per_house))))
+            for s in house_seeds for k in range(0, episodes_per_house, size)]
+
+
+def given_units(given, workers: int) -> list[tuple]:
+    """``("given", indices)`` in file order: runs of consecutive episodes of one house, up to
+    ``HOUSE_CHUNK`` each with several workers (one episode each with one worker)."""
+    units: list[tuple] = []
+    size = 1 if workers <= 1 else HOUSE_CHUNK
+    for i, e in enumerate(given):
+        last = units[-1][1] if units else None
+        if last and len(last) < size and given[last[-1]].scene_id == e.scene_id:
+            units[-1] = ("given", last + (i,))
+        else:
+            units.append(("given", (i,)))
+    return units
+
+
+def _episodes_for(unit):
+    """(NavEpisode, seed list of its demonstrator rng) of each episode of a unit (None: no such
+    episode)."""
     from imaginenav_eval.sim.episodes import generate_episodes
 
     cfg = _WORKER["cfg"]
     if unit[0] == "given":
-        return _WORKER["given"][unit[1]], [cfg.seed, unit[1], 0xF11E]
-    _, house_seed, k = unit
+        return [(_WORKER["given"][i], [cfg.seed, i, 0xF11E]) for i in unit[1]]
+    _, house_seed, ks = unit
     cache = _WORKER["sampled"]
     if house_seed not in cache:
         cache.clear()
         house = _WORKER["env"].load_house(house_seed)
         cache[house_seed] = generate_episodes(house, cfg.episodes_per_house, seed=cfg.episode_seed, task=cfg.task)
     eps = cache[house_seed]
-    return (eps[k] if k < len(eps) else None), [cfg.seed, house_seed, k, 0xDE30]
+    return [((eps[k] if k < len(eps) else None), [cfg.seed, house_seed, k, 0xDE30]) for k in ks]
 
 
-def _run_unit(unit):
-    """Play one episode; returns an imaginenav_data Episode, or None if the house has fewer."""
+def _run_unit(unit) -> list:
+    """Play a unit's episodes; returns a list of imaginenav_data Episodes (None where the house
+    has fewer)."""
+    return [None if ep is None else _play(ep, rng_seed) for ep, rng_seed in _episodes_for(unit)]
+
+
+def _play(ep, rng_seed):
+    """Play one episode; returns an imaginenav_data Episode."""
     from imaginenav_data.schema import Episode
 
-    ep, rng_seed = _episode_for(unit)
-    if ep is None:
-        return None
     cfg = _WORKER["cfg"]
     res = _WORKER["demo"].run(_WORKER["env"], ep, np.random.default_rng(rng_seed))
     frames = res["frames"]
@@ -205,9 +236,10 @@ def collect_demos(out, cfg: CollectOptions, house_seeds=None, given=None, fmt: s
     if given is not None:
         if cfg.episodes > len(given):
             raise UserError(f"--episodes {cfg.episodes}: the episode file holds only {len(given)}")
-        units = [("given", i) for i in range(len(given))]
+        units = given_units(given, workers)
     else:
-        units = [("sample", int(s), k) for s in house_seeds for k in range(cfg.episodes_per_house)]
+        units = work_units(house_seeds, cfg.episodes_per_house, workers)
+    per_unit = max((len(u[-1]) for u in units), default=1)
     meta = {
         "source": "imaginenav collect-demos",
         "demonstrator": cfg.demonstrator,
@@ -222,11 +254,12 @@ def collect_demos(out, cfg: CollectOptions, house_seeds=None, given=None, fmt: s
     previews: list = []
     t_start = time.perf_counter()
     try:
-        results = ordered_map(_run_unit, units, workers, initializer=_worker_init,
-                               initargs=(cfg, given, fmt == "parquet" and workers > 1))
+        # at most about 4 episodes per worker in flight, as with one episode per unit
+        results = ordered_map(_run_unit, units, workers, window=max(workers + 1, 4 * workers // per_unit),
+                              initializer=_worker_init, initargs=(cfg, given, fmt == "parquet" and workers > 1))
         with open_trajectory_writer(out, format=fmt, fps=10, video=video, meta=meta, overwrite=overwrite) as writer:
             bar = tqdm(total=cfg.episodes, desc=f"collect-demos ({cfg.demonstrator})", unit="ep", disable=not progress)
-            for episode in results:
+            for episode in (e for unit_episodes in results for e in unit_episodes):
                 if episode is None:
                     continue
                 if cfg.only_successful and not episode.success:
@@ -292,8 +325,19 @@ def summary_line(summary: dict, out) -> str:
 
 
 def bench_collect(episodes: int = 30, size: int = 128, demonstrator: str = "human-like", fmt: str = "parquet",
-                  core: int | None = None) -> dict:
-    """End-to-end collect-demos speed on one core (render + demonstrator + write), in frames/s."""
+                  core: int | None = None, episodes_per_house: int = 2, noise: float = 0.0, workers: int = 1) -> dict:
+    """collect-demos end to end (render + demonstrator + write), in frames/s, on one house and over many.
+
+    Two runs of ``episodes`` episodes sampled the same way (so with the same per-frame work):
+    all in one grid-train house (its set-up paid once), and ``episodes_per_house`` per house over
+    grid-train houses (house generation, navigation grid, mesh and renderer set-up paid every
+    ``episodes_per_house`` episodes). ``slowdown`` = one-house frames/s / many-house frames/s
+    (1.0: per-house set-up costs nothing; ``slowdown_cpu`` the same per CPU second, steadier on a
+    busy machine); ``setup_cpu_s_per_house`` is the CPU time a house costs beyond its frames.
+    With ``workers`` = 1 both run in this process pinned to one core (``core``); with more they
+    run ``-j workers`` on the cores this process may use, and the CPU times include the workers'.
+    """
+    import resource
     import shutil
     import tempfile
     from pathlib import Path
@@ -302,27 +346,52 @@ def bench_collect(episodes: int = 30, size: int = 128, demonstrator: str = "huma
     from imaginenav_eval.sim.bench import one_core
 
     cfg = CollectOptions(demonstrator=demonstrator, task="pointnav" if demonstrator == "shortest-path" else "objectnav",
-                        episodes=episodes, episodes_per_house=10, size=size)
+                         episodes=episodes, episodes_per_house=episodes_per_house, size=size, noise=noise)
     cfg.validate()
+    if workers < 1:
+        raise UserError(f"-j {workers}: must be at least 1")
+    if workers > 1 and core is not None:
+        raise UserError("--core pins one process: use it with -j 1")
+
+    def cpu_s() -> float:  # this process and its finished workers
+        a, b = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+        return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
+
     tmp = Path(tempfile.mkdtemp(prefix="imaginenav-bench-"))
     try:
-        with one_core(core) as core_used:
+        with one_core(core) if workers == 1 else contextlib.nullcontext(None) as core_used:
             seeds = load_split("grid-train").seeds
             # warm-up outside the timing: imports, the first GL context
-            collect_demos(tmp / "warmup", dataclasses.replace(cfg, episodes=1, episodes_per_house=1), seeds[:1],
+            collect_demos(tmp / "warmup", dataclasses.replace(cfg, episodes=1, episodes_per_house=1), seeds[-1:],
                           fmt=fmt, progress=False)
-            t0 = time.process_time()
-            s = collect_demos(tmp / "demos", cfg, seeds, fmt=fmt, progress=False)
-            cpu = time.process_time() - t0
+            runs = {}
+            for name, per_house, houses in (("one_house", episodes, seeds[:1]), ("many_houses", episodes_per_house,
+                                                                                   seeds)):
+                c0 = cpu_s()
+                s = collect_demos(tmp / name, dataclasses.replace(cfg, episodes_per_house=per_house), houses,
+                                  fmt=fmt, workers=workers, progress=False)
+                runs[name] = dict(s, cpu_s=cpu_s() - c0)
+        one, many = runs["one_house"], runs["many_houses"]
+        setup = (many["cpu_s"] / many["frames"] - one["cpu_s"] / one["frames"]) * many["frames"] / many["houses"]
         return {
-            "frames_per_s": s["frames_per_s"],
-            "frames_per_cpu_s": s["frames"] / cpu,
-            "episodes": s["episodes"],
-            "frames": s["frames"],
-            "success_rate": s["success_rate"],
+            "frames_per_s": many["frames_per_s"],
+            "frames_per_cpu_s": many["frames"] / many["cpu_s"],
+            "one_house_frames_per_s": one["frames_per_s"],
+            "one_house_frames_per_cpu_s": one["frames"] / one["cpu_s"],
+            "slowdown": one["frames_per_s"] / many["frames_per_s"],
+            "slowdown_cpu": (one["frames"] / one["cpu_s"]) / (many["frames"] / many["cpu_s"]),
+            "setup_cpu_s_per_house": setup,
+            "episodes": many["episodes"],
+            "houses": many["houses"],
+            "episodes_per_house": episodes_per_house,
+            "frames": many["frames"],
+            "one_house_frames": one["frames"],
+            "success_rate": many["success_rate"],
             "demonstrator": demonstrator,
+            "noise": noise,
             "format": fmt,
             "resolution": f"{size}x{size}",
+            "workers": workers,
             "core": core_used,
             "threads": 1,
         }
