@@ -273,7 +273,7 @@ def bench_sim(
     frames: Annotated[int, typer.Option("--frames", help="Single views to render.")] = 3000,
     panoramas: Annotated[int, typer.Option("--panoramas", help="Six-view panoramas to render.")] = 500,
     steps: Annotated[int, typer.Option("--steps", help="Agent steps (with rendering) to time.")] = 3000,
-    houses: Annotated[int, typer.Option("--houses", help="Houses to generate for the generation timing.")] = 20,
+    houses: Annotated[int, typer.Option("--houses", help="Houses for the per-house set-up timings.")] = 20,
     size: Annotated[int, typer.Option("--size", help="Image width and height.")] = 128,
     seed: Annotated[int, typer.Option("--seed", help="House seed used for rendering and steps.")] = 0,
     core: Annotated[Optional[int], typer.Option("--core",
@@ -281,7 +281,7 @@ def bench_sim(
 ) -> None:
     """Measure the simulator on one core.
 
-    Frames/s for RGB+depth+semantic single views, 6-view panoramas/s, agent steps/s, and seconds per house for generation + navigation grid + goal distance fields.
+    Frames/s for RGB+depth+semantic single views, 6-view panoramas/s, agent steps/s, and seconds per house: house_s_mean for generation + navigation grid + every goal category's distance field, house_render_s_mean for the mesh + renderer + first frame in a GL context the houses share, house_setup_s_mean for both.
     """  # noqa: E501
     from imaginenav_data.errors import UserError, cli_errors
 
@@ -301,14 +301,24 @@ def bench_sim(
 
 def bench_demos(
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
-    episodes: Annotated[int, typer.Option("--episodes", "-n", help="Episodes to record.")] = 30,
+    episodes: Annotated[int, typer.Option("--episodes", "-n", help="Episodes to record in each of the two runs.")] = 30,
+    per_house: Annotated[int, typer.Option("--episodes-per-house", help="Episodes per house in the many-house "
+                                           "run.")] = 2,
     size: Annotated[int, typer.Option("--size", help="Image width and height.")] = 128,
-    demonstrator: Annotated[str, typer.Option("--demonstrator", help="human-like or shortest-path.")] = "human-like",
+    demonstrator: Annotated[str, typer.Option("--demonstrator", help="human-like (ObjectNav) or shortest-path "
+                                              "(PointNav).")] = "human-like",
+    noise: Annotated[float, typer.Option("--noise", help="shortest-path: action noise, as collect-demos "
+                                         "--noise.")] = 0.0,
     fmt: Annotated[str, typer.Option("--format", help="parquet or lerobot.")] = "parquet",
+    workers: Annotated[int, typer.Option("-j", "--workers", help="Worker processes (1: this process, pinned to one "
+                                         "core).")] = 1,
     core: Annotated[Optional[int], typer.Option("--core",
                                                 help="Pin to this CPU core (default: the first allowed).")] = None,
 ) -> None:
-    """Measure collect-demos end to end (render + demonstrator + write) on one core."""
+    """Measure collect-demos end to end (render + demonstrator + write) on one house and over many.
+
+    Two runs of -n episodes: all in one grid-train house, and --episodes-per-house per house over grid-train houses. Prints both frames/s, their ratio (slowdown = one-house / many-house frames/s; 1.0 means per-house set-up costs nothing) and the CPU time of a house's set-up. With -j 1 (default) on one core.
+    """  # noqa: E501
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():
@@ -316,5 +326,6 @@ def bench_demos(
 
         if fmt not in ("parquet", "lerobot"):
             raise UserError(f"--format {fmt!r}: choose parquet or lerobot")
-        res = bench_collect(episodes=episodes, size=size, demonstrator=demonstrator, fmt=fmt, core=core)
+        res = bench_collect(episodes=episodes, size=size, demonstrator=demonstrator, fmt=fmt, core=core,
+                            episodes_per_house=per_house, noise=noise, workers=workers)
         _print_table(res, as_json)

@@ -35,7 +35,8 @@ def pin_to_one_core(core: int | None = None) -> int:
 
 
 def time_house_generation(seeds) -> dict:
-    """Seconds per house for generation + navigation grid + every goal category's distance field."""
+    """Seconds per house for generation + navigation grid + every goal category's distance field
+    (``house_s_mean`` / ``house_s_max``: the same work as before renderer reuse, so comparable)."""
     from imaginenav_eval.sim.episodes import objects_distance_field
     from imaginenav_eval.sim.house_generator import generate_house
     from imaginenav_eval.sim.objects import GOAL_CATEGORIES
@@ -51,6 +52,26 @@ def time_house_generation(seeds) -> dict:
                 objects_distance_field(h, ids)
         times.append(time.perf_counter() - t0)
     return {"house_s_mean": float(np.mean(times)), "house_s_max": float(np.max(times))}
+
+
+def time_house_render_setup(seeds, size: int) -> dict:
+    """Seconds per house for its rendering set-up: the mesh, a :class:`Renderer`, its first frame
+    (GL upload, the draw list of the camera's floor cell) and ``close``, all houses in this
+    process's GL context after a warm-up house, as a collect-demos worker meets new houses
+    (``house_render_s_mean`` / ``_max``). Generating the house is not included (``house_s_mean``)."""
+    from imaginenav_eval.sim.house_generator import generate_house
+    from imaginenav_eval.sim.renderer import Renderer
+
+    times = []
+    for k, s in enumerate(list(seeds)[:1] + list(seeds)):  # the first house twice: a warm-up
+        h = generate_house(s)
+        x, y = h.navgrid.sample_navigable(np.random.default_rng(s), 1)[0]
+        t0 = time.perf_counter()
+        with Renderer(h.mesh, width=size, height=size) as r:
+            r.render(x, y, 0.0)
+        if k:
+            times.append(time.perf_counter() - t0)
+    return {"house_render_s_mean": float(np.mean(times)), "house_render_s_max": float(np.max(times))}
 
 
 def time_steps(seed: int, n_steps: int, size: int) -> dict:
@@ -102,6 +123,8 @@ def _run_sim_bench(frames, panoramas, steps, houses, size, seed, core_used) -> d
     }
     res.update(time_steps(seed, steps, size))
     res.update(time_house_generation(range(seed, seed + houses)))
+    res.update(time_house_render_setup(range(seed, seed + houses), size))
+    res["house_setup_s_mean"] = res["house_s_mean"] + res["house_render_s_mean"]
     res.update({
         "resolution": f"{size}x{size}",
         "outputs": "rgb+depth+semantic",
