@@ -309,3 +309,32 @@ def test_texture_filters(room):
     assert not np.array_equal(images["trilinear"]["rgb"], images["bilinear"]["rgb"])
     with pytest.raises(ValueError):
         Renderer(room, texture_filter="anisotropic")
+
+
+def test_a_second_house_renders_as_in_a_fresh_context():
+    """Renderers of one thread share the shader program, textures and render targets (a new house
+    uploads only its buffers) and make each floor cell's draw list on first use: a second house's
+    frames, over many cells, equal those of a renderer alone in a new thread (a new GL context)."""
+    from imaginenav_eval.sim.house_generator import generate_house
+
+    first, second = generate_house(3), generate_house(5)
+    poses = [(*xy, yaw, pitch) for xy, yaw, pitch in zip(second.navgrid.sample_navigable(np.random.default_rng(0), 12),
+                                                         np.linspace(-3, 3, 12), [0.0, 0.5, -0.5] * 4)]
+    outputs = ("rgb", "raw_depth", "semantic")
+
+    def frames(house, order):
+        with Renderer(house.mesh, width=48, height=40) as r:
+            views = {i: r.render(*poses[i], outputs=outputs) for i in order}
+            return [views[i] for i in range(len(poses))] + [r.render_panorama(*poses[0], outputs=outputs)]
+
+    frames(first, range(len(poses)))  # the first house of this thread's context
+    reused = frames(second, range(len(poses)))
+    fresh = []  # cells met in the other order: their draw lists are made and uploaded in another order
+    t = threading.Thread(target=lambda: fresh.append(frames(second, reversed(range(len(poses))))))
+    t.start()
+    t.join()
+    assert len(fresh) == 1 and len(reused) == len(poses) + 1
+    for a, b in zip(reused, fresh[0]):
+        for key in outputs:
+            np.testing.assert_array_equal(a[key], b[key])
+    assert len({r["rgb"].tobytes() for r in reused[:-1]}) == len(poses)

@@ -212,3 +212,39 @@ def test_generated_house_carries_the_grid_of_its_final_layout():
         _ = bare.navgrid
     bare.navgrid = fresh
     assert bare.navgrid is fresh
+
+
+def test_mesh_builder_boxes_and_quads_keep_call_order_and_face_layout():
+    """add_box makes its faces in one vectorised pass; the triangles still come in call order
+    (a quad between two boxes stays between them) with each face's corners, winding and UVs."""
+    from imaginenav_eval.sim.mesh import MeshBuilder
+
+    mb = MeshBuilder()
+    mb.add_box((0.0, 0.0, 0.0), (1.0, 2.0, 3.0), 1, instance=4, faces=("+z",), tile=0.5)
+    quad = [(0, 0, 5), (1, 0, 5), (1, 1, 5), (0, 1, 5)]
+    mb.add_quad(quad, (0, 0, 1), [(0, 0), (1, 0), (1, 1), (0, 1)], 2)
+    mb.add_box((0.0, 0.0, 0.0), (1.0, 1.0, 1.0), 3, faces=("-x", "+y"))
+    mb.add_box((0.0, 0.0, 0.0), (0.0, 1.0, 1.0), 3)  # empty: nothing
+    m = mb.build(np.zeros((4, 2, 2, 3), np.uint8), ["a", "b", "c", "d"], [{"id": 0}])
+    assert m.positions.shape == (24, 3) and m.material.tolist() == [1] * 6 + [2] * 6 + [3] * 12
+    assert m.instance.tolist() == [4] * 6 + [0] * 18
+    np.testing.assert_array_equal(m.positions[:6], [[0, 0, 3], [1, 0, 3], [1, 2, 3], [0, 0, 3], [1, 2, 3], [0, 2, 3]])
+    np.testing.assert_array_equal(m.uvs[:6], m.positions[:6, :2] / 0.5)
+    np.testing.assert_array_equal(m.positions[6:12], np.asarray(quad, np.float32)[[0, 1, 2, 0, 2, 3]])
+    tri = m.positions.reshape(-1, 3, 3)
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    np.testing.assert_allclose(n / np.linalg.norm(n, axis=1, keepdims=True), m.normals[::3])
+    assert m.normals[12].tolist() == [-1, 0, 0] and m.normals[18].tolist() == [0, 1, 0]
+    np.testing.assert_array_equal(m.uvs[12:18], m.positions[12:18][:, [1, 2]])  # -x face: (y, z)
+    np.testing.assert_array_equal(m.uvs[18:], m.positions[18:][:, [0, 2]])  # +y face: (x, z)
+
+
+@pytest.mark.parametrize("rot, lo, hi", [(0, (9.0, 21.0), (10.0, 23.0)), (1, (7.0, 19.0), (9.0, 20.0)),
+                                         (2, (10.0, 17.0), (11.0, 19.0)), (3, (11.0, 20.0), (13.0, 21.0))])
+def test_rotate_parts_and_footprint(rot, lo, hi):
+    from imaginenav_eval.sim.objects import footprint, rotate_parts
+
+    parts = rotate_parts([((-1.0, 1.0, 0.0), (0.0, 3.0, 0.5), "wood")], rot, (10.0, 20.0, 0.25))
+    assert parts == [((*lo, 0.25), (*hi, 0.75), "wood")]
+    assert footprint(parts + [((10.0, 20.0, 0.0), (10.5, 20.5, 2.0), "x")]) == (
+        min(lo[0], 10.0), min(lo[1], 20.0), max(hi[0], 10.5), max(hi[1], 20.5), 2.0)
