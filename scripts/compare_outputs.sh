@@ -5,7 +5,8 @@
 #
 # Runs a few `collect-demos` and `sim episodes` commands with each tree's code (PYTHONPATH=TREE,
 # the venv of $IMAGINENAV, default .venv/bin/imaginenav of the new tree or /work/main) and compares
-# every output file by sha256 (episode files, parquet, trajectories.png, goal images); card.json
+# every output file by sha256 (parquet, trajectories.png, goal images; episode .json.gz files
+# uncompressed, as the gzip header of the previous code held a random name); card.json
 # without its "created_utc" (both sides write to the same path, so even the command matches).
 # Outputs of the old tree are kept in WORK_DIR/old and reused by a rerun (delete them when
 # OLD_TREE changes). Exit 1 on any difference. QUICK=1 runs the first three commands only.
@@ -45,14 +46,16 @@ run() {  # tree side name command: both sides write to the same path (the gzip h
   mv "$tmp" "$dir"
 }
 
-digest() {  # path -> one line per file: sha256 relative-path (card.json without time and command)
+digest() {  # path -> one line per file: sha256 relative-path (card.json without its time)
   "$PY" - "$1" <<'EOF'
-import hashlib, json, sys
+import gzip, hashlib, json, sys
 from pathlib import Path
 root = Path(sys.argv[1])
 files = sorted(p for p in root.rglob("*") if p.is_file())
 for p in files:
     data = p.read_bytes()
+    if p.suffix == ".gz":  # the old code's gzip header named its temporary file (a random name)
+        data = gzip.decompress(data)
     if p.name == "card.json":
         card = json.loads(data)
         card.pop("created_utc", None)
