@@ -1,11 +1,12 @@
 """``imaginenav collect-demos``: run a demonstrator over houses and record trajectories.
 
-Work is split into units — episodes of one house (house seed, episode indices) when episodes are
-sampled, or the index of an episode given in a file — and each episode is seeded on its own, so
-the output does not depend on the number of workers (``-j``) or on how episodes are grouped into
-units. With several workers a unit holds up to ``HOUSE_CHUNK`` episodes of a house, so a house is
-generated and its episodes sampled by one worker instead of by every worker that plays one of
-them. Workers render and act; the parent process writes episodes in order through
+Work is split into units of one house's episodes — (house seed, episode indices) when episodes
+are sampled, indices of consecutive episodes of one house when they come from a file — and each
+episode is seeded on its own, so the output does not depend on the number of workers (``-j``) or
+on how episodes are grouped into units. With several workers a unit holds up to ``HOUSE_CHUNK``
+episodes, so a house is generated and its episodes sampled by one worker instead of by every
+worker that plays one of them (with one worker, one episode per unit: it keeps the house).
+Workers render and act; the parent process writes episodes in order through
 :func:`imaginenav_data.trajectories.open_trajectory_writer`.
 """
 
