@@ -12,6 +12,20 @@ image (the current frame is panorama view 0; two turns permute the panorama; a l
 the same views again), so each distinct image is encoded once. ``predict`` is ``fc`` on those
 features, the same computation as the model's forward. The agent clears the cache every episode, so
 results never depend on which episodes a worker ran before.
+
+Speed without changing a bit (measured on the 2-core machine: docs/agent.md):
+
+* the backbone runs in the channels-last memory layout (about twice as fast on one core at 64 px;
+  the same features to the bit, every batch size 1..64: ``tests/test_agent_loop.py``);
+* ``prefetch(rgb)`` encodes, in ONE forward pass, images that later calls will ask for (the agent
+  hands it the memory's waiting frames together with the imagined views the planner compares with
+  them). ResNet-18 at 64 px streams its 44 MB of weights once per pass, so one pass of 14 images
+  costs far less than passes of 8 and 6. The features of an image are the same to the bit in every
+  batch of two or more images, wherever it sits in it, but not in a batch of one (another kernel);
+  so a later call takes a prefetched feature only where it would itself have run a batch of two or
+  more (any image it still lacks is then encoded in a batch of two or more, repeated if need be),
+  and runs a lone image alone, as before. Each call computes what it computed before; prefetching
+  changes the cost only.
 """
 
 from __future__ import annotations
@@ -66,7 +80,8 @@ class Where2ImaginePredictor:
         config = dict(config or {})
         self.config = config
         self.device = torch.device(device)
-        self.model = model.to(self.device).eval()
+        # channels-last: the same features, to the bit, in about half the time (see the module doc)
+        self.model = model.to(self.device).eval().to(memory_format=torch.channels_last)
         self.input_size = int(config.get("input_size", DEFAULT_INPUT_SIZE))
         self.image_mean = tuple(config.get("image_mean", IMAGE_MEAN))
         self.image_std = tuple(config.get("image_std", IMAGE_STD))
@@ -74,8 +89,10 @@ class Where2ImaginePredictor:
         self.target_std = np.asarray(config.get("target_std", (1.0, 1.0, 1.0)), dtype=np.float64)
         self._cache: dict | None = None
         self._cache_max = 0
+        self._prefetched: dict = {}  # key -> features from a batch of two or more (see prefetch)
         self.cache_hits = 0
         self.cache_misses = 0
+        self.prefetch_used = 0
 
     @classmethod
     def from_checkpoint(cls, path, device="cpu") -> "Where2ImaginePredictor":
@@ -89,30 +106,73 @@ class Where2ImaginePredictor:
         """Memoise backbone features per image (see the module doc); ``max_items`` bounds it."""
         self._cache = {}
         self._cache_max = int(max_items)
+        self._prefetched = {}
 
     def clear_cache(self) -> None:
         if self._cache is not None:
             self._cache.clear()
+        self._prefetched.clear()
+
+    def _encode(self, small: np.ndarray):
+        """(N, 512) float32 features of resized uint8 images, one forward pass (channels-last)."""
+        import torch
+
+        from imaginenav_train.models import backbone_features
+
+        x = to_tensor(small, self.image_mean, self.image_std).to(self.device)
+        return backbone_features(self.model, x.contiguous(memory_format=torch.channels_last)).float()
+
+    def _keys(self, small: np.ndarray) -> list[bytes]:
+        import hashlib
+
+        return [hashlib.blake2b(im.tobytes(), digest_size=16).digest() for im in small]
+
+    def prefetch(self, rgb) -> int:
+        """Encode ``rgb`` (N, H, W, 3) uint8 in one forward pass for later :meth:`predict` / :meth:`embed`
+        calls (only with the cache on; images cached or prefetched already are skipped; nothing runs for
+        fewer than two new images). Returns how many images were encoded."""
+        if self._cache is None:
+            return 0
+        import torch
+
+        small = resize_batch(check_rgb_batch(rgb), self.input_size)
+        new: dict[bytes, int] = {}
+        for i, k in enumerate(self._keys(small)):
+            if k not in self._cache and k not in self._prefetched and k not in new:
+                new[k] = i
+        if len(new) < 2 or len(self._cache) + len(self._prefetched) + len(new) > self._cache_max:
+            return 0
+        with torch.inference_mode():
+            feats = self._encode(small[list(new.values())]).cpu()
+        for k, f in zip(new, feats):
+            self._prefetched[k] = f
+        return len(new)
 
     def _features(self, rgb):
         """(N, 512) float32 torch features of a uint8 batch; cached images are not encoded again."""
         import torch
 
-        from imaginenav_train.models import backbone_features
-
         small = resize_batch(check_rgb_batch(rgb), self.input_size)
         if self._cache is None:
-            x = to_tensor(small, self.image_mean, self.image_std).to(self.device)
-            return backbone_features(self.model, x).float()
-        import hashlib
-
-        keys = [hashlib.blake2b(im.tobytes(), digest_size=16).digest() for im in small]
+            return self._encode(small)
+        keys = self._keys(small)
         missing = [i for i, k in enumerate(keys) if k not in self._cache]
         self.cache_hits += len(keys) - len(missing)
         self.cache_misses += len(missing)
         if missing:
-            x = to_tensor(small[missing], self.image_mean, self.image_std).to(self.device)
-            feats = backbone_features(self.model, x).float().cpu()
+            if len(missing) == 1:  # a batch of one: its own kernel, run as always
+                feats = self._encode(small[missing]).cpu()
+            else:  # a batch of two or more: a prefetched feature is the same to the bit
+                feats = [self._prefetched.pop(keys[i], None) for i in missing]
+                self.prefetch_used += sum(f is not None for f in feats)
+                todo = [j for j, f in enumerate(feats) if f is None]
+                if todo:
+                    rows = [missing[j] for j in todo]
+                    if len(rows) == 1:  # still a batch of two (the image twice), as the whole call would be
+                        rows = rows * 2
+                    enc = self._encode(small[rows]).cpu()
+                    for j, f in zip(todo, enc):
+                        feats[j] = f
             if len(self._cache) + len(missing) > self._cache_max:
                 self._cache.clear()
             for i, f in zip(missing, feats):

@@ -83,6 +83,7 @@ class ImagineNavAgent:
         self.max_approach_failures = int(max_approach_failures)
         self.timing = bool(timing)
         self.times: dict[str, list[float]] = {}
+        self.clock = time.perf_counter  # the timers' clock (``bench agent`` sets time.process_time: CPU time)
         # models whose per-image feature caches are cleared every episode (Where2ImaginePredictor)
         self.feature_caches = list(feature_caches)
         enc = getattr(memory, "encoder", None)
@@ -128,7 +129,7 @@ class ImagineNavAgent:
 
     def _tick(self, key: str, t0: float) -> None:
         if self.timing:
-            self.times.setdefault(key, []).append(time.perf_counter() - t0)
+            self.times.setdefault(key, []).append(self.clock() - t0)
 
     def _reset_state(self) -> None:
         self.step = 0
@@ -171,7 +172,7 @@ class ImagineNavAgent:
         self.path.append(_r(pose, 4))
         intr = self.sensors.intrinsics
 
-        t0 = time.perf_counter()
+        t0 = self.clock()
         if self._defer_memory:
             self._pending_memory.append((np.array(obs["rgb"], copy=True), pose, self.step))
             if len(self._pending_memory) >= self.MEMORY_BATCH:
@@ -182,7 +183,7 @@ class ImagineNavAgent:
 
         det = None
         if self.detector is not None:
-            t0 = time.perf_counter()
+            t0 = self.clock()
             det = self.detector.detect(obs, self.goal, pose, intr)
             self._tick("detector", t0)
         if det is not None:
@@ -201,7 +202,7 @@ class ImagineNavAgent:
         if self._recovery and self.mode != "approach":
             return self._recovery.pop(0)
 
-        t0 = time.perf_counter()
+        t0 = self.clock()
         if self.mode == "approach":
             a = self.controller.act(obs, pose)
             if a is not None:
@@ -260,6 +261,21 @@ class ImagineNavAgent:
         for (rgb, pose, step), e in zip(pending, embs):
             self.memory.add(rgb, pose, step, embedding=e)
 
+    def _prefetch(self, offered) -> None:
+        """Hand the encoder's model, in one batch, the images the planning step is about to embed: the
+        frames waiting for the memory and (when the planner compares them with the keyframes) the
+        imagined views. One forward pass instead of two; the features are the same to the bit
+        (:meth:`imaginenav_train.inference.Where2ImaginePredictor.prefetch`)."""
+        model = getattr(getattr(self.memory, "encoder", None), "predictor", None)
+        if model is None or model not in self.feature_caches or not callable(getattr(model, "prefetch", None)):
+            return
+        images = [p[0] for p in self._pending_memory]
+        if self.embed is not None and getattr(self.planner, "embeds_options", False) and \
+                all(o.rgb is not None for o in offered):
+            images += [np.asarray(o.rgb) for o in offered]
+        if len(images) >= 2 and len({im.shape for im in images}) == 1:
+            model.prefetch(np.stack(images))
+
     def keyframes(self) -> list:
         """The memory's keyframes now (frames still waiting are taken in first)."""
         self._flush_memory()
@@ -317,11 +333,11 @@ class ImagineNavAgent:
 
     def _plan(self, obs: dict, pose: np.ndarray) -> bool:
         intr = self.sensors.intrinsics
-        t0 = time.perf_counter()
+        t0 = self.clock()
         pano = self._pano = self.sensors.panorama()
         self._tick("panorama", t0)
         self.controller.observe_panorama(pano, pose)
-        t0 = time.perf_counter()
+        t0 = self.clock()
         options = self.imagination.propose(pano, pose, intr)
         self._tick("imagination", t0)
         # a waypoint the depth pull-back left next to the agent leads nowhere (the controller would
@@ -335,12 +351,13 @@ class ImagineNavAgent:
                        "choice": None, "reason": "", "fallback": False, "latency_s": 0.0}
         if not offered:
             return False
-        t0 = time.perf_counter()
+        t0 = self.clock()
         handle = self.privileged_access if uses_simulator(self.nvs, self.goal.task) else None
         self.nvs.fill(offered, pano, pose, intr, privileged=handle)  # the views the planner sees
         self._tick("nvs", t0)
         self._cycle["hole_fraction"] = [round(float(o.hole_fraction), 3) if o in offered else None for o in options]
-        t0 = time.perf_counter()
+        t0 = self.clock()
+        self._prefetch(offered)
         d = self.planner.choose(offered, self.keyframes(), self.goal, step=self.step, embed=self.embed)
         self._tick("planner", t0)
         # Decision.choice is an option's view index (Option.index), not a list position

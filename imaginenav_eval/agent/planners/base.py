@@ -43,6 +43,9 @@ class Planner:
     """Common bookkeeping: seeded randomness, a per-call log and the run's stats."""
 
     name = "planner"
+    # whether choose() embeds the options' views with ``embed`` (a hint: the agent then encodes them in
+    # one batch with the memory's waiting frames; a wrong hint costs time, never changes a result)
+    embeds_options = False
 
     def __init__(self, seed: int = 0):
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):

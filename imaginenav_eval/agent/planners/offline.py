@@ -49,6 +49,8 @@ class OfflinePlanner(Planner):
 
     name = "offline"
     TERMS = ("target", "cooccurrence", "open_space", "novelty", "unexplored")
+    # the novelty term embeds every option's view (the agent batches them with the memory's frames)
+    embeds_options = True
 
     def __init__(self, seed: int = 0, w_target: float = 10.0, w_cooc: float = 0.5, w_open: float = 1.0,
                  w_novel: float = 0.75, min_target_share: float = 0.001, min_share: float = 0.002,
