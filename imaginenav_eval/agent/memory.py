@@ -316,13 +316,15 @@ class FullMemory(Memory):
 
 
 def select_global(emb, sims, thresholds: dict, n_recent: int, n_medium: int, *, uniform: bool = False,
-                  keyframes: bool = True) -> list[tuple[str, int, int, int]]:
+                  keyframes: bool = True, keyframe_of=None) -> list[tuple[str, int, int, int]]:
     """The paper's global Selective Foveation Memory over frames ``0..len(emb)-1``.
 
     Walking backwards from the last frame: ``n_recent`` segments at ``tau_r``, then ``n_medium`` at
     ``tau_m``, then everything older at ``tau_d`` (``uniform``: ``tau_r`` everywhere, tier
     "uniform"). Returns ``(tier, first, last, key)`` frame indices, oldest first (``key`` = -1
     when ``keyframes`` is False: only the partition, which depends on ``sims`` alone).
+    ``keyframe_of(first, last)``, when given, is used instead of ``first + keyframe_index(emb[first:last + 1])``
+    (the global memory memoises it: a segment's frames never change).
     """
     n = len(emb) if emb is not None else len(sims) + 1
     if n == 0:
@@ -343,7 +345,9 @@ def select_global(emb, sims, thresholds: dict, n_recent: int, n_medium: int, *, 
             hi = segs[0][0] - 1
     if not keyframes:
         return [(tier, a, b, -1) for tier, a, b in bounds]
-    return [(tier, a, b, a + keyframe_index(emb[a:b + 1])) for tier, a, b in bounds]
+    if keyframe_of is None:
+        return [(tier, a, b, a + keyframe_index(emb[a:b + 1])) for tier, a, b in bounds]
+    return [(tier, a, b, keyframe_of(a, b)) for tier, a, b in bounds]
 
 
 class GlobalMemory(Memory):
@@ -374,6 +378,11 @@ class GlobalMemory(Memory):
         self._poses: list[np.ndarray] = []
         self._rgbs: list = []
         self._cache = None
+        # the history as float64 rows (grown in place, not rebuilt from the list every step) and each
+        # segment's keyframe, memoised by (first, last): the same numbers the recomputation gives
+        self._emb64 = np.zeros((0, 0))
+        self._sims64 = np.zeros(0)
+        self._keyframe_memo: dict[tuple[int, int], int] = {}
 
     def _add(self, rgb, pose, step, emb) -> None:
         if self._emb:
@@ -382,16 +391,33 @@ class GlobalMemory(Memory):
         self._steps.append(step)
         self._poses.append(pose)
         self._rgbs.append(rgb)
+        n = len(self._emb)
+        if n > len(self._emb64) or self._emb64.shape[1] != emb.size:  # grow (doubling): rebuilt from the lists
+            self._emb64 = np.zeros((max(64, 2 * n), emb.size))
+            self._emb64[:n] = np.asarray(self._emb, np.float64).reshape(n, emb.size)
+            self._sims64 = np.zeros(len(self._emb64))
+            self._sims64[:n - 1] = self._sims
+        else:
+            self._emb64[n - 1] = emb
+            if n > 1:
+                self._sims64[n - 2] = self._sims[-1]
         self._cache = self._select()  # the O(history) recomputation, every step
 
     def state_size(self) -> int:
         return len(self._emb)
 
+    def _keyframe_of(self, a: int, b: int) -> int:
+        k = self._keyframe_memo.get((a, b))
+        if k is None:
+            k = self._keyframe_memo[(a, b)] = a + keyframe_index(self._emb64[a:b + 1])
+        return k
+
     def _select(self) -> list[tuple[str, int, int, int]]:
         if not self._emb:
             return []
-        return select_global(np.asarray(self._emb, np.float64), np.asarray(self._sims, np.float64),
-                             self.thresholds, self.n_recent, self.n_medium, uniform=self.uniform)
+        n = len(self._emb)
+        return select_global(self._emb64[:n], self._sims64[:n - 1], self.thresholds, self.n_recent, self.n_medium,
+                             uniform=self.uniform, keyframe_of=self._keyframe_of)
 
     def _content(self) -> list[Keyframe]:
         return [Keyframe(step=self._steps[k], pose=self._poses[k], tier=tier, rgb=self._rgbs[k], embedding=self._emb[k])
