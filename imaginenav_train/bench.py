@@ -1,13 +1,24 @@
 """``imaginenav bench train``: training and inference speed (never run in tests).
 
-Where2Imagine (ResNet-18, AdamW, one optimisation step = forward + backward + update):
+Where2Imagine (ResNet-18, AdamW, MSE; one optimisation step = make the batch + forward + backward +
+update), on the pair dataset at the given input size and batch (defaults: the quickstart's 64 px,
+batch 64, no loader workers):
 
-* samples/s fed in-memory uint8 tensors (the compute ceiling);
-* samples/s fed by the real DataLoader over the pair dataset (PNG decode + augmentation in
-  ``workers`` processes), and its ratio to the in-memory figure (goal >= 0.95: the loader is
-  never the bottleneck);
-* the loader's own decode + augment rate, in one process (pairs/s per worker) and with the workers;
+* the **previous** training path, frozen here as it was before issue #16 (every pair's PNG decoded and
+  augmented on its own in a DataLoader, default collation, NCHW model, AdamW's default for-loop update)
+  and the **current** one of :mod:`imaginenav_train.where2imagine` (images decoded once into the cache,
+  whole batches augmented at once, :func:`~imaginenav_train.models.cpu_training_layout` on CPU, fused
+  AdamW), run in interleaved rounds (previous, current, previous, ...) in one process: samples/s of
+  each (median over the rounds), their ratio, and where a step's time goes (data, forward incl. loss,
+  backward, optimizer);
+* the current model fed in-memory uint8 tensors (the compute ceiling) and the real path's ratio to it;
+* the loaders alone in one process: the previous per-pair decode + augment (pairs/s per worker; also
+  with ``workers`` processes when there are some) and the current batch making from the cache;
 * the agent's 6-view panorama through :class:`Where2ImaginePredictor` in one batch: latency on one core.
+
+Both paths run under this process's OpenMP wait policy (``train where2imagine`` and this command set
+``OMP_WAIT_POLICY=PASSIVE`` unless it is set; the previous command left libgomp's default spinning), so
+the ratio here is the code's; the command-level difference shows in end-to-end runs of the two versions.
 
 PointNav (the policy of :mod:`imaginenav_train.pointnav`, through its public API): frames/s of one
 optimisation step over (B episodes x T steps) sequences fed in-memory, and, with ``pointnav_data``,
@@ -16,10 +27,13 @@ the trajectory loader's frames/s and training fed batches made from the loaded e
 
 from __future__ import annotations
 
+import os
 import statistics
 import time
 
 import numpy as np
+
+PHASES = ("data", "forward", "backward", "optimizer")
 
 
 def _steps_per_s(step, n: int, warm: int = 3) -> float:
@@ -31,70 +45,228 @@ def _steps_per_s(step, n: int, warm: int = 3) -> float:
     return n / (time.perf_counter() - t)
 
 
-def _w2i_in_memory(image_size, batch_size, steps):
+# ------------------------------------------------------------------ the previous path, frozen (issue #16)
+
+
+_PREV_CROP_MIN, _PREV_JITTER = 0.9, 0.2
+
+
+def _prev_crop_resize(rgb, size, rng):
+    import cv2
+
+    h, w = rgb.shape[:2]
+    if rng is not None:
+        s = rng.uniform(_PREV_CROP_MIN, 1.0)
+        ch, cw = max(1, int(round(h * s))), max(1, int(round(w * s)))
+        y0 = int(rng.integers(0, h - ch + 1))
+        x0 = int(rng.integers(0, w - cw + 1))
+        rgb = rgb[y0:y0 + ch, x0:x0 + cw]
+    if rgb.shape[0] == size and rgb.shape[1] == size:
+        return np.ascontiguousarray(rgb)
+    interp = cv2.INTER_AREA if rgb.shape[0] >= size else cv2.INTER_LINEAR
+    return cv2.resize(np.ascontiguousarray(rgb), (size, size), interpolation=interp)
+
+
+def _prev_colour_jitter(rgb, rng, amount=_PREV_JITTER):
+    x = rgb.astype(np.float32)
+    b, c, s = rng.uniform(1 - amount, 1 + amount, size=3)
+    x *= b
+    x = (x - x.mean()) * c + x.mean()
+    grey = x @ np.array([0.299, 0.587, 0.114], np.float32)
+    x = (x - grey[..., None]) * s + grey[..., None]
+    return np.clip(x + 0.5, 0, 255).astype(np.uint8)
+
+
+class _PreviousPairDataset:
+    """The per-pair torch Dataset as it was: decode the PNG, flip/crop/jitter with a per-sample generator."""
+
+    def __init__(self, split, size, mean, std, seed=0):
+        self.split, self.size, self.seed, self.epoch = split, int(size), int(seed), 0
+        self.mean, self.std = np.asarray(mean, np.float64), np.asarray(std, np.float64)
+
+    def __len__(self):
+        return len(self.split)
+
+    def __getitem__(self, i):
+        import torch
+
+        from imaginenav_data.encoding import decode_png_rgb
+        from imaginenav_train.where2imagine import flip_pair
+
+        rgb, t = decode_png_rgb(self.split.images[int(i)]), self.split.targets[int(i)].astype(np.float64)
+        rng = np.random.default_rng([self.seed, self.epoch, int(i)])
+        if rng.random() < 0.5:
+            rgb, t = flip_pair(rgb, t)
+        rgb = _prev_crop_resize(rgb, self.size, rng)
+        rgb = _prev_colour_jitter(rgb, rng)
+        z = ((t - self.mean) / self.std).astype(np.float32)
+        return torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1))), torch.from_numpy(z)
+
+
+def _prev_loader(ds, batch_size, sampler, workers):
+    from torch.utils.data import DataLoader
+
+    from imaginenav_train.where2imagine import _worker_init
+
+    return DataLoader(ds, batch_size=batch_size, sampler=sampler, shuffle=False, num_workers=workers,
+                      drop_last=True, worker_init_fn=_worker_init if workers else None,
+                      persistent_workers=False, prefetch_factor=4 if workers else None)
+
+
+# --------------------------------------------------------------------------------------- both paths
+
+
+def _optimizer(model, fused: bool):
     import torch
 
-    from imaginenav_train.models import build_where2imagine
-    from imaginenav_train.where2imagine import _normalise
+    decay = [p for p in model.parameters() if p.ndim > 1]
+    no_decay = [p for p in model.parameters() if p.ndim <= 1]
+    return torch.optim.AdamW([{"params": decay, "weight_decay": 0.05}, {"params": no_decay, "weight_decay": 0.0}],
+                             lr=1e-3, fused=True if fused else None)
 
+
+class _Path:
+    """One training path: an endless stream of batches, a model and its optimizer; ``step()`` times one step."""
+
+    def __init__(self, current: bool, data, image_size: int, batch_size: int, workers: int, seed: int = 0):
+        import torch
+
+        from imaginenav_train.models import build_where2imagine, cpu_training_layout
+        from imaginenav_train.where2imagine import PairTorchDataset, epoch_batches, iterate_batches
+
+        self.current, self.workers = current, workers
+        torch.manual_seed(seed)
+        self.model = build_where2imagine({})
+        if current:
+            cpu_training_layout(self.model)
+        self.model.train()
+        self.opt = _optimizer(self.model, fused=current)
+        n = len(data.train)
+        if current:
+            ds = PairTorchDataset(data.train, image_size, data.target_mean, data.target_std, augment=True, seed=seed)
+        else:
+            ds = _PreviousPairDataset(data.train, image_size, data.target_mean, data.target_std, seed=seed)
+
+        def stream():
+            epoch = 0
+            while True:
+                epoch += 1
+                ds.epoch = epoch
+                sampler = torch.utils.data.RandomSampler(range(n), generator=torch.Generator().manual_seed(epoch))
+                if current:
+                    yield from iterate_batches(ds, epoch_batches(sampler, batch_size), workers=workers)
+                else:
+                    yield from _prev_loader(ds, batch_size, sampler, workers)
+
+        self.batches = stream()
+        self.ds = ds
+
+    def step(self) -> dict:
+        import torch
+
+        from imaginenav_train.where2imagine import _normalise
+
+        t0 = time.perf_counter()
+        x, z = next(self.batches)
+        t1 = time.perf_counter()
+        out = self.model(_normalise(x, self.current))
+        loss = torch.nn.functional.mse_loss(out.float(), z)
+        t2 = time.perf_counter()
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        t3 = time.perf_counter()
+        self.opt.step()
+        float(loss.detach())
+        t4 = time.perf_counter()
+        return {"data": t1 - t0, "forward": t2 - t1, "backward": t3 - t2, "optimizer": t4 - t3}
+
+
+def _summary(rounds: list, batch_size: int) -> dict:
+    """rounds: per round, a list of per-step phase dicts."""
+    rates = [len(r) * batch_size / sum(sum(s.values()) for s in r) for r in rounds]
+    steps = [s for r in rounds for s in r]
+    ms = {k: 1000 * sum(s[k] for s in steps) / len(steps) for k in PHASES}
+    ms["total"] = sum(ms[k] for k in PHASES)
+    return {"samples_per_s": statistics.median(rates), "samples_per_s_rounds": rates, "step_ms": ms}
+
+
+def _w2i_compare(data_path, image_size, batch_size, steps, rounds, workers, cache_mb, log) -> dict:
+    import torch
+
+    from imaginenav_train.models import build_where2imagine, cpu_training_layout
+    from imaginenav_train.where2imagine import PairTorchDataset, _normalise, load_pair_data
+
+    t = time.perf_counter()
+    d_prev = load_pair_data(data_path)
+    load_prev = time.perf_counter() - t
+    t = time.perf_counter()
+    d_cur = load_pair_data(data_path, cache_mb=cache_mb)
+    load_cur = time.perf_counter() - t
+    log(f"  loaded {len(d_cur.train)} train pairs: {load_prev:.1f} s checking them (previous), {load_cur:.1f} s "
+        f"checking + decoding into the cache ({d_cur.train.cached} cached, --cache-mb {cache_mb:g})")
+    paths = {"previous": _Path(False, d_prev, image_size, batch_size, workers),
+             "current": _Path(True, d_cur, image_size, batch_size, workers)}
+    for p in paths.values():
+        for _ in range(2):  # warm-up: allocator, oneDNN primitives, worker start
+            p.step()
+    done = {k: [] for k in paths}
+    for r in range(rounds):
+        for name, p in paths.items():
+            done[name].append([p.step() for _ in range(steps)])
+        rates = {k: len(v[-1]) * batch_size / sum(sum(s.values()) for s in v[-1]) for k, v in done.items()}
+        log(f"  round {r + 1}/{rounds}: " + ", ".join(f"{k} {v:.1f} samples/s" for k, v in rates.items()))
+    res = {k: _summary(v, batch_size) for k, v in done.items()}
+    res["speedup"] = res["current"]["samples_per_s"] / res["previous"]["samples_per_s"]
+    del paths
+
+    # the current model on in-memory tensors: the compute ceiling
     torch.manual_seed(0)
-    m = build_where2imagine({})
+    m = cpu_training_layout(build_where2imagine({}))
     m.train()
-    opt = torch.optim.AdamW(m.parameters(), lr=1e-3)
-    x = torch.randint(0, 256, (batch_size, 3, image_size, image_size), dtype=torch.uint8)
+    opt = _optimizer(m, fused=True)
+    x = torch.randint(0, 256, (batch_size, image_size, image_size, 3), dtype=torch.uint8).permute(0, 3, 1, 2)
     z = torch.randn(batch_size, 3)
 
-    def step(x=x, z=z):
-        loss = ((m(_normalise(x, False)) - z) ** 2).mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-
-    return m, opt, step, _steps_per_s(step, steps) * batch_size
-
-
-def _w2i_loader(data, image_size, batch_size, steps, workers, model, opt):
-    import torch
-
-    from imaginenav_train.where2imagine import PairTorchDataset, _normalise, load_pair_data, make_loader
-
-    d = load_pair_data(data)
-    ds = PairTorchDataset(d.train, image_size, d.target_mean, d.target_std, augment=True, seed=0)
-    need = (steps + 3) * batch_size
-    if len(ds) < need:
-        steps = max(1, len(ds) // batch_size - 3)
-    sampler = torch.utils.data.RandomSampler(ds, generator=torch.Generator().manual_seed(0))
-    loader = make_loader(ds, batch_size, sampler=sampler, workers=workers, drop_last=True)
-    it = iter(loader)
-
     def step():
-        x, z = next(it)
-        loss = ((model(_normalise(x, False)) - z) ** 2).mean()
+        loss = torch.nn.functional.mse_loss(m(_normalise(x, True)), z)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
 
-    rate = _steps_per_s(step, steps) * batch_size
-    del it
-    # the loader alone: one process (per-worker rate), then with the workers
-    n = min(len(ds), 1024)
+    mem = _steps_per_s(step, steps, warm=2) * batch_size
+    # the loaders alone, one process
+    n = min(len(d_prev.train), 512)
+    prev_ds = _PreviousPairDataset(d_prev.train, image_size, d_prev.target_mean, d_prev.target_std)
     t = time.perf_counter()
     for i in range(n):
-        ds[i]
+        prev_ds[i]
     one = n / (time.perf_counter() - t)
+    cur_ds = PairTorchDataset(d_cur.train, image_size, d_cur.target_mean, d_cur.target_std, augment=True)
+    cur_ds.params()
+    t = time.perf_counter()
+    for lo in range(0, n - batch_size + 1, batch_size):
+        cur_ds.batch(range(lo, lo + batch_size))
+    batch_rate = (n // batch_size * batch_size) / (time.perf_counter() - t) if n >= batch_size else None
     multi = None
     if workers:
-        loader = make_loader(ds, batch_size, sampler=sampler, workers=workers, drop_last=True)
-        it = iter(loader)
+        sampler = torch.utils.data.RandomSampler(range(len(prev_ds)), generator=torch.Generator().manual_seed(0))
+        it = iter(_prev_loader(prev_ds, batch_size, sampler, workers))
         next(it)  # worker start-up is not decoding
         k, t = 0, time.perf_counter()
-        for x, _ in it:
-            k += len(x)
+        for xb, _ in it:
+            k += len(xb)
             if k >= n:
                 break
         multi = k / (time.perf_counter() - t)
-    return {"pairs": len(ds), "stored_size": list(d.train.size), "loader_samples_per_s": rate,
-            "decode_pairs_per_s_one_worker": one, "decode_pairs_per_s_all_workers": multi}
+    return {
+        "pairs": len(d_cur.train), "stored_size": list(d_cur.train.size), "cache_mb": cache_mb,
+        "cached_pairs": d_cur.train.cached, "load_seconds": {"previous": load_prev, "current": load_cur},
+        "rounds": rounds, "steps_per_round": steps, **res,
+        "train_samples_per_s_in_memory": mem, "loader_samples_per_s": res["current"]["samples_per_s"],
+        "ratio_loader_to_in_memory": res["current"]["samples_per_s"] / mem,
+        "decode_pairs_per_s_one_worker": one, "decode_pairs_per_s_all_workers": multi,
+        "batch_pairs_per_s_one_process": batch_rate,
+    }
 
 
 def _panorama_latency(image_size: int, checkpoint=None, repeats: int = 20) -> dict:
@@ -173,46 +345,58 @@ def _pointnav(steps: int, pointnav_data, log) -> dict | None:
     return res
 
 
-def run_bench(*, data, image_size=128, batch_size=32, steps=20, workers=2, threads=2, pointnav_data=None,
-              checkpoint=None, log=print) -> dict:
+def run_bench(*, data, image_size=64, batch_size=64, steps=10, rounds=3, workers=0, threads=2, cache_mb=2048,
+              pointnav_data=None, checkpoint=None, log=print) -> dict:
     import torch
 
     from imaginenav_train.where2imagine import load_pair_data
 
     load_pair_data(data)  # fail early, before minutes of timing, on a bad --data
     torch.set_num_threads(threads)
-    log(f"bench train: Where2Imagine ResNet-18 at {image_size}x{image_size}, batch {batch_size}, {threads} threads")
-    model, opt, _, mem = _w2i_in_memory(image_size, batch_size, steps)
-    log(f"  in-memory: {mem:.1f} samples/s")
-    real = _w2i_loader(data, image_size, batch_size, steps, workers, model, opt)
-    log(f"  real loader ({workers} workers): {real['loader_samples_per_s']:.1f} samples/s")
+    policy = os.environ.get("OMP_WAIT_POLICY", "unset (libgomp spins)")
+    log(f"bench train: Where2Imagine ResNet-18 at {image_size}x{image_size}, batch {batch_size}, {threads} threads, "
+        f"{workers} loader workers, OMP_WAIT_POLICY {policy}; {rounds} rounds of {steps} steps per path")
+    w = _w2i_compare(data, image_size, batch_size, steps, rounds, workers, cache_mb, log)
+    log(f"  previous {w['previous']['samples_per_s']:.1f}, current {w['current']['samples_per_s']:.1f} samples/s "
+        f"({w['speedup']:.2f}x); in-memory {w['train_samples_per_s_in_memory']:.1f} samples/s")
     pano = _panorama_latency(image_size, checkpoint)
     log(f"  panorama (6 views, 1 core): {pano['median_ms']:.1f} ms")
     torch.set_num_threads(threads)
     pn = _pointnav(steps, pointnav_data, log)
     return {
-        "where2imagine": {
-            "image_size": image_size, "batch_size": batch_size, "threads": threads, "workers": workers,
-            "train_samples_per_s_in_memory": mem, **real,
-            "ratio_loader_to_in_memory": real["loader_samples_per_s"] / mem,
-        },
+        "where2imagine": {"image_size": image_size, "batch_size": batch_size, "threads": threads, "workers": workers,
+                          "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"), **w},
         "panorama_inference": pano,
         "pointnav": pn,
         "data": str(data),
     }
 
 
+def _phases(ms: dict) -> str:
+    return ", ".join(f"{k} {ms[k]:.0f}" for k in PHASES) + f" ms/step (total {ms['total']:.0f})"
+
+
 def format_table(res: dict) -> str:
     w, p, n = res["where2imagine"], res["panorama_inference"], res["pointnav"] or {}
+    prev, cur = w["previous"], w["current"]
     rows = [
-        ("Where2Imagine train, in-memory tensors", f"{w['train_samples_per_s_in_memory']:.1f} samples/s"),
-        ("Where2Imagine train, real loader", f"{w['loader_samples_per_s']:.1f} samples/s ({w['workers']} workers)"),
-        ("  ratio loader / in-memory", f"{w['ratio_loader_to_in_memory']:.2f}"),
-        ("  loader decode + augment, one worker", f"{w['decode_pairs_per_s_one_worker']:.0f} pairs/s"),
+        ("Where2Imagine train, previous path", f"{prev['samples_per_s']:.1f} samples/s  ({_phases(prev['step_ms'])})"),
+        ("Where2Imagine train, current path", f"{cur['samples_per_s']:.1f} samples/s  ({_phases(cur['step_ms'])})"),
+        ("  current / previous", f"{w['speedup']:.2f}x (median of {w['rounds']} interleaved rounds of "
+                                 f"{w['steps_per_round']} steps each)"),
+        ("  current model, in-memory tensors", f"{w['train_samples_per_s_in_memory']:.1f} samples/s "
+                                               f"(real path / in-memory {w['ratio_loader_to_in_memory']:.2f})"),
+        ("  previous loader: decode + augment, one worker", f"{w['decode_pairs_per_s_one_worker']:.0f} pairs/s"),
     ]
     if w.get("decode_pairs_per_s_all_workers"):
-        rows.append((f"  loader decode + augment, {w['workers']} workers",
+        rows.append((f"  previous loader, {w['workers']} workers",
                      f"{w['decode_pairs_per_s_all_workers']:.0f} pairs/s"))
+    if w.get("batch_pairs_per_s_one_process"):
+        rows.append(("  current batches from the cache, one process",
+                     f"{w['batch_pairs_per_s_one_process']:.0f} pairs/s"))
+    rows.append(("  load: check (previous) / check + decode into the cache",
+                 f"{w['load_seconds']['previous']:.1f} s / {w['load_seconds']['current']:.1f} s "
+                 f"({w['cached_pairs']}/{w['pairs']} pairs cached)"))
     rows.append((f"panorama: 6 views at {p['input_size']}x{p['input_size']}, one core",
                  f"{p['median_ms']:.1f} ms (median)"))
     if "skipped" in n:
@@ -225,6 +409,7 @@ def format_table(res: dict) -> str:
                          f"{n['train_frames_per_s_real_batches']:.0f} frames/s "
                          f"(ratio {n['ratio_real_to_in_memory']:.2f})"))
     width = max(len(r[0]) for r in rows)
-    head = (f"bench train ({w['threads']} torch threads, ResNet-18 {w['image_size']}x{w['image_size']}, "
+    head = (f"bench train ({w['threads']} torch threads, {w['workers']} loader workers, OMP_WAIT_POLICY "
+            f"{w.get('omp_wait_policy') or 'unset'}, ResNet-18 {w['image_size']}x{w['image_size']}, "
             f"batch {w['batch_size']}, data {res['data']})")
     return "\n".join([head] + [f"  {a.ljust(width)}  {b}" for a, b in rows])

@@ -41,7 +41,9 @@ def train_where2imagine(
     image_size: Annotated[Optional[int], typer.Option(
         help=f"Square network input size; stored images are resized (INTER_AREA) \\[default: {_DEF['image_size']}, "
              "chosen for CPUs; 128 = the pipeline's stored size].", show_default=False)] = None,
-    workers: Annotated[int, typer.Option(help="DataLoader worker processes (decode + augment).")] = 2,
+    workers: Annotated[Optional[int], typer.Option(
+        help="DataLoader worker processes making batches \\[default: 0 on CPU (a batch costs a few % of a training "
+             "step there, and workers would take the cores from it), 2 on CUDA/MPS].", show_default=False)] = None,
     seed: Annotated[Optional[int], typer.Option(help=f"Seed (Python, NumPy, torch, data order, augmentation) "
                                                      f"\\[default: {_DEF['seed']}].", show_default=False)] = None,
     device: Annotated[str, typer.Option(help="auto, cpu, cuda (AMP + channels-last) or mps.")] = "auto",
@@ -54,6 +56,9 @@ def train_where2imagine(
     amp: Annotated[bool, typer.Option("--amp/--no-amp", help="Mixed precision on CUDA (bf16, else fp16).")] = True,
     examples: Annotated[int, typer.Option(help="Validation images in val_waypoints.png.")] = 12,
     threads: Annotated[int, typer.Option(help="torch CPU threads (0 = torch's default).")] = 0,
+    cache_mb: Annotated[float, typer.Option(
+        "--cache-mb", metavar="MIB", help="Decoded images kept in memory (train, then val); images beyond it are "
+        "decoded from PNG each time they are used (0 = none kept).")] = 2048,
 ) -> None:
     """Train the Where2Imagine ResNet-18 (from scratch) on (O_t, P_t+T) pairs.
 
@@ -63,6 +68,7 @@ def train_where2imagine(
     `torchrun --nproc-per-node N` it trains with DistributedDataParallel.
     """
     with cli_errors():
+        passive_omp_waits()
         from imaginenav_train.where2imagine import Where2ImagineTrainOptions, train
 
         given = dict(epochs=epochs, batch_size=batch_size, lr=lr, weight_decay=weight_decay, warmup_epochs=warmup,
@@ -77,9 +83,9 @@ def train_where2imagine(
             if clash:
                 names = ", ".join("--" + ("warmup" if k == "warmup_epochs" else k.replace("_", "-")) for k in clash)
                 raise UserError(f"{names}: fixed by the run being resumed ({resume}/config.json); "
-                                f"only --workers, --device, --threads, --amp, --examples may change")
+                                f"only --workers, --device, --threads, --amp, --examples, --cache-mb may change")
             o = Where2ImagineTrainOptions(data="", out=str(resume), workers=workers, device=device, amp=amp,
-                                          examples=examples, threads=threads)
+                                          examples=examples, threads=threads, cache_mb=cache_mb)
             train(o, resume=True)
             return
         if data is None:
@@ -88,19 +94,34 @@ def train_where2imagine(
             raise UserError("--out: missing (the run folder to create)")
         opts = {k: (v if v is not None else _DEF[k]) for k, v in given.items()}
         o = Where2ImagineTrainOptions(data=str(data), out=str(out), workers=workers, device=device, init=init, amp=amp,
-                         examples=examples, threads=threads, **opts)
+                                      examples=examples, threads=threads, cache_mb=cache_mb, **opts)
         train(o, overwrite=overwrite)
+
+
+def passive_omp_waits() -> None:
+    """``OMP_WAIT_POLICY=PASSIVE`` (unless set) before torch loads OpenMP: idle intra-op threads sleep instead of
+    spinning, which on a CPU that other jobs share made 2-thread training ~2x faster (measured here: a spinning
+    thread holds a core the thread it waits for needs); on an idle CPU it costs a wake-up per parallel region.
+    Too late, and so a no-op, once torch is imported (e.g. by an earlier stage in the same process)."""
+    import os
+    import sys
+
+    if "torch" not in sys.modules:
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 def bench_train(
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
-    data: Annotated[Path, typer.Option("--data", help="Pair dataset for the real-loader measurement.")]
+    data: Annotated[Path, typer.Option("--data", help="Pair dataset for the training measurements.")]
     = Path("out/where2imagine"),
-    image_size: Annotated[int, typer.Option(help="Network input size.")] = 128,
-    batch_size: Annotated[int, typer.Option(help="Batch size.")] = 32,
-    steps: Annotated[int, typer.Option(help="Timed optimisation steps per measurement (after warm-up).")] = 20,
-    workers: Annotated[int, typer.Option(help="DataLoader workers of the real loader.")] = 2,
+    image_size: Annotated[int, typer.Option(help="Network input size (train where2imagine's default).")] = 64,
+    batch_size: Annotated[int, typer.Option(help="Batch size (train where2imagine's default).")] = 64,
+    steps: Annotated[int, typer.Option(help="Timed optimisation steps per path and round (after warm-up).")] = 10,
+    rounds: Annotated[int, typer.Option(help="Interleaved rounds (previous path, current path, ...).")] = 3,
+    workers: Annotated[int, typer.Option(help="DataLoader workers of both paths (the quickstart's: 0).")] = 0,
     threads: Annotated[int, typer.Option(help="torch threads for training (the issue's reference: 2).")] = 2,
+    cache_mb: Annotated[float, typer.Option("--cache-mb", metavar="MIB", help="The current path's image cache.")]
+    = 2048,
     pointnav_data: Annotated[Optional[Path], typer.Option(
         help="PointNav trajectories for its loader measurement \\[default: in-memory only].",
         show_default=False)] = None,
@@ -108,18 +129,23 @@ def bench_train(
         "--ckpt", help="Where2Imagine run for the panorama latency \\[default: a fresh model at --image-size].",
         show_default=False)] = None,
 ) -> None:
-    """Training speed: ResNet-18 samples/s fed in-memory tensors vs the real loader (and their ratio), the loader's
-    decode rate per worker, the same for the PointNav policy, and the 6-view panorama inference latency on one core."""
+    """Training speed: Where2Imagine samples/s of the previous training path (per-pair PNG decode + augment in the
+    loader, NCHW) and of the current one (image cache, batch augmentation, CPU layout, fused AdamW) in interleaved
+    rounds, their ratio and where a step's time goes (data, forward, backward, optimizer); the current model fed
+    in-memory tensors; the loaders' own rates; the same for the PointNav policy; and the 6-view panorama inference
+    latency on one core."""
     import sys
 
     with cli_errors():
+        passive_omp_waits()
         from imaginenav_train.bench import format_table, run_bench
 
         for name, v, lo in (("--image-size", image_size, 16), ("--batch-size", batch_size, 1), ("--steps", steps, 1),
-                            ("--workers", workers, 0), ("--threads", threads, 1)):
+                            ("--rounds", rounds, 1), ("--workers", workers, 0), ("--threads", threads, 1),
+                            ("--cache-mb", cache_mb, 0)):
             if v < lo:
                 raise UserError(f"{name}: must be >= {lo}, got {v}")
-        res = run_bench(data=data, image_size=image_size, batch_size=batch_size, steps=steps, workers=workers,
-                        threads=threads, pointnav_data=pointnav_data, checkpoint=checkpoint,
-                        log=lambda m: print(m, file=sys.stderr))
+        res = run_bench(data=data, image_size=image_size, batch_size=batch_size, steps=steps, rounds=rounds,
+                        workers=workers, threads=threads, cache_mb=cache_mb, pointnav_data=pointnav_data,
+                        checkpoint=checkpoint, log=lambda m: print(m, file=sys.stderr))
     typer.echo(json.dumps(res) if json_out else format_table(res))

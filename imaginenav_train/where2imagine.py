@@ -2,16 +2,20 @@
 
 Data: the ``train/`` and ``val/`` splits of a ``build-dataset`` output, parquet
 (``<split>/pairs.parquet``) or LeRobot (``<split>/meta/info.json`` + data parquet files), read
-into memory as encoded images + targets (unknown columns are ignored); images are decoded and
-augmented in DataLoader workers. Targets are standardised with the train split's mean/std from
-the dataset card (computed from the train targets when the folder has no card; the config says
-which); the statistics go into every checkpoint.
+into memory as encoded images + targets (unknown columns are ignored). Training decodes each image
+once, while checking the split, into a uint8 cache (``--cache-mb``; images beyond the cap are
+decoded from PNG each time they are used, and the log says so), and makes whole batches:
+augmentation parameters are drawn per epoch, crops resized per image, colour jitter applied to the
+batch at once. Targets are standardised with the train split's mean/std from the dataset card
+(computed from the train targets when the folder has no card; the config says which); the
+statistics go into every checkpoint.
 
-Augmentation (train only; each sample's randomness is seeded by (seed, epoch, index), so it does
-not depend on the number of workers, on resuming, or on DDP): a small crop (side 90-100 % of the
-image, random position) resized back, colour jitter (brightness, contrast, saturation +-20 %),
-and a horizontal flip (p = 0.5) that negates dx and dtheta: a mirrored view of a waypoint to the
-right is a view of the mirrored waypoint to the left, reached by the mirrored turn.
+Augmentation (train only; the parameters of an epoch are drawn from a generator seeded by
+(seed, epoch) and indexed by sample, so they do not depend on the number of workers, on resuming,
+or on DDP): a small crop (side 90-100 % of the stored image, random position) resized to the input
+size, colour jitter (brightness, contrast, saturation +-20 %), and a horizontal flip (p = 0.5) that
+negates dx and dtheta: a mirrored view of a waypoint to the right is a view of the mirrored waypoint
+to the left, reached by the mirrored turn.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ TARGET_NAMES = ("dx", "dy", "dtheta")
 MIN_SIDE = 16
 CROP_MIN = 0.9
 JITTER = 0.2
+CACHE_MB = 2048  # default cap on decoded images kept in memory (train + val); ~43k pairs at 128x128
 
 
 # ------------------------------------------------------------------------------------------- data
@@ -39,16 +44,30 @@ JITTER = 0.2
 
 @dataclass
 class PairSplit:
-    """One split in memory: encoded images and raw targets (metres, radians)."""
+    """One split in memory: encoded images, raw targets (metres, radians) and, with a cache, the first
+    ``len(decoded)`` images decoded."""
 
     path: Path
     images: list
     targets: np.ndarray  # (N, 3) float32
     size: tuple[int, int]  # stored (height, width)
     src_size: tuple[int, int] | None = None  # (src_width, src_height) for the camera model
+    decoded: np.ndarray | None = None  # (K, H, W, 3) uint8: images[:K] decoded (K <= N; None: no cache)
 
     def __len__(self) -> int:
         return len(self.images)
+
+    @property
+    def cached(self) -> int:
+        return 0 if self.decoded is None else len(self.decoded)
+
+    def rgb(self, i: int) -> np.ndarray:
+        """Image ``i`` as uint8 (H, W, 3) RGB: from the cache, else decoded from its PNG."""
+        if i < self.cached:
+            return self.decoded[i]
+        from imaginenav_data.encoding import decode_png_rgb
+
+        return decode_png_rgb(self.images[i])
 
 
 @dataclass
@@ -80,14 +99,21 @@ def _check_targets(t: np.ndarray, where: Path) -> np.ndarray:
     return t.astype(np.float32)
 
 
-def _check_images(images: list, where: Path, heights=None, widths=None) -> tuple[int, int]:
-    """All images decodable with one size >= MIN_SIDE that matches the stored height/width."""
-    from imaginenav_data.encoding import DecodeError, check_png
+def _check_images(images: list, where: Path, heights=None, widths=None, keep_bytes: int = 0):
+    """All images decodable with one size >= MIN_SIDE that matches the stored height/width.
 
-    size = None
+    Returns (size, decoded): the first images that fit in ``keep_bytes`` are decoded to RGB (the
+    decode is the check) and kept as one uint8 array (None when none fit); the rest are only checked."""
+    from imaginenav_data.encoding import DecodeError, check_png, decode_png_rgb
+
+    size, decoded, keep = None, None, 0
     for i, data in enumerate(images):
         try:
-            hw = check_png(data)
+            if i < keep or (i == 0 and keep_bytes > 0):
+                rgb = decode_png_rgb(data)
+                hw = rgb.shape[:2]
+            else:
+                hw = check_png(data)
         except DecodeError as exc:
             raise UserError(f"{where}: row {i}: {first_line(exc)}") from None
         if heights is not None and (hw[0] != heights[i] or hw[1] != widths[i]):
@@ -97,13 +123,17 @@ def _check_images(images: list, where: Path, heights=None, widths=None) -> tuple
             size = hw
             if min(hw) < MIN_SIDE:
                 raise UserError(f"{where}: images are {hw[1]}x{hw[0]}, smaller than {MIN_SIDE}x{MIN_SIDE}")
+            keep = min(len(images), int(keep_bytes) // (hw[0] * hw[1] * 3))
+            decoded = np.empty((keep, hw[0], hw[1], 3), np.uint8) if keep else None
         elif hw != size:
             raise UserError(f"{where}: row {i}: image is {hw[1]}x{hw[0]}, row 0's is {size[1]}x{size[0]} "
                             f"(a split needs one image size; rebuild with build-dataset --image-size)")
-    return size
+        if i < keep:
+            decoded[i] = rgb
+    return size, decoded
 
 
-def _read_parquet_split(folder: Path) -> PairSplit:
+def _read_parquet_split(folder: Path, keep_bytes: int = 0) -> PairSplit:
     import pyarrow.parquet as pq
 
     f = folder / "pairs.parquet"
@@ -128,14 +158,14 @@ def _read_parquet_split(folder: Path) -> PairSplit:
     hw = (None, None)
     if "height" in t.column_names and "width" in t.column_names:
         hw = (t.column("height").to_pylist(), t.column("width").to_pylist())
-    size = _check_images(images, f, *hw) if images else None
+    size, decoded = _check_images(images, f, *hw, keep_bytes=keep_bytes) if images else (None, None)
     src = None
     if "src_width" in t.column_names and "src_height" in t.column_names and t.num_rows:
         src = (int(t.column("src_width")[0].as_py()), int(t.column("src_height")[0].as_py()))
-    return PairSplit(f, images, targets, size, src)
+    return PairSplit(f, images, targets, size, src, decoded)
 
 
-def _read_lerobot_split(folder: Path) -> PairSplit:
+def _read_lerobot_split(folder: Path, keep_bytes: int = 0) -> PairSplit:
     import pyarrow.parquet as pq
 
     from imaginenav_data.lerobot_trajectories import check_lerobot_files, read_sidecar
@@ -173,12 +203,15 @@ def _read_lerobot_split(folder: Path) -> PairSplit:
         targets.extend(tv[i] for i in order)
     tarr = np.asarray(targets, dtype=np.float64).reshape(-1, 3) if targets else np.zeros((0, 3))
     tarr = _check_targets(tarr, folder)
-    size = _check_images(images, folder) if images else None
-    return PairSplit(folder, images, tarr, size, (size[1], size[0]) if size else None)
+    size, decoded = _check_images(images, folder, keep_bytes=keep_bytes) if images else (None, None)
+    return PairSplit(folder, images, tarr, size, (size[1], size[0]) if size else None, decoded)
 
 
-def load_pair_data(data) -> PairData:
-    """Read a pair dataset folder (parquet or LeRobot) and its card; every problem is a UserError."""
+def load_pair_data(data, cache_mb: float = 0) -> PairData:
+    """Read a pair dataset folder (parquet or LeRobot) and its card; every problem is a UserError.
+
+    ``cache_mb``: keep up to that many MiB of decoded images (train first, then val) in the splits'
+    ``decoded`` arrays; 0 keeps only the encoded images."""
     root = Path(data)
     if not root.exists():
         raise UserError(f"{root}: no such pair dataset")
@@ -186,6 +219,7 @@ def load_pair_data(data) -> PairData:
         raise UserError(f"{root}: not a pair dataset folder (expected train/ and val/ from build-dataset)")
     splits = {}
     fmt = None
+    budget = int(max(0.0, float(cache_mb)) * 2**20)
     for name in ("train", "val"):
         folder = root / name
         f = _split_format(folder) if folder.is_dir() else None
@@ -198,7 +232,10 @@ def load_pair_data(data) -> PairData:
         if fmt is not None and f != fmt:
             raise UserError(f"{root}: train is {fmt} but val is {f}")
         fmt = f
-        splits[name] = _read_parquet_split(folder) if f == "parquet" else _read_lerobot_split(folder)
+        read = _read_parquet_split if f == "parquet" else _read_lerobot_split
+        splits[name] = read(folder, keep_bytes=budget)
+        if splits[name].cached:
+            budget -= splits[name].decoded.nbytes
         if len(splits[name]) == 0:
             raise UserError(f"{splits[name].path}: empty {name} split (no pairs)")
     card, digest = None, None
@@ -238,73 +275,160 @@ def flip_pair(rgb: np.ndarray, target) -> tuple[np.ndarray, np.ndarray]:
     return np.ascontiguousarray(rgb[:, ::-1]), t
 
 
-def crop_resize(rgb: np.ndarray, size: int, rng: np.random.Generator | None) -> np.ndarray:
-    """A random square-ish crop of side CROP_MIN..1 of the image (None: the whole image), resized to size."""
+@dataclass
+class AugmentParams:
+    """Per-sample augmentation parameters for images of one stored size (arrays of length N)."""
+
+    flip: np.ndarray  # (N,) bool: mirror left-right (the crop is taken from the mirrored image)
+    y0: np.ndarray  # (N,) crop top row
+    x0: np.ndarray  # (N,) crop left column
+    ch: np.ndarray  # (N,) crop height
+    cw: np.ndarray  # (N,) crop width
+    jitter: np.ndarray  # (N, 3) brightness, contrast, saturation factors in 1 +- JITTER
+
+
+def draw_augment(n: int, height: int, width: int, rng: np.random.Generator) -> AugmentParams:
+    """Draw ``n`` samples' augmentation: flip p = 0.5; one crop scale s ~ U(CROP_MIN, 1) for both sides
+    (side round(s * H) x round(s * W), position uniform over the image); jitter factors ~ U(1 +- JITTER)."""
+    flip = rng.random(n) < 0.5
+    s = rng.uniform(CROP_MIN, 1.0, n)
+    ch = np.maximum(1, np.round(height * s)).astype(np.int64)
+    cw = np.maximum(1, np.round(width * s)).astype(np.int64)
+    y0 = rng.integers(0, height - ch + 1)
+    x0 = rng.integers(0, width - cw + 1)
+    jitter = rng.uniform(1 - JITTER, 1 + JITTER, (n, 3))
+    return AugmentParams(flip, y0, x0, ch, cw, jitter)
+
+
+def resize_to(rgb: np.ndarray, size: int) -> np.ndarray:
+    """uint8 (h, w, 3) (a view is fine) -> (size, size, 3): INTER_AREA when shrinking, INTER_LINEAR when growing."""
     import cv2
 
-    h, w = rgb.shape[:2]
-    if rng is not None:
-        s = rng.uniform(CROP_MIN, 1.0)
-        ch, cw = max(1, int(round(h * s))), max(1, int(round(w * s)))
-        y0 = int(rng.integers(0, h - ch + 1))
-        x0 = int(rng.integers(0, w - cw + 1))
-        rgb = rgb[y0:y0 + ch, x0:x0 + cw]
     if rgb.shape[0] == size and rgb.shape[1] == size:
-        return np.ascontiguousarray(rgb)
+        return rgb
     interp = cv2.INTER_AREA if rgb.shape[0] >= size else cv2.INTER_LINEAR
-    return cv2.resize(np.ascontiguousarray(rgb), (size, size), interpolation=interp)
+    return cv2.resize(rgb, (size, size), interpolation=interp)
 
 
-def colour_jitter(rgb: np.ndarray, rng: np.random.Generator, amount: float = JITTER) -> np.ndarray:
-    x = rgb.astype(np.float32)
-    b, c, s = rng.uniform(1 - amount, 1 + amount, size=3)
-    x *= b
-    x = (x - x.mean()) * c + x.mean()
-    grey = x @ np.array([0.299, 0.587, 0.114], np.float32)
-    x = (x - grey[..., None]) * s + grey[..., None]
-    return np.clip(x + 0.5, 0, 255).astype(np.uint8)
+def crop_resize(rgb: np.ndarray, size: int, p: AugmentParams | None = None, k: int = 0) -> np.ndarray:
+    """Sample ``k``'s flip + crop of ``p`` applied to ``rgb`` (None: the whole image), resized to size.
+
+    The flip mirrors the image before the crop is taken; it is computed as the crop at the mirrored position,
+    resized, then mirrored (the same pixels: area resizing is mirror-symmetric, and this way only the small
+    result is flipped and the crop needs no copy)."""
+    if p is None:
+        return resize_to(rgb, size)
+    y0, x0, ch, cw = int(p.y0[k]), int(p.x0[k]), int(p.ch[k]), int(p.cw[k])
+    if p.flip[k]:
+        x0 = rgb.shape[1] - cw - x0
+    out = resize_to(rgb[y0:y0 + ch, x0:x0 + cw], size)
+    return out[:, ::-1] if p.flip[k] else out
+
+
+_GREY = (0.299, 0.587, 0.114)
+
+
+def jitter_batch(x, factors: np.ndarray):
+    """Colour jitter of a batch: uint8 tensor (B, H, W, 3) and factors (B, 3) = (brightness b, contrast c,
+    saturation s) -> uint8 tensor. Per image: x * b; then contrast around the image mean; then saturation
+    around the per-pixel grey (0.299 R + 0.587 G + 0.114 B); rounded and clipped to 0..255. The three steps
+    are linear, so they are applied at once: out = s c b x + (1 - s) c b grey(x) + (1 - c) b mean(x)."""
+    import torch
+
+    f = torch.from_numpy(np.ascontiguousarray(factors, dtype=np.float64))
+    b, c, s = f[:, 0], f[:, 1], f[:, 2]
+    xf = x.float()
+    mean = xf.mean(dim=(1, 2, 3)).double()
+    grey = xf @ torch.tensor(_GREY, dtype=torch.float32)  # (B, H, W)
+    alpha = (s * c * b).float().view(-1, 1, 1, 1)
+    beta = ((1 - s) * c * b).float().view(-1, 1, 1)
+    gamma = ((1 - c) * b * mean + 0.5).float().view(-1, 1, 1)
+    out = torch.addcmul(grey.mul_(beta).add_(gamma).unsqueeze(-1), xf, alpha)
+    return out.clamp_(0.0, 255.0).to(torch.uint8)  # truncation of values >= 0: floor(v + 0.5), i.e. rounding
 
 
 def augment(rgb: np.ndarray, target, size: int, rng: np.random.Generator):
-    """The train-time augmentation of one pair -> (uint8 (size, size, 3), raw target (3,))."""
-    target = np.asarray(target, np.float64)
-    if rng.random() < 0.5:
-        rgb, target = flip_pair(rgb, target)
-    rgb = crop_resize(rgb, size, rng)
-    rgb = colour_jitter(rgb, rng)
-    return rgb, target
+    """The train-time augmentation of one pair -> (uint8 (size, size, 3), raw target (3,)); the batch
+    path (:meth:`PairTorchDataset.batch`) applies the same steps to many pairs at once."""
+    import torch
+
+    p = draw_augment(1, rgb.shape[0], rgb.shape[1], rng)
+    target = np.asarray(target, np.float64).copy()
+    if p.flip[0]:
+        target[0], target[2] = -target[0], -target[2]
+    x = torch.from_numpy(np.ascontiguousarray(crop_resize(rgb, size, p, 0))[None])
+    return jitter_batch(x, p.jitter)[0].numpy(), target
 
 
 class PairTorchDataset:
-    """torch Dataset over a :class:`PairSplit`: (uint8 tensor (3, S, S), standardised float32 (3,)).
+    """Batches over a :class:`PairSplit`: ``batch(indices)`` -> (uint8 tensor (B, 3, S, S), channels-last
+    strides; standardised float32 (B, 3)); ``ds[i]`` is one sample of it.
 
-    ``augment=True``: the train-time augmentation seeded by (seed, epoch, index); set ``epoch``
-    before each epoch's DataLoader iterator is created.
+    ``augment=True``: the train-time augmentation, drawn for the whole split from a generator seeded by
+    (seed, epoch) (set ``epoch`` before each epoch); images come from the split's cache where it has one.
     """
 
     def __init__(self, split: PairSplit, size: int, mean, std, *, augment: bool, seed: int = 0):
         self.split, self.size, self.augment, self.seed, self.epoch = split, int(size), augment, int(seed), 0
         self.mean, self.std = np.asarray(mean, np.float64), np.asarray(std, np.float64)
+        self._params: tuple[int, AugmentParams] | None = None
 
     def __len__(self) -> int:
         return len(self.split)
 
     def decode(self, i: int) -> np.ndarray:
-        from imaginenav_data.encoding import decode_png_rgb
+        return self.split.rgb(int(i))
 
-        return decode_png_rgb(self.split.images[i])
+    def params(self) -> AugmentParams:
+        """This epoch's augmentation of every sample (drawn once per epoch)."""
+        if self._params is None or self._params[0] != self.epoch:
+            h, w = self.split.size
+            rng = np.random.default_rng([self.seed, self.epoch])
+            self._params = (self.epoch, draw_augment(len(self), h, w, rng))
+        return self._params[1]
 
-    def __getitem__(self, i: int):
+    def batch(self, indices):
         import torch
 
-        rgb, t = self.decode(int(i)), self.split.targets[int(i)].astype(np.float64)
-        if self.augment:
-            rng = np.random.default_rng([self.seed, self.epoch, int(i)])
-            rgb, t = augment(rgb, t, self.size, rng)
-        else:
-            rgb = crop_resize(rgb, self.size, None)
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        s = self.size
+        out = np.empty((len(idx), s, s, 3), np.uint8)
+        t = self.split.targets[idx].astype(np.float64)
+        p = self.params() if self.augment else None
+        for k, i in enumerate(idx):
+            out[k] = crop_resize(self.split.rgb(int(i)), s, p, int(i))
+        x = torch.from_numpy(out)
+        if p is not None:
+            flip = p.flip[idx]
+            t[flip, 0] *= -1
+            t[flip, 2] *= -1
+            x = jitter_batch(x, p.jitter[idx])
         z = ((t - self.mean) / self.std).astype(np.float32)
-        return torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1))), torch.from_numpy(z)
+        return x.permute(0, 3, 1, 2), torch.from_numpy(z)
+
+    def __getitem__(self, i: int):
+        x, z = self.batch([int(i)])
+        return x[0], z[0]
+
+
+class _EpochBatches:
+    """torch Dataset whose items are whole batches (the loader's workers make batches, no collation)."""
+
+    def __init__(self, ds: PairTorchDataset, batches: list):
+        self.ds, self.batches = ds, batches
+
+    def __len__(self) -> int:
+        return len(self.batches)
+
+    def __getitem__(self, k: int):
+        return self.ds.batch(self.batches[k])
+
+
+def epoch_batches(sampler, batch_size: int, drop_last: bool = True) -> list:
+    """The sampler's indices (call its ``set_epoch`` first) cut into batches, as a DataLoader would."""
+    order = np.fromiter(iter(sampler), dtype=np.int64)
+    n = len(order) // batch_size * batch_size if drop_last else len(order)
+    return [order[lo:lo + batch_size] for lo in range(0, n, batch_size)]
 
 
 def _worker_init(_):
@@ -315,12 +439,15 @@ def _worker_init(_):
     torch.set_num_threads(1)
 
 
-def make_loader(ds, batch_size: int, *, sampler=None, workers: int = 0, drop_last: bool = False, pin: bool = False):
+def iterate_batches(ds: PairTorchDataset, batches: list, *, workers: int = 0, pin: bool = False):
+    """(x, z) for each batch in order: made in this process (``workers=0``) or by DataLoader workers."""
+    if not workers:
+        return (ds.batch(b) for b in batches)
     from torch.utils.data import DataLoader
 
-    return DataLoader(ds, batch_size=batch_size, sampler=sampler, shuffle=False, num_workers=workers,
-                      drop_last=drop_last, pin_memory=pin, worker_init_fn=_worker_init if workers else None,
-                      persistent_workers=False, prefetch_factor=4 if workers else None)
+    return iter(DataLoader(_EpochBatches(ds, batches), batch_size=None, shuffle=False, num_workers=workers,
+                           pin_memory=pin, worker_init_fn=_worker_init, persistent_workers=False,
+                           prefetch_factor=2))
 
 
 # ------------------------------------------------------------------------------------------ options
@@ -336,7 +463,7 @@ class Where2ImagineTrainOptions:
     weight_decay: float = 0.05
     warmup_epochs: float = 0.5
     image_size: int = 64
-    workers: int = 2
+    workers: int | None = None  # loader processes (None: 0 on CPU, 2 on CUDA/MPS)
     seed: int = 0
     device: str = "auto"
     init: str | None = None
@@ -344,6 +471,7 @@ class Where2ImagineTrainOptions:
     amp: bool = True
     examples: int = 12
     threads: int = 0  # torch intra-op threads (0: torch's default)
+    cache_mb: float = CACHE_MB  # decoded images kept in memory (0: decode every image each time it is used)
 
 
 # Options that define the run (fixed on --resume; the others may change between sessions).
@@ -367,8 +495,10 @@ def check_options(o: Where2ImagineTrainOptions) -> None:
         bad("--warmup", f"must be between 0 and --epochs ({o.epochs}), got {o.warmup_epochs}")
     if not (MIN_SIDE <= o.image_size <= 1024):
         bad("--image-size", f"must be between {MIN_SIDE} and 1024, got {o.image_size}")
-    if o.workers < 0:
+    if o.workers is not None and o.workers < 0:
         bad("--workers", f"must be >= 0, got {o.workers}")
+    if not (o.cache_mb >= 0 and math.isfinite(o.cache_mb)):
+        bad("--cache-mb", f"must be >= 0, got {o.cache_mb}")
     if o.seed < 0:
         bad("--seed", f"must be >= 0, got {o.seed}")
     if o.examples < 0:
@@ -434,16 +564,15 @@ def _evaluate(model, ds, device, batch_size: int, mean, std, channels_last: bool
     std_t = torch.tensor(std, dtype=torch.float64)
     with torch.inference_mode():
         for lo in range(0, len(idx), batch_size):
-            batch = [ds[i] for i in idx[lo:lo + batch_size]]
-            x = torch.stack([b[0] for b in batch]).to(device)
-            z = torch.stack([b[1] for b in batch]).to(torch.float64)
-            x = _normalise(x, channels_last)
+            x, z = ds.batch(idx[lo:lo + batch_size])
+            x = _normalise(x.to(device), channels_last)
+            z = z.to(torch.float64)
             with autocast():
                 out = model(x)
             out = out.float().cpu().to(torch.float64)
             sse += ((out - z) ** 2).sum(0)
             sae += ((out - z).abs() * std_t).sum(0)
-            preds[lo:lo + len(batch)] = (out.numpy() * std + mean)
+            preds[lo:lo + len(z)] = (out.numpy() * std + mean)
     n = torch.tensor([len(idx)], dtype=torch.float64)
     tot = runs.all_reduce_sum(torch.cat([sse, sae, n])) if reduce else torch.cat([sse, sae, n])
     model.train()
@@ -451,6 +580,7 @@ def _evaluate(model, ds, device, batch_size: int, mean, std, channels_last: bool
 
 
 def _normalise(x, channels_last: bool):
+    """uint8 (B, 3, H, W) -> ImageNet-normalised float32, channels-last or contiguous NCHW memory."""
     import torch
 
     from imaginenav_train.inference import IMAGE_MEAN, IMAGE_STD
@@ -458,7 +588,7 @@ def _normalise(x, channels_last: bool):
     m = torch.tensor(IMAGE_MEAN, device=x.device).view(1, 3, 1, 1)
     s = torch.tensor(IMAGE_STD, device=x.device).view(1, 3, 1, 1)
     x = (x.float().div_(255.0) - m) / s
-    return x.contiguous(memory_format=torch.channels_last) if channels_last else x
+    return x.contiguous(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
 
 
 def baseline_metrics(train_targets: np.ndarray, val_targets: np.ndarray, mean, std) -> dict:
@@ -506,7 +636,7 @@ def train(o: Where2ImagineTrainOptions, *, resume: bool = False, overwrite: bool
     from imaginenav_data.cards import check_output_not_input
     from imaginenav_train import runs
     from imaginenav_train.checkpoints import save_checkpoint
-    from imaginenav_train.models import build_where2imagine
+    from imaginenav_train.models import build_where2imagine, cpu_training_layout
 
     rundir = runs.RunDir(o.out, overwrite=overwrite, resume=resume)
     if resume:
@@ -522,13 +652,15 @@ def train(o: Where2ImagineTrainOptions, *, resume: bool = False, overwrite: bool
     check_options(o)
     check_output_not_input(o.out, [o.data], option="--out")
     device = runs.resolve_device(o.device)
+    if o.workers is None:  # on CPU a batch costs a few % of a step, and workers would compete for the cores
+        o.workers = 0 if device.type == "cpu" else 2
     rank, world_size = runs.ddp_setup(device)
     if o.batch_size % world_size:
         raise UserError(f"--batch-size: {o.batch_size} is not divisible by the {world_size} processes "
                         "(it is the global batch)")
     if o.threads:
         torch.set_num_threads(o.threads)
-    data = load_pair_data(o.data)
+    data = load_pair_data(o.data, cache_mb=o.cache_mb)
     if resume and stored.get("data_card_sha256") != data.card_digest:
         raise UserError(f"{o.data}: its card.json changed since the run started (digest differs); start a new run")
     config = run_config(o, data, device)
@@ -544,9 +676,11 @@ def train(o: Where2ImagineTrainOptions, *, resume: bool = False, overwrite: bool
     init_note = _load_init(model, o.init) if o.init else None
     config["init_note"] = init_note
     cuda = device.type == "cuda"
-    channels_last = cuda
+    channels_last = device.type in ("cuda", "cpu")
     model.to(device)
-    if channels_last:
+    if device.type == "cpu":
+        cpu_training_layout(model)  # channels-last + tap-wise GEMMs for the 3x3 convolutions on small maps
+    elif channels_last:
         model = model.to(memory_format=torch.channels_last)
     amp = bool(o.amp and cuda)
     amp_dtype = torch.bfloat16 if amp and torch.cuda.is_bf16_supported() else torch.float16
@@ -563,7 +697,8 @@ def train(o: Where2ImagineTrainOptions, *, resume: bool = False, overwrite: bool
     decay = [p for n, p in model.named_parameters() if p.ndim > 1]
     no_decay = [p for n, p in model.named_parameters() if p.ndim <= 1]
     opt = torch.optim.AdamW([{"params": decay, "weight_decay": o.weight_decay},
-                             {"params": no_decay, "weight_decay": 0.0}], lr=o.lr)
+                             {"params": no_decay, "weight_decay": 0.0}], lr=o.lr,
+                            fused=True if device.type in ("cuda", "cpu") else None)
     per_rank = o.batch_size // world_size
     train_ds = PairTorchDataset(data.train, o.image_size, data.target_mean, data.target_std, augment=o.augment,
                                 seed=o.seed)
@@ -590,6 +725,8 @@ def train(o: Where2ImagineTrainOptions, *, resume: bool = False, overwrite: bool
             raise UserError(f"{rundir.path}: already complete ({o.epochs} epochs); nothing to resume")
     rundir.start(config)
     runs.barrier()
+    if runs.is_main():
+        print(cache_note(data, o.cache_mb), file=sys.stderr, flush=True)
 
     ckpt_config = {k: config[k] for k in ("kind", "arch", "input_size", "image_mean", "image_std", "target_names",
                                          "target_units", "target_mean", "target_std", "target_stats_source",
@@ -603,7 +740,8 @@ def train(o: Where2ImagineTrainOptions, *, resume: bool = False, overwrite: bool
     for epoch in range(start_epoch, o.epochs + 1):
         sampler.set_epoch(epoch)
         train_ds.epoch = epoch
-        loader = make_loader(train_ds, per_rank, sampler=sampler, workers=o.workers, drop_last=True, pin=cuda)
+        batches = epoch_batches(sampler, per_rank, drop_last=True)
+        loader = iterate_batches(train_ds, batches, workers=o.workers, pin=cuda)
         bar = runs.progress_bar(steps_per_epoch * o.batch_size, f"epoch {epoch}/{o.epochs}")
         t0 = time.perf_counter()
         loss_sum, n_batches = 0.0, 0
@@ -665,6 +803,19 @@ def train(o: Where2ImagineTrainOptions, *, resume: bool = False, overwrite: bool
                       time.perf_counter() - t_start, samples_done)
     runs.ddp_cleanup()
     return summary
+
+
+def cache_note(data: PairData, cache_mb: float) -> str:
+    """One log line: how many images the cache holds and what the rest costs."""
+    tr, va = data.train, data.val
+    need = sum(len(sp) * sp.size[0] * sp.size[1] * 3 for sp in (tr, va)) / 2**20
+    held = sum(sp.cached * sp.size[0] * sp.size[1] * 3 for sp in (tr, va)) / 2**20
+    head = f"image cache: {tr.cached}/{len(tr)} train + {va.cached}/{len(va)} val pairs decoded in memory " \
+           f"({held:.0f} MiB; --cache-mb {cache_mb:g})"
+    if tr.cached == len(tr) and va.cached == len(va):
+        return head
+    return (f"{head}; the other {len(tr) - tr.cached + len(va) - va.cached} are decoded from PNG each time "
+            f"they are used (slower; all of them need --cache-mb {math.ceil(need)})")
 
 
 def _maybe_kill_for_test(epoch: int) -> None:

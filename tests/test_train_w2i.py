@@ -287,3 +287,169 @@ def test_bad_options_and_checkpoints(pairs, uninterrupted, tmp_path):
     assert r.exit_code == 2 and "already exists" in r.stderr and (uninterrupted / "card.json").is_file()
     r = h.run_cli("train", "where2imagine", "--data", pairs, "--out", pairs / "run", *TINY)
     assert r.exit_code == 2 and "inside the input" in r.stderr
+
+
+# ------------------------------------------------------------------------ fast path (issue #16)
+
+
+def _reference_augment(rgb, p, k, size):
+    """Sample k of AugmentParams p, written out step by step as documented: mirror the image, crop, resize
+    (INTER_AREA), brightness, contrast around the image mean, saturation around the grey, round and clip."""
+    import cv2
+
+    img = rgb[:, ::-1] if p.flip[k] else rgb
+    img = np.ascontiguousarray(img[p.y0[k]:p.y0[k] + p.ch[k], p.x0[k]:p.x0[k] + p.cw[k]])
+    if img.shape[:2] != (size, size):
+        img = cv2.resize(img, (size, size), interpolation=cv2.INTER_AREA)
+    b, c, s = p.jitter[k]
+    x = img.astype(np.float64) * b
+    x = (x - x.mean()) * c + x.mean()
+    grey = x @ np.array([0.299, 0.587, 0.114])
+    x = (x - grey[..., None]) * s + grey[..., None]
+    return np.clip(np.floor(x + 0.5), 0, 255).astype(np.uint8)
+
+
+def test_batch_augmentation_is_flip_crop_resize_jitter_per_sample(pairs):
+    data = w2i.load_pair_data(pairs, cache_mb=64)
+    ds = w2i.PairTorchDataset(data.train, 24, data.target_mean, data.target_std, augment=True, seed=4)
+    ds.epoch = 3
+    idx = np.arange(len(ds))
+    x, z = ds.batch(idx)
+    p = ds.params()
+    assert x.dtype == torch.uint8 and tuple(x.shape) == (len(ds), 3, 24, 24)
+    assert x.is_contiguous(memory_format=torch.channels_last)
+    got = x.permute(0, 2, 3, 1).numpy()
+    diff, exact = 0, 0
+    for k in idx:
+        ref = _reference_augment(data.train.rgb(int(k)), p, int(k), 24)
+        d = np.abs(got[k].astype(int) - ref.astype(int))
+        diff = max(diff, int(d.max()))
+        exact += int((d == 0).sum())
+    assert diff <= 1 and exact > 0.99 * got.size  # float rounding of the one-pass jitter, nothing more
+    raw = z.numpy().astype(np.float64) * data.target_std + data.target_mean
+    sign = np.where(p.flip, -1.0, 1.0)
+    assert np.allclose(raw[:, 0], sign * data.train.targets[:, 0], atol=1e-5)
+    assert np.allclose(raw[:, 1], data.train.targets[:, 1], atol=1e-5)
+    assert np.allclose(raw[:, 2], sign * data.train.targets[:, 2], atol=1e-5)
+    # a sample's augmentation depends on (seed, epoch, index) only, not on the batch it is in
+    x2, z2 = ds.batch(idx[::-1].copy())
+    assert torch.equal(x2.flip(0), x) and torch.equal(z2.flip(0), z)
+
+
+def test_augmentation_distribution_is_the_previous_ones():
+    """The parameters drawn per epoch have the documented law, and the augmented images have the same
+    statistics as those of the previous per-sample code (frozen in bench.py) on the same image."""
+    from imaginenav_data.encoding import encode_png_rgb
+    from imaginenav_train.bench import _PreviousPairDataset
+
+    n, h, w = 20000, 128, 96
+    p = w2i.draw_augment(n, h, w, np.random.default_rng(0))
+    assert abs(p.flip.mean() - 0.5) < 0.015
+    assert w2i.CROP_MIN == 0.9 and w2i.JITTER == 0.2  # the documented law
+    assert p.ch.min() == round(0.9 * h) and p.ch.max() == h
+    assert np.abs(p.cw / w - p.ch / h).max() <= 1 / w  # one scale for both sides (up to rounding)
+    assert (p.y0 >= 0).all() and (p.y0 + p.ch <= h).all() and (p.x0 + p.cw <= w).all()
+    assert p.y0.min() == 0 and (p.y0 == h - p.ch).any() and (p.x0 == w - p.cw).any()
+    assert p.jitter.min() >= 0.8 and p.jitter.max() <= 1.2 and p.jitter.max() > 1.199
+    assert np.allclose(p.jitter.mean(0), 1.0, atol=0.005)
+    assert np.allclose(np.quantile(p.jitter, [0.25, 0.75], axis=0).T, [0.9, 1.1], atol=0.01)  # uniform
+    # images: one structured picture augmented 1500 times by both codes
+    yy, xx = np.mgrid[0:48, 0:40]
+    img = np.stack([xx * 6, yy * 5, (xx + yy) * 3], -1).clip(0, 255).astype(np.uint8)
+    m = 1500
+    split = w2i.PairSplit(Path("mem"), [encode_png_rgb(img)] * m, np.tile([[0.5, 1.0, 0.2]], (m, 1)).astype(np.float32),
+                          (48, 40))
+    cur = w2i.PairTorchDataset(split, 32, [0, 0, 0], [1, 1, 1], augment=True, seed=1)
+    xc, zc = cur.batch(np.arange(m))
+    prev = _PreviousPairDataset(split, 32, [0, 0, 0], [1, 1, 1], seed=1)
+    xp, zp = map(torch.stack, zip(*(prev[i] for i in range(m))))
+    a, b = xc.float(), xp.float()
+    stats = (lambda t: t.mean(dim=(2, 3)),  # per-channel brightness: jitter
+             lambda t: t.std(dim=(2, 3)),  # per-channel contrast: jitter and crop
+             lambda t: t[:, :, :, :16].mean((1, 2, 3)))  # the left half: flip and crop position
+    for stat in stats:
+        sa, sb = stat(a), stat(b)
+        se = torch.sqrt(sa.var(0) / m + sb.var(0) / m)
+        assert ((sa.mean(0) - sb.mean(0)).abs() < 4 * se + 1e-3).all(), (sa.mean(0), sb.mean(0), se)
+        assert ((sa.std(0) / sb.std(0)) - 1).abs().max() < 0.12
+    assert abs(float((zc[:, 0] < 0).float().mean()) - float((zp[:, 0] < 0).float().mean())) < 0.06
+
+
+def test_cache_holds_decoded_images_up_to_its_cap(pairs):
+    from imaginenav_data.encoding import decode_png_rgb
+
+    full, none = w2i.load_pair_data(pairs, cache_mb=64), w2i.load_pair_data(pairs)
+    assert full.train.cached == len(full.train) and full.val.cached == len(full.val) and none.train.cached == 0
+    per = 32 * 32 * 3
+    part = w2i.load_pair_data(pairs, cache_mb=10.5 * per / 2**20)  # room for 10 images: train first
+    assert part.train.cached == 10 and part.val.cached == 0
+    for i in (0, 9, 10, len(part.train) - 1):
+        assert np.array_equal(part.train.rgb(i), decode_png_rgb(part.train.images[i]))
+    note = w2i.cache_note(part, 0.01)
+    assert f"10/{len(part.train)} train" in note and "decoded from PNG each time" in note
+    assert "decoded from PNG" not in w2i.cache_note(full, 64)
+    out = []
+    for d in (full, part, none):
+        ds = w2i.PairTorchDataset(d.train, 32, d.target_mean, d.target_std, augment=True, seed=0)
+        ds.epoch = 1
+        out.append(ds.batch(np.arange(len(ds)))[0])
+    assert torch.equal(out[0], out[1]) and torch.equal(out[0], out[2])
+
+
+@pytest.mark.parametrize("hw", [(1, 1), (1, 2), (2, 2), (3, 3), (4, 4), (4, 3)])
+def test_tap_conv_equals_conv2d(hw):
+    import torch.nn.functional as F
+
+    from imaginenav_train.models import _small_map_forward
+
+    torch.manual_seed(0)
+    conv = torch.nn.Conv2d(24, 20, 3, padding=1, bias=False)
+    ref_w = conv.weight.detach().clone().requires_grad_(True)
+    conv = conv.to(memory_format=torch.channels_last)
+    x0 = torch.randn(5, 24, *hw)
+    xa = x0.clone().requires_grad_(True)
+    xb = x0.clone().contiguous(memory_format=torch.channels_last).requires_grad_(True)
+    ya, yb = F.conv2d(xa, ref_w, padding=1), _small_map_forward(conv, xb)
+    g = torch.randn_like(ya)
+    ya.backward(g)
+    yb.backward(g)
+    assert torch.allclose(yb, ya, rtol=1e-5, atol=1e-5)
+    assert torch.allclose(xb.grad, xa.grad, rtol=1e-5, atol=1e-5)
+    assert torch.allclose(conv.weight.grad, ref_w.grad, rtol=1e-5, atol=1e-5)
+    assert conv.weight.grad.is_contiguous(memory_format=torch.channels_last)
+
+
+def test_cpu_training_layout_keeps_the_model():
+    from imaginenav_train.models import build_where2imagine, cpu_training_layout
+
+    torch.manual_seed(0)
+    plain = build_where2imagine({}).eval()
+    fast = build_where2imagine({})
+    fast.load_state_dict(plain.state_dict())
+    cpu_training_layout(fast).eval()
+    assert list(fast.state_dict()) == list(plain.state_dict())
+    for size in (32, 64, 128):  # layer 4 on 1x1, 2x2 and 4x4 maps (layer 3 on 2x2, 4x4, 8x8)
+        x = torch.randn(3, 3, size, size)
+        with torch.no_grad():
+            assert torch.allclose(fast(x), plain(x), rtol=1e-4, atol=1e-5), size
+    fast.train()
+    x = torch.randn(4, 3, 64, 64)
+    grads = []
+    for _ in range(2):  # bitwise the same gradients on a rerun
+        fast.zero_grad()
+        fast(x).square().sum().backward()
+        grads.append(torch.cat([p.grad.flatten() for p in fast.parameters()]))
+    assert torch.equal(grads[0], grads[1])
+
+
+def test_rerun_with_a_loader_worker_and_a_small_cache_gives_the_same_bytes(uninterrupted, pairs, tmp_path):
+    run = tmp_path / "run-w1"
+    r = h.run_cli("train", "where2imagine", "--data", pairs, "--out", run, *TINY, "--workers", "1",
+                  "--cache-mb", "0.01")
+    assert r.exit_code == 0, r.output
+    assert "decoded from PNG each time they are used" in r.stderr
+    assert json.loads((run / "config.json").read_text())["options"]["workers"] == 1
+    assert (run / "last.safetensors").read_bytes() == (uninterrupted / "last.safetensors").read_bytes()
+    drop = ("train_seconds", "train_samples_per_s")
+    strip = lambda rows: [{k: v for k, v in r.items() if k not in drop} for r in rows]  # noqa: E731
+    assert strip(_metrics(run)) == strip(_metrics(uninterrupted))
