@@ -1,13 +1,17 @@
 """``imaginenav bench agent``: the agent's speed on one core (measured here, never asserted in tests).
 
-* one planning cycle broken down per component: the 6-view panorama, the 6 Where2Imagine
-  inferences (one batch) with the depth pull-back, the ``warp`` and the ``oracle`` NVS, one memory
-  update (the Where2Imagine backbone embedding + ``global`` memory add), the ``offline`` planner;
-  totals with ``warp`` and with ``oracle`` against the issue's goal (<= 100 ms, moonshot 50 ms);
+* one planning cycle of the agent as ``imaginenav eval`` builds it (its per-image feature cache and
+  batched embedding included), at episode starts, broken down per component by the agent's own
+  timers: the memory taking in the frame, the detector, the 6-view panorama, the 6 Where2Imagine
+  inferences (one batch) with the depth pull-back, the ``warp`` or the ``oracle`` NVS, the
+  ``offline`` planner (with the batched embedding of the memory's frames and of the imagined
+  views), the controller's first action; totals with ``warp`` and with ``oracle`` against the
+  issue's goal (<= 100 ms, moonshot 50 ms);
 * the memory update latency at step 50 vs 500 for ``incremental`` vs ``global``
   (:func:`imaginenav_eval.agent.memory_bench.bench_memory`) and the NVS figures
   (:func:`imaginenav_eval.agent.nvs_bench.bench_nvs`);
-* agent steps per second over whole episodes (the full loop: detector, memory, cycles, controller).
+* agent steps per second over whole episodes (the full loop: detector, memory, cycles, controller)
+  and the mean planning cycle there (mid-episode cycles also embed the frames since the last one).
 
 Wall-clock and CPU (process) time are both reported: on a shared machine the wall time includes
 waiting for the core, the CPU time is what the agent itself costs. Without ``--w2i`` a freshly
@@ -40,59 +44,97 @@ def _predictor(w2i, size):
     return Where2ImaginePredictor(build_where2imagine({}), {"input_size": size}), "fresh ResNet-18 (no checkpoint)"
 
 
-def bench_cycle(predictor, env, episodes, cycles: int) -> dict:
-    """Per-component seconds (wall, cpu) of ``cycles`` planning cycles at episode starts."""
-    from imaginenav_eval.agent.encoders import make_encoder
-    from imaginenav_eval.agent.imagination import make_imagination
-    from imaginenav_eval.agent.memory import make_memory
-    from imaginenav_eval.agent.nvs import make_nvs
-    from imaginenav_eval.agent.planners import make_planner
-    from imaginenav_eval.agent.sim_bridge import SimPrivileged, SimSensors
-    from imaginenav_eval.agent.types import Goal, odom_pose
-    from imaginenav_eval.sim.objects import CATEGORY_INDEX
+CYCLE_PARTS = ("memory", "detector", "panorama", "imagination", "nvs", "planner")
 
-    imag = make_imagination("where2imagine", predictor=predictor)
-    warp, oracle = make_nvs("warp"), make_nvs("oracle")
-    encoder = make_encoder("w2i", predictor=predictor)
-    memory = make_memory("global", encoder)
-    planner = make_planner("offline")
-    parts = ("panorama", "where2imagine", "nvs_warp", "nvs_oracle", "memory_update", "planner")
-    wall = {k: [] for k in parts}
-    cpu = {k: [] for k in parts}
-    step = 0
-    for k in range(cycles + 1):  # the first cycle warms up (allocations, torch's first call)
-        ep = episodes[k % len(episodes)]
-        obs = env.reset(ep)
-        sensors, priv = SimSensors(env), SimPrivileged(env)
-        intr = sensors.intrinsics
-        pose = odom_pose(obs)
-        goal = Goal(task="objectnav", category=ep.object_category, category_index=CATEGORY_INDEX[ep.object_category])
-        step += 1
-        pano, w0, c0 = _timed(sensors.panorama)
-        opts, w1, c1 = _timed(lambda: imag.propose(pano, pose, intr))
-        _, w2, c2 = _timed(lambda: warp.fill(opts, pano, pose, intr))
-        warped = [(o.rgb, o.depth, o.semantic, o.instance) for o in opts]
-        for o in opts:
-            o.rgb = None
-        _, w3, c3 = _timed(lambda: oracle.fill(opts, pano, pose, intr, privileged=priv))
-        for o, (rgb, d, s, i) in zip(opts, warped):  # the planner sees the warped views (the default)
-            o.rgb, o.depth, o.semantic, o.instance = rgb, d, s, i
-        _, w4, c4 = _timed(lambda: memory.add(obs["rgb"], pose, step))
-        _, w5, c5 = _timed(lambda: planner.choose(opts, memory.keyframes(), goal, step=step, embed=encoder.embed))
-        if k == 0:
-            continue
-        for name, w, c in zip(parts, (w0, w1, w2, w3, w4, w5), (c0, c1, c2, c3, c4, c5)):
-            wall[name].append(w)
-            cpu[name].append(c)
-    res = {}
-    for name in parts:
-        res[f"{name}_ms"] = float(np.median(wall[name]) * 1e3)
-        res[f"{name}_cpu_ms"] = float(np.median(cpu[name]) * 1e3)
-    for nvs in ("warp", "oracle"):
-        for suffix in ("_ms", "_cpu_ms"):
-            res[f"cycle_{nvs}{suffix}"] = sum(res[f"{p}{suffix}"] for p in
-                                              ("panorama", "where2imagine", f"nvs_{nvs}", "memory_update", "planner"))
+
+def bench_cycle(predictor, env, episodes, cycles: int, nvs_kinds=("warp", "oracle"), offer_all=None) -> dict:
+    """Milliseconds of the agent's own planning cycle (wall and CPU) at ``cycles`` episode starts, per NVS
+    kind: the full agent (Where2Imagine imagination, global memory with the Where2Imagine encoder, offline
+    planner, geometric controller) exactly as ``imaginenav eval`` builds it, its feature cache included,
+    timed around its first step — the memory taking in the frame, the detector, the panorama, the six
+    Where2Imagine waypoints with the pull-back, the NVS, the planner (the memory's batched embedding and the
+    imagined views' embeddings for novelty are in its share) and the controller's first action. Per
+    component: the agent's own timers (CPU time); ``cycle_<nvs>_ms`` / ``cycle_<nvs>_cpu_ms``: the whole step
+    (wall / CPU). ``offer_all`` (default: when the predictor is not marked ``_bench_trained``): every waypoint
+    goes to the planner, as a fresh ResNet-18 pulls them all back next to the agent."""
+    from imaginenav_eval.agent.agent import build_imaginenav
+    from imaginenav_eval.agent.sim_bridge import episode_inputs
+    from imaginenav_eval.agent.types import AgentOptions
+
+    res: dict = {}
+    for nvs in nvs_kinds:
+        spec = AgentOptions(imagination="where2imagine", nvs=nvs, memory="global", memory_encoder="w2i",
+                            planner="offline", controller="geometric")
+        agent = build_imaginenav(spec, predictor=predictor, timing=True)
+        agent.clock = time.process_time  # CPU time per component (a busy machine's wall time waits for the core)
+        if offer_all if offer_all is not None else not getattr(predictor, "_bench_trained", True):
+            # a fresh ResNet-18 pulls every waypoint back next to the agent, which the agent does not offer
+            # the planner: offer them all (the same computation as a trained model's waypoints)
+            agent.min_option_distance = 0.0
+        parts: dict[str, list[float]] = {k: [] for k in CYCLE_PARTS + ("controller",)}
+        wall: list[float] = []
+        cpu: list[float] = []
+        k = 0
+        while len(wall) < cycles + 1 and k < 4 * (cycles + 1):  # the first cycle warms up
+            ep = episodes[k % len(episodes)]
+            k += 1
+            obs = env.reset(ep)
+            inputs = episode_inputs(env, agent, ep, obs)  # what the runner gives it
+            agent.seed(k)
+            agent.reset(inputs.goal, inputs.sensors, inputs.handle)
+            agent.times.clear()
+            _, w, c = _timed(lambda: agent.act(inputs.observe(obs)))
+            if not agent.times.get("planner"):  # the goal was in sight: no planning cycle at this start
+                continue
+            wall.append(w)
+            cpu.append(c)
+            t = {name: float(sum(v)) for name, v in agent.times.items()}
+            for name in CYCLE_PARTS:
+                parts[name].append(t.get(name, 0.0))
+            # the agent's controller timer runs from before the cycle to the action: the cycle's parts out
+            parts["controller"].append(max(0.0, t.get("controller", 0.0) - sum(t.get(p, 0.0) for p in CYCLE_PARTS[2:])))
+        if len(wall) < 2:
+            raise RuntimeError("bench agent: no planning cycle at these episode starts (the goal was always in sight)")
+        for name, v in parts.items():
+            key = {"imagination": "where2imagine", "nvs": f"nvs_{nvs}", "memory": "memory_update"}.get(name, name)
+            if key in res and name != "nvs":  # the components outside the NVS: the first kind's figures
+                continue
+            res[f"{key}_ms"] = float(np.median(v[1:]) * 1e3)
+        res[f"cycle_{nvs}_ms"] = float(np.median(wall[1:]) * 1e3)
+        res[f"cycle_{nvs}_cpu_ms"] = float(np.median(cpu[1:]) * 1e3)
     res["cycles_timed"] = cycles
+    cache = getattr(predictor, "cache_hits", None)
+    if cache is not None:
+        res["feature_cache_hits"] = int(predictor.cache_hits)
+        res["feature_cache_misses"] = int(predictor.cache_misses)
+    return res
+
+
+def cycle_figures(w2i=None, size: int = 128, cycles: int = 10, seed: int = 0, nvs_kinds=("oracle",)) -> dict:
+    """:func:`bench_cycle` on its own (one torch thread, house ``seed``'s episode starts): the planning-cycle
+    figures ``imaginenav bench eval`` reports beside its episodes per minute."""
+    import torch
+
+    from imaginenav_eval.sim.env import NavEnv
+    from imaginenav_eval.sim.episodes import generate_episodes
+    from imaginenav_eval.sim.house_generator import generate_house
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        predictor, source = _predictor(w2i, 64)
+        predictor._bench_trained = bool(w2i)
+        house = generate_house(seed)
+        eps = generate_episodes(house, max(cycles, 1), seed=seed + 1, task="objectnav")
+        env = NavEnv(width=size, height=size)
+        env.load_house(house)
+        try:
+            res = bench_cycle(predictor, env, eps, cycles, nvs_kinds=nvs_kinds)
+        finally:
+            env.close()
+    finally:
+        torch.set_num_threads(threads)
+    res["where2imagine"] = source
     return res
 
 
@@ -109,7 +151,9 @@ def bench_episodes(predictor, env, episodes, n: int, nvs: str = "warp", progress
     trained = bool(getattr(predictor, "_bench_trained", False))
     spec = AgentOptions(imagination="where2imagine" if trained else "uniform", nvs=nvs, memory="global",
                      memory_encoder="w2i", planner="offline", controller="geometric")
-    agent = build_imaginenav(spec, predictor=predictor)
+    agent = build_imaginenav(spec, predictor=predictor, timing=True)
+    agent.clock = time.process_time
+    agent.times.clear()
     steps = cycles = 0
     wall = cpu = 0.0
     bar = tqdm(total=n * env.config.max_steps, desc="agent steps", disable=not progress, leave=False)
@@ -129,9 +173,12 @@ def bench_episodes(predictor, env, episodes, n: int, nvs: str = "warp", progress
         steps += env.steps
         cycles += agent.episode_info()["planning_cycles"]
     bar.close()
+    in_cycles = sum(float(sum(agent.times.get(k, []))) for k in ("panorama", "imagination", "nvs", "planner"))
     return {"episode_imagination": spec.imagination, f"episode_steps_per_s_{nvs}": steps / wall,
             f"episode_steps_per_cpu_s_{nvs}": steps / cpu, f"episode_steps_{nvs}": steps,
-            f"episode_cycles_{nvs}": cycles}
+            f"episode_cycles_{nvs}": cycles,
+            # CPU ms per cycle; mid-episode cycles embed the frames since the last cycle too (the planner's share)
+            f"episode_cycle_cpu_ms_{nvs}": 1e3 * in_cycles / max(cycles, 1)}
 
 
 def run_agent_bench(size: int = 128, cycles: int = 20, episodes: int = 1, episode_steps: int = 200, seed: int = 0,

@@ -30,8 +30,9 @@ def bench_agent(
 ) -> None:
     # the --help text: typer's rich help keeps line breaks, so each paragraph is one line
     ("Measure the ImagineNav++ agent on one core.\n\n"
-     "One planning cycle per component (panorama, 6 Where2Imagine inferences, NVS warp and oracle, memory update, "
-     "offline planner; goal <= 100 ms), memory update latency at step 50 vs 500 (incremental vs global), and agent "
+     "The agent's own planning cycle as eval builds it (feature cache included), per component (memory, detector, "
+     "panorama, 6 Where2Imagine inferences, NVS warp and oracle, offline planner with the batched embeddings, "
+     "controller; goal <= 100 ms), memory update latency at step 50 vs 500 (incremental vs global), and agent "
      "steps/s over whole episodes. Wall and CPU milliseconds both: on a busy machine the CPU figure is the agent's "
      "own cost.")
     from imaginenav_data.errors import UserError, cli_errors

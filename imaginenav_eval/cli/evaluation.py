@@ -229,9 +229,15 @@ def bench_eval(
                                                help="Seconds per remote VLM call for the cost estimate.")] = 2.0,
     keep: Annotated[Optional[Path], typer.Option("--keep", help="Keep the bench runs in this folder (one per "
                                                  "controller).")] = None,
+    baseline: Annotated[Optional[Path], typer.Option("--baseline", help="A checkout of other code (the previous "
+                                                     "release): its own bench eval runs each row too, interleaved "
+                                                     "with this code's; medians, their ratio, same results?")] = None,
+    repeats: Annotated[int, typer.Option("--repeats", help="Runs of each row (and of the baseline's); medians.")] = 1,
+    cycles: Annotated[int, typer.Option("--cycles", help="Planning cycles to time at episode starts (oracle NVS, "
+                                        "one thread; 0: none).")] = 10,
     progress: O.Progress = None,
 ) -> None:
-    """Evaluation throughput (episodes/minute, worker start-up included) for the offline planner + oracle NVS, and what a 1,000-episode run costs here and with a remote VLM."""  # noqa: E501
+    """Evaluation throughput (episodes/minute, worker start-up included) for the offline planner + oracle NVS, the planning cycle's milliseconds, and what a 1,000-episode run costs here and with a remote VLM; --baseline DIR: beside another checkout's figure, measured in the same run."""  # noqa: E501
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():
@@ -245,8 +251,13 @@ def bench_eval(
                 raise UserError(f"--controller {c!r}: choose learned, geometric or oracle")
         if not vlm_latency > 0:
             raise UserError(f"--vlm-latency {vlm_latency}: must be positive")
+        if repeats < 1 or cycles < 0:
+            raise UserError(f"--repeats {repeats} / --cycles {cycles}: need --repeats >= 1 and --cycles >= 0")
+        if baseline is not None and not (baseline / "imaginenav_eval").is_dir():
+            raise UserError(f"--baseline {baseline}: not a checkout of this toolkit (no imaginenav_eval folder)")
         res = run(episodes=episodes, workers=workers, w2i=w2i, pointnav=pointnav, controllers=ctrls, size=size,
-                  vlm_latency_s=vlm_latency, progress=_progress(progress), keep=str(keep) if keep else None)
+                  vlm_latency_s=vlm_latency, progress=_progress(progress), keep=str(keep) if keep else None,
+                  baseline=str(baseline) if baseline else None, repeats=repeats, cycles=cycles)
         if as_json:
             import json
 
@@ -265,6 +276,19 @@ def bench_eval(
                        f"{r['minutes_per_1000_episodes_here']:.0f} min here, "
                        f"~{r['vlm_minutes_per_1000_episodes_serial']:.0f} min with a remote VLM at "
                        f"{r['vlm_assumed_latency_s']} s/call (one episode in flight)")
+            if "baseline" in r:
+                mine = r.get("episodes_per_minute_runs", [r["episodes_per_minute"]])
+                typer.echo(f"    baseline {r['baseline']}: {r['baseline_episodes_per_minute']:.1f} episodes/min "
+                           f"({r['baseline_cpu_ms_per_step']:.1f} CPU ms/step) -> {r['speedup']}x; runs "
+                           f"{r['baseline_episodes_per_minute_runs']} vs {mine}; "
+                           f"same results: {r['same_results_as_baseline']}")
+        pc = res.get("planning_cycle")
+        if pc:
+            typer.echo(f"  planning cycle (oracle NVS, one thread, {pc['cycles_timed']} episode starts): "
+                       f"{pc['cycle_oracle_cpu_ms']:.1f} CPU ms ({pc['cycle_oracle_ms']:.1f} wall): panorama "
+                       f"{pc['panorama_ms']:.1f}, Where2Imagine {pc['where2imagine_ms']:.1f}, "
+                       f"NVS {pc['nvs_oracle_ms']:.1f}, planner {pc['planner_ms']:.1f}, "
+                       f"controller {pc['controller_ms']:.1f} (goal <= 100, moonshot 50)")
         typer.echo(res["note"])
 
 

@@ -1,0 +1,63 @@
+"""``imaginenav bench eval``'s own logic (its speed is measured by the command, never asserted here): bad
+options, the baseline checkout's answer, and the planning-cycle figures timed on the agent itself."""
+
+import pytest
+from clitools import one_line_error, run_cli
+
+from imaginenav_data.errors import UserError
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--baseline", "/nonexistent/checkout"], "--baseline"),
+    (["--repeats", "0"], "--repeats"),
+    (["--cycles", "-1"], "--cycles"),
+])
+def test_bad_options_are_one_line_errors(args, needle):
+    one_line_error(run_cli("bench", "eval", *args), needle)
+
+
+def _fake_checkout(root, printed: str):
+    """A folder shaped like a checkout whose ``imaginenav`` prints ``printed`` and exits 0."""
+    (root / "imaginenav_eval" / "evaluation").mkdir(parents=True)
+    (root / "imaginenav_eval" / "cli").mkdir()
+    for f in ("imaginenav_eval/__init__.py", "imaginenav_eval/cli/__init__.py", "imaginenav_eval/evaluation/bench.py"):
+        (root / f).write_text("")
+    (root / "imaginenav_eval" / "cli" / "app.py").write_text(f"def main():\n    print({printed!r})\n")
+    return root
+
+
+def test_baseline_row_is_read_from_the_baseline_codes_own_bench(tmp_path):
+    from imaginenav_eval.evaluation.bench import _baseline_row
+
+    good = _fake_checkout(tmp_path / "good", 'progress...\n{"rows": [{"config": "x", "skipped": "no"}, '
+                                             '{"config": "y", "episodes_per_minute": 3.5}]}')
+    row = _baseline_row(good, "geometric", episodes=2, workers=1, w2i=None, pointnav=None, size=64)
+    assert row == {"config": "y", "episodes_per_minute": 3.5}  # the first row that ran
+    bad = _fake_checkout(tmp_path / "bad", "no json here")
+    with pytest.raises(UserError, match="printed no result row"):
+        _baseline_row(bad, "geometric", episodes=2, workers=1, w2i=None, pointnav=None, size=64)
+    with pytest.raises(UserError, match="not a checkout"):
+        _baseline_row(tmp_path, "geometric", episodes=2, workers=1, w2i=None, pointnav=None, size=64)
+
+
+def test_planning_cycle_is_the_agents_own_first_step(models):
+    """The cycle figures come from the agent as eval builds it (feature cache on: the current frame is
+    panorama view 0, so the memory's embedding of it is a cache hit) with every component timed."""
+    from imaginenav_eval.agent.agent_bench import bench_cycle
+    from imaginenav_eval.sim.env import NavEnv
+    from imaginenav_eval.sim.episodes import generate_episodes
+    from imaginenav_eval.sim.house_generator import generate_house
+
+    pred, _ = models
+    house = generate_house(31)
+    env = NavEnv(width=64, height=64, max_steps=10)
+    env.load_house(house)
+    try:
+        res = bench_cycle(pred, env, generate_episodes(house, 3, seed=1, task="objectnav"), 2, nvs_kinds=("oracle",),
+                          offer_all=True)
+    finally:
+        env.close()
+    for k in ("panorama", "where2imagine", "nvs_oracle", "memory_update", "planner", "controller", "cycle_oracle",
+              "cycle_oracle_cpu"):
+        assert res[f"{k}_ms"] >= 0.0, k
+    assert res["cycles_timed"] == 2 and res["feature_cache_hits"] >= 3  # one per cycle timed, warm-up included
