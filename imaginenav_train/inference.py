@@ -15,8 +15,8 @@ results never depend on which episodes a worker ran before.
 
 Speed without changing a bit (measured on the 2-core machine: docs/agent.md):
 
-* the backbone runs in the channels-last memory layout (about twice as fast on one core at 64 px;
-  the same features to the bit, every batch size 1..64: ``tests/test_agent_loop.py``);
+* on the CPU the backbone runs in the channels-last memory layout (about twice as fast on one core
+  at 64 px; the same features to the bit, batch sizes 1..64: ``tests/test_agent_features.py``);
 * ``prefetch(rgb)`` encodes, in ONE forward pass, images that later calls will ask for (the agent
   hands it the memory's waiting frames together with the imagined views the planner compares with
   them). ResNet-18 at 64 px streams its 44 MB of weights once per pass, so one pass of 14 images
@@ -80,8 +80,10 @@ class Where2ImaginePredictor:
         config = dict(config or {})
         self.config = config
         self.device = torch.device(device)
-        # channels-last: the same features, to the bit, in about half the time (see the module doc)
-        self.model = model.to(self.device).eval().to(memory_format=torch.channels_last)
+        # channels-last on the CPU: the same features, to the bit, in about half the time (see the module doc);
+        # elsewhere (CUDA picks its kernels by layout) the layout stays as it was
+        self._layout = torch.channels_last if self.device.type == "cpu" else torch.contiguous_format
+        self.model = model.to(self.device).eval().to(memory_format=self._layout)
         self.input_size = int(config.get("input_size", DEFAULT_INPUT_SIZE))
         self.image_mean = tuple(config.get("image_mean", IMAGE_MEAN))
         self.image_std = tuple(config.get("image_std", IMAGE_STD))
@@ -114,13 +116,11 @@ class Where2ImaginePredictor:
         self._prefetched.clear()
 
     def _encode(self, small: np.ndarray):
-        """(N, 512) float32 features of resized uint8 images, one forward pass (channels-last)."""
-        import torch
-
+        """(N, 512) float32 features of resized uint8 images, one forward pass (channels-last on the CPU)."""
         from imaginenav_train.models import backbone_features
 
         x = to_tensor(small, self.image_mean, self.image_std).to(self.device)
-        return backbone_features(self.model, x.contiguous(memory_format=torch.channels_last)).float()
+        return backbone_features(self.model, x.contiguous(memory_format=self._layout)).float()
 
     def _keys(self, small: np.ndarray) -> list[bytes]:
         import hashlib
@@ -130,8 +130,9 @@ class Where2ImaginePredictor:
     def prefetch(self, rgb) -> int:
         """Encode ``rgb`` (N, H, W, 3) uint8 in one forward pass for later :meth:`predict` / :meth:`embed`
         calls (only with the cache on; images cached or prefetched already are skipped; nothing runs for
-        fewer than two new images). Returns how many images were encoded."""
-        if self._cache is None:
+        fewer than two new images; and only on the CPU, where batches of two or more are known to agree to the
+        bit). Returns how many images were encoded."""
+        if self._cache is None or self.device.type != "cpu":
             return 0
         import torch
 
