@@ -303,13 +303,15 @@ def estimate(s: QuickstartOptions, rates: dict, workers: int) -> dict:
 
 
 def _mmss(seconds: float) -> str:
+    """``m:ss``, or ``h:mm:ss`` from an hour."""
     m, sec = divmod(int(round(seconds)), 60)
-    return f"{m}:{sec:02d}"
+    h, m = divmod(m, 60)
+    return f"{h}:{m:02d}:{sec:02d}" if h else f"{m}:{sec:02d}"
 
 
 def print_plan(etas: dict, todo: list) -> None:
     total = sum(etas[n] for n in todo)
-    print(f"quickstart: {len(todo)} stage(s) to run, estimated {_mmss(total)} (min:s) here:", flush=True)
+    print(f"quickstart: {len(todo)} stage(s) to run, estimated {_mmss(total)} here:", flush=True)
     for n in etas:
         print(f"  {n:<24} {'~' + _mmss(etas[n]) if n in todo else 'reused'}", flush=True)
 
