@@ -47,7 +47,7 @@ class QuickstartOptions:
 
 
 FULL = QuickstartOptions(demos=200, demo_size=128, pair_size=128, w2i_epochs=6, w2i_input=64, pointnav_demos=800,
-                         pointnav_epochs=6, eval_episodes=60, eval_size=128, max_steps=500, calib_episodes=60)
+                         pointnav_epochs=6, eval_episodes=40, eval_size=128, max_steps=500, calib_episodes=60)
 TINY = QuickstartOptions(demos=20, demo_size=64, pair_size=64, w2i_epochs=1, w2i_input=32, pointnav_demos=16,
                          pointnav_epochs=1, eval_episodes=2, eval_size=64, max_steps=40, calib_episodes=4)
 
@@ -213,23 +213,27 @@ def run_quickstart(out, run_command, *, tiny: bool = False, workers: int = 2, ov
 # ------------------------------------------------------------------------------ the machine and the ETA
 
 # What each stage cost on a reference run, per unit of its work, in seconds at the reference probe
-# rates below (measured together: `imaginenav quickstart` with -j 2 on 2 cores, see the README's speed
-# table). A stage's estimate scales the reference cost by reference rate / this machine's probe rate:
-# simulator-bound stages by the simulator probe, training/inference stages by the training probe.
-REF_SIM_FPS = 470.0
-REF_TRAIN_SPS = 120.0
+# rates below: the quickstart's stage times measured in issue #16 (the code before that issue, -j 2 on
+# 2 cores, `bench sim` 495 frames/s, Where2Imagine training 52 samples/s; calibrate-memory did not
+# exist then: ~84 frames per demo embedded at ~3x the training rate). A stage's estimate scales the
+# reference cost by reference rate / this machine's probe rate: simulator-bound stages by the
+# simulator probe, training/inference stages by the training probe. The code is faster than the
+# reference's, so the first estimates run high; after each stage the time left is rescaled by how
+# the estimates fared (:func:`print_progress`).
+REF_SIM_FPS = 495.0
+REF_TRAIN_SPS = 52.0
 REF_COST = {  # stage: (probe it scales with, reference seconds per unit, the unit)
-    "demos": ("sim", 0.28, "demo"),
-    "where2imagine-pairs": ("sim", 0.10, "demo"),
-    "train-where2imagine": ("train", 0.40, "demo-epoch"),
-    "calibrate-memory": ("train", 0.50, "calibration episode"),
-    "pointnav-demos": ("sim", 0.30, "pointnav demo"),
-    "train-pointnav": ("train", 0.035, "pointnav demo-epoch"),
-    "imaginenav-oracle-nvs": ("sim", 3.0, "episode"),
-    "imaginenav-warp-nvs": ("sim", 3.5, "episode"),
-    "no-imagination": ("sim", 2.5, "episode"),
-    "random": ("sim", 0.5, "episode"),
-    "fbe": ("sim", 2.5, "episode"),
+    "demos": ("sim", 0.35, "demo"),
+    "where2imagine-pairs": ("sim", 0.165, "demo"),
+    "train-where2imagine": ("train", 0.54, "demo-epoch"),
+    "calibrate-memory": ("train", 0.55, "calibration episode"),
+    "pointnav-demos": ("sim", 0.375, "pointnav demo"),
+    "train-pointnav": ("train", 0.038, "pointnav demo-epoch"),
+    "imaginenav-oracle-nvs": ("sim", 9.7, "episode"),
+    "imaginenav-warp-nvs": ("sim", 10.5, "episode"),
+    "no-imagination": ("sim", 8.0, "episode"),
+    "random": ("sim", 2.0, "episode"),
+    "fbe": ("sim", 13.7, "episode"),
 }
 
 
