@@ -5,6 +5,9 @@ import pytest
 os.environ.setdefault("LP_NUM_THREADS", "0")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MPLBACKEND", "Agg")
+if os.environ.get("PYTEST_XDIST_WORKER"):  # one test worker per core (pyproject's addopts): one thread each, so
+    os.environ.setdefault("OMP_NUM_THREADS", "1")  # torch's OpenMP pools do not oversubscribe the cores
+    os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 
 
