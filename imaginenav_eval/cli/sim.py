@@ -317,7 +317,7 @@ def bench_demos(
 ) -> None:
     """Measure collect-demos end to end (render + demonstrator + write) on one house and over many.
 
-    Two runs of -n episodes: all in one grid-train house, and --episodes-per-house per house over grid-train houses. Prints both frames/s, their ratio (slowdown = one-house / many-house frames/s; 1.0 means per-house set-up costs nothing) and the CPU time of a house's set-up. With -j 1 (default) on one core.
+    Two runs of -n episodes: --episodes-per-house per house over grid-train houses, and all in one of those houses (the one of median navigable area). Prints both frames/s, their ratio (slowdown = one-house / many-house frames/s; 1.0 means per-house set-up costs nothing) and the CPU time of a house's set-up. With -j 1 (default) on one core.
     """  # noqa: E501
     from imaginenav_data.errors import UserError, cli_errors
 

@@ -330,9 +330,10 @@ def bench_collect(episodes: int = 30, size: int = 128, demonstrator: str = "huma
     """collect-demos end to end (render + demonstrator + write), in frames/s, on one house and over many.
 
     Two runs of ``episodes`` episodes sampled the same way (so with the same per-frame work):
-    all in one grid-train house (its set-up paid once), and ``episodes_per_house`` per house over
-    grid-train houses (house generation, navigation grid, mesh and renderer set-up paid every
-    ``episodes_per_house`` episodes). ``slowdown`` = one-house frames/s / many-house frames/s
+    ``episodes_per_house`` per house over grid-train houses (house generation, navigation grid,
+    mesh and renderer set-up paid every ``episodes_per_house`` episodes), and all in one of those
+    houses, the one of median navigable area (sampling an episode costs distance fields, whose
+    price grows with the house), its set-up paid once. ``slowdown`` = one-house frames/s / many-house frames/s
     (1.0: per-house set-up costs nothing; ``slowdown_cpu`` the same per CPU second, steadier on a
     busy machine); ``setup_cpu_s_per_house`` is the CPU time a house costs beyond its frames.
     With ``workers`` = 1 both run in this process pinned to one core (``core``); with more they
@@ -361,13 +362,18 @@ def bench_collect(episodes: int = 30, size: int = 128, demonstrator: str = "huma
     tmp = Path(tempfile.mkdtemp(prefix="imaginenav-bench-"))
     try:
         with one_core(core) if workers == 1 else contextlib.nullcontext(None) as core_used:
+            from imaginenav_eval.sim.house_generator import generate_house
+
             seeds = load_split("grid-train").seeds
             # warm-up outside the timing: imports, the first GL context
             collect_demos(tmp / "warmup", dataclasses.replace(cfg, episodes=1, episodes_per_house=1), seeds[-1:],
                           fmt=fmt, progress=False)
+            used = seeds[:-(-episodes // episodes_per_house)]  # the houses the many-house run needs (or more)
+            area = {s: int(generate_house(s).navgrid.navigable.sum()) for s in used}
+            median = sorted(used, key=lambda s: (area[s], s))[len(used) // 2]
             runs = {}
-            for name, per_house, houses in (("one_house", episodes, seeds[:1]), ("many_houses", episodes_per_house,
-                                                                                   seeds)):
+            for name, per_house, houses in (("one_house", episodes, [median]), ("many_houses", episodes_per_house,
+                                                                                  seeds)):
                 c0 = cpu_s()
                 s = collect_demos(tmp / name, dataclasses.replace(cfg, episodes_per_house=per_house), houses,
                                   fmt=fmt, workers=workers, progress=False)
@@ -384,6 +390,7 @@ def bench_collect(episodes: int = 30, size: int = 128, demonstrator: str = "huma
             "setup_cpu_s_per_house": setup,
             "episodes": many["episodes"],
             "houses": many["houses"],
+            "one_house_seed": median,
             "episodes_per_house": episodes_per_house,
             "frames": many["frames"],
             "one_house_frames": one["frames"],
