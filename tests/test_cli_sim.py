@@ -117,6 +117,20 @@ def test_bench_sim_json_reports_measurements():
     for k in ("frames_per_s", "panoramas_per_s", "steps_per_s", "resolution", "threads"):
         assert k in d
     assert d["frames_per_s"] > 0 and d["resolution"] == "32x32" and d["threads"] == 1
+    assert d["house_setup_s_mean"] == pytest.approx(d["house_s_mean"] + d["house_render_s_mean"])
+    assert 0 < d["house_render_s_mean"] <= d["house_render_s_max"]
+
+
+def test_bench_demos_reports_one_house_and_many():
+    res = run_cli("bench", "demos", "--json", "-n", "3", "--episodes-per-house", "1", "--size", "32",
+                  "--demonstrator", "shortest-path", "--noise", "0.1")
+    assert res.exit_code == 0, res.output
+    d = json.loads(res.output.strip().splitlines()[-1])
+    assert d["houses"] == 3 and d["episodes"] == 3 and d["episodes_per_house"] == 1 and d["noise"] == 0.1
+    assert d["one_house_seed"] in load_split("grid-train").seeds[:3]
+    assert d["slowdown"] == pytest.approx(d["one_house_frames_per_s"] / d["frames_per_s"])
+    assert d["frames"] > 0 and d["one_house_frames"] > 0
+    one_line_error(run_cli("bench", "demos", "-j", "2", "--core", "0"), "--core", code=None)
 
 
 @pytest.mark.parametrize("args,needle", [
