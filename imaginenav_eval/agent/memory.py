@@ -116,6 +116,15 @@ def segment_bounds(sims: np.ndarray, tau: float, lo: int, hi: int) -> list[tuple
     return list(zip(starts, ends))
 
 
+def last_segments(sims: np.ndarray, tau: float, hi: int, quota: int) -> list[tuple[int, int]]:
+    """``segment_bounds(sims, tau, 0, hi)[-quota:]`` without listing the older segments."""
+    cut = np.flatnonzero(np.asarray(sims[:hi]) <= tau) + 1  # first frames of new segments
+    if len(cut) < quota:
+        return segment_bounds(sims, tau, 0, hi)
+    starts = cut[len(cut) - quota:].tolist()
+    return list(zip(starts, [s - 1 for s in starts[1:]] + [hi]))
+
+
 def load_thresholds(thresholds, encoder=None) -> dict:
     """``{"tau_r", "tau_m", "tau_d"}`` from None (the paper's), a dict, a calibration JSON file, or
     ``"auto"`` (the file next to the encoder's weights if it has one, else the paper's)."""
@@ -338,9 +347,7 @@ def select_global(emb, sims, thresholds: dict, n_recent: int, n_medium: int, *, 
                                  ("distant", thresholds["tau_d"], None)):
             if hi < 0:
                 break
-            segs = segment_bounds(sims, tau, 0, hi)
-            if quota is not None:
-                segs = segs[-quota:]
+            segs = segment_bounds(sims, tau, 0, hi) if quota is None else last_segments(sims, tau, hi, quota)
             bounds[:0] = [(tier, a, b) for a, b in segs]
             hi = segs[0][0] - 1
     if not keyframes:
