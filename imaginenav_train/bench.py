@@ -8,9 +8,9 @@ batch 64, no loader workers):
   augmented on its own in a DataLoader, default collation, NCHW model, AdamW's default for-loop update)
   and the **current** one of :mod:`imaginenav_train.where2imagine` (images decoded once into the cache,
   whole batches augmented at once, :func:`~imaginenav_train.models.cpu_training_layout` on CPU, fused
-  AdamW), run in interleaved rounds (previous, current, previous, ...) in one process: samples/s of
-  each (median over the rounds), their ratio, and where a step's time goes (data, forward incl. loss,
-  backward, optimizer);
+  AdamW), interleaved step by step in one process (a step of one, a step of the other, in alternating
+  order), in rounds: samples/s of each (median over the rounds), their ratio, and where a step's time
+  goes (data, forward incl. loss, backward, optimizer);
 * the current model fed in-memory uint8 tensors (the compute ceiling) and the real path's ratio to it;
 * the loaders alone in one process: the previous per-pair decode + augment (pairs/s per worker; also
   with ``workers`` processes when there are some) and the current batch making from the cache;
@@ -210,9 +210,13 @@ def _w2i_compare(data_path, image_size, batch_size, steps, rounds, workers, cach
         for _ in range(2):  # warm-up: allocator, oneDNN primitives, worker start
             p.step()
     done = {k: [] for k in paths}
+    names = list(paths)
     for r in range(rounds):
-        for name, p in paths.items():
-            done[name].append([p.step() for _ in range(steps)])
+        for k in names:
+            done[k].append([])
+        for i in range(steps):  # step by step, in alternating order: both paths see the same load on a shared CPU
+            for k in (names if i % 2 == 0 else names[::-1]):
+                done[k][-1].append(paths[k].step())
         rates = {k: len(v[-1]) * batch_size / sum(sum(s.values()) for s in v[-1]) for k, v in done.items()}
         log(f"  round {r + 1}/{rounds}: " + ", ".join(f"{k} {v:.1f} samples/s" for k, v in rates.items()))
     res = {k: _summary(v, batch_size) for k, v in done.items()}
@@ -382,8 +386,8 @@ def format_table(res: dict) -> str:
     rows = [
         ("Where2Imagine train, previous path", f"{prev['samples_per_s']:.1f} samples/s  ({_phases(prev['step_ms'])})"),
         ("Where2Imagine train, current path", f"{cur['samples_per_s']:.1f} samples/s  ({_phases(cur['step_ms'])})"),
-        ("  current / previous", f"{w['speedup']:.2f}x (median of {w['rounds']} interleaved rounds of "
-                                 f"{w['steps_per_round']} steps each)"),
+        ("  current / previous", f"{w['speedup']:.2f}x (medians of {w['rounds']} rounds of {w['steps_per_round']} "
+                                 f"steps each, interleaved step by step)"),
         ("  current model, in-memory tensors", f"{w['train_samples_per_s_in_memory']:.1f} samples/s "
                                                f"(real path / in-memory {w['ratio_loader_to_in_memory']:.2f})"),
         ("  previous loader: decode + augment, one worker", f"{w['decode_pairs_per_s_one_worker']:.0f} pairs/s"),

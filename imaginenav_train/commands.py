@@ -117,7 +117,8 @@ def bench_train(
     image_size: Annotated[int, typer.Option(help="Network input size (train where2imagine's default).")] = 64,
     batch_size: Annotated[int, typer.Option(help="Batch size (train where2imagine's default).")] = 64,
     steps: Annotated[int, typer.Option(help="Timed optimisation steps per path and round (after warm-up).")] = 10,
-    rounds: Annotated[int, typer.Option(help="Interleaved rounds (previous path, current path, ...).")] = 3,
+    rounds: Annotated[int, typer.Option(help="Rounds (each path's samples/s is the median over them); within a "
+                                             "round the two paths alternate step by step.")] = 3,
     workers: Annotated[int, typer.Option(help="DataLoader workers of both paths (the quickstart's: 0).")] = 0,
     threads: Annotated[int, typer.Option(help="torch threads for training (the issue's reference: 2).")] = 2,
     cache_mb: Annotated[float, typer.Option("--cache-mb", metavar="MIB", help="The current path's image cache.")]
@@ -130,8 +131,8 @@ def bench_train(
         show_default=False)] = None,
 ) -> None:
     """Training speed: Where2Imagine samples/s of the previous training path (per-pair PNG decode + augment in the
-    loader, NCHW) and of the current one (image cache, batch augmentation, CPU layout, fused AdamW) in interleaved
-    rounds, their ratio and where a step's time goes (data, forward, backward, optimizer); the current model fed
+    loader, NCHW) and of the current one (image cache, batch augmentation, CPU layout, fused AdamW), interleaved step
+    by step, their ratio and where a step's time goes (data, forward, backward, optimizer); the current model fed
     in-memory tensors; the loaders' own rates; the same for the PointNav policy; and the 6-view panorama inference
     latency on one core."""
     import sys

@@ -118,10 +118,12 @@ def cpu_training_layout(model):
     Channels-last memory (oneDNN's NHWC kernels; BatchNorm and max-pool are much faster there), and the 3x3
     stride-1 convolutions of layers 3 and 4 through :func:`_tap_conv` whenever their map is at most
     SMALL_MAP x SMALL_MAP (layers 3-4 at 64 px input, layer 4 at 128 px): on such maps oneDNN's direct
-    kernels are slow (measured on this 2-core CPU, fwd + bwd of one convolution: 2x2 maps 390 -> 70 ms,
-    4x4 maps 129 -> 107 ms) and many of the convolution's products fall on the zero padding (5/9 at 2x2,
-    5/16 at 4x4), which the tap-wise form skips. Outputs equal the plain model's up to float rounding
-    (relative ~1e-6)."""
+    kernels are slow and many of the convolution's products fall on the zero padding (5/9 at 2x2, 5/16 at
+    4x4), which the tap-wise form skips. Measured here (forward + backward of one convolution, batch 64, one
+    thread, shared CPU): 512 channels on 2x2 maps 165 ms with oneDNN in NCHW, 390 ms channels-last, 70 ms tap
+    by tap; 256 channels on 4x4 maps 129 ms (oneDNN, channels-last) vs 107 ms; on 8x8 and larger oneDNN wins.
+    A whole 64 px training step: ~1.4x faster than the plain NCHW model. Outputs equal the plain model's up
+    to float rounding (relative ~1e-6)."""
     import types
 
     import torch
