@@ -190,11 +190,34 @@ def _summary(rounds: list, batch_size: int) -> dict:
     return {"samples_per_s": statistics.median(rates), "samples_per_s_rounds": rates, "step_ms": ms}
 
 
-def _w2i_compare(data_path, image_size, batch_size, steps, rounds, workers, cache_mb, log) -> dict:
+def in_memory_samples_per_s(image_size: int, batch_size: int, steps: int, warm: int = 2) -> float:
+    """Where2Imagine training samples/s of the current CPU path (layout, fused AdamW) fed in-memory uint8
+    tensors: the compute ceiling, and the quickstart's machine probe."""
     import torch
 
     from imaginenav_train.models import build_where2imagine, cpu_training_layout
-    from imaginenav_train.where2imagine import PairTorchDataset, _normalise, load_pair_data
+    from imaginenav_train.where2imagine import _normalise
+
+    torch.manual_seed(0)
+    m = cpu_training_layout(build_where2imagine({}))
+    m.train()
+    opt = _optimizer(m, fused=True)
+    x = torch.randint(0, 256, (batch_size, image_size, image_size, 3), dtype=torch.uint8).permute(0, 3, 1, 2)
+    z = torch.randn(batch_size, 3)
+
+    def step():
+        loss = torch.nn.functional.mse_loss(m(_normalise(x, True)), z)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    return _steps_per_s(step, steps, warm=warm) * batch_size
+
+
+def _w2i_compare(data_path, image_size, batch_size, steps, rounds, workers, cache_mb, log) -> dict:
+    import torch
+
+    from imaginenav_train.where2imagine import PairTorchDataset, load_pair_data
 
     t = time.perf_counter()
     d_prev = load_pair_data(data_path)
@@ -223,21 +246,7 @@ def _w2i_compare(data_path, image_size, batch_size, steps, rounds, workers, cach
     res["speedup"] = res["current"]["samples_per_s"] / res["previous"]["samples_per_s"]
     del paths
 
-    # the current model on in-memory tensors: the compute ceiling
-    torch.manual_seed(0)
-    m = cpu_training_layout(build_where2imagine({}))
-    m.train()
-    opt = _optimizer(m, fused=True)
-    x = torch.randint(0, 256, (batch_size, image_size, image_size, 3), dtype=torch.uint8).permute(0, 3, 1, 2)
-    z = torch.randn(batch_size, 3)
-
-    def step():
-        loss = torch.nn.functional.mse_loss(m(_normalise(x, True)), z)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-
-    mem = _steps_per_s(step, steps, warm=2) * batch_size
+    mem = in_memory_samples_per_s(image_size, batch_size, steps)  # the compute ceiling
     # the loaders alone, one process
     n = min(len(d_prev.train), 512)
     prev_ds = _PreviousPairDataset(d_prev.train, image_size, d_prev.target_mean, d_prev.target_std)

@@ -6,9 +6,9 @@ import copy
 import numpy as np
 import pytest
 import torch
+from test_agent_loop import run
 
 from imaginenav_eval.agent.agent import build_imaginenav
-from imaginenav_eval.agent.sim_bridge import episode_inputs
 from imaginenav_eval.agent.types import AgentOptions
 from imaginenav_eval.sim.env import NavEnv
 from imaginenav_eval.sim.episodes import generate_episodes
@@ -74,18 +74,7 @@ def test_batches_of_two_or_more_agree_to_the_bit_and_a_batch_of_one_is_run_alone
 
 
 def _run(env, agent, ep):
-    obs = env.reset(ep)
-    inputs = episode_inputs(env, agent, ep, obs)
-    agent.seed(7)
-    agent.reset(inputs.goal, inputs.sensors, inputs.handle)
-    obs = inputs.observe(obs)
-    actions, done = [], False
-    while not done:
-        a = agent.act(obs)
-        actions.append(int(a))
-        obs, _, done, _ = env.step(a)
-        obs = inputs.observe(obs)
-    return actions, agent.episode_info(), env.metrics()
+    return run(env, agent, ep, seed=7)  # the runner's way (tests/test_agent_loop.py)
 
 
 @pytest.mark.parametrize("nvs", ["oracle", "warp"])

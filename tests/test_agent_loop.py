@@ -68,10 +68,13 @@ def vlm_server():
     srv.shutdown()
 
 
-def run(env, agent, ep):
-    """The runner's way: the agent sees only what its components declare (episode_inputs)."""
+def run(env, agent, ep, seed: int | None = None):
+    """The runner's way: the agent sees only what its components declare (episode_inputs); ``seed``
+    seeds the agent first."""
     obs = env.reset(ep)
     inputs = episode_inputs(env, agent, ep, obs)
+    if seed is not None:
+        agent.seed(seed)
     agent.reset(inputs.goal, inputs.sensors, inputs.handle)
     obs = inputs.observe(obs)
     actions, done = [], False

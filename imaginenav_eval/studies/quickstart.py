@@ -154,7 +154,7 @@ def run_quickstart(out, run_command, *, tiny: bool = False, workers: int = 2, ov
             todo.append(n)
     retrain = bool(todo)  # ... then every eval row when anything was retrained, else the unfinished or stale ones
     todo += [n for n, f, _ in evals
-             if retrain or not ((f / "summary.json").exists() and _complete(f)) or stale_eval(f)]
+             if retrain or not (_complete(f)) or stale_eval(f)]
     rates = probe_rates(log=print, quick=tiny) if todo else dict(state.get("machine") or {})
     etas = estimate(sizes, rates, workers) if rates else {}
     if todo:
@@ -190,7 +190,7 @@ def run_quickstart(out, run_command, *, tiny: bool = False, workers: int = 2, ov
         if stale:  # the same checkpoints' paths, but other code or other files behind them
             print(f"quickstart: eval {name}: made by other code/checkpoints ({stale}): redoing it", flush=True)
             shutil.rmtree(folder)
-        done = (folder / "summary.json").exists() and _complete(folder)
+        done = _complete(folder)
         t0 = time.perf_counter()
         if not done:
             run_stage(run_command, argv, f"eval {name}")
@@ -241,32 +241,14 @@ def probe_rates(log=print, quick: bool = False) -> dict:
     """A few seconds measuring this machine: simulator frames/s (RGB-D-semantic 128x128 views, one
     core, :func:`imaginenav_eval.sim.bench.run_sim_bench`) and Where2Imagine training samples/s
     (ResNet-18 at 64 px, batch 32, this process's torch threads). ``quick``: fewer frames (--tiny)."""
-    import numpy as np
     import torch
 
     from imaginenav_eval.sim.bench import run_sim_bench
-    from imaginenav_train.models import build_where2imagine
-    from imaginenav_train.where2imagine import _normalise
+    from imaginenav_train.bench import in_memory_samples_per_s
 
     t0 = time.perf_counter()
     sim = run_sim_bench(frames=150 if quick else 600, panoramas=10, steps=50, houses=1 if quick else 2)
-    torch.manual_seed(0)
-    model = build_where2imagine({})
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
-    x = torch.from_numpy(np.random.default_rng(0).integers(0, 256, (32, 3, 64, 64), dtype=np.uint8))
-    z = torch.zeros(32, 3)
-
-    def step():
-        loss = ((model(_normalise(x, False)) - z) ** 2).mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-
-    step()
-    t = time.perf_counter()
-    for _ in range(3):
-        step()
-    sps = 3 * 32 / (time.perf_counter() - t)
+    sps = in_memory_samples_per_s(64, 32, 3, warm=1)
     rates = {"sim_frames_per_s": round(float(sim["frames_per_s"]), 1), "house_s_mean": sim.get("house_s_mean"),
              "train_samples_per_s": round(sps, 1), "torch_threads": torch.get_num_threads(),
              "probe_seconds": round(time.perf_counter() - t0, 1)}
@@ -335,6 +317,7 @@ def print_progress(log: list, etas: dict, todo: list) -> None:
 
 
 def _complete(folder: Path) -> bool:
+    """Whether an eval row's folder holds the summary of a complete run (False: none, or unreadable)."""
     import json
 
     try:
