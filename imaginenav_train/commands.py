@@ -11,7 +11,7 @@ import typer
 from imaginenav_data.errors import UserError, cli_errors
 
 _DEF = dict(epochs=6, batch_size=64, lr=2e-3, weight_decay=0.05, warmup_epochs=0.5, image_size=64, seed=0,
-            augment=True)
+            augment=True, dtheta_head="mse")
 
 
 def train_where2imagine(
@@ -53,6 +53,10 @@ def train_where2imagine(
     augment: Annotated[Optional[bool], typer.Option(
         "--augment/--no-augment", help="Flip (negating dx, dtheta), small crops, colour jitter \\[default: on].",
         show_default=False)] = None,
+    dtheta_head: Annotated[Optional[str], typer.Option(
+        "--dtheta-head", metavar="mse|classes", help="How dtheta is learned: mse (the paper's regression of all "
+        "three targets) or classes (one logit per distinct train dtheta value, e.g. the -30/0/+30 degree turns, "
+        "with cross-entropy; dx, dy stay MSE) \\[default: mse].", show_default=False)] = None,
     amp: Annotated[bool, typer.Option("--amp/--no-amp", help="Mixed precision on CUDA (bf16, else fp16).")] = True,
     examples: Annotated[int, typer.Option(help="Validation images in val_waypoints.png.")] = 12,
     threads: Annotated[int, typer.Option(help="torch CPU threads (0 = torch's default).")] = 0,
@@ -63,8 +67,9 @@ def train_where2imagine(
     """Train the Where2Imagine ResNet-18 (from scratch) on (O_t, P_t+T) pairs.
 
     The run folder gets config.json, metrics.csv (per epoch: val MSE on standardised targets and MAE per
-    component next to the predict-the-train-mean baseline), best/last checkpoints (safetensors + JSON),
-    loss_curves.png, val_waypoints.png, card.json and state/ for --resume. Under
+    component next to the predict-the-train-mean baseline, dtheta class accuracy next to the majority class's,
+    and the mean predicted waypoint distance, which `eval --imagination uniform-w2i` uses), best/last
+    checkpoints (safetensors + JSON), loss_curves.png, val_waypoints.png, card.json and state/ for --resume. Under
     `torchrun --nproc-per-node N` it trains with DistributedDataParallel.
     """
     with cli_errors():
@@ -72,7 +77,7 @@ def train_where2imagine(
         from imaginenav_train.where2imagine import Where2ImagineTrainOptions, train
 
         given = dict(epochs=epochs, batch_size=batch_size, lr=lr, weight_decay=weight_decay, warmup_epochs=warmup,
-                     image_size=image_size, seed=seed, augment=augment)
+                     image_size=image_size, seed=seed, augment=augment, dtheta_head=dtheta_head)
         if resume is not None:
             if out is not None:
                 raise UserError("--out: not with --resume (the run folder is RUN)")

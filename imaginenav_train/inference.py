@@ -71,7 +71,8 @@ class Where2ImaginePredictor:
 
     ``config`` keys used: ``input_size`` (default 128), ``image_mean`` / ``image_std`` (RGB
     normalisation, default ImageNet's), ``target_mean`` / ``target_std`` (the train split's
-    statistics; default 0 / 1, i.e. the model's raw output).
+    statistics; default 0 / 1, i.e. the model's raw output), ``dtheta_head`` / ``dtheta_classes``
+    (a classification head for dtheta: the class values in radians).
     """
 
     def __init__(self, model, config: dict | None = None, device="cpu"):
@@ -89,6 +90,9 @@ class Where2ImaginePredictor:
         self.image_std = tuple(config.get("image_std", IMAGE_STD))
         self.target_mean = np.asarray(config.get("target_mean", (0.0, 0.0, 0.0)), dtype=np.float64)
         self.target_std = np.asarray(config.get("target_std", (1.0, 1.0, 1.0)), dtype=np.float64)
+        self.dtheta_head = config.get("dtheta_head", "mse")
+        self.dtheta_classes = (np.asarray(config["dtheta_classes"], np.float64) if self.dtheta_head == "classes"
+                               else None)
         self._cache: dict | None = None
         self._cache_max = 0
         self._prefetched: dict = {}  # key -> features from a batch of two or more (see prefetch)
@@ -186,7 +190,18 @@ class Where2ImaginePredictor:
 
         with torch.inference_mode():
             out = self.model.fc(self._features(rgb)).float().cpu().numpy().astype(np.float64)
-        return out * self.target_std + self.target_mean
+        return self.decode_head(out)
+
+    def decode_head(self, out: np.ndarray) -> np.ndarray:
+        """The head's raw (N, 3) or (N, 2 + K) outputs -> (N, 3) (dx m, dy m, dtheta rad): de-standardised, and
+        with a classification head (``dtheta_head: classes``) dtheta the value of the most likely class."""
+        out = np.asarray(out, np.float64)
+        if self.dtheta_classes is None:
+            return out * self.target_std + self.target_mean
+        res = np.empty((len(out), 3))
+        res[:, :2] = out[:, :2] * self.target_std[:2] + self.target_mean[:2]
+        res[:, 2] = self.dtheta_classes[np.argmax(out[:, 2:], axis=1)]
+        return res
 
     def embed(self, rgb) -> np.ndarray:
         """(N, H, W, 3) uint8 -> (N, 512) float32 pooled backbone features, one forward pass."""

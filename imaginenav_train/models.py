@@ -1,6 +1,9 @@
 """The Where2Imagine model: torchvision ResNet-18 (``weights=None``, trained from scratch, the
-paper's best backbone in Table 4) with the 1000-class classifier replaced by a 3-value head for
-the standardised target (dx, dy, dtheta)."""
+paper's best backbone in Table 4) with the 1000-class classifier replaced by a linear head: 3 values for
+the standardised target (dx, dy, dtheta) with the paper's MSE head (``dtheta_head: "mse"``, the default), or
+2 + K values with ``dtheta_head: "classes"`` (standardised dx, dy, then one logit per value in
+``dtheta_classes``: our dtheta takes a few values, the 30-degree turns, so a regressor predicts their
+conditional mean while a classifier picks one)."""
 
 from __future__ import annotations
 
@@ -19,8 +22,24 @@ def build_where2imagine(config: dict):
     if arch not in ARCHS:
         raise UserError(f"arch: unknown Where2Imagine backbone {arch!r} (known: {', '.join(ARCHS)})")
     model = resnet18(weights=None)
-    model.fc = nn.Linear(model.fc.in_features, 3)
+    model.fc = nn.Linear(model.fc.in_features, head_outputs(config))
     return model
+
+
+DTHETA_HEADS = ("mse", "classes")
+
+
+def head_outputs(config: dict) -> int:
+    """Width of the head for a config: 3 (MSE), or 2 + len(dtheta_classes) (classification of dtheta)."""
+    head = config.get("dtheta_head", "mse")
+    if head not in DTHETA_HEADS:
+        raise UserError(f"dtheta_head: unknown {head!r} (known: {', '.join(DTHETA_HEADS)})")
+    if head == "mse":
+        return 3
+    classes = config.get("dtheta_classes") or []
+    if len(classes) < 2:
+        raise UserError("dtheta_classes: a classification head needs at least 2 dtheta values in its config")
+    return 2 + len(classes)
 
 
 def backbone_features(model, x):

@@ -37,6 +37,8 @@ MIN_SIDE = 16
 CROP_MIN = 0.9
 JITTER = 0.2
 CACHE_MB = 2048  # default cap on decoded images kept in memory (train + val); ~43k pairs at 128x128
+MAX_DTHETA_CLASSES = 9  # more distinct train dtheta values than this: no classes (dtheta is continuous)
+DTHETA_BIN = 1e-3  # rad: train dtheta values this close are one class
 
 
 # ------------------------------------------------------------------------------------------- data
@@ -472,11 +474,12 @@ class Where2ImagineTrainOptions:
     examples: int = 12
     threads: int = 0  # torch intra-op threads (0: torch's default)
     cache_mb: float = CACHE_MB  # decoded images kept in memory (0: decode every image each time it is used)
+    dtheta_head: str = "mse"  # "mse": the paper's regression of dtheta; "classes": one logit per dtheta value
 
 
 # Options that define the run (fixed on --resume; the others may change between sessions).
 RUN_DEFINING = ("data", "epochs", "batch_size", "lr", "weight_decay", "warmup_epochs", "image_size", "seed",
-                "init", "augment")
+                "init", "augment", "dtheta_head")
 
 
 def check_options(o: Where2ImagineTrainOptions) -> None:
@@ -503,6 +506,10 @@ def check_options(o: Where2ImagineTrainOptions) -> None:
         bad("--seed", f"must be >= 0, got {o.seed}")
     if o.examples < 0:
         bad("--examples", f"must be >= 0, got {o.examples}")
+    from imaginenav_train.models import DTHETA_HEADS
+
+    if o.dtheta_head not in DTHETA_HEADS:
+        bad("--dtheta-head", f"must be one of {', '.join(DTHETA_HEADS)}, got {o.dtheta_head!r}")
     if o.init is not None:
         if "://" in o.init:
             bad("--init", f"{o.init}: a local file is needed (nothing is downloaded)")
@@ -545,11 +552,82 @@ def _load_init(model, path: str) -> str:
     return f"safetensors {p}: {len(use)}/{len(own)} tensors"
 
 
+# ------------------------------------------------------------------------------------------ dtheta classes
+
+
+def dtheta_classes(train_targets: np.ndarray, symmetric: bool) -> list[float] | None:
+    """The distinct dtheta values (rad) of the train targets, sorted: values within DTHETA_BIN are one class,
+    whose value is their mean; with ``symmetric`` (the flip augmentation negates dtheta) each value's negation
+    too. None when there are more than MAX_DTHETA_CLASSES (dtheta is then not a few discrete turns)."""
+    v = np.asarray(train_targets, np.float64)[:, 2]
+    if symmetric:
+        v = np.concatenate([v, -v])
+    if len(v) == 0:
+        return None
+    keys = np.round(v / DTHETA_BIN).astype(np.int64)
+    uniq = np.unique(keys)
+    if len(uniq) > MAX_DTHETA_CLASSES:
+        return None
+    return [float(v[keys == k].mean()) + 0.0 for k in uniq]
+
+
+def nearest_class(values, classes) -> np.ndarray:
+    """Index of the nearest of ``classes`` for each value (rad)."""
+    c = np.asarray(classes, np.float64)
+    return np.abs(np.asarray(values, np.float64).reshape(-1, 1) - c.reshape(1, -1)).argmin(axis=1)
+
+
+def head_to_standardised(out, classes_z):
+    """The model's head output -> (B, 3) standardised (dx, dy, dtheta): unchanged for the MSE head; for a
+    classification head (2 + K columns) dtheta is the standardised value of the most likely class."""
+    import torch
+
+    if classes_z is None:
+        return out
+    return torch.cat([out[:, :2], classes_z[out[:, 2:].argmax(dim=1)].unsqueeze(1).to(out.dtype)], dim=1)
+
+
+def make_loss(head: str, classes, mean, std, device):
+    """loss(out, z) for standardised targets z: the paper's MSE over (dx, dy, dtheta); for the classification
+    head, MSE over (dx, dy) and cross-entropy over dtheta's classes (the nearest class of the target), weighted
+    2 : 1 like the three components of the MSE."""
+    import torch
+
+    mse = torch.nn.MSELoss()
+    if head != "classes":
+        return mse
+    classes_t = torch.tensor(classes, dtype=torch.float32, device=device).view(1, -1)
+    ce = torch.nn.CrossEntropyLoss()
+    m2, s2 = float(mean[2]), float(std[2])
+
+    def loss(out, z):
+        lab = ((z[:, 2:3] * s2 + m2) - classes_t).abs().argmin(dim=1)
+        return (2 * mse(out[:, :2], z[:, :2]) + ce(out[:, 2:], lab)) / 3
+
+    return loss
+
+
 # ------------------------------------------------------------------------------------------ loop
 
 
-def _evaluate(model, ds, device, batch_size: int, mean, std, channels_last: bool, autocast, reduce: bool = True):
-    """Sums over this rank's shard of val, all-reduced: standardised squared error, abs error (raw units).
+@dataclass
+class ValSums:
+    """Sums over val (all-reduced across ranks): standardised squared and absolute (raw units) errors per
+    component, the number of pairs, predicted waypoint distance, and dtheta class hits (nearest class of the
+    prediction == nearest class of the target; 0 without classes)."""
+
+    sse: np.ndarray
+    sae: np.ndarray
+    n: int
+    dist: float
+    hits: float
+    preds: np.ndarray  # (n, 3) de-standardised predictions of this process's pairs
+
+
+def _evaluate(model, ds, device, batch_size: int, mean, std, channels_last: bool, autocast, reduce: bool = True,
+              head: str = "mse", classes=None) -> ValSums:
+    """Sums over this rank's shard of val, all-reduced (:class:`ValSums`). ``head``/``classes``: the dtheta head
+    and class values (rad; None: no classes, no accuracy).
 
     ``reduce=False``: the whole of ``ds`` on this process, no collectives (predictions for figures)."""
     import torch
@@ -560,8 +638,12 @@ def _evaluate(model, ds, device, batch_size: int, mean, std, channels_last: bool
     model.eval()
     sse = torch.zeros(3, dtype=torch.float64)
     sae = torch.zeros(3, dtype=torch.float64)
+    dist = torch.zeros(1, dtype=torch.float64)
+    hits = torch.zeros(1, dtype=torch.float64)
     preds = np.zeros((len(idx), 3))
     std_t = torch.tensor(std, dtype=torch.float64)
+    cls = None if classes is None else np.asarray(classes, np.float64)
+    classes_z = None if head != "classes" else torch.tensor((cls - mean[2]) / std[2], dtype=torch.float64)
     with torch.inference_mode():
         for lo in range(0, len(idx), batch_size):
             x, z = ds.batch(idx[lo:lo + batch_size])
@@ -569,14 +651,21 @@ def _evaluate(model, ds, device, batch_size: int, mean, std, channels_last: bool
             z = z.to(torch.float64)
             with autocast():
                 out = model(x)
-            out = out.float().cpu().to(torch.float64)
+            out = head_to_standardised(out.float().cpu().to(torch.float64), classes_z)
             sse += ((out - z) ** 2).sum(0)
             sae += ((out - z).abs() * std_t).sum(0)
-            preds[lo:lo + len(z)] = (out.numpy() * std + mean)
+            p = out.numpy() * std + mean
+            preds[lo:lo + len(z)] = p
+            dist += float(np.hypot(p[:, 0], p[:, 1]).sum())
+            if cls is not None:
+                true = z[:, 2].numpy() * std[2] + mean[2]
+                hits += float((nearest_class(p[:, 2], cls) == nearest_class(true, cls)).sum())
     n = torch.tensor([len(idx)], dtype=torch.float64)
-    tot = runs.all_reduce_sum(torch.cat([sse, sae, n])) if reduce else torch.cat([sse, sae, n])
+    tot = torch.cat([sse, sae, n, dist, hits])
+    if reduce:
+        tot = runs.all_reduce_sum(tot)
     model.train()
-    return tot[:3].numpy(), tot[3:6].numpy(), int(tot[6].item()), preds
+    return ValSums(tot[:3].numpy(), tot[3:6].numpy(), int(tot[6].item()), float(tot[7]), float(tot[8]), preds)
 
 
 def _normalise(x, channels_last: bool):
@@ -591,13 +680,22 @@ def _normalise(x, channels_last: bool):
     return x.contiguous(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
 
 
-def baseline_metrics(train_targets: np.ndarray, val_targets: np.ndarray, mean, std) -> dict:
-    """Predict-the-train-mean baseline on val: standardised MSE and MAE per component (m, m, deg)."""
+def baseline_metrics(train_targets: np.ndarray, val_targets: np.ndarray, mean, std, classes=None) -> dict:
+    """Predict-the-train-mean baseline on val: standardised MSE and MAE per component (m, m, deg); with dtheta
+    ``classes``, the majority class's accuracy (the train split's most frequent class, on val); and the mean
+    predictor's waypoint distance (m)."""
     err = val_targets.astype(np.float64) - np.asarray(mean)
     z = err / np.asarray(std)
     mae = np.abs(err).mean(0)
-    return {"mse": float((z ** 2).mean()), "mse_per": (z ** 2).mean(0).tolist(),
-            "mae_dx_m": float(mae[0]), "mae_dy_m": float(mae[1]), "mae_dtheta_deg": float(np.degrees(mae[2]))}
+    out = {"mse": float((z ** 2).mean()), "mse_per": (z ** 2).mean(0).tolist(),
+           "mae_dx_m": float(mae[0]), "mae_dy_m": float(mae[1]), "mae_dtheta_deg": float(np.degrees(mae[2])),
+           "distance_m": float(np.hypot(mean[0], mean[1]))}
+    if classes is not None and len(val_targets):
+        lab_train = nearest_class(train_targets[:, 2], classes)
+        major = int(np.bincount(lab_train, minlength=len(classes)).argmax())
+        out["dtheta_majority_class_deg"] = float(np.degrees(classes[major]))
+        out["dtheta_acc"] = float((nearest_class(val_targets[:, 2], classes) == major).mean())
+    return out
 
 
 def run_config(o: Where2ImagineTrainOptions, data: PairData, device) -> dict:
@@ -621,6 +719,8 @@ def run_config(o: Where2ImagineTrainOptions, data: PairData, device) -> dict:
         "data_card_sha256": data.card_digest,
         "pairs": {"train": len(data.train), "val": len(data.val)},
         "stored_image_size": list(data.train.size),
+        "dtheta_head": o.dtheta_head,
+        "dtheta_classes": dtheta_classes(data.train.targets, symmetric=bool(o.augment)),
         "options": asdict(o),
         "seed": int(o.seed),
         "toolkit_version": __version__,
@@ -664,6 +764,10 @@ def train(o: Where2ImagineTrainOptions, *, resume: bool = False, overwrite: bool
     if resume and stored.get("data_card_sha256") != data.card_digest:
         raise UserError(f"{o.data}: its card.json changed since the run started (digest differs); start a new run")
     config = run_config(o, data, device)
+    classes = config["dtheta_classes"]
+    if o.dtheta_head == "classes" and classes is None:
+        raise UserError(f"{o.data}: --dtheta-head classes: the train pairs' dtheta takes more than "
+                        f"{MAX_DTHETA_CLASSES} distinct values, not a few discrete turns (use --dtheta-head mse)")
     config["command"] = " ".join(["imaginenav", *sys.argv[1:]])
     config["world_size"] = world_size
     if resume:
@@ -710,7 +814,7 @@ def train(o: Where2ImagineTrainOptions, *, resume: bool = False, overwrite: bool
     total = steps_per_epoch * o.epochs
     warmup = int(round(o.warmup_epochs * steps_per_epoch))
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_lambda(s, total, warmup))
-    base = baseline_metrics(data.train.targets, data.val.targets, data.target_mean, data.target_std)
+    base = baseline_metrics(data.train.targets, data.val.targets, data.target_mean, data.target_std, classes)
     config["baseline_val"] = base
     config["schedule"] = {"steps_per_epoch": steps_per_epoch, "total_steps": total, "warmup_steps": warmup,
                           "per_rank_batch": per_rank}
@@ -731,9 +835,10 @@ def train(o: Where2ImagineTrainOptions, *, resume: bool = False, overwrite: bool
     ckpt_config = {k: config[k] for k in ("kind", "arch", "input_size", "image_mean", "image_std", "target_names",
                                          "target_units", "target_mean", "target_std", "target_stats_source",
                                          "data", "data_format", "data_card_sha256", "seed", "toolkit_version",
-                                         "command_started", "options", "baseline_val")}
+                                         "command_started", "options", "baseline_val", "dtheta_head",
+                                         "dtheta_classes")}
     ckpt_config["command"] = ckpt_config.pop("command_started")
-    loss_fn = torch.nn.MSELoss()
+    loss_fn = make_loss(o.dtheta_head, classes, data.target_mean, data.target_std, device)
     t_start = time.perf_counter()
     samples_done = 0
     ddp_model.train()
@@ -766,10 +871,10 @@ def train(o: Where2ImagineTrainOptions, *, resume: bool = False, overwrite: bool
         train_loss = runs.all_reduce_mean(loss_sum / max(1, n_batches))
         secs = time.perf_counter() - t0
         samples_done += n_batches * o.batch_size
-        sse, sae, n, _ = _evaluate(model, val_ds, device, max(per_rank, 64), data.target_mean, data.target_std,
-                                   channels_last, autocast)
-        mse_per = sse / n
-        mae = sae / n
+        vs = _evaluate(model, val_ds, device, max(per_rank, 64), data.target_mean, data.target_std,
+                       channels_last, autocast, head=o.dtheta_head, classes=classes)
+        mse_per = vs.sse / vs.n
+        mae = vs.sae / vs.n
         row = {
             "epoch": epoch, "step": step, "lr": float(sched.get_last_lr()[0]), "train_loss": float(train_loss),
             "val_mse": float(mse_per.mean()), "val_mse_dx": float(mse_per[0]), "val_mse_dy": float(mse_per[1]),
@@ -781,6 +886,9 @@ def train(o: Where2ImagineTrainOptions, *, resume: bool = False, overwrite: bool
             "gain_dx": 1 - float(mae[0]) / base["mae_dx_m"] if base["mae_dx_m"] else 0.0,
             "gain_dy": 1 - float(mae[1]) / base["mae_dy_m"] if base["mae_dy_m"] else 0.0,
             "gain_dtheta": 1 - float(np.degrees(mae[2])) / base["mae_dtheta_deg"] if base["mae_dtheta_deg"] else 0.0,
+            "val_dtheta_acc": vs.hits / vs.n if classes is not None else None,
+            "baseline_dtheta_acc": base.get("dtheta_acc"),
+            "val_pred_distance_m": vs.dist / vs.n,
             "train_seconds": round(secs, 3),
             "train_samples_per_s": round(n_batches * o.batch_size / max(secs, 1e-9), 2),
         }
@@ -795,7 +903,8 @@ def train(o: Where2ImagineTrainOptions, *, resume: bool = False, overwrite: bool
             print(f"epoch {epoch}/{o.epochs}: train loss {row['train_loss']:.4f}  val MSE {row['val_mse']:.4f} "
                   f"(mean baseline {base['mse']:.4f})  MAE dx {row['val_mae_dx_m']:.3f} m, "
                   f"dy {row['val_mae_dy_m']:.3f} m, "
-                  f"dtheta {row['val_mae_dtheta_deg']:.1f} deg  ({row['train_samples_per_s']:.0f} samples/s)",
+                  f"dtheta {row['val_mae_dtheta_deg']:.1f} deg{_acc_text(row)}  "
+                  f"({row['train_samples_per_s']:.0f} samples/s)",
                   file=sys.stderr, flush=True)
         _maybe_kill_for_test(epoch)
         runs.barrier()
@@ -803,6 +912,14 @@ def train(o: Where2ImagineTrainOptions, *, resume: bool = False, overwrite: bool
                       time.perf_counter() - t_start, samples_done)
     runs.ddp_cleanup()
     return summary
+
+
+def _acc_text(row: dict) -> str:
+    if not isinstance(row.get("val_dtheta_acc"), (int, float)) or not isinstance(row.get("baseline_dtheta_acc"),
+                                                                                 (int, float)):
+        return ""
+    acc, major = 100 * row["val_dtheta_acc"], 100 * row["baseline_dtheta_acc"]
+    return f", dtheta class accuracy {acc:.1f} % (majority {major:.1f} %)"
 
 
 def cache_note(data: PairData, cache_mb: float) -> str:
@@ -862,8 +979,8 @@ def _finish(rundir, o, config, data, model, val_ds, device, channels_last, autoc
                 "src_size": val_ds.split.src_size, "label": f"val #{i}"} for j, i in enumerate(pick)]
         plots.plot_waypoints(exs, rundir.path / "val_waypoints.png",
                              title=f"validation: true (yellow) vs predicted (cyan), best epoch {best['epoch']}")
-        _, _, _, all_pred = _evaluate(pred.model, val_ds, device, 64, data.target_mean, data.target_std, channels_last,
-                                      autocast, reduce=False)
+        all_pred = _evaluate(pred.model, val_ds, device, 64, data.target_mean, data.target_std, channels_last,
+                             autocast, reduce=False, head=o.dtheta_head, classes=config["dtheta_classes"]).preds
         plots.plot_scatter(val_ds.split.targets, all_pred, rundir.path / "val_scatter.png", mean=data.target_mean,
                            title=f"validation, best checkpoint (epoch {best['epoch']}): predicted vs true")
     card = make_card("where2imagine-run", config, metrics_final=summary["final"], best=best, baseline_val=base,
@@ -874,5 +991,5 @@ def _finish(rundir, o, config, data, model, val_ds, device, channels_last, autoc
     print(f"trained {rundir.path}: {o.epochs} epochs, best val MSE {best['val_mse']:.4f} (epoch {best['epoch']}; "
           f"mean baseline {base['mse']:.4f}); last MAE dx {f['val_mae_dx_m']:.3f} m (baseline {base['mae_dx_m']:.3f}), "
           f"dy {f['val_mae_dy_m']:.3f} m ({base['mae_dy_m']:.3f}), dtheta {f['val_mae_dtheta_deg']:.1f} deg "
-          f"({base['mae_dtheta_deg']:.1f})", file=sys.stderr)
+          f"({base['mae_dtheta_deg']:.1f}){_acc_text(f)}", file=sys.stderr)
     return summary

@@ -181,3 +181,26 @@ def env_episode():
     eps = generate_episodes(generate_house(0), 4, seed=1) + generate_episodes(generate_house(1), 4, seed=2)
     yield env, eps
     env.close()
+
+
+def test_controls_train_mean_and_uniform_at_the_predicted_distance():
+    """The Where2Imagine controls: ``train-mean`` gives every view the run's train-mean waypoint without running
+    the model; ``uniform-w2i`` walks the checkpoint's mean predicted distance straight along each view."""
+    from imaginenav_data.errors import UserError
+
+    pano = wall_panorama()
+    pred = FakePredictor(np.zeros((6, 3)))
+    pred.target_mean = np.array([0.1, 1.4, -0.05])
+    pred.config = {"val": {"val_pred_distance_m": 1.7}, "data": "pairs"}
+    opts = make_imagination("train-mean", predictor=pred).propose(pano, START, INTR)
+    assert pred.calls == []  # the image is never looked at
+    for i, o in enumerate(opts):
+        assert np.allclose(o.raw_rel, pred.target_mean) and not o.pulled_back
+        assert np.allclose(o.pose, compose_pose([0.0, 0.0, math.pi / 2 + math.radians(60) * i], pred.target_mean))
+    opts = make_imagination("uniform-w2i", predictor=pred).propose(pano, START, INTR)
+    assert pred.calls == [] and all(np.allclose(o.raw_rel, [0.0, 1.7, 0.0]) for o in opts)
+    pred.config = {"val": {"val_mse": 0.5}, "data": "pairs"}  # a checkpoint from before the distance was recorded
+    with pytest.raises(UserError, match="val_pred_distance_m"):
+        make_imagination("uniform-w2i", predictor=pred)
+    with pytest.raises(ValueError):
+        make_imagination("train-mean")

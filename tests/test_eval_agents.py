@@ -575,3 +575,36 @@ def test_baselines_end_to_end(episodes_file, tmp_path, agent):
     assert s["privileged"] == want
     md = (out / "summary.md").read_text()
     assert md.count(f"privileged: {PRIV_SEMANTIC_DETECTOR if want else 'none'}") >= 2  # the line, the table
+
+
+def test_table2_controls_are_paired_with_where2imagine(episodes_file, tmp_path):
+    """The issue-17 controls run as Table 2 rows on the same episodes as row 3 and get their own paired block;
+    uniform-w2i takes its distance from the checkpoint, and one without it is refused before anything runs."""
+    from imaginenav_train.checkpoints import save_checkpoint
+    from imaginenav_train.models import build_where2imagine
+
+    w2i = tmp_path / "w2i"
+    cfg = {"kind": "where2imagine", "arch": "resnet18", "input_size": 32, "target_mean": [0.0, 1.25, 0.0],
+           "target_std": [0.5, 0.3, 0.3], "val": {"val_pred_distance_m": 1.625}}
+    save_checkpoint(w2i, "best", build_where2imagine(cfg), cfg)
+    out = tmp_path / "t2"
+    args = ["eval", "ablation", "--preset", "table2", "--episodes", episodes_file, "--limit", "1", "--w2i", w2i,
+            "--controller", "oracle", "--row", "w2i-oracle", "--row", "mean-oracle", "--row", "uniform-w2i-oracle",
+            "--size", "64", "--max-steps", "15", "--no-progress"]
+    res = run_cli(*args, "--out", out)
+    assert res.exit_code == 0, res.output
+    md = (out / "ablation.md").read_text()
+    assert "Controls (not in the paper)" in md and "| w2i-oracle | mean-oracle |" in md
+    assert "| w2i-oracle | uniform-w2i-oracle |" in md and "(1.62 m)" in md
+    rows = {r: json.loads((out / "rows" / r / "summary.json").read_text())
+            for r in ("w2i-oracle", "mean-oracle", "uniform-w2i-oracle")}
+    assert len({s["episode_keys_sha256"] for s in rows.values()}) == 1
+    assert rows["mean-oracle"]["spec"]["imagination"] == "train-mean"
+    assert rows["mean-oracle"]["privileged"] == rows["w2i-oracle"]["privileged"]  # a control adds no privilege
+    old = tmp_path / "old"
+    cfg.pop("val")
+    save_checkpoint(old, "best", build_where2imagine(cfg), cfg)
+    bad = run_cli(*args[:9], old, *args[10:], "--out", tmp_path / "bad")
+    lines = bad.output.strip().splitlines()
+    assert bad.exit_code == 2 and len(lines) == 1 and "val_pred_distance_m" in lines[0], bad.output
+    assert not (tmp_path / "bad" / "rows").exists()

@@ -293,6 +293,20 @@ def test_bad_noisy_data_without_executed_actions(tmp_path):
     h.assert_clean_failure(_train(out, tmp_path / "run"), tmp_path / "run", "executed_actions")
 
 
+def test_wider_encoder_option(corridor, tmp_path):
+    """--channels / --feature-dim build the encoder they name, stored in the checkpoint; bad values are refused."""
+    r = _train(corridor, tmp_path / "wide", "--channels", "4,8,8", "--feature-dim", "24")
+    assert r.exit_code == 0, r.output
+    cfg = json.loads((tmp_path / "wide" / "best.json").read_text())["config"]
+    assert cfg["channels"] == [4, 8, 8] and cfg["feature_dim"] == 24
+    from imaginenav_train.pointnav import PointNavRunner
+
+    runner = PointNavRunner.from_checkpoint(tmp_path / "wide")
+    assert [m.out_channels for m in runner.model.cnn if hasattr(m, "out_channels")] == [4, 8, 8]
+    for bad in ("8,x", "0,8", ""):
+        h.assert_clean_failure(_train(corridor, tmp_path / "run", "--channels", bad), tmp_path / "run", "--channels")
+
+
 def test_bad_device_and_existing_output(corridor, tmp_path):
     h.assert_clean_failure(_train(corridor, tmp_path / "run", "--device", "tpu"), tmp_path / "run", "--device", "tpu")
     keep = tmp_path / "exists"

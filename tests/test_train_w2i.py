@@ -293,6 +293,63 @@ def test_bad_options_and_checkpoints(pairs, uninterrupted, tmp_path):
     assert r.exit_code == 2 and "inside the input" in r.stderr
 
 
+# ------------------------------------------------------------------------ dtheta classes, controls (issue #17)
+
+
+def test_dtheta_classes_are_the_turns_and_none_when_continuous():
+    t = np.zeros((7, 3), np.float32)
+    t[:, 2] = np.radians([30, 30, 0, 0, 0, 30, 30]).astype(np.float32)
+    assert np.degrees(w2i.dtheta_classes(t, symmetric=False)) == pytest.approx([0, 30])
+    # the flip augmentation negates dtheta, so the mirrored turn is a class too
+    assert np.degrees(w2i.dtheta_classes(t, symmetric=True)) == pytest.approx([-30, 0, 30])
+    t[:, 2] = np.linspace(-0.5, 0.5, 7) * np.arange(1, 8) / 3
+    t = np.concatenate([t, t * 0.77])
+    assert w2i.dtheta_classes(t, symmetric=True) is None
+    base = w2i.baseline_metrics(np.array([[0, 1, 0.5236]] * 3 + [[0, 1, 0]]), np.array([[0, 1, 0.5236], [0, 1, 0]]),
+                                np.zeros(3), np.ones(3), classes=[-0.5236, 0.0, 0.5236])
+    assert base["dtheta_acc"] == 0.5 and base["dtheta_majority_class_deg"] == pytest.approx(30, abs=0.01)
+
+
+def test_default_run_records_dtheta_accuracy_and_predicted_distance(uninterrupted, pairs):
+    rows = _metrics(uninterrupted)
+    cfg = json.loads((uninterrupted / "best.json").read_text())["config"]
+    assert cfg["dtheta_head"] == "mse" and np.degrees(cfg["dtheta_classes"]) == pytest.approx([-30, 0, 30])
+    data = w2i.load_pair_data(pairs)
+    labels = w2i.nearest_class(data.val.targets[:, 2], cfg["dtheta_classes"])
+    major = np.bincount(w2i.nearest_class(data.train.targets[:, 2], cfg["dtheta_classes"])).argmax()
+    assert float(rows[-1]["baseline_dtheta_acc"]) == pytest.approx((labels == major).mean())
+    # the predicted distance is the mean |(dx, dy)| of the checkpoint's own predictions on val
+    from imaginenav_train.inference import Where2ImaginePredictor
+
+    pred = Where2ImaginePredictor.from_checkpoint(uninterrupted / "last.safetensors")
+    out = pred.predict(np.stack([data.val.rgb(i) for i in range(len(data.val))]))
+    assert float(rows[-1]["val_pred_distance_m"]) == pytest.approx(np.hypot(out[:, 0], out[:, 1]).mean(), rel=1e-4)
+    hits = w2i.nearest_class(out[:, 2], cfg["dtheta_classes"]) == labels
+    assert float(rows[-1]["val_dtheta_acc"]) == pytest.approx(hits.mean())
+    assert cfg["val"]["val_pred_distance_m"] > 0
+
+
+def test_classification_head_for_dtheta(pairs, tmp_path):
+    run = tmp_path / "cls"
+    r = h.run_cli("train", "where2imagine", "--data", pairs, "--out", run, "--dtheta-head", "classes", *TINY)
+    assert r.exit_code == 0, r.output
+    assert "dtheta class accuracy" in r.stderr
+    cfg = json.loads((run / "best.json").read_text())["config"]
+    assert cfg["dtheta_head"] == "classes" and len(cfg["dtheta_classes"]) == 3
+    from imaginenav_train.inference import Where2ImaginePredictor
+
+    pred = Where2ImaginePredictor.from_checkpoint(run)
+    assert pred.model.fc.out_features == 2 + 3
+    out = pred.predict(np.random.default_rng(0).integers(0, 256, (6, 32, 32, 3), dtype=np.uint8))
+    assert out.shape == (6, 3) and np.isin(out[:, 2], cfg["dtheta_classes"]).all()  # one of the turns
+    rows = _metrics(run)
+    assert 0 <= float(rows[-1]["val_dtheta_acc"]) <= 1 and np.isfinite(float(rows[-1]["val_mae_dtheta_deg"]))
+    # the head is fixed by the run: resume keeps it, and it is refused as an option there
+    r = h.run_cli("train", "where2imagine", "--resume", run, "--dtheta-head", "mse")
+    assert r.exit_code == 2 and "--dtheta-head" in r.stderr
+    _fail(tmp_path, "--data", pairs, "--dtheta-head", "softmax", needles=["--dtheta-head", "softmax"])
+
+
 # ------------------------------------------------------------------------ fast path (issue #16)
 
 

@@ -7,6 +7,12 @@ Kinds (the paper's ablation rows):
   (6, 3)``, e.g. :class:`imaginenav_train.inference.Where2ImaginePredictor`); the prediction is
   composed with view ``i``'s heading (agent yaw + 60° * i) into an odometry-frame pose.
 * ``uniform`` — ``distance`` metres (2.0) straight along each view's heading (no Where2Imagine).
+* ``uniform-w2i`` — ``uniform`` at the Where2Imagine checkpoint's mean predicted waypoint distance on
+  its validation pairs (``val_pred_distance_m`` in the checkpoint's metrics): the control that asks
+  whether Where2Imagine helps by more than the length of its steps.
+* ``train-mean`` — the "mean predictor": every view gets the Where2Imagine run's train-mean target
+  (``target_mean`` of its checkpoint), the waypoint a model that learned nothing from the image would
+  predict. With ``uniform-w2i`` it is the control for what the model learns from the view.
 * ``none`` — no imagination: the current views themselves are the options (their rgb / depth /
   semantic / instance are copied from the panorama, so an NVS leaves them as they are), with the
   waypoint ``distance`` metres ahead of each view.
@@ -204,6 +210,46 @@ class UniformImagination(Imagination):
         return raw
 
 
+def _checkpoint_name(predictor) -> str:
+    cfg = getattr(predictor, "config", None) or {}
+    return str(cfg.get("data") and f"the checkpoint trained on {cfg['data']}" or "the Where2Imagine checkpoint")
+
+
+class UniformW2IImagination(UniformImagination):
+    """``uniform`` at the Where2Imagine checkpoint's mean predicted distance on its val pairs."""
+
+    name = "uniform-w2i"
+
+    def __init__(self, predictor, **kw):
+        from imaginenav_data.errors import UserError
+
+        cfg = getattr(predictor, "config", None)
+        if cfg is None:
+            raise ValueError("imagination 'uniform-w2i' needs a Where2Imagine predictor (its checkpoint's metrics)")
+        dist = (cfg.get("val") or {}).get("val_pred_distance_m")
+        if not isinstance(dist, (int, float)) or not (math.isfinite(dist) and dist > 0):
+            raise UserError(f"--imagination uniform-w2i: {_checkpoint_name(predictor)} records no mean predicted "
+                            "distance (val_pred_distance_m; checkpoints made before it was recorded): retrain it, "
+                            "or use --imagination uniform --uniform-distance METRES")
+        super().__init__(distance=float(dist), **kw)
+
+
+class TrainMeanImagination(Imagination):
+    """Every view gets the Where2Imagine run's train-mean waypoint (the mean-predictor control)."""
+
+    name = "train-mean"
+
+    def __init__(self, predictor, **kw):
+        super().__init__(**kw)
+        mean = getattr(predictor, "target_mean", None)
+        if mean is None or np.asarray(mean).shape != (3,) or not np.isfinite(mean).all():
+            raise ValueError("imagination 'train-mean' needs a Where2Imagine predictor with its target_mean")
+        self.mean = np.asarray(mean, np.float64).copy()
+
+    def raw_proposals(self, pano, intr):
+        return np.tile(self.mean, (N_VIEWS, 1))
+
+
 class NoImagination(UniformImagination):
     """The current views are the options (their images are the panorama's), waypoints ahead."""
 
@@ -232,13 +278,18 @@ IMAGINATIONS = {
                              needs=("predictor",)),
     "uniform": Variant(UniformImagination, "--uniform-distance metres along each view (the no-Where2Imagine row)",
                        spec_options=_distance),
+    "uniform-w2i": Variant(UniformW2IImagination, "uniform at the --w2i checkpoint's mean predicted distance (a "
+                           "control)", needs=("predictor",)),
+    "train-mean": Variant(TrainMeanImagination, "every view gets the --w2i run's train-mean waypoint (the "
+                          "mean-predictor control)", needs=("predictor",)),
     "none": Variant(NoImagination, "the current views, --uniform-distance ahead (the no-imagination row)",
                     spec_options=_distance),
 }
 
 
 def make_imagination(kind: str, predictor=None, distance: float = 2.0, margin: float = AGENT_RADIUS) -> Imagination:
-    """``where2imagine`` (needs ``predictor``) | ``uniform`` | ``none`` (:data:`IMAGINATIONS`)."""
+    """``where2imagine``, ``uniform-w2i``, ``train-mean`` (need ``predictor``) | ``uniform`` | ``none``
+    (:data:`IMAGINATIONS`)."""
     v = choose_variant(IMAGINATIONS, kind, "--imagination")
     opts = {"predictor": predictor} if "predictor" in v.needs else {"distance": distance}
     return v.factory(**opts, margin=margin)

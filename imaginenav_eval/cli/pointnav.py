@@ -59,6 +59,10 @@ def train_pointnav(
     depth_size: Annotated[int, typer.Option(
         "--depth-size", help="Depth input size (pixels; depth is area-downscaled).")] = 64,
     hidden: Annotated[int, typer.Option("--hidden", help="GRU state size.")] = 128,
+    channels: Annotated[str, typer.Option(
+        "--channels", metavar="C1,C2,...", help="Channels of the depth encoder's stride-2 convolutions (a wider "
+        "encoder: e.g. 16,32,64,64).")] = "8,16,32,32",
+    feature_dim: Annotated[int, typer.Option("--feature-dim", help="Size of the depth feature fed to the GRU.")] = 128,
     val_fraction: Annotated[float, typer.Option(
         "--val-fraction", help="Fraction of scenes held out for teacher-forced validation.")] = 0.05,
     seed: Annotated[int, typer.Option("--seed", help="Seed of initialisation, data order and augmentation.")] = 0,
@@ -114,6 +118,14 @@ def train_pointnav(
         check_output_not_input(out, list(data or []))
         if init is not None and resume is None and not init.exists():
             raise UserError(f"--init {init}: no such checkpoint")
+        try:
+            chans = tuple(int(c) for c in channels.split(","))
+        except ValueError:
+            chans = ()
+        if not chans or any(c < 1 for c in chans):
+            raise UserError(f"--channels {channels!r}: give positive integers separated by commas, e.g. 8,16,32,32")
+        if feature_dim < 1:
+            raise UserError(f"--feature-dim {feature_dim}: must be at least 1")
         import torch
 
         if threads is not None:
@@ -123,7 +135,8 @@ def train_pointnav(
 
         cfg = PointNavTrainOptions(epochs=epochs or PointNavTrainOptions.epochs, batch_size=batch_size, lr=lr,
                           weight_decay=weight_decay, bptt=bptt, depth_size=depth_size, hidden=hidden,
-                          val_fraction=val_fraction, seed=seed, init=str(init) if init is not None else None)
+                          channels=chans, feature_dim=feature_dim, val_fraction=val_fraction, seed=seed,
+                          init=str(init) if init is not None else None)
         cmd = {"command_line": " ".join(["imaginenav", *sys.argv[1:]])}
         res = run_training(list(data) if data else None, out, cfg, device=device, workers=workers,
                            resume=resume is not None, overwrite=overwrite, progress=_progress(progress), command=cmd,

@@ -104,8 +104,11 @@ def validate_spec(spec) -> None:
         raise UserError(f"--planner-inputs {spec.planner_inputs}: an option of the offline planner "
                         f"(--planner is {spec.planner})")
     if spec.agent == "imaginenav":
-        if spec.imagination == "where2imagine" and not spec.w2i:
-            raise UserError("--w2i: --imagination where2imagine needs a Where2Imagine checkpoint "
+        from imaginenav_eval.agent.imagination import IMAGINATIONS
+
+        imag = IMAGINATIONS.get(spec.imagination)
+        if imag is not None and "predictor" in imag.needs and not spec.w2i:
+            raise UserError(f"--w2i: --imagination {spec.imagination} needs a Where2Imagine checkpoint "
                             "(imaginenav train where2imagine), or choose --imagination uniform|none")
         if not spec.w2i and spec.memory != "none" and spec.memory_encoder == "w2i":
             raise UserError("--w2i: --memory-encoder w2i (the default) embeds with the Where2Imagine backbone and "
@@ -116,6 +119,22 @@ def validate_spec(spec) -> None:
     for opt, path, kind in (("--w2i", spec.w2i, "where2imagine"), ("--pointnav", spec.pointnav, "pointnav")):
         if path:
             check_checkpoint(path, kind, opt)
+    if spec.agent == "imaginenav" and spec.imagination == "uniform-w2i" and spec.w2i:
+        check_predicted_distance(spec.w2i)
+
+
+def check_predicted_distance(path: str) -> float:
+    """The mean predicted waypoint distance (m) a Where2Imagine checkpoint recorded on its val pairs, or a
+    one-line error naming it (``--imagination uniform-w2i`` walks that far along every view)."""
+    from imaginenav_train.checkpoints import read_checkpoint_meta
+
+    where, meta = read_checkpoint_meta(path, kind="where2imagine")
+    dist = ((meta.get("config") or meta).get("val") or {}).get("val_pred_distance_m")
+    if not isinstance(dist, (int, float)) or not (math.isfinite(dist) and dist > 0):
+        raise UserError(f"--w2i {path}: {where} records no mean predicted distance (val_pred_distance_m; made "
+                        "before it was recorded), which --imagination uniform-w2i needs: retrain it, or use "
+                        "--imagination uniform --uniform-distance METRES")
+    return float(dist)
 
 
 def check_checkpoint(path: str, kind: str, option: str) -> None:

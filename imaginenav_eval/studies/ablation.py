@@ -7,6 +7,10 @@ privileged list of every row, and ``OUT/ablation.png`` charts them.
 * ``table2`` — the paper's Table 2 (imagination / Where2Imagine / NVS / memory; ObjectNav and InsINav).
   The paper's NVS model is PolyOculus; ours is ``warp`` (geometric splatting of the panorama), so the
   three PolyOculus rows are run with ``--nvs warp`` — not the same model, and said so in the table.
+  Two controls follow (not in the paper): ``mean-oracle`` (every view gets the Where2Imagine run's
+  train-mean waypoint) and ``uniform-w2i-oracle`` (straight ahead at the model's mean predicted distance),
+  each paired with row 3 (``w2i-oracle``): if Where2Imagine does not beat them, what helps is not what it
+  learned from the view.
 * ``memory`` — the memory table (w/o, full, uniform 0.8, selective global, selective incremental, with
   the average number of keyframes), on ObjectNav, with Where2Imagine + ``warp`` (the paper's
   PolyOculus setting: its w/o row equals Table 2's row 6).
@@ -40,6 +44,7 @@ class Row:
     overrides: dict
     paper: dict  # metric -> paper value (percent)
     vs: str | None = None  # the row this one adds a component to (its paired comparison)
+    control_of: str | None = None  # a control (not in the paper): the row it is compared with, that row minus this
 
 
 TABLE2 = [
@@ -61,6 +66,12 @@ TABLE2 = [
     Row("w2i-warp-memory", "✓ / ✓ / warp (paper: PolyOculus) / ✓",
         {"imagination": "where2imagine", "nvs": "warp", "memory": "global"},
         {"objectnav_sr": 67.0, "objectnav_spl": 30.4, "insinav_sr": 48.8, "insinav_spl": 33.1}, vs="w2i-warp"),
+    # controls for what Where2Imagine learns (not in the paper): the same views and memory as row 3, with every
+    # view's waypoint the run's train mean, or straight ahead at the model's mean predicted distance
+    Row("mean-oracle", "control: train-mean waypoint / Oracle / ✗",
+        {"imagination": "train-mean", "nvs": "oracle", "memory": "none"}, {}, control_of="w2i-oracle"),
+    Row("uniform-w2i-oracle", "control: uniform at Where2Imagine's mean distance / Oracle / ✗",
+        {"imagination": "uniform-w2i", "nvs": "oracle", "memory": "none"}, {}, control_of="w2i-oracle"),
 ]
 MEMORY = [
     Row("memory-none", "w/o", {"imagination": "where2imagine", "nvs": "warp", "memory": "none"},
@@ -338,7 +349,8 @@ def paired_markdown(preset: str, results, records: dict) -> list[str]:
     tasks = _tasks(preset, results)
     names = {r.name for r, _ in results}
     rows = [(r, r.vs) for r, _ in results if r.vs in names]
-    if not rows:
+    controls = [(r.control_of, r) for r, _ in results if r.control_of in names]
+    if not rows and not controls:
         return []
     by = {r.name: r for r, _ in results}
     head = " | ".join(f"{t} ΔSR | {t} ΔSPL" for _, t in tasks)
@@ -355,6 +367,15 @@ def paired_markdown(preset: str, results, records: dict) -> list[str]:
                 paper = f" ({pa - pb:+.1f})" if pa is not None and pb is not None else ""
                 cells.append(delta_cell(m) + paper)
         lines.append(f"| {r.name} | {vs} | " + " | ".join(cells) + " |")
+    if controls:
+        lines += ["", "Controls (not in the paper): the model's row minus the control on the episodes both finished; "
+                      "▲ where Where2Imagine beats the control with a CI that excludes 0. If it does not, what helps "
+                      "is not what the model learned from the view:", "", f"| row | control | {head} |",
+                  "| --- | --- | " + " | ".join("---" for _ in range(2 * len(tasks))) + " |"]
+        for model_row, c in controls:
+            cells = [delta_cell(paired_delta(records.get(model_row, []), records.get(c.name, []), key, task=t))
+                     for t, _ in tasks for key in ("success", "spl")]
+            lines.append(f"| {model_row} | {c.name} | " + " | ".join(cells) + " |")
     return lines
 
 
@@ -379,6 +400,19 @@ def row_label(row: Row, spec: dict | None) -> str:
     return f"{row.label} (thresholds {ours})"
 
 
+def _distance_note(row: Row, summary) -> str:
+    """`` (1.62 m)`` for a uniform-w2i row: the distance its checkpoint gave it."""
+    spec = summary.get("spec") or {}
+    if spec.get("imagination") != "uniform-w2i" or not spec.get("w2i"):
+        return ""
+    from imaginenav_eval.evaluation.run_config import check_predicted_distance
+
+    try:
+        return f" ({check_predicted_distance(spec['w2i']):.2f} m)"
+    except UserError:
+        return ""
+
+
 def _keyframes_text(summary) -> str:
     kf = summary["extras"].get("keyframes_mean")
     return f"{kf:.1f}" if isinstance(kf, (int, float)) else "–"
@@ -401,11 +435,12 @@ def ablation_markdown(preset: str, results, records: dict | None = None) -> str:
                      "InsINav SPL | privileged |")
         lines.append("| --- | --- | --- | --- | --- | --- | --- |")
         for k, (r, s) in enumerate(results, 1):
-            p = r.paper
-            lines.append(f"| {k} {r.name} | {row_label(r, s.get('spec'))} | "
-                         f"{_cell(s, 'objectnav', 'success')} ({p['objectnav_sr']}) | "
-                         f"{_cell(s, 'objectnav', 'spl')} ({p['objectnav_spl']}) | {_cell(s, 'insinav', 'success')} "
-                         f"({p['insinav_sr']}) | {_cell(s, 'insinav', 'spl')} ({p['insinav_spl']}) | "
+            p = {key: f" ({v})" for key, v in r.paper.items()}  # controls: no paper number
+            lines.append(f"| {k} {r.name} | {row_label(r, s.get('spec'))}{_distance_note(r, s)} | "
+                         f"{_cell(s, 'objectnav', 'success')}{p.get('objectnav_sr', '')} | "
+                         f"{_cell(s, 'objectnav', 'spl')}{p.get('objectnav_spl', '')} | "
+                         f"{_cell(s, 'insinav', 'success')}{p.get('insinav_sr', '')} | "
+                         f"{_cell(s, 'insinav', 'spl')}{p.get('insinav_spl', '')} | "
                          f"{privileged_line(s['privileged'])} |")
     else:
         tasks = _tasks(preset, results)
