@@ -331,6 +331,22 @@ class RunDir:
             return
         f = self.path / "metrics.csv"
         new = not f.exists() or f.stat().st_size == 0
+        if not new:  # a run resumed by a release that records other columns: rewrite under the new header
+            with open(f, newline="") as fh:
+                header = next(csv.reader(fh), [])
+            if header != list(row):
+                old = self.read_metrics()
+                names = list(row) + [k for k in header if k not in row]
+                from imaginenav_data.cards import atomic_output_file
+
+                with atomic_output_file(f) as tmp, open(tmp, "w", newline="") as fh:
+                    w = csv.DictWriter(fh, fieldnames=names, restval="")
+                    w.writeheader()
+                    for r in old:
+                        w.writerow({k: _fmt(v) for k, v in r.items()})
+                with open(f, newline="") as fh:
+                    header = next(csv.reader(fh), [])
+                row = {k: row.get(k, "") for k in header}
         with open(f, "a", newline="") as fh:
             w = csv.DictWriter(fh, fieldnames=list(row))
             if new:

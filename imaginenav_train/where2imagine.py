@@ -613,14 +613,16 @@ def make_loss(head: str, classes, mean, std, device):
 @dataclass
 class ValSums:
     """Sums over val (all-reduced across ranks): standardised squared and absolute (raw units) errors per
-    component, the number of pairs, predicted waypoint distance, and dtheta class hits (nearest class of the
-    prediction == nearest class of the target; 0 without classes)."""
+    component, the number of pairs, predicted waypoint distance, dtheta class hits (nearest class of the
+    prediction == nearest class of the target; 0 without classes) and, for a classification head, the
+    cross-entropy of dtheta's logits against the target's nearest class."""
 
     sse: np.ndarray
     sae: np.ndarray
     n: int
     dist: float
     hits: float
+    ce: float
     preds: np.ndarray  # (n, 3) de-standardised predictions of this process's pairs
 
 
@@ -640,6 +642,7 @@ def _evaluate(model, ds, device, batch_size: int, mean, std, channels_last: bool
     sae = torch.zeros(3, dtype=torch.float64)
     dist = torch.zeros(1, dtype=torch.float64)
     hits = torch.zeros(1, dtype=torch.float64)
+    ce = torch.zeros(1, dtype=torch.float64)
     preds = np.zeros((len(idx), 3))
     std_t = torch.tensor(std, dtype=torch.float64)
     cls = None if classes is None else np.asarray(classes, np.float64)
@@ -651,7 +654,11 @@ def _evaluate(model, ds, device, batch_size: int, mean, std, channels_last: bool
             z = z.to(torch.float64)
             with autocast():
                 out = model(x)
-            out = head_to_standardised(out.float().cpu().to(torch.float64), classes_z)
+            out = out.float().cpu().to(torch.float64)
+            if classes_z is not None:
+                lab = ((z[:, 2:3] * std[2] + mean[2]) - torch.from_numpy(cls).view(1, -1)).abs().argmin(dim=1)
+                ce += torch.nn.functional.cross_entropy(out[:, 2:], lab, reduction="sum")
+            out = head_to_standardised(out, classes_z)
             sse += ((out - z) ** 2).sum(0)
             sae += ((out - z).abs() * std_t).sum(0)
             p = out.numpy() * std + mean
@@ -661,11 +668,12 @@ def _evaluate(model, ds, device, batch_size: int, mean, std, channels_last: bool
                 true = z[:, 2].numpy() * std[2] + mean[2]
                 hits += float((nearest_class(p[:, 2], cls) == nearest_class(true, cls)).sum())
     n = torch.tensor([len(idx)], dtype=torch.float64)
-    tot = torch.cat([sse, sae, n, dist, hits])
+    tot = torch.cat([sse, sae, n, dist, hits, ce])
     if reduce:
         tot = runs.all_reduce_sum(tot)
     model.train()
-    return ValSums(tot[:3].numpy(), tot[3:6].numpy(), int(tot[6].item()), float(tot[7]), float(tot[8]), preds)
+    return ValSums(tot[:3].numpy(), tot[3:6].numpy(), int(tot[6].item()), float(tot[7]), float(tot[8]),
+                   float(tot[9]), preds)
 
 
 def _normalise(x, channels_last: bool):
@@ -819,7 +827,7 @@ def train(o: Where2ImagineTrainOptions, *, resume: bool = False, overwrite: bool
     config["schedule"] = {"steps_per_epoch": steps_per_epoch, "total_steps": total, "warmup_steps": warmup,
                           "per_rank_batch": per_rank}
 
-    start_epoch, step, best = 1, 0, {"val_mse": math.inf, "epoch": 0}
+    start_epoch, step, best = 1, 0, {"val_loss": math.inf, "val_mse": math.inf, "epoch": 0}
     if resume:
         st = rundir.load_state(model=model, optimizer=opt, scheduler=sched, scaler=scaler)
         start_epoch, step = st["epoch"] + 1, st["step"]
@@ -877,6 +885,8 @@ def train(o: Where2ImagineTrainOptions, *, resume: bool = False, overwrite: bool
         mae = vs.sae / vs.n
         row = {
             "epoch": epoch, "step": step, "lr": float(sched.get_last_lr()[0]), "train_loss": float(train_loss),
+            "val_loss": (float(mse_per.mean()) if o.dtheta_head == "mse"
+                         else (float(mse_per[0] + mse_per[1]) + vs.ce / vs.n) / 3),
             "val_mse": float(mse_per.mean()), "val_mse_dx": float(mse_per[0]), "val_mse_dy": float(mse_per[1]),
             "val_mse_dtheta": float(mse_per[2]), "baseline_val_mse": base["mse"],
             "val_mae_dx_m": float(mae[0]), "val_mae_dy_m": float(mae[1]),
@@ -893,8 +903,8 @@ def train(o: Where2ImagineTrainOptions, *, resume: bool = False, overwrite: bool
             "train_samples_per_s": round(n_batches * o.batch_size / max(secs, 1e-9), 2),
         }
         if rundir.writer:
-            if row["val_mse"] < best["val_mse"]:
-                best = {"val_mse": row["val_mse"], "epoch": epoch}
+            if row["val_loss"] < best.get("val_loss", best["val_mse"]):  # the training objective on val
+                best = {"val_loss": row["val_loss"], "val_mse": row["val_mse"], "epoch": epoch}
                 save_checkpoint(rundir.path, "best", model, dict(ckpt_config, epoch=epoch, val=row))
             save_checkpoint(rundir.path, "last", model, dict(ckpt_config, epoch=epoch, val=row))
             rundir.append_metrics(row)
@@ -962,6 +972,7 @@ def _finish(rundir, o, config, data, model, val_ds, device, channels_last, autoc
 
     metrics = rundir.read_metrics() if rundir.writer else []
     summary = {"epochs": o.epochs, "best_epoch": best["epoch"], "best_val_mse": best["val_mse"],
+               "best_val_loss": best.get("val_loss", best["val_mse"]),
                "final": metrics[-1] if metrics else None, "baseline_val": base,
                "session_seconds": round(seconds, 1), "session_samples": samples}
     if not rundir.writer:

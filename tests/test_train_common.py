@@ -129,6 +129,12 @@ def test_run_dir_rules_and_metrics(tmp_path):
     assert [r["epoch"] for r in rd.read_metrics()] == [1, 2]
     rd.append_metrics({"epoch": 3, "loss": 0.25})
     assert [r["loss"] for r in rd.read_metrics()] == [1.0, 0.5, 0.25]
+    # a run resumed by a release that records more (or other) columns keeps every row, under one header
+    rd.append_metrics({"epoch": 4, "val_loss": 0.2, "loss": 0.2})
+    rows = rd.read_metrics()
+    assert [r["epoch"] for r in rows] == [1, 2, 3, 4] and [r["loss"] for r in rows] == [1.0, 0.5, 0.25, 0.2]
+    assert [r["val_loss"] for r in rows] == ["", "", "", 0.2]
+    assert (out / "metrics.csv").read_text().splitlines()[0] == "epoch,val_loss,loss"
     with pytest.raises(UserError, match="already exists"):
         runs.RunDir(out)
     with pytest.raises(UserError, match="nothing to resume"):
