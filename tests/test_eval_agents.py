@@ -595,6 +595,7 @@ def test_table2_controls_are_paired_with_where2imagine(episodes_file, tmp_path):
     assert res.exit_code == 0, res.output
     md = (out / "ablation.md").read_text()
     assert "Controls (not in the paper)" in md and "| w2i-oracle | mean-oracle |" in md
+    assert "Paired differences (the row minus" not in md  # no row here adds a component to another
     assert "| w2i-oracle | uniform-w2i-oracle |" in md and "(1.62 m)" in md
     rows = {r: json.loads((out / "rows" / r / "summary.json").read_text())
             for r in ("w2i-oracle", "mean-oracle", "uniform-w2i-oracle")}

@@ -26,9 +26,10 @@ def test_tiny_quickstart_runs_every_stage_and_reuses_them(tmp_path):
     assert "quickstart: this machine: simulator " in res.output and " stage(s) to run, estimated " in res.output
     for name in ("demos", "where2imagine-pairs", "train-where2imagine", "calibrate-memory", "pointnav-demos",
                  "train-pointnav",
-                 "imaginenav-oracle-nvs", "imaginenav-warp-nvs", "no-imagination", "random", "fbe"):
+                 "imaginenav-oracle-nvs", "imaginenav-learned-controller", "imaginenav-warp-nvs", "no-imagination",
+                 "random", "fbe"):
         assert stages[name]["status"] == "ran", name
-    for row in ("imaginenav-oracle-nvs", "imaginenav-warp-nvs", "no-imagination"):
+    for row in ("imaginenav-oracle-nvs", "imaginenav-learned-controller", "imaginenav-warp-nvs", "no-imagination"):
         s = json.loads((out / "eval" / row / "summary.json").read_text())
         assert s["complete"] and s["episodes"]["finished"] == 2
         assert stages[name]["estimated_seconds"] > 0
@@ -43,6 +44,10 @@ def test_tiny_quickstart_runs_every_stage_and_reuses_them(tmp_path):
     assert "privileged:" in md and "imaginenav-warp-nvs" in md and "![chart](quickstart.png)" in md
     assert "This machine: `bench sim` " in md and "calibrated to the Where2Imagine encoder on 4 demos" in md
     assert "Paired differences: each run minus **imaginenav-oracle-nvs**" in md and "| no-imagination | 2 |" in md
+    # the PointNav policy trained here drives the framework in its own row, on the same episodes as the first
+    learned = json.loads((out / "eval" / "imaginenav-learned-controller" / "summary.json").read_text())
+    assert learned["spec"]["controller"] == "learned" and learned["spec"]["pointnav"] == str(out / "pointnav")
+    assert "| imaginenav-learned-controller | 2 |" in md
     assert (out / "quickstart.png").exists()
     # a rerun reuses every finished stage
     res = CliRunner().invoke(app, ["quickstart", "--out", str(out), "--tiny"], catch_exceptions=False)

@@ -354,10 +354,12 @@ def paired_markdown(preset: str, results, records: dict) -> list[str]:
         return []
     by = {r.name: r for r, _ in results}
     head = " | ".join(f"{t} ΔSR | {t} ΔSPL" for _, t in tasks)
-    lines = ["", "Paired differences (the row minus the row it adds a component to, on the episodes both finished; "
-                 "percentage points, 95 % paired bootstrap CI; ▲/▼ where the CI excludes 0), with the paper's "
-                 "difference in parentheses:", "", f"| row | vs | {head} |",
-             "| --- | --- | " + " | ".join("---" for _ in range(2 * len(tasks))) + " |"]
+    lines = []
+    if rows:
+        lines += ["", "Paired differences (the row minus the row it adds a component to, on the episodes both "
+                      "finished; percentage points, 95 % paired bootstrap CI; ▲/▼ where the CI excludes 0), with the "
+                      "paper's difference in parentheses:", "", f"| row | vs | {head} |",
+                  "| --- | --- | " + " | ".join("---" for _ in range(2 * len(tasks))) + " |"]
     for r, vs in rows:
         cells = []
         for t, _ in tasks:

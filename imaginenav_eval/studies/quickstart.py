@@ -95,14 +95,17 @@ def plan(out: Path, s: QuickstartOptions, workers: int) -> tuple[list, list]:
     ]
     common = ["--split", "grid-val", "--limit", str(s.eval_episodes), "--size", str(s.eval_size), "--max-steps",
               str(s.max_steps), *j, "--maps", "3", "--no-progress"]
-    # The eval rows drive with the geometric controller (depth occupancy grid + local planner, no privileged
-    # information): a PointNav policy trained in the quickstart's two minutes reaches too few waypoints to
-    # compare planners with (its own SR/SPL is in the train-pointnav stage's card; `--controller learned`
-    # runs it in the agent). Every row uses the same controller, so the rows differ only where the paper's do.
-    ckpt = ["--w2i", str(out / "where2imagine"), "--controller", "geometric"]
+    # The comparison rows drive with the geometric controller (depth occupancy grid + local planner, no
+    # privileged information), so they differ only where the paper's do; the PointNav policy trained here
+    # drives the framework in one more row, paired with the first (the paper's framework drives with a
+    # learned policy; ours is the default controller only once it is as good: issue #17).
+    w2i = ["--w2i", str(out / "where2imagine")]
+    ckpt = [*w2i, "--controller", "geometric"]
     memory = ["--memory", "global", "--memory-thresholds", str(out / "memory-thresholds" / THRESHOLDS)]
     rows = [
         ("imaginenav-oracle-nvs", ["--agent", "imaginenav", "--nvs", "oracle", *memory, *ckpt]),
+        ("imaginenav-learned-controller", ["--agent", "imaginenav", "--nvs", "oracle", *memory, *w2i,
+                                           "--controller", "learned", "--pointnav", str(out / "pointnav")]),
         ("imaginenav-warp-nvs", ["--agent", "imaginenav", "--nvs", "warp", *memory, *ckpt]),
         ("no-imagination", ["--agent", "imaginenav", "--imagination", "none", "--nvs", "oracle", "--memory", "none",
                             *ckpt]),
@@ -223,17 +226,21 @@ def run_quickstart(out, run_command, *, tiny: bool = False, workers: int = 2, ov
 REF_SIM_FPS = 495.0
 REF_TRAIN_SPS = 52.0
 REF_COST = {  # stage: (probe it scales with, reference seconds per unit, the unit)
-    "demos": ("sim", 0.35, "demo"),
-    "where2imagine-pairs": ("sim", 0.165, "demo"),
-    "train-where2imagine": ("train", 0.54, "demo-epoch"),
-    "calibrate-memory": ("train", 0.55, "calibration episode"),
-    "pointnav-demos": ("sim", 0.375, "pointnav demo"),
-    "train-pointnav": ("train", 0.038, "pointnav demo-epoch"),
-    "imaginenav-oracle-nvs": ("sim", 9.7, "episode"),
-    "imaginenav-warp-nvs": ("sim", 10.5, "episode"),
-    "no-imagination": ("sim", 8.0, "episode"),
-    "random": ("sim", 2.0, "episode"),
-    "fbe": ("sim", 13.7, "episode"),
+    # refit to the full quickstart of 2026-12-20 (probes 1,283 frames/s and 72 samples/s; every stage's
+    # seconds / units / (reference rate / probe rate)); the learned-controller row is assumed to cost what the
+    # oracle-NVS row does plus longer episodes
+    "demos": ("sim", 0.765, "demo"),
+    "where2imagine-pairs": ("sim", 0.117, "demo"),
+    "train-where2imagine": ("train", 0.403, "demo-epoch"),
+    "calibrate-memory": ("train", 0.785, "calibration episode"),
+    "pointnav-demos": ("sim", 0.353, "pointnav demo"),
+    "train-pointnav": ("train", 0.0346, "pointnav demo-epoch"),
+    "imaginenav-oracle-nvs": ("sim", 8.36, "episode"),
+    "imaginenav-learned-controller": ("sim", 10.0, "episode"),
+    "imaginenav-warp-nvs": ("sim", 11.34, "episode"),
+    "no-imagination": ("sim", 8.81, "episode"),
+    "random": ("sim", 1.10, "episode"),
+    "fbe": ("sim", 12.44, "episode"),
 }
 
 
@@ -263,7 +270,8 @@ def stage_units(s: QuickstartOptions) -> dict:
     u = {"demos": s.demos, "where2imagine-pairs": s.demos, "train-where2imagine": s.demos * s.w2i_epochs,
          "calibrate-memory": s.calib_episodes, "pointnav-demos": s.pointnav_demos,
          "train-pointnav": s.pointnav_demos * s.pointnav_epochs}
-    for row in ("imaginenav-oracle-nvs", "imaginenav-warp-nvs", "no-imagination", "random", "fbe"):
+    for row in ("imaginenav-oracle-nvs", "imaginenav-learned-controller", "imaginenav-warp-nvs", "no-imagination",
+                "random", "fbe"):
         u[row] = s.eval_episodes
     return u
 
@@ -344,8 +352,10 @@ def write_report(out: Path, log, evals, sizes: QuickstartOptions, tiny: bool, to
     lines = [f"# imaginenav quickstart{' (--tiny)' if tiny else ''}", "",
              f"{sizes.eval_episodes} grid-val episodes (spread over houses and both tasks), {sizes.eval_size}x"
              f"{sizes.eval_size} views, at most {sizes.max_steps} steps; offline planner (privileged semantics); "
-             f"geometric controller in every row (the PointNav policy trained here on {sizes.pointnav_demos} "
-             f"shortest-path demos is evaluated on its own in `pointnav/card.json`); Where2Imagine trained here on "
+             f"geometric controller in every row but `imaginenav-learned-controller`, where the PointNav policy "
+             f"trained here ({sizes.pointnav_demos} shortest-path demos, {sizes.pointnav_epochs} epochs; its own "
+             f"point-goal SR/SPL in `pointnav/card.json`) drives the framework on the same episodes as the first "
+             f"row; Where2Imagine trained here on "
              f"the pairs of {sizes.demos} human-like demos ({sizes.w2i_epochs} epochs at {sizes.w2i_input} px); "
              f"the framework rows' global memory uses thresholds {th_text}."
              + (" Tiny models and episodes: the numbers only show that the pipeline runs." if tiny else ""), "",
@@ -359,7 +369,7 @@ def write_report(out: Path, log, evals, sizes: QuickstartOptions, tiny: bool, to
     lines.append(compare_markdown(runs, names=[n for n, _, _ in evals]))
     lines += ["", "![chart](quickstart.png)", ""]
     _chart(out / "quickstart.png", evals)
-    for n, f, _ in evals[:2]:
+    for n, f, _ in evals[:3]:
         if (f / "maps.png").exists():
             lines += [f"Episodes of `{n}` (path blue, imagined options grey, chosen waypoints pink, memory "
                       "keyframes by tier):", "", f"![maps]({(f / 'maps.png').relative_to(out)})", ""]
