@@ -999,8 +999,10 @@ def _finish(rundir, o, config, data, model, val_ds, device, channels_last, autoc
                      privileged=False)
     rundir.finish(config, card)
     f = summary["final"]
-    print(f"trained {rundir.path}: {o.epochs} epochs, best val MSE {best['val_mse']:.4f} (epoch {best['epoch']}; "
-          f"mean baseline {base['mse']:.4f}); last MAE dx {f['val_mae_dx_m']:.3f} m (baseline {base['mae_dx_m']:.3f}), "
+    loss_text = "" if o.dtheta_head == "mse" else f"val loss {best.get('val_loss', best['val_mse']):.4f}, "
+    print(f"trained {rundir.path}: {o.epochs} epochs, best {loss_text}val MSE {best['val_mse']:.4f} (epoch "
+          f"{best['epoch']}; mean baseline {base['mse']:.4f}); last MAE dx {f['val_mae_dx_m']:.3f} m "
+          f"(baseline {base['mae_dx_m']:.3f}), "
           f"dy {f['val_mae_dy_m']:.3f} m ({base['mae_dy_m']:.3f}), dtheta {f['val_mae_dtheta_deg']:.1f} deg "
           f"({base['mae_dtheta_deg']:.1f}){_acc_text(f)}", file=sys.stderr)
     return summary
