@@ -23,7 +23,8 @@ def models():
 
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    pred = Where2ImaginePredictor(build_where2imagine({}), {"input_size": 64})
+    # the metrics a trained checkpoint records with it (the uniform-w2i control walks its predicted distance)
+    pred = Where2ImaginePredictor(build_where2imagine({}), {"input_size": 64, "val": {"val_pred_distance_m": 1.5}})
 
     def runner():
         torch.manual_seed(1)  # the same fresh policy each time

@@ -170,9 +170,10 @@ def test_every_unprivileged_configuration_runs_on_stripped_inputs(world, small_m
     configs = _unprivileged(small_models, vlm_url)
     # the framework with warp/none NVS, the vlm/random planners and a non-oracle controller on InsINav
     # (SIFT detector), and the random agent and FBE with SIFT: all must be in the sweep
-    # 3 imaginations x 2 NVS x 5 memories x 2 planners x 2 controllers on InsINav; random on ObjectNav and
-    # on InsINav (under either detector option: it uses none), FBE with SIFT on InsINav
-    assert len(configs) == 124, len(configs)
+    # 5 imaginations (where2imagine, uniform, none and the controls uniform-w2i, train-mean) x 2 NVS x 5 memories
+    # x 2 planners x 2 controllers on InsINav; random on ObjectNav and on InsINav (under either detector
+    # option: it uses none), FBE with SIFT on InsINav
+    assert len(configs) == 204, len(configs)
     assert {s.agent for _, s, _ in configs} == {"imaginenav", "random", "fbe"}
     for task, spec, agent in configs:
         spy = Spy(agent)
