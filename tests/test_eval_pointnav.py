@@ -121,3 +121,32 @@ def test_dagger_recording_in_training_houses(tmp_path):
     bad = tmp_path / "bad"
     h.assert_clean_failure(h.run_cli("eval", "pointnav", "--ckpt", tmp_path / "run", "--split", "grid-val",
                                      "--dagger-out", bad, "--out", tmp_path / "ev2"), bad, "--dagger-out", "grid-train")
+
+
+def test_workers_give_the_same_episodes_and_dagger_data(tmp_path):
+    """eval pointnav -j 2 plays the episodes in two processes: the same episodes.csv and metrics as -j 1, and the
+    same DAgger trajectories, in the same order."""
+    import torch
+
+    from imaginenav_train.checkpoints import save_checkpoint
+    from imaginenav_train.pointnav import PointNavTrainOptions, build_policy, load_pointnav_data
+
+    torch.manual_seed(2)
+    cfg = PointNavTrainOptions(depth_size=16, channels=(4, 4), hidden=8, feature_dim=8, goal_embed=4, action_embed=4)
+    conf = {**cfg.model_config(), "data": {"path": "synthetic"}}
+    save_checkpoint(tmp_path / "run", "best", build_policy(conf), conf)
+    got = {}
+    for j in ("1", "2"):
+        r = h.run_cli("eval", "pointnav", "--ckpt", tmp_path / "run", "--split", "grid-train", "--seeds", "1000..1001",
+                      "--per-scene", "2", "--max-steps", "8", "-j", j, "--dagger-out",
+                      tmp_path / f"dagger{j}", "--out", tmp_path / f"ev{j}")
+        assert r.exit_code == 0, r.output
+        card = json.loads((tmp_path / f"ev{j}" / "summary.json").read_text())
+        d = load_pointnav_data(tmp_path / f"dagger{j}", 16, progress=False)
+        got[j] = ((tmp_path / f"ev{j}" / "episodes.csv").read_text(), card["aggregate"], d.episode_ids,
+                  d.label.tolist(), d.prev.tolist(), d.depth.tobytes())
+        assert card["episodes"] == 4 and card["config"]["workers"] == int(j)
+    assert got["1"] == got["2"]
+    bad = tmp_path / "bad"
+    h.assert_clean_failure(h.run_cli("eval", "pointnav", "--ckpt", tmp_path / "run", "-j", "0", "--out", bad), bad,
+                           "--workers")

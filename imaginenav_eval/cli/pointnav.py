@@ -228,6 +228,9 @@ def eval_pointnav(
     seed: Annotated[int, typer.Option("--seed", help="Seed of the bootstrap confidence intervals.")] = 0,
     threads: Annotated[int, typer.Option(
         "--threads", help="torch CPU threads (one step at a time gains nothing from more).")] = 1,
+    workers: Annotated[int, typer.Option(
+        "--workers", "-j", help="Processes playing episodes (one torch thread each); the results and any "
+        "--dagger-out data are the same as with one, in the same order.")] = 1,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output folder.")] = False,
     progress: Annotated[Optional[bool], _PROGRESS] = None,
 ) -> None:
@@ -247,6 +250,8 @@ def eval_pointnav(
             raise UserError(f"--seed {seed}: must be non-negative")
         if threads < 1:
             raise UserError(f"--threads {threads}: must be at least 1")
+        if workers < 1:
+            raise UserError(f"--workers {workers}: must be at least 1")
         import torch
 
         torch.set_num_threads(threads)
@@ -258,5 +263,6 @@ def eval_pointnav(
         card = evaluate_pointnav(ckpt, out, split=split, episodes_file=episodes_file, per_scene=per_scene,
                                  limit=episodes, max_steps=max_steps, seed=seed, device=str(dev),
                                  overwrite=overwrite, progress=_progress(progress),
-                                 seeds=parse_seed_range(seeds) if seeds is not None else None, dagger_out=dagger_out)
+                                 seeds=parse_seed_range(seeds) if seeds is not None else None, dagger_out=dagger_out,
+                                 workers=workers)
         typer.echo(f"pointnav ({card['sensors']}): {card['headline']} -> {out}")

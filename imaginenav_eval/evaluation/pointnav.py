@@ -100,76 +100,130 @@ def classify(m: dict, trajectory: np.ndarray, max_steps: int) -> str:
     return "timeout"
 
 
-def run_episodes(runner, episodes, *, max_steps: int = 500, size: int = 128, progress: bool = True,
-                 record=None) -> list[dict]:
-    """Play the policy (a :class:`~imaginenav_train.pointnav.PointNavRunner`) on each episode.
-
-    ``record`` (a trajectory writer): also write every visited state with the shortest-path
-    expert's action there as the label and the policy's action as the executed one (DAgger data)."""
-    from tqdm import tqdm
-
+def play_episode(env, runner, ep, *, max_steps: int, record: bool = False):
+    """One episode of the policy (a :class:`~imaginenav_train.pointnav.PointNavRunner`) in ``env``: its result
+    row, and with ``record`` the DAgger trajectory (every visited state, the shortest-path expert's action there
+    as the label, the policy's as the executed one), else None."""
     from imaginenav_data.poses import relative_pose
     from imaginenav_data.schema import Episode
     from imaginenav_eval.agent.types import odom_pose
-    from imaginenav_eval.sim.env import NavEnv
     from imaginenav_eval.sim.shortest_path import ShortestPathFollower
 
-    env = NavEnv(width=size, height=size, max_steps=max_steps, outputs=("rgb", "depth") if record else ("depth",))
+    obs = env.reset(ep)
+    runner.reset()
+    goal = _goal_in_start_frame(ep)
+    actions = []
+    done = False
+    info = {}
+    frames, labels = [], []
+    follower = (ShortestPathFollower(env.house.navgrid, env.goal_field, stop_distance=env.success_distance * 0.5)
+                if record else None)
+    while not done:
+        rel = relative_pose(odom_pose(obs), np.array([goal[0], goal[1], 0.0]))[:2]
+        a = runner.act(obs["depth"], rel)
+        if record:
+            frames.append((obs["rgb"], obs["depth"], env.pose.copy()))
+            labels.append(int(follower.next_action(env.pose)))
+        actions.append(a)
+        obs, _, done, info = env.step(a)
+    m = info["metrics"]
+    traj = np.asarray(env.trajectory)
+    rec = None
+    if record:
+        rec = Episode.from_arrays(
+            f"dagger-{ep.episode_id}", ep.scene_id, np.stack([f[0] for f in frames]),
+            np.stack([f[1] for f in frames]), np.stack([f[2] for f in frames]), np.asarray(labels),
+            goal={"type": "pointnav", "position": [round(float(v), 4) for v in ep.goal_position]},
+            success=bool(m["success"]),
+            info={"demonstrator": "shortest-path labels on policy rollouts (DAgger)",
+                  "nav_episode_id": ep.episode_id, "executed_actions": [int(x) for x in actions],
+                  "start_pose": [round(float(v), 5) for v in ep.start_pose],
+                  "geodesic_distance": round(float(ep.geodesic_distance), 4),
+                  "metrics": {k: (round(v, 5) if isinstance(v, float) else v) for k, v in m.items()},
+                  "privileged_semantics": True})
+    result = {
+        "episode_id": ep.episode_id, "scene_id": ep.scene_id,
+        "geodesic_distance": float(ep.geodesic_distance), "euclidean_distance": float(ep.euclidean_distance),
+        "start_bearing_deg": start_bearing_deg(ep), **m, "outcome": classify(m, traj, max_steps),
+        "actions": actions, "trajectory": traj, "start_pose": list(ep.start_pose),
+        "goal_position": list(ep.goal_position),
+    }
+    return result, rec
+
+
+def _make_env(size: int, max_steps: int, record: bool):
+    from imaginenav_eval.sim.env import NavEnv
+
+    return NavEnv(width=size, height=size, max_steps=max_steps, outputs=("rgb", "depth") if record else ("depth",))
+
+
+_PW: dict = {}  # a worker process's runner and env
+
+
+def _worker_init(ckpt: str, device: str, size: int, max_steps: int, record: bool) -> None:
+    import os
+
+    os.environ.setdefault("LP_NUM_THREADS", "0")
+    import torch
+
+    from imaginenav_train.pointnav import PointNavRunner
+
+    torch.set_num_threads(1)
+    _PW.update(runner=PointNavRunner.from_checkpoint(ckpt, device=device), env=_make_env(size, max_steps, record),
+               max_steps=max_steps, record=record)
+
+
+def _worker_play(ep):
+    return play_episode(_PW["env"], _PW["runner"], ep, max_steps=_PW["max_steps"], record=_PW["record"])
+
+
+def run_episodes(runner, episodes, *, max_steps: int = 500, size: int = 128, progress: bool = True,
+                 record=None, workers: int = 1, ckpt=None, device: str = "cpu") -> list[dict]:
+    """Play the policy (a :class:`~imaginenav_train.pointnav.PointNavRunner`) on each episode, in order.
+
+    ``record`` (a trajectory writer): also write every visited state with the shortest-path
+    expert's action there as the label and the policy's action as the executed one (DAgger data).
+    ``workers > 1`` (needs ``ckpt``, which each worker process loads): episodes are played in that many
+    processes, one torch thread each; results and recorded episodes come back, and are written, in the
+    episodes' order, the same as with one process (each episode resets the policy and the simulator)."""
+    from tqdm import tqdm
+
     results = []
     bar = tqdm(total=len(episodes), desc="eval pointnav", unit="ep", disable=not progress)
     ok = 0
     t0 = time.perf_counter()
     steps_total = 0
+
+    def done(res, rec):
+        nonlocal ok, steps_total
+        if record is not None:
+            record.write(rec)
+        ok += int(res["outcome"] == "success")
+        steps_total += int(res["steps"])
+        results.append(res)
+        bar.update(1)
+        bar.set_postfix(SR=f"{ok / len(results):.2f}", steps_per_s=f"{steps_total / (time.perf_counter() - t0):.0f}")
+
     try:
-        for ep in episodes:
-            obs = env.reset(ep)
-            runner.reset()
-            goal = _goal_in_start_frame(ep)
-            actions = []
-            done = False
-            info = {}
-            frames, labels = [], []
-            follower = (ShortestPathFollower(env.house.navgrid, env.goal_field,
-                                             stop_distance=env.success_distance * 0.5)
-                        if record is not None else None)
-            while not done:
-                rel = relative_pose(odom_pose(obs), np.array([goal[0], goal[1], 0.0]))[:2]
-                a = runner.act(obs["depth"], rel)
-                if record is not None:
-                    frames.append((obs["rgb"], obs["depth"], env.pose.copy()))
-                    labels.append(int(follower.next_action(env.pose)))
-                actions.append(a)
-                obs, _, done, info = env.step(a)
-            m = info["metrics"]
-            traj = np.asarray(env.trajectory)
-            if record is not None:
-                record.write(Episode.from_arrays(
-                    f"dagger-{ep.episode_id}", ep.scene_id, np.stack([f[0] for f in frames]),
-                    np.stack([f[1] for f in frames]), np.stack([f[2] for f in frames]), np.asarray(labels),
-                    goal={"type": "pointnav", "position": [round(float(v), 4) for v in ep.goal_position]},
-                    success=bool(m["success"]),
-                    info={"demonstrator": "shortest-path labels on policy rollouts (DAgger)",
-                          "nav_episode_id": ep.episode_id, "executed_actions": [int(x) for x in actions],
-                          "start_pose": [round(float(v), 5) for v in ep.start_pose],
-                          "geodesic_distance": round(float(ep.geodesic_distance), 4),
-                          "metrics": {k: (round(v, 5) if isinstance(v, float) else v) for k, v in m.items()},
-                          "privileged_semantics": True}))
-            kind = classify(m, traj, max_steps)
-            ok += int(kind == "success")
-            steps_total += int(m["steps"])
-            results.append({
-                "episode_id": ep.episode_id, "scene_id": ep.scene_id,
-                "geodesic_distance": float(ep.geodesic_distance), "euclidean_distance": float(ep.euclidean_distance),
-                "start_bearing_deg": start_bearing_deg(ep), **m, "outcome": kind,
-                "actions": actions, "trajectory": traj, "start_pose": list(ep.start_pose),
-                "goal_position": list(ep.goal_position),
-            })
-            bar.update(1)
-            bar.set_postfix(SR=f"{ok / len(results):.2f}",
-                            steps_per_s=f"{steps_total / (time.perf_counter() - t0):.0f}")
+        if workers > 1 and len(episodes) > 1:
+            import multiprocessing as mp
+
+            if ckpt is None:
+                raise ValueError("run_episodes: workers > 1 needs the checkpoint path each worker loads")
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(min(workers, len(episodes)), initializer=_worker_init,
+                          initargs=(str(ckpt), device, size, max_steps, record is not None)) as pool:
+                for res, rec in pool.imap(_worker_play, episodes, chunksize=1):
+                    done(res, rec)
+        else:
+            env = _make_env(size, max_steps, record is not None)
+            try:
+                for ep in episodes:
+                    done(*play_episode(env, runner, ep, max_steps=max_steps, record=record is not None))
+            finally:
+                env.close()
     finally:
         bar.close()
-        env.close()
     return results
 
 
@@ -270,7 +324,7 @@ def headline(summary: dict) -> str:
 def evaluate_pointnav(ckpt, out, *, split: str | None = "grid-val", episodes_file=None, per_scene: int = 10,
                       limit: int | None = None, max_steps: int = 500, size: int = 128, seed: int = 0,
                       device: str = "cpu", overwrite: bool = False, progress: bool = True, seeds=None,
-                      dagger_out=None) -> dict:
+                      dagger_out=None, workers: int = 1) -> dict:
     """Evaluate a PointNav checkpoint; writes ``out/`` (summary.json = card, episodes.csv, failures.png).
 
     ``dagger_out``: also record the rollouts (in grid-train houses only) with the expert's labels as a
@@ -312,7 +366,8 @@ def evaluate_pointnav(ckpt, out, *, split: str | None = "grid-val", episodes_fil
                 "privileged_semantics": True, "episodes_from": source, "max_steps": max_steps,
                 "camera": {"hfov_deg": HFOV_DEG, "height_m": CAMERA_HEIGHT, "pitch_deg": 0.0,
                            "depth_range_m": list(DEPTH_RANGE), "depth": "z-depth, clipped"}}, overwrite=overwrite))
-        results = run_episodes(runner, episodes, max_steps=max_steps, size=size, progress=progress, record=writer)
+        results = run_episodes(runner, episodes, max_steps=max_steps, size=size, progress=progress, record=writer,
+                               workers=workers, ckpt=weights, device=device)
     secs = time.perf_counter() - t0
     summary = summarise(results, seed=seed)
     with atomic_output_dir(out, overwrite=overwrite) as tmp:
@@ -320,6 +375,7 @@ def evaluate_pointnav(ckpt, out, *, split: str | None = "grid-val", episodes_fil
         card = make_card(
             "pointnav-eval",
             config={"ckpt": str(ckpt), "max_steps": max_steps, "size": size, "bootstrap_seed": seed,
+                    "workers": workers,
                     "success_distance_m": 0.2, "dagger_out": str(dagger_out) if dagger_out else None, **source},
             checkpoint={"weights": str(weights), "sha256": meta["weights"]["sha256"],
                         "trained_on": (meta["config"].get("data") or {}).get("path")},
