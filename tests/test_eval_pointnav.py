@@ -150,3 +150,29 @@ def test_workers_give_the_same_episodes_and_dagger_data(tmp_path):
     bad = tmp_path / "bad"
     h.assert_clean_failure(h.run_cli("eval", "pointnav", "--ckpt", tmp_path / "run", "-j", "0", "--out", bad), bad,
                            "--workers")
+
+
+def test_two_dagger_rounds_on_the_same_houses_train_together(tmp_path):
+    """Each round's rollouts are named after the policy that drove them, so rounds recorded in the same houses
+    do not collide when they are trained on together (the trainer refuses an episode id two inputs share)."""
+    import torch
+
+    from imaginenav_train.checkpoints import save_checkpoint
+    from imaginenav_train.pointnav import PointNavTrainOptions, build_policy
+
+    cfg = PointNavTrainOptions(depth_size=16, channels=(4, 4), hidden=8, feature_dim=8, goal_embed=4, action_embed=4)
+    conf = {**cfg.model_config(), "data": {"path": "synthetic"}}
+    ids = []
+    for k in (1, 2):
+        torch.manual_seed(10 + k)
+        save_checkpoint(tmp_path / f"run{k}", "best", build_policy(conf), conf)
+        r = h.run_cli("eval", "pointnav", "--ckpt", tmp_path / f"run{k}", "--split", "grid-train", "--seeds", "1000",
+                      "--per-scene", "1", "--max-steps", "5", "--dagger-out", tmp_path / f"d{k}",
+                      "--out", tmp_path / f"e{k}")
+        assert r.exit_code == 0, r.output
+        from imaginenav_train.pointnav import load_pointnav_data
+
+        ids.append(load_pointnav_data(tmp_path / f"d{k}", 16, progress=False).episode_ids[0])
+    assert ids[0] != ids[1] and all(i.startswith("dagger-") for i in ids)
+    both = load_pointnav_data([tmp_path / "d1", tmp_path / "d2"], 16, progress=False)  # what train pointnav reads
+    assert both.num_episodes == 2 and both.episode_ids == ids

@@ -100,10 +100,10 @@ def classify(m: dict, trajectory: np.ndarray, max_steps: int) -> str:
     return "timeout"
 
 
-def play_episode(env, runner, ep, *, max_steps: int, record: bool = False):
+def play_episode(env, runner, ep, *, max_steps: int, record: bool = False, record_prefix: str = "dagger"):
     """One episode of the policy (a :class:`~imaginenav_train.pointnav.PointNavRunner`) in ``env``: its result
     row, and with ``record`` the DAgger trajectory (every visited state, the shortest-path expert's action there
-    as the label, the policy's as the executed one), else None."""
+    as the label, the policy's as the executed one), else None; its episode id is ``record_prefix-<episode id>``."""
     from imaginenav_data.poses import relative_pose
     from imaginenav_data.schema import Episode
     from imaginenav_eval.agent.types import odom_pose
@@ -131,7 +131,7 @@ def play_episode(env, runner, ep, *, max_steps: int, record: bool = False):
     rec = None
     if record:
         rec = Episode.from_arrays(
-            f"dagger-{ep.episode_id}", ep.scene_id, np.stack([f[0] for f in frames]),
+            f"{record_prefix}-{ep.episode_id}", ep.scene_id, np.stack([f[0] for f in frames]),
             np.stack([f[1] for f in frames]), np.stack([f[2] for f in frames]), np.asarray(labels),
             goal={"type": "pointnav", "position": [round(float(v), 4) for v in ep.goal_position]},
             success=bool(m["success"]),
@@ -160,7 +160,7 @@ def _make_env(size: int, max_steps: int, record: bool):
 _PW: dict = {}  # a worker process's runner and env
 
 
-def _worker_init(ckpt: str, device: str, size: int, max_steps: int, record: bool) -> None:
+def _worker_init(ckpt: str, device: str, size: int, max_steps: int, record: bool, prefix: str) -> None:
     import os
 
     os.environ.setdefault("LP_NUM_THREADS", "0")
@@ -170,19 +170,22 @@ def _worker_init(ckpt: str, device: str, size: int, max_steps: int, record: bool
 
     torch.set_num_threads(1)
     _PW.update(runner=PointNavRunner.from_checkpoint(ckpt, device=device), env=_make_env(size, max_steps, record),
-               max_steps=max_steps, record=record)
+               max_steps=max_steps, record=record, prefix=prefix)
 
 
 def _worker_play(ep):
-    return play_episode(_PW["env"], _PW["runner"], ep, max_steps=_PW["max_steps"], record=_PW["record"])
+    return play_episode(_PW["env"], _PW["runner"], ep, max_steps=_PW["max_steps"], record=_PW["record"],
+                        record_prefix=_PW["prefix"])
 
 
 def run_episodes(runner, episodes, *, max_steps: int = 500, size: int = 128, progress: bool = True,
-                 record=None, workers: int = 1, ckpt=None, device: str = "cpu") -> list[dict]:
+                 record=None, workers: int = 1, ckpt=None, device: str = "cpu",
+                 record_prefix: str = "dagger") -> list[dict]:
     """Play the policy (a :class:`~imaginenav_train.pointnav.PointNavRunner`) on each episode, in order.
 
     ``record`` (a trajectory writer): also write every visited state with the shortest-path
-    expert's action there as the label and the policy's action as the executed one (DAgger data).
+    expert's action there as the label and the policy's action as the executed one (DAgger data), each
+    recorded episode named ``record_prefix-<episode id>``.
     ``workers > 1`` (needs ``ckpt``, which each worker process loads): episodes are played in that many
     processes, one torch thread each; results and recorded episodes come back, and are written, in the
     episodes' order, the same as with one process (each episode resets the policy and the simulator)."""
@@ -212,14 +215,15 @@ def run_episodes(runner, episodes, *, max_steps: int = 500, size: int = 128, pro
                 raise ValueError("run_episodes: workers > 1 needs the checkpoint path each worker loads")
             ctx = mp.get_context("spawn")
             with ctx.Pool(min(workers, len(episodes)), initializer=_worker_init,
-                          initargs=(str(ckpt), device, size, max_steps, record is not None)) as pool:
+                          initargs=(str(ckpt), device, size, max_steps, record is not None, record_prefix)) as pool:
                 for res, rec in pool.imap(_worker_play, episodes, chunksize=1):
                     done(res, rec)
         else:
             env = _make_env(size, max_steps, record is not None)
             try:
                 for ep in episodes:
-                    done(*play_episode(env, runner, ep, max_steps=max_steps, record=record is not None))
+                    done(*play_episode(env, runner, ep, max_steps=max_steps, record=record is not None,
+                                       record_prefix=record_prefix))
             finally:
                 env.close()
     finally:
@@ -366,8 +370,11 @@ def evaluate_pointnav(ckpt, out, *, split: str | None = "grid-val", episodes_fil
                 "privileged_semantics": True, "episodes_from": source, "max_steps": max_steps,
                 "camera": {"hfov_deg": HFOV_DEG, "height_m": CAMERA_HEIGHT, "pitch_deg": 0.0,
                            "depth_range_m": list(DEPTH_RANGE), "depth": "z-depth, clipped"}}, overwrite=overwrite))
+        # recorded episodes are named after the policy that drove them, so the rounds of DAgger on the same houses
+        # can be trained on together (the trainer refuses an episode id that two inputs share)
         results = run_episodes(runner, episodes, max_steps=max_steps, size=size, progress=progress, record=writer,
-                               workers=workers, ckpt=weights, device=device)
+                               workers=workers, ckpt=weights, device=device,
+                               record_prefix=f"dagger-{meta['weights']['sha256'][:8]}")
     secs = time.perf_counter() - t0
     summary = summarise(results, seed=seed)
     with atomic_output_dir(out, overwrite=overwrite) as tmp:
