@@ -354,12 +354,16 @@ def paired_markdown(preset: str, results, records: dict) -> list[str]:
         return []
     by = {r.name: r for r, _ in results}
     head = " | ".join(f"{t} ΔSR | {t} ΔSPL" for _, t in tasks)
+
+    def table(intro: str, second: str) -> list[str]:
+        return ["", intro, "", f"| row | {second} | {head} |",
+                "| --- | --- | " + " | ".join("---" for _ in range(2 * len(tasks))) + " |"]
+
     lines = []
     if rows:
-        lines += ["", "Paired differences (the row minus the row it adds a component to, on the episodes both "
-                      "finished; percentage points, 95 % paired bootstrap CI; ▲/▼ where the CI excludes 0), with the "
-                      "paper's difference in parentheses:", "", f"| row | vs | {head} |",
-                  "| --- | --- | " + " | ".join("---" for _ in range(2 * len(tasks))) + " |"]
+        lines += table("Paired differences (the row minus the row it adds a component to, on the episodes both "
+                       "finished; percentage points, 95 % paired bootstrap CI; ▲/▼ where the CI excludes 0), with the "
+                       "paper's difference in parentheses:", "vs")
     for r, vs in rows:
         cells = []
         for t, _ in tasks:
@@ -370,10 +374,9 @@ def paired_markdown(preset: str, results, records: dict) -> list[str]:
                 cells.append(delta_cell(m) + paper)
         lines.append(f"| {r.name} | {vs} | " + " | ".join(cells) + " |")
     if controls:
-        lines += ["", "Controls (not in the paper): the model's row minus the control on the episodes both finished; "
-                      "▲ where Where2Imagine beats the control with a CI that excludes 0. If it does not, what helps "
-                      "is not what the model learned from the view:", "", f"| row | control | {head} |",
-                  "| --- | --- | " + " | ".join("---" for _ in range(2 * len(tasks))) + " |"]
+        lines += table("Controls (not in the paper): the model's row minus the control on the episodes both "
+                       "finished; ▲ where Where2Imagine beats the control with a CI that excludes 0. If it does not, "
+                       "what helps is not what the model learned from the view:", "control")
         for model_row, c in controls:
             cells = [delta_cell(paired_delta(records.get(model_row, []), records.get(c.name, []), key, task=t))
                      for t, _ in tasks for key in ("success", "spl")]
