@@ -215,6 +215,13 @@ def _checkpoint_name(predictor) -> str:
     return str(cfg.get("data") and f"the checkpoint trained on {cfg['data']}" or "the Where2Imagine checkpoint")
 
 
+def predicted_distance(config: dict | None) -> float | None:
+    """The mean predicted waypoint distance (m) a Where2Imagine checkpoint config records for its val pairs
+    (``val_pred_distance_m`` of its epoch's metrics), or None when it records none (older checkpoints)."""
+    dist = ((config or {}).get("val") or {}).get("val_pred_distance_m")
+    return float(dist) if isinstance(dist, (int, float)) and math.isfinite(dist) and dist > 0 else None
+
+
 class UniformW2IImagination(UniformImagination):
     """``uniform`` at the Where2Imagine checkpoint's mean predicted distance on its val pairs."""
 
@@ -226,12 +233,12 @@ class UniformW2IImagination(UniformImagination):
         cfg = getattr(predictor, "config", None)
         if cfg is None:
             raise ValueError("imagination 'uniform-w2i' needs a Where2Imagine predictor (its checkpoint's metrics)")
-        dist = (cfg.get("val") or {}).get("val_pred_distance_m")
-        if not isinstance(dist, (int, float)) or not (math.isfinite(dist) and dist > 0):
+        dist = predicted_distance(cfg)
+        if dist is None:
             raise UserError(f"--imagination uniform-w2i: {_checkpoint_name(predictor)} records no mean predicted "
                             "distance (val_pred_distance_m; checkpoints made before it was recorded): retrain it, "
                             "or use --imagination uniform --uniform-distance METRES")
-        super().__init__(distance=float(dist), **kw)
+        super().__init__(distance=dist, **kw)
 
 
 class TrainMeanImagination(Imagination):

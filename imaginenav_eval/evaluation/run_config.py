@@ -126,11 +126,12 @@ def validate_spec(spec) -> None:
 def check_predicted_distance(path: str) -> float:
     """The mean predicted waypoint distance (m) a Where2Imagine checkpoint recorded on its val pairs, or a
     one-line error naming it (``--imagination uniform-w2i`` walks that far along every view)."""
+    from imaginenav_eval.agent.imagination import predicted_distance
     from imaginenav_train.checkpoints import read_checkpoint_meta
 
     where, meta = read_checkpoint_meta(path, kind="where2imagine")
-    dist = ((meta.get("config") or meta).get("val") or {}).get("val_pred_distance_m")
-    if not isinstance(dist, (int, float)) or not (math.isfinite(dist) and dist > 0):
+    dist = predicted_distance(meta["config"])
+    if dist is None:
         raise UserError(f"--w2i {path}: {where} records no mean predicted distance (val_pred_distance_m; made "
                         "before it was recorded), which --imagination uniform-w2i needs: retrain it, or use "
                         "--imagination uniform --uniform-distance METRES")
