@@ -30,6 +30,7 @@ CKPT_FORMAT = "imaginenav-checkpoint/1"
 BUILDERS = {
     "where2imagine": "imaginenav_train.models:build_where2imagine",
     "pointnav": "imaginenav_train.pointnav:build_policy",
+    "perception": "imaginenav_train.perception:build_segmenter",
 }
 PREFERRED = ("best", "last")  # what a run folder resolves to, in this order
 

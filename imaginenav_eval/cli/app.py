@@ -17,6 +17,7 @@ from imaginenav_eval.cli import agent as _agent
 from imaginenav_eval.cli import evaluation as _evaluation
 from imaginenav_eval.cli import memory as _memory
 from imaginenav_eval.cli import options as _options
+from imaginenav_eval.cli import perception as _perception
 from imaginenav_eval.cli import pointnav as _pointnav
 from imaginenav_eval.cli import sim as _sim
 from imaginenav_train import commands as train_commands
@@ -29,7 +30,8 @@ app = typer.Typer(
 )
 sim_app = typer.Typer(help="The grid-mesh simulator: look at houses, write episode files.", no_args_is_help=True)
 bench_app = typer.Typer(help="Benchmarks (speed is measured here, never in tests).", no_args_is_help=True)
-train_app = typer.Typer(help="Train the Where2Imagine model and the PointNav policy.", no_args_is_help=True)
+train_app = typer.Typer(help="Train the Where2Imagine model, the PointNav policy and the perception segmenter.",
+                        no_args_is_help=True)
 eval_app = typer.Typer(help="Evaluate agents and baselines on episode sets; ablations; reports.", no_args_is_help=True,
                        cls=_options.TableHelpGroup)
 memory_app = typer.Typer(help="Selective Foveation Memory tools (threshold calibration).", no_args_is_help=True)
@@ -64,6 +66,7 @@ sim_app.command("render")(_sim.sim_render)
 bench_app.command("sim")(_sim.bench_sim)
 bench_app.command("demos")(_sim.bench_demos)
 app.command("collect-demos")(_sim.collect_demos)
+app.command("collect-frames")(_perception.collect_frames)
 app.command("build-dataset", cls=data_commands.PlainHelpCommand)(data_commands.build_dataset)
 app.command("inspect", cls=data_commands.PlainHelpCommand)(data_commands.inspect_input)
 bench_app.command("dataset")(data_commands.bench_dataset)
@@ -73,6 +76,10 @@ train_app.command("where2imagine")(train_commands.train_where2imagine)
 bench_app.command("train")(train_commands.bench_train)
 train_app.command("pointnav")(_pointnav.train_pointnav)
 eval_app.command("pointnav")(_pointnav.eval_pointnav)
+
+# --- learned perception (cli/perception.py) ---
+train_app.command("perception")(_perception.train_perception)
+eval_app.command("perception")(_perception.eval_perception)
 
 # --- agent and memory (cli/agent.py, cli/memory.py) ---
 memory_app.command("calibrate")(_memory.memory_calibrate)

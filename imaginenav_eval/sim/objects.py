@@ -16,6 +16,12 @@ DISTRACTOR_CATEGORIES = ("table", "cabinet", "counter", "shelf", "desk", "bathtu
 # Semantic category index: 0 = background/structure (floor, walls, ceiling), then these.
 CATEGORIES = ("background",) + GOAL_CATEGORIES + DISTRACTOR_CATEGORIES
 CATEGORY_INDEX = {name: i for i, name in enumerate(CATEGORIES)}
+# The perception classes (``collect-frames``, ``train perception``): the semantic categories above at
+# their own indices, then the structure split by the height of the surface a pixel sees (floor z = 0,
+# ceiling z = WALL_HEIGHT, wall in between: walls, door jambs and lintels). "background" then marks
+# only pixels that see nothing.
+STRUCTURE_CLASSES = ("floor", "wall", "ceiling")
+PERCEPTION_CLASSES = CATEGORIES + STRUCTURE_CLASSES
 
 
 def _legs(w, d, h, t=0.05, inset=0.02, mat="wood"):

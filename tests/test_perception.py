@@ -1,0 +1,183 @@
+"""Learned perception, part 1: labelled frames (collect-frames), the segmenter (train perception) and its
+evaluation (eval perception). Tiny data (32 px, a few frames); nothing here depends on training quality."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+from clitools import one_line_error, run_cli
+
+SIZE = 32
+
+
+@pytest.fixture(scope="module")
+def frames(tmp_path_factory):
+    """Two recordings of the same command (same seed) and one with another seed."""
+    root = tmp_path_factory.mktemp("frames")
+    args = ["collect-frames", "--seeds", "100..102", "-n", 9, "--frames-per-house", 3, "--size", SIZE,
+            "--warp-fraction", 0.34, "--demo-fraction", 0.34, "--no-progress"]
+    for name, seed in (("a", 0), ("b", 0), ("c", 1)):
+        res = run_cli(*args, "--out", root / name, "--seed", seed)
+        assert res.exit_code == 0, res.output
+    return root
+
+
+def test_frames_are_byte_reproducible_and_labels_align_with_images(frames):
+    from imaginenav_data.frames import (
+        FRAMES_FILE,
+        IGNORE_INDEX,
+        INSTANCE_HOLE,
+        decode_row,
+        read_frame_table,
+        read_frames_meta,
+    )
+    from imaginenav_eval.sim.house import seed_from_scene_id
+    from imaginenav_eval.sim.house_generator import generate_house
+    from imaginenav_eval.sim.objects import CATEGORIES, PERCEPTION_CLASSES
+    from imaginenav_eval.sim.renderer import Renderer
+
+    a, b, c = ((frames / n / FRAMES_FILE).read_bytes() for n in "abc")
+    assert a == b  # same command and seed: the same bytes
+    assert a != c  # another seed: other frames
+    meta = read_frames_meta(frames / "a")
+    assert meta["classes"] == list(PERCEPTION_CLASSES) and meta["num_frames"] == 9
+    card = json.loads((frames / "a" / "card.json").read_text())
+    assert card["artifact"] == "frames-dataset" and card["frames"] == 9 and card["houses"] == 3
+    assert card["frames_by_source"] == {"random": 3, "demo": 3, "warp": 3}
+    assert (frames / "a" / "examples.png").stat().st_size > 0
+    t = read_frame_table(frames / "a")
+    assert t.column("frame_index").to_pylist() == list(range(9))
+    renderers = {}
+    n_struct = len(CATEGORIES)
+    for i in range(t.num_rows):
+        r = decode_row(t, i)
+        assert r["rgb"].shape == (SIZE, SIZE, 3) and r["semantic"].shape == r["instance"].shape == (SIZE, SIZE)
+        assert r["depth"].shape == (SIZE, SIZE)
+        house = generate_house(seed_from_scene_id(r["scene_id"]))
+        lut = house.mesh.instance_to_category()
+        sem, inst = r["semantic"], r["instance"]
+        hole = sem == IGNORE_INDEX
+        assert np.array_equal(hole, inst == INSTANCE_HOLE)  # holes agree between the two maps
+        obj = (inst > 0) & ~hole
+        assert np.array_equal(sem[obj], lut[inst[obj]])  # object pixels carry their instance's category
+        assert np.isin(sem[(inst == 0) & ~hole], [0, n_struct, n_struct + 1, n_struct + 2]).all()
+        if r["source"] == "warp":
+            assert (r["rgb"][hole] == (255, 0, 255)).all() and (r["depth"][hole] == 0).all()
+        else:
+            assert not hole.any()
+            # the stored maps are those of the stored pose: render it again
+            rend = renderers.setdefault(house.seed, Renderer(house.mesh, width=SIZE, height=SIZE))
+            v = rend.render(r["x"], r["y"], r["yaw"], pitch=r["pitch"], outputs=("rgb", "instance"))
+            assert np.array_equal(v["rgb"], r["rgb"]) and np.array_equal(v["instance"], inst)
+    # the structure split: level views of random / demo frames show floor below the horizon, walls or
+    # ceiling above, never floor in the top row
+    for i in range(t.num_rows):
+        r = decode_row(t, i)
+        if r["source"] != "warp" and abs(r["pitch"]) < 1e-6:
+            assert not (r["semantic"][0] == n_struct).any()
+            assert not (r["semantic"][-1] == n_struct + 2).any()
+    for rend in renderers.values():
+        rend.close()
+
+
+def test_collect_frames_bad_input_one_line_and_nothing_written(tmp_path, frames):
+    out = tmp_path / "f"
+    base = ["collect-frames", "--out", out, "--size", SIZE, "--no-progress"]
+    one_line_error(run_cli(*base, "-n", 0), "-n 0")
+    one_line_error(run_cli(*base, "--split", "no-such-split"), "no-such-split")
+    one_line_error(run_cli(*base, "--warp-fraction", 0.7, "--demo-fraction", 0.5), "--warp-fraction")
+    one_line_error(run_cli(*base, "--seeds", "100", "-n", 5, "--frames-per-house", 2), "give only 2 frames")
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+    before = (frames / "a" / "frames.parquet").read_bytes()
+    one_line_error(run_cli("collect-frames", "--out", frames / "a", "-n", 2, "--no-progress"), "already exists")
+    assert (frames / "a" / "frames.parquet").read_bytes() == before
+
+
+def test_train_perception_resumes_writes_its_files_and_loads_by_kind(tmp_path, frames):
+    from imaginenav_data.errors import UserError
+    from imaginenav_eval.sim.objects import PERCEPTION_CLASSES
+    from imaginenav_train.checkpoints import load_checkpoint
+    from imaginenav_train.perception import PerceptionTrainOptions, train_perception
+
+    args = ["--input-size", SIZE, "--batch-size", 4, "--val-fraction", 0.34, "--threads", 1, "--device", "cpu",
+            "--no-progress"]
+    full = tmp_path / "full"
+    res = run_cli("train", "perception", "--data", frames / "a", "--out", full, "--epochs", 2, *args)
+    assert res.exit_code == 0, res.output
+    for f in ("config.json", "metrics.csv", "best.safetensors", "best.json", "last.safetensors", "last.json",
+              "loss_curves.png", "val_examples.png", "card.json", "state/state.pt"):
+        assert (full / f).is_file(), f
+    rows = (full / "metrics.csv").read_text().splitlines()
+    assert len(rows) == 3 and "val_goal_miou" in rows[0] and "val_iou_chair" in rows[0]
+    assert json.loads((full / "config.json").read_text())["status"] == "complete"
+    model, cfg = load_checkpoint(full, kind="perception")
+    assert cfg["classes"] == list(PERCEPTION_CLASSES) and cfg["arch"] == "lraspp"
+    import torch
+
+    with torch.no_grad():
+        out = model(torch.zeros(2, 3, SIZE, SIZE, dtype=torch.uint8))
+    assert out.shape == (2, len(PERCEPTION_CLASSES), SIZE, SIZE)
+
+    # interrupted after epoch 1, resumed from the CLI: the same run as the uninterrupted one
+    part = tmp_path / "part"
+    cfg_opts = PerceptionTrainOptions(input_size=SIZE, batch_size=4, val_fraction=0.34, epochs=2)
+    r = train_perception(str(frames / "a"), part, cfg_opts, device="cpu", progress=False, stop_after_epochs=1,
+                         log=lambda m: None)
+    assert r["interrupted_after_epoch"] == 1
+    assert json.loads((part / "config.json").read_text())["status"] == "running"
+    res = run_cli("train", "perception", "--resume", part, "--no-progress", "--threads", 1, "--device", "cpu")
+    assert res.exit_code == 0, res.output
+    assert (part / "last.safetensors").read_bytes() == (full / "last.safetensors").read_bytes()
+    a = [line.split(",")[:5] for line in (part / "metrics.csv").read_text().splitlines()]
+    b = [line.split(",")[:5] for line in (full / "metrics.csv").read_text().splitlines()]
+    assert a == b
+    with pytest.raises(UserError, match="is a perception checkpoint, not a pointnav one"):
+        load_checkpoint(full, kind="pointnav")
+    one_line_error(run_cli("train", "perception", "--data", frames / "a", "--out", full, *args), "already exists")
+    (tmp_path / "empty").mkdir()
+    one_line_error(run_cli("train", "perception", "--data", tmp_path / "empty", "--out", tmp_path / "x", *args),
+                   "not a frames dataset")
+    assert not (tmp_path / "x").exists()
+
+
+def test_eval_perception_writes_its_summary_and_refuses_a_where2imagine_checkpoint(tmp_path, frames):
+    from imaginenav_data.errors import UserError
+    from imaginenav_eval.sim.objects import GOAL_CATEGORIES, PERCEPTION_CLASSES
+    from imaginenav_train.checkpoints import load_checkpoint, save_checkpoint
+    from imaginenav_train.models import build_where2imagine
+    from imaginenav_train.perception import PerceptionTrainOptions, train_perception
+
+    run = tmp_path / "run"
+    r = train_perception(str(frames / "a"), run, PerceptionTrainOptions(input_size=SIZE, batch_size=4, epochs=1,
+                                                                        val_fraction=0.34),
+                         device="cpu", progress=False, log=lambda m: None)
+    from imaginenav_train.perception import finish_run
+
+    finish_run(r, log=lambda m: None)
+    out = tmp_path / "eval"
+    res = run_cli("eval", "perception", "--ckpt", run, "--seeds", "0..1", "-n", 4, "--frames-per-house", 2,
+                  "--size", SIZE, "--out", out, "--no-progress")
+    assert res.exit_code == 0, res.output
+    for f in ("summary.json", "summary.md", "confusion.png", "examples.png"):
+        assert (out / f).is_file(), f
+    s = json.loads((out / "summary.json").read_text())
+    assert s["split"] == "grid-val" and s["frames"] == 4 and s["houses"] == 2
+    assert list(s["per_class"]) == list(PERCEPTION_CLASSES)
+    d = s["detector"]
+    assert d["tp"] + d["fp"] + d["fn"] + d["tn"] == 4 * len(GOAL_CATEGORIES)
+    assert list(d["per_category"]) == list(GOAL_CATEGORIES)
+    cm = np.asarray(s["confusion"])
+    assert cm.shape == (len(PERCEPTION_CLASSES),) * 2 and cm.sum() > 0
+    assert s["goal_miou"] is None or 0.0 <= s["goal_miou"] <= 1.0
+    assert math.isclose(s["pixel_accuracy"], np.trace(cm) / cm.sum())
+    assert "Mean IoU over the 6 goal categories" in (out / "summary.md").read_text()
+
+    # a Where2Imagine checkpoint given as the perception one: refused in one line, nothing written
+    w2i = tmp_path / "w2i"
+    save_checkpoint(w2i, "best", build_where2imagine({}), {"kind": "where2imagine"})
+    with pytest.raises(UserError, match="is a where2imagine checkpoint, not a perception one"):
+        load_checkpoint(w2i, kind="perception")
+    one_line_error(run_cli("eval", "perception", "--ckpt", w2i, "--out", tmp_path / "e2", "--seeds", "0",
+                           "-n", 2, "--no-progress"), "not a perception one")
+    assert not (tmp_path / "e2").exists()
