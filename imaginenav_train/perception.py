@@ -74,6 +74,13 @@ def build_segmenter(config: dict):
         from torchvision.models.segmentation import lraspp_mobilenet_v3_large
 
         net = lraspp_mobilenet_v3_large(weights=None, weights_backbone=None, num_classes=k)
+        # torchvision's MobileNetV3 keeps batch-norm running statistics with momentum 0.01, made for
+        # ImageNet-length runs; in a CPU-sized run of a few hundred steps they lag the weights so far
+        # that the eval-mode model predicted one class for the first epochs (measured: val pixel accuracy
+        # stuck at the wall share for 5 of 8 epochs while the train loss fell). PyTorch's default, 0.1:
+        for m in net.modules():
+            if isinstance(m, nn.BatchNorm2d):
+                m.momentum = 0.1
         if in_ch != 3:
             old = net.backbone["0"][0]
             net.backbone["0"][0] = nn.Conv2d(in_ch, old.out_channels, old.kernel_size, old.stride, old.padding,
