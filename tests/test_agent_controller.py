@@ -148,6 +148,36 @@ def test_learned_controller_runs_a_fresh_policy(world):
     assert ctrl.privileged == []
 
 
+def test_learned_controller_keeps_its_state_when_the_goal_is_only_re_aimed():
+    """The approach re-sets the stand-off point at every detection (each step): a sub-goal moved by less
+    than continue_within keeps the policy's recurrent state; a fresh goal, or one moved farther, resets it
+    (before, every re-aim reset it and the policy turned in front of the target until the step limit)."""
+
+    class Runner:
+        def __init__(self):
+            self.resets = 0
+
+        def reset(self):
+            self.resets += 1
+
+        def act(self, depth, goal_rel):
+            return 1
+
+    r = Runner()
+    ctrl = make_controller("learned", pointnav=r)
+    ctrl.reset()
+    assert r.resets == 1
+    ctrl.set_goal((1.0, 2.0))
+    assert r.resets == 2  # a fresh goal
+    ctrl.set_goal((1.1, 2.2))  # re-aimed by 0.22 m while moving
+    assert r.resets == 2 and ctrl.records[-1]["status"] == "replaced"
+    ctrl.set_goal((3.0, 2.2))  # moved 1.9 m: another goal
+    assert r.resets == 3
+    ctrl.status = "reached"
+    ctrl.set_goal((3.1, 2.2))  # near, but the last one had ended: a fresh goal
+    assert r.resets == 4
+
+
 def test_make_controller_errors():
     with pytest.raises(UserError, match="--pointnav"):
         make_controller("learned")

@@ -67,19 +67,21 @@ class Controller:
     def set_goal(self, goal, budget: int | None = None) -> None:
         """A new sub-goal: a pose (x, y, yaw) or a point (x, y), odometry frame. An unfinished one
         is recorded as ``replaced``."""
-        if self.goal is not None and self.status == "moving":
-            self._record("replaced", None)
         g = np.asarray(goal, np.float64).ravel()
         if g.size < 2 or not np.isfinite(g[:2]).all():
             raise ValueError(f"controller goal must be a finite (x, y[, yaw]), got {g.tolist()}")
+        shift = None  # how far an unfinished sub-goal moved (the approach re-aims at each new detection)
+        if self.goal is not None and self.status == "moving":
+            self._record("replaced", None)
+            shift = float(np.hypot(*(g[:2] - self.goal)))
         self.goal = g[:2].copy()
         self.budget = self.default_budget if budget is None else max(1, int(budget))
         self.steps = 0
         self.status = "moving"
-        self._on_goal()
+        self._on_goal(shift)
 
-    def _on_goal(self) -> None:
-        pass
+    def _on_goal(self, shift: float | None) -> None:
+        """A new sub-goal was set; ``shift``: how far it moved an unfinished one (None: a fresh goal)."""
 
     def _record(self, status: str, agent_pose) -> None:
         rem = None if agent_pose is None else float(np.hypot(*(np.asarray(agent_pose)[:2] - self.goal)))
@@ -153,9 +155,9 @@ class GeometricController(Controller):
         self.map = OccupancyMap(self.intrinsics, resolution=self.resolution)
         self._last = None
         self.replans = 0
-        self._on_goal()
+        self._on_goal(None)
 
-    def _on_goal(self) -> None:
+    def _on_goal(self, shift: float | None) -> None:
         self._no_progress = 0
         self._best = math.inf
         self._faced: set[int] = set()
@@ -286,9 +288,13 @@ class LearnedController(Controller):
     name = "learned"
     privileged: list[str] = []
 
-    def __init__(self, runner, reach_distance: float = 0.25, default_budget: int = 200):
+    CONTINUE_WITHIN = 0.5  # metres
+
+    def __init__(self, runner, reach_distance: float = 0.25, default_budget: int = 200,
+                 continue_within: float = CONTINUE_WITHIN):
         super().__init__(reach_distance, default_budget)
         self.runner = runner
+        self.continue_within = float(continue_within)
         self.policy_stops = 0
 
     def reset(self, intrinsics: Intrinsics | None = None, privileged=None) -> None:
@@ -296,8 +302,14 @@ class LearnedController(Controller):
         self.runner.reset()
         self.policy_stops = 0
 
-    def _on_goal(self) -> None:
-        self.runner.reset()  # the policy was trained from a fresh recurrent state per goal
+    def _on_goal(self, shift: float | None) -> None:
+        # the policy was trained from a fresh recurrent state per goal, and its goal input moves with every
+        # step it takes; a sub-goal re-aimed by less than CONTINUE_WITHIN (the approach re-sets the stand-off
+        # point at every detection, each step) is the same goal a little moved, so the policy goes on with its
+        # state: resetting it at every step left it turning in front of the target (issue #17: 17 of the 24
+        # ObjectNav episodes grid-val lost to the geometric controller, ~450 resets each, never a STOP)
+        if shift is None or shift > self.continue_within:
+            self.runner.reset()
 
     def _act(self, obs: dict, pose: np.ndarray) -> int | None:
         from imaginenav_data.poses import relative_pose
