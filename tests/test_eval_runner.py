@@ -287,7 +287,7 @@ def test_cli_defaults_are_the_agent_spec_defaults():
     spec = AgentOptions()
     params = inspect.signature(eval_run).parameters
     for field in ("agent", "imagination", "nvs", "memory", "memory_encoder", "planner", "planner_inputs", "controller",
-                  "detector", "cycle_steps", "uniform_distance", "seed"):
+                  "detector", "cycle_steps", "uniform_distance", "seed", "planner_semantics"):
         assert params[field].default == getattr(spec, field), field
 
 

@@ -91,6 +91,7 @@ class ImagineNavAgent:
         self.goal = None
         self.sensors = None
         self.privileged_access = None
+        self.perception = None  # the learned perception's segmenter (build_imaginenav sets it), for its counters
         self._reset_state()
 
     # ------------------------------------------------------------------ bookkeeping
@@ -159,6 +160,8 @@ class ImagineNavAgent:
         self.privileged_access = privileged
         self.detector = self._detector_for(goal.task)
         self.memory.reset()
+        if self.perception is not None:
+            self.perception.reset_episode()
         for c in self.feature_caches:
             c.clear_cache()
         # the privileged handle goes only to the components that declare the simulator
@@ -304,6 +307,7 @@ class ImagineNavAgent:
             "approach_failures": self.approach_failures,
             "recoveries": self.recoveries,
             "stop_reason": self.stop_reason,
+            **({"perception": self.perception.stats()} if self.perception is not None else {}),
             "privileged": self.privileged,
             "trace": {
                 "path": self.path,
@@ -391,12 +395,14 @@ def _load_predictor(spec: AgentOptions):
     return Where2ImaginePredictor.from_checkpoint(spec.w2i)
 
 
-def build_imaginenav(spec: AgentOptions, *, predictor=None, pointnav=None, encoder=None, timing: bool = False,
-                stop_distance: float = 0.9) -> ImagineNavAgent:
+def build_imaginenav(spec: AgentOptions, *, predictor=None, pointnav=None, encoder=None, segmenter=None,
+                     timing: bool = False, stop_distance: float = 0.9) -> ImagineNavAgent:
     """The ImagineNav++ agent of ``spec``. ``predictor`` (a Where2ImaginePredictor), ``pointnav`` (a
-    PointNavRunner or checkpoint) and ``encoder`` (a memory encoder) override what the spec names
+    PointNavRunner or checkpoint), ``encoder`` (a memory encoder) and ``segmenter`` (a
+    :class:`~imaginenav_eval.agent.perception.Perception` or SegmenterRunner) override what the spec names
     (tests pass freshly initialised models); otherwise checkpoints load from ``spec.w2i`` /
-    ``spec.pointnav``."""
+    ``spec.pointnav`` / ``spec.perception``. One segmenter serves the learned detector and the planner's
+    learned semantics."""
     from imaginenav_eval.agent.controller import CONTROLLERS
     from imaginenav_eval.agent.detector import make_detector
     from imaginenav_eval.agent.imagination import IMAGINATIONS
@@ -421,13 +427,21 @@ def build_imaginenav(spec: AgentOptions, *, predictor=None, pointnav=None, encod
 
         encoder = make_encoder(spec.memory_encoder, checkpoint=spec.w2i, predictor=predictor)
     memory = make_memory(spec.memory, encoder, **mem_v.options(spec))
+    from imaginenav_eval.agent.perception import as_perception, load_perception, needs_perception, parse_rule
+
+    perception = None
+    if needs_perception(spec):
+        perception = as_perception(segmenter) if segmenter is not None else load_perception(spec)
     plan_v = choose_variant(PLANNERS, spec.planner, "--planner")
-    planner = make_planner(spec.planner, **plan_v.options(spec))
+    plan_parts = {"segmenter": perception} if "segmenter" in plan_v.needs and perception is not None else {}
+    planner = make_planner(spec.planner, **plan_v.options(spec), **plan_parts)
     controller = choose_variant(CONTROLLERS, spec.controller, "--controller").build(
         spec, pointnav=pointnav if pointnav is not None else spec.pointnav)
 
+    rule = parse_rule(spec.perception_rule)
+
     def detector_factory(task: str):
-        return make_detector(task, spec.detector)
+        return make_detector(task, spec.detector, perception=perception, rule=rule)
 
     embed = None if encoder is None else encoder.embed
     caches = []
@@ -435,5 +449,7 @@ def build_imaginenav(spec: AgentOptions, *, predictor=None, pointnav=None, encod
         if m is not None and callable(getattr(m, "enable_cache", None)) and m not in caches:
             m.enable_cache()
             caches.append(m)
-    return ImagineNavAgent(spec, imagination, nvs, memory, planner, controller, detector_factory=detector_factory,
-                           embed=embed, stop_distance=stop_distance, timing=timing, feature_caches=caches)
+    agent = ImagineNavAgent(spec, imagination, nvs, memory, planner, controller, detector_factory=detector_factory,
+                            embed=embed, stop_distance=stop_distance, timing=timing, feature_caches=caches)
+    agent.perception = perception
+    return agent

@@ -21,6 +21,13 @@ Kinds (``make_detector(task, kind)``; ``auto`` = ``semantic`` for ObjectNav, ``s
   fired once in those 687 views (on another instance), so the defaults stay stricter.
 * ``instance-oracle`` — the goal instance's pixels in the observation's instance map
   (``Goal.instance_id``). Privileged (:data:`PRIV_INSTANCE_DETECTOR`).
+* ``learned`` — the goal category's pixels in the perception segmenter's prediction on the current
+  RGB frame (:mod:`imaginenav_eval.agent.perception`; ``--perception CKPT``), one forward pass per
+  step: at least ``min_pixels_128`` of them (at 128x128, scaled with the image area) with a measured
+  depth, whose mean softmax probability is at least ``min_confidence`` (the rule: ``--perception-rule``,
+  chosen on grid-train frames by ``imaginenav eval perception --tune``; default 50 px, 0.5). The mask
+  then goes through the same localisation as ``semantic``'s; ``score`` is the mean probability. No
+  privileged information. On InsINav (a goal image, no category) it is ``sift``, as ``auto`` is.
 
 The target's position: the detected pixels (target pixels, or the observation-side inlier
 keypoints for ``sift``) with a depth nearer than the far clip are unprojected with the pinhole
@@ -226,6 +233,45 @@ class SiftDetector(Detector):
         return self._locate(rows, cols, obs, agent_pose, intr, n_in, n_in / len(good))
 
 
+class LearnedDetector(Detector):
+    """The goal category's mask predicted by the perception segmenter (see the module docstring)."""
+
+    name = "learned"
+
+    def __init__(self, perception, min_pixels_128: float = 50, min_confidence: float = 0.5):
+        super().__init__(max(1, int(round(min_pixels_128))))
+        if perception is None:
+            raise ValueError("detector 'learned' needs a perception checkpoint (--perception)")
+        if not (math.isfinite(min_pixels_128) and min_pixels_128 >= 1):
+            raise ValueError(f"min_pixels_128 must be >= 1, got {min_pixels_128}")
+        if not (math.isfinite(min_confidence) and 0.0 <= min_confidence <= 1.0):
+            raise ValueError(f"min_confidence must be in [0, 1], got {min_confidence}")
+        from imaginenav_eval.agent.perception import as_perception
+
+        self.perception = as_perception(perception)
+        self.min_pixels_128 = float(min_pixels_128)
+        self.min_confidence = float(min_confidence)
+        self.last: dict = {}  # diagnostics of the last call: pixels, confidence
+
+    def detect(self, obs, goal, agent_pose, intr):
+        from imaginenav_eval.agent.perception import scaled_pixels
+
+        if not goal.category or goal.category not in self.perception.classes:
+            raise ValueError(f"detector 'learned' needs an ObjectNav goal category the segmenter knows, got "
+                             f"{goal.category!r}")
+        target = self.perception.classes.index(goal.category)
+        depth = np.asarray(obs["depth"])
+        lab, conf = self.perception.segment(obs["rgb"], depth, use="step")
+        m = (np.asarray(lab) == target) & np.isfinite(depth) & (depth > 0) & (depth < intr.depth_range[1] - 1e-4)
+        n = int(m.sum())
+        mean_conf = float(np.asarray(conf)[m].mean()) if n else 0.0
+        self.last = {"pixels": n, "confidence": mean_conf}
+        if n < scaled_pixels(self.min_pixels_128, *m.shape) or mean_conf < self.min_confidence:
+            return None
+        rows, cols = np.nonzero(m)
+        return self._locate(rows, cols, obs, agent_pose, intr, n, mean_conf)
+
+
 def _mask(key: str, tasks: tuple[str, ...]):
     def make(task: str, min_pixels: int = 50, **options) -> MaskDetector:
         name = "semantic" if key == "semantic" else "instance-oracle"
@@ -244,6 +290,15 @@ def _sift(task: str, min_pixels: int = 50, **options) -> SiftDetector:
     return SiftDetector(**options)
 
 
+def _learned(task: str, min_pixels: int = 50, perception=None, min_pixels_128: float = 50,
+             min_confidence: float = 0.5, **options) -> Detector:
+    if task == "insinav":  # the goal is an image, not a category: the segmenter has no class for it
+        return SiftDetector(**options)
+    if options:
+        raise ValueError(f"detector 'learned' takes no options {sorted(options)}")
+    return LearnedDetector(perception, min_pixels_128=min_pixels_128, min_confidence=min_confidence)
+
+
 def _auto(task: str, min_pixels: int = 50, **options) -> Detector:
     return DETECTORS["semantic" if task == "objectnav" else "sift"].factory(task, min_pixels, **options)
 
@@ -256,13 +311,23 @@ DETECTORS = {
     "sift": Variant(_sift, "the goal image matched by OpenCV SIFT + RANSAC (InsINav)"),
     "instance-oracle": Variant(_mask("instance", ("insinav",)), "the goal instance's pixels in the ground-truth "
                                "instance map (InsINav)", privileged=(PRIV_INSTANCE_DETECTOR,)),
+    "learned": Variant(_learned, "the goal category's mask predicted by the perception segmenter (--perception; "
+                       "sift on InsINav)"),
 }
 
 
-def make_detector(task: str, kind: str = "auto", min_pixels: int = 50, **options) -> Detector:
+def make_detector(task: str, kind: str = "auto", min_pixels: int = 50, perception=None, rule: dict | None = None,
+                  **options) -> Detector:
     """``auto`` (``semantic`` for ObjectNav, ``sift`` for InsINav) | ``semantic`` | ``sift`` |
-    ``instance-oracle`` (:data:`DETECTORS`); ``options`` go to the SIFT detector (ratio, min_matches,
-    min_inliers, ransac_px, center_fraction, max_scale)."""
+    ``instance-oracle`` | ``learned`` (:data:`DETECTORS`); ``options`` go to the SIFT detector (ratio,
+    min_matches, min_inliers, ransac_px, center_fraction, max_scale). ``learned`` takes ``perception`` (a
+    :class:`~imaginenav_eval.agent.perception.Perception` or segmenter runner) and ``rule``
+    (``{"min_pixels_128", "min_confidence"}``; default :data:`~imaginenav_eval.agent.perception.DEFAULT_RULE`)."""
     if task not in ("objectnav", "insinav"):
         raise ValueError(f"unknown task {task!r}; the detector serves objectnav and insinav")
-    return choose_variant(DETECTORS, kind, "--detector").factory(task, min_pixels, **options)
+    v = choose_variant(DETECTORS, kind, "--detector")
+    if kind == "learned":
+        from imaginenav_eval.agent.perception import DEFAULT_RULE
+
+        options = {**options, "perception": perception, **(rule or DEFAULT_RULE)}
+    return v.factory(task, min_pixels, **options)

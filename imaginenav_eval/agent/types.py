@@ -379,7 +379,8 @@ class AgentOptions:
     memory_encoder: str = "w2i"  # w2i | stats | PATH to local DINOv2 weights
     planner: str = "offline"  # offline | vlm | random
     controller: str = "geometric"  # learned | geometric | oracle
-    detector: str = "auto"  # auto (semantic for ObjectNav, sift for InsINav) | semantic | sift | instance-oracle
+    # auto (semantic for ObjectNav, sift for InsINav) | semantic | sift | instance-oracle | learned (the segmenter)
+    detector: str = "auto"
     w2i: str | None = None  # Where2Imagine checkpoint (run folder or .safetensors)
     pointnav: str | None = None  # PointNav checkpoint (run folder or .safetensors)
     cycle_steps: int = 11  # the T-step rule: steps the controller gets per sub-goal
@@ -392,6 +393,12 @@ class AgentOptions:
     memory_thresholds: str | None = None
     # the offline planner's inputs: "full" (all it can use) or "vlm" (only what the VLM planner is shown)
     planner_inputs: str = "full"
+    # the perception segmenter (run folder or .safetensors) for --detector learned / --planner-semantics learned
+    perception: str | None = None
+    # the offline planner's semantic maps of the imagined views: "truth" (privileged) or "learned" (the segmenter's)
+    planner_semantics: str = "truth"
+    # the learned detector's rule "MIN_PIXELS_AT_128,MIN_CONFIDENCE" (None: 50,0.5); the values, not a file
+    perception_rule: str | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.vlm, VLMOptions):
@@ -404,4 +411,8 @@ class AgentOptions:
             d.pop("memory_thresholds", None)
         if d.get("planner_inputs") == "full":  # absent = full, as before the option: older runs keep their digest
             d.pop("planner_inputs", None)
+        # absent = no learned perception, as before the options: older runs keep their digest
+        for k, default in (("perception", None), ("planner_semantics", "truth"), ("perception_rule", None)):
+            if d.get(k) == default:
+                d.pop(k, None)
         return d

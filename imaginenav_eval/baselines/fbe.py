@@ -15,7 +15,7 @@ class FBEAgent:
 
     def __init__(self, spec: AgentOptions, stop_distance: float = 0.9, target_budget: int = 60,
                  approach_budget: int = 80, min_frontier_cells: int = 6, min_frontier_distance: float = 0.6,
-                 timing: bool = False):
+                 timing: bool = False, segmenter=None):
         from imaginenav_eval.agent.controller import GeometricController
 
         self.spec = spec
@@ -28,6 +28,7 @@ class FBEAgent:
         self._detectors: dict[str, object] = {}
         self.detector = None
         self.timing = timing
+        self._segmenter = segmenter  # the learned detector's (loaded from spec.perception when not given)
 
     @property
     def privileged(self) -> list[str]:
@@ -41,7 +42,14 @@ class FBEAgent:
         from imaginenav_eval.agent.detector import make_detector
 
         if task not in self._detectors:
-            self._detectors[task] = make_detector(task, self.spec.detector)
+            perception = rule = None
+            if self.spec.detector == "learned" and task == "objectnav":
+                from imaginenav_eval.agent.perception import as_perception, load_perception, parse_rule
+
+                if self._segmenter is None:
+                    self._segmenter = load_perception(self.spec)
+                perception, rule = as_perception(self._segmenter), parse_rule(self.spec.perception_rule)
+            self._detectors[task] = make_detector(task, self.spec.detector, perception=perception, rule=rule)
         return self._detectors[task]
 
     def reset(self, goal: Goal, sensors, privileged=None) -> None:

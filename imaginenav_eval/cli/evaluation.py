@@ -46,6 +46,10 @@ def eval_run(
     cycle_steps: O.CycleSteps = 11,
     uniform_distance: O.UniformDistance = 2.0,
     seed: O.Seed = 0,
+    perception: O.Perception = None,
+    perception_preset: O.PerceptionPreset = "truth",
+    planner_semantics: O.PlannerSemantics = "truth",
+    perception_rule: O.PerceptionRule = None,
     vlm_url: O.VlmUrl = None,
     vlm_server: O.VlmServer = None,
     vlm_model: O.VlmModel = None,
@@ -105,6 +109,7 @@ def eval_run(
                          planner=planner, planner_inputs=planner_inputs, controller=controller, detector=detector,
                          w2i=str(w2i) if w2i else None, pointnav=str(pointnav) if pointnav else None,
                          cycle_steps=cycle_steps, uniform_distance=uniform_distance, vlm=vlm, seed=seed)
+        spec = _with_perception(spec, perception, perception_preset, planner_semantics, perception_rule)
         validate_spec(spec)
         sh = parse_shard(shard)
         if limit is not None and limit < 1:
@@ -129,6 +134,17 @@ def eval_run(
             raise SystemExit(130)
         if res.errors:
             raise SystemExit(1)
+
+
+def _with_perception(spec, perception, preset, planner_semantics, rule):
+    """The spec with the learned-perception options (``--perception*``, ``--planner-semantics``)."""
+    import dataclasses
+
+    from imaginenav_eval.agent.perception import rule_option
+
+    detector, semantics = O.perception_preset(preset, spec.detector, planner_semantics)
+    return dataclasses.replace(spec, detector=detector, planner_semantics=semantics,
+                               perception=str(perception) if perception else None, perception_rule=rule_option(rule))
 
 
 def _preflight(agent) -> None:
@@ -331,6 +347,10 @@ def eval_ablation(
     memory_thresholds: O.MemoryThresholds = None,
     cycle_steps: O.CycleSteps = 11,
     seed: O.Seed = 0,
+    perception: O.Perception = None,
+    perception_preset: O.PerceptionPreset = "truth",
+    planner_semantics: O.PlannerSemantics = "truth",
+    perception_rule: O.PerceptionRule = None,
     vlm_url: O.VlmUrl = None,
     vlm_model: O.VlmModel = None,
     vlm_api_key_env: O.VlmApiKeyEnv = None,
@@ -411,6 +431,7 @@ def eval_ablation(
                          memory_encoder=memory_encoder, w2i=str(w2i) if w2i else None,
                          memory_thresholds=thresholds_option(memory_thresholds),
                          pointnav=str(pointnav) if pointnav else None, cycle_steps=cycle_steps, seed=seed, vlm=vlm)
+        base = _with_perception(base, perception, perception_preset, planner_semantics, perception_rule)
         task = task or PRESETS[preset][1]  # select_episodes checks the value
         eps, source = select_episodes(episodes, split, seeds, task, per_scene, progress=_progress(progress))
         indices = limit_indices(len(eps), limit)

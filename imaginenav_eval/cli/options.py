@@ -121,6 +121,34 @@ VlmPrompt = Annotated[Optional[Path], typer.Option("--vlm-prompt", help="vlm pla
 VlmRate = Annotated[Optional[float], typer.Option("--vlm-rate",
                                                   help="vlm planner: at most this many requests per second.")]
 
+# ----------------------------------------------------------------------------- perception flags
+Perception = Annotated[Optional[Path], typer.Option(
+    "--perception", help="Perception segmenter checkpoint (imaginenav train perception; run folder or .safetensors) "
+    "for --detector learned and --planner-semantics learned.")]
+PerceptionPreset = Annotated[str, typer.Option(
+    "--perception-preset", help="truth (the simulator's label maps: privileged) or learned: --detector learned and "
+    "--planner-semantics learned together (the segmenter of --perception; no privileged perception).")]
+PlannerSemantics = Annotated[str, typer.Option(
+    "--planner-semantics", help="offline planner: the imagined views' semantic maps from the simulator's labels "
+    "(truth: privileged) or from the segmenter on the imagined RGB (learned, one batch per cycle; --perception).")]
+PerceptionRule = Annotated[Optional[str], typer.Option(
+    "--perception-rule", help="--detector learned: MIN_PIXELS,MIN_CONFIDENCE (pixels at 128x128, scaled with the "
+    "image; default 50,0.5) or the rule.json of `imaginenav eval perception --tune` (chosen on grid-train).")]
+
+
+def perception_preset(preset: str, detector: str, planner_semantics: str) -> tuple[str, str]:
+    """``--perception-preset``: (detector, planner semantics). ``learned`` sets both to learned; a detector
+    other than auto given with it is a one-line error."""
+    from imaginenav_data.errors import UserError
+
+    if preset == "truth":
+        return detector, planner_semantics
+    if preset != "learned":
+        raise UserError(f"--perception-preset {preset!r}: choose truth or learned")
+    if detector not in ("auto", "learned"):
+        raise UserError(f"--perception-preset learned: sets --detector learned, but --detector is {detector}")
+    return "learned", "learned"
+
 
 def vlm_options(planner: str, *, url=None, server=None, model=None, api_key_env=None, images=None,
                 single_image=None, json_mode=None, max_calls=None, timeout=None, prompt=None, rate=None):

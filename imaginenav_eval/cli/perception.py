@@ -175,6 +175,9 @@ def eval_perception(
                                                       "with the image area).", show_default=False)] = None,
     min_confidence: Annotated[float, typer.Option("--min-confidence", help="Detector: mean softmax probability "
                                                   "of those pixels.")] = 0.5,
+    tune: Annotated[bool, typer.Option("--tune", help="Also choose the learned detector's rule (pixels, confidence) "
+                                       "on these frames: highest recall with false alarms <= 2 %; writes rule.json "
+                                       "for `eval --perception-rule`. Use --split grid-train.")] = False,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the frames and of the bootstrap.")] = 0,
     out: Annotated[Optional[Path], typer.Option("--out", help="Output folder (default: CKPT/eval-SPLIT when CKPT "
                                                 "is a run folder).", show_default=False)] = None,
@@ -206,6 +209,11 @@ def eval_perception(
         from imaginenav_train.checkpoints import read_checkpoint_meta
 
         read_checkpoint_meta(ckpt, kind="perception")  # the wrong kind: one line before anything runs
+        if tune and (min_pixels is not None or min_confidence != 0.5):
+            raise UserError("--tune chooses --min-pixels and --min-confidence: give neither with it")
+        if tune and Path(split).name.split(".")[0] != "grid-train":
+            print(f"imaginenav: warning: --tune on {split}: choose the rule on grid-train frames and evaluate it "
+                  "on other houses", file=sys.stderr)
         import torch
 
         torch.set_num_threads(threads)
@@ -217,7 +225,7 @@ def eval_perception(
                                    frames=frames, frames_per_house=per_house, size=size, warp_fraction=warp_fraction,
                                    demo_fraction=demo_fraction, seed=seed, min_pixels=min_pixels,
                                    min_confidence=min_confidence, device=str(dev), workers=workers,
-                                   overwrite=overwrite, progress=_progress(progress))
+                                   overwrite=overwrite, progress=_progress(progress), tune=tune)
         d = card["detector"]
 
         def pct(v):
@@ -226,3 +234,7 @@ def eval_perception(
         typer.echo(f"perception on {card['split']} ({card['frames']} frames, {card['houses']} houses): goal mean IoU "
                    f"{pct(card['goal_miou'])}, detector precision {pct(d['precision'])}, recall {pct(d['recall'])}, "
                    f"false alarms {pct(d['false_alarm_rate'])} -> {out}")
+        if card.get("tuned_rule"):
+            t = card["tuned_rule"]
+            typer.echo(f"tuned detector rule: >= {t['min_pixels_128']:g} pixels at 128x128, mean softmax >= "
+                       f"{t['min_confidence']:g} -> {out}/rule.json (eval --perception-rule)")

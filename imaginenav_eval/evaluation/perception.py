@@ -16,6 +16,16 @@ split's houses. Reported, over the non-ignored pixels of all frames:
 
 Writes ``summary.json`` (the card), ``summary.md``, ``confusion.png`` and ``examples.png``
 (image | truth | prediction).
+
+``tune=True`` (``eval perception --tune``, meant for ``--split grid-train``: the rule is chosen on
+training houses, evaluated on others) also chooses the learned detector's rule on these frames:
+every (pixels at 128x128 in :data:`TUNE_PIXELS_128`, confidence in :data:`TUNE_CONFIDENCE`) pair is
+scored on the same predictions; the chosen one has the highest recall among those whose
+false-alarm rate is at most :data:`TUNE_MAX_FALSE_ALARMS` (the issue's 2 %; a false alarm sends the
+agent to the wrong object and can stop it there), ties to the higher precision, then the larger
+pixel count and confidence; with none under that rate, the lowest false-alarm rate. Written to
+``rule.json`` (``--perception-rule`` reads it) with the whole grid; the summary's detector section
+reports the chosen rule.
 """
 
 from __future__ import annotations
@@ -32,6 +42,37 @@ from imaginenav_eval.sim import DEPTH_RANGE
 FAR = DEPTH_RANGE[1] - 1e-4  # depth at the far clip reads "at least this far": not a measured pixel
 DETECTOR_PIXELS_128 = 50  # the semantic detector's min_pixels, at the agent's 128x128 frames
 N_BOOT = 1000
+TUNE_PIXELS_128 = (10, 25, 50, 100, 200)
+TUNE_CONFIDENCE = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+TUNE_MAX_FALSE_ALARMS = 0.02
+
+
+def tune_rule(truth_in, pred_n, pred_conf, size: int) -> dict:
+    """The detector rule chosen on (frame, category) arrays: ``truth_in`` bool, ``pred_n`` predicted pixels with
+    measured depth, ``pred_conf`` their mean softmax (see the module docstring). Returns ``{"min_pixels_128",
+    "min_confidence", "chosen": {...rates}, "grid": [...]}``."""
+    grid = []
+    for px in TUNE_PIXELS_128:
+        need = max(1, int(round(px * size * size / (128 * 128))))
+        for conf in TUNE_CONFIDENCE:
+            pred = (pred_n >= need) & (pred_conf >= conf)
+            c = _detector_counts(truth_in, pred)
+            grid.append({"min_pixels_128": px, "min_pixels": need, "min_confidence": conf,
+                         **{k: _num(v) for k, v in _rates(c).items()}, **c})
+
+    def val(r, k):
+        return -1.0 if r[k] is None else r[k]
+
+    ok = [r for r in grid if r["false_alarm_rate"] is not None and r["false_alarm_rate"] <= TUNE_MAX_FALSE_ALARMS]
+    if ok:
+        best = max(ok, key=lambda r: (val(r, "recall"), val(r, "precision"), r["min_pixels_128"], r["min_confidence"]))
+        why = f"highest recall with false alarms <= {100 * TUNE_MAX_FALSE_ALARMS:g} % of frames without the category"
+    else:
+        best = min(grid, key=lambda r: (2.0 if r["false_alarm_rate"] is None else r["false_alarm_rate"],
+                                        -val(r, "recall")))
+        why = f"no rule kept false alarms <= {100 * TUNE_MAX_FALSE_ALARMS:g} %: the lowest false-alarm rate"
+    return {"min_pixels_128": best["min_pixels_128"], "min_confidence": best["min_confidence"], "why": why,
+            "chosen": best, "grid": grid}
 
 
 def _scaled_pixels(size: int) -> int:
@@ -60,7 +101,7 @@ def evaluate_perception(ckpt, out, *, split: str = "grid-val", seeds=None, frame
                         frames_per_house: int = 25, size: int = 128, warp_fraction: float = 0.2,
                         demo_fraction: float = 0.4, seed: int = 0, min_pixels: int | None = None,
                         min_confidence: float = 0.5, batch: int = 32, device: str = "cpu", workers: int = 1,
-                        overwrite: bool = False, progress: bool = True) -> dict:
+                        overwrite: bool = False, progress: bool = True, tune: bool = False) -> dict:
     """Evaluate the segmenter checkpoint ``ckpt`` on fresh frames of ``split``; returns the summary card."""
     import torch
 
@@ -104,7 +145,8 @@ def evaluate_perception(ckpt, out, *, split: str = "grid-val", seeds=None, frame
     t_rec = time.perf_counter() - t0
     cms = []  # per frame (K, K): kept to bootstrap by house
     truth_in = np.zeros((len(fr), len(goals)), bool)
-    pred_in = np.zeros((len(fr), len(goals)), bool)
+    pred_n = np.zeros((len(fr), len(goals)), np.int64)
+    pred_conf = np.zeros((len(fr), len(goals)), np.float64)
     preds = []
     t1 = time.perf_counter()
     from tqdm import tqdm
@@ -125,11 +167,16 @@ def evaluate_perception(ckpt, out, *, split: str = "grid-val", seeds=None, frame
                 truth_in[i, g] = int(((truth == c) & measured).sum()) >= truth_px
                 m = (lab[j] == c) & measured
                 n = int(m.sum())
-                pred_in[i, g] = n >= pred_px and float(conf[j][m].mean()) >= min_confidence
+                pred_n[i, g] = n
+                pred_conf[i, g] = float(conf[j][m].mean()) if n else 0.0
             preds.append(lab[j].astype(np.uint8))
         bar.update(len(chunk))
     bar.close()
     t_seg = time.perf_counter() - t1
+    tuned = tune_rule(truth_in, pred_n, pred_conf, size) if tune else None
+    if tuned is not None:  # the detector section reports the chosen rule
+        pred_px, min_confidence = tuned["chosen"]["min_pixels"], tuned["min_confidence"]
+    pred_in = (pred_n >= pred_px) & (pred_conf >= min_confidence)
     cms = np.stack(cms)
     cm = cms.sum(0)
     iou = iou_from_confusion(cm)
@@ -194,8 +241,17 @@ def evaluate_perception(ckpt, out, *, split: str = "grid-val", seeds=None, frame
             seconds={"record": round(t_rec, 2), "segment": round(t_seg, 2)},
             segment_frames_per_s=round(len(fr) / max(t_seg, 1e-9), 2),
             files=["summary.json", "summary.md", "confusion.png", "examples.png"])
+        if tuned is not None:
+            card["files"].append("rule.json")
+            card["tuned_rule"] = {k: tuned[k] for k in ("min_pixels_128", "min_confidence", "why")}
         write_json(tmp / "summary.json", card)
         (tmp / "summary.md").write_text(_markdown(card))
+        if tuned is not None:
+            write_json(tmp / "rule.json", {"min_pixels_128": tuned["min_pixels_128"],
+                                           "min_confidence": tuned["min_confidence"], "why": tuned["why"],
+                                           "chosen_on": {"split": sp.name, "frames": len(fr), "houses": len(uniq),
+                                                         "ckpt": str(ckpt), "frame_size": size},
+                                           "chosen": tuned["chosen"], "grid": tuned["grid"]})
     return card
 
 
@@ -262,4 +318,8 @@ def _markdown(card: dict) -> str:
     for c, v in d["per_category"].items():
         lines.append(f"| {c} | {pct(v['iou'])} | {pct(v['precision'])} | {pct(v['recall'])} | "
                      f"{pct(v['false_alarm_rate'])} | {v['tp'] + v['fn']} |")
+    t = card.get("tuned_rule")
+    if t:
+        lines += ["", f"Tuned detector rule (rule.json, for `--perception-rule`): >= {t['min_pixels_128']:g} pixels at "
+                  f"128x128, mean softmax >= {t['min_confidence']:g} ({t['why']})."]
     return "\n".join(lines) + "\n"

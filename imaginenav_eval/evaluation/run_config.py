@@ -116,11 +116,40 @@ def validate_spec(spec) -> None:
         if spec.controller == "learned" and not spec.pointnav:
             raise UserError("--pointnav: --controller learned needs a PointNav checkpoint "
                             "(imaginenav train pointnav), or choose --controller geometric|oracle")
-    for opt, path, kind in (("--w2i", spec.w2i, "where2imagine"), ("--pointnav", spec.pointnav, "pointnav")):
+    _validate_perception(spec)
+    for opt, path, kind in (("--w2i", spec.w2i, "where2imagine"), ("--pointnav", spec.pointnav, "pointnav"),
+                            ("--perception", spec.perception, "perception")):
         if path:
             check_checkpoint(path, kind, opt)
+    if spec.perception:
+        from imaginenav_eval.agent.perception import check_classes
+        from imaginenav_train.checkpoints import read_checkpoint_meta
+
+        where, meta = read_checkpoint_meta(spec.perception, kind="perception")
+        check_classes(meta["config"].get("classes"), f"--perception {spec.perception}")
     if spec.agent == "imaginenav" and spec.imagination == "uniform-w2i" and spec.w2i:
         check_predicted_distance(spec.w2i)
+
+
+def _validate_perception(spec) -> None:
+    """The learned-perception options: a checkpoint exactly when something uses it, a valid rule."""
+    from imaginenav_eval.agent.perception import needs_perception, parse_rule
+
+    if spec.planner_semantics not in ("truth", "learned"):
+        raise UserError(f"--planner-semantics {spec.planner_semantics!r}: choose truth or learned")
+    if spec.planner_semantics != "truth" and not (spec.agent == "imaginenav" and spec.planner == "offline"):
+        raise UserError(f"--planner-semantics {spec.planner_semantics}: an option of the offline planner "
+                        f"(--agent {spec.agent}, --planner {spec.planner})")
+    if needs_perception(spec) and not spec.perception:
+        what = "--detector learned" if spec.detector == "learned" else "--planner-semantics learned"
+        raise UserError(f"--perception: {what} needs a perception checkpoint (imaginenav train perception)")
+    if spec.perception and not needs_perception(spec):
+        raise UserError(f"--perception {spec.perception}: used by --detector learned and --planner-semantics "
+                        "learned (or --perception-preset learned), and this run has neither")
+    if spec.perception_rule is not None:
+        if spec.detector != "learned":
+            raise UserError(f"--perception-rule: the learned detector's rule, but --detector is {spec.detector}")
+        parse_rule(spec.perception_rule)
 
 
 def check_predicted_distance(path: str) -> float:

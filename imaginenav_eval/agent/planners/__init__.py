@@ -10,7 +10,9 @@ each, and one table (:data:`PLANNERS`) that the agent factory, validation and ``
   (``prompts/objectnav.txt``, ``prompts/insinav.txt``). Sees only images: no privileged information
   (unless ``fallback="offline"``, which is then declared).
 * ``offline`` (:class:`OfflinePlanner`, the default; no network): scores each imagined view from its
-  **ground-truth semantic map** (privileged: :data:`PRIV_OFFLINE_PLANNER`): the target visible, then
+  **ground-truth semantic map** (privileged: :data:`PRIV_OFFLINE_PLANNER`), or with
+  ``semantics="learned"`` from the perception segmenter's prediction on the imagined RGB (not
+  privileged; :mod:`imaginenav_eval.agent.perception`): the target visible, then
   a co-occurrence prior (:mod:`imaginenav_eval.agent.cooccurrence`), open space from the imagined
   depth, and novelty against the memory keyframes.
 * ``random`` (:class:`RandomPlanner`): a seeded uniform choice, for the ablations.
@@ -36,7 +38,9 @@ __all__ = ["INPUT_SETS", "MAX_MEMORY", "PLANNERS", "OfflinePlanner", "Planner", 
 
 
 def _offline_options(spec) -> dict:
-    return {"seed": spec.seed, **({"inputs": spec.planner_inputs} if spec.planner_inputs != "full" else {})}
+    sem = getattr(spec, "planner_semantics", "truth")
+    return {"seed": spec.seed, **({"inputs": spec.planner_inputs} if spec.planner_inputs != "full" else {}),
+            **({"semantics": sem} if sem != "truth" else {})}
 
 
 def _vlm_options(spec) -> dict:
@@ -49,8 +53,9 @@ def _seed(spec) -> dict:
 
 # the family's table (see :class:`imaginenav_eval.agent.types.Variant`)
 PLANNERS = {
-    "offline": Variant(OfflinePlanner, "scores the imagined views' semantic maps (no network)",
-                       privileged=(PRIV_OFFLINE_PLANNER,), spec_options=_offline_options),
+    "offline": Variant(OfflinePlanner, "scores the imagined views' semantic maps (no network; privileged unless "
+                       "--planner-semantics learned)",
+                       privileged=(PRIV_OFFLINE_PLANNER,), spec_options=_offline_options, needs=("segmenter",)),
     "vlm": Variant(VLMPlanner, "any OpenAI-compatible VLM server (the paper's planner)", spec_options=_vlm_options),
     "random": Variant(RandomPlanner, "a seeded uniform choice", spec_options=_seed),
 }

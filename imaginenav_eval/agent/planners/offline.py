@@ -1,5 +1,6 @@
-"""``offline``: scores each imagined view from its ground-truth semantic map (privileged semantics),
-a co-occurrence prior, open space, novelty and how unexplored its waypoint is; no network."""
+"""``offline``: scores each imagined view from its semantic map (ground truth: privileged; or the perception
+segmenter's prediction on the imagined RGB: ``semantics="learned"``), a co-occurrence prior, open space,
+novelty and how unexplored its waypoint is; no network."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from imaginenav_eval.agent.planners.base import MAX_MEMORY, Planner, _unit, memo
 from imaginenav_eval.agent.types import PRIV_GOAL_CATEGORY, PRIV_OFFLINE_PLANNER, Decision, Goal
 
 INPUT_SETS = ("full", "vlm")  # the offline planner's inputs: all it can use, or only what the VLM planner is shown
+SEMANTICS = ("truth", "learned")  # where the imagined views' semantic maps come from
 
 class OfflinePlanner(Planner):
     """Scores each imagined view; privileged: it reads the views' ground-truth semantic maps.
@@ -44,7 +46,14 @@ class OfflinePlanner(Planner):
     for a like-for-like row beside it: no depth (``open`` is 0 for every option and ``cooc`` counts every
     pixel), no ``unexplored`` (no poses), and ``novelty`` against the ``max_memory`` keyframes the VLM
     planner would be shown (:func:`memory_subset`), not against every keyframe. The semantic maps stay
-    (they stand for what the VLM reads off the imagined RGB; still privileged).
+    (they stand for what the VLM reads off the imagined RGB; privileged unless learned).
+
+    ``semantics``: ``truth`` (the default: the views' ground-truth or warped ground-truth maps,
+    privileged: :data:`PRIV_OFFLINE_PLANNER`) or ``learned``: the maps are the perception segmenter's
+    prediction on the imagined RGB views (``segmenter``: a
+    :class:`~imaginenav_eval.agent.perception.Perception`), all the cycle's views in ONE forward pass;
+    structure classes count as background, pixels without depth (warp holes) as unknown. Any
+    ground-truth map an option carries is ignored. Not privileged.
     """
 
     name = "offline"
@@ -56,8 +65,18 @@ class OfflinePlanner(Planner):
                  w_novel: float = 0.75, min_target_share: float = 0.001, min_share: float = 0.002,
                  cooc_min_depth: float = 2.5, cooccurrence=None, depth_range: tuple[float, float] = (0.5, 5.0),
                  w_unexplored: float = 1.5, unexplored_radius: float = 2.0, inputs: str = "full",
-                 max_memory: int = MAX_MEMORY):
+                 max_memory: int = MAX_MEMORY, semantics: str = "truth", segmenter=None):
         super().__init__(seed)
+        if semantics not in SEMANTICS:
+            raise ValueError(f"semantics: expected truth or learned, got {semantics!r}")
+        if semantics == "learned" and segmenter is None:
+            raise ValueError("semantics learned needs the perception segmenter (--perception)")
+        self.semantics = semantics
+        self.segmenter = None
+        if semantics == "learned":
+            from imaginenav_eval.agent.perception import as_perception
+
+            self.segmenter = as_perception(segmenter)
         if inputs not in INPUT_SETS:
             raise ValueError(f"inputs: expected full or vlm, got {inputs!r}")
         if isinstance(max_memory, bool) or not isinstance(max_memory, int) or max_memory < 0:
@@ -90,7 +109,7 @@ class OfflinePlanner(Planner):
         if not 0 <= lo < hi:
             raise ValueError(f"depth_range: expected 0 <= near < far, got {depth_range!r}")
         self.depth_range = (lo, hi)
-        self.privileged = [PRIV_OFFLINE_PLANNER]
+        self.privileged = [] if semantics == "learned" else [PRIV_OFFLINE_PLANNER]
 
     def privileged_for(self, task: str) -> list[str]:
         """On InsINav the semantic terms need the goal instance's category as text (the task gives
@@ -186,9 +205,10 @@ class OfflinePlanner(Planner):
     def inputs(self) -> list[str]:
         w, vlm = self.w, self.input_set == "vlm"
         out = []
-        if w["novelty"] > 0:
-            out.append("imagined-rgb")  # embedded for novelty
-        out.append("imagined-semantic")
+        if w["novelty"] > 0 or self.semantics == "learned":
+            out.append("imagined-rgb")  # embedded for novelty; segmented for learned semantics
+        out.append("imagined-semantic(learned from imagined-rgb)" if self.semantics == "learned"
+                   else "imagined-semantic")
         if not vlm and (w["open_space"] > 0 or (w["cooccurrence"] > 0 and self.cooc_min_depth > 0)):
             out.append("imagined-depth")
         if not vlm and w["unexplored"] > 0:
@@ -197,8 +217,26 @@ class OfflinePlanner(Planner):
             out.append(f"keyframe-rgb(<={self.max_memory})" if vlm else "keyframe-embeddings(all)")
         return out + (["goal-category-text"] if self._goal_text else [])
 
+    def learned_maps(self, options) -> list:
+        """The options with their semantic maps replaced by the segmenter's (one batch for all of them)."""
+        if not options:
+            return options
+        if any(o.rgb is None for o in options):
+            raise ValueError("semantics learned: every option needs its imagined rgb")
+        shapes = {np.asarray(o.rgb).shape for o in options}
+        if len(shapes) != 1:
+            raise ValueError(f"semantics learned: imagined views of different sizes {sorted(shapes)}")
+        rgbs = np.stack([np.asarray(o.rgb) for o in options])
+        depths = None
+        if all(o.depth is not None and np.asarray(o.depth).shape == rgbs.shape[1:3] for o in options):
+            depths = np.stack([np.asarray(o.depth, np.float32) for o in options])
+        sem = self.segmenter.category_maps(rgbs, depths)
+        return [dataclasses.replace(o, semantic=sem[i]) for i, o in enumerate(options)]
+
     def score(self, options, keyframes, goal: Goal, *, embed=None) -> dict:
         """Every option's terms and total (what :meth:`choose` decides on); for reports and tests."""
+        if self.semantics == "learned":
+            options = self.learned_maps(options)
         like_vlm = self.input_set == "vlm"
         if like_vlm:  # only what the VLM planner is shown: no depth, no poses, its keyframes
             options = [dataclasses.replace(o, depth=None) for o in options]
