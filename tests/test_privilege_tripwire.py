@@ -5,7 +5,9 @@ without the true pose and without label maps, panoramas of RGB and depth only, a
 instance id (and, on InsINav, without the category text), and a privileged handle that raises on
 any use. The tripwire runs EVERY configuration of the CLI's choices whose privileged list is empty
 through ``run_episode`` with a spy that records what reached the agent; each must finish its
-episode and must have seen nothing more. Before the enforcement the runner handed every agent the
+episode and must have seen nothing more (with the learned perception on ObjectNav - ``--detector learned``,
+``--planner-semantics learned``, an untrained segmenter - every NVS, planner and controller, each
+imagination and memory). Before the enforcement the runner handed every agent the
 raw observation (``pose``, ``semantic``, ``instance``), full panoramas and a working simulator
 handle, whatever it declared.
 """
@@ -93,39 +95,65 @@ class Spy:
 
 
 @pytest.fixture(scope="module")
-def small_models(models):
-    """The untrained models, Where2Imagine at 32 px input: the sweep's ~250 backbone passes stay cheap."""
+def small_models(models, segmenter):
+    """The untrained models, Where2Imagine at 32 px input: the sweep's ~250 backbone passes stay cheap; and
+    an untrained perception segmenter (32 px input) for the learned detector and planner semantics."""
     from imaginenav_train.inference import Where2ImaginePredictor
 
-    pred, runner = models
-    return Where2ImaginePredictor(pred.model, {**pred.config, "input_size": 32}), runner
+    pred, runner = models[:2]
+    return Where2ImaginePredictor(pred.model, {**pred.config, "input_size": 32}), runner, segmenter
+
+
+@pytest.fixture(scope="module")
+def segmenter():
+    """A freshly initialised LR-ASPP segmenter over the simulator's perception classes, 32 px input."""
+    import torch
+
+    from imaginenav_eval.agent.perception import Perception
+    from imaginenav_eval.sim.objects import PERCEPTION_CLASSES
+    from imaginenav_train.perception import SegmenterRunner, build_segmenter
+
+    torch.manual_seed(0)
+    cfg = {"kind": "perception", "arch": "lraspp", "inputs": "rgb", "input_size": 32,
+           "classes": list(PERCEPTION_CLASSES)}
+    return Perception(SegmenterRunner(build_segmenter(cfg), cfg))
 
 
 def _build(spec, models):
-    pred, runner = models
+    pred, runner = models[:2]
+    seg = models[2] if len(models) > 2 else None
     if spec.agent != "imaginenav":
-        return make_agent(spec)
-    return build_imaginenav(spec, predictor=pred, pointnav=runner() if spec.controller == "learned" else None)
+        return make_agent(spec, **({"segmenter": seg} if spec.agent == "fbe" and seg is not None else {}))
+    return build_imaginenav(spec, predictor=pred, pointnav=runner() if spec.controller == "learned" else None,
+                            segmenter=seg)
 
 
 def _configs(vlm_url):
     """(task, spec) for every combination of the CLI's choices (the oracle agent aside; on InsINav
-    detector auto is sift, so sift is not repeated)."""
+    detector auto is sift, so sift is not repeated, and so is learned, which is sift there). With the
+    learned detector on ObjectNav the offline planner comes with both --planner-semantics."""
     vlm = {"base_url": vlm_url, "model": "fake-vlm", "api_key_env": None, "timeout_s": 5, "retries": 0}
-    for task, detector in (("objectnav", "auto"), ("insinav", "auto"), ("insinav", "instance-oracle")):
+    for task, detector in (("objectnav", "auto"), ("objectnav", "learned"), ("insinav", "auto"),
+                           ("insinav", "instance-oracle")):
         for agent in ("random", "fbe"):
             yield task, AgentOptions(agent=agent, detector=detector)
         for imag, nvs, mem, planner, ctrl in itertools.product(
                 *(choices()[k] for k in ("imagination", "nvs", "memory", "planner", "controller"))):
-            yield task, AgentOptions(imagination=imag, nvs=nvs, memory=mem, planner=planner, controller=ctrl,
-                                  detector=detector, memory_encoder="w2i", cycle_steps=4,
-                                  vlm=vlm if planner == "vlm" else {})
+            # learned perception meets the NVS (the views it segments), the planner (its semantics) and the
+            # controller (the handle) in every combination; imagination and memory only choose which views and
+            # keyframes there are: each of them is swept with the others' default (where2imagine, global)
+            if detector == "learned" and imag != "where2imagine" and mem != "global":
+                continue
+            for sem in ("truth", "learned") if planner == "offline" and detector == "learned" else ("truth",):
+                yield task, AgentOptions(imagination=imag, nvs=nvs, memory=mem, planner=planner, controller=ctrl,
+                                         detector=detector, memory_encoder="w2i", cycle_steps=4,
+                                         planner_semantics=sem, vlm=vlm if planner == "vlm" else {})
 
 
 _DECLARED_CACHE: dict = {}  # (role, kind, task) -> that component's declaration, shared by all _declared calls
 
 
-def _declared(spec, task, vlm_url, cache=None):
+def _declared(spec, task, vlm_url, cache=None, segmenter=None):
     """The union of the components' own declarations on ``task`` (each kind built once, by the same
     factories the agent uses), so that only the unprivileged configurations need a whole agent."""
     cache = _DECLARED_CACHE if cache is None else cache
@@ -136,15 +164,20 @@ def _declared(spec, task, vlm_url, cache=None):
 
     if spec.agent != "imaginenav":
         return None  # baselines are cheap to build: ask the agent itself
-    makers = {"nvs": lambda k: make_nvs(k),
-              "planner": lambda k: make_planner(k, **({"base_url": vlm_url, "model": "m", "api_key_env": None}
-                                                      if k == "vlm" else {})),
+    def planner(k):
+        if k == "vlm":
+            return make_planner(k, base_url=vlm_url, model="m", api_key_env=None)
+        if k == "offline" and spec.planner_semantics == "learned":
+            return make_planner(k, semantics="learned", segmenter=segmenter)
+        return make_planner(k)
+
+    makers = {"nvs": lambda k: make_nvs(k), "planner": planner,
               "controller": lambda k: make_controller(k, pointnav=None) if k != "learned" else None,
-              "detector": lambda k: make_detector(task, k)}
+              "detector": lambda k: make_detector(task, k, perception=segmenter)}
     out = set()
     for role, make in makers.items():
         kind = getattr(spec, role)
-        key = (role, kind, task)
+        key = (role, kind, task) + ((spec.planner_semantics,) if role == "planner" else ())
         if key not in cache:
             cache[key] = set(privileged_for(make(kind), task))
         out |= cache[key]
@@ -154,7 +187,7 @@ def _declared(spec, task, vlm_url, cache=None):
 def _unprivileged(models, vlm_url):
     out = []
     for task, spec in _configs(vlm_url):
-        declared = _declared(spec, task, vlm_url)
+        declared = _declared(spec, task, vlm_url, segmenter=models[2] if len(models) > 2 else None)
         if declared:
             continue
         agent = _build(spec, models)
@@ -172,9 +205,17 @@ def test_every_unprivileged_configuration_runs_on_stripped_inputs(world, small_m
     # (SIFT detector), and the random agent and FBE with SIFT: all must be in the sweep
     # 5 imaginations (where2imagine, uniform, none and the controls uniform-w2i, train-mean) x 2 NVS x 5 memories
     # x 2 planners x 2 controllers on InsINav; random on ObjectNav and on InsINav (under either detector
-    # option: it uses none), FBE with SIFT on InsINav
-    assert len(configs) == 204, len(configs)
+    # option: it uses none), FBE with SIFT on InsINav. With learned perception on ObjectNav (--detector learned,
+    # and the offline planner with --planner-semantics learned): every NVS x planner x controller, random
+    # and FBE: the non-privileged framework (the --perception-preset learned runs) is in the sweep; (5 + 5 - 1)
+    # imagination/memory pairs x 2 NVS x 3 planners x 2 controllers + random + FBE
+    assert len(configs) == 204 + 110, len(configs)
     assert {s.agent for _, s, _ in configs} == {"imaginenav", "random", "fbe"}
+    learned = [(t, s) for t, s, _ in configs if t == "objectnav" and s.detector == "learned"]
+    assert len(learned) == 110
+    assert any(s.planner == "offline" and s.planner_semantics == "learned" and s.nvs == "warp"
+               and s.controller == "geometric" and s.imagination == "where2imagine" and s.memory == "global"
+               for _, s in learned)
     for task, spec, agent in configs:
         spy = Spy(agent)
         rec = run_episode(env, spy, eps[task], 0, spec_seed=0)
@@ -186,6 +227,8 @@ def test_every_unprivileged_configuration_runs_on_stripped_inputs(world, small_m
         assert spy.pano_keys <= {"rgb", "depth"}, (what, spy.pano_keys)
         assert isinstance(spy.handle, NoPrivilegedAccess), what
         assert spy.goal.instance_id is None, what
+        if spec.agent == "imaginenav" and spec.detector == "learned":  # the segmenter saw every frame instead
+            assert rec["info"]["perception"]["step_calls"] == rec["steps"], what
         if task == "insinav":
             assert spy.goal.category is None and "objectgoal" not in spy.obs_keys, what
             assert spy.goal.image is not None, what
