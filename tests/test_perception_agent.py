@@ -302,3 +302,20 @@ def test_eval_perception_tune_writes_a_rule_that_eval_reads(tmp_path, ckpt, epis
     assert json.loads((run / "summary.json").read_text())["privileged"] == [PRIV_OFFLINE_PLANNER]
     one_line_error(run_cli("eval", "perception", "--ckpt", ckpt, "--tune", "--min-confidence", 0.7, "--out",
                            tmp_path / "t2"), "--tune chooses")
+
+
+def test_bench_agent_reports_the_segmenter_cost(ckpt, tmp_path):
+    res = run_cli("bench", "agent", "--json", "--size", SIZE, "--cycles", 2, "--episodes", 1, "--episode-steps", 15,
+                  "--no-memory", "--no-nvs", "--perception", ckpt)
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.output.strip().splitlines()[-1])
+    assert out["perception_steps"] >= 1 and out["perception_cycles"] >= 1
+    assert out["perception_step_cpu_ms"] > 0 and out["perception_cycle_cpu_ms"] > 0
+    assert 1 <= out["perception_views_per_cycle"] <= 6
+    assert 0 < out["perception_share_of_agent_cpu"] < 1
+    from imaginenav_train.checkpoints import save_checkpoint
+    from imaginenav_train.models import build_where2imagine
+
+    w2i = tmp_path / "w2i"
+    save_checkpoint(w2i, "best", build_where2imagine({}), {"kind": "where2imagine"})
+    one_line_error(run_cli("bench", "agent", "--perception", w2i), "not a perception one")

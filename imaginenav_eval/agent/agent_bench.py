@@ -11,7 +11,12 @@
   (:func:`imaginenav_eval.agent.memory_bench.bench_memory`) and the NVS figures
   (:func:`imaginenav_eval.agent.nvs_bench.bench_nvs`);
 * agent steps per second over whole episodes (the full loop: detector, memory, cycles, controller)
-  and the mean planning cycle there (mid-episode cycles also embed the frames since the last one).
+  and the mean planning cycle there (mid-episode cycles also embed the frames since the last one);
+* with a perception checkpoint (``--perception``): the same episodes with the learned perception
+  (``--detector learned --planner-semantics learned``) and the segmenter's cost, from its own
+  counters (:class:`imaginenav_eval.agent.perception.Perception`): CPU ms per step (the current
+  frame, one pass) and per planning cycle (the offered imagined views, one batched pass), the views
+  per batch, and its share of the agent's CPU time.
 
 Wall-clock and CPU (process) time are both reported: on a shared machine the wall time includes
 waiting for the core, the CPU time is what the agent itself costs. Without ``--w2i`` a freshly
@@ -181,9 +186,63 @@ def bench_episodes(predictor, env, episodes, n: int, nvs: str = "warp", progress
             f"episode_cycle_cpu_ms_{nvs}": 1e3 * in_cycles / max(cycles, 1)}
 
 
+def bench_perception(predictor, env, episodes, n: int, perception, progress: bool = False) -> dict:
+    """The segmenter's cost in ``n`` whole episodes of the agent with learned perception (the learned detector
+    and the offline planner's learned semantics; otherwise :func:`bench_episodes`' agent)."""
+    from tqdm import tqdm
+
+    from imaginenav_eval.agent.agent import build_imaginenav
+    from imaginenav_eval.agent.sim_bridge import episode_inputs
+    from imaginenav_eval.agent.types import AgentOptions
+
+    trained = bool(getattr(predictor, "_bench_trained", False))
+    spec = AgentOptions(imagination="where2imagine" if trained else "uniform", nvs="warp", memory="global",
+                        memory_encoder="w2i", planner="offline", controller="geometric", detector="learned",
+                        planner_semantics="learned")
+    agent = build_imaginenav(spec, predictor=predictor, segmenter=perception)
+    tot: dict = {}
+    steps = 0
+    cpu = 0.0
+    bar = tqdm(total=n * env.config.max_steps, desc="agent steps (learned perception)", disable=not progress,
+               leave=False)
+    for ep in episodes[:n]:
+        obs = env.reset(ep)
+        inputs = episode_inputs(env, agent, ep, obs)
+        if inputs.privileged:
+            raise RuntimeError(f"bench agent: the learned-perception agent was granted {inputs.privileged}")
+        agent.reset(inputs.goal, inputs.sensors, inputs.handle)
+        obs = inputs.observe(obs)
+        done = False
+        p0 = time.process_time()
+        while not done:
+            obs, _, done, _ = env.step(agent.act(obs))
+            obs = inputs.observe(obs)
+            bar.update(1)
+        cpu += time.process_time() - p0
+        steps += env.steps
+        for k, v in agent.perception.stats().items():
+            tot[k] = tot.get(k, 0) + v
+    bar.close()
+
+    def per(k, calls):
+        return 1e3 * tot[k] / tot[calls] if tot.get(calls) else float("nan")
+
+    seg_cpu = tot.get("step_cpu_s", 0.0) + tot.get("cycle_cpu_s", 0.0)
+    return {"perception_steps": steps, "perception_cycles": int(tot.get("cycle_calls", 0)),
+            "perception_step_cpu_ms": per("step_cpu_s", "step_calls"),
+            "perception_step_ms": per("step_wall_s", "step_calls"),
+            "perception_cycle_cpu_ms": per("cycle_cpu_s", "cycle_calls"),
+            "perception_cycle_ms": per("cycle_wall_s", "cycle_calls"),
+            "perception_views_per_cycle": tot["cycle_images"] / tot["cycle_calls"] if tot.get("cycle_calls")
+            else float("nan"),
+            "perception_share_of_agent_cpu": seg_cpu / cpu if cpu > 0 else float("nan"),
+            "episode_steps_per_cpu_s_learned_perception": steps / cpu if cpu > 0 else float("nan"),
+            "perception_input_size": int(getattr(perception.runner, "input_size", 0) or 0)}
+
+
 def run_agent_bench(size: int = 128, cycles: int = 20, episodes: int = 1, episode_steps: int = 200, seed: int = 0,
                     w2i=None, core: int | None = None, memory: bool = True, nvs: bool = True,
-                    progress: bool = False) -> dict:
+                    progress: bool = False, perception=None) -> dict:
     import os
 
     from tqdm import tqdm
@@ -198,7 +257,8 @@ def run_agent_bench(size: int = 128, cycles: int = 20, episodes: int = 1, episod
 
     torch.set_num_threads(1)
     out: dict = {}
-    stages = ["cycle", "episodes"] + (["memory"] if memory else []) + (["nvs"] if nvs else [])
+    stages = (["cycle", "episodes"] + (["perception"] if perception else []) + (["memory"] if memory else [])
+              + (["nvs"] if nvs else []))
     bar = tqdm(stages, desc="bench agent", disable=not progress)
     with one_core(core) as used:
         predictor, source = _predictor(w2i, size)
@@ -213,6 +273,12 @@ def run_agent_bench(size: int = 128, cycles: int = 20, episodes: int = 1, episod
                 out.update(bench_cycle(predictor, env, eps, cycles))
             elif stage == "episodes":
                 out.update(bench_episodes(predictor, env, eps, episodes, "warp", progress=progress))
+            elif stage == "perception":
+                from imaginenav_eval.agent.perception import Perception
+
+                out.update(bench_perception(predictor, env, eps, episodes, Perception.from_checkpoint(perception),
+                                            progress=progress))
+                out["perception"] = f"checkpoint {perception}"
             elif stage == "memory":
                 from imaginenav_eval.agent.memory_bench import bench_memory
 
