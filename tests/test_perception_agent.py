@@ -264,10 +264,12 @@ def test_rule_file_and_tuning(tmp_path):
     # detections: true ones large and confident, false ones small or unsure
     n = np.where(truth, rng.integers(20, 400, truth.shape), rng.integers(0, 60, truth.shape))
     conf = np.where(truth, rng.uniform(0.5, 1.0, truth.shape), rng.uniform(0.2, 0.7, truth.shape))
-    t = tune_rule(truth, n, conf, 128)
-    assert t["chosen"]["false_alarm_rate"] <= 0.02
-    allowed = [g for g in t["grid"] if g["false_alarm_rate"] <= 0.02]
-    assert t["chosen"]["recall"] == max(g["recall"] for g in allowed)
+    for cap in (0.02, 0.005):
+        t = tune_rule(truth, n, conf, 128, max_false_alarms=cap)
+        assert t["chosen"]["false_alarm_rate"] <= cap
+        allowed = [g for g in t["grid"] if g["false_alarm_rate"] <= cap]
+        assert t["chosen"]["recall"] == max(g["recall"] for g in allowed)
+    assert tune_rule(truth, n, conf, 128)["chosen"]["false_alarm_rate"] <= 0.005  # the default cap
     f = tmp_path / "rule.json"
     f.write_text(json.dumps({"min_pixels_128": t["min_pixels_128"], "min_confidence": t["min_confidence"]}))
     assert rule_option(str(f)) == f"{t['min_pixels_128']:.6g},{t['min_confidence']:.6g}"
@@ -319,3 +321,16 @@ def test_bench_agent_reports_the_segmenter_cost(ckpt, tmp_path):
     w2i = tmp_path / "w2i"
     save_checkpoint(w2i, "best", build_where2imagine({}), {"kind": "where2imagine"})
     one_line_error(run_cli("bench", "agent", "--perception", w2i), "not a perception one")
+
+
+def test_ablation_rows_take_the_learned_preset(tmp_path, ckpt, episodes):
+    out = tmp_path / "abl"
+    res = run_cli("eval", "ablation", "--preset", "table2", "--row", "uniform-warp", "--episodes", episodes, "--task",
+                  "objectnav", "--limit", 1, "--controller", "geometric", "--memory-encoder", "stats", "--size", SIZE,
+                  "--max-steps", 20, "--perception-preset", "learned", "--perception", ckpt, "--no-progress",
+                  "--out", out)
+    assert res.exit_code == 0, res.output
+    row = out / "rows" / "uniform-warp"
+    assert json.loads((row / "summary.json").read_text())["privileged"] == []
+    spec = json.loads((row / "config.json").read_text())["config"]["spec"]
+    assert (spec["detector"], spec["planner_semantics"], spec["perception"]) == ("learned", "learned", str(ckpt))

@@ -176,8 +176,12 @@ def eval_perception(
     min_confidence: Annotated[float, typer.Option("--min-confidence", help="Detector: mean softmax probability "
                                                   "of those pixels.")] = 0.5,
     tune: Annotated[bool, typer.Option("--tune", help="Also choose the learned detector's rule (pixels, confidence) "
-                                       "on these frames: highest recall with false alarms <= 2 %; writes rule.json "
-                                       "for `eval --perception-rule`. Use --split grid-train.")] = False,
+                                       "on these frames: highest recall with false alarms <= --max-false-alarms; "
+                                       "writes rule.json for `eval --perception-rule`. Use --split "
+                                       "grid-train.")] = False,
+    max_false_alarms: Annotated[float, typer.Option("--max-false-alarms", help="--tune: the false-alarm rate "
+                                                    "allowed (share of frames without the category in view; the "
+                                                    "agent sees ~300 frames an episode).")] = 0.005,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the frames and of the bootstrap.")] = 0,
     out: Annotated[Optional[Path], typer.Option("--out", help="Output folder (default: CKPT/eval-SPLIT when CKPT "
                                                 "is a run folder).", show_default=False)] = None,
@@ -225,7 +229,8 @@ def eval_perception(
                                    frames=frames, frames_per_house=per_house, size=size, warp_fraction=warp_fraction,
                                    demo_fraction=demo_fraction, seed=seed, min_pixels=min_pixels,
                                    min_confidence=min_confidence, device=str(dev), workers=workers,
-                                   overwrite=overwrite, progress=_progress(progress), tune=tune)
+                                   overwrite=overwrite, progress=_progress(progress), tune=tune,
+                                   max_false_alarms=max_false_alarms)
         d = card["detector"]
 
         def pct(v):

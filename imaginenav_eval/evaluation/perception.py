@@ -21,9 +21,12 @@ Writes ``summary.json`` (the card), ``summary.md``, ``confusion.png`` and ``exam
 training houses, evaluated on others) also chooses the learned detector's rule on these frames:
 every (pixels at 128x128 in :data:`TUNE_PIXELS_128`, confidence in :data:`TUNE_CONFIDENCE`) pair is
 scored on the same predictions; the chosen one has the highest recall among those whose
-false-alarm rate is at most :data:`TUNE_MAX_FALSE_ALARMS` (the issue's 2 %; a false alarm sends the
-agent to the wrong object and can stop it there), ties to the higher precision, then the larger
-pixel count and confidence; with none under that rate, the lowest false-alarm rate. Written to
+false-alarm rate is at most ``max_false_alarms`` (default :data:`TUNE_MAX_FALSE_ALARMS`, 0.5 % of the
+frames without the category in view: stricter than the issue's 2 % frame-level target because the
+agent runs the detector on every one of its ~300 frames per episode, and one false alarm near the
+wrong object can end the episode with a STOP there, while a missed frame costs a step or two), ties
+to the higher precision, then the larger pixel count and confidence; with none under that rate, the
+lowest false-alarm rate. Written to
 ``rule.json`` (``--perception-rule`` reads it) with the whole grid; the summary's detector section
 reports the chosen rule.
 """
@@ -44,10 +47,10 @@ DETECTOR_PIXELS_128 = 50  # the semantic detector's min_pixels, at the agent's 1
 N_BOOT = 1000
 TUNE_PIXELS_128 = (10, 25, 50, 100, 200)
 TUNE_CONFIDENCE = (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
-TUNE_MAX_FALSE_ALARMS = 0.02
+TUNE_MAX_FALSE_ALARMS = 0.005
 
 
-def tune_rule(truth_in, pred_n, pred_conf, size: int) -> dict:
+def tune_rule(truth_in, pred_n, pred_conf, size: int, max_false_alarms: float = TUNE_MAX_FALSE_ALARMS) -> dict:
     """The detector rule chosen on (frame, category) arrays: ``truth_in`` bool, ``pred_n`` predicted pixels with
     measured depth, ``pred_conf`` their mean softmax (see the module docstring). Returns ``{"min_pixels_128",
     "min_confidence", "chosen": {...rates}, "grid": [...]}``."""
@@ -63,14 +66,14 @@ def tune_rule(truth_in, pred_n, pred_conf, size: int) -> dict:
     def val(r, k):
         return -1.0 if r[k] is None else r[k]
 
-    ok = [r for r in grid if r["false_alarm_rate"] is not None and r["false_alarm_rate"] <= TUNE_MAX_FALSE_ALARMS]
+    ok = [r for r in grid if r["false_alarm_rate"] is not None and r["false_alarm_rate"] <= max_false_alarms]
     if ok:
         best = max(ok, key=lambda r: (val(r, "recall"), val(r, "precision"), r["min_pixels_128"], r["min_confidence"]))
-        why = f"highest recall with false alarms <= {100 * TUNE_MAX_FALSE_ALARMS:g} % of frames without the category"
+        why = f"highest recall with false alarms <= {100 * max_false_alarms:g} % of frames without the category"
     else:
         best = min(grid, key=lambda r: (2.0 if r["false_alarm_rate"] is None else r["false_alarm_rate"],
                                         -val(r, "recall")))
-        why = f"no rule kept false alarms <= {100 * TUNE_MAX_FALSE_ALARMS:g} %: the lowest false-alarm rate"
+        why = f"no rule kept false alarms <= {100 * max_false_alarms:g} %: the lowest false-alarm rate"
     return {"min_pixels_128": best["min_pixels_128"], "min_confidence": best["min_confidence"], "why": why,
             "chosen": best, "grid": grid}
 
@@ -101,7 +104,8 @@ def evaluate_perception(ckpt, out, *, split: str = "grid-val", seeds=None, frame
                         frames_per_house: int = 25, size: int = 128, warp_fraction: float = 0.2,
                         demo_fraction: float = 0.4, seed: int = 0, min_pixels: int | None = None,
                         min_confidence: float = 0.5, batch: int = 32, device: str = "cpu", workers: int = 1,
-                        overwrite: bool = False, progress: bool = True, tune: bool = False) -> dict:
+                        overwrite: bool = False, progress: bool = True, tune: bool = False,
+                        max_false_alarms: float = TUNE_MAX_FALSE_ALARMS) -> dict:
     """Evaluate the segmenter checkpoint ``ckpt`` on fresh frames of ``split``; returns the summary card."""
     import torch
 
@@ -121,6 +125,8 @@ def evaluate_perception(ckpt, out, *, split: str = "grid-val", seeds=None, frame
         raise UserError(f"--min-pixels {min_pixels}: must be at least 1")
     if batch < 1:
         raise UserError(f"--batch {batch}: must be at least 1")
+    if not (math.isfinite(max_false_alarms) and 0.0 <= max_false_alarms <= 1.0):
+        raise UserError(f"--max-false-alarms {max_false_alarms}: must be in [0, 1]")
     cfg = FrameOptions(frames=frames, frames_per_house=frames_per_house, size=size, warp_fraction=warp_fraction,
                        demo_fraction=demo_fraction, seed=seed)
     cfg.validate()
@@ -173,7 +179,7 @@ def evaluate_perception(ckpt, out, *, split: str = "grid-val", seeds=None, frame
         bar.update(len(chunk))
     bar.close()
     t_seg = time.perf_counter() - t1
-    tuned = tune_rule(truth_in, pred_n, pred_conf, size) if tune else None
+    tuned = tune_rule(truth_in, pred_n, pred_conf, size, max_false_alarms) if tune else None
     if tuned is not None:  # the detector section reports the chosen rule
         pred_px, min_confidence = tuned["chosen"]["min_pixels"], tuned["min_confidence"]
     pred_in = (pred_n >= pred_px) & (pred_conf >= min_confidence)
