@@ -175,6 +175,13 @@ def eval_perception(
                                                       "with the image area).", show_default=False)] = None,
     min_confidence: Annotated[float, typer.Option("--min-confidence", help="Detector: mean softmax probability "
                                                   "of those pixels.")] = 0.5,
+    tune: Annotated[bool, typer.Option("--tune", help="Also choose the learned detector's rule (pixels, confidence) "
+                                       "on these frames: highest recall with false alarms <= --max-false-alarms; "
+                                       "writes rule.json for `eval --perception-rule`. Use --split "
+                                       "grid-train.")] = False,
+    max_false_alarms: Annotated[float, typer.Option("--max-false-alarms", help="--tune: the false-alarm rate "
+                                                    "allowed (share of frames without the category in view; the "
+                                                    "agent sees ~300 frames an episode).")] = 0.005,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the frames and of the bootstrap.")] = 0,
     out: Annotated[Optional[Path], typer.Option("--out", help="Output folder (default: CKPT/eval-SPLIT when CKPT "
                                                 "is a run folder).", show_default=False)] = None,
@@ -206,6 +213,11 @@ def eval_perception(
         from imaginenav_train.checkpoints import read_checkpoint_meta
 
         read_checkpoint_meta(ckpt, kind="perception")  # the wrong kind: one line before anything runs
+        if tune and (min_pixels is not None or min_confidence != 0.5):
+            raise UserError("--tune chooses --min-pixels and --min-confidence: give neither with it")
+        if tune and Path(split).name.split(".")[0] != "grid-train":
+            print(f"imaginenav: warning: --tune on {split}: choose the rule on grid-train frames and evaluate it "
+                  "on other houses", file=sys.stderr)
         import torch
 
         torch.set_num_threads(threads)
@@ -217,7 +229,8 @@ def eval_perception(
                                    frames=frames, frames_per_house=per_house, size=size, warp_fraction=warp_fraction,
                                    demo_fraction=demo_fraction, seed=seed, min_pixels=min_pixels,
                                    min_confidence=min_confidence, device=str(dev), workers=workers,
-                                   overwrite=overwrite, progress=_progress(progress))
+                                   overwrite=overwrite, progress=_progress(progress), tune=tune,
+                                   max_false_alarms=max_false_alarms)
         d = card["detector"]
 
         def pct(v):
@@ -226,3 +239,7 @@ def eval_perception(
         typer.echo(f"perception on {card['split']} ({card['frames']} frames, {card['houses']} houses): goal mean IoU "
                    f"{pct(card['goal_miou'])}, detector precision {pct(d['precision'])}, recall {pct(d['recall'])}, "
                    f"false alarms {pct(d['false_alarm_rate'])} -> {out}")
+        if card.get("tuned_rule"):
+            t = card["tuned_rule"]
+            typer.echo(f"tuned detector rule: >= {t['min_pixels_128']:g} pixels at 128x128, mean softmax >= "
+                       f"{t['min_confidence']:g} -> {out}/rule.json (eval --perception-rule)")
