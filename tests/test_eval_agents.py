@@ -609,3 +609,29 @@ def test_table2_controls_are_paired_with_where2imagine(episodes_file, tmp_path):
     lines = bad.output.strip().splitlines()
     assert bad.exit_code == 2 and len(lines) == 1 and "val_pred_distance_m" in lines[0], bad.output
     assert not (tmp_path / "bad" / "rows").exists()
+
+
+def test_learned_controller_without_pointnav_drives_with_the_bundled_policy(episodes_file, tmp_path):
+    """`--controller learned` (the default) with no --pointnav loads the policy that ships with the package:
+    its card names every command that made it, its weights match the digest, and the run records the file."""
+    import hashlib
+
+    from imaginenav_eval.models import bundled_pointnav
+    from imaginenav_train.checkpoints import read_checkpoint_meta
+
+    folder = bundled_pointnav()
+    weights, meta = read_checkpoint_meta(folder, kind="pointnav")
+    digest = hashlib.sha256(weights.read_bytes()).hexdigest()
+    assert meta["weights"]["sha256"] == digest
+    card = json.loads((folder / "card.json").read_text())
+    assert card["weights_sha256"] == digest and card["privileged"] is None
+    assert [s["step"] for s in card["recipe"]["steps"]][-1] == "dagger3-ft"
+    out = tmp_path / "run"
+    assert FRAMEWORK[-2] == "--controller"
+    res = run_cli("eval", "--episodes", episodes_file, "--limit", "1", *FRAMEWORK[:-2], *TINY,
+                  "--out", out)  # no --controller: the default
+    assert res.exit_code == 0, res.output
+    cfg = json.loads((out / "config.json").read_text())
+    spec = cfg["config"]["spec"]
+    assert spec["controller"] == "learned" and spec["pointnav"] == str(folder)
+    assert cfg["provenance"]["inputs"]["--pointnav"]["sha256"] == digest

@@ -26,13 +26,14 @@ def test_tiny_quickstart_runs_every_stage_and_reuses_them(tmp_path):
     assert "quickstart: this machine: simulator " in res.output and " stage(s) to run, estimated " in res.output
     for name in ("demos", "where2imagine-pairs", "train-where2imagine", "calibrate-memory", "pointnav-demos",
                  "train-pointnav",
-                 "imaginenav-oracle-nvs", "imaginenav-learned-controller", "imaginenav-warp-nvs", "no-imagination",
-                 "random", "fbe"):
+                 "imaginenav-oracle-nvs", "imaginenav-geometric-controller", "imaginenav-quickstart-policy",
+                 "imaginenav-warp-nvs", "no-imagination", "random", "fbe"):
         assert stages[name]["status"] == "ran", name
-    for row in ("imaginenav-oracle-nvs", "imaginenav-learned-controller", "imaginenav-warp-nvs", "no-imagination"):
+    for row in ("imaginenav-oracle-nvs", "imaginenav-geometric-controller", "imaginenav-quickstart-policy",
+                "imaginenav-warp-nvs", "no-imagination"):
         s = json.loads((out / "eval" / row / "summary.json").read_text())
         assert s["complete"] and s["episodes"]["finished"] == 2
-        assert stages[name]["estimated_seconds"] > 0
+        assert stages[row]["estimated_seconds"] > 0
     # the framework rows' memory runs with the thresholds calibrated to the Where2Imagine encoder
     th = json.loads((out / "memory-thresholds" / "thresholds.json").read_text())
     assert th["encoder_kind"] == "w2i" and th["data"]["episodes"] == 4
@@ -44,10 +45,19 @@ def test_tiny_quickstart_runs_every_stage_and_reuses_them(tmp_path):
     assert "privileged:" in md and "imaginenav-warp-nvs" in md and "![chart](quickstart.png)" in md
     assert "This machine: `bench sim` " in md and "calibrated to the Where2Imagine encoder on 4 demos" in md
     assert "Paired differences: each run minus **imaginenav-oracle-nvs**" in md and "| no-imagination | 2 |" in md
-    # the PointNav policy trained here drives the framework in its own row, on the same episodes as the first
-    learned = json.loads((out / "eval" / "imaginenav-learned-controller" / "summary.json").read_text())
-    assert learned["spec"]["controller"] == "learned" and learned["spec"]["pointnav"] == str(out / "pointnav")
-    assert "| imaginenav-learned-controller | 2 |" in md
+    # the bundled PointNav policy drives the framework rows; the geometric controller and the policy trained
+    # here drive it in their own rows, on the same episodes as the first
+    from imaginenav_eval.models import bundled_pointnav
+
+    def spec_of(row):
+        return json.loads((out / "eval" / row / "summary.json").read_text())["spec"]
+
+    for row in ("imaginenav-oracle-nvs", "imaginenav-warp-nvs", "no-imagination"):
+        assert spec_of(row)["controller"] == "learned" and spec_of(row)["pointnav"] == str(bundled_pointnav())
+    assert spec_of("imaginenav-geometric-controller")["controller"] == "geometric"
+    own = spec_of("imaginenav-quickstart-policy")
+    assert own["controller"] == "learned" and own["pointnav"] == str(out / "pointnav")
+    assert "| imaginenav-quickstart-policy | 2 |" in md and "| imaginenav-geometric-controller | 2 |" in md
     assert (out / "quickstart.png").exists()
     # a rerun reuses every finished stage
     res = CliRunner().invoke(app, ["quickstart", "--out", str(out), "--tiny"], catch_exceptions=False)

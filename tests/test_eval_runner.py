@@ -286,9 +286,12 @@ def test_cli_defaults_are_the_agent_spec_defaults():
 
     spec = AgentOptions()
     params = inspect.signature(eval_run).parameters
-    for field in ("agent", "imagination", "nvs", "memory", "memory_encoder", "planner", "planner_inputs", "controller",
+    for field in ("agent", "imagination", "nvs", "memory", "memory_encoder", "planner", "planner_inputs",
                   "detector", "cycle_steps", "uniform_distance", "seed", "planner_semantics"):
         assert params[field].default == getattr(spec, field), field
+    # the one deliberate difference: the CLI drives with the learned controller and the bundled PointNav
+    # policy (issue #17), the Python API keeps the geometric controller, which needs no weights
+    assert params["controller"].default == "learned" and spec.controller == "geometric"
 
 
 def test_limit_and_shard_are_deterministic_and_cover_everything():

@@ -39,7 +39,7 @@ def eval_run(
     memory_thresholds: O.MemoryThresholds = None,
     planner: O.Planner = "offline",
     planner_inputs: O.PlannerInputs = "full",
-    controller: O.Controller = "geometric",
+    controller: O.Controller = "learned",
     detector: O.Detector = "auto",
     w2i: O.W2I = None,
     pointnav: O.PointNav = None,
@@ -104,6 +104,8 @@ def eval_run(
             raise UserError(f"--maps {maps}: must be >= 0")
         from imaginenav_eval.agent.memory import thresholds_option
 
+        if agent == "imaginenav":  # baselines do not drive with it: no bundled policy to load and record
+            pointnav = O.pointnav_for(controller, pointnav)
         spec = AgentOptions(agent=agent, imagination=imagination, nvs=nvs, memory=memory, memory_encoder=memory_encoder,
                          memory_thresholds=thresholds_option(memory_thresholds),
                          planner=planner, planner_inputs=planner_inputs, controller=controller, detector=detector,
@@ -236,8 +238,7 @@ def bench_eval(
     workers: Annotated[int, typer.Option("-j", "--workers", help="Worker processes.")] = 2,
     w2i: Annotated[Optional[Path], typer.Option("--w2i",
                                                 help="Where2Imagine checkpoint (else uniform imagination).")] = None,
-    pointnav: Annotated[Optional[Path], typer.Option("--pointnav", help="PointNav checkpoint (the learned controller "
-                                                     "row needs it).")] = None,
+    pointnav: O.PointNav = None,
     controller: Annotated[Optional[list[str]], typer.Option("--controller", help="Controllers to time (default: "
                                                             "learned and geometric).")] = None,
     size: Annotated[int, typer.Option("--size", help="Image width and height.")] = 128,
@@ -271,6 +272,7 @@ def bench_eval(
             raise UserError(f"--repeats {repeats} / --cycles {cycles}: need --repeats >= 1 and --cycles >= 0")
         if baseline is not None and not (baseline / "imaginenav_eval").is_dir():
             raise UserError(f"--baseline {baseline}: not a checkout of this toolkit (no imaginenav_eval folder)")
+        pointnav = O.pointnav_for(ctrls, pointnav)
         res = run(episodes=episodes, workers=workers, w2i=w2i, pointnav=pointnav, controllers=ctrls, size=size,
                   vlm_latency_s=vlm_latency, progress=_progress(progress), keep=str(keep) if keep else None,
                   baseline=str(baseline) if baseline else None, repeats=repeats, cycles=cycles)
@@ -341,7 +343,7 @@ def eval_ablation(
     pointnav: O.PointNav = None,
     planner: O.Planner = "offline",
     planner_inputs: O.PlannerInputs = "full",
-    controller: O.Controller = "geometric",
+    controller: O.Controller = "learned",
     detector: O.Detector = "auto",
     memory_encoder: O.MemoryEncoder = "w2i",
     memory_thresholds: O.MemoryThresholds = None,
@@ -426,6 +428,7 @@ def eval_ablation(
         O.check_size(size)
         if max_steps < 1 or workers < 1:
             raise UserError("--max-steps and -j must be at least 1")
+        pointnav = O.pointnav_for(controller, pointnav)
         base = AgentOptions(agent="imaginenav", planner=planner, planner_inputs=planner_inputs, controller=controller,
                          detector=detector,
                          memory_encoder=memory_encoder, w2i=str(w2i) if w2i else None,

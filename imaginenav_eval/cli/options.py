@@ -93,7 +93,9 @@ Controller = Annotated[str, typer.Option("--controller", help="Controller: {choi
 Detector = Annotated[str, typer.Option("--detector", help="Detector: {choices}.")]
 W2I = Annotated[Optional[Path], typer.Option("--w2i", help="Where2Imagine checkpoint (run folder or .safetensors).")]
 PointNav = Annotated[Optional[Path], typer.Option("--pointnav",
-                                                  help="PointNav checkpoint (run folder or .safetensors).")]
+                                                  help="PointNav checkpoint (run folder or .safetensors) for "
+                                                  "--controller learned; default: the bundled policy "
+                                                  "(imaginenav_eval/models/pointnav-grid-v1).")]
 CycleSteps = Annotated[int, typer.Option("--cycle-steps", help="T-step rule: controller steps per sub-goal.")]
 UniformDistance = Annotated[float, typer.Option("--uniform-distance",
                                                 help="Metres ahead for --imagination uniform/none.")]
@@ -167,3 +169,15 @@ def vlm_options(planner: str, *, url=None, server=None, model=None, api_key_env=
         raise UserError(f"--vlm-*: options of the vlm planner, but --planner is {planner!r}")
     opts.validate()
     return opts
+
+
+def pointnav_for(controller, pointnav):
+    """The PointNav checkpoint a run uses: --pointnav, or for --controller learned without it the bundled
+    policy (:func:`imaginenav_eval.models.bundled_pointnav`), so the default agent needs no training step.
+    ``controller`` may be one name or several (``bench eval``)."""
+    names = (controller,) if isinstance(controller, str) else tuple(controller or ())
+    if pointnav is None and "learned" in names:
+        from imaginenav_eval.models import bundled_pointnav
+
+        return bundled_pointnav()
+    return pointnav

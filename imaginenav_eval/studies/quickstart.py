@@ -3,10 +3,12 @@
 demos (human-like, grid-train) → build-dataset → train Where2Imagine → fit the Selective Foveation
 Memory's thresholds to its encoder (``memory calibrate``: the paper's 0.8/0.73/0.6 were fitted to the
 paper's encoder and keep one keyframe with ours); PointNav demos (shortest-path with action noise) →
-train PointNav; then evaluate on a grid-val subset: the full framework (offline planner, geometric
-controller, calibrated memory) with ``oracle`` and with ``warp`` NVS, the no-imagination variant, and
-the ``random`` / ``fbe`` baselines where this installation has them → ``report.md`` with the table
-(95 % CIs), paired differences against the framework, a chart and episode maps.
+train PointNav; then evaluate on a grid-val subset: the full framework (offline planner, the learned
+controller with the bundled PointNav policy, calibrated memory) with ``oracle`` and with ``warp`` NVS, the
+same framework driven by the geometric controller and by the PointNav policy trained here, the
+no-imagination variant, and the ``random`` / ``fbe`` baselines where this installation has them →
+``report.md`` with the table (95 % CIs), paired differences against the framework, a chart and episode
+maps.
 
 Before the first stage a few seconds of probes measure this machine (simulator frames/s, Where2Imagine
 training samples/s) and print every stage's estimated time from them (:func:`estimate`); the report
@@ -95,17 +97,20 @@ def plan(out: Path, s: QuickstartOptions, workers: int) -> tuple[list, list]:
     ]
     common = ["--split", "grid-val", "--limit", str(s.eval_episodes), "--size", str(s.eval_size), "--max-steps",
               str(s.max_steps), *j, "--maps", "3", "--no-progress"]
-    # The comparison rows drive with the geometric controller (depth occupancy grid + local planner, no
-    # privileged information), so they differ only where the paper's do; the PointNav policy trained here
-    # drives the framework in one more row, paired with the first (the paper's framework drives with a
-    # learned policy; ours is the default controller only once it is as good: issue #17).
+    # The framework rows drive with the learned controller, the paper's choice: the PointNav policy bundled
+    # with the package (imaginenav_eval/models/pointnav-grid-v1: 90 % SR on grid-val point goals, issue #17),
+    # which `--controller learned` uses when no --pointnav is given. Two rows pair with the first on the same
+    # episodes: the geometric controller (depth occupancy grid + local planner) and the CPU-sized policy this
+    # quickstart trains.
     w2i = ["--w2i", str(out / "where2imagine")]
-    ckpt = [*w2i, "--controller", "geometric"]
+    ckpt = [*w2i, "--controller", "learned"]
     memory = ["--memory", "global", "--memory-thresholds", str(out / "memory-thresholds" / THRESHOLDS)]
     rows = [
         ("imaginenav-oracle-nvs", ["--agent", "imaginenav", "--nvs", "oracle", *memory, *ckpt]),
-        ("imaginenav-learned-controller", ["--agent", "imaginenav", "--nvs", "oracle", *memory, *w2i,
-                                           "--controller", "learned", "--pointnav", str(out / "pointnav")]),
+        ("imaginenav-geometric-controller", ["--agent", "imaginenav", "--nvs", "oracle", *memory, *w2i,
+                                             "--controller", "geometric"]),
+        ("imaginenav-quickstart-policy", ["--agent", "imaginenav", "--nvs", "oracle", *memory, *w2i,
+                                          "--controller", "learned", "--pointnav", str(out / "pointnav")]),
         ("imaginenav-warp-nvs", ["--agent", "imaginenav", "--nvs", "warp", *memory, *ckpt]),
         ("no-imagination", ["--agent", "imaginenav", "--imagination", "none", "--nvs", "oracle", "--memory", "none",
                             *ckpt]),
@@ -227,8 +232,10 @@ REF_SIM_FPS = 495.0
 REF_TRAIN_SPS = 52.0
 REF_COST = {  # stage: (probe it scales with, reference seconds per unit, the unit)
     # refit to the full quickstart of 2026-12-20 (probes 1,283 frames/s and 72 samples/s; every stage's
-    # seconds / units / (reference rate / probe rate)); the learned-controller row is assumed to cost what the
-    # oracle-NVS row does plus longer episodes
+    # seconds / units / (reference rate / probe rate)), when the geometric controller drove every framework
+    # row; the rows the bundled policy drives are assumed to cost the same (on the 295 grid-val episodes of
+    # Table 2 row 4' the two controllers took 1,911 and 1,982 s), the quickstart's own weak policy's row more
+    # (longer episodes)
     "demos": ("sim", 0.765, "demo"),
     "where2imagine-pairs": ("sim", 0.117, "demo"),
     "train-where2imagine": ("train", 0.403, "demo-epoch"),
@@ -236,7 +243,8 @@ REF_COST = {  # stage: (probe it scales with, reference seconds per unit, the un
     "pointnav-demos": ("sim", 0.353, "pointnav demo"),
     "train-pointnav": ("train", 0.0346, "pointnav demo-epoch"),
     "imaginenav-oracle-nvs": ("sim", 8.36, "episode"),
-    "imaginenav-learned-controller": ("sim", 10.0, "episode"),
+    "imaginenav-geometric-controller": ("sim", 8.36, "episode"),
+    "imaginenav-quickstart-policy": ("sim", 10.0, "episode"),
     "imaginenav-warp-nvs": ("sim", 11.34, "episode"),
     "no-imagination": ("sim", 8.81, "episode"),
     "random": ("sim", 1.10, "episode"),
@@ -270,9 +278,9 @@ def stage_units(s: QuickstartOptions) -> dict:
     u = {"demos": s.demos, "where2imagine-pairs": s.demos, "train-where2imagine": s.demos * s.w2i_epochs,
          "calibrate-memory": s.calib_episodes, "pointnav-demos": s.pointnav_demos,
          "train-pointnav": s.pointnav_demos * s.pointnav_epochs}
-    for row in ("imaginenav-oracle-nvs", "imaginenav-learned-controller", "imaginenav-warp-nvs", "no-imagination",
-                "random", "fbe"):
-        u[row] = s.eval_episodes
+    for row in REF_COST:
+        if row not in u:  # the eval rows
+            u[row] = s.eval_episodes
     return u
 
 
@@ -352,9 +360,12 @@ def write_report(out: Path, log, evals, sizes: QuickstartOptions, tiny: bool, to
     lines = [f"# imaginenav quickstart{' (--tiny)' if tiny else ''}", "",
              f"{sizes.eval_episodes} grid-val episodes (spread over houses and both tasks), {sizes.eval_size}x"
              f"{sizes.eval_size} views, at most {sizes.max_steps} steps; offline planner (privileged semantics); "
-             f"geometric controller in every row but `imaginenav-learned-controller`, where the PointNav policy "
-             f"trained here ({sizes.pointnav_demos} shortest-path demos, {sizes.pointnav_epochs} epochs; its own "
-             f"point-goal SR/SPL in `pointnav/card.json`) drives the framework on the same episodes as the first "
+             f"the learned controller drives the framework rows with the PointNav policy bundled with the "
+             f"package (`imaginenav_eval/models/pointnav-grid-v1`, 90 % SR on grid-val point goals; its card says "
+             f"how it was made), except `imaginenav-geometric-controller` (the hand-written geometric controller) "
+             f"and `imaginenav-quickstart-policy`, where the CPU-sized policy trained here "
+             f"({sizes.pointnav_demos} shortest-path demos, {sizes.pointnav_epochs} epochs; its own "
+             f"point-goal SR/SPL in `pointnav/card.json`) drives; both on the same episodes as the first "
              f"row; Where2Imagine trained here on "
              f"the pairs of {sizes.demos} human-like demos ({sizes.w2i_epochs} epochs at {sizes.w2i_input} px); "
              f"the framework rows' global memory uses thresholds {th_text}."
