@@ -581,27 +581,13 @@ def train_perception(data_path, out, cfg: PerceptionTrainOptions, *, device: str
 
 def plot_curves(path, history: list[dict]) -> None:
     """Loss curves (train and held-out houses) and the held-out goal categories' mean IoU."""
-    import matplotlib
+    from imaginenav_train.plots import plot_class_curves
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    ep = [r["epoch"] for r in history]
-    fig, ax = plt.subplots(1, 2, figsize=(9, 3.4))
-    ax[0].plot(ep, [r["train_loss"] for r in history], "o-", label="train")
-    ax[0].plot(ep, [r["val_loss"] for r in history], "s-", label="held-out houses")
-    ax[0].set_xlabel("epoch")
-    ax[0].set_ylabel("class-weighted cross-entropy")
-    ax[0].legend()
-    ax[1].plot(ep, [r["val_goal_miou"] for r in history], "o-", label="mean IoU, 6 goal categories")
-    ax[1].plot(ep, [r["val_pixel_accuracy"] for r in history], "s-", label="pixel accuracy")
-    ax[1].set_xlabel("epoch")
-    ax[1].set_ylim(0, 1.02)
-    ax[1].legend(fontsize=8)
-    fig.suptitle("perception segmenter (held-out houses of the frames dataset)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110, metadata={"Software": None})
-    plt.close(fig)
+    plot_class_curves(history, path, held_out="held-out houses",
+                      right=[("val_goal_miou", "mean IoU, 6 goal categories"),
+                             ("val_pixel_accuracy", "pixel accuracy")],
+                      title="perception segmenter (held-out houses of the frames dataset)",
+                      metadata={"Software": None})
 
 
 def example_panel(path, rgb, truth, pred, n_classes: int, titles=None) -> None:

@@ -48,6 +48,31 @@ def plot_curves(metrics: list[dict], path, *, title: str = "") -> Path:
     return path
 
 
+def plot_class_curves(history: list[dict], path, *, held_out: str, right: list[tuple[str, str]], title: str,
+                      metadata=None) -> Path:
+    """The classifiers' loss curves (PointNav, perception): left, the class-weighted cross-entropy on train
+    and on the ``held_out`` split; right, the ``(key, label)`` series of ``history`` on a 0-1 axis."""
+    plt = _plt()
+    ep = [r["epoch"] for r in history]
+    fig, ax = plt.subplots(1, 2, figsize=(9, 3.4))
+    ax[0].plot(ep, [r["train_loss"] for r in history], "o-", label="train")
+    ax[0].plot(ep, [r["val_loss"] for r in history], "s-", label=held_out)
+    ax[0].set_xlabel("epoch")
+    ax[0].set_ylabel("class-weighted cross-entropy")
+    ax[0].legend()
+    for (key, label), marker in zip(right, ("o-", "s-", "^-", "d-")):
+        ax[1].plot(ep, [r[key] for r in history], marker, label=label)
+    ax[1].set_xlabel("epoch")
+    ax[1].set_ylim(0, 1.02)
+    ax[1].legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110, **({} if metadata is None else {"metadata": metadata}))
+    plt.close(fig)
+    return path
+
+
 def _draw(ax, dx, dy, dth, w, h, colour, marker, src_size):
     u, v, front = camera.project_ground_point(dx, dy, w, h, src_size=src_size)
     if front and 0 <= u <= w and 0 <= v <= h:

@@ -17,28 +17,12 @@ from imaginenav_eval.cli.options import progress_flag as _progress
 
 def plot_curves(path, history: list[dict]) -> None:
     """Loss and accuracy curves of a PointNav run (train and held-out scenes)."""
-    import matplotlib
+    from imaginenav_train.plots import plot_class_curves
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    ep = [r["epoch"] for r in history]
-    fig, ax = plt.subplots(1, 2, figsize=(9, 3.4))
-    ax[0].plot(ep, [r["train_loss"] for r in history], "o-", label="train")
-    ax[0].plot(ep, [r["val_loss"] for r in history], "s-", label="held-out scenes")
-    ax[0].set_xlabel("epoch")
-    ax[0].set_ylabel("class-weighted cross-entropy")
-    ax[0].legend()
-    ax[1].plot(ep, [r["train_accuracy"] for r in history], "o-", label="train accuracy")
-    ax[1].plot(ep, [r["val_accuracy"] for r in history], "s-", label="held-out accuracy")
-    ax[1].plot(ep, [r["val_stop_recall"] for r in history], "^-", label="held-out STOP recall")
-    ax[1].set_xlabel("epoch")
-    ax[1].set_ylim(0, 1.02)
-    ax[1].legend(fontsize=8)
-    fig.suptitle("PointNav policy (behaviour cloning, teacher-forced)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    plot_class_curves(history, path, held_out="held-out scenes",
+                      right=[("train_accuracy", "train accuracy"), ("val_accuracy", "held-out accuracy"),
+                             ("val_stop_recall", "held-out STOP recall")],
+                      title="PointNav policy (behaviour cloning, teacher-forced)")
 
 
 def train_pointnav(
