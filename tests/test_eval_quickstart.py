@@ -25,12 +25,12 @@ def test_tiny_quickstart_runs_every_stage_and_reuses_them(tmp_path):
     stages = {s["stage"]: s for s in card["stages"]}
     assert "quickstart: this machine: simulator " in res.output and " stage(s) to run, estimated " in res.output
     for name in ("demos", "where2imagine-pairs", "train-where2imagine", "calibrate-memory", "pointnav-demos",
-                 "train-pointnav",
+                 "train-pointnav", "perception-frames", "train-perception", "tune-perception",
                  "imaginenav-oracle-nvs", "imaginenav-geometric-controller", "imaginenav-quickstart-policy",
-                 "imaginenav-warp-nvs", "no-imagination", "random", "fbe"):
+                 "imaginenav-warp-nvs", "imaginenav-learned-perception", "no-imagination", "random", "fbe"):
         assert stages[name]["status"] == "ran", name
     for row in ("imaginenav-oracle-nvs", "imaginenav-geometric-controller", "imaginenav-quickstart-policy",
-                "imaginenav-warp-nvs", "no-imagination"):
+                "imaginenav-warp-nvs", "imaginenav-learned-perception", "no-imagination"):
         s = json.loads((out / "eval" / row / "summary.json").read_text())
         assert s["complete"] and s["episodes"]["finished"] == 2
         assert stages[row]["estimated_seconds"] > 0
@@ -58,6 +58,15 @@ def test_tiny_quickstart_runs_every_stage_and_reuses_them(tmp_path):
     own = spec_of("imaginenav-quickstart-policy")
     assert own["controller"] == "learned" and own["pointnav"] == str(out / "pointnav")
     assert "| imaginenav-quickstart-policy | 2 |" in md and "| imaginenav-geometric-controller | 2 |" in md
+    # the learned-perception row: the segmenter and the rule trained and chosen here, nothing privileged on
+    # ObjectNav; the one-component table pairs it with the warp row it differs from
+    lp = json.loads((out / "eval" / "imaginenav-learned-perception" / "summary.json").read_text())
+    assert lp["spec"]["perception"] == str(out / "perception") and lp["spec"]["detector"] == "learned"
+    assert lp["spec"]["planner_semantics"] == "learned" and lp["spec"]["nvs"] == "warp"
+    rule = json.loads((out / "perception-rule" / "rule.json").read_text())
+    assert lp["spec"]["perception_rule"].startswith(f"{rule['min_pixels_128']:.6g},{rule['min_confidence']:.6g}")
+    assert rule["chosen_on"]["split"] == "grid-train"
+    assert "One component at a time" in md and "| learned perception − privileged perception (both warp NVS) | 2 |" in md
     assert (out / "quickstart.png").exists()
     # a rerun reuses every finished stage
     res = CliRunner().invoke(app, ["quickstart", "--out", str(out), "--tiny"], catch_exceptions=False)

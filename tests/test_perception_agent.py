@@ -255,6 +255,52 @@ def test_learned_detector_size_and_confidence_rule():
         make_detector("objectnav", "learned")
 
 
+def test_learned_detector_confirmation_needs_consecutive_nearby_detections():
+    """``confirm`` K: a detection counts only after K consecutive steps detect the goal, each within
+    CONFIRM_RADIUS of the last; a gap or a jump restarts the count, and a new episode forgets the history."""
+    from imaginenav_data.errors import UserError
+    from imaginenav_eval.agent.detector import LearnedDetector, make_detector
+    from imaginenav_eval.agent.perception import parse_rule, rule_option
+
+    intr = Intrinsics(width=64, height=64)
+    chair = PERCEPTION_CLASSES.index("chair")
+    goal = Goal("objectnav", "chair", CATEGORIES.index("chair"))
+
+    class Script(Counting):
+        """Per call: the chair blob in the given column band (None: no chair)."""
+
+        def __init__(self, bands):
+            super().__init__()
+            self.bands = list(bands)
+
+        def predict(self, rgb, depth=None):
+            lab = np.zeros(rgb.shape[:2], np.int64)
+            band = self.bands.pop(0)
+            if band is not None:
+                lab[20:40, band:band + 6] = chair
+            return lab, np.full(lab.shape, 0.9, np.float32)
+
+    obs = {"rgb": np.zeros((64, 64, 3), np.uint8), "depth": np.full((64, 64), 3.0, np.float32)}
+    pose = [0.0, 0.0, np.pi / 2]
+    # 30 = the chair ahead; 0 = the chair far to the left (~1.2 m from the first at 3 m depth); None = nothing
+    seq = [30, None, 30, 30, 30, 0, 30, 30]
+    det = make_detector("objectnav", "learned", perception=Script(seq), rule=parse_rule("20,0.5,2"))
+    got = [det.detect(obs, goal, pose, intr) is not None for _ in seq]
+    assert got == [False, False, False, True, True, False, False, True]
+    one = LearnedDetector(Script(seq), min_pixels_128=20)  # confirm 1: every frame counts on its own
+    assert [one.detect(obs, goal, pose, intr) is not None for _ in seq] == [b is not None for b in seq]
+    det = make_detector("objectnav", "learned", perception=Script([30, 30]), rule=parse_rule("20,0.5,2"))
+    det.detect(obs, goal, pose, intr)
+    det.reset()  # the agent calls this at every episode start
+    assert det.detect(obs, goal, pose, intr) is None
+    assert parse_rule("100,0.5,3") == {"min_pixels_128": 100.0, "min_confidence": 0.5, "confirm": 3}
+    assert parse_rule("100,0.5")["confirm"] == 1
+    assert rule_option("100,0.5,2") == "100,0.5,2"
+    for bad in ("100,0.5,0", "100,0.5,1.5", "100,0.5,2,1"):
+        with pytest.raises(UserError, match="--perception-rule"):
+            parse_rule(bad)
+
+
 def test_rule_file_and_tuning(tmp_path):
     from imaginenav_eval.agent.perception import rule_option
     from imaginenav_eval.evaluation.perception import tune_rule
@@ -273,6 +319,9 @@ def test_rule_file_and_tuning(tmp_path):
     f = tmp_path / "rule.json"
     f.write_text(json.dumps({"min_pixels_128": t["min_pixels_128"], "min_confidence": t["min_confidence"]}))
     assert rule_option(str(f)) == f"{t['min_pixels_128']:.6g},{t['min_confidence']:.6g}"
+    f.write_text(json.dumps({"min_pixels_128": t["min_pixels_128"], "min_confidence": t["min_confidence"],
+                             "confirm": 2}))
+    assert rule_option(str(f)) == f"{t['min_pixels_128']:.6g},{t['min_confidence']:.6g},2"
     from imaginenav_data.errors import UserError
 
     (tmp_path / "bad.json").write_text("{}")

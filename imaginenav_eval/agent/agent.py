@@ -159,6 +159,8 @@ class ImagineNavAgent:
         self.sensors = sensors
         self.privileged_access = privileged
         self.detector = self._detector_for(goal.task)
+        if hasattr(self.detector, "reset"):
+            self.detector.reset()
         self.memory.reset()
         if self.perception is not None:
             self.perception.reset_episode()

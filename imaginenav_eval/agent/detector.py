@@ -26,8 +26,11 @@ Kinds (``make_detector(task, kind)``; ``auto`` = ``semantic`` for ObjectNav, ``s
   step: at least ``min_pixels_128`` of them (at 128x128, scaled with the image area) with a measured
   depth, whose mean softmax probability is at least ``min_confidence`` (the rule: ``--perception-rule``,
   chosen on grid-train frames by ``imaginenav eval perception --tune``; default 50 px, 0.5). The mask
-  then goes through the same localisation as ``semantic``'s; ``score`` is the mean probability. No
-  privileged information. On InsINav (a goal image, no category) it is ``sift``, as ``auto`` is.
+  then goes through the same localisation as ``semantic``'s; ``score`` is the mean probability.
+  ``confirm`` (the rule's third value, default 1): a detection counts only when the ``confirm`` - 1
+  steps before also detected the goal, each within 0.5 m of the next (odometry frame), so a sporadic
+  false alarm does not start an approach or a STOP. No privileged information. On InsINav (a goal
+  image, no category) it is ``sift``, as ``auto`` is.
 
 The target's position: the detected pixels (target pixels, or the observation-side inlier
 keypoints for ``sift``) with a depth nearer than the far clip are unprojected with the pinhole
@@ -238,8 +241,10 @@ class LearnedDetector(Detector):
 
     name = "learned"
 
-    def __init__(self, perception, min_pixels_128: float = 50, min_confidence: float = 0.5):
+    def __init__(self, perception, min_pixels_128: float = 50, min_confidence: float = 0.5, confirm: int = 1):
         super().__init__(max(1, int(round(min_pixels_128))))
+        if int(confirm) != confirm or not 1 <= int(confirm) <= 20:
+            raise ValueError(f"confirm must be a whole number of steps in 1..20, got {confirm}")
         if perception is None:
             raise ValueError("detector 'learned' needs a perception checkpoint (--perception)")
         if not (math.isfinite(min_pixels_128) and min_pixels_128 >= 1):
@@ -251,9 +256,34 @@ class LearnedDetector(Detector):
         self.perception = as_perception(perception)
         self.min_pixels_128 = float(min_pixels_128)
         self.min_confidence = float(min_confidence)
-        self.last: dict = {}  # diagnostics of the last call: pixels, confidence
+        self.confirm = int(confirm)
+        self._recent: list = []  # the last ``confirm`` steps' raw detections (None: none that step)
+        self.last: dict = {}  # diagnostics of the last call: pixels, confidence, raw (before confirmation)
+
+    def reset(self) -> None:
+        """A new episode: forget the previous steps' detections (the confirmation's history)."""
+        self._recent = []
+        self.last = {}
+
+    def _confirmed(self, det):
+        """``det`` when the ``confirm`` - 1 steps before also detected the goal, each within
+        ``CONFIRM_RADIUS`` of the next (a sporadic false alarm rarely repeats in the same place); else None."""
+        from imaginenav_eval.agent.perception import CONFIRM_RADIUS
+
+        self._recent = (self._recent + [det])[-self.confirm:]
+        if self.confirm <= 1:
+            return det
+        if len(self._recent) < self.confirm or any(d is None for d in self._recent):
+            return None
+        pts = [np.asarray(d.position, np.float64)[:2] for d in self._recent]
+        if any(float(np.hypot(*(a - b))) > CONFIRM_RADIUS for a, b in zip(pts, pts[1:])):
+            return None
+        return det
 
     def detect(self, obs, goal, agent_pose, intr):
+        return self._confirmed(self._raw(obs, goal, agent_pose, intr))
+
+    def _raw(self, obs, goal, agent_pose, intr):
         from imaginenav_eval.agent.perception import scaled_pixels
 
         if not goal.category or goal.category not in self.perception.classes:
@@ -291,12 +321,13 @@ def _sift(task: str, min_pixels: int = 50, **options) -> SiftDetector:
 
 
 def _learned(task: str, min_pixels: int = 50, perception=None, min_pixels_128: float = 50,
-             min_confidence: float = 0.5, **options) -> Detector:
+             min_confidence: float = 0.5, confirm: int = 1, **options) -> Detector:
     if task == "insinav":  # the goal is an image, not a category: the segmenter has no class for it
         return SiftDetector(**options)
     if options:
         raise ValueError(f"detector 'learned' takes no options {sorted(options)}")
-    return LearnedDetector(perception, min_pixels_128=min_pixels_128, min_confidence=min_confidence)
+    return LearnedDetector(perception, min_pixels_128=min_pixels_128, min_confidence=min_confidence,
+                           confirm=confirm)
 
 
 def _auto(task: str, min_pixels: int = 50, **options) -> Detector:
@@ -322,7 +353,8 @@ def make_detector(task: str, kind: str = "auto", min_pixels: int = 50, perceptio
     ``instance-oracle`` | ``learned`` (:data:`DETECTORS`); ``options`` go to the SIFT detector (ratio,
     min_matches, min_inliers, ransac_px, center_fraction, max_scale). ``learned`` takes ``perception`` (a
     :class:`~imaginenav_eval.agent.perception.Perception` or segmenter runner) and ``rule``
-    (``{"min_pixels_128", "min_confidence"}``; default :data:`~imaginenav_eval.agent.perception.DEFAULT_RULE`)."""
+    (``{"min_pixels_128", "min_confidence", "confirm"}``; default
+    :data:`~imaginenav_eval.agent.perception.DEFAULT_RULE`)."""
     if task not in ("objectnav", "insinav"):
         raise ValueError(f"unknown task {task!r}; the detector serves objectnav and insinav")
     v = choose_variant(DETECTORS, kind, "--detector")

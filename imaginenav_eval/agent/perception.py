@@ -36,7 +36,9 @@ import numpy as np
 from imaginenav_data.errors import UserError
 
 # the detector's rule without calibration: the semantic detector's pixel count and eval perception's confidence
-DEFAULT_RULE = {"min_pixels_128": 50, "min_confidence": 0.5}
+DEFAULT_RULE = {"min_pixels_128": 50, "min_confidence": 0.5, "confirm": 1}
+# a confirmed detection lies within this distance (metres, odometry frame) of the previous steps' ones
+CONFIRM_RADIUS = 0.5
 USES = ("step", "cycle")
 
 
@@ -46,27 +48,33 @@ def scaled_pixels(min_pixels_128: float, h: int, w: int) -> int:
 
 
 def parse_rule(text: str | None) -> dict:
-    """``"MIN_PIXELS_128,MIN_CONFIDENCE"`` (the spec's ``perception_rule``; None: :data:`DEFAULT_RULE`) as a dict."""
+    """``"MIN_PIXELS_128,MIN_CONFIDENCE[,CONFIRM]"`` (the spec's ``perception_rule``; None:
+    :data:`DEFAULT_RULE`) as a dict. ``CONFIRM`` (default 1): how many consecutive steps must detect the
+    goal, each within :data:`CONFIRM_RADIUS` of the last, before a detection counts."""
     if text is None:
         return dict(DEFAULT_RULE)
     parts = [p.strip() for p in str(text).split(",")]
     try:
-        px, conf = float(parts[0]), float(parts[1])
-        if len(parts) != 2:
+        if len(parts) not in (2, 3):
             raise ValueError
+        px, conf = float(parts[0]), float(parts[1])
+        confirm_f = float(parts[2]) if len(parts) == 3 else float(DEFAULT_RULE["confirm"])
     except (ValueError, IndexError):
-        raise UserError(f"--perception-rule {text!r}: expected MIN_PIXELS,MIN_CONFIDENCE (e.g. 50,0.5) or a rule "
-                        "JSON file from `imaginenav eval perception --tune`") from None
+        raise UserError(f"--perception-rule {text!r}: expected MIN_PIXELS,MIN_CONFIDENCE[,CONFIRM] (e.g. 50,0.5 or "
+                        "100,0.5,2) or a rule JSON file from `imaginenav eval perception --tune`") from None
+    if not (math.isfinite(confirm_f) and confirm_f == int(confirm_f) and 1 <= confirm_f <= 20):
+        raise UserError(f"--perception-rule {text!r}: CONFIRM (consecutive steps) must be a whole number in 1..20")
     if not (math.isfinite(px) and px >= 1):
         raise UserError(f"--perception-rule {text!r}: MIN_PIXELS (at 128x128) must be at least 1")
     if not (math.isfinite(conf) and 0.0 <= conf <= 1.0):
         raise UserError(f"--perception-rule {text!r}: MIN_CONFIDENCE must be in [0, 1]")
-    return {"min_pixels_128": px, "min_confidence": conf}
+    return {"min_pixels_128": px, "min_confidence": conf, "confirm": int(confirm_f)}
 
 
 def rule_option(value: str | None) -> str | None:
-    """The CLI's ``--perception-rule``: None (the default rule), ``PIX,CONF``, or the ``rule.json`` that
-    ``eval perception --tune`` writes, as the ``PIX,CONF`` string the spec keeps (its digest covers the values)."""
+    """The CLI's ``--perception-rule``: None (the default rule), ``PIX,CONF[,CONFIRM]``, or the ``rule.json``
+    that ``eval perception --tune`` writes (its optional ``confirm`` too), as the ``PIX,CONF[,CONFIRM]`` string
+    the spec keeps (its digest covers the values)."""
     if value is None:
         return None
     p = Path(value)
@@ -74,12 +82,14 @@ def rule_option(value: str | None) -> str | None:
         try:
             d = json.loads(p.read_text())
             value = f"{float(d['min_pixels_128']):.6g},{float(d['min_confidence']):.6g}"
+            if d.get("confirm") is not None:
+                value += f",{int(d['confirm'])}"
         except (ValueError, KeyError, TypeError):
             raise UserError(f"--perception-rule {p}: not a rule file (expected JSON with min_pixels_128 and "
                             "min_confidence, from `imaginenav eval perception --tune`)") from None
     elif "," not in str(value):
-        raise UserError(f"--perception-rule {value}: no such file (give MIN_PIXELS,MIN_CONFIDENCE or a rule JSON "
-                        "file from `imaginenav eval perception --tune`)")
+        raise UserError(f"--perception-rule {value}: no such file (give MIN_PIXELS,MIN_CONFIDENCE[,CONFIRM] or a "
+                        "rule JSON file from `imaginenav eval perception --tune`)")
     parse_rule(value)
     return value
 

@@ -280,28 +280,42 @@ def paired_vs_first(runs: list, names: list[str], sums: list[dict]) -> list[str]
     """Markdown lines: every run minus the first on the episodes both finished (ΔSR, ΔSPL overall and
     per task, percentage points, 95 % paired bootstrap CI) — what separates rows whose CIs overlap.
     Empty when fewer than two runs have per-episode records."""
-    from imaginenav_eval.evaluation.run_folder import read_results
-
     if len(runs) < 2 or not Path(runs[0]).is_dir():
         return []
-    recs = [list(read_results(r).values()) if Path(r).is_dir() else [] for r in runs]
-    if not recs[0] or not any(recs[1:]):
+    return paired_pairs(
+        [(name, r, runs[0]) for name, r in zip(names[1:], runs[1:])], sums,
+        f"Paired differences: each run minus **{names[0]}** on the episodes both finished (percentage "
+        "points, 95 % paired bootstrap CI; ▲/▼ where the CI excludes 0; n: the episodes paired).")
+
+
+def paired_pairs(pairs: list[tuple[str, str, str]], sums: list[dict], caption: str) -> list[str]:
+    """Markdown lines: for each ``(label, run_a, run_b)``, run_a minus run_b on the episodes both finished
+    (ΔSR, ΔSPL overall and per task over the tasks in ``sums``, percentage points, 95 % paired bootstrap
+    CI). Pairs whose runs lack per-episode records are left out; empty when none is left."""
+    from imaginenav_eval.evaluation.run_folder import read_results
+
+    cache: dict = {}
+
+    def recs(run):
+        if run not in cache:
+            cache[run] = list(read_results(run).values()) if Path(run).is_dir() else []
+        return cache[run]
+
+    pairs = [(label, a, b) for label, a, b in pairs if recs(a) and recs(b)]
+    if not pairs:
         return []
     sets = [None] + sorted({t for s in sums for t in s["per_task"]})
     head = " | ".join(f"{st or 'all'} ΔSR | {st or 'all'} ΔSPL" for st in sets)
-    lines = ["", f"Paired differences: each run minus **{names[0]}** on the episodes both finished (percentage "
-                 "points, 95 % paired bootstrap CI; ▲/▼ where the CI excludes 0; n: the episodes paired).", "",
-             f"| run | n | {head} |", "| --- | ---: | " + " | ".join("---" for _ in range(2 * len(sets))) + " |"]
-    for name, r in zip(names[1:], recs[1:]):
-        if not r:
-            continue
+    lines = ["", caption, "", f"| run | n | {head} |",
+             "| --- | ---: | " + " | ".join("---" for _ in range(2 * len(sets))) + " |"]
+    for label, a, b in pairs:
         cells, n = [], 0
         for st in sets:
             for key in ("success", "spl"):
-                m = paired_delta(r, recs[0], key, task=st)
+                m = paired_delta(recs(a), recs(b), key, task=st)
                 n = max(n, m["episodes"]) if m else n
                 cells.append(delta_cell(m))
-        lines.append(f"| {name} | {n} | " + " | ".join(cells) + " |")
+        lines.append(f"| {label} | {n} | " + " | ".join(cells) + " |")
     return lines
 
 

@@ -3,10 +3,12 @@
 demos (human-like, grid-train) → build-dataset → train Where2Imagine → fit the Selective Foveation
 Memory's thresholds to its encoder (``memory calibrate``: the paper's 0.8/0.73/0.6 were fitted to the
 paper's encoder and keep one keyframe with ours); PointNav demos (shortest-path with action noise) →
-train PointNav; then evaluate on a grid-val subset: the full framework (offline planner, the learned
+train PointNav; labelled frames → train the perception segmenter → choose its detector rule on other
+grid-train houses; then evaluate on a grid-val subset: the full framework (offline planner, the learned
 controller with the bundled PointNav policy, calibrated memory) with ``oracle`` and with ``warp`` NVS, the
-same framework driven by the geometric controller and by the PointNav policy trained here, the
-no-imagination variant, and the ``random`` / ``fbe`` baselines where this installation has them →
+same framework driven by the geometric controller and by the PointNav policy trained here, the warp row
+with the perception segmenter trained here instead of the simulator's labels (no privileged information
+on ObjectNav), the no-imagination variant, and the ``random`` / ``fbe`` baselines where this installation has them →
 ``report.md`` with the table (95 % CIs), paired differences against the framework, a chart and episode
 maps.
 
@@ -46,21 +48,44 @@ class QuickstartOptions:
     eval_size: int
     max_steps: int
     calib_episodes: int
+    frames: int  # labelled frames for the perception segmenter (grid-train houses, 20 per house)
+    perception_epochs: int
+    perception_input: int
+    tune_frames: int  # grid-train frames of other houses that choose the learned detector's rule
 
 
 FULL = QuickstartOptions(demos=200, demo_size=128, pair_size=128, w2i_epochs=6, w2i_input=64, pointnav_demos=800,
-                         pointnav_epochs=6, eval_episodes=40, eval_size=128, max_steps=500, calib_episodes=60)
+                         pointnav_epochs=6, eval_episodes=40, eval_size=128, max_steps=500, calib_episodes=60,
+                         frames=1200, perception_epochs=8, perception_input=64, tune_frames=300)
 TINY = QuickstartOptions(demos=20, demo_size=64, pair_size=64, w2i_epochs=1, w2i_input=32, pointnav_demos=16,
-                         pointnav_epochs=1, eval_episodes=2, eval_size=64, max_steps=40, calib_episodes=4)
+                         pointnav_epochs=1, eval_episodes=2, eval_size=64, max_steps=40, calib_episodes=4,
+                         frames=40, perception_epochs=1, perception_input=32, tune_frames=30)
 
 
 THRESHOLDS = "thresholds.json"  # the calibrate-memory stage's output (its card: it marks the stage finished)
+RULE = "rule.json"  # the tune-perception stage's output (eval perception --tune; it writes no card.json)
+# the frames stage records grid-train houses from the first in split order, 20 frames each; the rule is tuned on
+# houses after those (and after the segmenter's validation houses, which are among them)
+FRAMES_PER_HOUSE = 20
+TUNE_FRAMES_PER_HOUSE = 15
 
 
 def stage_done_marker(folder: Path) -> Path:
     """The file whose presence says a stage finished: its folder's card.json (the thresholds file,
-    itself a card, for the calibration stage)."""
-    return folder / (THRESHOLDS if folder.name == "memory-thresholds" else "card.json")
+    itself a card, for the calibration stage; the rule file for the rule-tuning stage)."""
+    special = {"memory-thresholds": THRESHOLDS, "perception-rule": RULE}
+    return folder / special.get(folder.name, "card.json")
+
+
+def tune_seeds(s: QuickstartOptions) -> str:
+    """The grid-train houses the detector's rule is chosen on: the ones right after the frames' houses."""
+    from imaginenav_eval.evaluation.splits import load_split
+
+    seeds = load_split("grid-train").seeds
+    first = -(-s.frames // FRAMES_PER_HOUSE)
+    n = -(-s.tune_frames // TUNE_FRAMES_PER_HOUSE)
+    chosen = seeds[first:first + n]
+    return f"{chosen[0]}..{chosen[-1]}"
 
 
 def baselines_available() -> bool:
@@ -94,6 +119,19 @@ def plan(out: Path, s: QuickstartOptions, workers: int) -> tuple[list, list]:
         ("train-pointnav", out / "pointnav",
          ["train", "pointnav", "--data", str(out / "pointnav-demos"), "--out", str(out / "pointnav"), "--epochs",
           str(s.pointnav_epochs), "--device", "cpu", "--no-progress"]),
+        # learned perception (issue #18): labelled frames -> the segmenter -> its detector rule, for the
+        # framework row without privileged information
+        ("perception-frames", out / "perception-frames",
+         ["collect-frames", "--out", str(out / "perception-frames"), "-n", str(s.frames), "--frames-per-house",
+          str(FRAMES_PER_HOUSE), "--size", str(s.eval_size), *j, "--no-progress"]),
+        ("train-perception", out / "perception",
+         ["train", "perception", "--data", str(out / "perception-frames"), "--out", str(out / "perception"),
+          "--epochs", str(s.perception_epochs), "--input-size", str(s.perception_input), "--batch-size", "16",
+          "--device", "cpu", "--no-progress"]),
+        ("tune-perception", out / "perception-rule",
+         ["eval", "perception", "--ckpt", str(out / "perception"), "--split", "grid-train", "--seeds",
+          tune_seeds(s), "-n", str(s.tune_frames), "--frames-per-house", str(TUNE_FRAMES_PER_HOUSE), "--size",
+          str(s.eval_size), "--tune", *j, "--out", str(out / "perception-rule"), "--no-progress"]),
     ]
     common = ["--split", "grid-val", "--limit", str(s.eval_episodes), "--size", str(s.eval_size), "--max-steps",
               str(s.max_steps), *j, "--maps", "3", "--no-progress"]
@@ -112,6 +150,11 @@ def plan(out: Path, s: QuickstartOptions, workers: int) -> tuple[list, list]:
         ("imaginenav-quickstart-policy", ["--agent", "imaginenav", "--nvs", "oracle", *memory, *w2i,
                                           "--controller", "learned", "--pointnav", str(out / "pointnav")]),
         ("imaginenav-warp-nvs", ["--agent", "imaginenav", "--nvs", "warp", *memory, *ckpt]),
+        # the same row with the segmenter trained here instead of the simulator's labels (detector and planner):
+        # on ObjectNav episodes nothing privileged is left (InsINav: SIFT, and the goal category as text)
+        ("imaginenav-learned-perception", ["--agent", "imaginenav", "--nvs", "warp", *memory, *ckpt,
+                                           "--perception-preset", "learned", "--perception", str(out / "perception"),
+                                           "--perception-rule", str(out / "perception-rule" / RULE)]),
         ("no-imagination", ["--agent", "imaginenav", "--imagination", "none", "--nvs", "oracle", "--memory", "none",
                             *ckpt]),
     ]
@@ -242,10 +285,16 @@ REF_COST = {  # stage: (probe it scales with, reference seconds per unit, the un
     "calibrate-memory": ("train", 0.785, "calibration episode"),
     "pointnav-demos": ("sim", 0.353, "pointnav demo"),
     "train-pointnav": ("train", 0.0346, "pointnav demo-epoch"),
+    # the perception stages, from their standalone runs of 2026-12-20 (docs/perception.md: 8,000 frames at -j 1 in
+    # 156 s, probe ~1,265 frames/s; LR-ASPP at 64 px ~39 samples/s on one core, ~2 threads here)
+    "perception-frames": ("sim", 0.025, "frame"),
+    "train-perception": ("train", 0.027, "frame-epoch"),
+    "tune-perception": ("sim", 0.028, "tuning frame"),
     "imaginenav-oracle-nvs": ("sim", 8.36, "episode"),
     "imaginenav-geometric-controller": ("sim", 8.36, "episode"),
     "imaginenav-quickstart-policy": ("sim", 10.0, "episode"),
     "imaginenav-warp-nvs": ("sim", 11.34, "episode"),
+    "imaginenav-learned-perception": ("sim", 12.0, "episode"),  # warp's + the segmenter (~15 ms a step)
     "no-imagination": ("sim", 8.81, "episode"),
     "random": ("sim", 1.10, "episode"),
     "fbe": ("sim", 12.44, "episode"),
@@ -277,7 +326,8 @@ def stage_units(s: QuickstartOptions) -> dict:
     """Each stage's work in the units of :data:`REF_COST`."""
     u = {"demos": s.demos, "where2imagine-pairs": s.demos, "train-where2imagine": s.demos * s.w2i_epochs,
          "calibrate-memory": s.calib_episodes, "pointnav-demos": s.pointnav_demos,
-         "train-pointnav": s.pointnav_demos * s.pointnav_epochs}
+         "train-pointnav": s.pointnav_demos * s.pointnav_epochs, "perception-frames": s.frames,
+         "train-perception": s.frames * s.perception_epochs, "tune-perception": s.tune_frames}
     for row in REF_COST:
         if row not in u:  # the eval rows
             u[row] = s.eval_episodes
@@ -368,7 +418,12 @@ def write_report(out: Path, log, evals, sizes: QuickstartOptions, tiny: bool, to
              f"point-goal SR/SPL in `pointnav/card.json`) drives; both on the same episodes as the first "
              f"row; Where2Imagine trained here on "
              f"the pairs of {sizes.demos} human-like demos ({sizes.w2i_epochs} epochs at {sizes.w2i_input} px); "
-             f"the framework rows' global memory uses thresholds {th_text}."
+             f"the framework rows' global memory uses thresholds {th_text}. `imaginenav-learned-perception` "
+             f"is `imaginenav-warp-nvs` with the segmenter trained here (LR-ASPP on {sizes.frames} labelled "
+             f"grid-train frames, {sizes.perception_epochs} epochs at {sizes.perception_input} px; its detector "
+             f"rule chosen on {sizes.tune_frames} frames of other grid-train houses, `perception-rule/`) in place "
+             f"of the simulator's labels, in the detector and in the planner: on ObjectNav episodes it uses no "
+             f"privileged information (InsINav: SIFT, and the goal category as text)."
              + (" Tiny models and episodes: the numbers only show that the pipeline runs." if tiny else ""), "",
              (f"This machine: `bench sim` {rates['sim_frames_per_s']:.0f} frames/s (one core), Where2Imagine "
               f"training {rates['train_samples_per_s']:.0f} samples/s at 64 px ({rates['torch_threads']} threads), "
@@ -378,6 +433,7 @@ def write_report(out: Path, log, evals, sizes: QuickstartOptions, tiny: bool, to
         lines += ["The `random` and `fbe` baselines are not in this installation (imaginenav_eval.baselines), "
                   "so their rows are missing.", ""]
     lines.append(compare_markdown(runs, names=[n for n, _, _ in evals]))
+    lines += one_component_pairs(evals)
     lines += ["", "![chart](quickstart.png)", ""]
     _chart(out / "quickstart.png", evals)
     for n, f, _ in evals[:3]:
@@ -393,6 +449,38 @@ def write_report(out: Path, log, evals, sizes: QuickstartOptions, tiny: bool, to
     path = out / "report.md"
     path.write_text("\n".join(lines))
     return path
+
+
+# rows that differ from another row in one component only: (label, row, the row it is compared with)
+PAIRS = [
+    ("learned perception − privileged perception (both warp NVS)", "imaginenav-learned-perception",
+     "imaginenav-warp-nvs"),
+    ("the quickstart's PointNav policy − the geometric controller", "imaginenav-quickstart-policy",
+     "imaginenav-geometric-controller"),
+    ("the bundled PointNav policy − the geometric controller", "imaginenav-oracle-nvs",
+     "imaginenav-geometric-controller"),
+]
+
+
+def one_component_pairs(evals) -> list[str]:
+    """The report's second paired table: each row of :data:`PAIRS` minus the row it differs from in one
+    component, on the episodes both finished."""
+    import json
+
+    from imaginenav_eval.evaluation.results import paired_pairs
+
+    folders = {n: str(f) for n, f, _ in evals}
+    pairs = [(label, folders[a], folders[b]) for label, a, b in PAIRS if a in folders and b in folders]
+    sums = []
+    for _, a, b in pairs:
+        for f in (a, b):
+            try:
+                sums.append(json.loads((Path(f) / "summary.json").read_text()))
+            except (OSError, ValueError):
+                pass
+    return paired_pairs(pairs, sums, "One component at a time: each row minus the row it differs from in one "
+                                     "component only, on the episodes both finished (percentage points, 95 % "
+                                     "paired bootstrap CI; ▲/▼ where the CI excludes 0).")
 
 
 def _chart(path, evals) -> None:
