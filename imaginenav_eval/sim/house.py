@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 
-from imaginenav_eval.sim import GENERATOR_VERSION
+from imaginenav_eval.sim import GENERATOR_VERSION, SCENE_DIRS, check_preset
 from imaginenav_eval.sim import materials as M
 from imaginenav_eval.sim import objects as O
 from imaginenav_eval.sim.mesh import MeshBuilder, SceneMesh
@@ -127,12 +127,13 @@ class House:
     objects: list[ObjectInstance]
     bounds: tuple[float, float, float, float]
     generator_version: str = GENERATOR_VERSION
+    preset: str = "standard"  # the generator preset (house_generator.PRESETS) the house was made with
     # set through the navgrid property; not part of the data (repr, ==)
     _navgrid: object = dataclasses.field(default=None, init=False, repr=False, compare=False)
 
     @property
     def scene_id(self) -> str:
-        return scene_id_for_seed(self.seed)
+        return scene_id_for_seed(self.seed, self.preset)
 
     def objects_of(self, category: str) -> list[ObjectInstance]:
         return [o for o in self.objects if o.category == category]
@@ -172,6 +173,7 @@ class House:
         return {
             "scene_id": self.scene_id,
             "seed": self.seed,
+            "preset": self.preset,
             "generator_version": self.generator_version,
             "bounds": list(self.bounds),
             "rooms": [
@@ -188,18 +190,33 @@ class House:
         }
 
 
-def scene_id_for_seed(seed: int) -> str:
-    return f"grid/house_{int(seed):06d}.glb"
+def scene_id_for_seed(seed: int, preset: str = "standard") -> str:
+    """``grid/house_NNNNNN.glb`` (standard preset), ``grid-large/house_NNNNNN.glb`` (large)."""
+    return f"{SCENE_DIRS[check_preset(preset)]}/house_{int(seed):06d}.glb"
+
+
+def parse_scene_id(scene_id: str) -> tuple[str, int]:
+    """(preset, seed) of a scene id, the inverse of :func:`scene_id_for_seed`; raises ValueError on
+    anything else. The folder just above ``house_NNNNNN`` names the preset (``grid-large``: large);
+    any other folder, or none, is the standard preset, as before presets existed."""
+    import re
+
+    m = re.fullmatch(r"(?:(?:.*/)?([^/]*)/)?house_(\d+)(?:\.glb)?", str(scene_id))
+    if not m:
+        raise ValueError(f"scene_id {scene_id!r} is not a grid house (expected 'grid/house_NNNNNN.glb' "
+                         "or 'grid-large/house_NNNNNN.glb')")
+    folder = m.group(1)
+    preset = next((p for p, d in SCENE_DIRS.items() if d == folder and p != "standard"), "standard")
+    return preset, int(m.group(2))
 
 
 def seed_from_scene_id(scene_id: str) -> int:
-    """Inverse of :func:`scene_id_for_seed`; raises ValueError on anything else."""
-    import re
+    """The house seed of a scene id (:func:`parse_scene_id` gives the preset too)."""
+    return parse_scene_id(scene_id)[1]
 
-    m = re.fullmatch(r"(?:.*/)?house_(\d+)(?:\.glb)?", str(scene_id))
-    if not m:
-        raise ValueError(f"scene_id {scene_id!r} is not a grid house (expected 'grid/house_NNNNNN.glb')")
-    return int(m.group(1))
+
+def preset_from_scene_id(scene_id: str) -> str:
+    return parse_scene_id(scene_id)[0]
 
 
 def wall_pieces(house: House):

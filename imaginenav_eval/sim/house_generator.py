@@ -1,8 +1,14 @@
 """The procedural house generator: ``generate_house(seed)`` lays out rooms, doors, materials and furniture.
 
-``generate_house(seed)`` is deterministic: the same seed (and generator version) gives the same
-rooms, doors, objects and therefore the same mesh and the same frames. The data it returns is
-:mod:`imaginenav_eval.sim.house`'s.
+``generate_house(seed, preset="standard")`` is deterministic: the same seed and preset (and
+generator version) give the same rooms, doors, objects and therefore the same mesh and the same
+frames. The data it returns is :mod:`imaginenav_eval.sim.house`'s.
+
+Presets (:data:`PRESETS`): "standard" is the layout below (the houses of grid-train/val/test);
+"large" is closer to HM3D's scale: 10-18 rooms of 2.5-7 m over about 2.3x the floor area, always a
+corridor (often with a cross corridor, joined by an open archway), a second furniture pass per room
+and free-standing clutter (small cabinets, side tables, a few plants and chairs). Both run the same
+code; the standard preset draws exactly the random numbers it drew before presets existed.
 
 Layout: a rectangular footprint is cut by binary space partitioning into 4-10 rooms of
 2.5-6 m (sometimes with a 1.2-1.6 m hallway strip first); rooms that share at least 1.2 m of
@@ -20,14 +26,43 @@ import math
 
 import numpy as np
 
+from imaginenav_eval.sim import check_preset, generator_version
 from imaginenav_eval.sim import materials as M
 from imaginenav_eval.sim import objects as O
-from imaginenav_eval.sim.house import _EPS, Door, House, ObjectInstance, Room, WallSegment
+from imaginenav_eval.sim.house import _EPS, Door, House, ObjectInstance, Room, WallSegment, parse_scene_id
 from imaginenav_eval.sim.navgrid import NavGrid
 
 MIN_ROOM = 2.5
 MAX_ROOM = 6.0
 _LIVING = {"living_room", "dining_room", "kitchen", "hallway"}
+
+
+@dataclasses.dataclass(frozen=True)
+class HousePreset:
+    """The parameters of a house preset (see the module docstring)."""
+
+    name: str
+    rooms: tuple[int, int]  # target room count, inclusive (hallways count)
+    room_area: tuple[float, float]  # footprint area per target room, m²
+    aspect: tuple[float, float]  # footprint long side / short side
+    max_room: float  # rooms longer than this are cut again (hallways are not)
+    hallway_probability: float  # a corridor strip along the long side (houses of >= 5 rooms)
+    cross_hallway_probability: float = 0.0  # each side of the corridor: a perpendicular corridor
+    open_hallway_junctions: bool = False  # corridors meet through an archway as wide as their junction
+    extra_furniture: bool = False  # a second pass of per-room furniture (_EXTRA_TEMPLATES)
+    clutter_per_m2: float = 0.0  # free-standing clutter tries per m² of room floor
+    checked_placement: bool = False  # refuse each object that would cut the house (_Reach) instead of dropping
+    rng_tag: int = 0  # appended to the seed of the layout stream (0: none, the standard stream)
+
+
+PRESETS = {
+    "standard": HousePreset("standard", rooms=(4, 10), room_area=(11.0, 17.0), aspect=(1.0, 1.6), max_room=MAX_ROOM,
+                            hallway_probability=0.6),
+    "large": HousePreset("large", rooms=(10, 18), room_area=(13.0, 19.0), aspect=(1.0, 1.8), max_room=7.0,
+                         hallway_probability=1.0, cross_hallway_probability=0.5, open_hallway_junctions=True,
+                         extra_furniture=True, clutter_per_m2=1 / 7.0, checked_placement=True,
+                         rng_tag=0x1A26E),
+}
 
 
 # --------------------------------------------------------------------------- floor plan
@@ -37,19 +72,22 @@ def _r1(v: float) -> float:
     return round(v * 10) / 10.0
 
 
-def _split_rects(rng, width, height, n_target):
+def _split_rects(rng, width, height, n_target, preset: HousePreset = PRESETS["standard"]):
     rects: list[list] = []  # [x0, y0, x1, y1, is_hallway]
     base = [0.0, 0.0, width, height, False]
     long_is_x = width >= height
     long_len, short_len = (width, height) if long_is_x else (height, width)
     hw = _r1(rng.uniform(1.2, 1.6))
-    if n_target >= 5 and short_len >= 2 * MIN_ROOM + hw and rng.random() < 0.6:
+    max_room = preset.max_room
+    if n_target >= 5 and short_len >= 2 * MIN_ROOM + hw and rng.random() < preset.hallway_probability:
         # max(): in floating point 6.6 - 2.5 - 1.6 is 2.4999999999999996, just below MIN_ROOM
         pos = _r1(rng.uniform(MIN_ROOM, max(MIN_ROOM, short_len - MIN_ROOM - hw)))
         if long_is_x:
             rects += [[0, 0, width, pos, False], [0, pos, width, pos + hw, True], [0, pos + hw, width, height, False]]
         else:
             rects += [[0, 0, pos, height, False], [pos, 0, pos + hw, height, True], [pos + hw, 0, width, height, False]]
+        if preset.cross_hallway_probability > 0:
+            rects = _cross_hallways(rng, rects, long_is_x, long_len, preset.cross_hallway_probability)
     else:
         rects.append(base)
 
@@ -66,7 +104,7 @@ def _split_rects(rng, width, height, n_target):
         return [r[0], r[1], r[2], r[1] + cut, False], [r[0], r[1] + cut, r[2], r[3], False]
 
     while True:
-        too_big = [r for r in rects if not r[4] and max(r[2] - r[0], r[3] - r[1]) > MAX_ROOM]
+        too_big = [r for r in rects if not r[4] and max(r[2] - r[0], r[3] - r[1]) > max_room]
         if too_big:
             r = max(too_big, key=lambda r: max(r[2] - r[0], r[3] - r[1]))
         else:
@@ -77,6 +115,25 @@ def _split_rects(rng, width, height, n_target):
         rects.remove(r)
         rects.extend(split(r))
     return rects
+
+
+def _cross_hallways(rng, rects, long_is_x, long_len, probability):
+    """Large preset: on each side of the corridor, with ``probability``, a perpendicular corridor
+    from the main one to the outer wall (T or cross shapes, as in bigger homes)."""
+    out = [rects[1]]
+    for side in (rects[0], rects[2]):
+        hw = _r1(rng.uniform(1.2, 1.6))
+        x0, y0, x1, y1, _ = side
+        depth = (y1 - y0) if long_is_x else (x1 - x0)
+        if rng.random() >= probability or long_len < 2 * MIN_ROOM + hw or depth < 4.0:
+            out.append(side)
+            continue
+        pos = _r1(rng.uniform(MIN_ROOM, max(MIN_ROOM, long_len - MIN_ROOM - hw)))
+        if long_is_x:
+            out += [[x0, y0, pos, y1, False], [pos, y0, pos + hw, y1, True], [pos + hw, y0, x1, y1, False]]
+        else:
+            out += [[x0, y0, x1, pos, False], [x0, pos, x1, pos + hw, True], [x0, pos + hw, x1, y1, False]]
+    return out
 
 
 def _assign_types(rng, rects):
@@ -126,7 +183,7 @@ def _shared_edges(rects):
     return out
 
 
-def _place_doors(rng, rects, types):
+def _place_doors(rng, rects, types, preset: HousePreset = PRESETS["standard"]):
     edges = _shared_edges(rects)
     n = len(rects)
 
@@ -165,6 +222,10 @@ def _place_doors(rng, rects, types):
     doors = []
     for i, j, vertical, coord, s0, s1 in chosen:
         length = s1 - s0
+        if preset.open_hallway_junctions and types[i] == types[j] == "hallway":
+            # corridors meet in the open: an archway over all of their junction but the jambs
+            doors.append(Door((i, j), vertical, coord, (round(s0 + 0.05, 2), round(s1 - 0.05, 2)), "archway"))
+            continue
         arch = types[i] in _LIVING and types[j] in _LIVING and rng.random() < 0.5 and length >= 1.8
         if arch:
             width = _r1(rng.uniform(1.2, min(2.0, length - 0.5)))
@@ -247,6 +308,7 @@ class _Placer:
         self.vrng = variant_rng
         self.rooms = rooms
         self.objects: list[ObjectInstance] = []
+        self.reach: _Reach | None = None  # large preset, after the first pass: refuse objects that cut the house
         self.blocked: list[tuple[float, float, float, float]] = []
         for d in doors:
             a, b = d.span
@@ -268,7 +330,7 @@ class _Placer:
             q = o.bbox
             if bb[0] < q[2] + gap and bb[2] > q[0] - gap and bb[1] < q[3] + gap and bb[3] > q[1] - gap:
                 return False
-        return True
+        return self.reach is None or self.reach.allows(bb)
 
     def _variant(self, category=None) -> dict:
         """One material per family for an instance, from its own random stream (so looks never
@@ -281,6 +343,8 @@ class _Placer:
         resolved = [(lo, hi, variant.get(m, m)) for lo, hi, m in parts]
         used = sorted({variant[m] for _, _, m in parts if m in variant})
         bb = O.footprint(parts)
+        if self.reach is not None:
+            self.reach.add(bb)
         inst = ObjectInstance(len(self.objects) + 1, category, room.index, tuple(position), rot, bb, resolved,
                               "+".join(used), support)
         self.objects.append(inst)
@@ -328,7 +392,7 @@ class _Placer:
                 return self._add(category, room, parts, pos, 0, self._variant(category))
         return self.wall(category, room, size)
 
-    def center(self, category, room, margin, size=None, tries=25):
+    def center(self, category, room, margin, size=None, tries=25, gap=0.3):
         size = size or self._size(category)
         parts = O.model(category, size)
         variant = self._variant(category)
@@ -343,7 +407,7 @@ class _Placer:
                 return None
             pos = (self.rng.uniform(lo_x, hi_x), self.rng.uniform(lo_y, hi_y))
             bb = O.footprint(O.rotate_parts(parts, rot, (pos[0], pos[1], 0.0)))
-            if self._free(bb, room, gap=0.3):
+            if self._free(bb, room, gap=gap):
                 return self._add(category, room, parts, pos, rot, variant)
         return None
 
@@ -389,62 +453,217 @@ class _Placer:
         return self._add(category, room, parts, pos, support.rot, support=support.id, z=sh)
 
 
-def _furnish(rng, rooms, doors, variant_rng):
-    pl = _Placer(rng, rooms, doors, variant_rng)
+def _place(pl, rng, room, category, how):
+    """One template item ``(category, how)`` in ``room``."""
+    if how == "wall":
+        pl.wall(category, room)
+    elif how == "corner":
+        pl.corner(category, room)
+    elif how == "center_small":
+        pl.center(category, room, margin=0.7, size=(1.0, 0.6))
+    elif how == "dining":
+        t = pl.center("table", room, margin=0.75)
+        if t is not None:
+            pl.chairs_around(t, room, int(rng.integers(2, 7)))
+    elif how == "office":
+        desk = pl.wall("desk", room)
+        if desk is not None:
+            # chair in front of the desk, facing it
+            fx, fy = {0: (0, 1), 2: (0, -1), 3: (1, 0), 1: (-1, 0)}[desk.rot]
+            x0, y0, x1, y1, _ = desk.bbox
+            cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+            half = ((y1 - y0) if desk.rot in (0, 2) else (x1 - x0)) / 2
+            pos = (cx + fx * (half + 0.27), cy + fy * (half + 0.27))
+            rot = {0: 2, 2: 0, 3: 1, 1: 3}[desk.rot]
+            cparts = O.model("chair")
+            bb = O.footprint(O.rotate_parts(cparts, rot, (pos[0], pos[1], 0.0)))
+            if pl._free(bb, room, gap=0.02):
+                pl._add("chair", room, cparts, pos, rot, pl._variant("chair"))
+            if rng.random() < 0.8:
+                pl.on_top("tv_monitor", desk, room, width=0.55)
+    elif how == "tv":
+        cab = pl.wall("cabinet", room, size=(1.4, 0.45))
+        if cab is not None:
+            pl.on_top("tv_monitor", cab, room, width=float(rng.choice([0.9, 1.1, 1.3])))
+
+
+# Large preset: a second pass per room (HM3D rooms hold more than the essentials) ...
+_EXTRA_TEMPLATES = {
+    "living_room": [("chair", 0.6, 2, "wall"), ("shelf", 0.5, 1, "wall"), ("plant", 0.5, 1, "corner"),
+                    ("cabinet", 0.5, 1, "wall"), ("table", 0.3, 1, "center_small")],
+    "kitchen": [("cabinet", 0.6, 1, "wall"), ("counter", 0.4, 1, "wall"), ("shelf", 0.3, 1, "wall"),
+                ("plant", 0.3, 1, "corner")],
+    "bedroom": [("chair", 0.4, 1, "wall"), ("shelf", 0.4, 1, "wall"), ("cabinet", 0.5, 1, "wall"),
+                ("plant", 0.3, 1, "corner")],
+    "bathroom": [("cabinet", 0.4, 1, "wall"), ("shelf", 0.2, 1, "wall")],
+    "hallway": [("cabinet", 0.5, 1, "wall"), ("plant", 0.4, 1, "corner"), ("shelf", 0.3, 1, "wall")],
+    "office": [("shelf", 0.5, 1, "wall"), ("cabinet", 0.5, 1, "wall"), ("chair", 0.4, 1, "wall"),
+               ("plant", 0.3, 1, "corner")],
+    "dining_room": [("cabinet", 0.5, 1, "wall"), ("shelf", 0.4, 1, "wall"), ("plant", 0.4, 1, "corner")],
+}
+# ... and free-standing clutter: (category, weight, footprint choices). Categories are the
+# existing ones (semantic classes unchanged): boxes and low storage read as cabinets, side
+# tables as tables; a few extra plants and chairs.
+_CLUTTER = [
+    ("cabinet", 0.45, [(0.5, 0.4), (0.6, 0.45), (0.4, 0.35)]),
+    ("table", 0.3, [(0.55, 0.5), (0.7, 0.5), (0.5, 0.5)]),
+    ("plant", 0.15, [(0.34, 0.34), (0.42, 0.42)]),
+    ("chair", 0.1, [(0.46, 0.46)]),
+]
+_CLUTTER_ROOMS = {"living_room", "bedroom", "office", "dining_room", "kitchen"}  # not corridors
+
+
+def _clutter(pl, rng, room, count):
+    w = np.array([c[1] for c in _CLUTTER])
+    for _ in range(count):
+        category, _, sizes = _CLUTTER[int(rng.choice(len(_CLUTTER), p=w / w.sum()))]
+        size = sizes[int(rng.integers(len(sizes)))]
+        # 0.35 m from the walls, 0.55 m from other furniture (the agent, 0.36 m wide, passes)
+        pl.center(category, room, margin=0.35, size=size, tries=10, gap=0.55)
+
+
+def _furnish(pl, rng, rooms, preset: HousePreset) -> list[ObjectInstance]:
+    _template_pass(pl, rng, rooms, _TEMPLATES)
+    if preset.extra_furniture:
+        _template_pass(pl, rng, rooms, _EXTRA_TEMPLATES)
+    if preset.clutter_per_m2 > 0:
+        for room in rooms:
+            if room.type in _CLUTTER_ROOMS:
+                _clutter(pl, rng, room, int(rng.poisson(room.area * preset.clutter_per_m2)))
+    return pl.objects
+
+
+def _template_pass(pl, rng, rooms, templates):
     for room in rooms:
-        for category, prob, count, how in _TEMPLATES[room.type]:
+        for category, prob, count, how in templates[room.type]:
             for _ in range(count):
                 if rng.random() >= prob:
                     continue
-                if how == "wall":
-                    pl.wall(category, room)
-                elif how == "corner":
-                    pl.corner(category, room)
-                elif how == "center_small":
-                    pl.center(category, room, margin=0.7, size=(1.0, 0.6))
-                elif how == "dining":
-                    t = pl.center("table", room, margin=0.75)
-                    if t is not None:
-                        pl.chairs_around(t, room, int(rng.integers(2, 7)))
-                elif how == "office":
-                    desk = pl.wall("desk", room)
-                    if desk is not None:
-                        # chair in front of the desk, facing it
-                        fx, fy = {0: (0, 1), 2: (0, -1), 3: (1, 0), 1: (-1, 0)}[desk.rot]
-                        x0, y0, x1, y1, _ = desk.bbox
-                        cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
-                        half = ((y1 - y0) if desk.rot in (0, 2) else (x1 - x0)) / 2
-                        pos = (cx + fx * (half + 0.27), cy + fy * (half + 0.27))
-                        rot = {0: 2, 2: 0, 3: 1, 1: 3}[desk.rot]
-                        cparts = O.model("chair")
-                        bb = O.footprint(O.rotate_parts(cparts, rot, (pos[0], pos[1], 0.0)))
-                        if pl._free(bb, room, gap=0.02):
-                            pl._add("chair", room, cparts, pos, rot, pl._variant("chair"))
-                        if rng.random() < 0.8:
-                            pl.on_top("tv_monitor", desk, room, width=0.55)
-                elif how == "tv":
-                    cab = pl.wall("cabinet", room, size=(1.4, 0.45))
-                    if cab is not None:
-                        pl.on_top("tv_monitor", cab, room, width=float(rng.choice([0.9, 1.1, 1.3])))
-    return pl.objects
+                _place(pl, rng, room, category, how)
+
+
+class _Reach:
+    """Checked placement (large preset): the navigable cells and the main region of a house as
+    furniture is added, so that an object which would cut the house is refused before it is placed
+    (the standard preset drops furniture afterwards, last placed first, which in a 15-room house
+    would take everything placed after the culprit with it).
+
+    The cells are those of :meth:`NavGrid.from_house` exactly: the same rasterisation, and a cell
+    is blocked when its centre lies within 4.1 cells (agent radius + half a cell) of an obstacle
+    cell's centre, i.e. d² <= 16. An object is refused when it would cut more than
+    ``STRAND_CELLS`` (0.25 m²) of free floor off the main region; door zones are kept clear of
+    furniture anyway, so doors and rooms stay in the main region (the final grid checks it). The
+    check is local (a 0.8 m margin round the object) unless the object splits a piece of the main
+    region in that window in two, then global.
+    """
+
+    STRAND_CELLS = 100
+    MARGIN = 16
+
+    def __init__(self, house: House):
+        from scipy import ndimage
+
+        self._label = ndimage.label
+        g = NavGrid.from_house(house)
+        h, w = g.shape
+        self.xs = g.origin[0] + (np.arange(w) + 0.5) * g.resolution
+        self.ys = g.origin[1] + (np.arange(h) + 0.5) * g.resolution
+        self.obstacles = g.obstacles.copy()
+        self.navigable = g.navigable.copy()
+        self.main = g.component == g.main_component
+        reach = (g.agent_radius + g.resolution / 2) / g.resolution
+        self.k = int(math.ceil(reach))
+        self.reach2 = reach ** 2
+        self._last = None
+        self.ok = g.doors_connected(house)  # an empty plan is connected; if not, place nothing
+
+    def _judge(self, bb):
+        """(verdict, update) for adding ``bb``; update = (slices, new navigable, new main) or None."""
+        c0, c1 = (int(v) for v in np.searchsorted(self.xs, [bb[0], bb[2]]))
+        r0, r1 = (int(v) for v in np.searchsorted(self.ys, [bb[1], bb[3]]))
+        if r1 <= r0 or c1 <= c0 or self.obstacles[r0:r1, c0:c1].all():
+            return True, None
+        h, w = self.navigable.shape
+        m = self.k + self.MARGIN
+        wr0, wr1, wc0, wc1 = max(r0 - m, 0), min(r1 + m, h), max(c0 - m, 0), min(c1 + m, w)
+        # cells within the agent's reach of the new rectangle of obstacle cells (what the
+        # distance transform of NavGrid.from_house gives for a rectangle)
+        rr = np.arange(wr0, wr1)[:, None]
+        cc = np.arange(wc0, wc1)[None, :]
+        dr = np.maximum(np.maximum(r0 - rr, rr - (r1 - 1)), 0)
+        dc = np.maximum(np.maximum(c0 - cc, cc - (c1 - 1)), 0)
+        blocked = (dr * dr + dc * dc) < self.reach2
+        win = (slice(wr0, wr1), slice(wc0, wc1))
+        nav_w = self.navigable[win] & ~blocked
+        main_w = self.main[win] & nav_w
+        lab, _ = self._label(main_w)
+        ring = np.zeros_like(main_w)
+        ring[[0, -1], :] = ring[:, [0, -1]] = True
+        ring_labels = np.unique(lab[ring & main_w])
+        if len(ring_labels) == 0:
+            return False, None
+        # the pieces of the main region in the window before (a wall may cross the window): if no
+        # piece falls apart into two that reach the window's edge, paths outside are untouched
+        old_lab, _ = self._label(self.main[win])
+        parents = [int(old_lab[lab == v][0]) for v in ring_labels]
+        if len(set(parents)) == len(parents):
+            keep = np.isin(lab, ring_labels)
+            stranded = int(main_w.sum() - keep.sum())
+            return stranded <= self.STRAND_CELLS, (win, nav_w, keep, None)
+        # the object splits the window: is the main region still one piece outside it?
+        main = self.main.copy()
+        main[win] = main_w
+        lab, n = self._label(main)
+        sizes = np.bincount(lab.ravel())
+        sizes[0] = 0
+        stranded = int(sizes.sum() - sizes.max())
+        return stranded <= self.STRAND_CELLS, (win, nav_w, None, lab == int(np.argmax(sizes)))
+
+    def allows(self, bb) -> bool:
+        if not self.ok:
+            return False
+        verdict, update = self._judge(bb)
+        self._last = (tuple(bb), update)
+        return verdict
+
+    def add(self, bb) -> None:
+        if self._last is not None and self._last[0] == tuple(bb):
+            update = self._last[1]
+        else:  # an object placed without a check (a monitor on its cabinet)
+            update = self._judge(bb)[1]
+        self._last = None
+        c0, c1 = (int(v) for v in np.searchsorted(self.xs, [bb[0], bb[2]]))
+        r0, r1 = (int(v) for v in np.searchsorted(self.ys, [bb[1], bb[3]]))
+        self.obstacles[r0:r1, c0:c1] = True
+        if update is None:
+            return
+        win, nav_w, keep_w, main = update
+        self.navigable[win] = nav_w
+        if main is not None:
+            self.main = main
+        else:
+            self.main[win] = keep_w
 
 
 # --------------------------------------------------------------------------- assembly
 
 
-def generate_house(seed: int) -> House:
-    """The house for ``seed`` (deterministic)."""
-    if not isinstance(seed, (int, np.integer)) or seed < 0:
+def generate_house(seed: int, preset: str = "standard") -> House:
+    """The house for ``seed`` made with ``preset`` (deterministic); see :data:`PRESETS`."""
+    if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool) or seed < 0:
         raise ValueError(f"house seed must be a non-negative integer, got {seed!r}")
-    rng = np.random.default_rng([int(seed), 0x1A61E])
+    p = PRESETS[check_preset(preset)]
+    stream = [int(seed), 0x1A61E] + ([p.rng_tag] if p.rng_tag else [])
+    rng = np.random.default_rng(stream)
+    lo, hi = p.rooms
     for _attempt in range(50):
-        n_target = int(rng.integers(4, 11))
-        area = n_target * rng.uniform(11.0, 17.0)
-        aspect = rng.uniform(1.0, 1.6)
+        n_target = int(rng.integers(lo, hi + 1))
+        area = n_target * rng.uniform(*p.room_area)
+        aspect = rng.uniform(*p.aspect)
         width = _r1(max(2 * MIN_ROOM, math.sqrt(area * aspect)))
         height = _r1(max(MIN_ROOM, area / width))
-        rects = _split_rects(rng, width, height, n_target)
-        if 4 <= len(rects) <= 10:
+        rects = _split_rects(rng, width, height, n_target, p)
+        if lo <= len(rects) <= hi:
             break
     types = _assign_types(rng, rects)
     rooms = []
@@ -452,13 +671,24 @@ def generate_house(seed: int) -> House:
         floors, walls = M.ROOM_MATERIALS[t]
         rooms.append(Room(i, t, tuple(float(v) for v in r[:4]), floors[int(rng.integers(len(floors)))],
                           walls[int(rng.integers(len(walls)))]))
-    doors = _place_doors(rng, rects, types)
+    doors = _place_doors(rng, rects, types, p)
     walls = _wall_segments(rects)
-    objects = _furnish(rng, rooms, doors, np.random.default_rng([int(seed), 0x7A21]))
+    vstream = [int(seed), 0x7A21] + ([p.rng_tag] if p.rng_tag else [])
+    pl = _Placer(rng, rooms, doors, np.random.default_rng(vstream))
     bounds = (0.0, 0.0, float(max(r[2] for r in rects)), float(max(r[3] for r in rects)))
-    house = House(int(seed), rooms, doors, walls, objects, bounds)
+    house = House(int(seed), rooms, doors, walls, [], bounds, generator_version(p.name), p.name)
+    if p.checked_placement:
+        pl.reach = _Reach(house)
+    house.objects = _furnish(pl, rng, rooms, p)
+    # standard: drops what cuts the house; checked placement left nothing to drop, so only the grid
     _ensure_connected(house)
     return house
+
+
+def house_for_scene(scene_id: str) -> House:
+    """The house a scene id names (``grid/house_000007.glb``, ``grid-large/house_000007.glb``)."""
+    preset, seed = parse_scene_id(scene_id)
+    return generate_house(seed, preset)
 
 
 def _ensure_connected(house: House) -> None:
