@@ -62,6 +62,7 @@ def collect_frames(
             source = {"seeds": seeds}
         else:
             sp = load_split(split)
+            sp.require_standard("collect-frames")
             if sp.name != "grid-train":
                 print(f"imaginenav: warning: recording frames in {sp.name} houses; keep them out of training data "
                       "if you evaluate on that split", file=sys.stderr)

@@ -23,6 +23,20 @@ def _seeds(text: Optional[str]):
     return None if text is None else parse_seed_range(text)
 
 
+_PRESET_HELP = "House preset: standard (grid-train/val/test houses) or large (HM3D-scale, grid-val-large)."
+
+
+def _preset(value: str) -> str:
+    """``--house-preset``: the value, or a one-line UserError naming the choices."""
+    from imaginenav_data.errors import UserError
+    from imaginenav_eval.sim import check_preset
+
+    try:
+        return check_preset(value)
+    except ValueError as exc:
+        raise UserError(f"--house-preset: {exc}") from None
+
+
 def _print_table(res: dict, as_json: bool) -> None:
     if as_json:
         typer.echo(json.dumps(res))
@@ -39,6 +53,7 @@ def sim_show(
                                       help="Output folder (must not exist unless --overwrite).")] = Path("out/house"),
     size: Annotated[int, typer.Option("--size", help="Image width and height in pixels.")] = 128,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output folder.")] = False,
+    house_preset: Annotated[str, typer.Option("--house-preset", help=_PRESET_HELP)] = "standard",
 ) -> None:
     """Write pictures of one house and the house itself.
 
@@ -50,9 +65,10 @@ def sim_show(
         if seed < 0:
             raise UserError(f"--seed {seed}: house seeds are non-negative integers")
         check_size(size, hi=2048)
+        preset = _preset(house_preset)
         from imaginenav_eval.sim.show import show_house
 
-        card = show_house(seed, out, width=size, height=size, overwrite=overwrite)
+        card = show_house(seed, out, width=size, height=size, overwrite=overwrite, preset=preset)
         typer.echo(f"{card['scene_id']}: {card['rooms']} rooms, {card['doors']} doors, {card['objects']} objects, "
                    f"{card['triangles']} triangles -> {out}/ ({', '.join(card['files'])})")
 
@@ -62,6 +78,7 @@ def sim_export(
     seeds: Annotated[str, typer.Option("--seeds", help="House seeds: A..B (inclusive), A, or A,B,C.")] = "0..4",
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output folder.")] = False,
     progress: Annotated[Optional[bool], _PROGRESS] = None,
+    house_preset: Annotated[str, typer.Option("--house-preset", help=_PRESET_HELP)] = "standard",
 ) -> None:
     """Export houses as .glb scenes with a top-down map PNG and a layout JSON each.
 
@@ -72,7 +89,8 @@ def sim_export(
     with cli_errors():
         from imaginenav_eval.sim.show import export_houses
 
-        card = export_houses(_seeds(seeds), out, overwrite=overwrite, progress=_progress(progress))
+        card = export_houses(_seeds(seeds), out, overwrite=overwrite, progress=_progress(progress),
+                             preset=_preset(house_preset))
         n = card["houses"]
         typer.echo(f"{n} house{'s' if n != 1 else ''} ({card['triangles']} triangles) -> {out}/")
 
@@ -100,6 +118,7 @@ def sim_render(
     size: Annotated[int, typer.Option("--size", help="Image width and height.")] = 256,
     panorama: Annotated[bool, typer.Option("--panorama", help="Six views at yaw + 60°·i instead of one.")] = False,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing file.")] = False,
+    house_preset: Annotated[str, typer.Option("--house-preset", help=_PRESET_HELP)] = "standard",
 ) -> None:
     """Render RGB, depth and semantics at any pose of a house (rows: RGB / depth / semantic)."""
     from imaginenav_data.errors import UserError, cli_errors
@@ -112,14 +131,14 @@ def sim_render(
         if seed < 0:
             raise UserError(f"--seed {seed}: house seeds are non-negative integers")
         check_size(size, hi=2048)
-        render_views(seed, _parse_pose(pose), pitch, size, out, panorama=panorama)
+        render_views(seed, _parse_pose(pose), pitch, size, out, panorama=panorama, preset=_preset(house_preset))
         typer.echo(f"-> {out}")
 
 
 def sim_episodes(
     out: Annotated[Path, typer.Option("--out", help="Episode file to write (.json or .json.gz).")],
     split: Annotated[Optional[str], typer.Option("--split", help="Split name in datasets/ (grid-train, grid-val, "
-                                                 "grid-test) or a split JSON path.")] = None,
+                                                 "grid-test, grid-val-large) or a split JSON path.")] = None,
     seeds: Annotated[Optional[str], typer.Option("--seeds", help="House seeds instead of the split's: A..B "
                                                  "(inclusive), A, or A,B,C.")] = None,
     task: Annotated[Optional[list[str]], typer.Option("--task", help="Only these tasks (objectnav, insinav, pointnav); "
@@ -132,6 +151,8 @@ def sim_episodes(
                                                         "PNG into this folder.")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing file.")] = False,
     progress: Annotated[Optional[bool], _PROGRESS] = None,
+    house_preset: Annotated[Optional[str], typer.Option("--house-preset", help=_PRESET_HELP + " Default: the "
+                                                        "split's, or standard.", show_default=False)] = None,
 ) -> None:
     """Write ObjectNav / InsINav / PointNav episode files (Habitat ObjectNav-v1-like JSON).
 
@@ -141,7 +162,6 @@ def sim_episodes(
 
     with cli_errors():
         from imaginenav_eval.evaluation.splits import episodes_checksum, load_split
-        from imaginenav_eval.sim import GENERATOR_VERSION
         from imaginenav_eval.sim.episodes import TASKS, generate_split_episodes, save_episodes, write_goal_images
 
         if split is None and seeds is None:
@@ -153,9 +173,11 @@ def sim_episodes(
         if out.is_dir():
             raise UserError(f"{out}: is a folder, not a file")
         sp = load_split(split) if split else None
-        if sp is not None and sp.generator_version != GENERATOR_VERSION:
-            raise UserError(f"{sp.path}: field 'generator_version' is {sp.generator_version!r} but the simulator is "
-                            f"{GENERATOR_VERSION!r}")
+        if sp is not None:
+            sp.check_version()
+        preset = _preset(house_preset) if house_preset is not None else (sp.preset if sp else "standard")
+        if sp is not None and preset != sp.preset:
+            raise UserError(f"--house-preset {preset}: the split {sp.name} holds {sp.preset} houses")
         house_seeds = _seeds(seeds) if seeds is not None else sp.seeds
         eps_per = dict(sp.episodes_per_scene) if sp else {"objectnav": 10}
         for t in task or []:
@@ -176,7 +198,8 @@ def sim_episodes(
                 raise UserError(f"{goal_images}: is a file, not a folder")
             if goal_images.exists() and not overwrite:
                 raise UserError(f"{goal_images}: output already exists (pass --overwrite to replace it)")
-        episodes, houses, counts = generate_split_episodes(house_seeds, eps_per, ep_seed, progress=_progress(progress))
+        episodes, houses, counts = generate_split_episodes(house_seeds, eps_per, ep_seed, progress=_progress(progress),
+                                                           preset=preset)
         dicts = [e.to_json(houses[e.seed]) for e in episodes]
         exact_split = sp is not None and seeds is None and not task and per_scene is None and episode_seed is None
         checksum = episodes_checksum(dicts)
@@ -240,6 +263,7 @@ def collect_demos(
             raise UserError(f"{out}: is a file, not a folder")
         given = source = None
         house_seeds = None
+        preset = "standard"
         ep_seed = 0 if episode_seed is None else episode_seed
         if episodes_file is not None:
             if seeds is not None:
@@ -251,16 +275,16 @@ def collect_demos(
             source = {"seeds": seeds, "episode_seed": ep_seed}
         else:
             sp = load_split(split)
-            if sp.name != "grid-train":
+            if sp.name not in ("grid-train", "grid-train-large"):
                 print(f"imaginenav: warning: recording demonstrations in {sp.name} houses; keep them out of "
                       "training data if you evaluate on that split", file=sys.stderr)
-            house_seeds = sp.seeds
+            house_seeds, preset = sp.seeds, sp.preset
             ep_seed = sp.episode_seed if episode_seed is None else episode_seed
             source = {"split": sp.name, "episode_seed": ep_seed}
         n = episodes if episodes is not None else (len(given) if given is not None else 100)
         cfg = CollectOptions(demonstrator=demonstrator, task=task, episodes=n, episodes_per_house=per_house,
                             episode_seed=ep_seed, seed=seed, size=size, noise=noise, only_successful=only_successful,
-                            max_steps=max_steps)
+                            max_steps=max_steps, preset=preset)
         summary = run(out, cfg, house_seeds=house_seeds, given=given, fmt=fmt, workers=workers, overwrite=overwrite,
                       video=video, progress=_progress(progress), source=source)
         from imaginenav_eval.demonstrators.collect import summary_line
@@ -278,6 +302,7 @@ def bench_sim(
     seed: Annotated[int, typer.Option("--seed", help="House seed used for rendering and steps.")] = 0,
     core: Annotated[Optional[int], typer.Option("--core",
                                                 help="Pin to this CPU core (default: the first allowed).")] = None,
+    house_preset: Annotated[str, typer.Option("--house-preset", help=_PRESET_HELP)] = "standard",
 ) -> None:
     """Measure the simulator on one core.
 
@@ -294,8 +319,9 @@ def bench_sim(
         if seed < 0:
             raise UserError(f"--seed {seed}: house seeds are non-negative integers")
         check_size(size, hi=2048)
+        preset = _preset(house_preset)
         res = run_sim_bench(frames=frames, panoramas=panoramas, steps=steps, houses=houses, size=size, seed=seed,
-                            core=core)
+                            core=core, preset=preset)
         _print_table(res, as_json)
 
 

@@ -37,6 +37,7 @@ class CollectOptions:
     noise: float = 0.0
     only_successful: bool = False
     max_steps: int = 500
+    preset: str = "standard"  # the house preset of sampled episodes' houses (a split's)
 
     def validate(self) -> None:
         from imaginenav_eval.demonstrators import DEMONSTRATORS
@@ -62,6 +63,20 @@ class CollectOptions:
             raise UserError(f"--size {self.size}: choose 16..1024 pixels")
         if self.seed < 0 or self.episode_seed < 0:
             raise UserError(f"--seed {self.seed} / --episode-seed {self.episode_seed}: seeds are non-negative integers")
+        from imaginenav_eval.sim import check_preset
+
+        try:
+            check_preset(self.preset)
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+
+    def to_json(self) -> dict:
+        """The options as the card records them (``preset`` only when not standard, so standard cards keep
+        their bytes)."""
+        d = dataclasses.asdict(self)
+        if d["preset"] == "standard":
+            del d["preset"]
+        return d
 
 
 # ------------------------------------------------------------------ worker side
@@ -115,7 +130,9 @@ def _episodes_for(unit):
     cache = _WORKER["sampled"]
     if house_seed not in cache:
         cache.clear()
-        house = _WORKER["env"].load_house(house_seed)
+        from imaginenav_eval.sim.house import scene_id_for_seed
+
+        house = _WORKER["env"].load_house(scene_id_for_seed(house_seed, cfg.preset))
         cache[house_seed] = generate_episodes(house, cfg.episodes_per_house, seed=cfg.episode_seed, task=cfg.task)
     eps = cache[house_seed]
     return [((eps[k] if k < len(eps) else None), [cfg.seed, house_seed, k, 0xDE30]) for k in ks]
@@ -177,7 +194,7 @@ def _play(ep, rng_seed):
 def load_given_episodes(path, demonstrator: str):
     """Episodes of an episode file, checked against their regenerated houses."""
     from imaginenav_eval.sim.episodes import check_episode_in_house, load_episodes
-    from imaginenav_eval.sim.house_generator import generate_house
+    from imaginenav_eval.sim.house_generator import house_for_scene
 
     eps = load_episodes(path)
     if not eps:
@@ -186,9 +203,9 @@ def load_given_episodes(path, demonstrator: str):
     for e in eps:
         if demonstrator == "human-like" and e.task == "pointnav":
             raise UserError(f"{path}: episode {e.episode_id}: pointnav episodes need --demonstrator shortest-path")
-        if e.seed not in houses:
-            houses[e.seed] = generate_house(e.seed)
-        check_episode_in_house(e, houses[e.seed], where=f"{path}: ")
+        if e.scene_id not in houses:
+            houses[e.scene_id] = house_for_scene(e.scene_id)
+        check_episode_in_house(e, houses[e.scene_id], where=f"{path}: ")
     return eps
 
 
@@ -196,15 +213,14 @@ def _save_previews(path, previews):
     """Top-down maps of the first recorded episodes (a picture of what the demonstrator does)."""
     import cv2
 
-    from imaginenav_eval.sim.house import seed_from_scene_id
-    from imaginenav_eval.sim.house_generator import generate_house
+    from imaginenav_eval.sim.house_generator import house_for_scene
     from imaginenav_eval.sim.topdown import panel_grid, trajectory_panel
 
     if not previews:
         return
     panels = []
     for scene_id, poses, goal, success, spl, eid in previews:
-        house = generate_house(seed_from_scene_id(scene_id))
+        house = house_for_scene(scene_id)
         what = goal.get("category") or "point"
         title = f"{eid}: {what}, {'success' if success else 'FAIL'}, SPL {spl:.2f}, {len(poses)} steps"
         ids = [goal["instance_id"]] if goal.get("type") == "insinav" else goal.get("object_ids", [])
@@ -225,7 +241,8 @@ def collect_demos(out, cfg: CollectOptions, house_seeds=None, given=None, fmt: s
 
     from imaginenav_data.parallel import ordered_map
     from imaginenav_data.trajectories import open_trajectory_writer
-    from imaginenav_eval.sim import GENERATOR_VERSION
+    from imaginenav_eval.sim import generator_version
+    from imaginenav_eval.sim.episodes import episodes_generator_version
 
     cfg.validate()
     if fmt not in ("parquet", "lerobot"):
@@ -245,9 +262,10 @@ def collect_demos(out, cfg: CollectOptions, house_seeds=None, given=None, fmt: s
         "source": "imaginenav collect-demos",
         "demonstrator": cfg.demonstrator,
         "privileged_semantics": True,
-        "config": dataclasses.asdict(cfg),
+        "config": cfg.to_json(),
         "episodes_from": source or {},
-        "generator_version": GENERATOR_VERSION,
+        "generator_version": (episodes_generator_version(given) if given is not None
+                              else generator_version(cfg.preset)),
         "camera": {"hfov_deg": HFOV_DEG, "height_m": CAMERA_HEIGHT, "pitch_deg": 0.0,
                    "depth_range_m": list(DEPTH_RANGE), "depth": "z-depth, clipped"},
     }
@@ -282,7 +300,7 @@ def collect_demos(out, cfg: CollectOptions, house_seeds=None, given=None, fmt: s
                     break
             bar.close()
             if stats["episodes"] < cfg.episodes:
-                n_houses = len(house_seeds) if house_seeds is not None else len({e.seed for e in given})
+                n_houses = len(house_seeds) if house_seeds is not None else len({e.scene_id for e in given})
                 raise UserError(f"only {stats['episodes']} of {cfg.episodes} episodes could be made from "
                                 f"{houses_text(n_houses)}; give more houses (--seeds) or fewer --episodes")
             summary = {

@@ -131,6 +131,7 @@ def evaluate_perception(ckpt, out, *, split: str = "grid-val", seeds=None, frame
                        demo_fraction=demo_fraction, seed=seed)
     cfg.validate()
     sp = load_split(split)
+    sp.require_standard("eval perception")
     house_seeds = list(seeds) if seeds is not None else sp.seeds
     if seeds is not None:
         outside = sorted(set(seeds) - set(sp.seeds))

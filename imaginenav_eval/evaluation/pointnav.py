@@ -58,7 +58,8 @@ def pointnav_episodes(split: str | None = None, episodes_file=None, per_scene: i
         houses = sp.seeds if seeds is None else list(seeds)
         if seeds is not None and not set(houses) <= set(sp.seeds):
             raise UserError(f"--seeds: houses outside {sp.name} ({sp.seeds[0]}..{sp.seeds[-1]})")
-        eps, _, _ = generate_split_episodes(houses, {"pointnav": per_scene}, sp.episode_seed, progress=progress)
+        eps, _, _ = generate_split_episodes(houses, {"pointnav": per_scene}, sp.episode_seed, progress=progress,
+                                            preset=sp.preset)
         source = {"split": sp.name, "episode_seed": sp.episode_seed, "per_scene": per_scene, "houses": len(houses),
                   "house_seeds": f"{houses[0]}..{houses[-1]}" if houses else ""}
     if limit is not None:
@@ -273,8 +274,7 @@ def trajectory_map(path, results: list[dict], max_panels: int = 6) -> int:
     """Top-down maps of the given episodes (path, start, goal circle, final pose); returns the count drawn."""
     import cv2
 
-    from imaginenav_eval.sim.house import seed_from_scene_id
-    from imaginenav_eval.sim.house_generator import generate_house
+    from imaginenav_eval.sim.house_generator import house_for_scene
     from imaginenav_eval.sim.topdown import panel_grid, trajectory_panel
 
     pick = results[:max_panels]
@@ -282,7 +282,7 @@ def trajectory_map(path, results: list[dict], max_panels: int = 6) -> int:
         return 0
     panels = []
     for r in pick:
-        house = generate_house(seed_from_scene_id(r["scene_id"]))
+        house = house_for_scene(r["scene_id"])
         title = (f"{r['episode_id']}: {r['outcome'].upper()}, {r['steps']} steps, {r['collisions']} coll, "
                  f"d={r['distance_to_goal']:.2f} m, geo {r['geodesic_distance']:.1f} m")
         panels.append(trajectory_panel(house, r["trajectory"], title, goal_point=r["goal_position"]))

@@ -142,11 +142,10 @@ def episode_map(rec: dict, house=None, px_per_m: float = 40.0) -> np.ndarray:
     """Top-down map of one finished episode (RGB uint8): path, options, chosen waypoints, keyframes."""
     import cv2
 
-    from imaginenav_eval.sim.house import seed_from_scene_id
-    from imaginenav_eval.sim.house_generator import generate_house
+    from imaginenav_eval.sim.house_generator import house_for_scene
     from imaginenav_eval.sim.topdown import MapCanvas
 
-    house = house or generate_house(seed_from_scene_id(rec["scene_id"]))
+    house = house or house_for_scene(rec["scene_id"])
     c = MapCanvas(house, px_per_m=px_per_m, labels=False)
     goal_ids = [rec["goal_object_id"]] if rec.get("goal_object_id") is not None else rec.get("goal_object_ids", [])
     for gid in goal_ids:
@@ -189,18 +188,17 @@ def episode_maps(records: list[dict], folder, cols: int = 3) -> int:
     """One PNG per episode in ``folder`` and a grid of them as ``folder/../maps.png``."""
     import cv2
 
-    from imaginenav_eval.sim.house import seed_from_scene_id
-    from imaginenav_eval.sim.house_generator import generate_house
+    from imaginenav_eval.sim.house_generator import house_for_scene
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     houses: dict = {}
     panels = []
     for rec in records:
-        seed = seed_from_scene_id(rec["scene_id"])
-        if seed not in houses:
-            houses = {seed: generate_house(seed)}
-        img = episode_map(rec, houses[seed])
+        scene = rec["scene_id"]
+        if scene not in houses:
+            houses = {scene: house_for_scene(scene)}
+        img = episode_map(rec, houses[scene])
         cv2.imwrite(str(folder / f"{rec['index']:05d}_{rec['episode_id']}.png"), img[:, :, ::-1])
         panels.append(img)
     if not panels:

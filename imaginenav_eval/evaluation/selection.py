@@ -19,7 +19,7 @@ def select_episodes(episodes_file=None, split=None, seeds=None, task: str = "all
     ``imaginenav eval pointnav``). The list order is the file's (or the split's) order; an episode's
     index in it is its canonical place in every summary.
     """
-    from imaginenav_eval.sim import GENERATOR_VERSION
+    from imaginenav_eval.sim import generator_version
     from imaginenav_eval.sim.episodes import generate_split_episodes, load_episodes
 
     if task not in (*EVAL_TASKS, "all"):
@@ -43,14 +43,14 @@ def select_episodes(episodes_file=None, split=None, seeds=None, task: str = "all
 
         if split is not None:
             sp = load_split(split)
-            if sp.generator_version != GENERATOR_VERSION:
-                raise UserError(f"{sp.path}: field 'generator_version' is {sp.generator_version!r} but the simulator "
-                                f"is {GENERATOR_VERSION!r}")
+            sp.check_version()
+            preset = sp.preset
             house_seeds, per = sp.seeds, dict(sp.episodes_per_scene)
             ep_seed = sp.episode_seed
             source = {"split": sp.name}
         else:
             house_seeds = parse_seed_range(seeds)
+            preset = "standard"
             per = {"objectnav": 10, "insinav": 5}
             ep_seed = 0
             source = {"seeds": seeds}
@@ -68,7 +68,7 @@ def select_episodes(episodes_file=None, split=None, seeds=None, task: str = "all
             gen_tasks_all = dict(per)
         else:
             gen_tasks_all = gen_tasks
-        eps, houses, _ = generate_split_episodes(house_seeds, gen_tasks_all, ep_seed, progress=progress)
+        eps, houses, _ = generate_split_episodes(house_seeds, gen_tasks_all, ep_seed, progress=progress, preset=preset)
         if full_split and sp.checksums.get("episodes"):
             checksum = episodes_checksum([e.to_json(houses[e.seed]) for e in eps])
             if checksum != sp.checksums["episodes"]:
@@ -76,7 +76,7 @@ def select_episodes(episodes_file=None, split=None, seeds=None, task: str = "all
                                 f"(sha256 {checksum[:12]} != {sp.checksums['episodes'][:12]})")
         kept = [e for e in eps if e.task in gen_tasks]
         source["episode_seed"] = ep_seed
-        source["generator_version"] = GENERATOR_VERSION
+        source["generator_version"] = generator_version(preset)
     source["task"] = task
     keys = [(e.scene_id, e.episode_id) for e in kept]
     if len(set(keys)) != len(keys):

@@ -1,6 +1,7 @@
 """Benchmark splits (``datasets/grid-*.json``): which house seeds, how many episodes of each task.
 
-A split file records the generator version it was made with and, for evaluation splits, the
+A split file records the house preset (``"preset"``: standard when absent, large for
+``grid-val-large``), the generator version it was made with and, for evaluation splits, the
 SHA-256 of the episodes it generates, so a change of the generator cannot go unnoticed.
 """
 
@@ -43,6 +44,22 @@ class Split:
     generator_version: str
     checksums: dict[str, str]
     description: str = ""
+    preset: str = "standard"  # the house preset of its houses (generate_house(seed, preset))
+
+    def check_version(self) -> None:
+        """UserError unless the split's generator version is what the simulator makes for its preset."""
+        from imaginenav_eval.sim import generator_version
+
+        want = generator_version(self.preset)
+        if self.generator_version != want:
+            raise UserError(f"{self.path}: field 'generator_version' is {self.generator_version!r} but the simulator "
+                            f"is {want!r}")
+
+    def require_standard(self, what: str) -> None:
+        """UserError for commands that only take standard-preset houses (by seed)."""
+        if self.preset != "standard":
+            raise UserError(f"{self.path}: {what} takes standard houses only, and {self.name} holds {self.preset} "
+                            "houses (use it with eval, sim episodes, collect-demos)")
 
 
 def available_splits() -> list[str]:
@@ -75,8 +92,13 @@ def load_split(name_or_path: str) -> Split:
     eps = d["episodes_per_scene"]
     if not isinstance(eps, dict) or not all(isinstance(v, int) and v >= 0 for v in eps.values()):
         raise UserError(f"{p}: field 'episodes_per_scene' must map task names to counts")
+    from imaginenav_eval.sim import HOUSE_PRESETS
+
+    preset = d.get("preset", "standard")
+    if preset not in HOUSE_PRESETS:
+        raise UserError(f"{p}: field 'preset' {preset!r} is not a house preset; choose {' or '.join(HOUSE_PRESETS)}")
     return Split(d["name"], p, seeds, dict(eps), int(d["episode_seed"]), d["generator_version"],
-                 dict(d.get("checksums", {})), d.get("description", ""))
+                 dict(d.get("checksums", {})), d.get("description", ""), preset)
 
 
 def parse_seed_range(text: str) -> list[int]:

@@ -34,7 +34,7 @@ def pin_to_one_core(core: int | None = None) -> int:
     return c
 
 
-def time_house_generation(seeds) -> dict:
+def time_house_generation(seeds, preset: str = "standard") -> dict:
     """Seconds per house for generation + navigation grid + every goal category's distance field
     (``house_s_mean`` / ``house_s_max``: the same work as before renderer reuse, so comparable)."""
     from imaginenav_eval.sim.episodes import objects_distance_field
@@ -44,7 +44,7 @@ def time_house_generation(seeds) -> dict:
     times = []
     for s in seeds:
         t0 = time.perf_counter()
-        h = generate_house(s)
+        h = generate_house(s, preset)
         _ = h.navgrid
         for c in GOAL_CATEGORIES:
             ids = [o.id for o in h.objects_of(c)]
@@ -54,7 +54,7 @@ def time_house_generation(seeds) -> dict:
     return {"house_s_mean": float(np.mean(times)), "house_s_max": float(np.max(times))}
 
 
-def time_house_render_setup(seeds, size: int) -> dict:
+def time_house_render_setup(seeds, size: int, preset: str = "standard") -> dict:
     """Seconds per house for its rendering set-up: the mesh, a :class:`Renderer`, its first frame
     (GL upload, the draw list of the camera's floor cell) and ``close``, all houses in this
     process's GL context after a warm-up house, as a collect-demos worker meets new houses
@@ -64,7 +64,7 @@ def time_house_render_setup(seeds, size: int) -> dict:
 
     times = []
     for k, s in enumerate(list(seeds)[:1] + list(seeds)):  # the first house twice: a warm-up
-        h = generate_house(s)
+        h = generate_house(s, preset)
         x, y = h.navgrid.sample_navigable(np.random.default_rng(s), 1)[0]
         t0 = time.perf_counter()
         with Renderer(h.mesh, width=size, height=size) as r:
@@ -74,14 +74,14 @@ def time_house_render_setup(seeds, size: int) -> dict:
     return {"house_render_s_mean": float(np.mean(times)), "house_render_s_max": float(np.max(times))}
 
 
-def time_steps(seed: int, n_steps: int, size: int) -> dict:
+def time_steps(seed: int, n_steps: int, size: int, preset: str = "standard") -> dict:
     """Agent steps per second through ``NavEnv.step`` with RGB+depth+semantic rendering."""
     from imaginenav_eval.sim.env import NavEnv
     from imaginenav_eval.sim.episodes import generate_episodes
     from imaginenav_eval.sim.house_generator import generate_house
     from imaginenav_eval.sim.shortest_path import ShortestPathFollower
 
-    house = generate_house(seed)
+    house = generate_house(seed, preset)
     eps = generate_episodes(house, 20, seed=5, task="objectnav")
     rng = np.random.default_rng(0)
     out = {}
@@ -106,24 +106,25 @@ def time_steps(seed: int, n_steps: int, size: int) -> dict:
     return out
 
 
-def run_sim_bench(frames=3000, panoramas=500, steps=3000, houses=20, size=128, seed=0, core=None) -> dict:
+def run_sim_bench(frames=3000, panoramas=500, steps=3000, houses=20, size=128, seed=0, core=None,
+                  preset: str = "standard") -> dict:
     with one_core(core) as core_used:
-        return _run_sim_bench(frames, panoramas, steps, houses, size, seed, core_used)
+        return _run_sim_bench(frames, panoramas, steps, houses, size, seed, core_used, preset)
 
 
-def _run_sim_bench(frames, panoramas, steps, houses, size, seed, core_used) -> dict:
+def _run_sim_bench(frames, panoramas, steps, houses, size, seed, core_used, preset="standard") -> dict:
     from imaginenav_eval.sim.house_generator import generate_house
     from imaginenav_eval.sim.render_bench import measure_render
 
-    house = generate_house(seed)
+    house = generate_house(seed, preset)
     r = measure_render(house.mesh, width=size, height=size, n_frames=frames, n_panoramas=panoramas, seed=seed)
     res = {
         "frames_per_s": float(r["frames_per_s"]),
         "panoramas_per_s": float(r["panoramas_per_s"]),
     }
-    res.update(time_steps(seed, steps, size))
-    res.update(time_house_generation(range(seed, seed + houses)))
-    res.update(time_house_render_setup(range(seed, seed + houses), size))
+    res.update(time_steps(seed, steps, size, preset))
+    res.update(time_house_generation(range(seed, seed + houses), preset))
+    res.update(time_house_render_setup(range(seed, seed + houses), size, preset))
     res["house_setup_s_mean"] = res["house_s_mean"] + res["house_render_s_mean"]
     res.update({
         "resolution": f"{size}x{size}",

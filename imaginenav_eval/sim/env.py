@@ -28,7 +28,7 @@ import numpy as np
 from imaginenav_data.poses import relative_pose, wrap_angle
 from imaginenav_data.schema import ACTION_NAMES, LOOK_DOWN, LOOK_UP, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
 from imaginenav_eval.sim import CAMERA_HEIGHT, DEPTH_RANGE, HFOV_DEG
-from imaginenav_eval.sim.house import House, seed_from_scene_id
+from imaginenav_eval.sim.house import House, parse_scene_id
 from imaginenav_eval.sim.house_generator import generate_house
 
 
@@ -50,17 +50,19 @@ class SimOptions:
 
 
 class HouseCache:
-    """Keeps a few recently used houses (and their renderers) alive between episodes."""
+    """Keeps a few recently used houses (and their renderers) alive between episodes, keyed by
+    (preset, seed)."""
 
     def __init__(self, size: int = 4):
         self.size = size
-        self._houses: dict[int, House] = {}
+        self._houses: dict[tuple[str, int], House] = {}
 
-    def get(self, seed: int) -> House:
-        h = self._houses.pop(seed, None)
+    def get(self, seed: int, preset: str = "standard") -> House:
+        key = (preset, int(seed))
+        h = self._houses.pop(key, None)
         if h is None:
-            h = generate_house(seed)
-        self._houses[seed] = h
+            h = generate_house(int(seed), preset)
+        self._houses[key] = h
         while len(self._houses) > self.size:
             self._houses.pop(next(iter(self._houses)))
         return h
@@ -71,14 +73,21 @@ class NavEnv:
         self.config = dataclasses.replace(config or SimOptions(), **overrides)
         self.render_enabled = render
         self._houses = HouseCache()
-        self._renderers: dict[int, object] = {}
+        self._renderers: dict[str, object] = {}
         self.house: House | None = None
         self.episode = None
         self.goal_field: np.ndarray | None = None
 
     # ------------------------------------------------------------------ set-up
     def load_house(self, house_or_seed) -> House:
-        house = house_or_seed if isinstance(house_or_seed, House) else self._houses.get(int(house_or_seed))
+        """A House, a seed (standard preset) or a scene id (``grid-large/house_000007.glb``)."""
+        if isinstance(house_or_seed, House):
+            house = house_or_seed
+        elif isinstance(house_or_seed, str):
+            preset, seed = parse_scene_id(house_or_seed)
+            house = self._houses.get(seed, preset)
+        else:
+            house = self._houses.get(int(house_or_seed))
         self.house = house
         return house
 
@@ -86,7 +95,7 @@ class NavEnv:
     def renderer(self):
         from imaginenav_eval.sim.renderer import Renderer
 
-        key = self.house.seed
+        key = self.house.scene_id
         r = self._renderers.get(key)
         if r is None:
             for old in list(self._renderers):
@@ -108,7 +117,7 @@ class NavEnv:
         """Start ``episode`` (from :mod:`imaginenav_eval.sim.episodes`); returns observations."""
         from imaginenav_eval.sim.episodes import goal_distance_field
 
-        self.load_house(seed_from_scene_id(episode.scene_id))
+        self.load_house(episode.scene_id)
         self.episode = episode
         pose = np.asarray(start_pose if start_pose is not None else episode.start_pose, np.float64)
         self._check_pose(pose, "start pose")

@@ -25,8 +25,8 @@ import numpy as np
 
 from imaginenav_data.errors import UserError
 from imaginenav_data.poses import floor_to_habitat, habitat_to_floor
-from imaginenav_eval.sim import CAMERA_HEIGHT, GENERATOR_VERSION, HFOV_DEG
-from imaginenav_eval.sim.house import House, scene_id_for_seed, seed_from_scene_id
+from imaginenav_eval.sim import CAMERA_HEIGHT, GENERATOR_VERSION, GENERATOR_VERSIONS, HFOV_DEG, generator_version
+from imaginenav_eval.sim.house import House, parse_scene_id, scene_id_for_seed, seed_from_scene_id
 from imaginenav_eval.sim.objects import CATEGORY_INDEX, GOAL_CATEGORIES
 
 TASKS = ("objectnav", "insinav", "pointnav")
@@ -49,6 +49,11 @@ class NavEpisode:
     @property
     def seed(self) -> int:
         return seed_from_scene_id(self.scene_id)
+
+    @property
+    def preset(self) -> str:
+        """The house preset of the scene (``grid-large/...``: large)."""
+        return parse_scene_id(self.scene_id)[0]
 
     # ------------------------------------------------------------------ JSON
     def to_json(self, house: House | None = None) -> dict:
@@ -340,7 +345,8 @@ def generate_episodes(house: House, n: int, seed: int, task: str = "objectnav", 
             ep = probe
             break
         if ep is not None:
-            ep.episode_id = f"{id_prefix}{house.seed}-{task}-{k}"
+            tag = "" if house.preset == "standard" else f"{house.preset}-"  # ids stay unique across presets
+            ep.episode_id = f"{id_prefix}{tag}{house.seed}-{task}-{k}"
             out.append(ep)
     return out
 
@@ -393,10 +399,10 @@ def save_episodes(path, episodes: list[NavEpisode], houses: dict[int, House] | N
     path = Path(path)
     houses = houses or {}
     body = {
-        "generator_version": GENERATOR_VERSION,
+        "generator_version": episodes_generator_version(episodes),
         **header,
         "category_to_task_category_id": {c: i for i, c in enumerate(GOAL_CATEGORIES)},
-        "episodes": [e.to_json(houses.get(e.seed)) for e in episodes],
+        "episodes": [e.to_json(_house_of(houses, e)) for e in episodes],
     }
     data = json.dumps(body, separators=(",", ":")).encode()
     with atomic_output_file(path) as tmp:
@@ -407,6 +413,14 @@ def save_episodes(path, episodes: list[NavEpisode], houses: dict[int, House] | N
         else:
             tmp.write_bytes(data)
     return path
+
+
+def _house_of(houses: dict, e: NavEpisode) -> House | None:
+    """The episode's house in ``houses`` (keyed by seed, as generate_split_episodes gives them)."""
+    h = houses.get(e.seed)
+    if h is not None and h.scene_id != e.scene_id:
+        raise ValueError(f"episode {e.episode_id} is in {e.scene_id}, but houses[{e.seed}] is {h.scene_id}")
+    return h
 
 
 def load_episodes(path, check_version: bool = True) -> list[NavEpisode]:
@@ -424,9 +438,11 @@ def load_episodes(path, check_version: bool = True) -> list[NavEpisode]:
     if not isinstance(body, dict) or not isinstance(body.get("episodes"), list):
         raise UserError(f"{path}: missing field 'episodes' (a list)")
     version = body.get("generator_version")
-    if check_version and version is not None and version != GENERATOR_VERSION:
+    known = set(GENERATOR_VERSIONS.values())
+    if check_version and version is not None and not (isinstance(version, str) and set(version.split("+")) <= known):
         raise UserError(
-            f"{path}: field 'generator_version' is {version!r} but this simulator is {GENERATOR_VERSION!r}; "
+            f"{path}: field 'generator_version' is {version!r} but this simulator is {GENERATOR_VERSION!r} "
+            f"({', '.join(f'{v} for {p} houses' for p, v in GENERATOR_VERSIONS.items() if p != 'standard')}); "
             "regenerate the episodes with `imaginenav sim episodes`"
         )
     eps = []
@@ -436,7 +452,20 @@ def load_episodes(path, check_version: bool = True) -> list[NavEpisode]:
         if not isinstance(d, dict):
             raise UserError(f"{where}: not a JSON object")
         eps.append(NavEpisode.from_json(d, where))
+    if check_version and version is not None:
+        want = set(version.split("+"))
+        for i, e in enumerate(eps):
+            if generator_version(e.preset) not in want:
+                raise UserError(f"{path}: episode {i} ({e.episode_id}): field 'scene_id' {e.scene_id!r} is a "
+                                f"{e.preset} house but the file's 'generator_version' is {version!r}")
     return eps
+
+
+def episodes_generator_version(episodes) -> str:
+    """The generator version an episode file records: its houses' preset's (``a+b`` when the
+    file mixes presets; a file with no episodes records the standard one)."""
+    versions = sorted({generator_version(e.preset) for e in episodes}) or [GENERATOR_VERSION]
+    return "+".join(versions)
 
 
 def check_episode_in_house(ep: NavEpisode, house: House, where: str = "") -> None:
@@ -477,8 +506,9 @@ __all__ = [
 
 
 def generate_split_episodes(seeds, episodes_per_scene: dict[str, int], episode_seed: int, tasks=None,
-                            progress: bool = True) -> tuple[list[NavEpisode], dict[int, House], dict]:
-    """Episodes for many houses; returns (episodes, houses, per-task counts)."""
+                            progress: bool = True, preset: str = "standard"
+                            ) -> tuple[list[NavEpisode], dict[int, House], dict]:
+    """Episodes for many houses of one preset; returns (episodes, houses by seed, per-task counts)."""
     from tqdm import tqdm
 
     from imaginenav_eval.sim.house_generator import generate_house
@@ -488,7 +518,7 @@ def generate_split_episodes(seeds, episodes_per_scene: dict[str, int], episode_s
     houses: dict[int, House] = {}
     counts = {t: 0 for t in tasks}
     for seed in tqdm(list(seeds), desc="episodes", unit="house", disable=not progress):
-        house = generate_house(seed)
+        house = generate_house(seed, preset)
         houses[seed] = house
         for t in tasks:
             eps = generate_episodes(house, episodes_per_scene[t], seed=episode_seed, task=t)

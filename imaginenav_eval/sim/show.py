@@ -127,13 +127,13 @@ def panorama_figure(views: dict, path, *, depth_range=(0.5, 5.0), heading_deg: f
 
 
 def show_house(seed: int, out, width: int = 128, height: int = 128, overwrite: bool = False,
-               sample_seed: int = 0) -> dict:
+               sample_seed: int = 0, preset: str = "standard") -> dict:
     from imaginenav_data.cards import atomic_output_dir, make_card, write_json
     from imaginenav_eval.sim.house_generator import generate_house
     from imaginenav_eval.sim.renderer import Renderer
     from imaginenav_eval.sim.topdown import MapCanvas
 
-    house = generate_house(seed)
+    house = generate_house(seed, preset)
     grid = house.navgrid
     rng = np.random.default_rng([seed, sample_seed])
     # a viewpoint in the living room (or anywhere navigable), looking towards the room's centre
@@ -179,7 +179,8 @@ def show_house(seed: int, out, width: int = 128, height: int = 128, overwrite: b
         write_json(tmp / "house.json", summary)
         card = make_card(
             "house-preview",
-            config={"seed": seed, "width": width, "height": height, "sample_seed": sample_seed},
+            config={"seed": seed, "width": width, "height": height, "sample_seed": sample_seed,
+                    **({"preset": preset} if preset != "standard" else {})},
             scene_id=house.scene_id,
             generator_version=house.generator_version,
             rooms=len(house.rooms),
@@ -194,7 +195,7 @@ def show_house(seed: int, out, width: int = 128, height: int = 128, overwrite: b
     return card
 
 
-def export_houses(seeds, out, overwrite: bool = False, progress: bool = True) -> dict:
+def export_houses(seeds, out, overwrite: bool = False, progress: bool = True, preset: str = "standard") -> dict:
     """Write ``house_NNNNNN.glb``, a top-down ``house_NNNNNN_map.png`` and ``house_NNNNNN.json`` per seed."""
     from tqdm import tqdm
 
@@ -207,26 +208,29 @@ def export_houses(seeds, out, overwrite: bool = False, progress: bool = True) ->
         tmp = Path(tmp)
         tris = 0
         for s in tqdm(seeds, desc="export", unit="house", disable=not progress):
-            h = generate_house(s)
+            h = generate_house(s, preset)
             h.mesh.export_glb(tmp / f"house_{s:06d}.glb")
             MapCanvas(h).save(tmp / f"house_{s:06d}_map.png")
             write_json(tmp / f"house_{s:06d}.json", h.summary())
             tris += h.mesh.num_triangles
-        card = make_card("house-export", config={"seeds": [min(seeds), max(seeds)], "count": len(seeds)},
+        config = {"seeds": [min(seeds), max(seeds)], "count": len(seeds), **({"preset": preset} if preset != "standard"
+                                                                          else {})}
+        card = make_card("house-export", config=config,
                          houses=len(seeds), triangles=tris,
                          glb={"up_axis": "+y (glTF)", "units": "metres", "world_to_glb": "(x, y, z) -> (x, z, -y)"})
         write_json(tmp / "card.json", card)
     return card
 
 
-def render_views(seed: int, pose, pitch_deg: float, size: int, out, panorama: bool = False) -> Path:
+def render_views(seed: int, pose, pitch_deg: float, size: int, out, panorama: bool = False,
+                 preset: str = "standard") -> Path:
     """Render RGB | depth | semantic at any pose of house ``seed`` into one PNG."""
     from imaginenav_data.cards import atomic_output_file
     from imaginenav_data.errors import UserError
     from imaginenav_eval.sim.house_generator import generate_house
     from imaginenav_eval.sim.renderer import Renderer
 
-    house = generate_house(seed)
+    house = generate_house(seed, preset)
     x, y, yaw_deg = pose
     bx0, by0, bx1, by1 = house.bounds
     if not (bx0 <= x <= bx1 and by0 <= y <= by1):
