@@ -51,6 +51,10 @@ class HousePreset:
     open_hallway_junctions: bool = False  # corridors meet through an archway as wide as their junction
     extra_furniture: bool = False  # a second pass of per-room furniture (_EXTRA_TEMPLATES)
     clutter_per_m2: float = 0.0  # free-standing clutter tries per m² of room floor
+    # weights of the rooms beyond living room, bathroom, bedroom, kitchen: bedroom, office, dining room
+    # (0.2 after the first), bathroom, (unused)
+    extra_room_weights: tuple[float, ...] = (3.0, 2.0, 2.0, 1.0, 0.0)
+    small_bathrooms: bool = False  # extra bathrooms go to the smallest rooms (not to random ones)
     checked_placement: bool = False  # refuse each object that would cut the house (_Reach) instead of dropping
     rng_tag: int = 0  # appended to the seed of the layout stream (0: none, the standard stream)
 
@@ -58,10 +62,12 @@ class HousePreset:
 PRESETS = {
     "standard": HousePreset("standard", rooms=(4, 10), room_area=(11.0, 17.0), aspect=(1.0, 1.6), max_room=MAX_ROOM,
                             hallway_probability=0.6),
+    # HM3D-scale (README, "The simulator"): 10-18 rooms over 130-340 m² of footprint (about 2.4x the
+    # standard's, 120-140 m² navigable on average), rooms up to 7 m, corridors, more furniture, clutter
     "large": HousePreset("large", rooms=(10, 18), room_area=(13.0, 19.0), aspect=(1.0, 1.8), max_room=7.0,
                          hallway_probability=1.0, cross_hallway_probability=0.5, open_hallway_junctions=True,
-                         extra_furniture=True, clutter_per_m2=1 / 7.0, checked_placement=True,
-                         rng_tag=0x1A26E),
+                         extra_furniture=True, clutter_per_m2=1 / 7.0, extra_room_weights=(3.0, 2.0, 2.0, 0.6, 0.0),
+                         small_bathrooms=True, checked_placement=True, rng_tag=0x1A26E),
 }
 
 
@@ -136,7 +142,7 @@ def _cross_hallways(rng, rects, long_is_x, long_len, probability):
     return out
 
 
-def _assign_types(rng, rects):
+def _assign_types(rng, rects, small_bathrooms: bool = False, extra_weights=(3.0, 2.0, 2.0, 1.0, 0.0)):
     n = len(rects)
     types = [None] * n
     for i, r in enumerate(rects):
@@ -153,14 +159,28 @@ def _assign_types(rng, rects):
         if free:
             types[free.pop()] = t
     extra = ["bedroom", "office", "dining_room", "bathroom", "bedroom"]
-    weights = np.array([3.0, 2.0, 2.0, 1.0, 0.0])
+    weights = np.array(extra_weights, dtype=float)
+    drawn = []
     while free:
         t = extra[int(rng.choice(len(extra), p=weights / weights.sum()))]
-        types[free.pop()] = t
+        if small_bathrooms:
+            drawn.append(t)
+            free.pop()
+        else:
+            types[free.pop()] = t
         if t == "dining_room":
             weights[2] = 0.2
         if t == "office":
             weights[1] = 0.5
+    if drawn:  # large preset: the extra bathrooms take the smallest of the remaining rooms
+        rest = [i for i in range(n) if types[i] is None]
+        by_area = sorted(rest, key=lambda i: (rects[i][2] - rects[i][0]) * (rects[i][3] - rects[i][1]))
+        n_bath = drawn.count("bathroom")
+        for i in by_area[:n_bath]:
+            types[i] = "bathroom"
+        others = [t for t in drawn if t != "bathroom"]
+        for i, t in zip([i for i in rest if i not in by_area[:n_bath]], others):
+            types[i] = t
     return types
 
 
@@ -665,7 +685,7 @@ def generate_house(seed: int, preset: str = "standard") -> House:
         rects = _split_rects(rng, width, height, n_target, p)
         if lo <= len(rects) <= hi:
             break
-    types = _assign_types(rng, rects)
+    types = _assign_types(rng, rects, small_bathrooms=p.small_bathrooms, extra_weights=p.extra_room_weights)
     rooms = []
     for i, (r, t) in enumerate(zip(rects, types)):
         floors, walls = M.ROOM_MATERIALS[t]
