@@ -5,7 +5,7 @@ generator version) give the same rooms, doors, objects and therefore the same me
 frames. The data it returns is :mod:`imaginenav_eval.sim.house`'s.
 
 Presets (:data:`PRESETS`): "standard" is the layout below (the houses of grid-train/val/test);
-"large" is closer to HM3D's scale: 10-18 rooms of 2.5-7 m over about 2.3x the floor area, always a
+"large" is closer to HM3D's scale: 10-18 rooms of 2.5-7 m over about 2.4x the floor area, always a
 corridor (often with a cross corridor, joined by an open archway), a second furniture pass per room
 and free-standing clutter (small cabinets, side tables, a few plants and chairs). Both run the same
 code; the standard preset draws exactly the random numbers it drew before presets existed.
@@ -50,7 +50,7 @@ class HousePreset:
     cross_hallway_probability: float = 0.0  # each side of the corridor: a perpendicular corridor
     open_hallway_junctions: bool = False  # corridors meet through an archway as wide as their junction
     extra_furniture: bool = False  # a second pass of per-room furniture (_EXTRA_TEMPLATES)
-    clutter_per_m2: float = 0.0  # free-standing clutter tries per m² of room floor
+    clutter_per_m2: float = 0.0  # Poisson mean of free-standing clutter tries per m² (not corridors, bathrooms)
     # weights of the rooms beyond living room, bathroom, bedroom, kitchen: bedroom, office, dining room
     # (0.2 after the first), bathroom, (unused)
     extra_room_weights: tuple[float, ...] = (3.0, 2.0, 2.0, 1.0, 0.0)
