@@ -108,7 +108,9 @@ class OccupancyMap:
         fwd_c, up_c, right_c = d, up * d, right * d
         fwd = fwd_c * cp - up_c * sp
         height = self.intr.camera_height + fwd_c * sp + up_c * cp
-        hit = (d < self._far) & np.isfinite(d)
+        # a reading of 0 is invalid (dropped by the depth noise model): neither a hit nor open space
+        valid = np.isfinite(d) & (d > 0)
+        hit = (d < self._far) & valid
         obst = hit & (height >= self.min_height) & (height <= self.max_height)
         cy_, sy_ = math.cos(yaw), math.sin(yaw)
         # floor frame: forward along yaw, right = (sin yaw, -cos yaw)
@@ -123,7 +125,7 @@ class OccupancyMap:
             az_col = np.arctan2(-right_c, fwd).mean(axis=0)
         # a column with no obstacle is free as far as it saw anything (floor, ceiling), and up to
         # free_range when some reading is beyond the sensor's far limit (open space)
-        any_far = (~hit).any(axis=0)
+        any_far = (valid & ~hit).any(axis=0)
         seen = np.where(hit, hr, 0.0).max(axis=0)
         reach = np.where(np.isfinite(col_obst), col_obst - self.resolution,
                          np.where(any_far, self.free_range, seen))

@@ -109,10 +109,21 @@ class SimPrivileged:
         self._since_best = 0
 
     def to_floor(self, pose_odom) -> np.ndarray:
-        return odom_to_floor(self._env.start_pose, pose_odom)
+        """An odometry-frame pose on the floor. Under noisy odometry (:mod:`imaginenav_eval.sim.noise`)
+        a pose the agent believes is at ``p`` maps through its TRUE pose and its believed one
+        (floor = true ∘ believed⁻¹ ∘ p), so "2 m ahead of me" is 2 m ahead of where the agent really is."""
+        env = self._env
+        fp = odom_to_floor(env.start_pose, pose_odom)
+        if getattr(env, "true_odometry", True):
+            return fp
+        return compose_pose(env.pose, relative_pose(env.odometry_pose, fp))
 
     def to_odom(self, pose_floor) -> np.ndarray:
-        return floor_to_odom(self._env.start_pose, pose_floor)
+        """The inverse of :meth:`to_floor`."""
+        env = self._env
+        if not getattr(env, "true_odometry", True):
+            pose_floor = compose_pose(env.odometry_pose, relative_pose(env.pose, np.asarray(pose_floor, np.float64)))
+        return floor_to_odom(env.start_pose, pose_floor)
 
     def render_odom(self, pose) -> dict:
         p = np.asarray(pose, np.float64)

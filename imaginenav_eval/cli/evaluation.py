@@ -16,6 +16,7 @@ from imaginenav_eval.cli import options as O
 from imaginenav_eval.cli.options import progress_flag as _progress
 
 
+@O.noise_flags()
 def eval_run(
     ctx: typer.Context,
     out: Annotated[Optional[Path], typer.Option("--out", help="Run folder (resumed when it holds this run).")] = None,
@@ -76,6 +77,7 @@ def eval_run(
                                                "made the finished episodes (kept, and said so in the "
                                                "summary).")] = False,
     progress: O.Progress = None,
+    noise_args=None,
 ) -> None:
     """Evaluate an agent or baseline on an episode set (run with no subcommand).
 
@@ -88,6 +90,7 @@ def eval_run(
     with cli_errors():
         if out is None:
             raise UserError("--out: give the run folder (imaginenav eval --split grid-val --out RUN ...)")
+        noise = noise_args.build()
         from imaginenav_eval.agent.types import AgentOptions
         from imaginenav_eval.agents import make_agent as build_agent
         from imaginenav_eval.evaluation.run_config import RunOptions, parse_shard, validate_spec
@@ -113,6 +116,9 @@ def eval_run(
                          cycle_steps=cycle_steps, uniform_distance=uniform_distance, vlm=vlm, seed=seed)
         spec = _with_perception(spec, perception, perception_preset, planner_semantics, perception_rule)
         validate_spec(spec)
+        from imaginenav_eval.evaluation.run_config import check_noise_for_spec
+
+        check_noise_for_spec(noise, spec)
         sh = parse_shard(shard)
         if limit is not None and limit < 1:
             raise UserError(f"--limit {limit}: must be positive")
@@ -124,7 +130,8 @@ def eval_run(
             raise UserError(f"--shard {shard}: gets no episodes of the {len(eps)} selected")
         built = build_agent(spec)  # options the agent refuses fail here, before anything is written
         _preflight(built)  # a VLM server refusing the key, the model or the path: one line, nothing written
-        cfg = RunOptions(spec=spec.to_json(), source=source, size=size, max_steps=max_steps, shard=sh)
+        cfg = RunOptions(spec=spec.to_json(), source=source, size=size, max_steps=max_steps, shard=sh,
+                         noise=None if noise.is_none else noise.to_json())
         res = run_eval(out, cfg, eps, indices, workers=workers, concurrency=concurrency, overwrite=overwrite,
                        progress=_progress(progress), maps=maps, video=maps if video else 0,
                        agent=built if workers == 1 and concurrency == 1 else None, accept_stale=accept_stale)
@@ -231,6 +238,7 @@ def eval_merge(
         typer.echo(f"-> {out}/summary.md")
 
 
+@O.noise_flags()
 def bench_eval(
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
     episodes: Annotated[int, typer.Option("--episodes", "-n",
@@ -253,6 +261,7 @@ def bench_eval(
     cycles: Annotated[int, typer.Option("--cycles", help="Planning cycles to time at episode starts (oracle NVS, "
                                         "one thread; 0: none).")] = 10,
     progress: O.Progress = None,
+    noise_args=None,
 ) -> None:
     """Evaluation throughput (episodes/minute, worker start-up included) for the offline planner + oracle NVS, the planning cycle's milliseconds, and what a 1,000-episode run costs here and with a remote VLM; --baseline DIR: beside another checkout's figure, measured in the same run."""  # noqa: E501
     from imaginenav_data.errors import UserError, cli_errors
@@ -272,16 +281,22 @@ def bench_eval(
             raise UserError(f"--repeats {repeats} / --cycles {cycles}: need --repeats >= 1 and --cycles >= 0")
         if baseline is not None and not (baseline / "imaginenav_eval").is_dir():
             raise UserError(f"--baseline {baseline}: not a checkout of this toolkit (no imaginenav_eval folder)")
+        noise = noise_args.build()
+        if baseline is not None and not noise.is_none:
+            raise UserError(f"--baseline {baseline}: compares noise-free runs (the other checkout may have no noise "
+                            "options); drop the noise options")
         pointnav = O.pointnav_for(ctrls, pointnav)
         res = run(episodes=episodes, workers=workers, w2i=w2i, pointnav=pointnav, controllers=ctrls, size=size,
                   vlm_latency_s=vlm_latency, progress=_progress(progress), keep=str(keep) if keep else None,
-                  baseline=str(baseline) if baseline else None, repeats=repeats, cycles=cycles)
+                  baseline=str(baseline) if baseline else None, repeats=repeats, cycles=cycles,
+                  noise=None if noise.is_none else noise)
         if as_json:
             import json
 
             typer.echo(json.dumps(res, indent=2))
             return
-        typer.echo(f"bench eval: {res['episodes']} grid-val episodes, {res['size']}x{res['size']}")
+        typer.echo(f"bench eval: {res['episodes']} grid-val episodes, {res['size']}x{res['size']}"
+                   + (f", noise {res['noise']}" if res.get("noise", "none") != "none" else ""))
         for r in res["rows"]:
             if "skipped" in r:
                 typer.echo(f"  {r['config']}: skipped ({r['skipped']})")
@@ -321,6 +336,7 @@ def _app_runner(ctx: typer.Context):
     return run
 
 
+@O.noise_flags()
 def eval_ablation(
     ctx: typer.Context,
     preset: Annotated[str, typer.Option("--preset", help="table2 (the paper's Table 2), memory (its memory table) or "
@@ -391,6 +407,7 @@ def eval_ablation(
                                                "episodes that other code or checkpoints made, said so in ablation.md "
                                                "and the rows' summaries.")] = False,
     progress: O.Progress = None,
+    noise_args=None,
 ) -> None:
     """Run the rows of one of the paper's ablation tables on the chosen episodes (every row on the same episodes) and write ablation.md with the paper's numbers beside ours, and ablation.png."""  # noqa: E501
     from imaginenav_data.errors import UserError, cli_errors
@@ -428,6 +445,8 @@ def eval_ablation(
         O.check_size(size)
         if max_steps < 1 or workers < 1:
             raise UserError("--max-steps and -j must be at least 1")
+        noise = noise_args.build()
+        noise_json = None if noise.is_none else noise.to_json()
         pointnav = O.pointnav_for(controller, pointnav)
         base = AgentOptions(agent="imaginenav", planner=planner, planner_inputs=planner_inputs, controller=controller,
                          detector=detector,
@@ -435,6 +454,9 @@ def eval_ablation(
                          memory_thresholds=thresholds_option(memory_thresholds),
                          pointnav=str(pointnav) if pointnav else None, cycle_steps=cycle_steps, seed=seed, vlm=vlm)
         base = _with_perception(base, perception, perception_preset, planner_semantics, perception_rule)
+        from imaginenav_eval.evaluation.run_config import check_noise_for_spec
+
+        check_noise_for_spec(noise, base)
         task = task or PRESETS[preset][1]  # select_episodes checks the value
         eps, source = select_episodes(episodes, split, seeds, task, per_scene, progress=_progress(progress))
         indices = limit_indices(len(eps), limit)
@@ -445,14 +467,14 @@ def eval_ablation(
                                        w2i_epochs=w2i_epochs, w2i_image_size=w2i_image_size, seed=seed)
             res = run_horizon(out, settings, base, eps, source, indices, size=size, max_steps=max_steps,
                               workers=workers, overwrite=overwrite, progress=_progress(progress),
-                              run_command=_app_runner(ctx))
+                              run_command=_app_runner(ctx), noise=noise_json)
             typer.echo(res["markdown"], nl=False)
             typer.echo(f"-> {out}/horizon.md")
             return
         res = run_ablation(preset, out, base, eps, source, indices, size=size, max_steps=max_steps, workers=workers,
                            overwrite=overwrite, progress=_progress(progress), rows=list(row) if row else None,
                            reuse=[str(r) for r in reuse] if reuse else None, report_only=report_only,
-                           accept_stale=accept_stale)
+                           accept_stale=accept_stale, noise=noise_json)
         typer.echo(res["markdown"], nl=False)
         typer.echo(f"-> {out}/ablation.md")
 

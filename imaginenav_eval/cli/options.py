@@ -6,6 +6,9 @@ table entry appears in ``--help`` with no other edit, and ``imaginenav --help`` 
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import inspect
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
@@ -181,3 +184,107 @@ def pointnav_for(controller, pointnav):
 
         return bundled_pointnav()
     return pointnav
+
+
+# ------------------------------------------------------------------------------------ noise flags
+NOISE_PANEL = "Simulator noise"
+
+
+@dataclasses.dataclass
+class NoiseArgs:
+    """The noise flags as given (None: the preset's); :meth:`build` validates them (one-line errors)."""
+
+    preset: str = "none"
+    depth: Optional[str] = None
+    depth_multiplier: Optional[float] = None
+    rgb: Optional[float] = None
+    actuation: Optional[str] = None
+    actuation_multiplier: Optional[float] = None
+    sliding: Optional[bool] = None
+    odometry: Optional[str] = None
+    odometry_sigma: Optional[str] = None
+    preset_option: str = "--noise"
+
+    def build(self):
+        from imaginenav_eval.sim.noise import noise_options
+
+        return noise_options(self.preset, depth=self.depth, depth_multiplier=self.depth_multiplier, rgb=self.rgb,
+                             actuation=self.actuation, actuation_multiplier=self.actuation_multiplier,
+                             sliding=self.sliding, odometry=self.odometry, odometry_sigma=self.odometry_sigma,
+                             preset_option=self.preset_option)
+
+
+def _noise_params(preset_option: str, preset_help: str) -> list:
+    P = inspect.Parameter
+
+    def opt(name, ann, default, *decls, help):
+        return P(name, P.POSITIONAL_OR_KEYWORD, default=default,
+                 annotation=Annotated[ann, typer.Option(*decls, help=help, rich_help_panel=NOISE_PANEL,
+                                                        show_default=default is not None)])
+
+    return [
+        opt("noise_preset", str, "none", preset_option, help=preset_help),
+        opt("depth_noise", Optional[str], None, "--depth-noise", help=(
+            "Depth noise model: none or redwood-like (Habitat's Redwood idea without its distortion table: the "
+            "depth read from a pixel jittered by 0.25 px x multiplier, disparity 35.130/d plus Gaussian noise of "
+            "0.027778 x multiplier, quantised to 1/8, back to depth; readings at the far limit dropped to 0, "
+            "invalid). Default: the preset's.")),
+        opt("depth_noise_multiplier", Optional[float], None, "--depth-noise-multiplier", help=(
+            "Scales the depth noise's jitter and disparity noise (>= 0; default: the preset's, 1).")),
+        opt("rgb_noise", Optional[float], None, "--rgb-noise", help=(
+            "Gaussian RGB noise: its standard deviation on the 0-1 scale, clipped, back to uint8 (0: off; Habitat "
+            "uses 0.1-0.2). Default: the preset's.")),
+        opt("actuation_noise", Optional[str], None, "--actuation-noise", help=(
+            "Actuation noise model: none or locobot (truncated-Gaussian errors on each move's and turn's forward, "
+            "lateral and rotation components: habitat-sim's LoCoBot ILQR tables of pyrobot_noisy_controls). "
+            "Default: the preset's.")),
+        opt("actuation_noise_multiplier", Optional[float], None, "--actuation-noise-multiplier", help=(
+            "Scales the actuation errors (>= 0; default: the preset's, 1; pointnav-2020: 0.5).")),
+        opt("sliding", Optional[bool], None, "--sliding/--no-sliding", help=(
+            "--no-sliding: a move into an obstacle leaves the agent where it was instead of sliding along the "
+            "wall (Habitat's 2020 PointNav challenge). Default: the preset's (sliding with none).")),
+        opt("odometry", Optional[str], None, "--odometry", help=(
+            "What the agent's GPS+compass report: true (the true pose: default), dead-reckoning (the commanded "
+            "actions integrated, 0.25 m and 30 deg each: drifts under actuation noise and collisions), or drift "
+            "(the true pose plus a random walk of --odometry-sigma). Not with components that drive by the "
+            "true pose (--agent oracle, --controller oracle). Metrics always use the true pose.")),
+        opt("odometry_sigma", Optional[str], None, "--odometry-sigma", help=(
+            "--odometry drift: POS,YAW: the drift's standard deviation after 1 m travelled (metres) and after "
+            "1 rad turned (radians), growing as the square root (default 0.05,0.05; one number: both).")),
+    ]
+
+
+_NOISE_NAMES = {"noise_preset": "preset", "depth_noise": "depth", "depth_noise_multiplier": "depth_multiplier",
+                "rgb_noise": "rgb", "actuation_noise": "actuation",
+                "actuation_noise_multiplier": "actuation_multiplier", "sliding": "sliding", "odometry": "odometry",
+                "odometry_sigma": "odometry_sigma"}
+NOISE_PRESET_HELP = ("Simulator noise preset: none (the noise-free simulator) or pointnav-2020 (close to Habitat's "
+                     "2020 PointNav challenge: redwood-like depth x1, Gaussian RGB 0.1, LoCoBot actuation x0.5, no "
+                     "sliding). The options below override its parts. Seeded per episode from the run's seed.")
+
+
+def noise_flags(preset_option: str = "--noise", preset_help: str = NOISE_PRESET_HELP):
+    """Adds the simulator-noise options (``--noise PRESET`` or ``preset_option``, ``--depth-noise`` ...
+    ``--odometry-sigma``; one help panel) to a command; it receives them as ``noise_args``, a
+    :class:`NoiseArgs` whose ``build()`` gives the validated NoiseOptions (call it inside ``cli_errors``)."""
+
+    def deco(fn):
+        sig = inspect.signature(fn)
+        extra = _noise_params(preset_option, preset_help)
+        params = [p for p in sig.parameters.values() if p.name != "noise_args"]
+        at = next((i for i, p in enumerate(params) if p.name == "progress"), len(params))
+        params = params[:at] + extra + params[at:]
+
+        @functools.wraps(fn)
+        def wrapper(*args, **kwargs):
+            vals = {_NOISE_NAMES[k]: kwargs.pop(k) for k in list(kwargs) if k in _NOISE_NAMES}
+            kwargs["noise_args"] = NoiseArgs(preset_option=preset_option, **vals)
+            return fn(*args, **kwargs)
+
+        wrapper.__signature__ = sig.replace(parameters=params)
+        ann = {k: v for k, v in getattr(fn, "__annotations__", {}).items() if k != "noise_args"}
+        ann.update({p.name: p.annotation for p in extra})
+        wrapper.__annotations__ = ann
+        return wrapper
+
+    return deco

@@ -11,6 +11,7 @@ from typing import Annotated, Optional
 
 import typer
 
+from imaginenav_eval.cli import options as O
 from imaginenav_eval.cli.options import PROGRESS as _PROGRESS
 from imaginenav_eval.cli.options import progress_flag as _progress
 
@@ -188,6 +189,7 @@ def quick_eval(run_path: Path, n: int, progress: bool = False) -> dict:
             "outcomes": {k: v["episodes"] for k, v in summary["outcomes"].items()}}
 
 
+@O.noise_flags()
 def eval_pointnav(
     ckpt: Annotated[Path, typer.Option("--ckpt", help="PointNav run folder (best checkpoint) or .safetensors file.")],
     split: Annotated[str, typer.Option(
@@ -209,7 +211,8 @@ def eval_pointnav(
         "--out", help="Output folder (default: CKPT/eval-SPLIT when CKPT is a run folder).",
         show_default=False)] = None,
     device: Annotated[str, typer.Option("--device", help="cpu, cuda, mps or auto.")] = "cpu",
-    seed: Annotated[int, typer.Option("--seed", help="Seed of the bootstrap confidence intervals.")] = 0,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the bootstrap confidence intervals and of the "
+                                      "simulator noise.")] = 0,
     threads: Annotated[int, typer.Option(
         "--threads", help="torch CPU threads (one step at a time gains nothing from more).")] = 1,
     workers: Annotated[int, typer.Option(
@@ -217,6 +220,7 @@ def eval_pointnav(
         "--dagger-out data are the same as with one, in the same order.")] = 1,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output folder.")] = False,
     progress: Annotated[Optional[bool], _PROGRESS] = None,
+    noise_args=None,
 ) -> None:
     # the --help text: typer's rich help keeps line breaks, so each paragraph is one line
     ("Run a PointNav policy on point-goal episodes (1-8 m) in unseen houses: SR and SPL with bootstrap CIs.\n\n"
@@ -236,6 +240,7 @@ def eval_pointnav(
             raise UserError(f"--threads {threads}: must be at least 1")
         if workers < 1:
             raise UserError(f"--workers {workers}: must be at least 1")
+        noise = noise_args.build()
         import torch
 
         torch.set_num_threads(threads)
@@ -248,5 +253,5 @@ def eval_pointnav(
                                  limit=episodes, max_steps=max_steps, seed=seed, device=str(dev),
                                  overwrite=overwrite, progress=_progress(progress),
                                  seeds=parse_seed_range(seeds) if seeds is not None else None, dagger_out=dagger_out,
-                                 workers=workers)
+                                 workers=workers, noise=noise)
         typer.echo(f"pointnav ({card['sensors']}): {card['headline']} -> {out}")

@@ -12,6 +12,7 @@ from typing import Annotated, Optional
 
 import typer
 
+from imaginenav_eval.cli import options as O
 from imaginenav_eval.cli.options import PROGRESS as _PROGRESS
 from imaginenav_eval.cli.options import check_size
 from imaginenav_eval.cli.options import progress_flag as _progress
@@ -33,12 +34,15 @@ def _print_table(res: dict, as_json: bool) -> None:
         typer.echo(f"{k:>24}: {v}")
 
 
+@O.noise_flags(preset_help=O.NOISE_PRESET_HELP + " With sensor noise, noise.png shows the level view clean "
+               "beside the noisy one.")
 def sim_show(
     seed: Annotated[int, typer.Option("--seed", help="House seed (any non-negative integer).")] = 0,
     out: Annotated[Path, typer.Option("--out",
                                       help="Output folder (must not exist unless --overwrite).")] = Path("out/house"),
     size: Annotated[int, typer.Option("--size", help="Image width and height in pixels.")] = 128,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output folder.")] = False,
+    noise_args=None,
 ) -> None:
     """Write pictures of one house and the house itself.
 
@@ -50,9 +54,11 @@ def sim_show(
         if seed < 0:
             raise UserError(f"--seed {seed}: house seeds are non-negative integers")
         check_size(size, hi=2048)
+        noise = noise_args.build()
         from imaginenav_eval.sim.show import show_house
 
-        card = show_house(seed, out, width=size, height=size, overwrite=overwrite)
+        card = show_house(seed, out, width=size, height=size, overwrite=overwrite,
+                          noise=None if noise.is_none else noise)
         typer.echo(f"{card['scene_id']}: {card['rooms']} rooms, {card['doors']} doors, {card['objects']} objects, "
                    f"{card['triangles']} triangles -> {out}/ ({', '.join(card['files'])})")
 
@@ -192,6 +198,11 @@ def sim_episodes(
         typer.echo(f"{len(episodes)} episodes ({per}) in {len(house_seeds)} houses -> {out} (sha256 {checksum[:12]})")
 
 
+@O.noise_flags("--sim-noise", preset_help=(
+    "Simulator noise preset (not --noise, the demonstrator's action noise): none or pointnav-2020 (redwood-like "
+    "depth x1, Gaussian RGB 0.1, LoCoBot actuation x0.5, no sliding). The options below override its parts; "
+    "--odometry must stay true (the demonstrators drive by the true pose). Recorded in the card; seeded per episode "
+    "from --seed."))
 def collect_demos(
     out: Annotated[Path, typer.Option("--out", help="Output trajectory dataset folder.")],
     split: Annotated[str, typer.Option("--split", help="Split whose houses to use (datasets/NAME.json or a "
@@ -213,7 +224,8 @@ def collect_demos(
     task: Annotated[str, typer.Option("--task", help="objectnav, insinav, or pointnav (shortest-path only; 1-8 m "
                                       "goals).")] = "objectnav",
     noise: Annotated[float, typer.Option("--noise", help="shortest-path: probability of executing a random action "
-                                         "while recording the expert's label.")] = 0.0,
+                                         "while recording the expert's label (the demonstrator's action noise; "
+                                         "simulator noise is --sim-noise).")] = 0.0,
     size: Annotated[int, typer.Option("--size", help="Image width and height in pixels.")] = 128,
     fmt: Annotated[str, typer.Option("--format", help="parquet (fast) or lerobot (LeRobot v3.0 dataset).")] = "parquet",
     video: Annotated[bool, typer.Option("--video", help="lerobot only: store RGB/depth as (lossy) videos.")] = False,
@@ -224,6 +236,7 @@ def collect_demos(
     only_successful: Annotated[bool, typer.Option("--only-successful", help="Keep successful episodes only.")] = False,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output folder.")] = False,
     progress: Annotated[Optional[bool], _PROGRESS] = None,
+    noise_args=None,
 ) -> None:
     """Record demonstration trajectories in the simulator.
 
@@ -257,10 +270,11 @@ def collect_demos(
             house_seeds = sp.seeds
             ep_seed = sp.episode_seed if episode_seed is None else episode_seed
             source = {"split": sp.name, "episode_seed": ep_seed}
+        sim_noise = noise_args.build()
         n = episodes if episodes is not None else (len(given) if given is not None else 100)
         cfg = CollectOptions(demonstrator=demonstrator, task=task, episodes=n, episodes_per_house=per_house,
                             episode_seed=ep_seed, seed=seed, size=size, noise=noise, only_successful=only_successful,
-                            max_steps=max_steps)
+                            max_steps=max_steps, sim_noise=None if sim_noise.is_none else sim_noise.to_json())
         summary = run(out, cfg, house_seeds=house_seeds, given=given, fmt=fmt, workers=workers, overwrite=overwrite,
                       video=video, progress=_progress(progress), source=source)
         from imaginenav_eval.demonstrators.collect import summary_line
@@ -268,6 +282,8 @@ def collect_demos(
         typer.echo(summary_line(summary, out))
 
 
+@O.noise_flags(preset_help=O.NOISE_PRESET_HELP + " Other than none: the agent steps are timed with and "
+               "without it, interleaved (steps_per_s_noise, noise_speed_ratio).")
 def bench_sim(
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
     frames: Annotated[int, typer.Option("--frames", help="Single views to render.")] = 3000,
@@ -278,6 +294,7 @@ def bench_sim(
     seed: Annotated[int, typer.Option("--seed", help="House seed used for rendering and steps.")] = 0,
     core: Annotated[Optional[int], typer.Option("--core",
                                                 help="Pin to this CPU core (default: the first allowed).")] = None,
+    noise_args=None,
 ) -> None:
     """Measure the simulator on one core.
 
@@ -294,8 +311,9 @@ def bench_sim(
         if seed < 0:
             raise UserError(f"--seed {seed}: house seeds are non-negative integers")
         check_size(size, hi=2048)
+        noise = noise_args.build()
         res = run_sim_bench(frames=frames, panoramas=panoramas, steps=steps, houses=houses, size=size, seed=seed,
-                            core=core)
+                            core=core, noise=None if noise.is_none else noise)
         _print_table(res, as_json)
 
 

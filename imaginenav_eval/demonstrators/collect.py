@@ -37,6 +37,20 @@ class CollectOptions:
     noise: float = 0.0
     only_successful: bool = False
     max_steps: int = 500
+    # the simulator's noise (NoiseOptions.to_json(), collect-demos --sim-noise ...; None: none): not the
+    # demonstrator's action noise above. Left out of the recorded config when None.
+    sim_noise: dict | None = None
+
+    def to_json(self) -> dict:
+        d = dataclasses.asdict(self)
+        if not d["sim_noise"]:
+            d.pop("sim_noise")
+        return d
+
+    def noise_options(self):
+        from imaginenav_eval.sim.noise import NoiseOptions
+
+        return NoiseOptions.from_json(self.sim_noise)
 
     def validate(self) -> None:
         from imaginenav_eval.demonstrators import DEMONSTRATORS
@@ -62,6 +76,11 @@ class CollectOptions:
             raise UserError(f"--size {self.size}: choose 16..1024 pixels")
         if self.seed < 0 or self.episode_seed < 0:
             raise UserError(f"--seed {self.seed} / --episode-seed {self.episode_seed}: seeds are non-negative integers")
+        noise = self.noise_options()
+        noise.validate()
+        if noise.odometry != "true":
+            raise UserError(f"--odometry {noise.odometry}: the demonstrators drive by the simulator's shortest paths "
+                            "from the true pose, which the demonstrations record; use --odometry true")
 
 
 # ------------------------------------------------------------------ worker side
@@ -76,8 +95,9 @@ def _worker_init(cfg: CollectOptions, given=None, pre_encode: bool = False):
     from imaginenav_eval.demonstrators import make_demonstrator
     from imaginenav_eval.sim.env import NavEnv
 
-    _WORKER.update(cfg=cfg, given=given, sampled={}, pre_encode=pre_encode,
-                   env=NavEnv(width=cfg.size, height=cfg.size, max_steps=cfg.max_steps),
+    env = NavEnv(width=cfg.size, height=cfg.size, max_steps=cfg.max_steps, noise=cfg.noise_options())
+    env.noise_seed = cfg.seed  # the simulator's noise (if any): seeded from --seed and each episode's ids
+    _WORKER.update(cfg=cfg, given=given, sampled={}, pre_encode=pre_encode, env=env,
                    demo=make_demonstrator(cfg.demonstrator, noise=cfg.noise))
 
 
@@ -150,6 +170,8 @@ def _play(ep, rng_seed):
         "metrics": {k: (round(v, 5) if isinstance(v, float) else v) for k, v in res["metrics"].items()},
         "privileged_semantics": True,
     }
+    if cfg.sim_noise:
+        info["sim_noise"] = cfg.noise_options().label()
     if cfg.noise > 0:
         info["action_noise"] = cfg.noise
         info["executed_actions"] = [int(a) for a in res["executed"]]
@@ -245,12 +267,14 @@ def collect_demos(out, cfg: CollectOptions, house_seeds=None, given=None, fmt: s
         "source": "imaginenav collect-demos",
         "demonstrator": cfg.demonstrator,
         "privileged_semantics": True,
-        "config": dataclasses.asdict(cfg),
+        "config": cfg.to_json(),
         "episodes_from": source or {},
         "generator_version": GENERATOR_VERSION,
         "camera": {"hfov_deg": HFOV_DEG, "height_m": CAMERA_HEIGHT, "pitch_deg": 0.0,
                    "depth_range_m": list(DEPTH_RANGE), "depth": "z-depth, clipped"},
     }
+    if cfg.sim_noise:  # the frames are what the noisy camera saw; poses and metrics are the true ones
+        meta["sim_noise"] = {"label": cfg.noise_options().label(), **cfg.sim_noise}
     stats = {"episodes": 0, "frames": 0, "successes": 0, "skipped_unsuccessful": 0, "spl": [], "houses": set()}
     previews: list = []
     t_start = time.perf_counter()

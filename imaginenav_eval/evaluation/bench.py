@@ -14,7 +14,8 @@ from imaginenav_eval.evaluation.selection import limit_indices, select_episodes
 
 def bench_eval(*, episodes: int = 20, workers: int = 2, w2i=None, pointnav=None, controllers=("learned", "geometric"),
                size: int = 128, max_steps: int = 500, vlm_latency_s: float = 2.0, progress: bool = False,
-               keep: str | None = None, baseline: str | None = None, repeats: int = 1, cycles: int = 10) -> dict:
+               keep: str | None = None, baseline: str | None = None, repeats: int = 1, cycles: int = 10,
+               noise=None) -> dict:
     """Episodes per minute of whole evaluations (worker start-up included) on ``--limit episodes`` of
     grid-val, for the offline planner + oracle NVS with each controller; and what 1,000 episodes cost
     here and with a remote VLM (planner calls per episode × ``vlm_latency_s``).
@@ -28,7 +29,8 @@ def bench_eval(*, episodes: int = 20, workers: int = 2, w2i=None, pointnav=None,
     (baseline, this, baseline, this ... ``repeats`` times each); the row gives both medians, their ratio
     and whether the two gave the same results (success rate, steps and planning cycles per episode).
     ``cycles`` > 0: the planning cycle's milliseconds (:func:`imaginenav_eval.agent.agent_bench.cycle_figures`,
-    oracle NVS, this code) are reported too."""
+    oracle NVS, this code) are reported too. ``noise``: the simulator's
+    :class:`~imaginenav_eval.sim.noise.NoiseOptions` (None: none)."""
     eps, source = select_episodes(split="grid-val", task="all")
     indices = limit_indices(len(eps), episodes)
     rows = []
@@ -44,7 +46,7 @@ def bench_eval(*, episodes: int = 20, workers: int = 2, w2i=None, pointnav=None,
                                                pointnav=pointnav, size=size))
             runs.append(_row(eps, indices, source, ctrl, workers=workers, w2i=w2i, pointnav=pointnav, size=size,
                              max_steps=max_steps, vlm_latency_s=vlm_latency_s, progress=progress,
-                             keep=keep if rep == 0 else None))
+                             keep=keep if rep == 0 else None, noise=noise))
         row = dict(runs[0])
         if len(runs) > 1:
             row["episodes_per_minute_runs"] = [r["episodes_per_minute"] for r in runs]
@@ -62,7 +64,7 @@ def bench_eval(*, episodes: int = 20, workers: int = 2, w2i=None, pointnav=None,
             row["same_results_as_baseline"] = all(b.get(k) == r.get(k) for b in base_runs for r in runs for k in same)
         rows.append(row)
     out = {"benchmark": "eval", "split": "grid-val", "episodes": len(indices), "size": size, "rows": rows,
-           "repeats": max(1, int(repeats)),
+           "repeats": max(1, int(repeats)), "noise": "none" if noise is None else noise.label(),
            "note": ("VLM estimate: planner calls/episode x the stated latency per call, one call at a time, "
                     "plus the local cost; --concurrency K divides the VLM part by about K")}
     if cycles > 0:
@@ -104,7 +106,7 @@ def _baseline_row(baseline, ctrl: str, *, episodes: int, workers: int, w2i, poin
 
 
 def _row(eps, indices, source, ctrl: str, *, workers: int, w2i, pointnav, size: int, max_steps: int,
-         vlm_latency_s: float, progress: bool, keep: str | None) -> dict:
+         vlm_latency_s: float, progress: bool, keep: str | None, noise=None) -> dict:
     """One controller's row: a whole evaluation of ``indices`` in a temporary run folder."""
     import shutil
     import tempfile
@@ -115,7 +117,11 @@ def _row(eps, indices, source, ctrl: str, *, workers: int, w2i, pointnav, size: 
                      controller=ctrl, memory="global", memory_encoder="w2i" if w2i else "stats",
                      w2i=str(w2i) if w2i else None, pointnav=str(pointnav) if pointnav else None)
     validate_spec(spec)
-    cfg = RunOptions(spec=spec.to_json(), source=source, size=size, max_steps=max_steps)
+    from imaginenav_eval.evaluation.run_config import check_noise_for_spec
+
+    check_noise_for_spec(noise, spec)
+    cfg = RunOptions(spec=spec.to_json(), source=source, size=size, max_steps=max_steps,
+                     noise=None if noise is None or noise.is_none else noise.to_json())
     tmp = Path(tempfile.mkdtemp(prefix="imaginenav-bench-eval-"))
     try:
         res = run_eval(tmp / "run", cfg, eps, indices, workers=workers, progress=progress, maps=0)

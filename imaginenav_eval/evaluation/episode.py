@@ -80,6 +80,7 @@ def run_episode(env, agent, ep, index: int, spec_seed: int, video_path=None) -> 
     if callable(getattr(agent, "seed", None)):
         agent.seed(s)
     t0, c0 = time.perf_counter(), time.thread_time()
+    env.noise_seed = spec_seed  # the simulator's noise (if any): seeded from the run's seed and the episode
     obs = env.reset(ep)
     # the agent gets what its components declare, nothing more: stripped observations and panoramas,
     # a goal without the privileged fields, and a handle that raises unless it declared the simulator
@@ -130,6 +131,7 @@ def run_episode(env, agent, ep, index: int, spec_seed: int, video_path=None) -> 
         "keyframes": _num(info, "keyframes", "keyframe_count", default=0),
         "components": info.get("components"),
         "privileged": inputs.privileged,  # what the runner granted: exactly what the components declared
+        "noise": _noise_label(env),
         "info": _jsonable({k: v for k, v in info.items() if k not in ("components", "privileged")}),
         "start_pose": [round(float(v), 4) for v in env.start_pose],
         "path": [[round(float(v), 3) for v in p] for p in env.trajectory],
@@ -149,6 +151,11 @@ def run_episode(env, agent, ep, index: int, spec_seed: int, video_path=None) -> 
         _write_video(video_path, frames)
         rec["video"] = str(Path(video_path).name)
     return rec
+
+
+def _noise_label(env) -> str:
+    noise = getattr(getattr(env, "config", None), "noise", None)
+    return "none" if noise is None else noise.label()
 
 
 def _planner_stats(agent) -> dict | None:

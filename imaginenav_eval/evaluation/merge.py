@@ -55,7 +55,8 @@ def merge_runs(shard_dirs: list, out, overwrite: bool = False, maps: int = 6) ->
                             "stale shards with the current code (--overwrite), then merge")
     stale = [{**r, "shard": str(d)} for d, c in zip(shard_dirs, cfgs) for r in c.get("stale_accepted") or []]
     c0 = cfgs[0]["config"]
-    cfg = RunOptions(spec=c0["spec"], source=c0["source"], size=c0["size"], max_steps=c0["max_steps"], shard=None)
+    cfg = RunOptions(spec=c0["spec"], source=c0["source"], size=c0["size"], max_steps=c0["max_steps"], shard=None,
+                     noise=c0.get("noise"))
     records, episodes, index = [], [], {}
     errors = 0
     for d in shard_dirs:

@@ -100,7 +100,8 @@ def classify(m: dict, trajectory: np.ndarray, max_steps: int) -> str:
     return "timeout"
 
 
-def play_episode(env, runner, ep, *, max_steps: int, record: bool = False, record_prefix: str = "dagger"):
+def play_episode(env, runner, ep, *, max_steps: int, record: bool = False, record_prefix: str = "dagger",
+                 noise_seed: int = 0):
     """One episode of the policy (a :class:`~imaginenav_train.pointnav.PointNavRunner`) in ``env``: its result
     row, and with ``record`` the DAgger trajectory (every visited state, the shortest-path expert's action there
     as the label, the policy's as the executed one), else None; its episode id is ``record_prefix-<episode id>``."""
@@ -109,6 +110,7 @@ def play_episode(env, runner, ep, *, max_steps: int, record: bool = False, recor
     from imaginenav_eval.agent.types import odom_pose
     from imaginenav_eval.sim.shortest_path import ShortestPathFollower
 
+    env.noise_seed = noise_seed  # the simulator's noise, if any: seeded from it and the episode's ids
     obs = env.reset(ep)
     runner.reset()
     goal = _goal_in_start_frame(ep)
@@ -151,16 +153,19 @@ def play_episode(env, runner, ep, *, max_steps: int, record: bool = False, recor
     return result, rec
 
 
-def _make_env(size: int, max_steps: int, record: bool):
+def _make_env(size: int, max_steps: int, record: bool, noise=None):
     from imaginenav_eval.sim.env import NavEnv
+    from imaginenav_eval.sim.noise import NoiseOptions
 
-    return NavEnv(width=size, height=size, max_steps=max_steps, outputs=("rgb", "depth") if record else ("depth",))
+    return NavEnv(width=size, height=size, max_steps=max_steps, outputs=("rgb", "depth") if record else ("depth",),
+                  noise=NoiseOptions.from_json(noise))
 
 
 _PW: dict = {}  # a worker process's runner and env
 
 
-def _worker_init(ckpt: str, device: str, size: int, max_steps: int, record: bool, prefix: str) -> None:
+def _worker_init(ckpt: str, device: str, size: int, max_steps: int, record: bool, prefix: str, noise=None,
+                 noise_seed: int = 0) -> None:
     import os
 
     os.environ.setdefault("LP_NUM_THREADS", "0")
@@ -169,18 +174,19 @@ def _worker_init(ckpt: str, device: str, size: int, max_steps: int, record: bool
     from imaginenav_train.pointnav import PointNavRunner
 
     torch.set_num_threads(1)
-    _PW.update(runner=PointNavRunner.from_checkpoint(ckpt, device=device), env=_make_env(size, max_steps, record),
-               max_steps=max_steps, record=record, prefix=prefix)
+    _PW.update(runner=PointNavRunner.from_checkpoint(ckpt, device=device),
+               env=_make_env(size, max_steps, record, noise), max_steps=max_steps, record=record, prefix=prefix,
+               noise_seed=noise_seed)
 
 
 def _worker_play(ep):
     return play_episode(_PW["env"], _PW["runner"], ep, max_steps=_PW["max_steps"], record=_PW["record"],
-                        record_prefix=_PW["prefix"])
+                        record_prefix=_PW["prefix"], noise_seed=_PW["noise_seed"])
 
 
 def run_episodes(runner, episodes, *, max_steps: int = 500, size: int = 128, progress: bool = True,
                  record=None, workers: int = 1, ckpt=None, device: str = "cpu",
-                 record_prefix: str = "dagger") -> list[dict]:
+                 record_prefix: str = "dagger", noise: dict | None = None, noise_seed: int = 0) -> list[dict]:
     """Play the policy (a :class:`~imaginenav_train.pointnav.PointNavRunner`) on each episode, in order.
 
     ``record`` (a trajectory writer): also write every visited state with the shortest-path
@@ -188,7 +194,9 @@ def run_episodes(runner, episodes, *, max_steps: int = 500, size: int = 128, pro
     recorded episode named ``record_prefix-<episode id>``.
     ``workers > 1`` (needs ``ckpt``, which each worker process loads): episodes are played in that many
     processes, one torch thread each; results and recorded episodes come back, and are written, in the
-    episodes' order, the same as with one process (each episode resets the policy and the simulator)."""
+    episodes' order, the same as with one process (each episode resets the policy and the simulator).
+    ``noise``: the simulator's noise (``NoiseOptions.to_json()``; None: none), seeded per episode from
+    ``noise_seed`` and the episode's ids."""
     from tqdm import tqdm
 
     results = []
@@ -215,15 +223,16 @@ def run_episodes(runner, episodes, *, max_steps: int = 500, size: int = 128, pro
                 raise ValueError("run_episodes: workers > 1 needs the checkpoint path each worker loads")
             ctx = mp.get_context("spawn")
             with ctx.Pool(min(workers, len(episodes)), initializer=_worker_init,
-                          initargs=(str(ckpt), device, size, max_steps, record is not None, record_prefix)) as pool:
+                          initargs=(str(ckpt), device, size, max_steps, record is not None, record_prefix,
+                                    noise, noise_seed)) as pool:
                 for res, rec in pool.imap(_worker_play, episodes, chunksize=1):
                     done(res, rec)
         else:
-            env = _make_env(size, max_steps, record is not None)
+            env = _make_env(size, max_steps, record is not None, noise)
             try:
                 for ep in episodes:
                     done(*play_episode(env, runner, ep, max_steps=max_steps, record=record is not None,
-                                       record_prefix=record_prefix))
+                                       record_prefix=record_prefix, noise_seed=noise_seed))
             finally:
                 env.close()
     finally:
@@ -328,11 +337,12 @@ def headline(summary: dict) -> str:
 def evaluate_pointnav(ckpt, out, *, split: str | None = "grid-val", episodes_file=None, per_scene: int = 10,
                       limit: int | None = None, max_steps: int = 500, size: int = 128, seed: int = 0,
                       device: str = "cpu", overwrite: bool = False, progress: bool = True, seeds=None,
-                      dagger_out=None, workers: int = 1) -> dict:
+                      dagger_out=None, workers: int = 1, noise=None) -> dict:
     """Evaluate a PointNav checkpoint; writes ``out/`` (summary.json = card, episodes.csv, failures.png).
 
     ``dagger_out``: also record the rollouts (in grid-train houses only) with the expert's labels as a
-    trajectory dataset for the next round of training."""
+    trajectory dataset for the next round of training. ``noise``: the simulator's
+    :class:`~imaginenav_eval.sim.noise.NoiseOptions` (None: none), seeded per episode from ``seed``."""
     import contextlib
 
     from imaginenav_data.cards import atomic_output_dir, check_output_not_input, make_card, write_json
@@ -354,6 +364,7 @@ def evaluate_pointnav(ckpt, out, *, split: str | None = "grid-val", episodes_fil
         check_output_not_input(dagger_out, [out, ckpt], option="--dagger-out")
         if Path(dagger_out).exists() and not overwrite:
             raise UserError(f"{dagger_out}: output already exists (pass --overwrite to replace it)")
+    noise_json = None if noise is None or noise.is_none else noise.to_json()
     weights, meta = read_checkpoint_meta(ckpt, kind="pointnav")
     runner = PointNavRunner.from_checkpoint(ckpt, device=device)
     episodes, source = pointnav_episodes(split if episodes_file is None else None, episodes_file, per_scene, limit,
@@ -368,13 +379,15 @@ def evaluate_pointnav(ckpt, out, *, split: str | None = "grid-val", episodes_fil
                 "source": "imaginenav eval pointnav --dagger-out", "demonstrator": "shortest-path labels (DAgger)",
                 "policy_checkpoint": str(weights), "policy_sha256": meta["weights"]["sha256"],
                 "privileged_semantics": True, "episodes_from": source, "max_steps": max_steps,
+                **({"noise": noise_json} if noise_json else {}),
                 "camera": {"hfov_deg": HFOV_DEG, "height_m": CAMERA_HEIGHT, "pitch_deg": 0.0,
                            "depth_range_m": list(DEPTH_RANGE), "depth": "z-depth, clipped"}}, overwrite=overwrite))
         # recorded episodes are named after the policy that drove them, so the rounds of DAgger on the same houses
         # can be trained on together (the trainer refuses an episode id that two inputs share)
         results = run_episodes(runner, episodes, max_steps=max_steps, size=size, progress=progress, record=writer,
                                workers=workers, ckpt=weights, device=device,
-                               record_prefix=f"dagger-{meta['weights']['sha256'][:8]}")
+                               record_prefix=f"dagger-{meta['weights']['sha256'][:8]}", noise=noise_json,
+                               noise_seed=seed)
     secs = time.perf_counter() - t0
     summary = summarise(results, seed=seed)
     with atomic_output_dir(out, overwrite=overwrite) as tmp:
@@ -382,7 +395,7 @@ def evaluate_pointnav(ckpt, out, *, split: str | None = "grid-val", episodes_fil
         card = make_card(
             "pointnav-eval",
             config={"ckpt": str(ckpt), "max_steps": max_steps, "size": size, "bootstrap_seed": seed,
-                    "workers": workers,
+                    "workers": workers, "noise": noise_json or "none",
                     "success_distance_m": 0.2, "dagger_out": str(dagger_out) if dagger_out else None, **source},
             checkpoint={"weights": str(weights), "sha256": meta["weights"]["sha256"],
                         "trained_on": (meta["config"].get("data") or {}).get("path")},

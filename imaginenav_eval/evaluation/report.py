@@ -33,6 +33,10 @@ def write_run_report(out, cfg, records: list[dict], *, total: int, errors: int, 
     out = Path(out)
     records = sorted(records, key=lambda r: r["index"])
     summary = summarize(records, spec=cfg.spec, total=total, errors=errors, interrupted=interrupted, stopped=stopped)
+    noise = cfg.noise_options() if hasattr(cfg, "noise_options") else None
+    if noise is not None:  # the simulator's noise: the label, and every setting
+        summary["noise"] = noise.label()
+        summary["noise_options"] = noise.to_json()
     recorded = run_config_json(out)
     if recorded.get("stale_accepted"):  # episodes other code/checkpoints made, kept with --accept-stale
         summary["stale_accepted"] = recorded["stale_accepted"]
@@ -59,6 +63,7 @@ def write_run_report(out, cfg, records: list[dict], *, total: int, errors: int, 
     if timing.get("wall_s") and timing.get("episodes_run"):
         timing["episodes_per_minute"] = round(60.0 * timing["episodes_run"] / timing["wall_s"], 2)
     card = make_card("eval-run", config=cfg.to_json(), privileged=summary["privileged"],
+                     **({"noise": summary["noise_options"]} if "noise_options" in summary else {}),
                      episodes=summary["episodes"], complete=summary["complete"],
                      headline={k: summary["overall"].get(k, {}).get("mean") for k in ("success", "spl", "soft_spl",
                                                                                       "distance_to_goal")},

@@ -131,6 +131,8 @@ def summary_markdown(summary: dict, title: str = "") -> str:
     lines.append(f"agent `{spec.get('agent')}`" + (_components_text(spec) if spec.get("agent") == "imaginenav" else ""))
     lines.append("")
     lines.append(privileged_line(summary["privileged"]))
+    if summary.get("noise"):
+        lines += ["", f"noise: {summary['noise']}"]
     lines.append("")
     inputs = summary.get("planner_inputs")
     if inputs or (inputs is not None and spec.get("agent") == "imaginenav"):

@@ -45,11 +45,21 @@ class RunOptions:
     size: int = 128
     max_steps: int = 500
     shard: tuple[int, int] | None = None  # (i, n), 0 <= i < n
+    # the simulator's noise (NoiseOptions.to_json()); None: none, and then not in the JSON at all, so a
+    # noise-free run's config (and digest) is what it was before noise existed
+    noise: dict | None = None
 
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)
         d["shard"] = list(self.shard) if self.shard else None
+        if not self.noise:
+            d.pop("noise")
         return d
+
+    def noise_options(self):
+        from imaginenav_eval.sim.noise import NoiseOptions
+
+        return NoiseOptions.from_json(self.noise)
 
     def digest(self, with_shard: bool = True) -> str:
         d = self.to_json()
@@ -182,6 +192,38 @@ def check_checkpoint(path: str, kind: str, option: str) -> None:
     except UserError as exc:
         msg = first_line(exc)
         raise UserError(msg if msg.startswith(str(path)) else f"{option} {path}: {msg}") from None
+
+
+# the privileges of components that drive by the simulator's own state (the agent's TRUE pose and the
+# shortest path from it) and read no odometry: noisy odometry cannot apply to them
+TRUE_POSE_PRIVILEGES = ("oracle-agent", "oracle-controller")
+
+
+def true_pose_components(spec) -> list[str]:
+    """The spec's components that need the true pose (``--agent oracle``, ``--controller oracle``)."""
+    from imaginenav_eval.agent.controller import CONTROLLERS
+    from imaginenav_eval.agents import AGENTS
+
+    found = []
+    parts = [("--agent", spec.agent, AGENTS.get(spec.agent))]
+    if spec.agent == "imaginenav":
+        parts.append(("--controller", spec.controller, CONTROLLERS.get(spec.controller)))
+    for opt, name, variant in parts:
+        priv = tuple(getattr(variant, "privileged", None) or ())
+        if any(p.split(" ")[0] in TRUE_POSE_PRIVILEGES for p in priv):
+            found.append(f"{opt} {name}")
+    return found
+
+
+def check_noise_for_spec(noise, spec) -> None:
+    """Noisy odometry (``--odometry dead-reckoning|drift``) asked of a component that drives by the true pose:
+    a one-line error (it would ignore the odometry, so the run would not be what it says)."""
+    if noise is None or noise.odometry == "true":
+        return
+    comps = true_pose_components(spec)
+    if comps:
+        raise UserError(f"--odometry {noise.odometry}: {comps[0]} drives by the simulator's shortest path from the "
+                        "agent's true pose and reads no odometry; use --odometry true with it")
 
 
 def spec_from_json(d: dict):

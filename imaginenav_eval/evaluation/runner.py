@@ -59,8 +59,10 @@ def _thread_state():
 
         cfg = _W["cfg"]
         spec = spec_from_json(cfg["spec"])
+        from imaginenav_eval.sim.noise import NoiseOptions
+
         env = NavEnv(width=cfg["size"], height=cfg["size"], max_steps=cfg["max_steps"],
-                     outputs=("rgb", "depth", "semantic", "instance"))
+                     outputs=("rgb", "depth", "semantic", "instance"), noise=NoiseOptions.from_json(cfg.get("noise")))
         st = _TLS.state = {"env": env, "agent": build_agent(spec), "seed": spec.seed}
         if multiprocessing_child() and "torch" in sys.modules:
             sys.modules["torch"].set_num_threads(1)
@@ -186,7 +188,8 @@ def run_eval(out, cfg: RunOptions, episodes, indices: list[int], *, workers: int
                     from imaginenav_eval.sim.env import NavEnv
 
                     _TLS.state = {"env": NavEnv(width=cfg.size, height=cfg.size, max_steps=cfg.max_steps,
-                                                outputs=("rgb", "depth", "semantic", "instance")),
+                                                outputs=("rgb", "depth", "semantic", "instance"),
+                                                noise=cfg.noise_options()),
                                   "agent": agent, "seed": cfg.spec["seed"]}
                 for k in todo:
                     handle(_run_key(k))

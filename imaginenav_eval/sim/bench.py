@@ -74,44 +74,79 @@ def time_house_render_setup(seeds, size: int) -> dict:
     return {"house_render_s_mean": float(np.mean(times)), "house_render_s_max": float(np.max(times))}
 
 
-def time_steps(seed: int, n_steps: int, size: int) -> dict:
-    """Agent steps per second through ``NavEnv.step`` with RGB+depth+semantic rendering."""
-    from imaginenav_eval.sim.env import NavEnv
+class _Stepper:
+    """Agent steps through ``NavEnv.step`` (80 % shortest-path actions, 20 % random moves and turns),
+    timed in chunks so that two configurations can be interleaved on a busy machine."""
+
+    def __init__(self, house, eps, render: bool, size: int, noise=None):
+        from imaginenav_eval.sim.env import NavEnv
+        from imaginenav_eval.sim.noise import NoiseOptions
+
+        self.house, self.eps = house, eps
+        self.env = NavEnv(render=render, width=size, height=size, noise=noise or NoiseOptions())
+        self.env.load_house(house)
+        self.env.reset(eps[0])  # warm-up: renderer creation, fields
+        self.rng = np.random.default_rng(0)
+        self.k, self.steps, self.t = 0, 0, 0.0
+        self.done = True
+        self.follower = None
+
+    def run(self, n: int) -> None:
+        from imaginenav_eval.sim.shortest_path import ShortestPathFollower
+
+        env, left = self.env, n
+        while left > 0:
+            if self.done:
+                env.reset(self.eps[self.k % len(self.eps)])
+                self.k += 1
+                self.follower = ShortestPathFollower(self.house.navgrid, env.goal_field)
+                self.done = False
+            a = self.follower.next_action(env.pose) if self.rng.random() < 0.8 else int(self.rng.integers(1, 4))
+            t0 = time.perf_counter()
+            _, _, self.done, _ = env.step(a)
+            self.t += time.perf_counter() - t0
+            self.steps += 1
+            left -= 1
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def time_steps(seed: int, n_steps: int, size: int, noise=None) -> dict:
+    """Agent steps per second through ``NavEnv.step`` with RGB+depth+semantic rendering (and without).
+    ``noise`` (a :class:`~imaginenav_eval.sim.noise.NoiseOptions` other than none): also with that noise,
+    in chunks interleaved with the noise-free steps (same machine load), and their ratio."""
     from imaginenav_eval.sim.episodes import generate_episodes
     from imaginenav_eval.sim.house_generator import generate_house
-    from imaginenav_eval.sim.shortest_path import ShortestPathFollower
 
     house = generate_house(seed)
     eps = generate_episodes(house, 20, seed=5, task="objectnav")
-    rng = np.random.default_rng(0)
     out = {}
-    for render in (True, False):
-        env = NavEnv(render=render, width=size, height=size)
-        env.load_house(house)
-        env.reset(eps[0])  # warm-up: renderer creation, fields
-        done_steps, k, t_total = 0, 0, 0.0
-        while done_steps < n_steps:
-            env.reset(eps[k % len(eps)])
-            k += 1
-            follower = ShortestPathFollower(house.navgrid, env.goal_field)
-            done = False
-            while not done and done_steps < n_steps:
-                a = follower.next_action(env.pose) if rng.random() < 0.8 else int(rng.integers(1, 4))
-                t0 = time.perf_counter()
-                _, _, done, _ = env.step(a)
-                t_total += time.perf_counter() - t0
-                done_steps += 1
-        env.close()
-        out["steps_per_s" if render else "steps_per_s_no_render"] = done_steps / t_total
+    runs = {"steps_per_s": _Stepper(house, eps, True, size)}
+    if noise is not None and not noise.is_none:
+        runs["steps_per_s_noise"] = _Stepper(house, eps, True, size, noise)
+    chunk = 50
+    while any(r.steps < n_steps for r in runs.values()):
+        for r in runs.values():
+            r.run(min(chunk, n_steps - r.steps))
+    for name, r in runs.items():
+        out[name] = r.steps / r.t
+        r.close()
+    if "steps_per_s_noise" in out:
+        out["noise_speed_ratio"] = out["steps_per_s_noise"] / out["steps_per_s"]
+    r = _Stepper(house, eps, False, size)
+    r.run(n_steps)
+    out["steps_per_s_no_render"] = r.steps / r.t
+    r.close()
     return out
 
 
-def run_sim_bench(frames=3000, panoramas=500, steps=3000, houses=20, size=128, seed=0, core=None) -> dict:
+def run_sim_bench(frames=3000, panoramas=500, steps=3000, houses=20, size=128, seed=0, core=None, noise=None) -> dict:
     with one_core(core) as core_used:
-        return _run_sim_bench(frames, panoramas, steps, houses, size, seed, core_used)
+        return _run_sim_bench(frames, panoramas, steps, houses, size, seed, core_used, noise)
 
 
-def _run_sim_bench(frames, panoramas, steps, houses, size, seed, core_used) -> dict:
+def _run_sim_bench(frames, panoramas, steps, houses, size, seed, core_used, noise=None) -> dict:
     from imaginenav_eval.sim.house_generator import generate_house
     from imaginenav_eval.sim.render_bench import measure_render
 
@@ -121,13 +156,14 @@ def _run_sim_bench(frames, panoramas, steps, houses, size, seed, core_used) -> d
         "frames_per_s": float(r["frames_per_s"]),
         "panoramas_per_s": float(r["panoramas_per_s"]),
     }
-    res.update(time_steps(seed, steps, size))
+    res.update(time_steps(seed, steps, size, noise))
     res.update(time_house_generation(range(seed, seed + houses)))
     res.update(time_house_render_setup(range(seed, seed + houses), size))
     res["house_setup_s_mean"] = res["house_s_mean"] + res["house_render_s_mean"]
     res.update({
         "resolution": f"{size}x{size}",
         "outputs": "rgb+depth+semantic",
+        "noise": "none" if noise is None else noise.label(),
         "threads": 1,
         "core": core_used,
         "device": r.get("device", ""),

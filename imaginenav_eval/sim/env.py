@@ -16,6 +16,12 @@ convention as Where2Imagine targets (:mod:`imaginenav_data.poses`); ``pitch`` ra
 Actions (Habitat's): STOP, MOVE_FORWARD 0.25 m, TURN_LEFT / TURN_RIGHT 30°, LOOK_UP / LOOK_DOWN
 30° (pitch kept within ±60°). Moving into an obstacle slides along it and counts a collision.
 An episode ends on STOP or after ``max_steps`` actions.
+
+Noise (``SimOptions.noise``, :mod:`imaginenav_eval.sim.noise`; none by default): actuation errors in
+:meth:`NavEnv.step` (and no sliding), sensor noise on the agent's observations and panoramas (never
+on :meth:`NavEnv.render_at`, the privileged oracle's views, nor on the InsINav goal image), and the
+odometry estimate as ``gps``/``compass`` (``pose`` stays the true pose; the runner strips it). Each
+episode's noise is seeded from ``NavEnv.noise_seed`` (the run's seed) and the episode's identity.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ from imaginenav_data.schema import ACTION_NAMES, LOOK_DOWN, LOOK_UP, MOVE_FORWAR
 from imaginenav_eval.sim import CAMERA_HEIGHT, DEPTH_RANGE, HFOV_DEG
 from imaginenav_eval.sim.house import House, seed_from_scene_id
 from imaginenav_eval.sim.house_generator import generate_house
+from imaginenav_eval.sim.noise import NoiseOptions
 
 
 @dataclasses.dataclass
@@ -47,6 +54,7 @@ class SimOptions:
     success_distance: float = 0.1  # to the goal's view points (which lie within 1 m of it)
     pointnav_success_distance: float = 0.2  # Habitat's PointNav radius
     outputs: tuple[str, ...] = ("rgb", "depth", "semantic")
+    noise: NoiseOptions = dataclasses.field(default_factory=NoiseOptions)
 
 
 class HouseCache:
@@ -75,6 +83,11 @@ class NavEnv:
         self.house: House | None = None
         self.episode = None
         self.goal_field: np.ndarray | None = None
+        self.noise_seed = 0  # the run's seed: each episode's noise streams come from it and the episode's ids
+        self._noise = None if self.config.noise.is_none else self.config.noise
+        self._streams = None
+        self._odometry = None
+        self.last_actuation_error = None  # (forward m, lateral m, rotation rad) of the last step, noise on
 
     # ------------------------------------------------------------------ set-up
     def load_house(self, house_or_seed) -> House:
@@ -125,6 +138,15 @@ class NavEnv:
         self.trajectory = [self.pose.copy()]
         self._last_dtg = self.distance_to_goal()
         self._goal_image = None
+        if self._noise is not None:
+            from imaginenav_eval.sim.noise import Odometry, episode_streams
+
+            self._streams = episode_streams(self.noise_seed, episode.scene_id, episode.episode_id)
+            n = self._noise
+            self._odometry = None if n.odometry == "true" else Odometry(n.odometry, n.odometry_sigma,
+                                                                         self._streams["odometry"])
+            if self._odometry is not None:
+                self._odometry.reset(self.pose)
         return self.observe()
 
     def _check_pose(self, pose, what):
@@ -150,7 +172,10 @@ class NavEnv:
         c = self.config
         collided = False
         self.steps += 1
-        if action == STOP:
+        n = self._noise
+        if n is not None and (n.actuation != "none" or not n.sliding or self._odometry is not None):
+            collided = self._noisy_step(action)
+        elif action == STOP:
             self.called_stop = True
             self.done = True
         elif action == MOVE_FORWARD:
@@ -182,6 +207,65 @@ class NavEnv:
             info["metrics"] = self.metrics()
         return self.observe(), reward, self.done, info
 
+    def _noisy_step(self, action: int) -> bool:
+        """``step``'s motion under actuation noise / no sliding / noisy odometry; returns ``collided``."""
+        from imaginenav_eval.sim.noise import actuation_error
+
+        c, n = self.config, self._noise
+        x, y, yaw = (float(v) for v in self.pose)
+        commanded = (0.0, 0.0)
+        self.last_actuation_error = None
+        if action == STOP:
+            self.called_stop = True
+            self.done = True
+        elif action in (LOOK_UP, LOOK_DOWN):
+            sign = 1.0 if action == LOOK_UP else -1.0
+            lim = math.radians(c.max_pitch_deg)
+            self.pitch = float(np.clip(self.pitch + sign * math.radians(c.tilt_deg), -lim, lim))
+        collided = False
+        moved = turned = 0.0
+        if action in (MOVE_FORWARD, TURN_LEFT, TURN_RIGHT):
+            turn = 0.0 if action == MOVE_FORWARD else (1.0 if action == TURN_LEFT else -1.0) * math.radians(c.turn_deg)
+            fwd = c.forward_step if action == MOVE_FORWARD else 0.0
+            commanded = (fwd, turn)
+            err = np.zeros(3)
+            if n.actuation != "none":
+                err = actuation_error(self._streams["actuation"], "move" if action == MOVE_FORWARD else "turn",
+                                      n.actuation_multiplier)
+                err[2] *= 1.0 if turn >= 0 else -1.0  # both turn directions overshoot on average
+                self.last_actuation_error = err.copy()
+            f, lat = fwd + err[0], err[1]
+            dx = f * math.cos(yaw) + lat * math.sin(yaw)  # lateral error: to the agent's right
+            dy = f * math.sin(yaw) - lat * math.cos(yaw)
+            nx, ny = x, y
+            if dx or dy:
+                grid = self.house.navgrid
+                if n.sliding:
+                    nx, ny, collided = grid.try_move(x, y, dx, dy)
+                elif grid.segment_free(x, y, x + dx, y + dy):
+                    nx, ny = x + dx, y + dy
+                else:  # no sliding (Habitat's 2020 PointNav challenge): a colliding move stays put
+                    collided = True
+            moved = math.hypot(nx - x, ny - y)
+            self.path_length += moved
+            self.collisions += int(collided)
+            dyaw = turn + err[2]
+            turned = abs(dyaw)
+            self.pose = np.array([nx, ny, wrap_angle(yaw + dyaw) if dyaw else yaw])
+        if self._odometry is not None:
+            self._odometry.update(commanded, self.pose, moved, turned)
+        return collided
+
+    @property
+    def odometry_pose(self) -> np.ndarray:
+        """The floor-frame pose the agent's GPS+compass report (the true pose unless odometry is noisy)."""
+        return self.pose.copy() if self._odometry is None else self._odometry.pose.copy()
+
+    @property
+    def true_odometry(self) -> bool:
+        """Whether GPS+compass report the true pose."""
+        return self._odometry is None
+
     def metrics(self) -> dict:
         from imaginenav_eval.sim.metrics import episode_metrics
 
@@ -204,8 +288,8 @@ class NavEnv:
     def observe(self) -> dict:
         obs = {}
         if self.render_enabled:
-            obs.update(self.render_at(self.pose, self.pitch))
-        rel = relative_pose(self.start_pose, self.pose)
+            obs.update(self._sensor_noise(self.render_at(self.pose, self.pitch)))
+        rel = relative_pose(self.start_pose, self.pose if self._odometry is None else self._odometry.pose)
         obs["pose"] = self.pose.copy()
         obs["pitch"] = self.pitch
         obs["gps"] = rel[:2].astype(np.float32)
@@ -236,5 +320,19 @@ class NavEnv:
         """Six views at the agent's (or a given) position, view i at heading + 60°·i."""
         pose = np.asarray(self.pose if pose is None else pose, np.float64)
         self._check_pose(pose, "panorama pose")
-        return self.renderer.render_panorama(pose[0], pose[1], pose[2], pitch=pitch,
-                                             outputs=outputs or self.config.outputs)
+        return self._sensor_noise(self.renderer.render_panorama(pose[0], pose[1], pose[2], pitch=pitch,
+                                                                outputs=outputs or self.config.outputs))
+
+    def _sensor_noise(self, views: dict) -> dict:
+        """The agent's camera noise on rendered maps (single views or panorama stacks)."""
+        n = self._noise
+        if n is None or not n.sensors or self._streams is None:
+            return views
+        from imaginenav_eval.sim.noise import gaussian_rgb, redwood_depth
+
+        rng = self._streams["sensors"]
+        if n.depth != "none" and "depth" in views:
+            views["depth"] = redwood_depth(views["depth"], rng, n.depth_multiplier, far=self.config.depth_range[1])
+        if n.rgb > 0 and "rgb" in views:
+            views["rgb"] = gaussian_rgb(views["rgb"], rng, n.rgb)
+        return views

@@ -126,8 +126,27 @@ def panorama_figure(views: dict, path, *, depth_range=(0.5, 5.0), heading_deg: f
     return path
 
 
+def noisy_beside_clean(view: dict, noisy: dict, depth_range=(0.5, 5.0), gap: int = 2) -> np.ndarray:
+    """A picture of the sensor noise: rows RGB / depth, the clean view left, the noisy one right
+    (dropped depth readings, 0, in black)."""
+    def depth_img(d):
+        img = colorize_depth(d, depth_range)
+        img[np.asarray(d) <= 0] = 0
+        return img
+
+    rows = [(view["rgb"], noisy["rgb"]), (depth_img(view["depth"]), depth_img(noisy["depth"]))]
+    h, w = rows[0][0].shape[:2]
+    out = np.full((2 * h + gap, 2 * w + gap, 3), 255, np.uint8)
+    for r, (a, b) in enumerate(rows):
+        out[r * (h + gap):r * (h + gap) + h, :w] = a
+        out[r * (h + gap):r * (h + gap) + h, w + gap:] = b
+    return out
+
+
 def show_house(seed: int, out, width: int = 128, height: int = 128, overwrite: bool = False,
-               sample_seed: int = 0) -> dict:
+               sample_seed: int = 0, noise=None) -> dict:
+    """The house's pictures; ``noise`` (:class:`~imaginenav_eval.sim.noise.NoiseOptions`) with sensor noise
+    also writes noise.png: the level view clean beside the same view as the agent's noisy camera sees it."""
     from imaginenav_data.cards import atomic_output_dir, make_card, write_json
     from imaginenav_eval.sim.house_generator import generate_house
     from imaginenav_eval.sim.renderer import Renderer
@@ -155,6 +174,15 @@ def show_house(seed: int, out, width: int = 128, height: int = 128, overwrite: b
         pano = renderer.render_panorama(x, y, yaw, pitch=0.0)
         samples = {p: renderer.render(x, y, yaw, pitch=math.radians(p)) for p in (-30, 0, 30)}
         device = getattr(renderer, "device_info", "")
+        noisy = None
+        if noise is not None and noise.sensors:
+            from imaginenav_eval.sim.noise import episode_streams, gaussian_rgb, redwood_depth
+
+            rng = episode_streams(sample_seed, house.scene_id, "sim-show")["sensors"]
+            v = samples[0]
+            noisy = {"rgb": gaussian_rgb(v["rgb"], rng, noise.rgb) if noise.rgb > 0 else v["rgb"],
+                     "depth": redwood_depth(v["depth"], rng, noise.depth_multiplier, far=renderer.depth_range[1])
+                     if noise.depth != "none" else v["depth"]}
     finally:
         renderer.close()
     with atomic_output_dir(out, overwrite=overwrite) as tmp:
@@ -174,6 +202,8 @@ def show_house(seed: int, out, width: int = 128, height: int = 128, overwrite: b
             _save(tmp / f"rgb_{tag}.png", v["rgb"])
             _save(tmp / f"depth_{tag}.png", colorize_depth(v["depth"]))
             _save(tmp / f"semantic_{tag}.png", colorize_semantic(v["semantic"]))
+        if noisy is not None:
+            _save(tmp / "noise.png", noisy_beside_clean(samples[0], noisy))
         house.mesh.export_glb(tmp / f"house_{seed:06d}.glb")
         summary = house.summary()
         write_json(tmp / "house.json", summary)
@@ -188,6 +218,7 @@ def show_house(seed: int, out, width: int = 128, height: int = 128, overwrite: b
             triangles=house.mesh.num_triangles,
             camera_pose=[x, y, yaw],
             renderer=device,
+            **({"noise": noise.to_json()} if noise is not None and not noise.is_none else {}),
             files=sorted(p.name for p in tmp.iterdir()) + ["card.json"],
         )
         write_json(tmp / "card.json", card)

@@ -213,7 +213,7 @@ def seed_from_reuse(row_dir: Path, cfg, episodes, indices, reuse_dirs, accept_st
 
 def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size: int, max_steps: int,
                  workers: int, overwrite: bool, progress: bool, rows: list[str] | None = None,
-                 reuse=None, report_only: bool = False, accept_stale: bool = False) -> dict:
+                 reuse=None, report_only: bool = False, accept_stale: bool = False, noise: dict | None = None) -> dict:
     """Run every row of ``preset`` into ``out/rows/<row>`` (resuming), then write the table and chart.
     Finished episodes (a row's own, or a ``--reuse`` run's) that other code or checkpoints made are
     refused before any row runs, unless ``accept_stale`` (then kept, and said so in ablation.md)."""
@@ -247,6 +247,11 @@ def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size
         if spec.memory in ("none", "full"):  # no thresholds there: the row equals (and reuses) other runs'
             spec = dataclasses.replace(spec, memory_thresholds=None)
         validate_spec(spec)
+        if noise:
+            from imaginenav_eval.evaluation.run_config import check_noise_for_spec
+            from imaginenav_eval.sim.noise import NoiseOptions
+
+            check_noise_for_spec(NoiseOptions.from_json(noise), spec)
         if not report_only:
             build_agent(spec)
         specs.append(spec)
@@ -254,7 +259,7 @@ def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size
         from imaginenav_eval.evaluation.run_folder import CONFIG, stale_results
 
         for r, spec in zip(chosen, specs):
-            cfg = RunOptions(spec=spec.to_json(), source=source, size=size, max_steps=max_steps)
+            cfg = RunOptions(spec=spec.to_json(), source=source, size=size, max_steps=max_steps, noise=noise)
             row_dir = out / "rows" / r.name
             if (row_dir / CONFIG).exists():
                 try:
@@ -274,7 +279,7 @@ def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size
         write_json(marker, {"preset": preset, "rows": [r.name for r in chosen]})
     results, reused = [], {}
     for r, spec in zip(chosen, specs):
-        cfg = RunOptions(spec=spec.to_json(), source=source, size=size, max_steps=max_steps)
+        cfg = RunOptions(spec=spec.to_json(), source=source, size=size, max_steps=max_steps, noise=noise)
         got = seed_from_reuse(out / "rows" / r.name, cfg, episodes, indices, reuse_dirs, accept_stale) \
             if reuse_dirs and not report_only else None
         if got:

@@ -111,7 +111,8 @@ def _val_mae(w2i_dir: Path) -> dict | None:
 
 
 def run_horizon(out, settings: HorizonOptions, base_spec, episodes, source, indices, *, size: int,
-                max_steps: int, workers: int, overwrite: bool, progress: bool, run_command) -> dict:
+                max_steps: int, workers: int, overwrite: bool, progress: bool, run_command,
+                noise: dict | None = None) -> dict:
     """Run the study into ``out`` (resuming; its stages through ``run_command(argv)``, the CLI's app); returns
     ``{"rows": [(T, summary)], "markdown": md}``."""
     from imaginenav_data.cards import make_card, write_json
@@ -193,7 +194,7 @@ def run_horizon(out, settings: HorizonOptions, base_spec, episodes, source, indi
         if progress:
             print(f"ablation horizon: T={T}")
         validate_spec(specs[T])
-        cfg = RunOptions(spec=specs[T].to_json(), source=source, size=size, max_steps=max_steps)
+        cfg = RunOptions(spec=specs[T].to_json(), source=source, size=size, max_steps=max_steps, noise=noise)
         stale = stale_results(row, cfg) if (row / "config.json").exists() else None
         stale = "; ".join(stale[2]) if stale and stale[1] else None
         if stale:  # the same options, but other code or another checkpoint behind them

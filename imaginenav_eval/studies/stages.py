@@ -51,7 +51,8 @@ def stale_eval(folder: Path) -> str | None:
 
     try:
         c = json.loads((folder / CONFIG).read_text())["config"]
-        cfg = RunOptions(spec=c["spec"], source=c["source"], size=c["size"], max_steps=c["max_steps"])
+        cfg = RunOptions(spec=c["spec"], source=c["source"], size=c["size"], max_steps=c["max_steps"],
+                         noise=c.get("noise"))
     except (OSError, ValueError, KeyError, TypeError):
         return None  # not a run folder (yet): the eval command decides
     stale = stale_results(folder, cfg)
