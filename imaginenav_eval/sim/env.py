@@ -86,6 +86,7 @@ class NavEnv:
         self.noise_seed = 0  # the run's seed: each episode's noise streams come from it and the episode's ids
         self._noise = None if self.config.noise.is_none else self.config.noise
         self._streams = None
+        self._pool = None  # (seed, NormalPool) of the sensor noise
         self._odometry = None
         self.last_actuation_error = None  # (forward m, lateral m, rotation rad) of the last step, noise on
 
@@ -143,6 +144,12 @@ class NavEnv:
 
             self._streams = episode_streams(self.noise_seed, episode.scene_id, episode.episode_id)
             n = self._noise
+            if n.sensors:  # windows of a block of normals drawn once per run seed, at offsets from this episode
+                from imaginenav_eval.sim.noise import NormalPool, NormalSource
+
+                if self._pool is None or self._pool[0] != self.noise_seed:
+                    self._pool = (self.noise_seed, NormalPool(self.noise_seed))
+                self._streams["source"] = NormalSource(self._streams["sensors"], self._pool[1])
             self._odometry = None if n.odometry == "true" else Odometry(n.odometry, n.odometry_sigma,
                                                                          self._streams["odometry"])
             if self._odometry is not None:
@@ -330,7 +337,7 @@ class NavEnv:
             return views
         from imaginenav_eval.sim.noise import gaussian_rgb, redwood_depth
 
-        rng = self._streams["sensors"]
+        rng = self._streams["source"]
         if n.depth != "none" and "depth" in views:
             views["depth"] = redwood_depth(views["depth"], rng, n.depth_multiplier, far=self.config.depth_range[1])
         if n.rgb > 0 and "rgb" in views:

@@ -200,52 +200,196 @@ def episode_streams(run_seed: int, scene_id: str, episode_id: str) -> dict[str, 
 
 
 # ------------------------------------------------------------------------------------------ sensors
-def redwood_depth(depth, rng: np.random.Generator, multiplier: float = 1.0, far: float | None = None) -> np.ndarray:
-    """Redwood-like noisy copy of a depth image (H, W) or a stack (..., H, W) in metres (see the
-    module docstring); 0 where the reading is dropped. ``far``: the sensor's far limit (default: the
-    image's largest value is not treated specially, only non-positive and non-finite readings)."""
+POOL_SIZE = 1 << 21  # standard normals in a NormalPool (8 MiB of float32)
+
+
+class NormalPool:
+    """A fixed block of standard normals, from a seed alone, that per-frame noise takes random windows of.
+
+    Drawing fresh normals for every pixel of every frame costs more than rendering the frame, so the
+    simulator draws ``POOL_SIZE`` of them once per seed (the run's: the same block in every worker)
+    and each frame's noise is a window of it at an offset the EPISODE's stream picks (so a run still
+    reproduces byte for byte and does not depend on ``-j``). Every frame's noise is exactly Gaussian
+    and each pixel's is independent across frames whose windows differ; two windows that overlap hold
+    the same values shifted by their offsets' difference (for a 128x128 RGB frame, about one frame pair
+    in 20). Derived tables (the values scaled, rounded, split by sign) are cached per scale."""
+
+    def __init__(self, seed: int, size: int = POOL_SIZE):
+        ss = np.random.SeedSequence([int(seed) & 0xFFFFFFFF, 0x9001])
+        self.values = np.random.default_rng(ss).standard_normal(int(size), dtype=np.float32)
+        self._derived: dict = {}
+
+    def __len__(self) -> int:
+        return len(self.values)
+
+    def cached(self, key, make, *args):
+        """``make(values, *args)``, computed once per key."""
+        got = self._derived.get(key)
+        if got is None:
+            got = self._derived[key] = make(self.values, *args)
+        return got
+
+
+def _rounded_table(values: np.ndarray, scale: float) -> np.ndarray:
+    v = np.rint(values * np.float32(scale))
+    np.clip(v, -32768, 32767, out=v)
+    return v.astype(np.int16)
+
+
+def _jitter_entries(dr: np.ndarray, dc: np.ndarray, shape) -> tuple[np.ndarray, np.ndarray]:
+    """For row and column shifts of the pixels of consecutive frames of ``shape`` ((H, W) or (V, H, W)):
+    the shifted pixels' flat indices and the (clamped) flat indices they read, both int32."""
+    h, w = shape[-2:]
+    hw = h * w
+    pos = np.flatnonzero((dr != 0) | (dc != 0)).astype(np.int64)
+    view, rc = np.divmod(pos, hw)
+    r, c = np.divmod(rc, w)
+    r = np.clip(r + dr[pos], 0, h - 1)
+    c = np.clip(c + dc[pos], 0, w - 1)
+    return pos.astype(np.int32), (view * hw + r * w + c).astype(np.int32)
+
+
+def _jitter_frames(values: np.ndarray, scale: float, shape):
+    """Jitter patterns for frame-aligned windows of the pool: row shifts ``rint(scale * values[i])``,
+    column shifts from the pool's other half; per frame k the entries ``bounds[k]:bounds[k + 1]`` of
+    (shifted pixel, pixel it reads), local to the frame."""
+    n = int(np.prod(shape))
+    dr = _rounded_table(values, scale)
+    dc = np.roll(dr, -(len(values) // 2))
+    frames = len(values) // n
+    dr, dc = dr[:frames * n], dc[:frames * n]
+    pos, src = _jitter_entries(dr.reshape(-1, n).reshape(-1), dc, (frames * int(np.prod(shape[:-2], dtype=np.int64)),)
+                               + tuple(shape[-2:]))
+    bounds = np.searchsorted(pos, np.arange(frames + 1, dtype=np.int64) * n)
+    frame_of = np.repeat(np.arange(frames, dtype=np.int64), np.diff(bounds))
+    return bounds.tolist(), (pos - frame_of * n).astype(np.int32), (src - frame_of * n).astype(np.int32)
+
+
+def _saturating_table(values: np.ndarray, scale: float):
+    """``rint(values * scale)`` split into uint8 positive and negative parts, and 255 - positive part."""
+    v = np.clip(_rounded_table(values, scale), -255, 255)
+    pos = np.maximum(v, 0).astype(np.uint8)
+    neg = np.maximum(-v, 0).astype(np.uint8)
+    return pos, neg, (255 - pos).astype(np.uint8)
+
+
+class NormalSource:
+    """Standard normals for one frame's noise: fresh from ``rng``, or windows of a :class:`NormalPool`
+    at offsets ``rng`` picks (when the frame is not larger than half the pool)."""
+
+    def __init__(self, rng: np.random.Generator, pool: NormalPool | None = None):
+        self.rng = rng
+        self.pool = pool
+
+    def offset(self, n: int) -> int | None:
+        """A window's offset into the pool, or None: draw fresh normals."""
+        if self.pool is None or n > len(self.pool) // 2:
+            return None
+        return min(int(self.rng.random() * (len(self.pool) - n + 1)), len(self.pool) - n)
+
+    def normals(self, shape, scale: float = 1.0) -> np.ndarray:
+        """float32 normals of σ ``scale`` (read-only when pooled)."""
+        n = int(np.prod(shape))
+        off = self.offset(n)
+        if off is None:
+            z = self.rng.standard_normal(n, dtype=np.float32)
+            if scale != 1.0:
+                z *= np.float32(scale)
+            return z.reshape(shape)
+        table = self.pool.cached(("scaled", scale), np.multiply, np.float32(scale))
+        return table[off:off + n].reshape(shape)
+
+    def rounded(self, n: int, scale: float) -> np.ndarray:
+        """``rint(N(0, scale²))`` as int16, shape (n,) (read-only when pooled)."""
+        off = self.offset(n)
+        if off is None:
+            return _rounded_table(self.rng.standard_normal(n, dtype=np.float32), scale)
+        return self.pool.cached(("rounded", scale), _rounded_table, scale)[off:off + n]
+
+    def jitter(self, shape, scale: float) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel jitter of ``rint(N(0, scale²))`` rows and columns for one frame of ``shape`` ((H, W) or
+        (V, H, W)), as (flat indices of the shifted pixels, flat indices they read, clamped to their view).
+        Pooled: one of the pool's frame-aligned patterns (``len(pool) // pixels`` of them)."""
+        shape = tuple(int(v) for v in shape)
+        n = int(np.prod(shape))
+        if self.pool is None or n > len(self.pool) // 2:
+            z = self.rng.standard_normal(2 * n, dtype=np.float32)
+            return _jitter_entries(_rounded_table(z[:n], scale), _rounded_table(z[n:], scale), shape)
+        bounds, pos, src = self.pool.cached(("jitter", scale, shape), _jitter_frames, scale, shape)
+        k = min(int(self.rng.random() * (len(bounds) - 1)), len(bounds) - 2)
+        return pos[bounds[k]:bounds[k + 1]], src[bounds[k]:bounds[k + 1]]
+
+    def saturating(self, n: int, scale: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``rint(N(0, scale²))`` over n samples as uint8 (positive part, negative part, 255 - positive)."""
+        off = self.offset(n)
+        if off is None:
+            return _saturating_table(self.rng.standard_normal(n, dtype=np.float32), scale)
+        t = self.pool.cached(("saturating", scale), _saturating_table, scale)
+        return tuple(x[off:off + n] for x in t)
+
+
+def _source(rng) -> NormalSource:
+    return rng if isinstance(rng, NormalSource) else NormalSource(rng)
+
+
+def jitter_gather(img: np.ndarray, source, sigma_px: float, out: np.ndarray | None = None) -> np.ndarray:
+    """Each pixel of ``img`` (H, W) or (V, H, W) read from a pixel shifted by ``rint(N(0, sigma_px²))``
+    rows and columns, clamped to its view; only the shifted pixels are touched (at 0.25 px, 9 %).
+    ``out``: write into this array (it may be ``img`` itself) instead of a copy."""
+    d = np.asarray(img)
+    pos, src = _source(source).jitter(d.shape, sigma_px)
+    if out is None:
+        out = d.copy()
+    if len(pos):
+        out.reshape(-1)[pos] = d.reshape(-1)[src]  # the right side is gathered first: in place is safe
+    return out
+
+
+def redwood_depth(depth, rng, multiplier: float = 1.0, far: float | None = None) -> np.ndarray:
+    """Redwood-like noisy copy of a depth image (H, W) or a stack (V, H, W) in metres (see the module
+    docstring); 0 where the reading is dropped. ``rng``: a Generator (fresh normals) or a
+    :class:`NormalSource`. ``far``: the sensor's far limit (a clean reading at it, the far clip, and a
+    noisy one beyond it are dropped); None: only non-positive and non-finite readings are."""
+    src = _source(rng)
     d = np.asarray(depth, np.float32)
-    h, w = d.shape[-2:]
     m = float(multiplier)
-    if m > 0:
-        sig = np.float32(REDWOOD_JITTER_PX * m)
-        jr = rng.standard_normal(d.shape, dtype=np.float32)
-        jc = rng.standard_normal(d.shape, dtype=np.float32)
-        rows = np.rint(jr * sig + np.arange(h, dtype=np.float32)[:, None])
-        cols = np.rint(jc * sig + np.arange(w, dtype=np.float32)[None, :])
-        np.clip(rows, 0, h - 1, out=rows)
-        np.clip(cols, 0, w - 1, out=cols)
-        flat = (rows.astype(np.intp) * w + cols.astype(np.intp))
-        lead = d.reshape(-1, h * w)
-        offs = (np.arange(lead.shape[0], dtype=np.intp) * (h * w)).reshape((-1,) + (1,) * 2)
-        src = lead.ravel()[flat.reshape(-1, h, w) + offs].reshape(d.shape)
-    else:
-        src = d
-    valid = np.isfinite(src) & (src > 0)
-    if far is not None:
-        valid &= src < np.float32(far) - np.float32(1e-4)
-    disp = np.float32(REDWOOD_BASELINE) / np.where(valid, src, np.float32(1.0))
-    if m > 0:
-        disp += rng.standard_normal(d.shape, dtype=np.float32) * np.float32(REDWOOD_DISPARITY_SIGMA * m)
-    q = np.rint(disp * np.float32(1.0 / REDWOOD_QUANTUM)) * np.float32(REDWOOD_QUANTUM)
-    valid &= q > 0
-    out = np.float32(REDWOOD_BASELINE) / np.where(valid, q, np.float32(1.0))
-    if far is not None:
-        valid &= out <= np.float32(far)
-    out[~valid] = 0.0
-    return out.astype(np.float32, copy=False)
+    c = np.float32(REDWOOD_BASELINE / REDWOOD_QUANTUM)
+    # k = rint((35.130 / d + N(0, sigma²)) * 8): the disparity in 1/8 steps; back to depth 35.130 / (k / 8).
+    # Invalid readings fall out by themselves: d <= 0 gives out <= 0 (d = 0: k = inf, out = 0), NaN stays NaN,
+    # k = 0 gives inf; all fail 0 < out (<= far)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        k = c / d
+        if m > 0:  # the jitter moves the clean readings (as disparities: the same gather) before the noise
+            jitter_gather(k, src, REDWOOD_JITTER_PX * m, out=k)
+        seen = None
+        if far is not None:  # a clean reading at the far clip: nothing within range, dropped
+            seen = k > c / (np.float32(far) - np.float32(1e-4))
+        if m > 0:
+            k += src.normals(d.shape, REDWOOD_DISPARITY_SIGMA * m / REDWOOD_QUANTUM)
+        np.rint(k, out=k)
+        out = c / k
+        if seen is not None:
+            valid = out > 0
+            valid &= out <= np.float32(far)
+            valid &= seen
+        else:
+            valid = (out > 0) & np.isfinite(out)
+    return np.where(valid, out, np.float32(0.0))
 
 
-def gaussian_rgb(rgb, rng: np.random.Generator, intensity: float) -> np.ndarray:
-    """uint8 image (..., 3) plus Gaussian noise of σ = ``intensity`` on the 0-1 scale, clipped, rounded."""
-    x = np.asarray(rgb)
+def gaussian_rgb(rgb, rng, intensity: float) -> np.ndarray:
+    """uint8 image (..., 3) plus Gaussian noise of σ = ``intensity`` on the 0-1 scale, clipped, rounded
+    (``rint(x + n) = x + rint(n)`` for integer x, so the noise is rounded to whole levels first and
+    added with saturation: ``min(x, 255 - n+) + n+``, then ``max(., n-) - n-``)."""
+    x = np.asarray(rgb, np.uint8)
     if intensity <= 0:
         return x.copy()
-    n = rng.standard_normal(x.shape, dtype=np.float32)
-    n *= np.float32(255.0 * intensity)
-    n += x
-    np.clip(n, 0.0, 255.0, out=n)
-    return np.rint(n).astype(np.uint8)
+    pos, neg, room = _source(rng).saturating(x.size, 255.0 * intensity)
+    out = np.minimum(x.reshape(-1), room)
+    out += pos
+    np.maximum(out, neg, out=out)
+    out -= neg
+    return out.reshape(x.shape)
 
 
 # ------------------------------------------------------------------------------------------ actuation
@@ -270,11 +414,18 @@ def locobot_params(kind: str) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(t["mean"], np.float64), np.sqrt(np.asarray(t["variance"], np.float64))
 
 
+_LOCOBOT = {k: locobot_params(k) for k in LOCOBOT}
+
+
 def actuation_error(rng: np.random.Generator, kind: str, multiplier: float) -> np.ndarray:
     """One action's (forward, lateral, rotation) error: a truncated Gaussian sample of the LoCoBot
     table of ``kind`` (``move`` / ``turn``) times ``multiplier`` (the rotation's sign still to apply)."""
-    mean, std = locobot_params(kind)
-    return float(multiplier) * truncated_normal(rng, mean, std)
+    mean, std = _LOCOBOT[kind]
+    z = rng.standard_normal(3)
+    while abs(z[0]) > TRUNCATION_SIGMAS or abs(z[1]) > TRUNCATION_SIGMAS or abs(z[2]) > TRUNCATION_SIGMAS:
+        bad = np.abs(z) > TRUNCATION_SIGMAS  # redrawn until within ±3 σ (as truncated_normal)
+        z[bad] = rng.standard_normal(int(bad.sum()))
+    return float(multiplier) * (mean + std * z)
 
 
 # ------------------------------------------------------------------------------------------ odometry
