@@ -399,7 +399,7 @@ def evaluate_pointnav(ckpt, out, *, split: str | None = "grid-val", episodes_fil
                     "success_distance_m": 0.2, "dagger_out": str(dagger_out) if dagger_out else None, **source},
             checkpoint={"weights": str(weights), "sha256": meta["weights"]["sha256"],
                         "trained_on": (meta["config"].get("data") or {}).get("path")},
-            sensors=SENSORS_NOTE,
+            sensors=SENSORS_NOTE if noise_json is None else f"depth + GPS+compass (simulator noise: {noise.label()})",
             privileged=None,
             episodes=len(results),
             seconds=round(secs, 2),

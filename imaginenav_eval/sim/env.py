@@ -235,30 +235,35 @@ class NavEnv:
             turn = 0.0 if action == MOVE_FORWARD else (1.0 if action == TURN_LEFT else -1.0) * math.radians(c.turn_deg)
             fwd = c.forward_step if action == MOVE_FORWARD else 0.0
             commanded = (fwd, turn)
-            err = np.zeros(3)
+            ef = el = er = 0.0
             if n.actuation != "none":
                 err = actuation_error(self._streams["actuation"], "move" if action == MOVE_FORWARD else "turn",
                                       n.actuation_multiplier)
                 err[2] *= 1.0 if turn >= 0 else -1.0  # both turn directions overshoot on average
-                self.last_actuation_error = err.copy()
-            f, lat = fwd + err[0], err[1]
+                self.last_actuation_error = err
+                ef, el, er = (float(v) for v in err)
+            f, lat = fwd + ef, el
             dx = f * math.cos(yaw) + lat * math.sin(yaw)  # lateral error: to the agent's right
             dy = f * math.sin(yaw) - lat * math.cos(yaw)
             nx, ny = x, y
             if dx or dy:
                 grid = self.house.navgrid
-                if n.sliding:
-                    nx, ny, collided = grid.try_move(x, y, dx, dy)
-                elif grid.segment_free(x, y, x + dx, y + dy):
+                if math.hypot(dx, dy) < grid.resolution / 2:  # a turn's shift: segment_free tests the two ends
+                    free = grid.is_navigable(x, y) and grid.is_navigable(x + dx, y + dy)
+                else:
+                    free = grid.segment_free(x, y, x + dx, y + dy)
+                if free:
                     nx, ny = x + dx, y + dy
+                elif n.sliding:
+                    nx, ny, collided = grid.try_move(x, y, dx, dy)
                 else:  # no sliding (Habitat's 2020 PointNav challenge): a colliding move stays put
                     collided = True
             moved = math.hypot(nx - x, ny - y)
             self.path_length += moved
             self.collisions += int(collided)
-            dyaw = turn + err[2]
+            dyaw = turn + er
             turned = abs(dyaw)
-            self.pose = np.array([nx, ny, wrap_angle(yaw + dyaw) if dyaw else yaw])
+            self.pose = np.array([nx, ny, (yaw + dyaw + math.pi) % (2 * math.pi) - math.pi if dyaw else yaw])
         if self._odometry is not None:
             self._odometry.update(commanded, self.pose, moved, turned)
         return collided

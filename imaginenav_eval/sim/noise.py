@@ -289,7 +289,7 @@ class NormalSource:
 
     def normals(self, shape, scale: float = 1.0) -> np.ndarray:
         """float32 normals of σ ``scale`` (read-only when pooled)."""
-        n = int(np.prod(shape))
+        n = math.prod(shape)
         off = self.offset(n)
         if off is None:
             z = self.rng.standard_normal(n, dtype=np.float32)
@@ -310,8 +310,7 @@ class NormalSource:
         """Pixel jitter of ``rint(N(0, scale²))`` rows and columns for one frame of ``shape`` ((H, W) or
         (V, H, W)), as (flat indices of the shifted pixels, flat indices they read, clamped to their view).
         Pooled: one of the pool's frame-aligned patterns (``len(pool) // pixels`` of them)."""
-        shape = tuple(int(v) for v in shape)
-        n = int(np.prod(shape))
+        n = math.prod(shape)
         if self.pool is None or n > len(self.pool) // 2:
             z = self.rng.standard_normal(2 * n, dtype=np.float32)
             return _jitter_entries(_rounded_table(z[:n], scale), _rounded_table(z[n:], scale), shape)
@@ -355,8 +354,7 @@ def redwood_depth(depth, rng, multiplier: float = 1.0, far: float | None = None)
     m = float(multiplier)
     c = np.float32(REDWOOD_BASELINE / REDWOOD_QUANTUM)
     # k = rint((35.130 / d + N(0, sigma²)) * 8): the disparity in 1/8 steps; back to depth 35.130 / (k / 8).
-    # Invalid readings fall out by themselves: d <= 0 gives out <= 0 (d = 0: k = inf, out = 0), NaN stays NaN,
-    # k = 0 gives inf; all fail 0 < out (<= far)
+    # d = 0 gives k = inf (dropped: k < inf, or the far clip), d < 0 and NaN give k <= 0 or NaN (dropped: k > 0)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         k = c / d
         if m > 0:  # the jitter moves the clean readings (as disparities: the same gather) before the noise
@@ -367,14 +365,16 @@ def redwood_depth(depth, rng, multiplier: float = 1.0, far: float | None = None)
         if m > 0:
             k += src.normals(d.shape, REDWOOD_DISPARITY_SIGMA * m / REDWOOD_QUANTUM)
         np.rint(k, out=k)
+        valid = k > 0  # NaN, and the disparity of d <= 0 (or of one quantised to 0): no reading
+        np.fmax(k, np.float32(1.0), out=k)  # so that out is finite, NaN included (multiplying by valid clears it)
         out = c / k
         if seen is not None:
-            valid = out > 0
             valid &= out <= np.float32(far)
             valid &= seen
         else:
-            valid = (out > 0) & np.isfinite(out)
-    return np.where(valid, out, np.float32(0.0))
+            valid &= k < np.float32(np.inf)
+    out *= valid
+    return out
 
 
 def gaussian_rgb(rgb, rng, intensity: float) -> np.ndarray:
@@ -422,10 +422,14 @@ def actuation_error(rng: np.random.Generator, kind: str, multiplier: float) -> n
     table of ``kind`` (``move`` / ``turn``) times ``multiplier`` (the rotation's sign still to apply)."""
     mean, std = _LOCOBOT[kind]
     z = rng.standard_normal(3)
-    while abs(z[0]) > TRUNCATION_SIGMAS or abs(z[1]) > TRUNCATION_SIGMAS or abs(z[2]) > TRUNCATION_SIGMAS:
-        bad = np.abs(z) > TRUNCATION_SIGMAS  # redrawn until within ±3 σ (as truncated_normal)
+    bad = np.abs(z) > TRUNCATION_SIGMAS
+    while bad.any():  # redrawn until within ±3 σ (as truncated_normal)
         z[bad] = rng.standard_normal(int(bad.sum()))
-    return float(multiplier) * (mean + std * z)
+        bad = np.abs(z) > TRUNCATION_SIGMAS
+    z *= std
+    z += mean
+    z *= float(multiplier)
+    return z
 
 
 # ------------------------------------------------------------------------------------------ odometry
