@@ -174,6 +174,9 @@ def episode_map(rec: dict, house=None, px_per_m: float = 40.0) -> np.ndarray:
             c.marker(opts[ch][:2], color=CHOICE_COLOR, radius_px=4)
             c.text(c.img, str(k + 1), (opts[ch][0] + 0.08, opts[ch][1] + 0.08), CHOICE_COLOR, scale=0.35)
     path = np.asarray(rec["path"], float)
+    believed = trace.get("path") if rec.get("noise", "none") != "none" else None
+    if believed and len(believed) > 1:  # under noise: where the agent's odometry put it (orange)
+        c.path(np.asarray(believed, float)[:, :2], color=(255, 140, 0), thickness=1)
     c.path(path[:, :2], color=(0, 90, 255), thickness=2)
     for kf in trace.get("keyframes") or []:
         c.marker(kf["pose"][:2], color=TIER_COLORS.get(kf.get("tier"), (0, 0, 0)), radius_px=4, filled=False)
@@ -184,7 +187,8 @@ def episode_map(rec: dict, house=None, px_per_m: float = 40.0) -> np.ndarray:
     ok = "success" if rec["success"] else "failure"
     t1 = f"{rec['episode_id']} {rec['task']} {rec['category']}: {ok}, SPL {rec['spl']:.2f}, {rec['steps']} steps"
     cv2.putText(head, t1[:90], (4, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1, cv2.LINE_AA)
-    legend = "path blue, options grey, chosen pink; keyframes: " + ", ".join(
+    head_text = "path blue" + (", believed orange" if believed else "") + ", options grey, chosen pink; keyframes: "
+    legend = head_text + ", ".join(
         t for t in TIER_COLORS if any(k.get("tier") == t for k in trace.get("keyframes") or [])) if trace else ""
     cv2.putText(head, legend[:100], (4, 28), cv2.FONT_HERSHEY_SIMPLEX, 0.3, (60, 60, 60), 1, cv2.LINE_AA)
     return np.concatenate([head, img], axis=0)
