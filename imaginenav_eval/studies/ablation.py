@@ -308,6 +308,11 @@ def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size
 
     records = {r.name: list(read_results(out / "rows" / r.name).values()) for r in chosen}
     md = ablation_markdown(preset, results, records)
+    if noise:  # every row ran under the same simulator noise: said once, under the title
+        from imaginenav_eval.sim.noise import NoiseOptions
+
+        head, _, rest = md.partition("\n")
+        md = f"{head}\n\nnoise (every row): {NoiseOptions.from_json(noise).label()}\n{rest}"
     tmp = out / ".ablation.md.tmp"
     tmp.write_text(md)
     tmp.replace(out / "ablation.md")
@@ -315,7 +320,8 @@ def run_ablation(preset: str, out, base_spec, episodes, source, indices, *, size
     if report_only:
         return {"rows": [(r.name, s) for r, s in results], "markdown": md}
     card = make_card("eval-ablation", config={"preset": preset, "base_spec": base_spec.to_json(), "source": source,
-                                              "size": size, "max_steps": max_steps},
+                                              "size": size, "max_steps": max_steps,
+                                              **({"noise": noise} if noise else {})},
                      rows={r.name: {"overrides": r.overrides, "episodes": s["episodes"], "privileged": s["privileged"],
                                     "reused": reused.get(r.name),
                                     **({"stale_accepted": s["stale_accepted"]} if s.get("stale_accepted") else {})}
