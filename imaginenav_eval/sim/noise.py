@@ -24,7 +24,9 @@ The models (each written from its description, numbers from Habitat for referenc
   heading steps have σ_pos·√(metres moved) and σ_yaw·√(radians turned) (σ after one metre / radian).
 
 Every random stream is seeded per episode (:func:`episode_streams`) so runs reproduce byte for byte
-and do not depend on ``-j``. :class:`NoiseOptions` is what a run records (``to_json``).
+and do not depend on ``-j``; the simulator's sensor noise takes its normals from windows of a block
+drawn once per run seed (:class:`NormalPool`, for speed), the functions here also from a Generator
+directly. :class:`NoiseOptions` is what a run records (``to_json``).
 """
 
 from __future__ import annotations
@@ -299,13 +301,6 @@ class NormalSource:
         table = self.pool.cached(("scaled", scale), np.multiply, np.float32(scale))
         return table[off:off + n].reshape(shape)
 
-    def rounded(self, n: int, scale: float) -> np.ndarray:
-        """``rint(N(0, scale²))`` as int16, shape (n,) (read-only when pooled)."""
-        off = self.offset(n)
-        if off is None:
-            return _rounded_table(self.rng.standard_normal(n, dtype=np.float32), scale)
-        return self.pool.cached(("rounded", scale), _rounded_table, scale)[off:off + n]
-
     def jitter(self, shape, scale: float) -> tuple[np.ndarray, np.ndarray]:
         """Pixel jitter of ``rint(N(0, scale²))`` rows and columns for one frame of ``shape`` ((H, W) or
         (V, H, W)), as (flat indices of the shifted pixels, flat indices they read, clamped to their view).
@@ -393,21 +388,6 @@ def gaussian_rgb(rgb, rng, intensity: float) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------ actuation
-def truncated_normal(rng: np.random.Generator, mean, std, n: int | None = None,
-                     sigmas: float = TRUNCATION_SIGMAS) -> np.ndarray:
-    """Samples of N(mean, std²) kept within ``mean ± sigmas·std`` (by redrawing), vectorised over the
-    components of ``mean``; shape ``(len(mean),)`` or ``(n, len(mean))``."""
-    mean = np.asarray(mean, np.float64)
-    std = np.asarray(std, np.float64)
-    shape = mean.shape if n is None else (int(n),) + mean.shape
-    z = rng.standard_normal(shape)
-    bad = np.abs(z) > sigmas
-    while bad.any():
-        z[bad] = rng.standard_normal(int(bad.sum()))
-        bad = np.abs(z) > sigmas
-    return mean + std * z
-
-
 def locobot_params(kind: str) -> tuple[np.ndarray, np.ndarray]:
     """(mean, σ) of (forward m, lateral m, rotation rad) for a ``move`` or a ``turn``."""
     t = LOCOBOT[kind]
@@ -423,7 +403,7 @@ def actuation_error(rng: np.random.Generator, kind: str, multiplier: float) -> n
     mean, std = _LOCOBOT[kind]
     z = rng.standard_normal(3)
     bad = np.abs(z) > TRUNCATION_SIGMAS
-    while bad.any():  # redrawn until within ±3 σ (as truncated_normal)
+    while bad.any():  # a normal truncated at ±3 σ: the samples beyond are redrawn
         z[bad] = rng.standard_normal(int(bad.sum()))
         bad = np.abs(z) > TRUNCATION_SIGMAS
     z *= std
