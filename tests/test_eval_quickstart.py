@@ -66,7 +66,8 @@ def test_tiny_quickstart_runs_every_stage_and_reuses_them(tmp_path):
     rule = json.loads((out / "perception-rule" / "rule.json").read_text())
     assert lp["spec"]["perception_rule"].startswith(f"{rule['min_pixels_128']:.6g},{rule['min_confidence']:.6g}")
     assert rule["chosen_on"]["split"] == "grid-train"
-    assert "One component at a time" in md and "| learned perception − privileged perception (both warp NVS) | 2 |" in md
+    assert "One component at a time" in md
+    assert "| learned perception − privileged perception (both warp NVS) | 2 |" in md
     assert (out / "quickstart.png").exists()
     # a rerun reuses every finished stage
     res = CliRunner().invoke(app, ["quickstart", "--out", str(out), "--tiny"], catch_exceptions=False)
