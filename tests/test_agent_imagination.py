@@ -74,6 +74,19 @@ def test_bearing_outside_its_own_view_is_measured_in_the_neighbouring_view():
     assert moved5 and np.hypot(*rel5[:2]) == pytest.approx(np.hypot(*rel[:2]), abs=1e-6)
 
 
+def test_dropped_depth_readings_are_no_obstacles():
+    """A noisy sensor's dropped pixels read 0 (no measurement): unlike the near clip (0.5 m: "this near or
+    nearer"), they put no obstacle next to the agent."""
+    h, w = INTR.height, INTR.width
+    depth = np.full((6, h, w), INTR.depth_range[1], np.float32)  # nothing in range
+    assert len(obstacle_points(depth, INTR)) == 0
+    depth[:, h // 2 - 4:h // 2 + 4, :] = 0.0  # dropped readings at obstacle height
+    assert len(obstacle_points(depth, INTR)) == 0
+    depth[:, h // 2 - 4:h // 2 + 4, :] = INTR.depth_range[0]  # the near clip is an obstacle
+    pts = obstacle_points(depth, INTR)
+    assert len(pts) > 0 and np.hypot(pts[:, 0], pts[:, 1]).max() < 0.5
+
+
 def test_near_obstacle_at_the_side_of_the_corridor():
     # a 0.1 m thin post 0.1 m right of the ray at 1.2 m: the disc (r 0.18) touches it
     pts = np.array([[0.1, 1.2]], np.float32)

@@ -31,6 +31,8 @@ itself perceived (its panorama's depth; never the simulator's navigation grid):
    A pixel reading the near clip (0.5 m) means "0.5 m or nearer": it is placed at a z-depth of
    0.3 m (``NEAR_CLIP_AS``, between the agent's radius and the clip), so a waypoint heading into
    a surface too near to measure stops short of it while one moving along it is not blocked.
+   A pixel reading 0 has no measurement (a noisy depth sensor's dropped pixel, ``--depth-noise``;
+   the clean simulator never gives 0): no obstacle either.
 2. **Which of them are in the way.** The agent is a disc of radius ``margin`` (its radius, 0.18 m)
    moving along the waypoint's bearing. The pixels that measure free space along that ray are
    those whose floor-plane point lies within ``margin`` of the ray ahead of the agent: in the view
@@ -81,7 +83,8 @@ def obstacle_points(pano_depth: np.ndarray, intr: Intrinsics, floor_clearance: f
         raise ValueError(f"panorama depth must be ({N_VIEWS}, H, W), got shape {d.shape}")
     lo_clip = intr.depth_range[0]
     if lo_clip > 0 and near_clip_as < lo_clip:
-        d = np.where(d <= lo_clip + 1e-4, np.float32(near_clip_as), d)  # "this near or nearer"
+        # "this near or nearer"; 0 is no reading (a noisy sensor's dropped pixel), not a near obstacle
+        d = np.where((d > 0) & (d <= lo_clip + 1e-4), np.float32(near_clip_as), d)
     _, h, w = d.shape
     lo, hi = intr.depth_range
     cols = (np.arange(w, dtype=np.float32) + 0.5 - intr.cx) / intr.fx  # x / z per column
