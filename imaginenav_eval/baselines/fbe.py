@@ -56,6 +56,8 @@ class FBEAgent:
         self.goal = goal
         self.sensors = sensors
         self.detector = self._detector_for(goal.task)
+        if hasattr(self.detector, "reset"):  # the learned detector's confirmation history
+            self.detector.reset()
         self.controller.reset(intrinsics=sensors.intrinsics)  # no privileged access: it maps from depth
         self.steps = 0
         self.mode = "explore"
