@@ -289,7 +289,7 @@ REF_COST = {  # stage: (probe it scales with, reference seconds per unit, the un
     # 156 s, probe ~1,265 frames/s; LR-ASPP at 64 px ~39 samples/s on one core, ~2 threads here)
     "perception-frames": ("sim", 0.025, "frame"),
     "train-perception": ("train", 0.027, "frame-epoch"),
-    "tune-perception": ("sim", 0.028, "tuning frame"),
+    "tune-perception": ("sim", 0.17, "tuning frame"),  # ~20 s: recording, start-up and the rule grid
     "imaginenav-oracle-nvs": ("sim", 8.36, "episode"),
     "imaginenav-geometric-controller": ("sim", 8.36, "episode"),
     "imaginenav-quickstart-policy": ("sim", 10.0, "episode"),
