@@ -268,11 +268,11 @@ class LearnedDetector(Detector):
     def _confirmed(self, det):
         """``det`` when the ``confirm`` - 1 steps before also detected the goal, each within
         ``CONFIRM_RADIUS`` of the next (a sporadic false alarm rarely repeats in the same place); else None."""
+        if self.confirm <= 1:  # the default: nothing to remember
+            return det
         from imaginenav_eval.agent.perception import CONFIRM_RADIUS
 
         self._recent = (self._recent + [det])[-self.confirm:]
-        if self.confirm <= 1:
-            return det
         if len(self._recent) < self.confirm or any(d is None for d in self._recent):
             return None
         pts = [np.asarray(d.position, np.float64)[:2] for d in self._recent]

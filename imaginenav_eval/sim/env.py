@@ -189,11 +189,18 @@ class NavEnv:
         collided = False
         self.steps += 1
         n = self._noise
-        if n is not None and (n.actuation != "none" or not n.sliding or self._odometry is not None):
-            collided = self._noisy_step(action)
-        elif action == STOP:
+        noisy = n is not None and (n.actuation != "none" or not n.sliding or self._odometry is not None)
+        if noisy:
+            self.last_actuation_error = None
+        if action == STOP:
             self.called_stop = True
             self.done = True
+        elif action in (LOOK_UP, LOOK_DOWN):
+            sign = 1.0 if action == LOOK_UP else -1.0
+            lim = math.radians(c.max_pitch_deg)
+            self.pitch = float(np.clip(self.pitch + sign * math.radians(c.tilt_deg), -lim, lim))
+        elif noisy:
+            collided = self._noisy_motion(action)
         elif action == MOVE_FORWARD:
             x, y, yaw = self.pose
             nx, ny, collided = self.house.navgrid.try_move(x, y, c.forward_step * math.cos(yaw),
@@ -205,10 +212,8 @@ class NavEnv:
             sign = 1.0 if action == TURN_LEFT else -1.0
             self.pose = np.array([self.pose[0], self.pose[1],
                                   wrap_angle(self.pose[2] + sign * math.radians(c.turn_deg))])
-        elif action in (LOOK_UP, LOOK_DOWN):
-            sign = 1.0 if action == LOOK_UP else -1.0
-            lim = math.radians(c.max_pitch_deg)
-            self.pitch = float(np.clip(self.pitch + sign * math.radians(c.tilt_deg), -lim, lim))
+        if noisy and self._odometry is not None and action in (STOP, LOOK_UP, LOOK_DOWN):
+            self._odometry.update((0.0, 0.0), self.pose, 0.0, 0.0)  # no motion: the estimate's step is empty
         self.trajectory.append(self.pose.copy())
         if self.steps >= c.max_steps:
             self.done = True
@@ -223,56 +228,46 @@ class NavEnv:
             info["metrics"] = self.metrics()
         return self.observe(), reward, self.done, info
 
-    def _noisy_step(self, action: int) -> bool:
-        """``step``'s motion under actuation noise / no sliding / noisy odometry; returns ``collided``."""
+    def _noisy_motion(self, action: int) -> bool:
+        """``step``'s MOVE_FORWARD / TURN under actuation noise, no sliding or noisy odometry (which it
+        updates); returns ``collided``."""
         from imaginenav_eval.sim.noise import actuation_error
 
         c, n = self.config, self._noise
         x, y, yaw = (float(v) for v in self.pose)
-        commanded = (0.0, 0.0)
-        self.last_actuation_error = None
-        if action == STOP:
-            self.called_stop = True
-            self.done = True
-        elif action in (LOOK_UP, LOOK_DOWN):
-            sign = 1.0 if action == LOOK_UP else -1.0
-            lim = math.radians(c.max_pitch_deg)
-            self.pitch = float(np.clip(self.pitch + sign * math.radians(c.tilt_deg), -lim, lim))
         collided = False
-        moved = turned = 0.0
-        if action in (MOVE_FORWARD, TURN_LEFT, TURN_RIGHT):
-            turn = 0.0 if action == MOVE_FORWARD else (1.0 if action == TURN_LEFT else -1.0) * math.radians(c.turn_deg)
-            fwd = c.forward_step if action == MOVE_FORWARD else 0.0
-            commanded = (fwd, turn)
-            ef = el = er = 0.0
-            if n.actuation != "none":
-                err = actuation_error(self._streams["actuation"], "move" if action == MOVE_FORWARD else "turn",
-                                      n.actuation_multiplier)
-                err[2] *= 1.0 if turn >= 0 else -1.0  # both turn directions overshoot on average
-                self.last_actuation_error = err
-                ef, el, er = (float(v) for v in err)
-            f, lat = fwd + ef, el
-            dx = f * math.cos(yaw) + lat * math.sin(yaw)  # lateral error: to the agent's right
-            dy = f * math.sin(yaw) - lat * math.cos(yaw)
-            nx, ny = x, y
-            if dx or dy:
-                grid = self.house.navgrid
-                if math.hypot(dx, dy) < grid.resolution / 2:  # a turn's shift: segment_free tests the two ends
-                    free = grid.is_navigable(x, y) and grid.is_navigable(x + dx, y + dy)
-                else:
-                    free = grid.segment_free(x, y, x + dx, y + dy)
-                if free:
-                    nx, ny = x + dx, y + dy
-                elif n.sliding:
-                    nx, ny, collided = grid.try_move(x, y, dx, dy)
-                else:  # no sliding (Habitat's 2020 PointNav challenge): a colliding move stays put
-                    collided = True
-            moved = math.hypot(nx - x, ny - y)
-            self.path_length += moved
-            self.collisions += int(collided)
-            dyaw = turn + er
-            turned = abs(dyaw)
-            self.pose = np.array([nx, ny, (yaw + dyaw + math.pi) % (2 * math.pi) - math.pi if dyaw else yaw])
+        turn = 0.0 if action == MOVE_FORWARD else (1.0 if action == TURN_LEFT else -1.0) * math.radians(c.turn_deg)
+        fwd = c.forward_step if action == MOVE_FORWARD else 0.0
+        commanded = (fwd, turn)
+        ef = el = er = 0.0
+        if n.actuation != "none":
+            err = actuation_error(self._streams["actuation"], "move" if action == MOVE_FORWARD else "turn",
+                                  n.actuation_multiplier)
+            err[2] *= 1.0 if turn >= 0 else -1.0  # both turn directions overshoot on average
+            self.last_actuation_error = err
+            ef, el, er = (float(v) for v in err)
+        f, lat = fwd + ef, el
+        dx = f * math.cos(yaw) + lat * math.sin(yaw)  # lateral error: to the agent's right
+        dy = f * math.sin(yaw) - lat * math.cos(yaw)
+        nx, ny = x, y
+        if dx or dy:
+            grid = self.house.navgrid
+            if math.hypot(dx, dy) < grid.resolution / 2:  # a turn's shift: segment_free tests the two ends
+                free = grid.is_navigable(x, y) and grid.is_navigable(x + dx, y + dy)
+            else:
+                free = grid.segment_free(x, y, x + dx, y + dy)
+            if free:
+                nx, ny = x + dx, y + dy
+            elif n.sliding:
+                nx, ny, collided = grid.try_move(x, y, dx, dy)
+            else:  # no sliding (Habitat's 2020 PointNav challenge): a colliding move stays put
+                collided = True
+        moved = math.hypot(nx - x, ny - y)
+        self.path_length += moved
+        self.collisions += int(collided)
+        dyaw = turn + er
+        turned = abs(dyaw)
+        self.pose = np.array([nx, ny, wrap_angle(yaw + dyaw) if dyaw else yaw])
         if self._odometry is not None:
             self._odometry.update(commanded, self.pose, moved, turned)
         return collided
@@ -349,11 +344,6 @@ class NavEnv:
         n = self._noise
         if n is None or not n.sensors or self._streams is None:
             return views
-        from imaginenav_eval.sim.noise import gaussian_rgb, redwood_depth
+        from imaginenav_eval.sim.noise import sensor_noise
 
-        rng = self._streams["source"]
-        if n.depth != "none" and "depth" in views:
-            views["depth"] = redwood_depth(views["depth"], rng, n.depth_multiplier, far=self.config.depth_range[1])
-        if n.rgb > 0 and "rgb" in views:
-            views["rgb"] = gaussian_rgb(views["rgb"], rng, n.rgb)
-        return views
+        return sensor_noise(views, n, self._streams["source"], far=self.config.depth_range[1])

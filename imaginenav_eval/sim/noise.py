@@ -387,6 +387,16 @@ def gaussian_rgb(rgb, rng, intensity: float) -> np.ndarray:
     return out.reshape(x.shape)
 
 
+def sensor_noise(views: dict, noise: "NoiseOptions", rng, far: float) -> dict:
+    """``noise``'s camera noise on rendered maps (a single view or panorama stacks), depth first, then RGB
+    (the order the draws come from ``rng``); maps other than depth and RGB pass unchanged."""
+    if noise.depth != "none" and "depth" in views:
+        views["depth"] = redwood_depth(views["depth"], rng, noise.depth_multiplier, far=far)
+    if noise.rgb > 0 and "rgb" in views:
+        views["rgb"] = gaussian_rgb(views["rgb"], rng, noise.rgb)
+    return views
+
+
 # ------------------------------------------------------------------------------------------ actuation
 def locobot_params(kind: str) -> tuple[np.ndarray, np.ndarray]:
     """(mean, σ) of (forward m, lateral m, rotation rad) for a ``move`` or a ``turn``."""

@@ -176,13 +176,11 @@ def show_house(seed: int, out, width: int = 128, height: int = 128, overwrite: b
         device = getattr(renderer, "device_info", "")
         noisy = None
         if noise is not None and noise.sensors:
-            from imaginenav_eval.sim.noise import episode_streams, gaussian_rgb, redwood_depth
+            from imaginenav_eval.sim.noise import episode_streams, sensor_noise
 
             rng = episode_streams(sample_seed, house.scene_id, "sim-show")["sensors"]
             v = samples[0]
-            noisy = {"rgb": gaussian_rgb(v["rgb"], rng, noise.rgb) if noise.rgb > 0 else v["rgb"],
-                     "depth": redwood_depth(v["depth"], rng, noise.depth_multiplier, far=renderer.depth_range[1])
-                     if noise.depth != "none" else v["depth"]}
+            noisy = sensor_noise({"rgb": v["rgb"], "depth": v["depth"]}, noise, rng, far=renderer.depth_range[1])
     finally:
         renderer.close()
     with atomic_output_dir(out, overwrite=overwrite) as tmp:
