@@ -36,7 +36,7 @@ from imaginenav_data.schema import ACTION_NAMES, LOOK_DOWN, LOOK_UP, MOVE_FORWAR
 from imaginenav_eval.sim import CAMERA_HEIGHT, DEPTH_RANGE, HFOV_DEG
 from imaginenav_eval.sim.house import House, parse_scene_id
 from imaginenav_eval.sim.house_generator import generate_house
-from imaginenav_eval.sim.noise import NoiseOptions
+from imaginenav_eval.sim.noise import NoiseOptions, actuation_error
 
 
 @dataclasses.dataclass
@@ -230,11 +230,10 @@ class NavEnv:
 
     def _noisy_motion(self, action: int) -> bool:
         """``step``'s MOVE_FORWARD / TURN under actuation noise, no sliding or noisy odometry (which it
-        updates); returns ``collided``."""
-        from imaginenav_eval.sim.noise import actuation_error
-
+        updates); returns ``collided``. (Python floats throughout and the grid's scalar tests, the same
+        arithmetic as the noise-free path's numpy tests: this runs every step.)"""
         c, n = self.config, self._noise
-        x, y, yaw = (float(v) for v in self.pose)
+        x, y, yaw = self.pose.tolist()
         collided = False
         turn = 0.0 if action == MOVE_FORWARD else (1.0 if action == TURN_LEFT else -1.0) * math.radians(c.turn_deg)
         fwd = c.forward_step if action == MOVE_FORWARD else 0.0
@@ -245,7 +244,7 @@ class NavEnv:
                                   n.actuation_multiplier)
             err[2] *= 1.0 if turn >= 0 else -1.0  # both turn directions overshoot on average
             self.last_actuation_error = err
-            ef, el, er = (float(v) for v in err)
+            ef, el, er = err.tolist()
         f, lat = fwd + ef, el
         dx = f * math.cos(yaw) + lat * math.sin(yaw)  # lateral error: to the agent's right
         dy = f * math.sin(yaw) - lat * math.cos(yaw)
@@ -253,9 +252,9 @@ class NavEnv:
         if dx or dy:
             grid = self.house.navgrid
             if math.hypot(dx, dy) < grid.resolution / 2:  # a turn's shift: segment_free tests the two ends
-                free = grid.is_navigable(x, y) and grid.is_navigable(x + dx, y + dy)
+                free = grid.point_free(x, y) and grid.point_free(x + dx, y + dy)
             else:
-                free = grid.segment_free(x, y, x + dx, y + dy)
+                free = grid.segment_clear(x, y, x + dx, y + dy)
             if free:
                 nx, ny = x + dx, y + dy
             elif n.sliding:

@@ -113,6 +113,38 @@ class NavGrid:
         t = np.linspace(0.0, 1.0, n)
         return bool(np.all(self.is_navigable(x0 + t * (x1 - x0), y0 + t * (y1 - y0))))
 
+    def point_free(self, x: float, y: float) -> bool:
+        """:meth:`is_navigable` of one point of Python floats, without numpy arrays (the same cell
+        arithmetic, so the same answer; the noisy simulator's per-step tests)."""
+        if not (math.isfinite(x) and math.isfinite(y)):
+            return bool(self.is_navigable(x, y))
+        res = self.resolution
+        c = math.floor((x - self.origin[0]) / res)
+        r = math.floor((y - self.origin[1]) / res)
+        h, w = self.navigable.shape
+        return 0 <= r < h and 0 <= c < w and bool(self.navigable[r, c])
+
+    def segment_clear(self, x0: float, y0: float, x1: float, y1: float) -> bool:
+        """:meth:`segment_free` of one segment of Python floats, without numpy arrays: the same points
+        (``np.linspace``'s ``i * (1 / (n - 1))``, the last exactly 1) and cells, so the same answer."""
+        x0, y0, x1, y1 = float(x0), float(y0), float(x1), float(y1)
+        if not all(math.isfinite(v) for v in (x0, y0, x1, y1)):
+            return self.segment_free(x0, y0, x1, y1)
+        res = self.resolution
+        n = max(2, int(math.ceil(math.hypot(x1 - x0, y1 - y0) / (res / 2))) + 1)
+        step = 1.0 / (n - 1)
+        dx, dy = x1 - x0, y1 - y0
+        ox, oy = self.origin[0], self.origin[1]
+        nav = self.navigable
+        h, w = nav.shape
+        for i in range(n):
+            t = i * step if i < n - 1 else 1.0
+            c = math.floor((x0 + t * dx - ox) / res)
+            r = math.floor((y0 + t * dy - oy) / res)
+            if not (0 <= r < h and 0 <= c < w and nav[r, c]):
+                return False
+        return True
+
     # ------------------------------------------------------------------ motion
     def try_move(self, x: float, y: float, dx: float, dy: float) -> tuple[float, float, bool]:
         """Move by (dx, dy) with Habitat-like sliding. Returns (x', y', collided).

@@ -405,21 +405,21 @@ def locobot_params(kind: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 _LOCOBOT = {k: locobot_params(k) for k in LOCOBOT}
+_LOCOBOT_FLOATS = {k: (m.tolist(), sd.tolist()) for k, (m, sd) in _LOCOBOT.items()}
 
 
 def actuation_error(rng: np.random.Generator, kind: str, multiplier: float) -> np.ndarray:
     """One action's (forward, lateral, rotation) error: a truncated Gaussian sample of the LoCoBot
     table of ``kind`` (``move`` / ``turn``) times ``multiplier`` (the rotation's sign still to apply)."""
-    mean, std = _LOCOBOT[kind]
-    z = rng.standard_normal(3)
-    bad = np.abs(z) > TRUNCATION_SIGMAS
-    while bad.any():  # a normal truncated at ±3 σ: the samples beyond are redrawn
-        z[bad] = rng.standard_normal(int(bad.sum()))
-        bad = np.abs(z) > TRUNCATION_SIGMAS
-    z *= std
-    z += mean
-    z *= float(multiplier)
-    return z
+    mean, std = _LOCOBOT_FLOATS[kind]
+    z = rng.standard_normal(3).tolist()
+    bad = [i for i in range(3) if abs(z[i]) > TRUNCATION_SIGMAS]
+    while bad:  # a normal truncated at ±3 σ: the samples beyond are redrawn (in index order)
+        for i, v in zip(bad, rng.standard_normal(len(bad)).tolist()):
+            z[i] = v
+        bad = [i for i in range(3) if abs(z[i]) > TRUNCATION_SIGMAS]
+    m = float(multiplier)
+    return np.array([(z[i] * std[i] + mean[i]) * m for i in range(3)])
 
 
 # ------------------------------------------------------------------------------------------ odometry
