@@ -240,7 +240,8 @@ def _rounded_table(values: np.ndarray, scale: float) -> np.ndarray:
 
 def _jitter_entries(dr: np.ndarray, dc: np.ndarray, shape) -> tuple[np.ndarray, np.ndarray]:
     """For row and column shifts of the pixels of consecutive frames of ``shape`` ((H, W) or (V, H, W)):
-    the shifted pixels' flat indices and the (clamped) flat indices they read, both int32."""
+    the shifted pixels' flat indices and the (clamped) flat indices they read, both intp (numpy's index
+    type: a gather with them needs no conversion)."""
     h, w = shape[-2:]
     hw = h * w
     pos = np.flatnonzero((dr != 0) | (dc != 0)).astype(np.int64)
@@ -248,7 +249,7 @@ def _jitter_entries(dr: np.ndarray, dc: np.ndarray, shape) -> tuple[np.ndarray, 
     r, c = np.divmod(rc, w)
     r = np.clip(r + dr[pos], 0, h - 1)
     c = np.clip(c + dc[pos], 0, w - 1)
-    return pos.astype(np.int32), (view * hw + r * w + c).astype(np.int32)
+    return pos.astype(np.intp), (view * hw + r * w + c).astype(np.intp)
 
 
 def _jitter_frames(values: np.ndarray, scale: float, shape):
@@ -264,7 +265,7 @@ def _jitter_frames(values: np.ndarray, scale: float, shape):
                                + tuple(shape[-2:]))
     bounds = np.searchsorted(pos, np.arange(frames + 1, dtype=np.int64) * n)
     frame_of = np.repeat(np.arange(frames, dtype=np.int64), np.diff(bounds))
-    return bounds.tolist(), (pos - frame_of * n).astype(np.int32), (src - frame_of * n).astype(np.int32)
+    return bounds.tolist(), (pos - frame_of * n).astype(np.intp), (src - frame_of * n).astype(np.intp)
 
 
 def _saturating_table(values: np.ndarray, scale: float):
@@ -277,49 +278,87 @@ def _saturating_table(values: np.ndarray, scale: float):
 
 class NormalSource:
     """Standard normals for one frame's noise: fresh from ``rng``, or windows of a :class:`NormalPool`
-    at offsets ``rng`` picks (when the frame is not larger than half the pool)."""
+    at offsets ``rng`` picks (when the frame is not larger than half the pool). What a frame shape and
+    scale need from the pool is looked up once per source (``_plans``), and :func:`redwood_depth` keeps
+    its work arrays here between frames."""
 
     def __init__(self, rng: np.random.Generator, pool: NormalPool | None = None):
         self.rng = rng
         self.pool = pool
+        self._plans: dict = {}
+
+    def _pooled(self, n: int) -> bool:
+        return self.pool is not None and n <= len(self.pool) // 2
 
     def offset(self, n: int) -> int | None:
         """A window's offset into the pool, or None: draw fresh normals."""
-        if self.pool is None or n > len(self.pool) // 2:
+        if not self._pooled(n):
             return None
         return min(int(self.rng.random() * (len(self.pool) - n + 1)), len(self.pool) - n)
 
+    def _window(self, kind, n: int, scale: float, make):
+        """The pool's table ``make`` of ``scale`` (cached) and a window's offset for n samples; None: fresh."""
+        key = (kind, n, scale)
+        plan = self._plans.get(key)
+        if plan is None:
+            plan = self._plans[key] = ((self.pool.cached((kind, scale), make, np.float32(scale)
+                                                         if kind == "scaled" else scale), len(self.pool) - n)
+                                       if self._pooled(n) else None)
+        if plan is None:
+            return None, None
+        table, last = plan
+        return table, min(int(self.rng.random() * (last + 1)), last)  # = offset(n)
+
     def normals(self, shape, scale: float = 1.0) -> np.ndarray:
         """float32 normals of σ ``scale`` (read-only when pooled)."""
-        n = math.prod(shape)
-        off = self.offset(n)
-        if off is None:
+        return self.flat_normals(math.prod(shape), scale).reshape(shape)
+
+    def flat_normals(self, n: int, scale: float = 1.0) -> np.ndarray:
+        """:meth:`normals` of shape (n,)."""
+        table, off = self._window("scaled", n, scale, np.multiply)
+        if table is None:
             z = self.rng.standard_normal(n, dtype=np.float32)
             if scale != 1.0:
                 z *= np.float32(scale)
-            return z.reshape(shape)
-        table = self.pool.cached(("scaled", scale), np.multiply, np.float32(scale))
-        return table[off:off + n].reshape(shape)
+            return z
+        return table[off:off + n]
 
     def jitter(self, shape, scale: float) -> tuple[np.ndarray, np.ndarray]:
         """Pixel jitter of ``rint(N(0, scale²))`` rows and columns for one frame of ``shape`` ((H, W) or
         (V, H, W)), as (flat indices of the shifted pixels, flat indices they read, clamped to their view).
         Pooled: one of the pool's frame-aligned patterns (``len(pool) // pixels`` of them)."""
-        n = math.prod(shape)
-        if self.pool is None or n > len(self.pool) // 2:
+        key = ("jitter", shape, scale)
+        plan = self._plans.get(key)
+        if plan is None:
+            n = math.prod(shape)
+            plan = None
+            if self._pooled(n):
+                bounds, pos, src = self.pool.cached(("jitter", scale, shape), _jitter_frames, scale, shape)
+                plan = (bounds, pos, src, len(bounds) - 2)
+            self._plans[key] = plan
+        if plan is None:
+            n = math.prod(shape)
             z = self.rng.standard_normal(2 * n, dtype=np.float32)
             return _jitter_entries(_rounded_table(z[:n], scale), _rounded_table(z[n:], scale), shape)
-        bounds, pos, src = self.pool.cached(("jitter", scale, shape), _jitter_frames, scale, shape)
-        k = min(int(self.rng.random() * (len(bounds) - 1)), len(bounds) - 2)
-        return pos[bounds[k]:bounds[k + 1]], src[bounds[k]:bounds[k + 1]]
+        bounds, pos, src, last = plan
+        k = min(int(self.rng.random() * (last + 1)), last)
+        a, b = bounds[k], bounds[k + 1]
+        return pos[a:b], src[a:b]
 
     def saturating(self, n: int, scale: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``rint(N(0, scale²))`` over n samples as uint8 (positive part, negative part, 255 - positive)."""
-        off = self.offset(n)
-        if off is None:
+        t, off = self._window("saturating", n, scale, _saturating_table)
+        if t is None:
             return _saturating_table(self.rng.standard_normal(n, dtype=np.float32), scale)
-        t = self.pool.cached(("saturating", scale), _saturating_table, scale)
-        return tuple(x[off:off + n] for x in t)
+        return t[0][off:off + n], t[1][off:off + n], t[2][off:off + n]
+
+    def work(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:func:`redwood_depth`'s work arrays for frames of n pixels: float32, bool, bool (never returned)."""
+        key = ("work", n)
+        w = self._plans.get(key)
+        if w is None:
+            w = self._plans[key] = (np.empty(n, np.float32), np.empty(n, bool), np.empty(n, bool))
+        return w
 
 
 def _source(rng) -> NormalSource:
@@ -339,6 +378,28 @@ def jitter_gather(img: np.ndarray, source, sigma_px: float, out: np.ndarray | No
     return out
 
 
+_REDWOOD_C = np.float32(REDWOOD_BASELINE / REDWOOD_QUANTUM)
+_FAR_LIMITS: dict = {}
+
+
+def _far_limits(far):
+    """For :func:`redwood_depth`'s ``far``: the jittered clean disparity (in 1/8 steps) a reading must
+    exceed (None: no far clip), and the largest kept result as float32 bits (None: none is kept)."""
+    got = _FAR_LIMITS.get(far)
+    if got is None:
+        c = _REDWOOD_C
+        bound = np.array(np.finfo(np.float32).max, np.float32).view(np.uint32)  # k > 0: a finite result
+        thr = None
+        if far is not None:
+            thr = c / (np.float32(far) - np.float32(1e-4))
+            f = np.float32(far) + np.float32(0.0)  # (-0 as +0)
+            bound = np.minimum(np.array(f).view(np.uint32), bound) if f >= 0 else None  # far < 0: nothing kept
+        got = (thr, bound)
+        if len(_FAR_LIMITS) < 64:
+            _FAR_LIMITS[far] = got
+    return got
+
+
 def redwood_depth(depth, rng, multiplier: float = 1.0, far: float | None = None) -> np.ndarray:
     """Redwood-like noisy copy of a depth image (H, W) or a stack (V, H, W) in metres (see the module
     docstring); 0 where the reading is dropped. ``rng``: a Generator (fresh normals) or a
@@ -346,30 +407,38 @@ def redwood_depth(depth, rng, multiplier: float = 1.0, far: float | None = None)
     noisy one beyond it are dropped); None: only non-positive and non-finite readings are."""
     src = _source(rng)
     d = np.asarray(depth, np.float32)
-    m = float(multiplier)
-    c = np.float32(REDWOOD_BASELINE / REDWOOD_QUANTUM)
+    shape, n, m = d.shape, d.size, float(multiplier)
+    c = _REDWOOD_C
     # k = rint((35.130 / d + N(0, sigma²)) * 8): the disparity in 1/8 steps; back to depth 35.130 / (k / 8).
-    # d = 0 gives k = inf (dropped: k < inf, or the far clip), d < 0 and NaN give k <= 0 or NaN (dropped: k > 0)
+    # A reading is kept where k > 0 and 35.130 / (k / 8) is finite and within ``far`` (and, with ``far``, its
+    # clean jittered reading was not at the far clip). For k > 0 (whole or +inf), 35.130 / (k / 8) is
+    # +0 (k = inf: d = 0) or positive, and every other k (0, negative, NaN) gives -0, a negative, +-inf or NaN:
+    # so the test is one unsigned comparison of the result's bits, 0 <= bits <= bits(far) (floats >= +0 sort
+    # as their bits, and the sign bit puts negatives above them), and the dropped readings are zeroed as bits.
+    # Flat work arrays kept by the source, one numpy call per step (this runs on every frame).
+    k, seen, valid = src.work(n)
+    thr, bound = _far_limits(far)
+    bits = np.empty(n, np.uint32)
+    out = bits.view(np.float32)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        k = c / d
+        np.divide(c, d.reshape(-1), out=k)
         if m > 0:  # the jitter moves the clean readings (as disparities: the same gather) before the noise
-            jitter_gather(k, src, REDWOOD_JITTER_PX * m, out=k)
-        seen = None
-        if far is not None:  # a clean reading at the far clip: nothing within range, dropped
-            seen = k > c / (np.float32(far) - np.float32(1e-4))
+            pos, at = src.jitter(shape, REDWOOD_JITTER_PX * m)
+            k[pos] = k[at]  # the right side is gathered first: in place is safe
+        if thr is not None:  # a clean reading at the far clip: nothing within range, dropped
+            np.greater(k, thr, out=seen)
         if m > 0:
-            k += src.normals(d.shape, REDWOOD_DISPARITY_SIGMA * m / REDWOOD_QUANTUM)
+            np.add(k, src.flat_normals(n, REDWOOD_DISPARITY_SIGMA * m / REDWOOD_QUANTUM), out=k)
         np.rint(k, out=k)
-        valid = k > 0  # NaN, and the disparity of d <= 0 (or of one quantised to 0): no reading
-        np.fmax(k, np.float32(1.0), out=k)  # so that out is finite, NaN included (multiplying by valid clears it)
-        out = c / k
-        if seen is not None:
-            valid &= out <= np.float32(far)
-            valid &= seen
-        else:
-            valid &= k < np.float32(np.inf)
-    out *= valid
-    return out
+        np.divide(c, k, out=out)
+    if bound is None:
+        bits.fill(0)
+    else:
+        np.less_equal(bits, bound, out=valid)
+        if thr is not None:
+            np.logical_and(valid, seen, out=valid)
+        np.multiply(bits, valid, out=bits)
+    return out.reshape(shape)
 
 
 def gaussian_rgb(rgb, rng, intensity: float) -> np.ndarray:
