@@ -36,7 +36,7 @@ from imaginenav_data.schema import ACTION_NAMES, LOOK_DOWN, LOOK_UP, MOVE_FORWAR
 from imaginenav_eval.sim import CAMERA_HEIGHT, DEPTH_RANGE, HFOV_DEG
 from imaginenav_eval.sim.house import House, parse_scene_id
 from imaginenav_eval.sim.house_generator import generate_house
-from imaginenav_eval.sim.noise import NoiseOptions, actuation_error
+from imaginenav_eval.sim.noise import NoiseOptions, actuation_error, sensor_noise
 
 
 @dataclasses.dataclass
@@ -339,10 +339,9 @@ class NavEnv:
                                                                 outputs=outputs or self.config.outputs))
 
     def _sensor_noise(self, views: dict) -> dict:
-        """The agent's camera noise on rendered maps (single views or panorama stacks)."""
+        """The agent's camera noise on rendered maps (single views or panorama stacks: fresh renders, so
+        the noisy maps are written over them)."""
         n = self._noise
         if n is None or not n.sensors or self._streams is None:
             return views
-        from imaginenav_eval.sim.noise import sensor_noise
-
-        return sensor_noise(views, n, self._streams["source"], far=self.config.depth_range[1])
+        return sensor_noise(views, n, self._streams["source"], far=self.config.depth_range[1], overwrite=True)

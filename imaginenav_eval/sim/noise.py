@@ -31,9 +31,11 @@ directly. :class:`NoiseOptions` is what a run records (``to_json``).
 
 from __future__ import annotations
 
+import contextvars
 import dataclasses
 import hashlib
 import math
+import threading
 
 import numpy as np
 
@@ -352,12 +354,38 @@ class NormalSource:
             return _saturating_table(self.rng.standard_normal(n, dtype=np.float32), scale)
         return t[0][off:off + n], t[1][off:off + n], t[2][off:off + n]
 
-    def work(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """:func:`redwood_depth`'s work arrays for frames of n pixels: float32, bool, bool (never returned)."""
-        key = ("work", n)
+    def depth_frame(self, shape, jitter_px: float, sigma: float):
+        """:func:`redwood_depth`'s draws for one frame of ``shape``: its jitter (shifted pixels, the pixels
+        they read, flat) then its normals of σ ``sigma`` (flat), exactly as :meth:`jitter` then
+        :meth:`flat_normals` (pooled: with one lookup)."""
+        key = ("depth", shape, jitter_px, sigma)
+        plan = self._plans.get(key)
+        if plan is None:
+            n = math.prod(shape)
+            plan = False
+            if self._pooled(n):
+                bounds, pos, at = self.pool.cached(("jitter", jitter_px, shape), _jitter_frames, jitter_px, shape)
+                table = self.pool.cached(("scaled", sigma), np.multiply, np.float32(sigma))
+                plan = (bounds, pos, at, len(bounds) - 2, table, len(self.pool) - n, n)
+            self._plans[key] = plan
+        if plan is False:
+            pos, at = self.jitter(shape, jitter_px)
+            return pos, at, self.flat_normals(math.prod(shape), sigma)
+        bounds, pos, at, last, table, last_off, n = plan
+        rand = self.rng.random
+        j = min(int(rand() * (last + 1)), last)
+        off = min(int(rand() * (last_off + 1)), last_off)
+        a, b = bounds[j], bounds[j + 1]
+        return pos[a:b], at[a:b], table[off:off + n]
+
+    def work(self, shape):
+        """:func:`redwood_depth`'s work arrays for frames of ``shape`` (never returned): float32 flat, the
+        same as ``shape``, and two bool of ``shape``."""
+        key = ("work", shape)
         w = self._plans.get(key)
         if w is None:
-            w = self._plans[key] = (np.empty(n, np.float32), np.empty(n, bool), np.empty(n, bool))
+            k = np.empty(math.prod(shape), np.float32)
+            w = self._plans[key] = (k, k.reshape(shape), np.empty(shape, bool), np.empty(shape, bool))
         return w
 
 
@@ -400,37 +428,68 @@ def _far_limits(far):
     return got
 
 
-def redwood_depth(depth, rng, multiplier: float = 1.0, far: float | None = None) -> np.ndarray:
+def _quiet_context():
+    """This thread's copy of a context in which numpy ignores divide, invalid and overflow errors, as in
+    ``np.errstate(divide="ignore", invalid="ignore", over="ignore")``, or None. numpy (2.x) keeps its error
+    state in a context variable, so a context copied once under that errstate and run per frame does the
+    same as entering one per frame (which costs more than a numpy pass); checked when it is made."""
+    ctx = getattr(_QUIET, "ctx", None)
+    if ctx is None:
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            ctx = contextvars.copy_context()
+        errs = ctx.run(np.geterr)
+        if not all(errs[k] == "ignore" for k in ("divide", "invalid", "over")):
+            ctx = False  # an error state outside the context: np.errstate per frame
+        _QUIET.ctx = ctx
+    return ctx or None
+
+
+_QUIET = threading.local()
+
+
+def redwood_depth(depth, rng, multiplier: float = 1.0, far: float | None = None, *,
+                  overwrite: bool = False) -> np.ndarray:
     """Redwood-like noisy copy of a depth image (H, W) or a stack (V, H, W) in metres (see the module
     docstring); 0 where the reading is dropped. ``rng``: a Generator (fresh normals) or a
     :class:`NormalSource`. ``far``: the sensor's far limit (a clean reading at it, the far clip, and a
-    noisy one beyond it are dropped); None: only non-positive and non-finite readings are."""
+    noisy one beyond it are dropped); None: only non-positive and non-finite readings are.
+    ``overwrite``: the result may be written over ``depth`` (an array the caller gives up)."""
     src = _source(rng)
     d = np.asarray(depth, np.float32)
-    shape, n, m = d.shape, d.size, float(multiplier)
-    c = _REDWOOD_C
+    ctx = _quiet_context()
+    if ctx is None:
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            return _redwood(d, src, float(multiplier), far, overwrite)
+    return ctx.run(_redwood, d, src, float(multiplier), far, overwrite)
+
+
+def _redwood(d: np.ndarray, src: NormalSource, m: float, far, overwrite: bool) -> np.ndarray:
     # k = rint((35.130 / d + N(0, sigma²)) * 8): the disparity in 1/8 steps; back to depth 35.130 / (k / 8).
     # A reading is kept where k > 0 and 35.130 / (k / 8) is finite and within ``far`` (and, with ``far``, its
     # clean jittered reading was not at the far clip). For k > 0 (whole or +inf), 35.130 / (k / 8) is
     # +0 (k = inf: d = 0) or positive, and every other k (0, negative, NaN) gives -0, a negative, +-inf or NaN:
     # so the test is one unsigned comparison of the result's bits, 0 <= bits <= bits(far) (floats >= +0 sort
     # as their bits, and the sign bit puts negatives above them), and the dropped readings are zeroed as bits.
-    # Flat work arrays kept by the source, one numpy call per step (this runs on every frame).
-    k, seen, valid = src.work(n)
+    # Work arrays kept by the source, one numpy call per step (this runs on every frame; floating-point
+    # errors are ignored by the caller).
+    shape, c = d.shape, _REDWOOD_C
+    kf, k, seen, valid = src.work(shape)
     thr, bound = _far_limits(far)
-    bits = np.empty(n, np.uint32)
-    out = bits.view(np.float32)
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        np.divide(c, d.reshape(-1), out=k)
-        if m > 0:  # the jitter moves the clean readings (as disparities: the same gather) before the noise
-            pos, at = src.jitter(shape, REDWOOD_JITTER_PX * m)
-            k[pos] = k[at]  # the right side is gathered first: in place is safe
-        if thr is not None:  # a clean reading at the far clip: nothing within range, dropped
-            np.greater(k, thr, out=seen)
-        if m > 0:
-            np.add(k, src.flat_normals(n, REDWOOD_DISPARITY_SIGMA * m / REDWOOD_QUANTUM), out=k)
-        np.rint(k, out=k)
-        np.divide(c, k, out=out)
+    np.divide(c, d, out=k)  # (the only read of d: the result may go into it)
+    if overwrite and d.flags.c_contiguous and d.flags.writeable:
+        out, bits = d, d.view(np.uint32)
+    else:
+        bits = np.empty(shape, np.uint32)
+        out = bits.view(np.float32)
+    if m > 0:  # the jitter moves the clean readings (as disparities: the same gather) before the noise
+        pos, at, z = src.depth_frame(shape, REDWOOD_JITTER_PX * m, REDWOOD_DISPARITY_SIGMA * m / REDWOOD_QUANTUM)
+        kf[pos] = kf[at]  # the right side is gathered first: in place is safe
+    if thr is not None:  # a clean reading at the far clip: nothing within range, dropped
+        np.greater(k, thr, out=seen)
+    if m > 0:
+        np.add(kf, z, out=kf)
+    np.rint(k, out=k)
+    np.divide(c, k, out=out)
     if bound is None:
         bits.fill(0)
     else:
@@ -438,31 +497,34 @@ def redwood_depth(depth, rng, multiplier: float = 1.0, far: float | None = None)
         if thr is not None:
             np.logical_and(valid, seen, out=valid)
         np.multiply(bits, valid, out=bits)
-    return out.reshape(shape)
+    return out
 
 
-def gaussian_rgb(rgb, rng, intensity: float) -> np.ndarray:
+def gaussian_rgb(rgb, rng, intensity: float, *, overwrite: bool = False) -> np.ndarray:
     """uint8 image (..., 3) plus Gaussian noise of σ = ``intensity`` on the 0-1 scale, clipped, rounded
     (``rint(x + n) = x + rint(n)`` for integer x, so the noise is rounded to whole levels first and
-    added with saturation: ``min(x, 255 - n+) + n+``, then ``max(., n-) - n-``)."""
+    added with saturation: ``min(x, 255 - n+) + n+``, then ``max(., n-) - n-``). ``overwrite``: the
+    result may be written over ``rgb`` (an array the caller gives up)."""
     x = np.asarray(rgb, np.uint8)
     if intensity <= 0:
         return x.copy()
     pos, neg, room = _source(rng).saturating(x.size, 255.0 * intensity)
-    out = np.minimum(x.reshape(-1), room)
+    xf = x.reshape(-1)
+    out = np.minimum(xf, room, out=xf if overwrite and x.flags.c_contiguous and x.flags.writeable else None)
     out += pos
     np.maximum(out, neg, out=out)
     out -= neg
     return out.reshape(x.shape)
 
 
-def sensor_noise(views: dict, noise: "NoiseOptions", rng, far: float) -> dict:
+def sensor_noise(views: dict, noise: "NoiseOptions", rng, far: float, overwrite: bool = False) -> dict:
     """``noise``'s camera noise on rendered maps (a single view or panorama stacks), depth first, then RGB
-    (the order the draws come from ``rng``); maps other than depth and RGB pass unchanged."""
+    (the order the draws come from ``rng``); maps other than depth and RGB pass unchanged. ``overwrite``:
+    the noisy maps may be written over the clean ones (the caller's fresh renders, nobody else's)."""
     if noise.depth != "none" and "depth" in views:
-        views["depth"] = redwood_depth(views["depth"], rng, noise.depth_multiplier, far=far)
+        views["depth"] = redwood_depth(views["depth"], rng, noise.depth_multiplier, far=far, overwrite=overwrite)
     if noise.rgb > 0 and "rgb" in views:
-        views["rgb"] = gaussian_rgb(views["rgb"], rng, noise.rgb)
+        views["rgb"] = gaussian_rgb(views["rgb"], rng, noise.rgb, overwrite=overwrite)
     return views
 
 
