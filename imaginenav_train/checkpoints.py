@@ -31,6 +31,7 @@ BUILDERS = {
     "where2imagine": "imaginenav_train.models:build_where2imagine",
     "pointnav": "imaginenav_train.pointnav:build_policy",
     "perception": "imaginenav_train.perception:build_segmenter",
+    "matcher": "imaginenav_train.matcher:build_matcher",
 }
 PREFERRED = ("best", "last")  # what a run folder resolves to, in this order
 

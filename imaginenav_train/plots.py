@@ -49,16 +49,18 @@ def plot_curves(metrics: list[dict], path, *, title: str = "") -> Path:
 
 
 def plot_class_curves(history: list[dict], path, *, held_out: str, right: list[tuple[str, str]], title: str,
-                      metadata=None) -> Path:
-    """The classifiers' loss curves (PointNav, perception): left, the class-weighted cross-entropy on train
-    and on the ``held_out`` split; right, the ``(key, label)`` series of ``history`` on a 0-1 axis."""
+                      metadata=None, loss_label: str = "class-weighted cross-entropy") -> Path:
+    """The classifiers' loss curves (PointNav, perception, matcher): left, the loss on train and (where
+    ``history`` has ``val_loss``) on the ``held_out`` split; right, the ``(key, label)`` series of ``history``
+    on a 0-1 axis."""
     plt = _plt()
     ep = [r["epoch"] for r in history]
     fig, ax = plt.subplots(1, 2, figsize=(9, 3.4))
     ax[0].plot(ep, [r["train_loss"] for r in history], "o-", label="train")
-    ax[0].plot(ep, [r["val_loss"] for r in history], "s-", label=held_out)
+    if any("val_loss" in r for r in history):
+        ax[0].plot(ep, [r.get("val_loss", float("nan")) for r in history], "s-", label=held_out)
     ax[0].set_xlabel("epoch")
-    ax[0].set_ylabel("class-weighted cross-entropy")
+    ax[0].set_ylabel(loss_label)
     ax[0].legend()
     for (key, label), marker in zip(right, ("o-", "s-", "^-", "d-")):
         ax[1].plot(ep, [r[key] for r in history], marker, label=label)

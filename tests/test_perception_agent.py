@@ -117,7 +117,7 @@ def test_bad_perception_options_are_one_line_and_write_nothing(tmp_path, ckpt, e
         (["--detector", "learned", "--perception", tmp_path / "nope"], "--perception"),
         (["--detector", "learned"], "--perception: --detector learned needs a perception checkpoint"),
         (["--planner-semantics", "learned"], "--planner-semantics learned needs"),
-        (["--perception", ckpt], "this run has neither"),
+        (["--perception", ckpt], "this run has none"),
         (["--perception-preset", "learned", "--detector", "semantic", "--perception", ckpt], "--detector is semantic"),
         (["--perception-preset", "learnt"], "choose truth or learned"),
         (["--detector", "learned", "--perception", ckpt, "--perception-rule", "50"], "--perception-rule"),
@@ -182,7 +182,7 @@ def test_learned_semantics_never_read_the_views_label_maps():
     """Options carrying a ground-truth map full of the target: the learned planner scores what the segmenter
     predicts (here: nothing but wall), the truth planner what the map says."""
     from imaginenav_eval.agent.planners import OfflinePlanner
-    from imaginenav_eval.agent.types import PRIV_OFFLINE_PLANNER
+    from imaginenav_eval.agent.types import PRIV_GOAL_CATEGORY, PRIV_OFFLINE_PLANNER
 
     chair = CATEGORIES.index("chair")
     wall = PERCEPTION_CLASSES.index("wall")
@@ -195,7 +195,10 @@ def test_learned_semantics_never_read_the_views_label_maps():
     assert truth.score(opts, [], goal)["terms"][2, 0] > 0
     seg = Counting(fill=wall)
     learned = OfflinePlanner(w_novel=0, w_unexplored=0, semantics="learned", segmenter=seg)
-    assert learned.privileged == [] and learned.privileged_for("insinav") != []
+    # on InsINav the learned planner takes the category the agent's segmenter sees in the goal image: no
+    # goal-category-text privilege there either (the truth planner declares it)
+    assert learned.privileged == [] and learned.privileged_for("insinav") == []
+    assert PRIV_GOAL_CATEGORY in truth.privileged_for("insinav")
     sc = learned.score(opts, [], goal)
     assert seg.batches == [6] and (sc["terms"][:, 0] == 0).all()
     # a segmenter that sees the chair in view 4 only: the learned planner's target term follows it

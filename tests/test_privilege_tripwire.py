@@ -95,13 +95,26 @@ class Spy:
 
 
 @pytest.fixture(scope="module")
-def small_models(models, segmenter):
-    """The untrained models, Where2Imagine at 32 px input: the sweep's ~250 backbone passes stay cheap; and
-    an untrained perception segmenter (32 px input) for the learned detector and planner semantics."""
+def small_models(models, segmenter, matcher):
+    """The untrained models, Where2Imagine at 32 px input: the sweep's ~250 backbone passes stay cheap; an
+    untrained perception segmenter (32 px input) for the learned detector and planner semantics, and an untrained
+    instance matcher for the InsINav matcher detector."""
     from imaginenav_train.inference import Where2ImaginePredictor
 
     pred, runner = models[:2]
-    return Where2ImaginePredictor(pred.model, {**pred.config, "input_size": 32}), runner, segmenter
+    return Where2ImaginePredictor(pred.model, {**pred.config, "input_size": 32}), runner, segmenter, matcher
+
+
+@pytest.fixture(scope="module")
+def matcher():
+    """A freshly initialised instance matcher (width 8, 16 px crops)."""
+    import torch
+
+    from imaginenav_train.matcher import MatcherRunner, build_matcher
+
+    torch.manual_seed(0)
+    cfg = {"kind": "matcher", "width": 8, "embedding_dim": 16, "input_size": 16, "crop_size": 16}
+    return MatcherRunner(build_matcher(cfg), cfg)
 
 
 @pytest.fixture(scope="module")
@@ -122,10 +135,12 @@ def segmenter():
 def _build(spec, models):
     pred, runner = models[:2]
     seg = models[2] if len(models) > 2 else None
+    match = models[3] if len(models) > 3 else None
     if spec.agent != "imaginenav":
-        return make_agent(spec, **({"segmenter": seg} if spec.agent == "fbe" and seg is not None else {}))
+        return make_agent(spec, **({"segmenter": seg, "matcher": match} if spec.agent == "fbe" and seg is not None
+                                   else {}))
     return build_imaginenav(spec, predictor=pred, pointnav=runner() if spec.controller == "learned" else None,
-                            segmenter=seg)
+                            segmenter=seg, matcher=match)
 
 
 def _configs(vlm_url):
@@ -134,7 +149,7 @@ def _configs(vlm_url):
     learned detector on ObjectNav the offline planner comes with both --planner-semantics."""
     vlm = {"base_url": vlm_url, "model": "fake-vlm", "api_key_env": None, "timeout_s": 5, "retries": 0}
     for task, detector in (("objectnav", "auto"), ("objectnav", "learned"), ("insinav", "auto"),
-                           ("insinav", "instance-oracle")):
+                           ("insinav", "instance-oracle"), ("insinav", "matcher")):
         for agent in ("random", "fbe"):
             yield task, AgentOptions(agent=agent, detector=detector)
         for imag, nvs, mem, planner, ctrl in itertools.product(
@@ -142,9 +157,10 @@ def _configs(vlm_url):
             # learned perception meets the NVS (the views it segments), the planner (its semantics) and the
             # controller (the handle) in every combination; imagination and memory only choose which views and
             # keyframes there are: each of them is swept with the others' default (where2imagine, global)
-            if detector == "learned" and imag != "where2imagine" and mem != "global":
+            if detector in ("learned", "matcher") and imag != "where2imagine" and mem != "global":
                 continue
-            for sem in ("truth", "learned") if planner == "offline" and detector == "learned" else ("truth",):
+            learned = planner == "offline" and detector in ("learned", "matcher")
+            for sem in ("truth", "learned") if learned else ("truth",):
                 yield task, AgentOptions(imagination=imag, nvs=nvs, memory=mem, planner=planner, controller=ctrl,
                                          detector=detector, memory_encoder="w2i", cycle_steps=4,
                                          planner_semantics=sem, vlm=vlm if planner == "vlm" else {})
@@ -153,7 +169,7 @@ def _configs(vlm_url):
 _DECLARED_CACHE: dict = {}  # (role, kind, task) -> that component's declaration, shared by all _declared calls
 
 
-def _declared(spec, task, vlm_url, cache=None, segmenter=None):
+def _declared(spec, task, vlm_url, cache=None, segmenter=None, matcher=None):
     """The union of the components' own declarations on ``task`` (each kind built once, by the same
     factories the agent uses), so that only the unprivileged configurations need a whole agent."""
     cache = _DECLARED_CACHE if cache is None else cache
@@ -173,7 +189,7 @@ def _declared(spec, task, vlm_url, cache=None, segmenter=None):
 
     makers = {"nvs": lambda k: make_nvs(k), "planner": planner,
               "controller": lambda k: make_controller(k, pointnav=None) if k != "learned" else None,
-              "detector": lambda k: make_detector(task, k, perception=segmenter)}
+              "detector": lambda k: make_detector(task, k, perception=segmenter, matcher=matcher)}
     out = set()
     for role, make in makers.items():
         kind = getattr(spec, role)
@@ -187,7 +203,8 @@ def _declared(spec, task, vlm_url, cache=None, segmenter=None):
 def _unprivileged(models, vlm_url):
     out = []
     for task, spec in _configs(vlm_url):
-        declared = _declared(spec, task, vlm_url, segmenter=models[2] if len(models) > 2 else None)
+        declared = _declared(spec, task, vlm_url, segmenter=models[2] if len(models) > 2 else None,
+                             matcher=models[3] if len(models) > 3 else None)
         if declared:
             continue
         agent = _build(spec, models)
@@ -209,10 +226,15 @@ def test_every_unprivileged_configuration_runs_on_stripped_inputs(world, small_m
     # and the offline planner with --planner-semantics learned): every NVS x planner x controller, random
     # and FBE: the non-privileged framework (the --perception-preset learned runs) is in the sweep; (5 + 5 - 1)
     # imagination/memory pairs x 2 NVS x 3 planners x 2 controllers + random + FBE
-    assert len(configs) == 204 + 110, len(configs)
+    # the InsINav matcher (--detector matcher, the segmenter's proposals, the goal's category from the goal
+    # image) with the same sweep as the learned detector on ObjectNav: 110 more
+    assert len(configs) == 204 + 110 + 110, len(configs)
     assert {s.agent for _, s, _ in configs} == {"imaginenav", "random", "fbe"}
     learned = [(t, s) for t, s, _ in configs if t == "objectnav" and s.detector == "learned"]
     assert len(learned) == 110
+    matched = [(t, s) for t, s, _ in configs if t == "insinav" and s.detector == "matcher"]
+    assert len(matched) == 110
+    assert any(s.planner == "offline" and s.planner_semantics == "learned" and s.nvs == "warp" for _, s in matched)
     assert any(s.planner == "offline" and s.planner_semantics == "learned" and s.nvs == "warp"
                and s.controller == "geometric" and s.imagination == "where2imagine" and s.memory == "global"
                for _, s in learned)

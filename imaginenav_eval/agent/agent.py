@@ -155,6 +155,8 @@ class ImagineNavAgent:
             self.planner.reset(seed=int(s) & 0x7FFFFFFF)
 
     def reset(self, goal: Goal, sensors, privileged=None) -> None:
+        from imaginenav_eval.agent.perception import infer_goal
+
         self.goal = goal
         self.sensors = sensors
         self.privileged_access = privileged
@@ -164,6 +166,8 @@ class ImagineNavAgent:
         self.memory.reset()
         if self.perception is not None:
             self.perception.reset_episode()
+        # InsINav without the goal-category privilege: the category the segmenter sees in the goal image
+        self.goal, self.inferred_category = infer_goal(goal, self.perception)
         for c in self.feature_caches:
             c.clear_cache()
         # the privileged handle goes only to the components that declare the simulator
@@ -310,6 +314,7 @@ class ImagineNavAgent:
             "recoveries": self.recoveries,
             "stop_reason": self.stop_reason,
             **({"perception": self.perception.stats()} if self.perception is not None else {}),
+            **({"inferred_category": self.inferred_category} if getattr(self, "inferred_category", None) else {}),
             "privileged": self.privileged,
             "trace": {
                 "path": self.path,
@@ -398,12 +403,13 @@ def _load_predictor(spec: AgentOptions):
 
 
 def build_imaginenav(spec: AgentOptions, *, predictor=None, pointnav=None, encoder=None, segmenter=None,
-                     timing: bool = False, stop_distance: float = 0.9) -> ImagineNavAgent:
+                     matcher=None, timing: bool = False, stop_distance: float = 0.9) -> ImagineNavAgent:
     """The ImagineNav++ agent of ``spec``. ``predictor`` (a Where2ImaginePredictor), ``pointnav`` (a
     PointNavRunner or checkpoint), ``encoder`` (a memory encoder) and ``segmenter`` (a
     :class:`~imaginenav_eval.agent.perception.Perception` or SegmenterRunner) override what the spec names
-    (tests pass freshly initialised models); otherwise checkpoints load from ``spec.w2i`` /
-    ``spec.pointnav`` / ``spec.perception``. One segmenter serves the learned detector and the planner's
+    (tests pass freshly initialised models), ``matcher`` (a MatcherRunner) too; otherwise checkpoints load
+    from ``spec.w2i`` / ``spec.pointnav`` / ``spec.perception`` / ``spec.matcher``. One segmenter serves the
+    learned detector and the planner's
     learned semantics."""
     from imaginenav_eval.agent.controller import CONTROLLERS
     from imaginenav_eval.agent.detector import make_detector
@@ -441,9 +447,16 @@ def build_imaginenav(spec: AgentOptions, *, predictor=None, pointnav=None, encod
         spec, pointnav=pointnav if pointnav is not None else spec.pointnav)
 
     rule = parse_rule(spec.perception_rule)
+    from imaginenav_eval.agent.matcher import parse_match_rule
+    from imaginenav_eval.agent.perception import load_spec_matcher
+
+    if matcher is None:
+        matcher = load_spec_matcher(spec)
+    match_rule = parse_match_rule(spec.matcher_rule)
 
     def detector_factory(task: str):
-        return make_detector(task, spec.detector, perception=perception, rule=rule)
+        return make_detector(task, spec.detector, perception=perception, rule=rule, matcher=matcher,
+                             match_rule=match_rule)
 
     embed = None if encoder is None else encoder.embed
     caches = []

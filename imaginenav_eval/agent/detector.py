@@ -30,7 +30,10 @@ Kinds (``make_detector(task, kind)``; ``auto`` = ``semantic`` for ObjectNav, ``s
   ``confirm`` (the rule's third value, default 1): a detection counts only when the ``confirm`` - 1
   steps before also detected the goal, each within 0.5 m of the next (odometry frame), so a sporadic
   false alarm does not start an approach or a STOP. No privileged information. On InsINav (a goal
-  image, no category) it is ``sift``, as ``auto`` is.
+  image, no category) it is ``matcher`` when a matcher checkpoint is given, else ``sift``, as ``auto`` is.
+* ``matcher`` (InsINav) — the learned instance matcher (:mod:`imaginenav_eval.agent.matcher`): the
+  segmenter's object proposals of the goal image's category, embedded by the matcher and compared with
+  the goal crop's embedding; confirmed over consecutive steps. No privileged information.
 
 The target's position: the detected pixels (target pixels, or the observation-side inlier
 keypoints for ``sift``) with a depth nearer than the far clip are unprojected with the pinhole
@@ -321,13 +324,25 @@ def _sift(task: str, min_pixels: int = 50, **options) -> SiftDetector:
 
 
 def _learned(task: str, min_pixels: int = 50, perception=None, min_pixels_128: float = 50,
-             min_confidence: float = 0.5, confirm: int = 1, **options) -> Detector:
-    if task == "insinav":  # the goal is an image, not a category: the segmenter has no class for it
+             min_confidence: float = 0.5, confirm: int = 1, matcher=None, match_rule=None, **options) -> Detector:
+    if task == "insinav":  # the goal is an image, not a category: the matcher when there is one, else SIFT
+        if matcher is not None:
+            return _matcher(task, min_pixels, perception=perception, matcher=matcher, match_rule=match_rule)
         return SiftDetector(**options)
     if options:
         raise ValueError(f"detector 'learned' takes no options {sorted(options)}")
     return LearnedDetector(perception, min_pixels_128=min_pixels_128, min_confidence=min_confidence,
                            confirm=confirm)
+
+
+def _matcher(task: str, min_pixels: int = 50, perception=None, matcher=None, match_rule=None, **options) -> Detector:
+    if task != "insinav":
+        raise ValueError("detector 'matcher' needs a goal image (InsINav), not an ObjectNav category")
+    if options:
+        raise ValueError(f"detector 'matcher' takes no options {sorted(options)}")
+    from imaginenav_eval.agent.matcher import DEFAULT_MATCH_RULE, MatcherDetector
+
+    return MatcherDetector(perception, matcher, **(match_rule or DEFAULT_MATCH_RULE))
 
 
 def _auto(task: str, min_pixels: int = 50, **options) -> Detector:
@@ -343,12 +358,14 @@ DETECTORS = {
     "instance-oracle": Variant(_mask("instance", ("insinav",)), "the goal instance's pixels in the ground-truth "
                                "instance map (InsINav)", privileged=(PRIV_INSTANCE_DETECTOR,)),
     "learned": Variant(_learned, "the goal category's mask predicted by the perception segmenter (--perception; "
-                       "sift on InsINav)"),
+                       "on InsINav the matcher with --matcher, else sift)"),
+    "matcher": Variant(_matcher, "the goal instance found by the learned matcher (--matcher) among the segmenter's "
+                       "object proposals (--perception; InsINav)"),
 }
 
 
 def make_detector(task: str, kind: str = "auto", min_pixels: int = 50, perception=None, rule: dict | None = None,
-                  **options) -> Detector:
+                  matcher=None, match_rule: dict | None = None, **options) -> Detector:
     """``auto`` (``semantic`` for ObjectNav, ``sift`` for InsINav) | ``semantic`` | ``sift`` |
     ``instance-oracle`` | ``learned`` (:data:`DETECTORS`); ``options`` go to the SIFT detector (ratio,
     min_matches, min_inliers, ransac_px, center_fraction, max_scale). ``learned`` takes ``perception`` (a
@@ -362,4 +379,8 @@ def make_detector(task: str, kind: str = "auto", min_pixels: int = 50, perceptio
         from imaginenav_eval.agent.perception import DEFAULT_RULE
 
         options = {**options, "perception": perception, **(rule or DEFAULT_RULE)}
+        if matcher is not None:
+            options.update(matcher=matcher, match_rule=match_rule)
+    elif kind == "matcher":
+        options = {**options, "perception": perception, "matcher": matcher, "match_rule": match_rule}
     return v.factory(task, min_pixels, **options)

@@ -380,6 +380,7 @@ class AgentOptions:
     planner: str = "offline"  # offline | vlm | random
     controller: str = "geometric"  # learned | geometric | oracle
     # auto (semantic for ObjectNav, sift for InsINav) | semantic | sift | instance-oracle | learned (the segmenter)
+    # | matcher (InsINav: the learned instance matcher)
     detector: str = "auto"
     w2i: str | None = None  # Where2Imagine checkpoint (run folder or .safetensors)
     pointnav: str | None = None  # PointNav checkpoint (run folder or .safetensors)
@@ -399,6 +400,10 @@ class AgentOptions:
     planner_semantics: str = "truth"
     # the learned detector's rule "MIN_PIXELS_AT_128,MIN_CONFIDENCE" (None: 50,0.5); the values, not a file
     perception_rule: str | None = None
+    # the InsINav instance matcher (run folder or .safetensors) for --detector matcher (and learned on InsINav)
+    matcher: str | None = None
+    # its rule "MIN_PIXELS_AT_128,MIN_SIMILARITY,CONFIRM" (None: 30,0.75,2); the values, not a file
+    matcher_rule: str | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.vlm, VLMOptions):
@@ -412,7 +417,8 @@ class AgentOptions:
         if d.get("planner_inputs") == "full":  # absent = full, as before the option: older runs keep their digest
             d.pop("planner_inputs", None)
         # absent = no learned perception, as before the options: older runs keep their digest
-        for k, default in (("perception", None), ("planner_semantics", "truth"), ("perception_rule", None)):
+        for k, default in (("perception", None), ("planner_semantics", "truth"), ("perception_rule", None),
+                           ("matcher", None), ("matcher_rule", None)):
             if d.get(k) == default:
                 d.pop(k, None)
         return d

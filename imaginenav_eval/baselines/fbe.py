@@ -15,7 +15,7 @@ class FBEAgent:
 
     def __init__(self, spec: AgentOptions, stop_distance: float = 0.9, target_budget: int = 60,
                  approach_budget: int = 80, min_frontier_cells: int = 6, min_frontier_distance: float = 0.6,
-                 timing: bool = False, segmenter=None):
+                 timing: bool = False, segmenter=None, matcher=None):
         from imaginenav_eval.agent.controller import GeometricController
 
         self.spec = spec
@@ -29,6 +29,7 @@ class FBEAgent:
         self.detector = None
         self.timing = timing
         self._segmenter = segmenter  # the learned detector's (loaded from spec.perception when not given)
+        self._matcher = matcher  # the InsINav matcher's (loaded from spec.matcher when not given)
 
     @property
     def privileged(self) -> list[str]:
@@ -42,20 +43,35 @@ class FBEAgent:
         from imaginenav_eval.agent.detector import make_detector
 
         if task not in self._detectors:
-            perception = rule = None
-            if self.spec.detector == "learned" and task == "objectnav":
+            perception = rule = matcher = match_rule = None
+            spec = self.spec
+            uses_matcher = task == "insinav" and (spec.detector == "matcher" or (spec.detector == "learned"
+                                                                                 and spec.matcher))
+            if (spec.detector == "learned" and task == "objectnav") or uses_matcher:
                 from imaginenav_eval.agent.perception import as_perception, load_perception, parse_rule
 
                 if self._segmenter is None:
-                    self._segmenter = load_perception(self.spec)
-                perception, rule = as_perception(self._segmenter), parse_rule(self.spec.perception_rule)
-            self._detectors[task] = make_detector(task, self.spec.detector, perception=perception, rule=rule)
+                    self._segmenter = load_perception(spec)
+                perception, rule = as_perception(self._segmenter), parse_rule(spec.perception_rule)
+            if uses_matcher:
+                from imaginenav_eval.agent.matcher import parse_match_rule
+                from imaginenav_eval.agent.perception import load_spec_matcher
+
+                if self._matcher is None:
+                    self._matcher = load_spec_matcher(spec)
+                matcher, match_rule = self._matcher, parse_match_rule(spec.matcher_rule)
+            self._detectors[task] = make_detector(task, spec.detector, perception=perception, rule=rule,
+                                                  matcher=matcher, match_rule=match_rule)
         return self._detectors[task]
 
     def reset(self, goal: Goal, sensors, privileged=None) -> None:
-        self.goal = goal
-        self.sensors = sensors
+        from imaginenav_eval.agent.perception import as_perception, infer_goal
+
         self.detector = self._detector_for(goal.task)
+        # InsINav without the goal-category privilege: the category the segmenter sees in the goal image
+        seg = as_perception(self._segmenter) if self._segmenter is not None else None
+        self.goal, self.inferred_category = infer_goal(goal, seg)
+        self.sensors = sensors
         if hasattr(self.detector, "reset"):  # the learned detector's confirmation history
             self.detector.reset()
         self.controller.reset(intrinsics=sensors.intrinsics)  # no privileged access: it maps from depth
@@ -166,5 +182,6 @@ class FBEAgent:
                 "controller_failures": cs.get("failures", 0), "detections": len(self.detections),
                 "approach_failures": self.approach_failures, "stop_reason": self.stop_reason,
                 "map": self.controller.map.counts(), "privileged": self.privileged,
+                **({"inferred_category": self.inferred_category} if self.inferred_category else {}),
                 "trace": {"path": self.path, "cycles": self.cycles, "keyframes": [], "detections": self.detections,
                           "subgoals": self.controller.records}}

@@ -15,6 +15,7 @@ import typer
 from imaginenav_data import commands as data_commands
 from imaginenav_eval.cli import agent as _agent
 from imaginenav_eval.cli import evaluation as _evaluation
+from imaginenav_eval.cli import matcher as _matcher
 from imaginenav_eval.cli import memory as _memory
 from imaginenav_eval.cli import options as _options
 from imaginenav_eval.cli import perception as _perception
@@ -30,7 +31,8 @@ app = typer.Typer(
 )
 sim_app = typer.Typer(help="The grid-mesh simulator: look at houses, write episode files.", no_args_is_help=True)
 bench_app = typer.Typer(help="Benchmarks (speed is measured here, never in tests).", no_args_is_help=True)
-train_app = typer.Typer(help="Train the Where2Imagine model, the PointNav policy and the perception segmenter.",
+train_app = typer.Typer(help="Train the Where2Imagine model, the PointNav policy, the perception segmenter and the "
+                        "InsINav instance matcher.",
                         no_args_is_help=True)
 eval_app = typer.Typer(help="Evaluate agents and baselines on episode sets; ablations; reports.", no_args_is_help=True,
                        cls=_options.TableHelpGroup)
@@ -80,6 +82,11 @@ eval_app.command("pointnav")(_pointnav.eval_pointnav)
 # --- learned perception (cli/perception.py) ---
 train_app.command("perception")(_perception.train_perception)
 eval_app.command("perception")(_perception.eval_perception)
+
+# --- the InsINav instance matcher (cli/matcher.py) ---
+app.command("collect-instances")(_matcher.collect_instances)
+train_app.command("matcher")(_matcher.train_matcher)
+eval_app.command("matcher")(_matcher.eval_matcher)
 
 # --- agent and memory (cli/agent.py, cli/memory.py) ---
 memory_app.command("calibrate")(_memory.memory_calibrate)

@@ -51,6 +51,8 @@ def eval_run(
     perception_preset: O.PerceptionPreset = "truth",
     planner_semantics: O.PlannerSemantics = "truth",
     perception_rule: O.PerceptionRule = None,
+    matcher: O.Matcher = None,
+    matcher_rule: O.MatcherRule = None,
     vlm_url: O.VlmUrl = None,
     vlm_server: O.VlmServer = None,
     vlm_model: O.VlmModel = None,
@@ -114,10 +116,12 @@ def eval_run(
                          planner=planner, planner_inputs=planner_inputs, controller=controller, detector=detector,
                          w2i=str(w2i) if w2i else None, pointnav=str(pointnav) if pointnav else None,
                          cycle_steps=cycle_steps, uniform_distance=uniform_distance, vlm=vlm, seed=seed)
-        spec = _with_perception(spec, perception, perception_preset, planner_semantics, perception_rule)
+        spec = _with_perception(spec, perception, perception_preset, planner_semantics, perception_rule, matcher,
+                                matcher_rule)
         validate_spec(spec)
-        from imaginenav_eval.evaluation.run_config import check_noise_for_spec
+        from imaginenav_eval.evaluation.run_config import check_matcher_size, check_noise_for_spec
 
+        check_matcher_size(spec, size)
         check_noise_for_spec(noise, spec)
         sh = parse_shard(shard)
         if limit is not None and limit < 1:
@@ -125,6 +129,7 @@ def eval_run(
         if workers < 1:
             raise UserError(f"-j {workers}: must be at least 1")
         eps, source = select_episodes(episodes, split, seeds, task, per_scene, progress=_progress(progress))
+        check_detector_tasks(spec, eps)
         indices = shard_indices(limit_indices(len(eps), limit), sh)
         if not indices:
             raise UserError(f"--shard {shard}: gets no episodes of the {len(eps)} selected")
@@ -145,15 +150,29 @@ def eval_run(
             raise SystemExit(1)
 
 
-def _with_perception(spec, perception, preset, planner_semantics, rule):
-    """The spec with the learned-perception options (``--perception*``, ``--planner-semantics``)."""
+def _with_perception(spec, perception, preset, planner_semantics, rule, matcher=None, matcher_rule=None):
+    """The spec with the learned-perception options (``--perception*``, ``--planner-semantics``, ``--matcher*``)."""
     import dataclasses
 
+    from imaginenav_eval.agent.matcher import match_rule_option
     from imaginenav_eval.agent.perception import rule_option
 
     detector, semantics = O.perception_preset(preset, spec.detector, planner_semantics)
     return dataclasses.replace(spec, detector=detector, planner_semantics=semantics,
-                               perception=str(perception) if perception else None, perception_rule=rule_option(rule))
+                               perception=str(perception) if perception else None, perception_rule=rule_option(rule),
+                               matcher=str(matcher) if matcher else None, matcher_rule=match_rule_option(matcher_rule))
+
+
+def check_detector_tasks(spec, eps) -> None:
+    """``--detector matcher`` on ObjectNav episodes: a one-line error before anything runs."""
+    from imaginenav_data.errors import UserError
+
+    if spec.detector == "matcher":
+        n = sum(1 for e in eps if e.task != "insinav")
+        if n:
+            raise UserError(f"--detector matcher: matches an InsINav goal image, but {n} of the {len(eps)} episodes "
+                            "are not InsINav (give --task insinav, or --detector learned, which uses the matcher on "
+                            "InsINav and the segmenter on ObjectNav)")
 
 
 def _preflight(agent) -> None:
@@ -369,6 +388,8 @@ def eval_ablation(
     perception_preset: O.PerceptionPreset = "truth",
     planner_semantics: O.PlannerSemantics = "truth",
     perception_rule: O.PerceptionRule = None,
+    matcher: O.Matcher = None,
+    matcher_rule: O.MatcherRule = None,
     vlm_url: O.VlmUrl = None,
     vlm_model: O.VlmModel = None,
     vlm_api_key_env: O.VlmApiKeyEnv = None,
@@ -453,12 +474,15 @@ def eval_ablation(
                          memory_encoder=memory_encoder, w2i=str(w2i) if w2i else None,
                          memory_thresholds=thresholds_option(memory_thresholds),
                          pointnav=str(pointnav) if pointnav else None, cycle_steps=cycle_steps, seed=seed, vlm=vlm)
-        base = _with_perception(base, perception, perception_preset, planner_semantics, perception_rule)
-        from imaginenav_eval.evaluation.run_config import check_noise_for_spec
+        base = _with_perception(base, perception, perception_preset, planner_semantics, perception_rule, matcher,
+                                matcher_rule)
+        from imaginenav_eval.evaluation.run_config import check_matcher_size, check_noise_for_spec
 
+        check_matcher_size(base, size)
         check_noise_for_spec(noise, base)
         task = task or PRESETS[preset][1]  # select_episodes checks the value
         eps, source = select_episodes(episodes, split, seeds, task, per_scene, progress=_progress(progress))
+        check_detector_tasks(base, eps)
         indices = limit_indices(len(eps), limit)
         if preset == "horizon":
             from imaginenav_eval.studies.horizon import HorizonOptions, run_horizon

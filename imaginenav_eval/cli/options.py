@@ -141,6 +141,15 @@ PerceptionRule = Annotated[Optional[str], typer.Option(
     "image; default 50,0.5) or the rule.json of `imaginenav eval perception --tune` (chosen on grid-train).")]
 
 
+Matcher = Annotated[Optional[Path], typer.Option(
+    "--matcher", help="InsINav instance matcher checkpoint (imaginenav train matcher) for --detector matcher, and "
+    "for --detector learned / --perception-preset learned on InsINav episodes (without it they use SIFT there).")]
+MatcherRule = Annotated[Optional[str], typer.Option(
+    "--matcher-rule", help="--matcher: MIN_PIXELS,MIN_SIMILARITY[,CONFIRM] (proposal pixels at 128x128, cosine "
+    "similarity to the goal crop, consecutive steps; default 30,0.75,2) or the rule.json of `imaginenav eval "
+    "matcher --tune` (chosen on grid-train).")]
+
+
 def perception_preset(preset: str, detector: str, planner_semantics: str) -> tuple[str, str]:
     """``--perception-preset``: (detector, planner semantics). ``learned`` sets both to learned; a detector
     other than auto given with it is a one-line error."""
@@ -150,6 +159,8 @@ def perception_preset(preset: str, detector: str, planner_semantics: str) -> tup
         return detector, planner_semantics
     if preset != "learned":
         raise UserError(f"--perception-preset {preset!r}: choose truth or learned")
+    if detector == "matcher":  # InsINav runs: the matcher is the learned detector there
+        return "matcher", "learned"
     if detector not in ("auto", "learned"):
         raise UserError(f"--perception-preset learned: sets --detector learned, but --detector is {detector}")
     return "learned", "learned"

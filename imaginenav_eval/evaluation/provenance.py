@@ -11,9 +11,9 @@ stage reuse can tell results the current code and checkpoints made from older on
   of the ``imaginenav_data``, ``imaginenav_train`` and ``imaginenav_eval`` packages (the CLI included),
   by relative path and contents, in sorted order (``__pycache__`` left out). Any edit of the toolkit
   changes it, a docstring included: a result is "made by this code" only if it was;
-* ``inputs`` — for every file the options name (``--w2i``, ``--pointnav``, ``--perception``, a weights path given as
-  ``--memory-encoder``, the module behind a ``module:callable`` ``--nvs`` plugin, a ``--vlm-prompt``
-  template): the file actually read (a checkpoint run folder resolves to its ``best`` / ``last``
+* ``inputs`` — for every file the options name (``--w2i``, ``--pointnav``, ``--perception``, ``--matcher``, a
+  weights path given as ``--memory-encoder``, the module behind a ``module:callable`` ``--nvs`` plugin, a
+  ``--vlm-prompt`` template): the file actually read (a checkpoint run folder resolves to its ``best`` / ``last``
   ``.safetensors``) and its SHA-256, and for a checkpoint also the SHA-256 of its ``.json`` config
   (the model is built from it).
 
@@ -158,7 +158,8 @@ def _plugin_entry(target: str) -> dict | None:
 def input_files(spec: dict) -> dict:
     """``{option: {"file", "sha256", ...}}`` for every file the agent options ``spec`` name."""
     out = {}
-    for opt, key in (("--w2i", "w2i"), ("--pointnav", "pointnav"), ("--perception", "perception")):
+    for opt, key in (("--w2i", "w2i"), ("--pointnav", "pointnav"), ("--perception", "perception"),
+                     ("--matcher", "matcher")):
         if spec.get(key):
             out[opt] = _checkpoint_entry(spec[key])
     enc = spec.get("memory_encoder")

@@ -128,7 +128,8 @@ def validate_spec(spec) -> None:
                             "(imaginenav train pointnav), or choose --controller geometric|oracle")
     _validate_perception(spec)
     for opt, path, kind in (("--w2i", spec.w2i, "where2imagine"), ("--pointnav", spec.pointnav, "pointnav"),
-                            ("--perception", spec.perception, "perception")):
+                            ("--perception", spec.perception, "perception"),
+                            ("--matcher", getattr(spec, "matcher", None), "matcher")):
         if path:
             check_checkpoint(path, kind, opt)
     if spec.perception:
@@ -150,14 +151,27 @@ def _validate_perception(spec) -> None:
     if spec.planner_semantics != "truth" and not (spec.agent == "imaginenav" and spec.planner == "offline"):
         raise UserError(f"--planner-semantics {spec.planner_semantics}: an option of the offline planner "
                         f"(--agent {spec.agent}, --planner {spec.planner})")
+    matcher = getattr(spec, "matcher", None)
+    if spec.detector == "matcher" and not matcher:
+        raise UserError("--matcher: --detector matcher needs an instance-matcher checkpoint (imaginenav train matcher)")
+    if matcher and spec.detector not in ("matcher", "learned"):
+        raise UserError(f"--matcher {matcher}: used by --detector matcher (or learned, on InsINav), but --detector is "
+                        f"{spec.detector}")
+    if getattr(spec, "matcher_rule", None) is not None:
+        if not matcher:
+            raise UserError("--matcher-rule: the matcher's rule, but no --matcher is given")
+        from imaginenav_eval.agent.matcher import parse_match_rule
+
+        parse_match_rule(spec.matcher_rule)
     if needs_perception(spec) and not spec.perception:
-        what = "--detector learned" if spec.detector == "learned" else "--planner-semantics learned"
+        what = {"learned": "--detector learned", "matcher": "--detector matcher (its object proposals)"}.get(
+            spec.detector, "--planner-semantics learned")
         raise UserError(f"--perception: {what} needs a perception checkpoint (imaginenav train perception)")
     if spec.perception and not needs_perception(spec):
-        raise UserError(f"--perception {spec.perception}: used by --detector learned and --planner-semantics "
-                        "learned (or --perception-preset learned), and this run has neither")
+        raise UserError(f"--perception {spec.perception}: used by --detector learned / matcher and "
+                        "--planner-semantics learned (or --perception-preset learned), and this run has none")
     if spec.perception_rule is not None:
-        if spec.detector != "learned":
+        if spec.detector not in ("learned", "matcher"):
             raise UserError(f"--perception-rule: the learned detector's rule, but --detector is {spec.detector}")
         parse_rule(spec.perception_rule)
 
@@ -231,3 +245,18 @@ def spec_from_json(d: dict):
 
     fields = {f.name for f in dataclasses.fields(AgentOptions)}
     return AgentOptions(**{k: v for k, v in d.items() if k in fields})
+
+
+def check_matcher_size(spec, size: int) -> None:
+    """``--matcher`` trained on crops of S x S frames (its goal images and views) used at another ``--size``: a
+    one-line error before anything runs (its pixel rule and crops are at that scale)."""
+    if not getattr(spec, "matcher", None):
+        return
+    from imaginenav_train.checkpoints import read_checkpoint_meta
+
+    _, meta = read_checkpoint_meta(spec.matcher, kind="matcher")
+    frame = meta["config"].get("frame_size")
+    if frame and int(frame) != int(size):
+        raise UserError(f"--matcher {spec.matcher}: trained on crops of {frame}x{frame} frames (goal images and "
+                        f"views), but --size is {size}: evaluate at --size {frame} or record crops at {size} "
+                        "(collect-instances --size)")

@@ -112,9 +112,10 @@ class OfflinePlanner(Planner):
         self.privileged = [] if semantics == "learned" else [PRIV_OFFLINE_PLANNER]
 
     def privileged_for(self, task: str) -> list[str]:
-        """On InsINav the semantic terms need the goal instance's category as text (the task gives
-        only the goal image): one more privilege there."""
-        return self.privileged + ([PRIV_GOAL_CATEGORY] if task == "insinav" else [])
+        """On InsINav the semantic terms need the goal instance's category: with ground-truth semantics it is the
+        category as text (the task gives only the goal image), one more privilege there; with learned semantics
+        it is what the agent's segmenter sees in the goal image (none seen: no target term), no privilege."""
+        return self.privileged + ([PRIV_GOAL_CATEGORY] if task == "insinav" and self.privileged else [])
 
     # -- terms
     def _semantic_terms(self, sem, depth, goal: Goal) -> tuple[float, float, float, list]:

@@ -1,0 +1,249 @@
+"""The learned InsINav instance matcher in the agent's loop (``--detector matcher``, issue #19).
+
+Two learned models, no simulator labels:
+
+* the **perception segmenter** (``--perception``, :mod:`imaginenav_eval.agent.perception`) proposes
+  objects: on the goal image it gives the goal's category (:func:`goal_category`: the ObjectNav category
+  with the most predicted pixels, those in the image's central half counted three times — goal images
+  look at the instance) and the goal's mask (the connected component of that category nearest the
+  centre); on every step it gives the category's connected components in the current frame;
+* the **matcher** (``--matcher``, :mod:`imaginenav_train.matcher`) embeds each object crop (RGB + the
+  component's mask, :func:`imaginenav_data.instances.crop_instance`, the crop it was trained on); a
+  component whose cosine similarity to the goal crop's embedding is at least ``min_similarity`` is the
+  goal, and the best one is localised as the ``semantic`` detector localises its mask.
+
+The rule (``--matcher-rule``: ``MIN_PIXELS_128,MIN_SIMILARITY[,CONFIRM]``, chosen on grid-train frames
+by ``imaginenav eval matcher --tune``): components need ``min_pixels_128`` pixels at 128x128 (scaled with
+the image area) with a measured depth; ``confirm`` consecutive steps must each find the goal within
+:data:`~imaginenav_eval.agent.perception.CONFIRM_RADIUS` of the last before a detection counts (the
+anchors' several-consistent-frames rule: a single look-alike rarely repeats in the same place).
+
+The agent also gives the inferred category to the planner (:meth:`ImagineNavAgent.reset`), so an
+InsINav run needs no ``goal-category-text`` privilege: the category comes from the goal image.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from imaginenav_data.errors import UserError
+from imaginenav_eval.agent.detector import Detector
+
+DEFAULT_MATCH_RULE = {"min_pixels_128": 30, "min_similarity": 0.75, "confirm": 2}
+CENTRE_WEIGHT = 3.0
+MIN_GOAL_PIXELS_128 = 10
+
+
+def parse_match_rule(text: str | None) -> dict:
+    """``"MIN_PIXELS_128,MIN_SIMILARITY[,CONFIRM]"`` (None: :data:`DEFAULT_MATCH_RULE`) as a dict."""
+    if text is None:
+        return dict(DEFAULT_MATCH_RULE)
+    parts = [p.strip() for p in str(text).split(",")]
+    try:
+        if len(parts) not in (2, 3):
+            raise ValueError
+        px, sim = float(parts[0]), float(parts[1])
+        confirm = float(parts[2]) if len(parts) == 3 else float(DEFAULT_MATCH_RULE["confirm"])
+    except ValueError:
+        raise UserError(f"--matcher-rule {text!r}: expected MIN_PIXELS,MIN_SIMILARITY[,CONFIRM] (e.g. 30,0.75,2) or a "
+                        "rule JSON file from `imaginenav eval matcher --tune`") from None
+    if not (math.isfinite(px) and px >= 1):
+        raise UserError(f"--matcher-rule {text!r}: MIN_PIXELS (at 128x128) must be at least 1")
+    if not (math.isfinite(sim) and -1.0 <= sim <= 1.0):
+        raise UserError(f"--matcher-rule {text!r}: MIN_SIMILARITY (cosine) must be in [-1, 1]")
+    if not (math.isfinite(confirm) and confirm == int(confirm) and 1 <= confirm <= 20):
+        raise UserError(f"--matcher-rule {text!r}: CONFIRM (consecutive steps) must be a whole number in 1..20")
+    return {"min_pixels_128": px, "min_similarity": sim, "confirm": int(confirm)}
+
+
+def match_rule_option(value: str | None) -> str | None:
+    """The CLI's ``--matcher-rule``: None, ``PIX,SIM[,CONFIRM]``, or the ``rule.json`` of ``eval matcher --tune``,
+    as the ``PIX,SIM,CONFIRM`` string the spec keeps (its digest covers the values)."""
+    import json
+    from pathlib import Path
+
+    if value is None:
+        return None
+    p = Path(value)
+    if p.is_file():
+        try:
+            d = json.loads(p.read_text())
+            value = f"{float(d['min_pixels_128']):.6g},{float(d['min_similarity']):.6g},{int(d.get('confirm', 1))}"
+        except (ValueError, KeyError, TypeError):
+            raise UserError(f"--matcher-rule {p}: not a matcher rule file (expected JSON with min_pixels_128 and "
+                            "min_similarity, from `imaginenav eval matcher --tune`)") from None
+    elif "," not in str(value):
+        raise UserError(f"--matcher-rule {value}: no such file (give MIN_PIXELS,MIN_SIMILARITY[,CONFIRM] or a rule "
+                        "JSON file from `imaginenav eval matcher --tune`)")
+    parse_match_rule(value)
+    return value
+
+
+def components(mask: np.ndarray, min_pixels: int) -> list[np.ndarray]:
+    """The 8-connected components of ``mask`` with at least ``min_pixels`` pixels, largest first."""
+    import cv2
+
+    m = np.ascontiguousarray(mask, np.uint8)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+    keep = [i for i in range(1, n) if stats[i, cv2.CC_STAT_AREA] >= min_pixels]
+    keep.sort(key=lambda i: -int(stats[i, cv2.CC_STAT_AREA]))
+    return [lab == i for i in keep]
+
+
+def _central(shape) -> np.ndarray:
+    h, w = shape
+    c = np.zeros((h, w), bool)
+    c[h // 4:h - h // 4, w // 4:w - w // 4] = True
+    return c
+
+
+def goal_category(perception, image) -> tuple[str | None, np.ndarray | None]:
+    """(category, goal mask) of an InsINav goal image from the segmenter (see the module docstring); (None, None)
+    when no ObjectNav category has :data:`MIN_GOAL_PIXELS_128` pixels (scaled) in it. One segmenter pass per goal
+    image: the result is kept on ``perception`` for the next caller."""
+    img = np.asarray(image)
+    key = (img.shape, img.tobytes())
+    cached = getattr(perception, "_goal_category_cache", None)
+    if cached is not None and cached[0] == key:  # the agent and its detector ask once per episode each
+        return cached[1]
+    got = _goal_category(perception, img)
+    perception._goal_category_cache = (key, got)
+    return got
+
+
+def _goal_category(perception, img) -> tuple[str | None, np.ndarray | None]:
+    from imaginenav_eval.agent.perception import scaled_pixels
+    from imaginenav_eval.sim.objects import GOAL_CATEGORIES
+
+    if perception.uses_depth:
+        raise UserError("--perception: the InsINav goal image has no depth; the matcher needs an RGB segmenter "
+                        "(train perception --inputs rgb)")
+    lab, _ = perception.segment(img, None, use="step")
+    lab = np.asarray(lab)
+    centre = _central(lab.shape)
+    need = scaled_pixels(MIN_GOAL_PIXELS_128, *lab.shape)
+    best, best_score = None, 0.0
+    for c in GOAL_CATEGORIES:
+        m = lab == perception.classes.index(c)
+        n = int(m.sum())
+        score = n + (CENTRE_WEIGHT - 1.0) * int((m & centre).sum())
+        if n >= need and score > best_score:
+            best, best_score = c, score
+    if best is None:
+        return None, None
+    comps = components(lab == perception.classes.index(best), 1)
+    h, w = lab.shape
+    yy, xx = np.mgrid[0:h, 0:w]
+
+    def centre_dist(m):
+        return float(np.hypot(yy[m] - (h - 1) / 2, xx[m] - (w - 1) / 2).min())
+
+    comps = [m for m in comps if int(m.sum()) >= need] or comps
+    return best, min(comps, key=lambda m: (centre_dist(m), -int(m.sum())))
+
+
+class MatcherDetector(Detector):
+    """The goal instance found by the learned matcher among the segmenter's proposals (module docstring)."""
+
+    name = "matcher"
+
+    def __init__(self, perception, matcher, min_pixels_128: float = 30, min_similarity: float = 0.75,
+                 confirm: int = 2):
+        from imaginenav_eval.agent.perception import as_perception
+
+        if perception is None:
+            raise ValueError("detector 'matcher' needs a perception checkpoint (--perception): it proposes the objects")
+        if matcher is None:
+            raise ValueError("detector 'matcher' needs a matcher checkpoint (--matcher)")
+        if int(confirm) != confirm or not 1 <= int(confirm) <= 20:
+            raise ValueError(f"confirm must be a whole number of steps in 1..20, got {confirm}")
+        if not (math.isfinite(min_pixels_128) and min_pixels_128 >= 1):
+            raise ValueError(f"min_pixels_128 must be >= 1, got {min_pixels_128}")
+        if not (math.isfinite(min_similarity) and -1.0 <= min_similarity <= 1.0):
+            raise ValueError(f"min_similarity must be in [-1, 1], got {min_similarity}")
+        super().__init__(1)
+        self.perception = as_perception(perception)
+        self.matcher = matcher
+        self.min_pixels_128 = float(min_pixels_128)
+        self.min_similarity = float(min_similarity)
+        self.confirm = int(confirm)
+        self._goal_key = None
+        self._goal = None  # (category, embedding) of the current goal image
+        self._recent: list = []
+        self.last: dict = {}
+
+    def reset(self) -> None:
+        self._recent = []
+        self.last = {}
+
+    def goal_for(self, image) -> tuple[str | None, np.ndarray | None]:
+        """(category, unit embedding) of a goal image (cached for the episode's image)."""
+        from imaginenav_data.instances import crop_instance
+
+        img = np.asarray(image)
+        key = (img.shape, int(img.sum()), img[::7, ::5].tobytes())
+        if key != self._goal_key:
+            cat, mask = goal_category(self.perception, img)
+            emb = None
+            if cat is not None:
+                c = crop_instance(img, mask, size=self.matcher.crop_size, margin=self.matcher.crop_margin)
+                emb = self.matcher.embed(c[0], c[1])[0]
+            self._goal, self._goal_key = (cat, emb), key
+        return self._goal
+
+    def _confirmed(self, det):
+        from imaginenav_eval.agent.perception import CONFIRM_RADIUS
+
+        if self.confirm <= 1:
+            return det
+        self._recent = (self._recent + [det])[-self.confirm:]
+        if len(self._recent) < self.confirm or any(d is None for d in self._recent):
+            return None
+        pts = [np.asarray(d.position, np.float64)[:2] for d in self._recent]
+        if any(float(np.hypot(*(a - b))) > CONFIRM_RADIUS for a, b in zip(pts, pts[1:])):
+            return None
+        return det
+
+    def detect(self, obs, goal, agent_pose, intr):
+        return self._confirmed(self.raw(obs, goal, agent_pose, intr))
+
+    def raw(self, obs, goal, agent_pose, intr):
+        """The best-matching proposal of this frame as a Detection (before confirmation), or None."""
+        from imaginenav_data.instances import crop_instance
+        from imaginenav_eval.agent.perception import scaled_pixels
+
+        if goal.image is None:
+            raise ValueError("detector 'matcher' needs the goal image (InsINav)")
+        if np.asarray(goal.image).shape != np.asarray(obs["rgb"]).shape:
+            raise ValueError(f"detector 'matcher': the goal image is {np.asarray(goal.image).shape}, the camera's "
+                             f"frames {np.asarray(obs['rgb']).shape}")
+        cat, g = self.goal_for(goal.image)
+        self.last = {"category": cat, "candidates": 0, "similarity": None}
+        if cat is None:
+            return None
+        depth = np.asarray(obs["depth"])
+        lab, _ = self.perception.segment(obs["rgb"], depth, use="step")
+        m = (np.asarray(lab) == self.perception.classes.index(cat)) & np.isfinite(depth) & (depth > 0) & (
+            depth < intr.depth_range[1] - 1e-4)
+        comps = components(m, scaled_pixels(self.min_pixels_128, *m.shape))
+        self.last["candidates"] = len(comps)
+        if not comps:
+            return None
+        crops = [crop_instance(obs["rgb"], c, size=self.matcher.crop_size, margin=self.matcher.crop_margin)
+                 for c in comps]
+        z = self.matcher.embed(np.stack([c[0] for c in crops]), np.stack([c[1] for c in crops]))
+        sims = z @ g
+        k = int(np.argmax(sims))
+        self.last["similarity"] = float(sims[k])
+        if sims[k] < self.min_similarity:
+            return None
+        rows, cols = np.nonzero(comps[k])
+        return self._locate(rows, cols, obs, agent_pose, intr, len(rows), float(sims[k]))
+
+
+def load_matcher(path, device: str = "cpu"):
+    from imaginenav_train.matcher import MatcherRunner
+
+    return MatcherRunner.from_checkpoint(path, device=device)
