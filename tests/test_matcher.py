@@ -175,7 +175,7 @@ def _frame(colours):
 
 
 def test_matcher_detector_finds_the_goal_instance_not_its_look_alike():
-    from imaginenav_eval.agent.matcher import MatcherDetector
+    from imaginenav_eval.agent.detector import MatcherDetector
 
     goal_img = np.full((32, 32, 3), 128, np.uint8)
     goal_img[8:24, 8:24] = (200, 20, 20)  # the red chair, centred
@@ -193,7 +193,7 @@ def test_matcher_detector_finds_the_goal_instance_not_its_look_alike():
 
 
 def test_matcher_confirmation_needs_consecutive_nearby_detections():
-    from imaginenav_eval.agent.matcher import MatcherDetector
+    from imaginenav_eval.agent.detector import MatcherDetector
     from imaginenav_eval.agent.types import Detection
 
     det = MatcherDetector(FakeSegmenter(), ColourMatcher(), confirm=3)
@@ -281,6 +281,10 @@ def test_eval_with_the_matcher_is_unprivileged_on_insinav(tmp_path, seg_ckpt, ma
     assert len(recs) == 2 and not (out / "errors.jsonl").read_text().strip()
     for r in recs:
         assert r["privileged"] == [] and r["components"]["detector"] == "matcher"
+        # the planner never saw the category as text; when the segmenter read one from the goal image, it says so
+        ins = r["info"]["planner"]["inputs"]
+        assert "goal-category-text" not in ins
+        assert ("goal-category(segmented from goal-image)" in ins) == bool(r["info"].get("inferred_category"))
         # one pass on the goal image; then, once its category is known, one per step (none without a category)
         calls = r["info"]["perception"]["step_calls"]
         assert calls == (1 + r["steps"] if r["info"].get("inferred_category") else 1), (calls, r["steps"])

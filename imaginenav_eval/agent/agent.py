@@ -155,7 +155,7 @@ class ImagineNavAgent:
             self.planner.reset(seed=int(s) & 0x7FFFFFFF)
 
     def reset(self, goal: Goal, sensors, privileged=None) -> None:
-        from imaginenav_eval.agent.perception import infer_goal
+        from imaginenav_eval.agent.matcher import infer_goal
 
         self.goal = goal
         self.sensors = sensors
@@ -447,8 +447,7 @@ def build_imaginenav(spec: AgentOptions, *, predictor=None, pointnav=None, encod
         spec, pointnav=pointnav if pointnav is not None else spec.pointnav)
 
     rule = parse_rule(spec.perception_rule)
-    from imaginenav_eval.agent.matcher import parse_match_rule
-    from imaginenav_eval.agent.perception import load_spec_matcher
+    from imaginenav_eval.agent.matcher import load_spec_matcher, parse_match_rule
 
     if matcher is None:
         matcher = load_spec_matcher(spec)

@@ -73,6 +73,23 @@ def unproject_to_odom(rows, cols, depth_values, agent_pose, intr: Intrinsics, pi
     return np.stack([x + fwd * fx_ + xr * fy_, y + fwd * fy_ - xr * fx_], 1)
 
 
+def confirmed(recent: list, det, confirm: int):
+    """(the history to keep, ``det`` or None): ``det`` counts when the ``confirm`` - 1 steps before also detected
+    the goal, each within ``CONFIRM_RADIUS`` of the next (a sporadic false alarm rarely repeats in the same
+    place). ``recent`` is the caller's history of raw detections (None: none that step)."""
+    if confirm <= 1:  # the default: nothing to remember
+        return recent, det
+    from imaginenav_eval.agent.perception import CONFIRM_RADIUS
+
+    recent = (recent + [det])[-confirm:]
+    if len(recent) < confirm or any(d is None for d in recent):
+        return recent, None
+    pts = [np.asarray(d.position, np.float64)[:2] for d in recent]
+    if any(float(np.hypot(*(a - b))) > CONFIRM_RADIUS for a, b in zip(pts, pts[1:])):
+        return recent, None
+    return recent, det
+
+
 class Detector:
     name = "detector"
 
@@ -269,18 +286,8 @@ class LearnedDetector(Detector):
         self.last = {}
 
     def _confirmed(self, det):
-        """``det`` when the ``confirm`` - 1 steps before also detected the goal, each within
-        ``CONFIRM_RADIUS`` of the next (a sporadic false alarm rarely repeats in the same place); else None."""
-        if self.confirm <= 1:  # the default: nothing to remember
-            return det
-        from imaginenav_eval.agent.perception import CONFIRM_RADIUS
-
-        self._recent = (self._recent + [det])[-self.confirm:]
-        if len(self._recent) < self.confirm or any(d is None for d in self._recent):
-            return None
-        pts = [np.asarray(d.position, np.float64)[:2] for d in self._recent]
-        if any(float(np.hypot(*(a - b))) > CONFIRM_RADIUS for a, b in zip(pts, pts[1:])):
-            return None
+        """``det`` when the ``confirm`` - 1 steps before also detected the goal (:func:`confirmed`); else None."""
+        self._recent, det = confirmed(self._recent, det, self.confirm)
         return det
 
     def detect(self, obs, goal, agent_pose, intr):
@@ -303,6 +310,100 @@ class LearnedDetector(Detector):
             return None
         rows, cols = np.nonzero(m)
         return self._locate(rows, cols, obs, agent_pose, intr, n, mean_conf)
+
+
+class MatcherDetector(Detector):
+    """The goal instance found by the learned matcher among the segmenter's proposals
+    (:mod:`imaginenav_eval.agent.matcher`)."""
+
+    name = "matcher"
+
+    def __init__(self, perception, matcher, min_pixels_128: float = 30, min_similarity: float = 0.75,
+                 confirm: int = 2):
+        from imaginenav_eval.agent.perception import as_perception
+
+        if perception is None:
+            raise ValueError("detector 'matcher' needs a perception checkpoint (--perception): it proposes the objects")
+        if matcher is None:
+            raise ValueError("detector 'matcher' needs a matcher checkpoint (--matcher)")
+        if int(confirm) != confirm or not 1 <= int(confirm) <= 20:
+            raise ValueError(f"confirm must be a whole number of steps in 1..20, got {confirm}")
+        if not (math.isfinite(min_pixels_128) and min_pixels_128 >= 1):
+            raise ValueError(f"min_pixels_128 must be >= 1, got {min_pixels_128}")
+        if not (math.isfinite(min_similarity) and -1.0 <= min_similarity <= 1.0):
+            raise ValueError(f"min_similarity must be in [-1, 1], got {min_similarity}")
+        super().__init__(1)
+        self.perception = as_perception(perception)
+        self.matcher = matcher
+        self.min_pixels_128 = float(min_pixels_128)
+        self.min_similarity = float(min_similarity)
+        self.confirm = int(confirm)
+        self._goal_key = None
+        self._goal = None  # (category, embedding) of the current goal image
+        self._recent: list = []
+        self.last: dict = {}
+
+    def reset(self) -> None:
+        self._recent = []
+        self.last = {}
+
+    def goal_for(self, image) -> tuple[str | None, np.ndarray | None]:
+        """(category, unit embedding) of a goal image (cached for the episode's image)."""
+        from imaginenav_data.instances import crop_instance
+
+        img = np.asarray(image)
+        key = (img.shape, int(img.sum()), img[::7, ::5].tobytes())
+        if key != self._goal_key:
+            from imaginenav_eval.agent.matcher import goal_category
+
+            cat, mask = goal_category(self.perception, img)
+            emb = None
+            if cat is not None:
+                c = crop_instance(img, mask, size=self.matcher.crop_size, margin=self.matcher.crop_margin)
+                emb = self.matcher.embed(c[0], c[1])[0]
+            self._goal, self._goal_key = (cat, emb), key
+        return self._goal
+
+    def _confirmed(self, det):
+        self._recent, det = confirmed(self._recent, det, self.confirm)
+        return det
+
+    def detect(self, obs, goal, agent_pose, intr):
+        return self._confirmed(self.raw(obs, goal, agent_pose, intr))
+
+    def raw(self, obs, goal, agent_pose, intr):
+        """The best-matching proposal of this frame as a Detection (before confirmation), or None."""
+        from imaginenav_data.instances import crop_instance
+        from imaginenav_eval.agent.matcher import components
+        from imaginenav_eval.agent.perception import scaled_pixels
+
+        if goal.image is None:
+            raise ValueError("detector 'matcher' needs the goal image (InsINav)")
+        if np.asarray(goal.image).shape != np.asarray(obs["rgb"]).shape:
+            raise ValueError(f"detector 'matcher': the goal image is {np.asarray(goal.image).shape}, the camera's "
+                             f"frames {np.asarray(obs['rgb']).shape}")
+        cat, g = self.goal_for(goal.image)
+        self.last = {"category": cat, "candidates": 0, "similarity": None}
+        if cat is None:
+            return None
+        depth = np.asarray(obs["depth"])
+        lab, _ = self.perception.segment(obs["rgb"], depth, use="step")
+        m = (np.asarray(lab) == self.perception.classes.index(cat)) & np.isfinite(depth) & (depth > 0) & (
+            depth < intr.depth_range[1] - 1e-4)
+        comps = components(m, scaled_pixels(self.min_pixels_128, *m.shape))
+        self.last["candidates"] = len(comps)
+        if not comps:
+            return None
+        crops = [crop_instance(obs["rgb"], c, size=self.matcher.crop_size, margin=self.matcher.crop_margin)
+                 for c in comps]
+        z = self.matcher.embed(np.stack([c[0] for c in crops]), np.stack([c[1] for c in crops]))
+        sims = z @ g
+        k = int(np.argmax(sims))
+        self.last["similarity"] = float(sims[k])
+        if sims[k] < self.min_similarity:
+            return None
+        rows, cols = np.nonzero(comps[k])
+        return self._locate(rows, cols, obs, agent_pose, intr, len(rows), float(sims[k]))
 
 
 def _mask(key: str, tasks: tuple[str, ...]):
@@ -340,7 +441,7 @@ def _matcher(task: str, min_pixels: int = 50, perception=None, matcher=None, mat
         raise ValueError("detector 'matcher' needs a goal image (InsINav), not an ObjectNav category")
     if options:
         raise ValueError(f"detector 'matcher' takes no options {sorted(options)}")
-    from imaginenav_eval.agent.matcher import DEFAULT_MATCH_RULE, MatcherDetector
+    from imaginenav_eval.agent.matcher import DEFAULT_MATCH_RULE
 
     return MatcherDetector(perception, matcher, **(match_rule or DEFAULT_MATCH_RULE))
 

@@ -2,6 +2,9 @@
 
 Two learned models, no simulator labels:
 
+The detector itself is :class:`imaginenav_eval.agent.detector.MatcherDetector`; this module holds its rule,
+the goal's category from the goal image and the proposals (imported by the detector, never importing it).
+
 * the **perception segmenter** (``--perception``, :mod:`imaginenav_eval.agent.perception`) proposes
   objects: on the goal image it gives the goal's category (:func:`goal_category`: the ObjectNav category
   with the most predicted pixels, those in the image's central half counted three times — goal images
@@ -29,7 +32,6 @@ import math
 import numpy as np
 
 from imaginenav_data.errors import UserError
-from imaginenav_eval.agent.detector import Detector
 
 DEFAULT_MATCH_RULE = {"min_pixels_128": 30, "min_similarity": 0.75, "confirm": 2}
 CENTRE_WEIGHT = 3.0
@@ -144,106 +146,31 @@ def _goal_category(perception, img) -> tuple[str | None, np.ndarray | None]:
     return best, min(comps, key=lambda m: (centre_dist(m), -int(m.sum())))
 
 
-class MatcherDetector(Detector):
-    """The goal instance found by the learned matcher among the segmenter's proposals (module docstring)."""
-
-    name = "matcher"
-
-    def __init__(self, perception, matcher, min_pixels_128: float = 30, min_similarity: float = 0.75,
-                 confirm: int = 2):
-        from imaginenav_eval.agent.perception import as_perception
-
-        if perception is None:
-            raise ValueError("detector 'matcher' needs a perception checkpoint (--perception): it proposes the objects")
-        if matcher is None:
-            raise ValueError("detector 'matcher' needs a matcher checkpoint (--matcher)")
-        if int(confirm) != confirm or not 1 <= int(confirm) <= 20:
-            raise ValueError(f"confirm must be a whole number of steps in 1..20, got {confirm}")
-        if not (math.isfinite(min_pixels_128) and min_pixels_128 >= 1):
-            raise ValueError(f"min_pixels_128 must be >= 1, got {min_pixels_128}")
-        if not (math.isfinite(min_similarity) and -1.0 <= min_similarity <= 1.0):
-            raise ValueError(f"min_similarity must be in [-1, 1], got {min_similarity}")
-        super().__init__(1)
-        self.perception = as_perception(perception)
-        self.matcher = matcher
-        self.min_pixels_128 = float(min_pixels_128)
-        self.min_similarity = float(min_similarity)
-        self.confirm = int(confirm)
-        self._goal_key = None
-        self._goal = None  # (category, embedding) of the current goal image
-        self._recent: list = []
-        self.last: dict = {}
-
-    def reset(self) -> None:
-        self._recent = []
-        self.last = {}
-
-    def goal_for(self, image) -> tuple[str | None, np.ndarray | None]:
-        """(category, unit embedding) of a goal image (cached for the episode's image)."""
-        from imaginenav_data.instances import crop_instance
-
-        img = np.asarray(image)
-        key = (img.shape, int(img.sum()), img[::7, ::5].tobytes())
-        if key != self._goal_key:
-            cat, mask = goal_category(self.perception, img)
-            emb = None
-            if cat is not None:
-                c = crop_instance(img, mask, size=self.matcher.crop_size, margin=self.matcher.crop_margin)
-                emb = self.matcher.embed(c[0], c[1])[0]
-            self._goal, self._goal_key = (cat, emb), key
-        return self._goal
-
-    def _confirmed(self, det):
-        from imaginenav_eval.agent.perception import CONFIRM_RADIUS
-
-        if self.confirm <= 1:
-            return det
-        self._recent = (self._recent + [det])[-self.confirm:]
-        if len(self._recent) < self.confirm or any(d is None for d in self._recent):
-            return None
-        pts = [np.asarray(d.position, np.float64)[:2] for d in self._recent]
-        if any(float(np.hypot(*(a - b))) > CONFIRM_RADIUS for a, b in zip(pts, pts[1:])):
-            return None
-        return det
-
-    def detect(self, obs, goal, agent_pose, intr):
-        return self._confirmed(self.raw(obs, goal, agent_pose, intr))
-
-    def raw(self, obs, goal, agent_pose, intr):
-        """The best-matching proposal of this frame as a Detection (before confirmation), or None."""
-        from imaginenav_data.instances import crop_instance
-        from imaginenav_eval.agent.perception import scaled_pixels
-
-        if goal.image is None:
-            raise ValueError("detector 'matcher' needs the goal image (InsINav)")
-        if np.asarray(goal.image).shape != np.asarray(obs["rgb"]).shape:
-            raise ValueError(f"detector 'matcher': the goal image is {np.asarray(goal.image).shape}, the camera's "
-                             f"frames {np.asarray(obs['rgb']).shape}")
-        cat, g = self.goal_for(goal.image)
-        self.last = {"category": cat, "candidates": 0, "similarity": None}
-        if cat is None:
-            return None
-        depth = np.asarray(obs["depth"])
-        lab, _ = self.perception.segment(obs["rgb"], depth, use="step")
-        m = (np.asarray(lab) == self.perception.classes.index(cat)) & np.isfinite(depth) & (depth > 0) & (
-            depth < intr.depth_range[1] - 1e-4)
-        comps = components(m, scaled_pixels(self.min_pixels_128, *m.shape))
-        self.last["candidates"] = len(comps)
-        if not comps:
-            return None
-        crops = [crop_instance(obs["rgb"], c, size=self.matcher.crop_size, margin=self.matcher.crop_margin)
-                 for c in comps]
-        z = self.matcher.embed(np.stack([c[0] for c in crops]), np.stack([c[1] for c in crops]))
-        sims = z @ g
-        k = int(np.argmax(sims))
-        self.last["similarity"] = float(sims[k])
-        if sims[k] < self.min_similarity:
-            return None
-        rows, cols = np.nonzero(comps[k])
-        return self._locate(rows, cols, obs, agent_pose, intr, len(rows), float(sims[k]))
-
-
 def load_matcher(path, device: str = "cpu"):
     from imaginenav_train.matcher import MatcherRunner
 
     return MatcherRunner.from_checkpoint(path, device=device)
+
+
+def load_spec_matcher(spec):
+    """The instance matcher of ``spec.matcher`` (None without one)."""
+    if not getattr(spec, "matcher", None):
+        return None
+    return load_matcher(spec.matcher)
+
+
+def infer_goal(goal, perception):
+    """An InsINav goal without its category (no goal-category privilege) with the category the segmenter sees
+    in its goal image (:func:`goal_category`); other goals as they are. Returns (goal, the inferred category or
+    None)."""
+    import dataclasses
+
+    if perception is None or goal.task != "insinav" or goal.category is not None or goal.image is None:
+        return goal, None
+    from imaginenav_eval.sim.objects import CATEGORY_INDEX
+
+    cat, _ = goal_category(perception, goal.image)
+    if cat is None:
+        return goal, None
+    return dataclasses.replace(goal, category=cat, category_index=CATEGORY_INDEX[cat],
+                               category_source="goal-image"), cat

@@ -185,29 +185,3 @@ def needs_perception(spec) -> bool:
     """Whether the agent of ``spec`` runs the segmenter (the learned detector or the planner's learned semantics)."""
     return spec.detector in ("learned", "matcher") or (spec.agent == "imaginenav" and spec.planner == "offline"
                                                        and getattr(spec, "planner_semantics", "truth") == "learned")
-
-
-def load_spec_matcher(spec):
-    """The instance matcher of ``spec.matcher`` (None without one)."""
-    if not getattr(spec, "matcher", None):
-        return None
-    from imaginenav_eval.agent.matcher import load_matcher
-
-    return load_matcher(spec.matcher)
-
-
-def infer_goal(goal, perception):
-    """An InsINav goal without its category (no goal-category privilege) with the category the segmenter sees
-    in its goal image (:func:`imaginenav_eval.agent.matcher.goal_category`); other goals as they are. Returns
-    (goal, the inferred category or None)."""
-    import dataclasses
-
-    if perception is None or goal.task != "insinav" or goal.category is not None or goal.image is None:
-        return goal, None
-    from imaginenav_eval.agent.matcher import goal_category
-    from imaginenav_eval.sim.objects import CATEGORY_INDEX
-
-    cat, _ = goal_category(perception, goal.image)
-    if cat is None:
-        return goal, None
-    return dataclasses.replace(goal, category=cat, category_index=CATEGORY_INDEX[cat]), cat

@@ -146,6 +146,9 @@ class Goal:
     # InsINav: the goal instance's id (the episode's ``goal_object_id`` = the renderer's instance id).
     # Privileged: only the instance-oracle detector reads it (PRIV_INSTANCE_DETECTOR); None otherwise.
     instance_id: int | None = None
+    # where ``category`` came from: "text" (the episode: ObjectNav, or InsINav with PRIV_GOAL_CATEGORY) or
+    # "goal-image" (the agent's segmenter read it from the InsINav goal image; no privilege)
+    category_source: str = "text"
 
     def target_words(self) -> str:
         """The target in words for a prompt: "chair", "tv or monitor"; "object" when the category is

@@ -54,8 +54,7 @@ class FBEAgent:
                     self._segmenter = load_perception(spec)
                 perception, rule = as_perception(self._segmenter), parse_rule(spec.perception_rule)
             if uses_matcher:
-                from imaginenav_eval.agent.matcher import parse_match_rule
-                from imaginenav_eval.agent.perception import load_spec_matcher
+                from imaginenav_eval.agent.matcher import load_spec_matcher, parse_match_rule
 
                 if self._matcher is None:
                     self._matcher = load_spec_matcher(spec)
@@ -65,7 +64,8 @@ class FBEAgent:
         return self._detectors[task]
 
     def reset(self, goal: Goal, sensors, privileged=None) -> None:
-        from imaginenav_eval.agent.perception import as_perception, infer_goal
+        from imaginenav_eval.agent.matcher import infer_goal
+        from imaginenav_eval.agent.perception import as_perception
 
         self.detector = self._detector_for(goal.task)
         # InsINav without the goal-category privilege: the category the segmenter sees in the goal image

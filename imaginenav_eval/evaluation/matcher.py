@@ -160,8 +160,8 @@ def evaluate_matcher(matcher_ckpt, perception_ckpt, out, *, split: str = "grid-v
 
     from imaginenav_data.cards import atomic_output_dir, make_card, write_json
     from imaginenav_data.instances import crop_instance
-    from imaginenav_eval.agent.detector import SiftDetector
-    from imaginenav_eval.agent.matcher import DEFAULT_MATCH_RULE, MatcherDetector, components, load_matcher
+    from imaginenav_eval.agent.detector import MatcherDetector, SiftDetector
+    from imaginenav_eval.agent.matcher import DEFAULT_MATCH_RULE, components, load_matcher
     from imaginenav_eval.agent.perception import Perception
     from imaginenav_eval.agent.types import Goal, Intrinsics
     from imaginenav_eval.evaluation.selection import select_episodes
@@ -217,8 +217,10 @@ def evaluate_matcher(matcher_ckpt, perception_ckpt, out, *, split: str = "grid-v
                 comps.append(fc)
                 classes.append(f["class"])
                 houses.append(rec["scene_id"])
-                if len(examples) < 400:
-                    examples.append({**f, "goal_image": rec["goal_image"], "components": fc, "sift": sift_det[-1]})
+                if not any(e["episode"] == k and e["class"] == f["class"] for e in examples[-8:]):
+                    # the first frame of each class of each episode: the picture spreads over episodes
+                    examples.append({**f, "goal_image": rec["goal_image"], "components": fc, "sift": sift_det[-1],
+                                     "episode": k})
     finally:
         env.close()
     seconds = time.perf_counter() - t0
@@ -294,7 +296,9 @@ def _examples_png(path, examples, need: int, sim: float, n: int = 8) -> None:
 
     rows = []
     for cls in ("goal", "distractor"):
-        for e in [x for x in examples if x["class"] == cls][: n // 2]:
+        pool = [x for x in examples if x["class"] == cls]
+        pick = np.unique(np.linspace(0, len(pool) - 1, min(n // 2, len(pool))).round().astype(int)) if pool else []
+        for e in [pool[i] for i in pick]:
             frame = np.ascontiguousarray(e["rgb"]).copy()
             for i, (npx, s, on_goal) in enumerate(sorted(e["components"], key=lambda c: -c[1])[:4]):
                 ok = npx >= need and s >= sim

@@ -60,6 +60,7 @@ class Planner:
         self._episodes = 0
         self._snap: dict = {}
         self._goal_text = False  # this episode's goal came with its category as text (inputs())
+        self._goal_from_image = False  # ... or with the category the agent's segmenter read from the goal image
 
     def reset(self, seed: int | None = None) -> None:
         """A new episode: optionally a new seed; :meth:`stats` counts from here (its ``run`` part goes on)."""
@@ -71,6 +72,7 @@ class Planner:
         self._lat_max_ep = 0.0
         self._episodes += 1
         self._goal_text = False
+        self._goal_from_image = False
 
     def _counters(self) -> dict:
         """Every additive counter (episode figures are differences of these)."""
@@ -90,7 +92,9 @@ class Planner:
                embed=None) -> Decision:
         if not options:
             raise ValueError("planner: no options to choose from")
-        self._goal_text = self._goal_text or goal.category is not None
+        from_image = getattr(goal, "category_source", "text") == "goal-image"
+        self._goal_text = self._goal_text or (goal.category is not None and not from_image)
+        self._goal_from_image = self._goal_from_image or (goal.category is not None and from_image)
         t0 = time.perf_counter()
         d = self._choose(list(options), list(keyframes or []), goal, step=step, embed=embed)
         lat = time.perf_counter() - t0
@@ -129,3 +133,6 @@ class Planner:
 
         return {"planner": self.name, **block(ep, self._lat_max_ep), "privileged": list(self.privileged),
                 "inputs": self.inputs(), "run": {**block(cur, self._lat_max), "episodes": self._episodes}}
+
+
+GOAL_CATEGORY_FROM_IMAGE = "goal-category(segmented from goal-image)"

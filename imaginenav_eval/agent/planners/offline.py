@@ -216,7 +216,10 @@ class OfflinePlanner(Planner):
             out += ["option-waypoints", "keyframe-poses"]
         if w["novelty"] > 0:
             out.append(f"keyframe-rgb(<={self.max_memory})" if vlm else "keyframe-embeddings(all)")
-        return out + (["goal-category-text"] if self._goal_text else [])
+        from imaginenav_eval.agent.planners.base import GOAL_CATEGORY_FROM_IMAGE
+
+        return (out + (["goal-category-text"] if self._goal_text else [])
+                + ([GOAL_CATEGORY_FROM_IMAGE] if self._goal_from_image else []))
 
     def learned_maps(self, options) -> list:
         """The options with their semantic maps replaced by the segmenter's (one batch for all of them)."""

@@ -287,6 +287,10 @@ class VLMPlanner(Planner):
             out.append("goal-image")
         if self._goal_text:  # ObjectNav's goal; on InsINav only when a component declared it
             out.append("goal-category-text")
+        if self._goal_from_image:  # InsINav: the category the agent's segmenter read from the goal image
+            from imaginenav_eval.agent.planners.base import GOAL_CATEGORY_FROM_IMAGE
+
+            out.append(GOAL_CATEGORY_FROM_IMAGE)
         if self._offline is not None:  # what the recorded fallback reads when it chooses
             out += [f"fallback:{x}" for x in self._offline.inputs()]
         return out
