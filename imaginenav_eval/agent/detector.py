@@ -371,10 +371,26 @@ class MatcherDetector(Detector):
     def detect(self, obs, goal, agent_pose, intr):
         return self._confirmed(self.raw(obs, goal, agent_pose, intr))
 
-    def raw(self, obs, goal, agent_pose, intr):
-        """The best-matching proposal of this frame as a Detection (before confirmation), or None."""
+    def proposals(self, rgb, depth, category: str, goal_embedding, min_pixels: int, far: float):
+        """(components, similarities): the segmenter's connected components of ``category`` with at least
+        ``min_pixels`` pixels with a measured depth (nearer than ``far``), largest first, and each one's cosine
+        similarity to ``goal_embedding`` (one matcher batch)."""
         from imaginenav_data.instances import crop_instance
         from imaginenav_eval.agent.matcher import components
+
+        depth = np.asarray(depth)
+        lab, _ = self.perception.segment(rgb, depth, use="step")
+        m = (np.asarray(lab) == self.perception.classes.index(category)) & np.isfinite(depth) & (depth > 0) & (
+            depth < far - 1e-4)
+        comps = components(m, min_pixels)
+        if not comps:
+            return [], np.zeros(0, np.float32)
+        crops = [crop_instance(rgb, c, size=self.matcher.crop_size, margin=self.matcher.crop_margin) for c in comps]
+        z = self.matcher.embed(np.stack([c[0] for c in crops]), np.stack([c[1] for c in crops]))
+        return comps, z @ goal_embedding
+
+    def raw(self, obs, goal, agent_pose, intr):
+        """The best-matching proposal of this frame as a Detection (before confirmation), or None."""
         from imaginenav_eval.agent.perception import scaled_pixels
 
         if goal.image is None:
@@ -387,17 +403,11 @@ class MatcherDetector(Detector):
         if cat is None:
             return None
         depth = np.asarray(obs["depth"])
-        lab, _ = self.perception.segment(obs["rgb"], depth, use="step")
-        m = (np.asarray(lab) == self.perception.classes.index(cat)) & np.isfinite(depth) & (depth > 0) & (
-            depth < intr.depth_range[1] - 1e-4)
-        comps = components(m, scaled_pixels(self.min_pixels_128, *m.shape))
+        comps, sims = self.proposals(obs["rgb"], depth, cat, g, scaled_pixels(self.min_pixels_128, *depth.shape),
+                                     intr.depth_range[1])
         self.last["candidates"] = len(comps)
         if not comps:
             return None
-        crops = [crop_instance(obs["rgb"], c, size=self.matcher.crop_size, margin=self.matcher.crop_margin)
-                 for c in comps]
-        z = self.matcher.embed(np.stack([c[0] for c in crops]), np.stack([c[1] for c in crops]))
-        sims = z @ g
         k = int(np.argmax(sims))
         self.last["similarity"] = float(sims[k])
         if sims[k] < self.min_similarity:

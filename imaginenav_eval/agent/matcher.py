@@ -40,46 +40,25 @@ MIN_GOAL_PIXELS_128 = 10
 
 def parse_match_rule(text: str | None) -> dict:
     """``"MIN_PIXELS_128,MIN_SIMILARITY[,CONFIRM]"`` (None: :data:`DEFAULT_MATCH_RULE`) as a dict."""
+    from imaginenav_eval.agent.perception import rule_values
+
     if text is None:
         return dict(DEFAULT_MATCH_RULE)
-    parts = [p.strip() for p in str(text).split(",")]
-    try:
-        if len(parts) not in (2, 3):
-            raise ValueError
-        px, sim = float(parts[0]), float(parts[1])
-        confirm = float(parts[2]) if len(parts) == 3 else float(DEFAULT_MATCH_RULE["confirm"])
-    except ValueError:
-        raise UserError(f"--matcher-rule {text!r}: expected MIN_PIXELS,MIN_SIMILARITY[,CONFIRM] (e.g. 30,0.75,2) or a "
-                        "rule JSON file from `imaginenav eval matcher --tune`") from None
-    if not (math.isfinite(px) and px >= 1):
-        raise UserError(f"--matcher-rule {text!r}: MIN_PIXELS (at 128x128) must be at least 1")
+    px, sim, confirm = rule_values(text, "--matcher-rule", "MIN_SIMILARITY", "30,0.75,2", "matcher",
+                                   DEFAULT_MATCH_RULE["confirm"])
     if not (math.isfinite(sim) and -1.0 <= sim <= 1.0):
         raise UserError(f"--matcher-rule {text!r}: MIN_SIMILARITY (cosine) must be in [-1, 1]")
-    if not (math.isfinite(confirm) and confirm == int(confirm) and 1 <= confirm <= 20):
-        raise UserError(f"--matcher-rule {text!r}: CONFIRM (consecutive steps) must be a whole number in 1..20")
-    return {"min_pixels_128": px, "min_similarity": sim, "confirm": int(confirm)}
+    return {"min_pixels_128": px, "min_similarity": sim, "confirm": confirm}
 
 
 def match_rule_option(value: str | None) -> str | None:
     """The CLI's ``--matcher-rule``: None, ``PIX,SIM[,CONFIRM]``, or the ``rule.json`` of ``eval matcher --tune``,
-    as the ``PIX,SIM,CONFIRM`` string the spec keeps (its digest covers the values)."""
-    import json
-    from pathlib import Path
+    as the ``PIX,SIM[,CONFIRM]`` string the spec keeps (its digest covers the values)."""
+    from imaginenav_eval.agent.perception import rule_text
 
-    if value is None:
-        return None
-    p = Path(value)
-    if p.is_file():
-        try:
-            d = json.loads(p.read_text())
-            value = f"{float(d['min_pixels_128']):.6g},{float(d['min_similarity']):.6g},{int(d.get('confirm', 1))}"
-        except (ValueError, KeyError, TypeError):
-            raise UserError(f"--matcher-rule {p}: not a matcher rule file (expected JSON with min_pixels_128 and "
-                            "min_similarity, from `imaginenav eval matcher --tune`)") from None
-    elif "," not in str(value):
-        raise UserError(f"--matcher-rule {value}: no such file (give MIN_PIXELS,MIN_SIMILARITY[,CONFIRM] or a rule "
-                        "JSON file from `imaginenav eval matcher --tune`)")
-    parse_match_rule(value)
+    value = rule_text(value, "--matcher-rule", "min_similarity", "MIN_SIMILARITY", "matcher", "a matcher rule file")
+    if value is not None:
+        parse_match_rule(value)
     return value
 
 

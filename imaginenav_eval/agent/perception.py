@@ -47,50 +47,68 @@ def scaled_pixels(min_pixels_128: float, h: int, w: int) -> int:
     return max(1, int(round(float(min_pixels_128) * h * w / (128 * 128))))
 
 
-def parse_rule(text: str | None) -> dict:
-    """``"MIN_PIXELS_128,MIN_CONFIDENCE[,CONFIRM]"`` (the spec's ``perception_rule``; None:
-    :data:`DEFAULT_RULE`) as a dict. ``CONFIRM`` (default 1): how many consecutive steps must detect the
-    goal, each within :data:`CONFIRM_RADIUS` of the last, before a detection counts."""
-    if text is None:
-        return dict(DEFAULT_RULE)
+def rule_values(text: str, option: str, second: str, example: str, tool: str,
+                default_confirm: int) -> tuple[float, float, int]:
+    """``"MIN_PIXELS_128,<second>[,CONFIRM]"`` as (pixels, second value, confirm), the pixels and confirm checked;
+    a one-line error naming ``option`` otherwise. Shared by ``--perception-rule`` and ``--matcher-rule``."""
     parts = [p.strip() for p in str(text).split(",")]
     try:
         if len(parts) not in (2, 3):
             raise ValueError
-        px, conf = float(parts[0]), float(parts[1])
-        confirm_f = float(parts[2]) if len(parts) == 3 else float(DEFAULT_RULE["confirm"])
+        px, v2 = float(parts[0]), float(parts[1])
+        confirm_f = float(parts[2]) if len(parts) == 3 else float(default_confirm)
     except (ValueError, IndexError):
-        raise UserError(f"--perception-rule {text!r}: expected MIN_PIXELS,MIN_CONFIDENCE[,CONFIRM] (e.g. 50,0.5 or "
-                        "100,0.5,2) or a rule JSON file from `imaginenav eval perception --tune`") from None
+        raise UserError(f"{option} {text!r}: expected MIN_PIXELS,{second}[,CONFIRM] (e.g. {example}) or a rule JSON "
+                        f"file from `imaginenav eval {tool} --tune`") from None
     if not (math.isfinite(confirm_f) and confirm_f == int(confirm_f) and 1 <= confirm_f <= 20):
-        raise UserError(f"--perception-rule {text!r}: CONFIRM (consecutive steps) must be a whole number in 1..20")
+        raise UserError(f"{option} {text!r}: CONFIRM (consecutive steps) must be a whole number in 1..20")
     if not (math.isfinite(px) and px >= 1):
-        raise UserError(f"--perception-rule {text!r}: MIN_PIXELS (at 128x128) must be at least 1")
-    if not (math.isfinite(conf) and 0.0 <= conf <= 1.0):
-        raise UserError(f"--perception-rule {text!r}: MIN_CONFIDENCE must be in [0, 1]")
-    return {"min_pixels_128": px, "min_confidence": conf, "confirm": int(confirm_f)}
+        raise UserError(f"{option} {text!r}: MIN_PIXELS (at 128x128) must be at least 1")
+    return px, v2, int(confirm_f)
 
 
-def rule_option(value: str | None) -> str | None:
-    """The CLI's ``--perception-rule``: None (the default rule), ``PIX,CONF[,CONFIRM]``, or the ``rule.json``
-    that ``eval perception --tune`` writes (its optional ``confirm`` too), as the ``PIX,CONF[,CONFIRM]`` string
-    the spec keeps (its digest covers the values)."""
+def rule_text(value: str | None, option: str, key: str, second: str, tool: str, what: str = "a rule file"):
+    """A CLI rule option: None, ``PIX,V[,CONFIRM]``, or the ``rule.json`` that ``eval TOOL --tune`` writes (its
+    ``min_pixels_128``, ``key`` and optional ``confirm``), as the ``PIX,V[,CONFIRM]`` string a spec keeps (its
+    digest covers the values). Not parsed here: the caller parses the string."""
     if value is None:
         return None
     p = Path(value)
     if p.is_file():
         try:
             d = json.loads(p.read_text())
-            value = f"{float(d['min_pixels_128']):.6g},{float(d['min_confidence']):.6g}"
+            value = f"{float(d['min_pixels_128']):.6g},{float(d[key]):.6g}"
             if d.get("confirm") is not None:
                 value += f",{int(d['confirm'])}"
         except (ValueError, KeyError, TypeError):
-            raise UserError(f"--perception-rule {p}: not a rule file (expected JSON with min_pixels_128 and "
-                            "min_confidence, from `imaginenav eval perception --tune`)") from None
+            raise UserError(f"{option} {p}: not {what} (expected JSON with min_pixels_128 and {key}, from "
+                            f"`imaginenav eval {tool} --tune`)") from None
     elif "," not in str(value):
-        raise UserError(f"--perception-rule {value}: no such file (give MIN_PIXELS,MIN_CONFIDENCE[,CONFIRM] or a "
-                        "rule JSON file from `imaginenav eval perception --tune`)")
-    parse_rule(value)
+        raise UserError(f"{option} {value}: no such file (give MIN_PIXELS,{second}[,CONFIRM] or a rule JSON file "
+                        f"from `imaginenav eval {tool} --tune`)")
+    return value
+
+
+def parse_rule(text: str | None) -> dict:
+    """``"MIN_PIXELS_128,MIN_CONFIDENCE[,CONFIRM]"`` (the spec's ``perception_rule``; None:
+    :data:`DEFAULT_RULE`) as a dict. ``CONFIRM`` (default 1): how many consecutive steps must detect the
+    goal, each within :data:`CONFIRM_RADIUS` of the last, before a detection counts."""
+    if text is None:
+        return dict(DEFAULT_RULE)
+    px, conf, confirm = rule_values(text, "--perception-rule", "MIN_CONFIDENCE", "50,0.5 or 100,0.5,2", "perception",
+                                    DEFAULT_RULE["confirm"])
+    if not (math.isfinite(conf) and 0.0 <= conf <= 1.0):
+        raise UserError(f"--perception-rule {text!r}: MIN_CONFIDENCE must be in [0, 1]")
+    return {"min_pixels_128": px, "min_confidence": conf, "confirm": confirm}
+
+
+def rule_option(value: str | None) -> str | None:
+    """The CLI's ``--perception-rule``: None (the default rule), ``PIX,CONF[,CONFIRM]``, or the ``rule.json``
+    that ``eval perception --tune`` writes (its optional ``confirm`` too), as the ``PIX,CONF[,CONFIRM]`` string
+    the spec keeps (its digest covers the values)."""
+    value = rule_text(value, "--perception-rule", "min_confidence", "MIN_CONFIDENCE", "perception")
+    if value is not None:
+        parse_rule(value)
     return value
 
 

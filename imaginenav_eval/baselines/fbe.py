@@ -28,7 +28,11 @@ class FBEAgent:
         self._detectors: dict[str, object] = {}
         self.detector = None
         self.timing = timing
-        self._segmenter = segmenter  # the learned detector's (loaded from spec.perception when not given)
+        from imaginenav_eval.agent.perception import as_perception
+
+        # the learned detector's segmenter (loaded from spec.perception when not given), wrapped once: its goal-image
+        # category cache and counters are shared by the detector and the goal's category
+        self._segmenter = None if segmenter is None else as_perception(segmenter)
         self._matcher = matcher  # the InsINav matcher's (loaded from spec.matcher when not given)
 
     @property
@@ -48,11 +52,11 @@ class FBEAgent:
             uses_matcher = task == "insinav" and (spec.detector == "matcher" or (spec.detector == "learned"
                                                                                  and spec.matcher))
             if (spec.detector == "learned" and task == "objectnav") or uses_matcher:
-                from imaginenav_eval.agent.perception import as_perception, load_perception, parse_rule
+                from imaginenav_eval.agent.perception import load_perception, parse_rule
 
                 if self._segmenter is None:
                     self._segmenter = load_perception(spec)
-                perception, rule = as_perception(self._segmenter), parse_rule(spec.perception_rule)
+                perception, rule = self._segmenter, parse_rule(spec.perception_rule)
             if uses_matcher:
                 from imaginenav_eval.agent.matcher import load_spec_matcher, parse_match_rule
 
@@ -65,12 +69,10 @@ class FBEAgent:
 
     def reset(self, goal: Goal, sensors, privileged=None) -> None:
         from imaginenav_eval.agent.matcher import infer_goal
-        from imaginenav_eval.agent.perception import as_perception
 
         self.detector = self._detector_for(goal.task)
         # InsINav without the goal-category privilege: the category the segmenter sees in the goal image
-        seg = as_perception(self._segmenter) if self._segmenter is not None else None
-        self.goal, self.inferred_category = infer_goal(goal, seg)
+        self.goal, self.inferred_category = infer_goal(goal, self._segmenter)
         self.sensors = sensors
         if hasattr(self.detector, "reset"):  # the learned detector's confirmation history
             self.detector.reset()

@@ -159,9 +159,8 @@ def evaluate_matcher(matcher_ckpt, perception_ckpt, out, *, split: str = "grid-v
     from tqdm import tqdm
 
     from imaginenav_data.cards import atomic_output_dir, make_card, write_json
-    from imaginenav_data.instances import crop_instance
     from imaginenav_eval.agent.detector import MatcherDetector, SiftDetector
-    from imaginenav_eval.agent.matcher import DEFAULT_MATCH_RULE, components, load_matcher
+    from imaginenav_eval.agent.matcher import DEFAULT_MATCH_RULE, load_matcher
     from imaginenav_eval.agent.perception import Perception
     from imaginenav_eval.agent.types import Goal, Intrinsics
     from imaginenav_eval.evaluation.selection import select_episodes
@@ -203,17 +202,10 @@ def evaluate_matcher(matcher_ckpt, perception_ckpt, out, *, split: str = "grid-v
                 obs = {"rgb": f["rgb"], "depth": f["depth"], "pitch": f["pitch"]}
                 sift_det.append(sift.detect(obs, goal, pose0, intr) is not None)
                 fc = []
-                if cat is not None:
-                    lab, _ = perception.segment(f["rgb"], f["depth"], use="step")
-                    m = (np.asarray(lab) == perception.classes.index(cat)) & _measured(f["depth"])
-                    cs = components(m, 1)
-                    if cs:
-                        crops = [crop_instance(f["rgb"], c, size=matcher.crop_size, margin=matcher.crop_margin)
-                                 for c in cs]
-                        z = matcher.embed(np.stack([c[0] for c in crops]), np.stack([c[1] for c in crops]))
-                        sims = z @ g
-                        fc = [(int(c.sum()), float(s), bool((c & f["goal_mask"]).sum() * 2 >= c.sum()))
-                              for c, s in zip(cs, sims)]
+                if cat is not None:  # every component: any rule is scored on the same predictions
+                    cs, sims = det.proposals(f["rgb"], f["depth"], cat, g, 1, DEPTH_RANGE[1])
+                    fc = [(int(c.sum()), float(s), bool((c & f["goal_mask"]).sum() * 2 >= c.sum()))
+                          for c, s in zip(cs, sims)]
                 comps.append(fc)
                 classes.append(f["class"])
                 houses.append(rec["scene_id"])
