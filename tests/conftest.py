@@ -10,6 +10,11 @@ if os.environ.get("PYTEST_XDIST_WORKER"):  # one test worker per core (pyproject
     os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 
+def pytest_collection_modifyitems(config, items):
+    """The tests marked ``long`` (minutes each) go first: a worker that starts one near the end of the
+    suite holds the end while the other idles, since a running test cannot be stolen."""
+    items.sort(key=lambda item: item.get_closest_marker("long") is None)  # stable: the rest keep their order
+
 
 @pytest.fixture(scope="session")
 def models():

@@ -16,6 +16,7 @@ pytestmark = pytest.mark.skipif(os.environ.get("IMAGINENAV_SKIP_QUICKSTART") == 
                                 reason="IMAGINENAV_SKIP_QUICKSTART=1")
 
 
+@pytest.mark.long
 def test_tiny_quickstart_runs_every_stage_and_reuses_them(tmp_path):
     out = tmp_path / "qs"
     res = CliRunner().invoke(app, ["quickstart", "--out", str(out), "--tiny"], catch_exceptions=False)

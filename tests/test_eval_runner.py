@@ -99,18 +99,29 @@ def test_resume_after_kill_gives_the_uninterrupted_summary(episodes_file, tmp_pa
 # run itself, so the signal always lands in the middle of an episode with episodes left to run (a
 # signal sent from outside can lose the race against a run that finishes first).
 HOOKED_EXE = [sys.executable, "-c", """
-import os, sys, time
+import os, signal, sys, threading, time
 from pathlib import Path
 from imaginenav_eval.sim.env import NavEnv
 
 sig, results, step = int(os.environ["HOOK_SIGNAL"]), Path(os.environ["HOOK_RESULTS"]), NavEnv.step
+# as a run started from a terminal has it: the signal unblocked, Python's own Ctrl-C handler. A child inherits
+# its parent's signal mask across exec, and in the full suite the test worker's can hold SIGINT blocked (the
+# signal then stays pending and the hook below times out), whatever this run would do with it
+inherited = (sorted(int(s) for s in signal.pthread_sigmask(signal.SIG_BLOCK, [])), signal.getsignal(signal.SIGINT))
+signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+signal.signal(signal.SIGINT, signal.default_int_handler)
 
 def hooked(self, *args, **kwargs):
     if results.exists() and results.read_bytes().count(b"\\n") >= 1:
         NavEnv.step = step
-        os.kill(os.getpid(), sig)
+        # to the main thread: the kernel may hand a process-wide signal (os.kill) to any thread, an OpenMP or
+        # renderer one on a loaded machine, and Python then runs the handler only when the main thread next
+        # runs bytecode, which the sleep below would postpone by 60 s (the loaded suite saw that flake; a real
+        # run is never in such a sleep, so the handler runs at once there)
+        signal.pthread_kill(threading.main_thread().ident, sig)
         time.sleep(60)  # the signal ends this sleep at once; if it does not, fail loudly
-        print("hook: the signal did not stop the run", file=sys.stderr, flush=True)
+        print(f"hook: the signal did not stop the run (inherited mask and SIGINT handler: {inherited})",
+              file=sys.stderr, flush=True)
         os._exit(99)
     return step(self, *args, **kwargs)
 
