@@ -67,9 +67,11 @@ def test_collect_instances_is_byte_reproducible_and_holds_goal_and_view_crops(cr
     look_of = {}
     for s, o, c, lk in zip(d["scene_id"], d["object_id"], d["category"], d["look"]):
         assert look_of.setdefault((s, o), (c, lk)) == (c, lk)
-    # every crop shows its instance (partly occluded ones scatter: their share can be small, never zero)
+    # every crop shows its instance (partly occluded ones scatter: their share can be small, never zero); with the
+    # default margin 0.5 the box is twice the instance's larger side, so a square object fills a quarter of it
+    assert card["config"]["margin"] == 0.5
     share = d["mask"].reshape(len(d["mask"]), -1).mean(1)
-    assert (share > 0).all() and np.median(share) > 0.1
+    assert (share > 0).all() and 0.04 < np.median(share) <= 0.25
 
 
 def test_collect_instances_bad_input_one_line_and_nothing_written(tmp_path, crops):
@@ -192,6 +194,49 @@ def test_matcher_detector_finds_the_goal_instance_not_its_look_alike():
     assert det.last["similarity"] < 0.99
 
 
+def test_planner_instance_target_prefers_the_matched_goal_over_a_bigger_look_alike():
+    """--planner-target instance: the view with the goal instance beats a view with more pixels of a look-alike;
+    with the category target the look-alike's view wins, and without a matcher the instance target is the category."""
+    from imaginenav_eval.agent.detector import MatcherDetector
+    from imaginenav_eval.agent.planners import make_planner
+    from imaginenav_eval.agent.planners.offline import GOAL_IMAGE_MATCHED
+    from imaginenav_eval.agent.types import Option
+    from imaginenav_eval.sim.objects import CATEGORIES
+
+    goal_img = np.full((32, 32, 3), 128, np.uint8)
+    goal_img[8:24, 8:24] = (200, 20, 20)  # the red chair
+    goal = Goal(task="insinav", category="chair", category_index=CATEGORIES.index("chair"), image=goal_img,
+                category_source="goal-image")
+    small_red = np.full((32, 32, 3), 128, np.uint8)
+    small_red[12:18, 12:18] = (200, 20, 20)  # the goal, small
+    big_blue = np.full((32, 32, 3), 128, np.uint8)
+    big_blue[4:28, 4:28] = (20, 20, 200)  # a look-alike chair filling the view
+    empty = np.full((32, 32, 3), 128, np.uint8)
+    depth = np.full((32, 32), 3.0, np.float32)
+    opts = [Option(index=i, rel=np.zeros(3), pose=np.array([float(i), 0.0, 0.0]), rgb=r, depth=depth)
+            for i, r in enumerate((empty, big_blue, small_red))]
+    seg = FakeSegmenter()
+    det = MatcherDetector(seg, ColourMatcher(), min_pixels_128=10, min_similarity=0.99, confirm=1)
+    inst = make_planner("offline", semantics="learned", segmenter=seg, target="instance", w_novel=0.0)
+    inst.instance = det
+    cat = make_planner("offline", semantics="learned", segmenter=seg, w_novel=0.0)
+    a = inst.score(opts, [], goal)
+    b = cat.score(opts, [], goal)
+    assert int(np.argmax(a["total"])) == 2 and int(np.argmax(b["total"])) == 1
+    assert a["info"][2]["instance_share"] == pytest.approx(36 / 1024) and a["info"][1]["instance_share"] == 0
+    # the look-alike keeps a fraction of its category term, the empty view none
+    assert a["terms"][1, 0] == pytest.approx(0.3 * b["terms"][1, 0]) and a["terms"][0, 0] == 0
+    d = inst.choose(opts, [], goal, step=1)
+    assert d.choice == 2 and "the goal instance matched" in d.reason
+    assert GOAL_IMAGE_MATCHED in inst.inputs() and GOAL_IMAGE_MATCHED not in cat.inputs()
+    inst.instance = None  # no matcher this episode (ObjectNav, another detector): the category target
+    assert np.allclose(inst.score(opts, [], goal)["total"], b["total"])
+    with pytest.raises(Exception, match="semantics learned"):
+        make_planner("offline", target="instance")
+    with pytest.raises(Exception, match="category or instance"):
+        make_planner("offline", semantics="learned", segmenter=seg, target="goal")
+
+
 def test_matcher_confirmation_needs_consecutive_nearby_detections():
     from imaginenav_eval.agent.detector import MatcherDetector
     from imaginenav_eval.agent.types import Detection
@@ -290,6 +335,17 @@ def test_eval_with_the_matcher_is_unprivileged_on_insinav(tmp_path, seg_ckpt, ma
         assert calls == (1 + r["steps"] if r["info"].get("inferred_category") else 1), (calls, r["steps"])
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["config"]["spec"]["matcher"] == str(matcher_run)
+    assert "planner_target" not in cfg["config"]["spec"]  # the default, category: earlier runs keep their digest
+    # the planner's instance target: still nothing privileged, the goal image among the planner's inputs
+    out1 = tmp_path / "instance"
+    res = run_cli("eval", "--episodes", episodes, *BASE, "--task", "insinav", "--detector", "matcher",
+                  "--planner-semantics", "learned", "--perception", seg_ckpt, "--matcher", matcher_run,
+                  "--planner-target", "instance", "--out", out1)
+    assert res.exit_code == 0, res.output
+    recs = result_lines(out1)
+    assert len(recs) == 2 and all(r["privileged"] == [] for r in recs)
+    assert all("goal-image(matched in imagined-rgb)" in r["info"]["planner"]["inputs"] for r in recs)
+    assert json.loads((out1 / "config.json").read_text())["config"]["spec"]["planner_target"] == "instance"
     assert len(cfg["provenance"]["inputs"]["--matcher"]["sha256"]) == 64
     # the learned preset on all tasks: the segmenter on ObjectNav, the matcher on InsINav, nothing privileged
     out2 = tmp_path / "all"
@@ -315,6 +371,10 @@ def test_bad_matcher_options_are_one_line_and_write_nothing(tmp_path, seg_ckpt, 
           32], "trained on crops of 64x64 frames"),
         (["--task", "insinav", "--detector", "matcher", "--perception", seg_ckpt, "--matcher", matcher_run,
           "--matcher-rule", "30,2"], "MIN_SIMILARITY"),
+        (["--task", "insinav", "--detector", "sift", "--planner-semantics", "learned", "--perception", seg_ckpt,
+          "--planner-target", "instance"], "--planner-target instance"),
+        (["--task", "insinav", "--detector", "matcher", "--perception", seg_ckpt, "--matcher", matcher_run,
+          "--planner-target", "goal"], "choose category or instance"),
     ]
     for i, (extra, needle) in enumerate(cases):
         out = tmp_path / f"o{i}"
@@ -333,6 +393,7 @@ def test_eval_matcher_scores_both_detectors_and_tunes_a_rule_eval_reads(tmp_path
         assert set(card[name]) >= {"recall", "distractor_false_alarms", "without_false_alarms", "recall_ci95"}
     rule = json.loads((out / "rule.json").read_text())
     assert {"min_pixels_128", "min_similarity", "confirm", "grid"} <= set(rule)
+    assert rule["chosen_on"]["seeds"] == "3" and "split" not in rule["chosen_on"]  # houses by seed, not grid-val
     assert (out / "summary.md").is_file()
     run = tmp_path / "run"
     res = run_cli("eval", "--episodes", episodes, *BASE, "--task", "insinav", "--limit", 1, "--detector", "matcher",

@@ -96,13 +96,13 @@ class Spy:
 
 @pytest.fixture(scope="module")
 def small_models(models, segmenter, matcher):
-    """The untrained models, Where2Imagine at 32 px input: the sweep's ~250 backbone passes stay cheap; an
-    untrained perception segmenter (32 px input) for the learned detector and planner semantics, and an untrained
+    """The untrained models, Where2Imagine at 16 px input: the sweep's ~1,200 backbone passes stay cheap; an
+    untrained perception segmenter (16 px input) for the learned detector and planner semantics, and an untrained
     instance matcher for the InsINav matcher detector."""
     from imaginenav_train.inference import Where2ImaginePredictor
 
     pred, runner = models[:2]
-    return Where2ImaginePredictor(pred.model, {**pred.config, "input_size": 32}), runner, segmenter, matcher
+    return Where2ImaginePredictor(pred.model, {**pred.config, "input_size": 16}), runner, segmenter, matcher
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +119,7 @@ def matcher():
 
 @pytest.fixture(scope="module")
 def segmenter():
-    """A freshly initialised LR-ASPP segmenter over the simulator's perception classes, 32 px input."""
+    """A freshly initialised LR-ASPP segmenter over the simulator's perception classes, 16 px input."""
     import torch
 
     from imaginenav_eval.agent.perception import Perception
@@ -127,7 +127,7 @@ def segmenter():
     from imaginenav_train.perception import SegmenterRunner, build_segmenter
 
     torch.manual_seed(0)
-    cfg = {"kind": "perception", "arch": "lraspp", "inputs": "rgb", "input_size": 32,
+    cfg = {"kind": "perception", "arch": "lraspp", "inputs": "rgb", "input_size": 16,
            "classes": list(PERCEPTION_CLASSES)}
     return Perception(SegmenterRunner(build_segmenter(cfg), cfg))
 
@@ -161,9 +161,14 @@ def _configs(vlm_url):
                 continue
             learned = planner == "offline" and detector in ("learned", "matcher")
             for sem in ("truth", "learned") if learned else ("truth",):
-                yield task, AgentOptions(imagination=imag, nvs=nvs, memory=mem, planner=planner, controller=ctrl,
-                                         detector=detector, memory_encoder="w2i", cycle_steps=4,
-                                         planner_semantics=sem, vlm=vlm if planner == "vlm" else {})
+                # the planner's instance target (the matcher on the imagined views) meets every NVS and controller
+                both = detector == "matcher" and sem == "learned" and imag == "where2imagine" and mem == "global"
+                targets = ("category", "instance") if both else ("category",)
+                for target in targets:
+                    yield task, AgentOptions(imagination=imag, nvs=nvs, memory=mem, planner=planner, controller=ctrl,
+                                             detector=detector, memory_encoder="w2i", cycle_steps=4,
+                                             planner_semantics=sem, planner_target=target,
+                                             vlm=vlm if planner == "vlm" else {})
 
 
 _DECLARED_CACHE: dict = {}  # (role, kind, task) -> that component's declaration, shared by all _declared calls
@@ -184,7 +189,7 @@ def _declared(spec, task, vlm_url, cache=None, segmenter=None, matcher=None):
         if k == "vlm":
             return make_planner(k, base_url=vlm_url, model="m", api_key_env=None)
         if k == "offline" and spec.planner_semantics == "learned":
-            return make_planner(k, semantics="learned", segmenter=segmenter)
+            return make_planner(k, semantics="learned", segmenter=segmenter, target=spec.planner_target)
         return make_planner(k)
 
     makers = {"nvs": lambda k: make_nvs(k), "planner": planner,
@@ -193,7 +198,7 @@ def _declared(spec, task, vlm_url, cache=None, segmenter=None, matcher=None):
     out = set()
     for role, make in makers.items():
         kind = getattr(spec, role)
-        key = (role, kind, task) + ((spec.planner_semantics,) if role == "planner" else ())
+        key = (role, kind, task) + ((spec.planner_semantics, spec.planner_target) if role == "planner" else ())
         if key not in cache:
             cache[key] = set(privileged_for(make(kind), task))
         out |= cache[key]
@@ -215,6 +220,7 @@ def _unprivileged(models, vlm_url):
     return out
 
 
+@pytest.mark.long
 def test_every_unprivileged_configuration_runs_on_stripped_inputs(world, small_models, vlm_url):
     eps, env = world
     configs = _unprivileged(small_models, vlm_url)
@@ -227,13 +233,15 @@ def test_every_unprivileged_configuration_runs_on_stripped_inputs(world, small_m
     # and FBE: the non-privileged framework (the --perception-preset learned runs) is in the sweep; (5 + 5 - 1)
     # imagination/memory pairs x 2 NVS x 3 planners x 2 controllers + random + FBE
     # the InsINav matcher (--detector matcher, the segmenter's proposals, the goal's category from the goal
-    # image) with the same sweep as the learned detector on ObjectNav: 110 more
-    assert len(configs) == 204 + 110 + 110, len(configs)
+    # image) with the same sweep as the learned detector on ObjectNav: 110 more; and the offline planner's instance
+    # target (--planner-target instance: the matcher on the imagined views) with every NVS x controller: 4 more
+    assert len(configs) == 204 + 110 + 110 + 4, len(configs)
     assert {s.agent for _, s, _ in configs} == {"imaginenav", "random", "fbe"}
     learned = [(t, s) for t, s, _ in configs if t == "objectnav" and s.detector == "learned"]
     assert len(learned) == 110
     matched = [(t, s) for t, s, _ in configs if t == "insinav" and s.detector == "matcher"]
-    assert len(matched) == 110
+    assert len(matched) == 110 + 4
+    assert sum(s.planner_target == "instance" for _, s in matched) == 4
     assert any(s.planner == "offline" and s.planner_semantics == "learned" and s.nvs == "warp" for _, s in matched)
     assert any(s.planner == "offline" and s.planner_semantics == "learned" and s.nvs == "warp"
                and s.controller == "geometric" and s.imagination == "where2imagine" and s.memory == "global"

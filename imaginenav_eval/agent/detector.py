@@ -375,7 +375,6 @@ class MatcherDetector(Detector):
         """(components, similarities): the segmenter's connected components of ``category`` with at least
         ``min_pixels`` pixels with a measured depth (nearer than ``far``), largest first, and each one's cosine
         similarity to ``goal_embedding`` (one matcher batch)."""
-        from imaginenav_data.instances import crop_instance
         from imaginenav_eval.agent.matcher import components
 
         depth = np.asarray(depth)
@@ -385,9 +384,46 @@ class MatcherDetector(Detector):
         comps = components(m, min_pixels)
         if not comps:
             return [], np.zeros(0, np.float32)
-        crops = [crop_instance(rgb, c, size=self.matcher.crop_size, margin=self.matcher.crop_margin) for c in comps]
+        return comps, self._similarities([rgb] * len(comps), comps, goal_embedding)
+
+    def _similarities(self, rgbs, masks, goal_embedding) -> np.ndarray:
+        """Cosine similarity of each (rgb, component mask) crop to ``goal_embedding``: one matcher batch."""
+        from imaginenav_data.instances import crop_instance
+
+        crops = [crop_instance(r, c, size=self.matcher.crop_size, margin=self.matcher.crop_margin)
+                 for r, c in zip(rgbs, masks)]
         z = self.matcher.embed(np.stack([c[0] for c in crops]), np.stack([c[1] for c in crops]))
-        return comps, z @ goal_embedding
+        return z @ goal_embedding
+
+    def instance_pixels(self, rgbs, category_masks, goal_image) -> list[tuple[int, float | None]]:
+        """For each view: (pixels of its ``category_masks`` components the matcher takes for the goal instance,
+        i.e. similarity >= the rule's, largest components of at least the rule's size; the best similarity, None
+        without a component). All the views' components in one matcher batch; the goal image's category and
+        embedding come from :meth:`goal_for` (cached). What the offline planner's instance target reads."""
+        from imaginenav_eval.agent.matcher import components
+        from imaginenav_eval.agent.perception import scaled_pixels
+
+        cat, g = self.goal_for(goal_image)
+        out: list[tuple[int, float | None]] = [(0, None)] * len(category_masks)
+        if cat is None:
+            return out
+        owner, rgb_of, comps = [], [], []
+        for i, (rgb, m) in enumerate(zip(rgbs, category_masks)):
+            m = np.asarray(m, bool)
+            for c in components(m, scaled_pixels(self.min_pixels_128, *m.shape)):
+                owner.append(i)
+                rgb_of.append(rgb)
+                comps.append(c)
+        if not comps:
+            return out
+        sims = self._similarities(rgb_of, comps, g)
+        matched = [0] * len(category_masks)
+        best: list[float | None] = [None] * len(category_masks)
+        for i, c, s in zip(owner, comps, sims):
+            best[i] = float(s) if best[i] is None else max(best[i], float(s))
+            if s >= self.min_similarity:
+                matched[i] += int(c.sum())
+        return list(zip(matched, best))
 
     def raw(self, obs, goal, agent_pose, intr):
         """The best-matching proposal of this frame as a Detection (before confirmation), or None."""

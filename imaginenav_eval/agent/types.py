@@ -407,6 +407,9 @@ class AgentOptions:
     matcher: str | None = None
     # its rule "MIN_PIXELS_AT_128,MIN_SIMILARITY,CONFIRM" (None: 30,0.75,2); the values, not a file
     matcher_rule: str | None = None
+    # what the offline planner's target term counts: "category" or "instance" (InsINav with the matcher: the
+    # components the matcher takes for the goal instance)
+    planner_target: str = "category"
 
     def __post_init__(self) -> None:
         if not isinstance(self.vlm, VLMOptions):
@@ -421,7 +424,7 @@ class AgentOptions:
             d.pop("planner_inputs", None)
         # absent = no learned perception, as before the options: older runs keep their digest
         for k, default in (("perception", None), ("planner_semantics", "truth"), ("perception_rule", None),
-                           ("matcher", None), ("matcher_rule", None)):
+                           ("matcher", None), ("matcher_rule", None), ("planner_target", "category")):
             if d.get(k) == default:
                 d.pop(k, None)
         return d

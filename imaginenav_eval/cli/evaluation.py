@@ -53,6 +53,7 @@ def eval_run(
     perception_rule: O.PerceptionRule = None,
     matcher: O.Matcher = None,
     matcher_rule: O.MatcherRule = None,
+    planner_target: O.PlannerTarget = "category",
     vlm_url: O.VlmUrl = None,
     vlm_server: O.VlmServer = None,
     vlm_model: O.VlmModel = None,
@@ -117,7 +118,7 @@ def eval_run(
                          w2i=str(w2i) if w2i else None, pointnav=str(pointnav) if pointnav else None,
                          cycle_steps=cycle_steps, uniform_distance=uniform_distance, vlm=vlm, seed=seed)
         spec = _with_perception(spec, perception, perception_preset, planner_semantics, perception_rule, matcher,
-                                matcher_rule)
+                                matcher_rule, planner_target)
         validate_spec(spec)
         from imaginenav_eval.evaluation.run_config import check_matcher_size, check_noise_for_spec
 
@@ -150,7 +151,8 @@ def eval_run(
             raise SystemExit(1)
 
 
-def _with_perception(spec, perception, preset, planner_semantics, rule, matcher=None, matcher_rule=None):
+def _with_perception(spec, perception, preset, planner_semantics, rule, matcher=None, matcher_rule=None,
+                     planner_target="category"):
     """The spec with the learned-perception options (``--perception*``, ``--planner-semantics``, ``--matcher*``)."""
     import dataclasses
 
@@ -160,7 +162,8 @@ def _with_perception(spec, perception, preset, planner_semantics, rule, matcher=
     detector, semantics = O.perception_preset(preset, spec.detector, planner_semantics)
     return dataclasses.replace(spec, detector=detector, planner_semantics=semantics,
                                perception=str(perception) if perception else None, perception_rule=rule_option(rule),
-                               matcher=str(matcher) if matcher else None, matcher_rule=match_rule_option(matcher_rule))
+                               matcher=str(matcher) if matcher else None, matcher_rule=match_rule_option(matcher_rule),
+                               planner_target=planner_target)
 
 
 def check_detector_tasks(spec, eps) -> None:
@@ -390,6 +393,7 @@ def eval_ablation(
     perception_rule: O.PerceptionRule = None,
     matcher: O.Matcher = None,
     matcher_rule: O.MatcherRule = None,
+    planner_target: O.PlannerTarget = "category",
     vlm_url: O.VlmUrl = None,
     vlm_model: O.VlmModel = None,
     vlm_api_key_env: O.VlmApiKeyEnv = None,
@@ -475,7 +479,7 @@ def eval_ablation(
                          memory_thresholds=thresholds_option(memory_thresholds),
                          pointnav=str(pointnav) if pointnav else None, cycle_steps=cycle_steps, seed=seed, vlm=vlm)
         base = _with_perception(base, perception, perception_preset, planner_semantics, perception_rule, matcher,
-                                matcher_rule)
+                                matcher_rule, planner_target)
         from imaginenav_eval.evaluation.run_config import check_matcher_size, check_noise_for_spec
 
         check_matcher_size(base, size)

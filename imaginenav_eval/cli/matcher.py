@@ -30,7 +30,8 @@ def collect_instances(
     min_pixels: Annotated[int, typer.Option("--min-pixels", help="An instance is cut from a frame when it has this "
                                             "many pixels at 128x128 (scaled) with a measured depth.")] = 30,
     margin: Annotated[float, typer.Option("--margin", help="The crop's box grows by this share of the instance's "
-                                          "larger side on each side (context: the room around it).")] = 0.15,
+                                          "larger side on each side (context: the room around it; 0.5 trained "
+                                          "the better matcher of docs/matcher.md, 0.15 the first).")] = 0.5,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the view poses.")] = 0,
     workers: Annotated[int, typer.Option("-j", "--workers",
                                          help="Worker processes (the output is identical for any -j).")] = 1,

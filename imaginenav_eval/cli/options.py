@@ -149,6 +149,11 @@ MatcherRule = Annotated[Optional[str], typer.Option(
     "similarity to the goal crop, consecutive steps; default 30,0.75,2) or the rule.json of `imaginenav eval "
     "matcher --tune` (chosen on grid-train).")]
 
+PlannerTarget = Annotated[str, typer.Option(
+    "--planner-target", help="offline planner with --planner-semantics learned: what its target term counts: "
+    "category (every goal-category pixel of an imagined view) or instance (InsINav with the matcher: only the "
+    "components the matcher takes for the goal instance count in full, look-alikes at 0.3).")]
+
 
 def perception_preset(preset: str, detector: str, planner_semantics: str) -> tuple[str, str]:
     """``--perception-preset``: (detector, planner semantics). ``learned`` sets both to learned; a detector

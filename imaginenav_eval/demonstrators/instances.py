@@ -45,7 +45,9 @@ class InstanceOptions:
     crop_size: int = 64
     min_pixels: int = 30
     max_distance: float = 4.0
-    margin: float = 0.15
+    # the crop's context: 0.5 (half the instance's larger side on each side) trained the better matcher of
+    # docs/matcher.md; crops.parquet records it, and CROP_MARGIN (0.15) stays the fallback for data without it
+    margin: float = 0.5
     seed: int = 0
 
     def validate(self) -> None:

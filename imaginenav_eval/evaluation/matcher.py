@@ -45,7 +45,8 @@ from imaginenav_eval.sim import DEPTH_RANGE
 N_BOOT = 1000
 TRUTH_PIXELS_128 = 50
 TUNE_PIXELS_128 = (10, 20, 30, 50, 100)
-TUNE_SIMILARITY = tuple(round(0.4 + 0.025 * i, 3) for i in range(23))  # 0.4 .. 0.95
+# 0.4 .. 0.95, then finer near 1 (a well-trained matcher separates its look-alikes up there)
+TUNE_SIMILARITY = tuple(round(0.4 + 0.025 * i, 3) for i in range(23)) + (0.96, 0.97, 0.98, 0.99)
 FRAME_CLASSES = ("goal", "distractor", "twin", "without")
 
 
@@ -267,9 +268,11 @@ def evaluate_matcher(matcher_ckpt, perception_ckpt, out, *, split: str = "grid-v
             card["tuned_rule"] = {"min_pixels_128": tuned["min_pixels_128"],
                                   "min_similarity": tuned["min_similarity"], "why": tuned["why"]}
             card["files"].append("rule.json")
+            # where the rule was chosen: the split, or the houses' seeds (grid-train houses held out from training)
+            where = {"seeds": source.get("seeds")} if seeds else {"split": split}
             write_json(tmp / "rule.json", {"min_pixels_128": tuned["min_pixels_128"],
                                            "min_similarity": tuned["min_similarity"], "confirm": int(rule["confirm"]),
-                                           "why": tuned["why"], "chosen_on": {"split": split, "episodes": len(eps),
+                                           "why": tuned["why"], "chosen_on": {**where, "episodes": len(eps),
                                                                               "frames": int(len(classes)),
                                                                               "matcher": str(matcher_ckpt)},
                                            "chosen": tuned["chosen"], "grid": tuned["grid"]})

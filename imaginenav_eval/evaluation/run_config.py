@@ -152,6 +152,14 @@ def _validate_perception(spec) -> None:
         raise UserError(f"--planner-semantics {spec.planner_semantics}: an option of the offline planner "
                         f"(--agent {spec.agent}, --planner {spec.planner})")
     matcher = getattr(spec, "matcher", None)
+    target = getattr(spec, "planner_target", "category")
+    if target not in ("category", "instance"):
+        raise UserError(f"--planner-target {target!r}: choose category or instance")
+    if target == "instance" and not (spec.planner_semantics == "learned" and matcher
+                                     and spec.detector in ("matcher", "learned")):
+        raise UserError("--planner-target instance: the offline planner's instance target needs "
+                        "--planner-semantics learned and the matcher (--detector matcher --matcher CKPT, or "
+                        "--perception-preset learned --matcher CKPT)")
     if spec.detector == "matcher" and not matcher:
         raise UserError("--matcher: --detector matcher needs an instance-matcher checkpoint (imaginenav train matcher)")
     if matcher and spec.detector not in ("matcher", "learned"):

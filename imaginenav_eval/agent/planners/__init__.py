@@ -40,7 +40,8 @@ __all__ = ["INPUT_SETS", "MAX_MEMORY", "PLANNERS", "OfflinePlanner", "Planner", 
 def _offline_options(spec) -> dict:
     sem = getattr(spec, "planner_semantics", "truth")
     return {"seed": spec.seed, **({"inputs": spec.planner_inputs} if spec.planner_inputs != "full" else {}),
-            **({"semantics": sem} if sem != "truth" else {})}
+            **({"semantics": sem} if sem != "truth" else {}),
+            **({"target": spec.planner_target} if getattr(spec, "planner_target", "category") != "category" else {})}
 
 
 def _vlm_options(spec) -> dict:

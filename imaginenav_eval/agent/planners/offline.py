@@ -14,6 +14,8 @@ from imaginenav_eval.agent.types import PRIV_GOAL_CATEGORY, PRIV_OFFLINE_PLANNER
 
 INPUT_SETS = ("full", "vlm")  # the offline planner's inputs: all it can use, or only what the VLM planner is shown
 SEMANTICS = ("truth", "learned")  # where the imagined views' semantic maps come from
+TARGETS = ("category", "instance")  # what the target term counts: the goal's category, or the matched goal instance
+GOAL_IMAGE_MATCHED = "goal-image(matched in imagined-rgb)"
 
 class OfflinePlanner(Planner):
     """Scores each imagined view; privileged: it reads the views' ground-truth semantic maps.
@@ -54,6 +56,14 @@ class OfflinePlanner(Planner):
     :class:`~imaginenav_eval.agent.perception.Perception`), all the cycle's views in ONE forward pass;
     structure classes count as background, pixels without depth (warp holes) as unknown. Any
     ground-truth map an option carries is ignored. Not privileged.
+
+    ``target``: ``category`` (the default: every goal-category pixel counts for ``target``) or ``instance``
+    (InsINav with learned semantics and the matcher detector, which the agent hands over each episode as
+    :attr:`instance`): only the goal-category components the matcher takes for the goal instance (its rule's
+    size and similarity, the goal image's embedding) count in full; a view whose goal-category pixels it does
+    not take for the goal scores ``unmatched_target`` (0.3) times the category term, so a look-alike is a
+    weaker lure than the goal itself and still better than nothing (the matcher sees imagined, holed views).
+    Without a matcher or a goal image it is ``category``. Not privileged: the goal image is the task's input.
     """
 
     name = "offline"
@@ -65,8 +75,15 @@ class OfflinePlanner(Planner):
                  w_novel: float = 0.75, min_target_share: float = 0.001, min_share: float = 0.002,
                  cooc_min_depth: float = 2.5, cooccurrence=None, depth_range: tuple[float, float] = (0.5, 5.0),
                  w_unexplored: float = 1.5, unexplored_radius: float = 2.0, inputs: str = "full",
-                 max_memory: int = MAX_MEMORY, semantics: str = "truth", segmenter=None):
+                 max_memory: int = MAX_MEMORY, semantics: str = "truth", segmenter=None, target: str = "category",
+                 unmatched_target: float = 0.3):
         super().__init__(seed)
+        if target not in TARGETS:
+            raise ValueError(f"target: expected category or instance, got {target!r}")
+        if target == "instance" and semantics != "learned":
+            raise ValueError("target instance needs semantics learned (the matcher reads the segmenter's components)")
+        self.target = target
+        self.instance = None  # the episode's MatcherDetector (target instance; the agent sets it at reset)
         if semantics not in SEMANTICS:
             raise ValueError(f"semantics: expected truth or learned, got {semantics!r}")
         if semantics == "learned" and segmenter is None:
@@ -88,7 +105,7 @@ class OfflinePlanner(Planner):
         for k, v in (("w_target", w_target), ("w_cooc", w_cooc), ("w_open", w_open), ("w_novel", w_novel),
                      ("min_target_share", min_target_share), ("min_share", min_share),
                      ("cooc_min_depth", cooc_min_depth), ("w_unexplored", w_unexplored),
-                     ("unexplored_radius", unexplored_radius)):
+                     ("unexplored_radius", unexplored_radius), ("unmatched_target", unmatched_target)):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"{k}: expected a number >= 0, got {v!r}")
         self.w = {"target": float(w_target), "cooccurrence": float(w_cooc), "open_space": float(w_open),
@@ -96,6 +113,7 @@ class OfflinePlanner(Planner):
         if unexplored_radius <= 0:
             raise ValueError(f"unexplored_radius: expected a number > 0, got {unexplored_radius!r}")
         self.unexplored_radius = float(unexplored_radius)
+        self.unmatched_target = float(unmatched_target)
         self.min_target_share = float(min_target_share)
         self.min_share = float(min_share)
         self.cooc_min_depth = float(cooc_min_depth)
@@ -155,6 +173,21 @@ class OfflinePlanner(Planner):
             seen.append((name, float(far_share[ci]), w))
         seen.sort(key=lambda x: -x[1] * x[2])
         return target, t_share, 1.0 - keep, seen
+
+    def _instance_shares(self, options, goal: Goal) -> list[tuple[float, float | None]] | None:
+        """Per option (share of its known pixels the matcher takes for the goal instance, best similarity), or
+        None when the target is the category (no instance matcher this episode, no goal image or category)."""
+        if self.target != "instance" or self.instance is None or goal.image is None or goal.category_index is None:
+            return None
+        if any(o.rgb is None or o.semantic is None for o in options):
+            return None
+        sems = [np.asarray(o.semantic) for o in options]
+        counts = self.instance.instance_pixels([np.asarray(o.rgb) for o in options],
+                                               [m == goal.category_index for m in sems], goal.image)
+        from imaginenav_eval.sim.objects import CATEGORIES
+
+        known = [max(1, int(((m >= 0) & (m < len(CATEGORIES))).sum())) for m in sems]
+        return [(n / k, best) for (n, best), k in zip(counts, known)]
 
     def _open(self, depth) -> float | None:
         if depth is None:
@@ -218,6 +251,8 @@ class OfflinePlanner(Planner):
             out.append(f"keyframe-rgb(<={self.max_memory})" if vlm else "keyframe-embeddings(all)")
         from imaginenav_eval.agent.planners.base import GOAL_CATEGORY_FROM_IMAGE
 
+        if self.target == "instance" and self.instance is not None:
+            out.append(GOAL_IMAGE_MATCHED)
         return (out + (["goal-category-text"] if self._goal_text else [])
                 + ([GOAL_CATEGORY_FROM_IMAGE] if self._goal_from_image else []))
 
@@ -250,12 +285,19 @@ class OfflinePlanner(Planner):
         unexp = self._unexplored(options, keyframes)
         info = []
         nov = self._novelty(options, keyframes, embed)
+        inst = self._instance_shares(options, goal)
         for i, o in enumerate(options):
             target, t_share, cooc, seen = self._semantic_terms(o.semantic, o.depth, goal)
+            rec = {"target_share": t_share, "seen": seen}
+            if inst is not None:
+                i_share, best = inst[i]
+                rec.update(instance_share=i_share, instance_similarity=best)
+                target = ((1.0 + min(1.0, i_share / 0.05)) if i_share >= self.min_target_share and i_share > 0
+                          else self.unmatched_target * target)
             op = self._open(o.depth)
             T[i] = (target, cooc, 0.5 if op is None else op, 0.0 if nov is None else nov[i],
                     0.0 if unexp is None else unexp[i])
-            info.append({"target_share": t_share, "seen": seen, "open_known": op is not None})
+            info.append({**rec, "open_known": op is not None})
         if like_vlm:
             T[:, 2] = 0.0  # the open-space term is off, not "unknown depth" (0.5)
         W = np.array([self.w[t] for t in self.TERMS])
@@ -282,8 +324,12 @@ class OfflinePlanner(Planner):
         C, total, info = sc["contrib"], sc["total"], sc["info"]
         label = lambda i: f"view {options[i].index}"  # noqa: E731
         parts = []
-        if info[k]["target_share"] > 0 and sc["terms"][k, 0] > 0:
-            parts.append(f"{goal.category} visible ({100 * info[k]['target_share']:.1f}% of pixels)")
+        if info[k].get("instance_share", 0) > 0 and sc["terms"][k, 0] > 0:
+            parts.append(f"the goal instance matched ({100 * info[k]['instance_share']:.1f}% of pixels, "
+                         f"similarity {info[k]['instance_similarity']:.2f})")
+        elif info[k]["target_share"] > 0 and sc["terms"][k, 0] > 0:
+            parts.append(f"{goal.category} visible ({100 * info[k]['target_share']:.1f}% of pixels"
+                         + (", not matched as the goal instance)" if "instance_share" in info[k] else ")"))
         if info[k]["seen"]:
             parts.append(f"co-occurrence (objects >= {self.cooc_min_depth:g} m) "
                          + ", ".join(f"{c} {100 * s:.1f}%×{w:.2f}" for c, s, w in info[k]["seen"][:3])
