@@ -163,8 +163,8 @@ class ImagineNavAgent:
         self.detector = self._detector_for(goal.task)
         if hasattr(self.detector, "reset"):
             self.detector.reset()
-        if getattr(self.planner, "target", None) == "instance":  # the planner's instance target reads the matcher
-            self.planner.instance = self.detector if callable(getattr(self.detector, "instance_pixels", None)) else None
+        if callable(getattr(self.planner, "attach_detector", None)):  # the offline planner's instance target
+            self.planner.attach_detector(self.detector)
         self.memory.reset()
         if self.perception is not None:
             self.perception.reset_episode()

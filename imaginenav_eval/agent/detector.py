@@ -350,11 +350,11 @@ class MatcherDetector(Detector):
     def goal_for(self, image) -> tuple[str | None, np.ndarray | None]:
         """(category, unit embedding) of a goal image (cached for the episode's image)."""
         from imaginenav_data.instances import crop_instance
+        from imaginenav_eval.agent.matcher import goal_category, image_key
 
         img = np.asarray(image)
-        key = (img.shape, int(img.sum()), img[::7, ::5].tobytes())
+        key = image_key(img)
         if key != self._goal_key:
-            from imaginenav_eval.agent.matcher import goal_category
 
             cat, mask = goal_category(self.perception, img)
             emb = None

@@ -80,12 +80,17 @@ def _central(shape) -> np.ndarray:
     return c
 
 
+def image_key(img: np.ndarray) -> tuple:
+    """What the goal-image caches compare: the whole image (a goal image is asked about every step)."""
+    return img.shape, img.tobytes()
+
+
 def goal_category(perception, image) -> tuple[str | None, np.ndarray | None]:
     """(category, goal mask) of an InsINav goal image from the segmenter (see the module docstring); (None, None)
     when no ObjectNav category has :data:`MIN_GOAL_PIXELS_128` pixels (scaled) in it. One segmenter pass per goal
     image: the result is kept on ``perception`` for the next caller."""
     img = np.asarray(image)
-    key = (img.shape, img.tobytes())
+    key = image_key(img)
     cached = getattr(perception, "_goal_category_cache", None)
     if cached is not None and cached[0] == key:  # the agent and its detector ask once per episode each
         return cached[1]

@@ -39,6 +39,7 @@ import ast
 import base64
 import dataclasses
 import email.utils
+import functools
 import http.client
 import json
 import math
@@ -62,21 +63,15 @@ JSON_MODES = ("auto", "schema", "none")
 OPENAI_KEY_ENV = "OPENAI_API_KEY"
 _ENV_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _LOOPBACK = {"localhost", "127.0.0.1", "::1", "[::1]"}
-_SSL_CONTEXT = None  # the default HTTPS context, made once per process (loading the CA store costs ~80 ms)
-_SSL_LOCK = threading.Lock()
 
 
-def _https_handler() -> urllib.request.HTTPSHandler:
-    """An HTTPS handler over the process's one default SSL context (thread-safe to share; verifying as
-    urllib's default does), so that building a client (one per planner: a sweep builds hundreds) does not
-    reload the CA certificates each time."""
-    global _SSL_CONTEXT
-    with _SSL_LOCK:
-        if _SSL_CONTEXT is None:
-            import ssl
+@functools.lru_cache(maxsize=1)
+def _ssl_context():
+    """The process's one default SSL context (thread-safe to share; verifying as urllib's default does): building
+    a client (one per planner: a sweep builds hundreds) then does not reload the CA store (~80 ms) each time."""
+    import ssl
 
-            _SSL_CONTEXT = ssl.create_default_context()
-    return urllib.request.HTTPSHandler(context=_SSL_CONTEXT)
+    return ssl.create_default_context()
 
 
 class VLMError(RuntimeError):
@@ -373,7 +368,7 @@ class ChatClient:
         # loopback servers never go through an environment proxy
         proxies = {} if host in _LOOPBACK else None
         self._opener = urllib.request.build_opener(urllib.request.ProxyHandler(proxies), _NoAuthAcrossOrigins(),
-                                                   _https_handler())
+                                                   urllib.request.HTTPSHandler(context=_ssl_context()))
         self.preflight: dict | None = None  # what check() found
 
     # ------------------------------------------------------------------ request shape

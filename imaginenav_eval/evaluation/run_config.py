@@ -152,8 +152,10 @@ def _validate_perception(spec) -> None:
         raise UserError(f"--planner-semantics {spec.planner_semantics}: an option of the offline planner "
                         f"(--agent {spec.agent}, --planner {spec.planner})")
     matcher = getattr(spec, "matcher", None)
+    from imaginenav_eval.agent.planners.offline import TARGETS
+
     target = getattr(spec, "planner_target", "category")
-    if target not in ("category", "instance"):
+    if target not in TARGETS:
         raise UserError(f"--planner-target {target!r}: choose category or instance")
     if target == "instance" and not (spec.planner_semantics == "learned" and matcher
                                      and spec.detector in ("matcher", "learned")):

@@ -17,6 +17,13 @@ SEMANTICS = ("truth", "learned")  # where the imagined views' semantic maps come
 TARGETS = ("category", "instance")  # what the target term counts: the goal's category, or the matched goal instance
 GOAL_IMAGE_MATCHED = "goal-image(matched in imagined-rgb)"
 
+
+def _known(sem: np.ndarray) -> np.ndarray:
+    """The pixels of a semantic map with a category (holes of a warped view, -1, are unknown, not background)."""
+    from imaginenav_eval.sim.objects import CATEGORIES
+
+    return (sem >= 0) & (sem < len(CATEGORIES))
+
 class OfflinePlanner(Planner):
     """Scores each imagined view; privileged: it reads the views' ground-truth semantic maps.
 
@@ -83,7 +90,7 @@ class OfflinePlanner(Planner):
         if target == "instance" and semantics != "learned":
             raise ValueError("target instance needs semantics learned (the matcher reads the segmenter's components)")
         self.target = target
-        self.instance = None  # the episode's MatcherDetector (target instance; the agent sets it at reset)
+        self.instance = None  # the episode's MatcherDetector (target instance: attach_detector)
         if semantics not in SEMANTICS:
             raise ValueError(f"semantics: expected truth or learned, got {semantics!r}")
         if semantics == "learned" and segmenter is None:
@@ -135,6 +142,16 @@ class OfflinePlanner(Planner):
         it is what the agent's segmenter sees in the goal image (none seen: no target term), no privilege."""
         return self.privileged + ([PRIV_GOAL_CATEGORY] if task == "insinav" and self.privileged else [])
 
+    def attach_detector(self, detector) -> None:
+        """The episode's detector (the agent calls this at reset): the instance target reads a matcher's
+        :meth:`~imaginenav_eval.agent.detector.MatcherDetector.instance_pixels`; any other, the category."""
+        ok = self.target == "instance" and callable(getattr(detector, "instance_pixels", None))
+        self.instance = detector if ok else None
+
+    def _target_term(self, share: float) -> float:
+        """1 + min(1, share / 0.05) for a share of at least ``min_target_share``; else 0."""
+        return (1.0 + min(1.0, share / 0.05)) if share >= self.min_target_share and share > 0 else 0.0
+
     # -- terms
     def _semantic_terms(self, sem, depth, goal: Goal) -> tuple[float, float, float, list]:
         """(target term, target share, cooc term, [(category, far share, weight), ...])."""
@@ -143,7 +160,7 @@ class OfflinePlanner(Planner):
         if sem is None:
             return 0.0, 0.0, 0.0, []
         s = np.asarray(sem).reshape(-1)
-        known = (s >= 0) & (s < len(CATEGORIES))  # holes of a warped view (-1) are unknown, not background
+        known = _known(s)
         if not known.any():
             return 0.0, 0.0, 0.0, []
         n_known = int(known.sum())
@@ -156,7 +173,7 @@ class OfflinePlanner(Planner):
             far_share = share
         ci_goal = goal.category_index if goal.category_index is not None else -1
         t_share = float(share[ci_goal]) if 0 < ci_goal < len(share) else 0.0
-        target = (1.0 + min(1.0, t_share / 0.05)) if t_share >= self.min_target_share and t_share > 0 else 0.0
+        target = self._target_term(t_share)
         keep = 1.0
         seen = []
         for ci in np.nonzero(far_share >= max(self.min_share, 1e-12))[0]:
@@ -184,9 +201,7 @@ class OfflinePlanner(Planner):
         sems = [np.asarray(o.semantic) for o in options]
         counts = self.instance.instance_pixels([np.asarray(o.rgb) for o in options],
                                                [m == goal.category_index for m in sems], goal.image)
-        from imaginenav_eval.sim.objects import CATEGORIES
-
-        known = [max(1, int(((m >= 0) & (m < len(CATEGORIES))).sum())) for m in sems]
+        known = [max(1, int(_known(m).sum())) for m in sems]
         return [(n / k, best) for (n, best), k in zip(counts, known)]
 
     def _open(self, depth) -> float | None:
@@ -292,8 +307,7 @@ class OfflinePlanner(Planner):
             if inst is not None:
                 i_share, best = inst[i]
                 rec.update(instance_share=i_share, instance_similarity=best)
-                target = ((1.0 + min(1.0, i_share / 0.05)) if i_share >= self.min_target_share and i_share > 0
-                          else self.unmatched_target * target)
+                target = self._target_term(i_share) or self.unmatched_target * target
             op = self._open(o.depth)
             T[i] = (target, cooc, 0.5 if op is None else op, 0.0 if nov is None else nov[i],
                     0.0 if unexp is None else unexp[i])
