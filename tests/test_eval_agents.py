@@ -3,6 +3,7 @@ dozen steps), the VLM planner against the loopback fake server with --concurrenc
 independence (an episode's result does not depend on what its worker ran before), videos."""
 
 import json
+import time
 
 import pytest
 from clitools import result_lines, run_cli
@@ -218,15 +219,34 @@ def _mixed_episodes(folder):
 def test_vlm_config_error_during_the_run_stops_it_with_a_partial_summary(tmp_path, par):
     """The server starts refusing (401) mid-run: the run stops at the first such episode instead of erroring
     every other one, keeps what finished with a valid summary that says why it stopped, and exits 2 with one
-    line; with threads and worker processes too (nothing more is submitted, the rest is cancelled)."""
+    line; with threads and worker processes too (nothing more is submitted, the rest is cancelled).
+
+    In parallel the ObjectNav answers wait until the run has recorded the fatal error (errors.jsonl), so no
+    ObjectNav episode can finish, and none can be submitted on its account, before the run knows; without
+    the gate a worker that started first legitimately ran ahead of a late one (CI: five ObjectNav episodes
+    had finished before the InsINav one was even asked)."""
     from vlm_fake_server import answer, status
 
     path, keys = _mixed_episodes(tmp_path)
+    out = tmp_path / "run"
+    parallel = par != ["-j", "1"]
+
+    def fatal_recorded(timeout_s=30.0):
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            errs = out / "errors.jsonl"
+            lines = errs.read_text().splitlines() if errs.exists() else []
+            if any(json.loads(x).get("fatal") for x in lines if x.endswith("}")):
+                return
+            time.sleep(0.02)
 
     def respond(rec):  # the InsINav episode's requests (they carry a goal image) are refused
-        return status(401) if any("goal image" in t.lower() for t in rec.texts()) else answer(1)
+        if any("goal image" in t.lower() for t in rec.texts()):
+            return status(401)
+        if parallel and rec.images():
+            fatal_recorded()
+        return answer(1)
 
-    out = tmp_path / "run"
     with FakeVLMServer(default=respond) as srv:
         res = run_cli("eval", "--episodes", path, *FRAMEWORK, *VLM, "--vlm-url", srv.base_url, *par, *TINY,
                    "--maps", "0", "--out", out)
@@ -238,7 +258,10 @@ def test_vlm_config_error_during_the_run_stops_it_with_a_partial_summary(tmp_pat
     assert "HTTP 401" in s["stopped"] and not s["complete"] and s["episodes"]["finished"] == len(done) >= 1
     assert any(e["fatal"] and (e["scene_id"], e["episode_id"]) == keys[1] for e in errs)
     ran = done | {(e["scene_id"], e["episode_id"]) for e in errs}
-    assert not ran & set(keys[5:]), "episodes after the stop were run"
+    if parallel:  # only the first 2 x workers (or K threads + queue) were ever submitted
+        assert keys[0] in done and not ran & set(keys[4:]), "episodes after the stop were run"
+    else:
+        assert ran == set(keys[:2]), "episodes after the stop were run"
     assert "stopped: VLMConfigError" in (out / "summary.md").read_text()
 
 
