@@ -103,6 +103,48 @@ def train_where2imagine(
         train(o, overwrite=overwrite)
 
 
+def train_quantize(
+    run: Annotated[Path, typer.Argument(
+        metavar="RUN", help="The float32 Where2Imagine run (or checkpoint) to quantize.", show_default=False)],
+    out: Annotated[Path, typer.Option("--out", "-o", help="The int8 run folder to create.", show_default=False)],
+    data: Annotated[Optional[Path], typer.Option(
+        "--data", help="Pair dataset whose train images calibrate the activations \\[default: the run's own "
+        "training data, from its config].", show_default=False)] = None,
+    calibration_images: Annotated[int, typer.Option(
+        "--calibration-images", help="Train images (a seeded sample) the activation ranges are calibrated on.")] = 256,
+    val_images: Annotated[int, typer.Option(
+        "--val-images", help="Validation images on which card.json compares int8 with float32 (0: none).")] = 512,
+    seed: Annotated[int, typer.Option(help="Seed of the calibration sample.")] = 0,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace --out if it exists.")] = False,
+    progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Progress bar.")] = True,
+) -> None:
+    """Quantize a Where2Imagine run to int8 for the CPU (the backbone about 2x faster on one core).
+
+    Static post-training quantization (PyTorch FX, fbgemm x86 kernels): per-channel int8 weights and int8
+    activations calibrated on the run's training images; the head stays float32. The output is a run folder
+    that --w2i takes wherever a Where2Imagine run goes (eval, bench agent, bench eval, memory calibrate): its
+    config says precision int8, and card.json shows how far its waypoints are from the float32 model's on the
+    validation split. CPU only; the same command gives the same bytes.
+    """
+    with cli_errors():
+        passive_omp_waits()
+        import numpy as np
+
+        from imaginenav_train.quantize import quantize_where2imagine
+
+        card = quantize_where2imagine(run, out, data=data, images=calibration_images, seed=seed,
+                                      val_images=val_images, overwrite=overwrite, progress=progress)
+        cmp = card.get("compared_with_fp32")
+        if cmp:
+            d = cmp["abs_diff_mean"]
+            ms = cmp["backbone_ms_per_6_views"]
+            typer.echo(f"int8 vs float32 on {cmp['val_images']} val images: waypoints differ by "
+                       f"{100 * d['dx']:.1f} / {100 * d['dy']:.1f} cm (dx / dy) and {np.degrees(d['dtheta']):.2f} deg "
+                       f"on average; val MAE dy {cmp['val_mae_int8']['dy']:.3f} m vs {cmp['val_mae_fp32']['dy']:.3f}; "
+                       f"backbone {ms['int8']:.1f} vs {ms['fp32']:.1f} ms per 6 views")
+        typer.echo(f"-> {out}")
+
+
 def passive_omp_waits() -> None:
     """``OMP_WAIT_POLICY=PASSIVE`` (unless set) before torch loads OpenMP: idle intra-op threads sleep instead of
     spinning, which on a CPU that other jobs share made 2-thread training ~2x faster (measured here: a spinning

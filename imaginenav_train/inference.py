@@ -32,6 +32,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from imaginenav_data.errors import UserError
+
 IMAGE_MEAN = (0.485, 0.456, 0.406)
 IMAGE_STD = (0.229, 0.224, 0.225)
 DEFAULT_INPUT_SIZE = 128
@@ -75,12 +77,18 @@ class Where2ImaginePredictor:
     (a classification head for dtheta: the class values in radians).
     """
 
-    def __init__(self, model, config: dict | None = None, device="cpu"):
+    def __init__(self, model, config: dict | None = None, device="cpu", int8_state: dict | None = None):
         import torch
 
         config = dict(config or {})
         self.config = config
         self.device = torch.device(device)
+        self.precision = config.get("precision", "fp32")
+        if self.precision not in ("fp32", "int8"):
+            raise UserError(f"precision {self.precision!r}: unknown (known: fp32, int8)")
+        if self.precision == "int8" and self.device.type != "cpu":
+            raise UserError(f"--device {self.device}: an int8 Where2Imagine run runs on the CPU only "
+                            "(use its float32 source run on an accelerator)")
         # channels-last on the CPU: the same features, to the bit, in about half the time (see the module doc);
         # elsewhere (CUDA picks its kernels by layout) the layout stays as it was
         self._layout = torch.channels_last if self.device.type == "cpu" else torch.contiguous_format
@@ -99,13 +107,32 @@ class Where2ImaginePredictor:
         self.cache_hits = 0
         self.cache_misses = 0
         self.prefetch_used = 0
+        # an int8 run (`imaginenav train quantize`): the backbone quantized (fbgemm), the head float32
+        self._int8 = None
+        if self.precision == "int8":
+            from imaginenav_train.int8 import int8_backbone
+
+            if int8_state is None:
+                raise ValueError("precision int8: int8_state (the calibration statistics) is required")
+            self._int8 = int8_backbone(self.model, self.input_size, int8_state)
 
     @classmethod
     def from_checkpoint(cls, path, device="cpu") -> "Where2ImaginePredictor":
-        from imaginenav_train.checkpoints import load_checkpoint
+        import torch
 
+        from imaginenav_train.checkpoints import load_checkpoint, read_checkpoint_meta
+
+        weights, meta = read_checkpoint_meta(path, kind="where2imagine")
+        state = None
+        if meta["config"].get("precision") == "int8":
+            from imaginenav_train.int8 import load_calibration
+
+            if torch.device(device).type != "cpu":
+                raise UserError(f"{weights.parent}: an int8 Where2Imagine run runs on the CPU only, not on {device} "
+                                "(use its float32 source run there)")
+            state = load_calibration(weights, meta["config"])
         model, config = load_checkpoint(path, kind="where2imagine", device=device)
-        return cls(model, config, device=device)
+        return cls(model, config, device=device, int8_state=state)
 
     # -- the per-image feature cache
     def enable_cache(self, max_items: int = 2048) -> None:
@@ -124,6 +151,8 @@ class Where2ImaginePredictor:
         from imaginenav_train.models import backbone_features
 
         x = to_tensor(small, self.image_mean, self.image_std).to(self.device)
+        if self._int8 is not None:
+            return self._int8(x).float()
         return backbone_features(self.model, x.contiguous(memory_format=self._layout)).float()
 
     def _keys(self, small: np.ndarray) -> list[bytes]:

@@ -75,6 +75,7 @@ bench_app.command("dataset")(data_commands.bench_dataset)
 
 # --- training (imaginenav_train/commands.py; PointNav: cli/pointnav.py) ---
 train_app.command("where2imagine")(train_commands.train_where2imagine)
+train_app.command("quantize")(train_commands.train_quantize)
 bench_app.command("train")(train_commands.bench_train)
 train_app.command("pointnav")(_pointnav.train_pointnav)
 eval_app.command("pointnav")(_pointnav.eval_pointnav)

@@ -1,0 +1,115 @@
+"""The int8 Where2Imagine backbone at run time: rebuild it from float32 weights + calibration statistics.
+
+Written by ``imaginenav train quantize`` (:mod:`imaginenav_train.quantize`, which explains the scheme); read
+by :class:`imaginenav_train.inference.Where2ImaginePredictor` for a run whose config says ``"precision": "int8"``.
+"""
+
+from __future__ import annotations
+
+import copy
+import warnings
+from pathlib import Path
+
+from imaginenav_data.errors import UserError, first_line
+from imaginenav_train.checkpoints import _sha256 as sha256_file  # the checkpoints' own digest
+
+ENGINE = "fbgemm"  # x86 int8 kernels (AVX2 / AVX-512); batch-size invariant, unlike "x86" which switches
+CALIBRATION_FILE = "int8_calibration.safetensors"
+PRECISIONS = ("fp32", "int8")
+
+
+def _fx():
+    """PyTorch's FX quantization entry points (deprecated in favour of torchao, still shipped): one clear
+    error where a torch without them is installed."""
+    try:
+        from torch.ao.quantization import get_default_qconfig_mapping
+        from torch.ao.quantization.quantize_fx import convert_fx, prepare_fx
+    except ImportError as exc:  # pragma: no cover - depends on the installed torch
+        raise UserError(f"int8 Where2Imagine: this torch has no FX quantization ({first_line(exc)})") from None
+    return get_default_qconfig_mapping, prepare_fx, convert_fx
+
+
+def check_engine(engine: str = ENGINE) -> None:
+    import torch
+
+    if engine not in torch.backends.quantized.supported_engines:
+        raise UserError(f"int8 Where2Imagine: quantized engine {engine!r} is not available in this torch build "
+                        f"(available: {', '.join(torch.backends.quantized.supported_engines)}); use the float32 run")
+    torch.backends.quantized.engine = engine
+
+
+def _backbone_module(model):
+    import torch
+
+    from imaginenav_train.models import backbone_features
+
+    class Backbone(torch.nn.Module):
+        def __init__(self, m):
+            super().__init__()
+            self.m = m
+
+        def forward(self, x):
+            return backbone_features(self.m, x)
+
+    m = copy.deepcopy(model).cpu().eval().to(memory_format=torch.contiguous_format)
+    return Backbone(m).eval()
+
+
+def prepared_backbone(model, input_size: int, engine: str = ENGINE):
+    """The backbone with observers in (FX ``prepare_fx``, the engine's default qconfig), not calibrated."""
+    import torch
+
+    check_engine(engine)
+    get_mapping, prepare_fx, _ = _fx()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return prepare_fx(_backbone_module(model), get_mapping(engine),
+                          (torch.zeros(2, 3, input_size, input_size),))
+
+
+def observer_state(prepared) -> dict:
+    """The calibration: every activation observer's buffers (histogram, min, max, eps)."""
+    return {k: v.detach().cpu().contiguous().clone() for k, v in prepared.state_dict().items()
+            if "activation_post_process" in k}
+
+
+def convert(prepared):
+    _, _, convert_fx = _fx()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return convert_fx(prepared)
+
+
+def int8_backbone(model, input_size: int, state: dict, engine: str = ENGINE, where: str = "int8 calibration"):
+    """The quantized backbone: (N, 3, S, S) normalised float -> (N, 512) float features."""
+    prepared = prepared_backbone(model, input_size, engine)
+    expected = set(observer_state(prepared))
+    if set(state) != expected:
+        raise UserError(f"{where}: does not fit this model's observers ({len(set(state) ^ expected)} "
+                        "entries differ)")
+    try:
+        prepared.load_state_dict(state, strict=False)
+    except RuntimeError as exc:
+        raise UserError(f"{where}: does not fit this model's observers ({first_line(exc)})") from None
+    return convert(prepared)
+
+
+def load_calibration(weights: Path, config: dict) -> dict:
+    """The observer statistics a quantized run's config names, checked against its SHA-256 and size."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    q = config.get("quantization")
+    where = weights.with_suffix(".json")
+    if not isinstance(q, dict) or not isinstance(q.get("calibration"), dict):
+        raise UserError(f"{where}: precision int8 but no 'quantization.calibration' entry")
+    cal = q["calibration"]
+    path = weights.parent / str(cal.get("file", CALIBRATION_FILE))
+    if not path.is_file():
+        raise UserError(f"{path}: missing (the int8 run's calibration, named by {where.name})")
+    if path.stat().st_size != cal.get("bytes") or sha256_file(path) != cal.get("sha256"):
+        raise UserError(f"{path}: altered or replaced (size or SHA-256 differs from {where.name})")
+    try:
+        return load_file(str(path), device="cpu")
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise UserError(f"{path}: unreadable safetensors file ({first_line(exc)})") from None

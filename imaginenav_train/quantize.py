@@ -1,0 +1,152 @@
+"""``imaginenav train quantize``: post-training int8 quantization of a Where2Imagine run for the CPU.
+
+The agent's planning cycle on a CPU is mostly ResNet-18 convolutions (the six panorama views, the
+imagined views the planner compares with its memory, the memory's frames). Static int8 quantization
+(PyTorch's FX graph mode with the ``fbgemm`` x86 kernels: per-channel int8 weights, int8 activations
+whose ranges are calibrated on the run's own training images) runs that backbone about twice as fast
+on one core; the head (``fc``) stays float32.
+
+A quantized run is a run folder like any other (``--w2i`` takes it everywhere): the float32 weights
+unchanged (``best.safetensors``, the same bytes as the source run's), ``best.json`` whose config says
+``"precision": "int8"`` and names the calibration file with its SHA-256, ``int8_calibration.safetensors``
+(the activation observers' statistics: the quantized model is rebuilt from weights + statistics at
+load, so loading is deterministic and nothing is unpickled) and ``card.json`` (how it was made and how
+far its outputs are from the float32 model's on the validation split).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from imaginenav_data.errors import UserError
+from imaginenav_train.int8 import (
+    CALIBRATION_FILE,
+    ENGINE,
+    check_engine,
+    convert,
+    observer_state,
+    prepared_backbone,
+    sha256_file,
+)
+
+
+def _calibration_images(data, n: int, seed: int) -> tuple[np.ndarray, list[int]]:
+    rng = np.random.default_rng(seed)
+    n = min(int(n), len(data.train))
+    idx = sorted(int(i) for i in rng.choice(len(data.train), size=n, replace=False))
+    return np.stack([data.train.rgb(i) for i in idx]), idx
+
+
+def _compare(fp32, int8_model, val: np.ndarray, targets: np.ndarray, batch: int = 6) -> dict:
+    """How far the int8 outputs are from float32 ones on the validation images (the agent's batch of 6)."""
+    import torch
+
+    from imaginenav_train.inference import resize_batch, to_tensor
+
+    feats32, feats8 = [], []
+    t32 = t8 = 0.0
+    with torch.inference_mode():
+        for i in range(0, len(val), batch):
+            small = resize_batch(val[i:i + batch], fp32.input_size)
+            t0 = time.perf_counter()
+            feats32.append(fp32._encode(small).cpu())
+            t1 = time.perf_counter()
+            feats8.append(int8_model(to_tensor(small, fp32.image_mean, fp32.image_std)).float())
+            t8 += time.perf_counter() - t1
+            t32 += t1 - t0
+        f32, f8 = torch.cat(feats32), torch.cat(feats8)
+        o32 = fp32.decode_head(fp32.model.fc(f32).numpy())
+        o8 = fp32.decode_head(fp32.model.fc(f8).numpy())
+    cos = torch.nn.functional.cosine_similarity(f32, f8).numpy().astype(np.float64)
+    d = np.abs(o8 - o32)
+    names = ("dx", "dy", "dtheta")
+    mae32, mae8 = np.abs(o32 - targets).mean(0), np.abs(o8 - targets).mean(0)
+    batches = -(-len(val) // batch)
+    return {
+        "val_images": int(len(val)),
+        "feature_cosine_min": float(cos.min()), "feature_cosine_median": float(np.median(cos)),
+        "abs_diff_mean": dict(zip(names, map(float, d.mean(0)))),
+        "abs_diff_max": dict(zip(names, map(float, d.max(0)))),
+        "val_mae_fp32": dict(zip(names, map(float, mae32))),
+        "val_mae_int8": dict(zip(names, map(float, mae8))),
+        "units": {"dx": "m", "dy": "m", "dtheta": "rad"},
+        "backbone_ms_per_6_views": {"fp32": 1e3 * t32 / batches, "int8": 1e3 * t8 / batches,
+                                    "note": "measured once while quantizing, threads as set; "
+                                            "`imaginenav bench agent --w2i RUN` times the agent's cycle"},
+    }
+
+
+def quantize_where2imagine(run, out, *, data=None, images: int = 256, seed: int = 0, val_images: int = 512,
+                           overwrite: bool = False, progress: bool = True) -> dict:
+    """Quantize the Where2Imagine run ``run`` into the run folder ``out`` (see the module doc); the card."""
+    import torch
+    from safetensors.torch import save_file
+    from tqdm import tqdm
+
+    from imaginenav_data.cards import atomic_output_dir, make_card, write_json
+    from imaginenav_train.checkpoints import CKPT_FORMAT, load_checkpoint, read_checkpoint_meta
+    from imaginenav_train.inference import Where2ImaginePredictor, resize_batch, to_tensor
+    from imaginenav_train.where2imagine import load_pair_data
+
+    if images < 8:
+        raise UserError(f"--calibration-images {images}: at least 8 (256 is the default)")
+    if val_images < 0:
+        raise UserError(f"--val-images {val_images}: must be 0 or more")
+    weights, meta = read_checkpoint_meta(run, kind="where2imagine")
+    config = dict(meta["config"])
+    if config.get("precision", "fp32") != "fp32":
+        raise UserError(f"{weights.with_suffix('.json')}: already {config['precision']} (quantize the float32 run)")
+    check_engine(ENGINE)
+    model, _ = load_checkpoint(run, kind="where2imagine")
+    if data is None:
+        data = config.get("data_abs") or config.get("data")
+        if not data:
+            raise UserError(f"{weights.with_suffix('.json')}: names no training data; give --data PAIRS")
+        if not Path(data).exists():
+            raise UserError(f"{data}: the run's training pairs are gone; give --data PAIRS (images like its own)")
+    pairs = load_pair_data(data)
+    fp32 = Where2ImaginePredictor(model, config)
+    size = fp32.input_size
+    cal, idx = _calibration_images(pairs, images, seed)
+    threads = torch.get_num_threads()
+    prepared = prepared_backbone(model, size)
+    with torch.inference_mode():
+        bar = tqdm(total=len(cal), desc="int8 calibration", unit="img", disable=not progress, dynamic_ncols=True)
+        for i in range(0, len(cal), 32):  # fixed batches in a fixed order: the statistics are reproducible
+            prepared(to_tensor(resize_batch(cal[i:i + 32], size), fp32.image_mean, fp32.image_std))
+            bar.update(len(cal[i:i + 32]))
+        bar.close()
+    state = observer_state(prepared)
+    int8_model = convert(prepared)
+    nval = min(int(val_images), len(pairs.val))
+    val = np.stack([pairs.val.rgb(i) for i in range(nval)]) if nval else None
+    cmp = _compare(fp32, int8_model, val, pairs.val.targets[:nval].astype(np.float64)) if nval else None
+
+    with atomic_output_dir(out, overwrite=overwrite, inputs=[weights.parent, pairs.path]) as tmp:
+        cal_path = tmp / CALIBRATION_FILE
+        save_file(state, str(cal_path), metadata={"imaginenav": json.dumps(
+            {"format": CKPT_FORMAT, "kind": "where2imagine-int8-calibration"}, sort_keys=True)})
+        qconf = {"engine": ENGINE, "scheme": "torch.ao FX static quantization, the engine's default qconfig "
+                 "(per-channel int8 weights, histogram-calibrated int8 activations); fc stays float32",
+                 "torch": torch.__version__,
+                 "calibration": {"file": CALIBRATION_FILE, "sha256": sha256_file(cal_path),
+                                 "bytes": cal_path.stat().st_size, "images": len(idx), "seed": int(seed),
+                                 "split": "train", "data": str(pairs.path),
+                                 "data_card_sha256": pairs.card_digest},
+                 "source": {"run": str(Path(run)), "weights": str(weights), "sha256": meta["weights"]["sha256"]}}
+        config.update(precision="int8", quantization=qconf)
+        # the float32 weights as they were (same bytes): the int8 model is rebuilt from them + the statistics
+        dst = tmp / "best.safetensors"
+        dst.write_bytes(weights.read_bytes())
+        write_json(tmp / "best.json", {"format": CKPT_FORMAT, "kind": "where2imagine",
+                                       "weights": {"file": dst.name, "sha256": meta["weights"]["sha256"],
+                                                   "bytes": meta["weights"]["bytes"]}, "config": config})
+        card = make_card("where2imagine-int8", config, source_run=str(Path(run)), threads=threads,
+                         compared_with_fp32=cmp, privileged=[])
+        write_json(tmp / "card.json", card)
+        Where2ImaginePredictor.from_checkpoint(tmp)  # it loads, or nothing is written
+    return card
