@@ -120,8 +120,9 @@ def train_quantize(
 ) -> None:
     """Quantize a Where2Imagine run to int8 for the CPU (the backbone about 2x faster on one core).
 
-    Static post-training quantization (PyTorch FX, fbgemm x86 kernels): per-channel int8 weights and int8
-    activations calibrated on the run's training images; the head stays float32. The output is a run folder
+    Static post-training quantization (PyTorch eager mode on torchvision's quantizable ResNet-18, fbgemm x86
+    kernels): per-channel int8 weights and int8 activations calibrated on the run's training images; the head
+    stays float32. The output is a run folder
     that --w2i takes wherever a Where2Imagine run goes (eval, bench agent, bench eval, memory calibrate): its
     config says precision int8, and card.json shows how far its waypoints are from the float32 model's on the
     validation split. CPU only; the same command gives the same bytes.

@@ -77,7 +77,8 @@ class Where2ImaginePredictor:
     (a classification head for dtheta: the class values in radians).
     """
 
-    def __init__(self, model, config: dict | None = None, device="cpu", int8_state: dict | None = None):
+    def __init__(self, model, config: dict | None = None, device="cpu", int8_state: dict | None = None,
+                 int8_where: str = "int8 calibration"):
         import torch
 
         config = dict(config or {})
@@ -114,7 +115,7 @@ class Where2ImaginePredictor:
 
             if int8_state is None:
                 raise ValueError("precision int8: int8_state (the calibration statistics) is required")
-            self._int8 = int8_backbone(self.model, self.input_size, int8_state)
+            self._int8 = int8_backbone(self.model, self.input_size, int8_state, where=int8_where)
 
     @classmethod
     def from_checkpoint(cls, path, device="cpu") -> "Where2ImaginePredictor":
@@ -132,7 +133,8 @@ class Where2ImaginePredictor:
                                 "(use its float32 source run there)")
             state = load_calibration(weights, meta["config"])
         model, config = load_checkpoint(path, kind="where2imagine", device=device)
-        return cls(model, config, device=device, int8_state=state)
+        where = str(weights.parent / str(config.get("quantization", {}).get("calibration", {}).get("file", "")))
+        return cls(model, config, device=device, int8_state=state, int8_where=where)
 
     # -- the per-image feature cache
     def enable_cache(self, max_items: int = 2048) -> None:

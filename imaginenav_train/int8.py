@@ -18,15 +18,16 @@ CALIBRATION_FILE = "int8_calibration.safetensors"
 PRECISIONS = ("fp32", "int8")
 
 
-def _fx():
-    """PyTorch's FX quantization entry points (deprecated in favour of torchao, still shipped): one clear
-    error where a torch without them is installed."""
+def _eager():
+    """PyTorch's eager-mode quantization (deprecated in favour of torchao, still shipped) and torchvision's
+    quantizable ResNet-18: one clear error where a torch without them is installed. Eager mode, not FX:
+    FX's prepare imports torch._dynamo (~5 s at every process start, which every eval worker would pay)."""
     try:
-        from torch.ao.quantization import get_default_qconfig_mapping
-        from torch.ao.quantization.quantize_fx import convert_fx, prepare_fx
+        import torch.ao.quantization as tq
+        from torchvision.models.quantization import resnet18 as quantizable_resnet18
     except ImportError as exc:  # pragma: no cover - depends on the installed torch
-        raise UserError(f"int8 Where2Imagine: this torch has no FX quantization ({first_line(exc)})") from None
-    return get_default_qconfig_mapping, prepare_fx, convert_fx
+        raise UserError(f"int8 Where2Imagine: this torch has no eager-mode quantization ({first_line(exc)})") from None
+    return tq, quantizable_resnet18
 
 
 def check_engine(engine: str = ENGINE) -> None:
@@ -38,33 +39,46 @@ def check_engine(engine: str = ENGINE) -> None:
     torch.backends.quantized.engine = engine
 
 
-def _backbone_module(model):
+def _backbone_class():
     import torch
 
-    from imaginenav_train.models import backbone_features
+    class QuantBackbone(torch.nn.Module):
+        """torchvision's quantizable ResNet-18 up to the pooled features (its fc is not used: the predictor's
+        float32 head is)."""
 
-    class Backbone(torch.nn.Module):
         def __init__(self, m):
             super().__init__()
             self.m = m
 
         def forward(self, x):
-            return backbone_features(self.m, x)
+            m = self.m
+            x = m.quant(x)
+            x = m.maxpool(m.relu(m.bn1(m.conv1(x))))
+            x = m.layer4(m.layer3(m.layer2(m.layer1(x))))
+            return m.dequant(torch.flatten(m.avgpool(x), 1))
 
-    m = copy.deepcopy(model).cpu().eval().to(memory_format=torch.contiguous_format)
-    return Backbone(m).eval()
+    return QuantBackbone
 
 
 def prepared_backbone(model, input_size: int, engine: str = ENGINE):
-    """The backbone with observers in (FX ``prepare_fx``, the engine's default qconfig), not calibrated."""
-    import torch
-
+    """The backbone with observers in (conv + BN + ReLU fused, the engine's default qconfig), not calibrated.
+    ``input_size`` is unused (eager mode needs no example input); kept so callers state what they feed."""
     check_engine(engine)
-    get_mapping, prepare_fx, _ = _fx()
+    tq, quantizable_resnet18 = _eager()
+    q = quantizable_resnet18(weights=None, quantize=False, num_classes=model.fc.out_features)
+    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    try:
+        q.load_state_dict(state, strict=True)
+    except RuntimeError as exc:
+        raise UserError(f"int8 Where2Imagine: the model is not a torchvision ResNet-18 ({first_line(exc)})") from None
+    q.eval()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return prepare_fx(_backbone_module(model), get_mapping(engine),
-                          (torch.zeros(2, 3, input_size, input_size),))
+        q.fuse_model(is_qat=False)
+        q.qconfig = tq.get_default_qconfig(engine)
+        q.fc.qconfig = None
+        tq.prepare(q, inplace=True)
+    return _backbone_class()(q).eval()
 
 
 def observer_state(prepared) -> dict:
@@ -74,10 +88,11 @@ def observer_state(prepared) -> dict:
 
 
 def convert(prepared):
-    _, _, convert_fx = _fx()
+    """The calibrated backbone with int8 modules (a new module; ``prepared`` is left as it was)."""
+    tq, _ = _eager()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return convert_fx(prepared)
+        return tq.convert(copy.deepcopy(prepared), inplace=False).eval()
 
 
 def int8_backbone(model, input_size: int, state: dict, engine: str = ENGINE, where: str = "int8 calibration"):

@@ -2,9 +2,9 @@
 
 The agent's planning cycle on a CPU is mostly ResNet-18 convolutions (the six panorama views, the
 imagined views the planner compares with its memory, the memory's frames). Static int8 quantization
-(PyTorch's FX graph mode with the ``fbgemm`` x86 kernels: per-channel int8 weights, int8 activations
-whose ranges are calibrated on the run's own training images) runs that backbone about twice as fast
-on one core; the head (``fc``) stays float32.
+(PyTorch's eager mode on torchvision's quantizable ResNet-18, the ``fbgemm`` x86 kernels: per-channel
+int8 weights, int8 activations whose ranges are calibrated on the run's own training images) runs that
+backbone about twice as fast on one core; the head (``fc``) stays float32.
 
 A quantized run is a run folder like any other (``--w2i`` takes it everywhere): the float32 weights
 unchanged (``best.safetensors``, the same bytes as the source run's), ``best.json`` whose config says
@@ -130,7 +130,9 @@ def quantize_where2imagine(run, out, *, data=None, images: int = 256, seed: int 
         cal_path = tmp / CALIBRATION_FILE
         save_file(state, str(cal_path), metadata={"imaginenav": json.dumps(
             {"format": CKPT_FORMAT, "kind": "where2imagine-int8-calibration"}, sort_keys=True)})
-        qconf = {"engine": ENGINE, "scheme": "torch.ao FX static quantization, the engine's default qconfig "
+        qconf = {"engine": ENGINE,
+                 "scheme": "torch.ao eager-mode static quantization of torchvision's quantizable ResNet-18 "
+                 "(conv+BN+ReLU fused), the engine's default qconfig "
                  "(per-channel int8 weights, histogram-calibrated int8 activations); fc stays float32",
                  "torch": torch.__version__,
                  "calibration": {"file": CALIBRATION_FILE, "sha256": sha256_file(cal_path),

@@ -64,7 +64,7 @@ def test_int8_features_do_not_depend_on_the_batch(quantized, pairs):  # noqa: F8
     int8 = Where2ImaginePredictor.from_checkpoint(quantized)
     rgb = _val_images(pairs)
     whole = int8.embed(rgb)
-    for lo, hi in ((0, 2), (3, 9), (5, 14)):
+    for lo, hi in ((0, 1), (0, 2), (3, 9), (5, 14)):
         assert np.array_equal(int8.embed(rgb[lo:hi]), whole[lo:hi])
     int8.enable_cache()
     assert int8.prefetch(rgb[:8]) == 8
