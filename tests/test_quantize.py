@@ -87,6 +87,8 @@ def test_eval_takes_an_int8_run(quantized, tmp_path):
     assert r.exit_code == 0, r.output
     cfg = json.loads((out / "config.json").read_text())
     assert str(quantized) in json.dumps(cfg)
+    assert json.loads((out / "summary.json").read_text())["w2i_precision"] == "int8"
+    assert "Where2Imagine: int8" in (out / "summary.md").read_text()
 
 
 def test_bad_input_is_one_line(quantized, uninterrupted, pairs, tmp_path):  # noqa: F811

@@ -37,6 +37,8 @@ def write_run_report(out, cfg, records: list[dict], *, total: int, errors: int, 
     if noise is not None:  # the simulator's noise: the label, and every setting
         summary["noise"] = noise.label()
         summary["noise_options"] = noise.to_json()
+    if _w2i_precision(cfg.spec.get("w2i")) == "int8":  # `train quantize`'s run: named in every summary
+        summary["w2i_precision"] = "int8"
     recorded = run_config_json(out)
     if recorded.get("stale_accepted"):  # episodes other code/checkpoints made, kept with --accept-stale
         summary["stale_accepted"] = recorded["stale_accepted"]
@@ -73,6 +75,19 @@ def write_run_report(out, cfg, records: list[dict], *, total: int, errors: int, 
                             *pictures])
     write_json(out / "card.json", card)
     return summary
+
+
+def _w2i_precision(w2i) -> str | None:
+    """The precision a Where2Imagine checkpoint's config records (fp32 when it records none; None when it
+    cannot be read: the run's option checks already named that)."""
+    if not w2i:
+        return None
+    try:
+        from imaginenav_train.checkpoints import read_checkpoint_meta
+
+        return read_checkpoint_meta(w2i, kind="where2imagine")[1]["config"].get("precision", "fp32")
+    except Exception:
+        return None
 
 
 def run_config_json(out) -> dict:

@@ -129,6 +129,8 @@ def summary_markdown(summary: dict, title: str = "") -> str:
         lines += [f"# {title}", ""]
     spec = summary["spec"]
     lines.append(f"agent `{spec.get('agent')}`" + (_components_text(spec) if spec.get("agent") == "imaginenav" else ""))
+    if summary.get("w2i_precision") == "int8":
+        lines += ["", f"Where2Imagine: int8 (`imaginenav train quantize`), `{spec.get('w2i')}`"]
     lines.append("")
     lines.append(privileged_line(summary["privileged"]))
     if summary.get("noise"):
