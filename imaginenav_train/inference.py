@@ -115,7 +115,7 @@ class Where2ImaginePredictor:
 
             if int8_state is None:
                 raise ValueError("precision int8: int8_state (the calibration statistics) is required")
-            self._int8 = int8_backbone(self.model, self.input_size, int8_state, where=int8_where)
+            self._int8 = int8_backbone(self.model, int8_state, where=int8_where)
 
     @classmethod
     def from_checkpoint(cls, path, device="cpu") -> "Where2ImaginePredictor":
@@ -124,16 +124,16 @@ class Where2ImaginePredictor:
         from imaginenav_train.checkpoints import load_checkpoint, read_checkpoint_meta
 
         weights, meta = read_checkpoint_meta(path, kind="where2imagine")
-        state = None
+        state, where = None, "int8 calibration"
         if meta["config"].get("precision") == "int8":
             from imaginenav_train.int8 import load_calibration
 
             if torch.device(device).type != "cpu":
                 raise UserError(f"{weights.parent}: an int8 Where2Imagine run runs on the CPU only, not on {device} "
                                 "(use its float32 source run there)")
-            state = load_calibration(weights, meta["config"])
+            state, cal_path = load_calibration(weights, meta["config"])
+            where = str(cal_path)
         model, config = load_checkpoint(path, kind="where2imagine", device=device)
-        where = str(weights.parent / str(config.get("quantization", {}).get("calibration", {}).get("file", "")))
         return cls(model, config, device=device, int8_state=state, int8_where=where)
 
     # -- the per-image feature cache

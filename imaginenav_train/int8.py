@@ -6,7 +6,6 @@ by :class:`imaginenav_train.inference.Where2ImaginePredictor` for a run whose co
 
 from __future__ import annotations
 
-import copy
 import warnings
 from pathlib import Path
 
@@ -60,9 +59,9 @@ def _backbone_class():
     return QuantBackbone
 
 
-def prepared_backbone(model, input_size: int, engine: str = ENGINE):
-    """The backbone with observers in (conv + BN + ReLU fused, the engine's default qconfig), not calibrated.
-    ``input_size`` is unused (eager mode needs no example input); kept so callers state what they feed."""
+def prepared_backbone(model, engine: str = ENGINE):
+    """The backbone with observers in (conv + BN + ReLU fused, the engine's default qconfig), not calibrated
+    (eager mode needs no example input, so no input size)."""
     check_engine(engine)
     tq, quantizable_resnet18 = _eager()
     q = quantizable_resnet18(weights=None, quantize=False, num_classes=model.fc.out_features)
@@ -88,17 +87,18 @@ def observer_state(prepared) -> dict:
 
 
 def convert(prepared):
-    """The calibrated backbone with int8 modules (a new module; ``prepared`` is left as it was)."""
+    """The calibrated backbone with int8 modules, converted in place (take :func:`observer_state` first if it
+    is wanted: ``prepared`` is consumed)."""
     tq, _ = _eager()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return tq.convert(copy.deepcopy(prepared), inplace=False).eval()
+        return tq.convert(prepared, inplace=True).eval()
 
 
-def int8_backbone(model, input_size: int, state: dict, engine: str = ENGINE, where: str = "int8 calibration"):
+def int8_backbone(model, state: dict, engine: str = ENGINE, where: str = "int8 calibration"):
     """The quantized backbone: (N, 3, S, S) normalised float -> (N, 512) float features."""
-    prepared = prepared_backbone(model, input_size, engine)
-    expected = set(observer_state(prepared))
+    prepared = prepared_backbone(model, engine)
+    expected = {k for k in prepared.state_dict() if "activation_post_process" in k}
     if set(state) != expected:
         raise UserError(f"{where}: does not fit this model's observers ({len(set(state) ^ expected)} "
                         "entries differ)")
@@ -109,8 +109,8 @@ def int8_backbone(model, input_size: int, state: dict, engine: str = ENGINE, whe
     return convert(prepared)
 
 
-def load_calibration(weights: Path, config: dict) -> dict:
-    """The observer statistics a quantized run's config names, checked against its SHA-256 and size."""
+def load_calibration(weights: Path, config: dict) -> tuple[dict, Path]:
+    """(the observer statistics a quantized run's config names, checked against its SHA-256 and size; their file)."""
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
@@ -125,6 +125,6 @@ def load_calibration(weights: Path, config: dict) -> dict:
     if path.stat().st_size != cal.get("bytes") or sha256_file(path) != cal.get("sha256"):
         raise UserError(f"{path}: altered or replaced (size or SHA-256 differs from {where.name})")
     try:
-        return load_file(str(path), device="cpu")
+        return load_file(str(path), device="cpu"), path
     except (SafetensorError, OSError, ValueError) as exc:
         raise UserError(f"{path}: unreadable safetensors file ({first_line(exc)})") from None

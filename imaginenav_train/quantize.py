@@ -113,7 +113,7 @@ def quantize_where2imagine(run, out, *, data=None, images: int = 256, seed: int 
     size = fp32.input_size
     cal, idx = _calibration_images(pairs, images, seed)
     threads = torch.get_num_threads()
-    prepared = prepared_backbone(model, size)
+    prepared = prepared_backbone(model)
     with torch.inference_mode():
         bar = tqdm(total=len(cal), desc="int8 calibration", unit="img", disable=not progress, dynamic_ncols=True)
         for i in range(0, len(cal), 32):  # fixed batches in a fixed order: the statistics are reproducible
