@@ -361,3 +361,29 @@ def test_workers_exit_when_the_run_is_killed(episodes_file, tmp_path):
     for w in alive:
         os.kill(w, signal.SIGKILL)
     assert not alive, f"workers {alive} kept running after their parent was killed"
+
+
+def test_select_episodes_generates_a_source_once_per_process(monkeypatch):
+    """The quickstart and the ablations run many eval rows in one process: the second selection of the same
+    source reuses the first's generated (and checksum-checked) episodes, as copies."""
+    import dataclasses
+
+    import imaginenav_eval.sim.episodes as episodes_mod
+    from imaginenav_eval.evaluation import selection
+
+    calls = []
+    real = episodes_mod.generate_split_episodes
+
+    def counting(*a, **k):
+        calls.append(a[0])
+        return real(*a, **k)
+
+    monkeypatch.setattr(episodes_mod, "generate_split_episodes", counting)
+    monkeypatch.setattr(selection, "_GENERATED", {})
+    a, src_a = selection.select_episodes(seeds="3..4", task="objectnav")
+    b, src_b = selection.select_episodes(seeds="3..4", task="objectnav")
+    assert len(calls) == 1 and src_a == src_b
+    assert [dataclasses.asdict(e) for e in a] == [dataclasses.asdict(e) for e in b]
+    assert all(x is not y for x, y in zip(a, b))  # copies: a caller's changes do not reach the next caller
+    c, _ = selection.select_episodes(seeds="3..4", task="insinav")  # another task: generated anew
+    assert len(calls) == 2 and {e.task for e in c} == {"insinav"}

@@ -3,12 +3,18 @@ per-episode seed."""
 
 from __future__ import annotations
 
+import copy
 import hashlib
 from pathlib import Path
 
 from imaginenav_data.errors import UserError
 
 EVAL_TASKS = ("objectnav", "insinav")
+
+# Episodes generated for a split (or seed range) in this process, checksum checked: the quickstart and the
+# ablations run many eval rows in one process, and each would otherwise regenerate (and re-checksum) the whole
+# split, a few seconds per row. Generation is deterministic in the key; callers get copies.
+_GENERATED: dict[tuple, list] = {}
 
 
 def select_episodes(episodes_file=None, split=None, seeds=None, task: str = "all", per_scene: int | None = None,
@@ -68,13 +74,20 @@ def select_episodes(episodes_file=None, split=None, seeds=None, task: str = "all
             gen_tasks_all = dict(per)
         else:
             gen_tasks_all = gen_tasks
-        eps, houses, _ = generate_split_episodes(house_seeds, gen_tasks_all, ep_seed, progress=progress, preset=preset)
-        if full_split and sp.checksums.get("episodes"):
-            checksum = episodes_checksum([e.to_json(houses[e.seed]) for e in eps])
-            if checksum != sp.checksums["episodes"]:
-                raise UserError(f"{sp.path}: the generator now gives different episodes than the split recorded "
-                                f"(sha256 {checksum[:12]} != {sp.checksums['episodes'][:12]})")
-        kept = [e for e in eps if e.task in gen_tasks]
+        memo_key = (tuple(house_seeds), tuple(sorted(gen_tasks_all.items())), ep_seed, preset,
+                    sp.checksums.get("episodes") if full_split else None)
+        eps = _GENERATED.get(memo_key)
+        if eps is None:
+            eps, houses, _ = generate_split_episodes(house_seeds, gen_tasks_all, ep_seed, progress=progress,
+                                                     preset=preset)
+            if full_split and sp.checksums.get("episodes"):
+                checksum = episodes_checksum([e.to_json(houses[e.seed]) for e in eps])
+                if checksum != sp.checksums["episodes"]:
+                    raise UserError(f"{sp.path}: the generator now gives different episodes than the split "
+                                    f"recorded (sha256 {checksum[:12]} != {sp.checksums['episodes'][:12]})")
+            del houses
+            _GENERATED[memo_key] = eps
+        kept = [copy.deepcopy(e) for e in eps if e.task in gen_tasks]
         source["episode_seed"] = ep_seed
         source["generator_version"] = generator_version(preset)
     source["task"] = task
