@@ -315,6 +315,41 @@ class SegmenterRunner:
         self.classes = list(config["classes"])
         self.input_size = int(config["input_size"])
         self.uses_depth = config.get("inputs") == "rgbd"
+        self._frozen = None  # the CPU inference graph (:meth:`_net`), built at the first call
+        self.graph = "eager"  # what ran the last call: "frozen" (TorchScript, batch norm folded) or "eager"
+
+    def _net(self, rt, dt):
+        """The network for an inference call. On the CPU: the model traced and frozen once (TorchScript: batch
+        norm folded into the convolutions, no per-module Python), ~1.6-1.9x faster for the agent's batches of 1
+        and 6 at 64 px; the logits agree with the eager model's to ~1e-5. Elsewhere, or where tracing fails, the
+        eager model."""
+        torch = self.torch
+        if self.device.type != "cpu" or self._frozen is False:
+            return self.model
+        if self._frozen is None:
+            import warnings
+
+            model, uses_depth = self.model, self.uses_depth
+
+            class _Call(torch.nn.Module):  # a fixed signature for tracing (depth only for rgbd models)
+                def __init__(self):
+                    super().__init__()
+                    self.m = model
+
+                def forward(self, rgb, depth):
+                    return self.m(rgb, depth if uses_depth else None)
+
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    args = (rt, dt if dt is not None else torch.zeros(rt.shape[0], 1, *rt.shape[2:], dtype=torch.uint8))
+                    self._frozen = torch.jit.freeze(torch.jit.trace(_Call().eval(), args, check_trace=False))
+            except Exception:  # pragma: no cover - an architecture TorchScript cannot trace: stay eager
+                self._frozen = False
+                return self.model
+        frozen = self._frozen
+        return lambda r, d: frozen(r, d if d is not None else torch.zeros(r.shape[0], 1, *r.shape[2:],
+                                                                           dtype=torch.uint8))
 
     @classmethod
     def from_checkpoint(cls, path, device="cpu") -> "SegmenterRunner":
@@ -324,7 +359,13 @@ class SegmenterRunner:
         return cls(model, config, device=device)
 
     def probabilities(self, rgb, depth=None):
-        torch = self.torch
+        rt, dt, h, w, single = self._inputs(rgb, depth)
+        with self.torch.inference_mode():
+            p = self._softmax(rt, dt, h, w)
+        p = p.cpu().numpy()
+        return p[0] if single else p
+
+    def _inputs(self, rgb, depth):
         rgb = np.asarray(rgb)
         single = rgb.ndim == 3
         if single:
@@ -332,21 +373,39 @@ class SegmenterRunner:
             depth = None if depth is None else np.asarray(depth)[None]
         if self.uses_depth and depth is None:
             raise ValueError("this segmenter takes depth as well as RGB")
-        h, w = rgb.shape[1:3]
         r, d = preprocess(rgb, depth if self.uses_depth else None, self.input_size)
-        with torch.inference_mode():
-            rt = torch.from_numpy(np.ascontiguousarray(r)).to(self.device).permute(0, 3, 1, 2)
-            dt = None if d is None else torch.from_numpy(d).to(self.device)[:, None]
-            logits = self.model(rt, dt).float()
-            if logits.shape[-2:] != (h, w):
-                logits = torch.nn.functional.interpolate(logits, size=(h, w), mode="bilinear", align_corners=False)
-            p = torch.softmax(logits, 1).cpu().numpy()
-        return p[0] if single else p
+        rt = self.torch.from_numpy(np.ascontiguousarray(r)).to(self.device).permute(0, 3, 1, 2)
+        dt = None if d is None else self.torch.from_numpy(d).to(self.device)[:, None]
+        return rt, dt, rgb.shape[1], rgb.shape[2], single
 
-    def predict(self, rgb, depth=None):
-        p = self.probabilities(rgb, depth)
-        lab = p.argmax(-3)
-        conf = np.take_along_axis(p, np.expand_dims(lab, -3), -3).squeeze(-3)
+    def _logits(self, rt, dt, h, w):
+        """(B, K, h, w) logits at the frames' size (bilinear from the network's)."""
+        net = self._net(rt, dt)
+        self.graph = "eager" if net is self.model else "frozen"
+        logits = net(rt, dt).float()
+        if logits.shape[-2:] != (h, w):
+            logits = self.torch.nn.functional.interpolate(logits, size=(h, w), mode="bilinear", align_corners=False)
+        return logits
+
+    def _softmax(self, rt, dt, h, w):
+        return self.torch.softmax(self._logits(rt, dt, h, w), 1)
+
+    def predict(self, rgb, depth=None, confidence: bool = True):
+        """(labels, confidence): the per-pixel argmax class (int64; the first on ties) and its probability,
+        reduced in torch (a numpy argmax over the class axis cost as much as the network at 128 px).
+        ``confidence=False``: (labels, None), the argmax of the logits without the softmax (the same classes
+        but for exact ties; the planner's category maps need no probabilities, and the softmax over 18
+        classes at 128 px took as long as the network)."""
+        rt, dt, h, w, single = self._inputs(rgb, depth)
+        with self.torch.inference_mode():
+            if confidence:
+                conf, lab = self._softmax(rt, dt, h, w).max(1)
+                conf = conf.cpu().numpy()
+            else:
+                lab, conf = self._logits(rt, dt, h, w).argmax(1), None
+            lab = lab.cpu().numpy()
+        if single:
+            return lab[0], None if conf is None else conf[0]
         return lab, conf
 
 

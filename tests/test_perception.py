@@ -181,3 +181,52 @@ def test_eval_perception_writes_its_summary_and_refuses_a_where2imagine_checkpoi
     one_line_error(run_cli("eval", "perception", "--ckpt", w2i, "--out", tmp_path / "e2", "--seeds", "0",
                            "-n", 2, "--no-progress"), "not a perception one")
     assert not (tmp_path / "e2").exists()
+
+
+@pytest.mark.parametrize("inputs", ["rgb", "rgbd"])
+def test_segmenter_runner_frozen_graph_gives_the_eager_models_answers(inputs):
+    """On the CPU the runner runs a frozen TorchScript copy of the network (batch norm folded): its labels and
+    confidences are the eager model's, at every batch size, and the labels-only call gives the same labels."""
+    import torch
+
+    from imaginenav_eval.sim.objects import PERCEPTION_CLASSES
+    from imaginenav_train.perception import SegmenterRunner, build_segmenter
+
+    torch.manual_seed(0)
+    config = {"arch": "lraspp", "classes": list(PERCEPTION_CLASSES), "inputs": inputs, "input_size": SIZE}
+    model = build_segmenter(config)
+    with torch.no_grad():  # non-trivial batch-norm statistics, so folding them is exercised
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.2, 0.2)
+                m.running_var.uniform_(0.5, 2.0)
+    runner = SegmenterRunner(model, config)
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (3, 48, 48, 3), dtype=np.uint8)
+    depth = rng.uniform(0.5, 5.0, (3, 48, 48)).astype(np.float32)
+    d = depth if inputs == "rgbd" else None
+
+    def eager(x, dd):
+        from imaginenav_train.perception import preprocess
+
+        r, dp = preprocess(x, dd, SIZE)
+        with torch.inference_mode():
+            rt = torch.from_numpy(np.ascontiguousarray(r)).permute(0, 3, 1, 2)
+            dt = None if dp is None else torch.from_numpy(dp)[:, None]
+            logits = torch.nn.functional.interpolate(model(rt, dt).float(), size=x.shape[1:3], mode="bilinear",
+                                                     align_corners=False)
+            return torch.softmax(logits, 1).numpy()
+
+    p = eager(rgb, d)
+    lab, conf = runner.predict(rgb, d)
+    assert runner.graph == "frozen" and lab.shape == (3, 48, 48) and lab.dtype == np.int64
+    assert (lab == p.argmax(1)).mean() > 0.999
+    assert np.abs(conf - p.max(1)).max() < 1e-4
+    one, one_conf = runner.predict(rgb[1], None if d is None else d[1])  # a single frame: no batch axis
+    assert one.shape == (48, 48) and (one == lab[1]).mean() > 0.999 and np.abs(one_conf - conf[1]).max() < 1e-4
+    only, none = runner.predict(rgb, d, confidence=False)
+    assert none is None and (only == lab).mean() > 0.999
+    assert np.allclose(runner.probabilities(rgb, d), p, atol=1e-4)
+    if inputs == "rgbd":
+        with pytest.raises(ValueError, match="takes depth"):
+            runner.predict(rgb)

@@ -378,7 +378,7 @@ class MatcherDetector(Detector):
         from imaginenav_eval.agent.matcher import components
 
         depth = np.asarray(depth)
-        lab, _ = self.perception.segment(rgb, depth, use="step")
+        lab, _ = self.perception.segment(rgb, depth, use="step", confidence=False)
         m = (np.asarray(lab) == self.perception.classes.index(category)) & np.isfinite(depth) & (depth > 0) & (
             depth < far - 1e-4)
         comps = components(m, min_pixels)

@@ -106,7 +106,7 @@ def _goal_category(perception, img) -> tuple[str | None, np.ndarray | None]:
     if perception.uses_depth:
         raise UserError("--perception: the InsINav goal image has no depth; the matcher needs an RGB segmenter "
                         "(train perception --inputs rgb)")
-    lab, _ = perception.segment(img, None, use="step")
+    lab, _ = perception.segment(img, None, use="step", confidence=False)
     lab = np.asarray(lab)
     centre = _central(lab.shape)
     need = scaled_pixels(MIN_GOAL_PIXELS_128, *lab.shape)

@@ -136,6 +136,12 @@ class Perception:
         self.to_category = np.array([i if i < len(CATEGORIES) else 0 for i in range(len(PERCEPTION_CLASSES))],
                                     np.int32)
         self.uses_depth = bool(getattr(runner, "uses_depth", False))
+        import inspect
+
+        try:  # a runner with predict(..., confidence=False) can skip the softmax when only labels are needed
+            self._labels_only = "confidence" in inspect.signature(runner.predict).parameters
+        except (TypeError, ValueError):
+            self._labels_only = False
         self._n = {f"{u}_{k}": 0 for u in USES for k in ("calls", "images")}
         self._s = {f"{u}_{k}": 0.0 for u in USES for k in ("cpu_s", "wall_s")}
         self._snap: dict = {}
@@ -147,16 +153,21 @@ class Perception:
 
         return cls(SegmenterRunner.from_checkpoint(path, device=device), source=str(path))
 
-    def segment(self, rgb, depth=None, use: str = "step"):
+    def segment(self, rgb, depth=None, use: str = "step", confidence: bool = True):
         """(labels, confidence) for one frame (H, W, 3) or a batch (B, H, W, 3): ONE forward pass. Labels are
-        perception-class indices (int64), confidence the argmax's softmax probability."""
+        perception-class indices (int64), confidence the argmax's softmax probability (None with
+        ``confidence=False``: cheaper, for callers that only need the labels)."""
         if use not in USES:
             raise ValueError(f"use: expected one of {USES}, got {use!r}")
         rgb = np.asarray(rgb)
         if self.uses_depth and depth is None:
             raise ValueError("this perception checkpoint takes depth as well as RGB (inputs rgbd)")
         t0, p0 = time.perf_counter(), time.process_time()
-        lab, conf = self.runner.predict(rgb, depth if self.uses_depth else None)
+        d = depth if self.uses_depth else None
+        if confidence or not self._labels_only:
+            lab, conf = self.runner.predict(rgb, d)
+        else:
+            lab, conf = self.runner.predict(rgb, d, confidence=False)
         self._s[f"{use}_wall_s"] += time.perf_counter() - t0
         self._s[f"{use}_cpu_s"] += time.process_time() - p0
         self._n[f"{use}_calls"] += 1
@@ -170,7 +181,7 @@ class Perception:
         missing (``depth <= 0``: warp holes) are unknown (-1)."""
         rgbs = np.asarray(rgbs)
         d = None if depths is None else np.asarray(depths, np.float32)
-        lab, _ = self.segment(rgbs, d, use="cycle")
+        lab, _ = self.segment(rgbs, d, use="cycle", confidence=False)
         sem = self.to_category[np.asarray(lab, np.int64)]
         if d is not None:
             sem = np.where(np.isfinite(d) & (d > 0), sem, -1).astype(np.int32)
