@@ -25,7 +25,8 @@ def test_tiny_quickstart_runs_every_stage_and_reuses_them(tmp_path):
     card = json.loads((out / "card.json").read_text())
     stages = {s["stage"]: s for s in card["stages"]}
     assert "quickstart: this machine: simulator " in res.output and " stage(s) to run, estimated " in res.output
-    for name in ("demos", "where2imagine-pairs", "train-where2imagine", "calibrate-memory", "pointnav-demos",
+    for name in ("demos", "where2imagine-pairs", "train-where2imagine", "quantize-where2imagine",
+                 "calibrate-memory", "pointnav-demos",
                  "train-pointnav", "perception-frames", "train-perception", "tune-perception",
                  "imaginenav-oracle-nvs", "imaginenav-geometric-controller", "imaginenav-quickstart-policy",
                  "imaginenav-warp-nvs", "imaginenav-learned-perception", "no-imagination", "random", "fbe"):
@@ -38,13 +39,20 @@ def test_tiny_quickstart_runs_every_stage_and_reuses_them(tmp_path):
     # the framework rows' memory runs with the thresholds calibrated to the Where2Imagine encoder
     th = json.loads((out / "memory-thresholds" / "thresholds.json").read_text())
     assert th["encoder_kind"] == "w2i" and th["data"]["episodes"] == 4
+    # ... the int8 Where2Imagine quantized from the run trained here, which every framework row uses and says so
+    int8_run = out / "where2imagine-int8"
+    assert json.loads((int8_run / "best.json").read_text())["config"]["precision"] == "int8"
+    assert json.loads((int8_run / "card.json").read_text())["compared_with_fp32"]["val_images"] > 0
+    assert card["config"]["w2i_precision"] == "int8"
     for row in ("imaginenav-oracle-nvs", "imaginenav-warp-nvs"):
         spec = json.loads((out / "eval" / row / "summary.json").read_text())["spec"]
-        assert spec["memory"] == "global"
+        assert spec["memory"] == "global" and spec["w2i"] == str(int8_run)
+        assert json.loads((out / "eval" / row / "summary.json").read_text())["w2i_precision"] == "int8"
         assert spec["memory_thresholds"] == ",".join(f"{th['thresholds'][k]:.6g}" for k in ("tau_r", "tau_m", "tau_d"))
     md = (out / "report.md").read_text()
     assert "privileged:" in md and "imaginenav-warp-nvs" in md and "![chart](quickstart.png)" in md
     assert "This machine: `bench sim` " in md and "calibrated to the Where2Imagine encoder on 4 demos" in md
+    assert "run its int8 quantization (`where2imagine-int8`" in md
     assert "Paired differences: each run minus **imaginenav-oracle-nvs**" in md and "| no-imagination | 2 |" in md
     # the bundled PointNav policy drives the framework rows; the geometric controller and the policy trained
     # here drive it in their own rows, on the same episodes as the first
@@ -107,3 +115,28 @@ def test_tiny_quickstart_runs_every_stage_and_reuses_them(tmp_path):
     assert stages["random"].startswith("redone") and stages["fbe"] == stages["train-pointnav"] == "reused"
     assert json.loads(cfg_path.read_text())["provenance"]["code_digest"] != "1" * 64
     assert mtimes("where2imagine") == w2i and mtimes("pointnav") == pointnav  # nothing retrained
+
+
+def test_quickstart_plan_int8_or_float32(tmp_path):
+    """The int8 plan quantizes after training and points the memory calibration and the framework rows at the
+    int8 run; the float32 plan (``--w2i-precision fp32``, or a torch without fbgemm) has no such stage."""
+    from imaginenav_data.errors import UserError
+    from imaginenav_eval.studies.quickstart import TINY, plan, run_quickstart
+
+    def w2i_args(stages):
+        return {n: a[a.index("--w2i") + 1] for n, _, a in stages if "--w2i" in a}
+
+    for int8, run in ((True, "where2imagine-int8"), (False, "where2imagine")):
+        train, evals = plan(tmp_path, TINY, 2, int8=int8)
+        names = [n for n, *_ in train]
+        assert ("quantize-where2imagine" in names) == int8
+        if int8:
+            assert names.index("train-where2imagine") < names.index("quantize-where2imagine") < names.index(
+                "calibrate-memory")
+        calib = dict((n, a) for n, _, a in train)["calibrate-memory"]
+        assert calib[calib.index("--encoder") + 1] == f"w2i:{tmp_path / run}"
+        rows = w2i_args(evals)
+        assert len(rows) == 6 and set(rows.values()) == {str(tmp_path / run)}
+    with pytest.raises(UserError, match="--w2i-precision 'fp16': choose int8 or fp32"):
+        run_quickstart(tmp_path / "qs", None, tiny=True, precision="fp16")
+    assert not (tmp_path / "qs").exists()

@@ -513,9 +513,15 @@ def quickstart(
                                       help="Folder for every stage's output and report.md.")] = Path("runs/quickstart"),
     tiny: Annotated[bool, typer.Option("--tiny", help="CI size: a few demos, one epoch each, two episodes per row (a "
                                        "few minutes).")] = False,
-    workers: Annotated[int, typer.Option("-j", "--workers", help="Worker processes for demos, dataset and eval.")] = 2,
+    workers: Annotated[Optional[int], typer.Option(
+        "-j", "--workers", help="Worker processes for demos, dataset and eval \\[default: 2; 1 with --tiny, where "
+        "starting workers costs more than the work: 81 s against 145 s on 2 cores].", show_default=False)] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite",
                                             help="Redo every stage instead of reusing finished ones.")] = False,
+    w2i_precision: Annotated[str, typer.Option(
+        "--w2i-precision", help="The Where2Imagine the memory calibration and the eval rows use: int8 (quantized "
+        "after training with `train quantize`, ~1.4x faster on a CPU; float32 where this torch lacks the x86 int8 "
+        "kernels) or fp32.")] = "int8",
 ) -> None:
     """The whole pipeline at CPU size: demos -> Where2Imagine pairs -> train Where2Imagine -> calibrate the memory's thresholds to it; PointNav demos -> train PointNav -> evaluate the framework (oracle and warp NVS), the no-imagination variant and the baselines on grid-val -> report.md (CIs and paired differences).
 
@@ -525,7 +531,10 @@ def quickstart(
     with cli_errors():
         from imaginenav_eval.studies.quickstart import run_quickstart
 
+        if workers is None:
+            workers = 1 if tiny else 2
         if workers < 1:
             raise UserError(f"-j {workers}: must be at least 1")
-        report = run_quickstart(out, _app_runner(ctx), tiny=tiny, workers=workers, overwrite=overwrite)
+        report = run_quickstart(out, _app_runner(ctx), tiny=tiny, workers=workers, overwrite=overwrite,
+                                precision=w2i_precision)
         typer.echo(f"quickstart done: the report is {report}")

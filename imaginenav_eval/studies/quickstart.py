@@ -52,14 +52,18 @@ class QuickstartOptions:
     perception_epochs: int
     perception_input: int
     tune_frames: int  # grid-train frames of other houses that choose the learned detector's rule
+    quant_images: int  # train images that calibrate the int8 Where2Imagine's activations (train quantize)
+    quant_val: int  # val images on which the int8 model's card compares it with float32
 
 
 FULL = QuickstartOptions(demos=200, demo_size=128, pair_size=128, w2i_epochs=6, w2i_input=64, pointnav_demos=800,
                          pointnav_epochs=6, eval_episodes=40, eval_size=128, max_steps=500, calib_episodes=60,
-                         frames=1200, perception_epochs=8, perception_input=64, tune_frames=300)
+                         frames=1200, perception_epochs=8, perception_input=64, tune_frames=300, quant_images=256,
+                         quant_val=512)
 TINY = QuickstartOptions(demos=20, demo_size=64, pair_size=64, w2i_epochs=1, w2i_input=32, pointnav_demos=16,
                          pointnav_epochs=1, eval_episodes=2, eval_size=64, max_steps=40, calib_episodes=4,
-                         frames=40, perception_epochs=1, perception_input=32, tune_frames=30)
+                         frames=40, perception_epochs=1, perception_input=32, tune_frames=30, quant_images=16,
+                         quant_val=16)
 
 
 THRESHOLDS = "thresholds.json"  # the calibrate-memory stage's output (its card: it marks the stage finished)
@@ -94,9 +98,24 @@ def baselines_available() -> bool:
     return importlib.util.find_spec("imaginenav_eval.baselines") is not None
 
 
-def plan(out: Path, s: QuickstartOptions, workers: int) -> tuple[list, list]:
-    """(training stages, eval rows): each stage is (name, folder, argv)."""
+def int8_available() -> bool:
+    """Whether this torch has the int8 kernels ``imaginenav train quantize`` needs (fbgemm, x86); without
+    them the quickstart evaluates the float32 Where2Imagine and its report says so."""
+    from imaginenav_train.int8 import check_engine
+
+    try:
+        check_engine()
+    except UserError:
+        return False
+    return True
+
+
+def plan(out: Path, s: QuickstartOptions, workers: int, int8: bool = True) -> tuple[list, list]:
+    """(training stages, eval rows): each stage is (name, folder, argv). ``int8``: quantize the trained
+    Where2Imagine (``train quantize``) and let the memory calibration and every eval row use the int8 run
+    (about 1.4x more episodes per minute on a CPU, the same SR within noise: docs/train.md)."""
     j = ["-j", str(workers)]
+    w2i_run = out / ("where2imagine-int8" if int8 else "where2imagine")
     train = [
         ("demos", out / "demos", ["collect-demos", "--out", str(out / "demos"), "-n", str(s.demos),
                                   "--episodes-per-house", str(max(2, min(10, s.demos // 5))), "--size",
@@ -108,8 +127,12 @@ def plan(out: Path, s: QuickstartOptions, workers: int) -> tuple[list, list]:
          ["train", "where2imagine", "--data", str(out / "where2imagine-pairs"), "--out", str(out / "where2imagine"),
           "--epochs", str(s.w2i_epochs), "--image-size", str(s.w2i_input), "--batch-size", str(min(64, s.demos)),
           "--workers", "0", "--device", "cpu"]),
+        *([("quantize-where2imagine", out / "where2imagine-int8",
+            ["train", "quantize", str(out / "where2imagine"), "--out", str(out / "where2imagine-int8"),
+             "--calibration-images", str(s.quant_images), "--val-images", str(s.quant_val), "--no-progress"])]
+          if int8 else []),
         ("calibrate-memory", out / "memory-thresholds",
-         ["memory", "calibrate", "--trajectories", str(out / "demos"), "--encoder", f"w2i:{out / 'where2imagine'}",
+         ["memory", "calibrate", "--trajectories", str(out / "demos"), "--encoder", f"w2i:{w2i_run}",
           "--episodes", str(s.calib_episodes), "--out", str(out / "memory-thresholds" / THRESHOLDS),
           "--no-progress"]),
         ("pointnav-demos", out / "pointnav-demos",
@@ -140,7 +163,7 @@ def plan(out: Path, s: QuickstartOptions, workers: int) -> tuple[list, list]:
     # which `--controller learned` uses when no --pointnav is given. Two rows pair with the first on the same
     # episodes: the geometric controller (depth occupancy grid + local planner) and the CPU-sized policy this
     # quickstart trains.
-    w2i = ["--w2i", str(out / "where2imagine")]
+    w2i = ["--w2i", str(w2i_run)]
     ckpt = [*w2i, "--controller", "learned"]
     memory = ["--memory", "global", "--memory-thresholds", str(out / "memory-thresholds" / THRESHOLDS)]
     rows = [
@@ -165,10 +188,15 @@ def plan(out: Path, s: QuickstartOptions, workers: int) -> tuple[list, list]:
     return train, evals
 
 
-def run_quickstart(out, run_command, *, tiny: bool = False, workers: int = 2, overwrite: bool = False) -> Path:
-    """Every stage through ``run_command(argv)`` (the CLI's app), then report.md."""
+def run_quickstart(out, run_command, *, tiny: bool = False, workers: int = 2, overwrite: bool = False,
+                   precision: str = "int8") -> Path:
+    """Every stage through ``run_command(argv)`` (the CLI's app), then report.md. ``precision``: the
+    Where2Imagine the memory calibration and the eval rows use, ``int8`` (quantized after training, where
+    this torch has the kernels; else float32, said in the log and the report) or ``fp32``."""
     from imaginenav_data.cards import make_card, write_json
 
+    if precision not in ("int8", "fp32"):
+        raise UserError(f"--w2i-precision {precision!r}: choose int8 or fp32")
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: is a file, not a folder")
@@ -198,7 +226,11 @@ def run_quickstart(out, run_command, *, tiny: bool = False, workers: int = 2, ov
     from imaginenav_eval.evaluation.provenance import code_provenance
 
     current = code_provenance()
-    train, evals = plan(out, sizes, workers)
+    int8 = precision == "int8" and int8_available()
+    if precision == "int8" and not int8:
+        print("quickstart: this torch has no int8 x86 kernels (fbgemm): the eval rows use the float32 "
+              "Where2Imagine", flush=True)
+    train, evals = plan(out, sizes, workers, int8=int8)
     todo = []  # the stages that will run: the first training stage not reusable and all after it, ...
     for n, f, a in train:
         if todo or not reusable(n, f, a, finished, made_by, current, marker=stage_done_marker(f).name)[0]:
@@ -207,7 +239,8 @@ def run_quickstart(out, run_command, *, tiny: bool = False, workers: int = 2, ov
     todo += [n for n, f, _ in evals
              if retrain or not (_complete(f)) or stale_eval(f)]
     rates = probe_rates(log=print, quick=tiny) if todo else dict(state.get("machine") or {})
-    etas = estimate(sizes, rates, workers) if rates else {}
+    planned = {n for n, *_ in train + evals}
+    etas = {n: v for n, v in estimate(sizes, rates, workers, int8=int8).items() if n in planned} if rates else {}
     if todo:
         state["machine"] = rates
         print_plan(etas, todo)
@@ -249,8 +282,9 @@ def run_quickstart(out, run_command, *, tiny: bool = False, workers: int = 2, ov
         if not done:
             print_progress(log, etas, todo)
     total = time.perf_counter() - t_all
-    report = write_report(out, log, evals, sizes, tiny, total, rates, etas)
+    report = write_report(out, log, evals, sizes, tiny, total, rates, etas, int8=int8)
     write_json(out / "card.json", make_card("quickstart", config={"tiny": tiny, "workers": workers,
+                                                                  "w2i_precision": "int8" if int8 else "fp32",
                                                                   "sizes": dataclasses.asdict(sizes)},
                                             machine=rates,
                                             stages=[{"stage": n, "folder": str(f),
@@ -274,31 +308,33 @@ def run_quickstart(out, run_command, *, tiny: bool = False, workers: int = 2, ov
 REF_SIM_FPS = 495.0
 REF_TRAIN_SPS = 52.0
 REF_COST = {  # stage: (probe it scales with, reference seconds per unit, the unit)
-    # refit to the full quickstart of 2026-12-20 (probes 1,283 frames/s and 72 samples/s; every stage's
-    # seconds / units / (reference rate / probe rate)), when the geometric controller drove every framework
-    # row; the rows the bundled policy drives are assumed to cost the same (on the 295 grid-val episodes of
-    # Table 2 row 4' the two controllers took 1,911 and 1,982 s), the quickstart's own weak policy's row more
-    # (longer episodes)
-    "demos": ("sim", 0.765, "demo"),
-    "where2imagine-pairs": ("sim", 0.117, "demo"),
-    "train-where2imagine": ("train", 0.403, "demo-epoch"),
-    "calibrate-memory": ("train", 0.785, "calibration episode"),
-    "pointnav-demos": ("sim", 0.353, "pointnav demo"),
-    "train-pointnav": ("train", 0.0346, "pointnav demo-epoch"),
-    # the perception stages, from their standalone runs of 2026-12-20 (docs/perception.md: 8,000 frames at -j 1 in
-    # 156 s, probe ~1,265 frames/s; LR-ASPP at 64 px ~39 samples/s on one core, ~2 threads here)
-    "perception-frames": ("sim", 0.025, "frame"),
-    "train-perception": ("train", 0.027, "frame-epoch"),
-    "tune-perception": ("sim", 0.17, "tuning frame"),  # ~20 s: recording, start-up and the rule grid
-    "imaginenav-oracle-nvs": ("sim", 8.36, "episode"),
-    "imaginenav-geometric-controller": ("sim", 8.36, "episode"),
-    "imaginenav-quickstart-policy": ("sim", 10.0, "episode"),
-    "imaginenav-warp-nvs": ("sim", 11.34, "episode"),
-    "imaginenav-learned-perception": ("sim", 12.0, "episode"),  # warp's + the segmenter (~15 ms a step)
-    "no-imagination": ("sim", 8.81, "episode"),
-    "random": ("sim", 1.10, "episode"),
-    "fbe": ("sim", 12.44, "episode"),
+    # refit to the full quickstart of 2026-12-21 with the int8 Where2Imagine (probes 856 frames/s and 74
+    # samples/s; every stage's seconds / units / (reference rate / probe rate)); the run before it, float32,
+    # same day (probes 912 and 83), gave the same training-stage costs within 15 % (the machine's speed moved)
+    "demos": ("sim", 0.47, "demo"),
+    "where2imagine-pairs": ("sim", 0.07, "demo"),
+    "train-where2imagine": ("train", 0.47, "demo-epoch"),
+    "quantize-where2imagine": ("train", 0.033, "image"),
+    "calibrate-memory": ("train", 0.64, "calibration episode"),
+    "pointnav-demos": ("sim", 0.26, "pointnav demo"),
+    "train-pointnav": ("train", 0.051, "pointnav demo-epoch"),  # 6 epochs + the 12-episode closed-loop check
+    "perception-frames": ("sim", 0.024, "frame"),
+    "train-perception": ("train", 0.021, "frame-epoch"),
+    "tune-perception": ("sim", 0.056, "tuning frame"),
+    # the eval rows with the int8 Where2Imagine (float32 framework rows: x FP32_ROW_FACTOR); about half of each
+    # row's CPU goes to its 9 InsINav episodes (SIFT on every step, ~16 ms, and long episodes)
+    "imaginenav-oracle-nvs": ("sim", 4.6, "episode"),
+    "imaginenav-geometric-controller": ("sim", 4.6, "episode"),
+    "imaginenav-quickstart-policy": ("sim", 4.1, "episode"),
+    "imaginenav-warp-nvs": ("sim", 5.45, "episode"),
+    "imaginenav-learned-perception": ("sim", 8.65, "episode"),  # warp's + the segmenter on every step and view
+    "no-imagination": ("sim", 3.85, "episode"),
+    "random": ("sim", 0.35, "episode"),
+    "fbe": ("sim", 8.3, "episode"),
 }
+# float32 framework rows against int8 ones, from the two runs of 2026-12-21 (each row's seconds per probe-scaled
+# episode: 1.34-1.63x, oracle NVS the most)
+FP32_ROW_FACTOR = 1.45
 
 
 def probe_rates(log=print, quick: bool = False) -> dict:
@@ -325,6 +361,7 @@ def probe_rates(log=print, quick: bool = False) -> dict:
 def stage_units(s: QuickstartOptions) -> dict:
     """Each stage's work in the units of :data:`REF_COST`."""
     u = {"demos": s.demos, "where2imagine-pairs": s.demos, "train-where2imagine": s.demos * s.w2i_epochs,
+         "quantize-where2imagine": s.quant_images + s.quant_val,
          "calibrate-memory": s.calib_episodes, "pointnav-demos": s.pointnav_demos,
          "train-pointnav": s.pointnav_demos * s.pointnav_epochs, "perception-frames": s.frames,
          "train-perception": s.frames * s.perception_epochs, "tune-perception": s.tune_frames}
@@ -334,7 +371,7 @@ def stage_units(s: QuickstartOptions) -> dict:
     return u
 
 
-def estimate(s: QuickstartOptions, rates: dict, workers: int) -> dict:
+def estimate(s: QuickstartOptions, rates: dict, workers: int, int8: bool = True) -> dict:
     """Estimated seconds of every stage on this machine (see :data:`REF_COST`). The tiny size's stages
     are dominated by start-up and their images are smaller: its estimate is rougher. The reference
     ran with -j 2; more workers are assumed to help the simulator stages up to the cores there are."""
@@ -346,6 +383,8 @@ def estimate(s: QuickstartOptions, rates: dict, workers: int) -> dict:
     out = {}
     for name, units in stage_units(s).items():
         probe, cost, _ = REF_COST[name]
+        if not int8 and name.startswith(("imaginenav-", "no-imagination")):
+            cost *= FP32_ROW_FACTOR
         if probe == "sim":
             secs = units * cost * scale_sim / par
         else:
@@ -393,7 +432,7 @@ def _complete(folder: Path) -> bool:
 
 
 def write_report(out: Path, log, evals, sizes: QuickstartOptions, tiny: bool, total: float, rates: dict,
-                 etas: dict) -> Path:
+                 etas: dict, int8: bool = False) -> Path:
     import json
 
     from imaginenav_eval.evaluation.results import compare_markdown
@@ -417,7 +456,12 @@ def write_report(out: Path, log, evals, sizes: QuickstartOptions, tiny: bool, to
              f"({sizes.pointnav_demos} shortest-path demos, {sizes.pointnav_epochs} epochs; its own "
              f"point-goal SR/SPL in `pointnav/card.json`) drives; both on the same episodes as the first "
              f"row; Where2Imagine trained here on "
-             f"the pairs of {sizes.demos} human-like demos ({sizes.w2i_epochs} epochs at {sizes.w2i_input} px); "
+             f"the pairs of {sizes.demos} human-like demos ({sizes.w2i_epochs} epochs at {sizes.w2i_input} px)"
+             + ("; the framework rows and the memory calibration run its int8 quantization (`where2imagine-int8`, "
+                "`imaginenav train quantize`; its `card.json` compares it with float32 on the val split), about "
+                "1.4x faster on a CPU with the same SR within noise (docs/train.md; `--w2i-precision fp32` "
+                "evaluates the float32 model)"
+                if int8 else "; the framework rows run it in float32") + "; "
              f"the framework rows' global memory uses thresholds {th_text}. `imaginenav-learned-perception` "
              f"is `imaginenav-warp-nvs` with the segmenter trained here (LR-ASPP on {sizes.frames} labelled "
              f"grid-train frames, {sizes.perception_epochs} epochs at {sizes.perception_input} px; its detector "
