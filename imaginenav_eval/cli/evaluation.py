@@ -523,7 +523,7 @@ def quickstart(
         "after training with `train quantize`, ~1.4x faster on a CPU; float32 where this torch lacks the x86 int8 "
         "kernels) or fp32.")] = "int8",
 ) -> None:
-    """The whole pipeline at CPU size: demos -> Where2Imagine pairs -> train Where2Imagine -> calibrate the memory's thresholds to it; PointNav demos -> train PointNav -> evaluate the framework (oracle and warp NVS), the no-imagination variant and the baselines on grid-val -> report.md (CIs and paired differences).
+    """The whole pipeline at CPU size: demos -> Where2Imagine pairs -> train Where2Imagine -> quantize it to int8 -> calibrate the memory's thresholds to it; PointNav demos -> train PointNav; labelled frames -> train the perception segmenter -> tune its detector rule -> evaluate the framework (oracle and warp NVS, three controllers, learned perception), the no-imagination variant and the baselines on grid-val -> report.md (CIs and paired differences).
 
     A few seconds of probes first measure this machine and print every stage's estimated time."""  # noqa: E501
     from imaginenav_data.errors import UserError, cli_errors
