@@ -84,9 +84,11 @@ class Where2ImaginePredictor:
         config = dict(config or {})
         self.config = config
         self.device = torch.device(device)
+        from imaginenav_train.int8 import PRECISIONS
+
         self.precision = config.get("precision", "fp32")
-        if self.precision not in ("fp32", "int8"):
-            raise UserError(f"precision {self.precision!r}: unknown (known: fp32, int8)")
+        if self.precision not in PRECISIONS:
+            raise UserError(f"precision {self.precision!r}: unknown (known: {', '.join(PRECISIONS)})")
         if self.precision == "int8" and self.device.type != "cpu":
             raise UserError(f"--device {self.device}: an int8 Where2Imagine run runs on the CPU only "
                             "(use its float32 source run on an accelerator)")

@@ -319,37 +319,39 @@ class SegmenterRunner:
         self.graph = "eager"  # what ran the last call: "frozen" (TorchScript, batch norm folded) or "eager"
 
     def _net(self, rt, dt):
-        """The network for an inference call. On the CPU: the model traced and frozen once (TorchScript: batch
-        norm folded into the convolutions, no per-module Python), ~1.6-1.9x faster for the agent's batches of 1
-        and 6 at 64 px; the logits agree with the eager model's to ~1e-5. Elsewhere, or where tracing fails, the
-        eager model."""
-        torch = self.torch
+        """The network for an inference call, called as ``net(rgb, depth)``. On the CPU: the model traced and
+        frozen once (TorchScript: batch norm folded into the convolutions, no per-module Python), ~1.6-1.9x faster
+        for the agent's batches of 1 and 6 at 64 px; the logits agree with the eager model's to ~1e-5. Elsewhere,
+        or where tracing fails, the eager model."""
         if self.device.type != "cpu" or self._frozen is False:
             return self.model
         if self._frozen is None:
             import warnings
 
-            model, uses_depth = self.model, self.uses_depth
+            torch = self.torch
+            model = self.model
 
-            class _Call(torch.nn.Module):  # a fixed signature for tracing (depth only for rgbd models)
+            class _Rgb(torch.nn.Module):  # a tensor-only signature for tracing an RGB model
                 def __init__(self):
                     super().__init__()
                     self.m = model
 
-                def forward(self, rgb, depth):
-                    return self.m(rgb, depth if uses_depth else None)
+                def forward(self, rgb):
+                    return self.m(rgb)
 
             try:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
-                    args = (rt, dt if dt is not None else torch.zeros(rt.shape[0], 1, *rt.shape[2:], dtype=torch.uint8))
-                    self._frozen = torch.jit.freeze(torch.jit.trace(_Call().eval(), args, check_trace=False))
+                    if self.uses_depth:
+                        traced = torch.jit.trace(model.eval(), (rt, dt), check_trace=False)
+                    else:
+                        traced = torch.jit.trace(_Rgb().eval(), (rt,), check_trace=False)
+                    frozen = torch.jit.freeze(traced)
             except Exception:  # pragma: no cover - an architecture TorchScript cannot trace: stay eager
                 self._frozen = False
                 return self.model
-        frozen = self._frozen
-        return lambda r, d: frozen(r, d if d is not None else torch.zeros(r.shape[0], 1, *r.shape[2:],
-                                                                           dtype=torch.uint8))
+            self._frozen = frozen if self.uses_depth else (lambda r, d: frozen(r))
+        return self._frozen
 
     @classmethod
     def from_checkpoint(cls, path, device="cpu") -> "SegmenterRunner":

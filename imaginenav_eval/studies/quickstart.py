@@ -188,14 +188,20 @@ def plan(out: Path, s: QuickstartOptions, workers: int, int8: bool = True) -> tu
     return train, evals
 
 
+def w2i_rows(evals) -> set[str]:
+    """The eval rows that run Where2Imagine (their command takes ``--w2i``)."""
+    return {n for n, _, argv in evals if "--w2i" in argv}
+
+
 def run_quickstart(out, run_command, *, tiny: bool = False, workers: int = 2, overwrite: bool = False,
                    precision: str = "int8") -> Path:
     """Every stage through ``run_command(argv)`` (the CLI's app), then report.md. ``precision``: the
     Where2Imagine the memory calibration and the eval rows use, ``int8`` (quantized after training, where
     this torch has the kernels; else float32, said in the log and the report) or ``fp32``."""
     from imaginenav_data.cards import make_card, write_json
+    from imaginenav_train.int8 import PRECISIONS
 
-    if precision not in ("int8", "fp32"):
+    if precision not in PRECISIONS:
         raise UserError(f"--w2i-precision {precision!r}: choose int8 or fp32")
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -240,7 +246,8 @@ def run_quickstart(out, run_command, *, tiny: bool = False, workers: int = 2, ov
              if retrain or not (_complete(f)) or stale_eval(f)]
     rates = probe_rates(log=print, quick=tiny) if todo else dict(state.get("machine") or {})
     planned = {n for n, *_ in train + evals}
-    etas = {n: v for n, v in estimate(sizes, rates, workers, int8=int8).items() if n in planned} if rates else {}
+    fp32_rows = () if int8 else w2i_rows(evals)
+    etas = {n: v for n, v in estimate(sizes, rates, workers, fp32_rows).items() if n in planned} if rates else {}
     if todo:
         state["machine"] = rates
         print_plan(etas, todo)
@@ -371,7 +378,7 @@ def stage_units(s: QuickstartOptions) -> dict:
     return u
 
 
-def estimate(s: QuickstartOptions, rates: dict, workers: int, int8: bool = True) -> dict:
+def estimate(s: QuickstartOptions, rates: dict, workers: int, fp32_rows=()) -> dict:
     """Estimated seconds of every stage on this machine (see :data:`REF_COST`). The tiny size's stages
     are dominated by start-up and their images are smaller: its estimate is rougher. The reference
     ran with -j 2; more workers are assumed to help the simulator stages up to the cores there are."""
@@ -383,7 +390,7 @@ def estimate(s: QuickstartOptions, rates: dict, workers: int, int8: bool = True)
     out = {}
     for name, units in stage_units(s).items():
         probe, cost, _ = REF_COST[name]
-        if not int8 and name.startswith(("imaginenav-", "no-imagination")):
+        if name in fp32_rows:  # the rows a float32 Where2Imagine runs in (REF_COST is the int8 one's)
             cost *= FP32_ROW_FACTOR
         if probe == "sim":
             secs = units * cost * scale_sim / par
