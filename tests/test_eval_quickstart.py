@@ -52,6 +52,8 @@ def test_tiny_quickstart_runs_every_stage_and_reuses_them(tmp_path):
     md = (out / "report.md").read_text()
     assert "privileged:" in md and "imaginenav-warp-nvs" in md and "![chart](quickstart.png)" in md
     assert "This machine: `bench sim` " in md and "calibrated to the Where2Imagine encoder on 4 demos" in md
+    # the simulator is measured again after the last stage, and the report gives both figures
+    assert card["machine"]["sim_frames_per_s_end"] > 0 and "frames/s after the last one" in md
     assert "run its int8 quantization (`where2imagine-int8`" in md
     assert "Paired differences: each run minus **imaginenav-oracle-nvs**" in md and "| no-imagination | 2 |" in md
     # the bundled PointNav policy drives the framework rows; the geometric controller and the policy trained
@@ -90,6 +92,18 @@ def test_tiny_quickstart_runs_every_stage_and_reuses_them(tmp_path):
 
     w2i, pointnav = mtimes("where2imagine"), mtimes("pointnav")
     assert w2i and pointnav
+    # the rows ran ObjectNav episodes (the default); a row whose recorded command differs (another --task) is
+    # not reused
+    from imaginenav_eval.studies.quickstart import eval_settings_same
+
+    state = json.loads((out / "quickstart.json").read_text())
+    assert card["config"]["task"] == "objectnav" and "grid-val ObjectNav episodes" in md
+    for row in ("random", "imaginenav-learned-perception"):
+        argv = state["finished"][row]
+        assert argv[argv.index("--task") + 1] == "objectnav"
+        assert eval_settings_same(row, argv, state["finished"])
+        other = [("all" if a == "objectnav" else a) for a in argv]
+        assert not eval_settings_same(row, other, state["finished"]) and not eval_settings_same(row, argv, {})
     # a stage that other code made is not reusable (the quickstart then redoes it and everything built on
     # it: the horizon study's test retrains through that path end to end; here the decision, cheaply)
     from imaginenav_eval.studies.stages import redone, reusable
@@ -139,4 +153,22 @@ def test_quickstart_plan_int8_or_float32(tmp_path):
         assert len(rows) == 6 and set(rows.values()) == {str(tmp_path / run)}
     with pytest.raises(UserError, match="--w2i-precision 'fp16': choose int8 or fp32"):
         run_quickstart(tmp_path / "qs", None, tiny=True, precision="fp16")
+    assert not (tmp_path / "qs").exists()
+
+
+def test_quickstart_evaluates_objectnav_unless_told_both_tasks(tmp_path):
+    """The eval rows run ObjectNav episodes by default (``--task all`` adds InsINav), every row the same
+    episodes; a bad value is one error before anything is written."""
+    from imaginenav_data.errors import UserError
+    from imaginenav_eval.studies.quickstart import FULL, TINY, estimate, plan, run_quickstart
+
+    for task in ("objectnav", "all"):
+        _, evals = plan(tmp_path, TINY, 2, task=task)
+        assert {a[a.index("--task") + 1] for _, _, a in evals} == {task}
+    rates = {"sim_frames_per_s": 1000.0, "train_samples_per_s": 80.0}
+    one, both = estimate(FULL, rates, 2), estimate(FULL, rates, 2, task="all")
+    assert both["imaginenav-oracle-nvs"] > one["imaginenav-oracle-nvs"] and both["fbe"] > one["fbe"]
+    assert both["train-where2imagine"] == one["train-where2imagine"]
+    with pytest.raises(UserError, match="--task 'pointnav': choose objectnav or all"):
+        run_quickstart(tmp_path / "qs", None, tiny=True, task="pointnav")
     assert not (tmp_path / "qs").exists()

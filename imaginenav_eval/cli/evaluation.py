@@ -522,6 +522,10 @@ def quickstart(
         "--w2i-precision", help="The Where2Imagine the memory calibration and the eval rows use: int8 (quantized "
         "after training with `train quantize`, ~1.4x faster on a CPU; float32 where this torch lacks the x86 int8 "
         "kernels) or fp32.")] = "int8",
+    task: Annotated[str, typer.Option(
+        "--task", help="The eval rows' grid-val episodes: objectnav, or all (InsINav too: with the SIFT detector, "
+        "which rarely recognises the goal image, those episodes mostly run to the step limit and take about half "
+        "of every row's time).")] = "objectnav",
 ) -> None:
     """The whole pipeline at CPU size: demos -> Where2Imagine pairs -> train Where2Imagine -> quantize it to int8 -> calibrate the memory's thresholds to it; PointNav demos -> train PointNav; labelled frames -> train the perception segmenter -> tune its detector rule -> evaluate the framework (oracle and warp NVS, three controllers, learned perception), the no-imagination variant and the baselines on grid-val -> report.md (CIs and paired differences).
 
@@ -536,5 +540,5 @@ def quickstart(
         if workers < 1:
             raise UserError(f"-j {workers}: must be at least 1")
         report = run_quickstart(out, _app_runner(ctx), tiny=tiny, workers=workers, overwrite=overwrite,
-                                precision=w2i_precision)
+                                precision=w2i_precision, task=task)
         typer.echo(f"quickstart done: the report is {report}")

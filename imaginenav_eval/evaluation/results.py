@@ -238,16 +238,25 @@ def overlaps(a: dict, b: dict) -> bool:
     return not (a["ci_high"] < b["ci_low"] or b["ci_high"] < a["ci_low"])
 
 
+def task_sets(sums: list[dict]) -> list[tuple[str | None, str]]:
+    """The sets a comparison reports, as (task or None for every episode, its label): every episode, then each
+    task, when the runs hold more than one; runs of a single task get one set under that task's name (its
+    per-task figures would repeat the overall ones)."""
+    tasks = sorted({t for s in sums for t in s["per_task"]})
+    if len(tasks) == 1:
+        return [(None, tasks[0])]
+    return [(None, "all")] + [(t, t) for t in tasks]
+
+
 def compare_markdown(runs: list, names: list[str] | None = None) -> str:
     """Runs side by side: each cell ``mean [lo, hi]``; a ``≈`` marks a value whose CI overlaps the
     first run's (the difference is not significant at 95 %); ``▲``/``▼`` marks one that does not."""
     sums = [load_summary(r) for r in runs]
     names = names or [Path(r).name or str(r) for r in runs]
     lines = ["| metric | set | " + " | ".join(names) + " |", "| --- | --- |" + " --- |" * len(names)]
-    sets = ["all"] + sorted({t for s in sums for t in s["per_task"]})
     for label, key in HEADLINE:
-        for st in sets:
-            ms = [s["overall"] if st == "all" else s["per_task"].get(st) for s in sums]
+        for st, st_label in task_sets(sums):
+            ms = [s["overall"] if st is None else s["per_task"].get(st) for s in sums]
             if all(m is None or key not in m for m in ms):
                 continue
             cells = []
@@ -260,7 +269,7 @@ def compare_markdown(runs: list, names: list[str] | None = None) -> str:
                     else:
                         txt += " ▲" if m[key]["mean"] > base["mean"] else " ▼"
                 cells.append(txt)
-            lines.append(f"| {label} | {st} | " + " | ".join(cells) + " |")
+            lines.append(f"| {label} | {st_label} | " + " | ".join(cells) + " |")
     ep_row = " | ".join(f"{s['episodes']['finished']}/{s['episodes']['selected']}" for s in sums)
     lines.append(f"| episodes | finished | {ep_row} |")
     out = ["Runs side by side, 95 % bootstrap CIs. ≈: the CI overlaps the first run's (no significant "
@@ -308,13 +317,13 @@ def paired_pairs(pairs: list[tuple[str, str, str]], sums: list[dict], caption: s
     pairs = [(label, a, b) for label, a, b in pairs if recs(a) and recs(b)]
     if not pairs:
         return []
-    sets = [None] + sorted({t for s in sums for t in s["per_task"]})
-    head = " | ".join(f"{st or 'all'} ΔSR | {st or 'all'} ΔSPL" for st in sets)
+    sets = task_sets(sums)
+    head = " | ".join(f"{st_label} ΔSR | {st_label} ΔSPL" for _, st_label in sets)
     lines = ["", caption, "", f"| run | n | {head} |",
              "| --- | ---: | " + " | ".join("---" for _ in range(2 * len(sets))) + " |"]
     for label, a, b in pairs:
         cells, n = [], 0
-        for st in sets:
+        for st, _ in sets:
             for key in ("success", "spl"):
                 m = paired_delta(recs(a), recs(b), key, task=st)
                 n = max(n, m["episodes"]) if m else n

@@ -32,7 +32,7 @@ import time
 from pathlib import Path
 
 from imaginenav_data.errors import UserError
-from imaginenav_eval.studies.stages import redone, reusable, run_stage, stale_eval
+from imaginenav_eval.studies.stages import redone, reusable, run_stage, stage_key, stale_eval
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,10 +110,18 @@ def int8_available() -> bool:
     return True
 
 
-def plan(out: Path, s: QuickstartOptions, workers: int, int8: bool = True) -> tuple[list, list]:
+# the eval rows' episodes: ObjectNav only (the default) or both tasks (``--task all``: InsINav with SIFT, which
+# rarely recognises the goal, so those episodes mostly run to the step limit and take about half of every row's
+# CPU; the learned matcher that recognises it needs its own ~20 CPU-minute training, docs/matcher.md)
+TASKS = ("objectnav", "all")
+
+
+def plan(out: Path, s: QuickstartOptions, workers: int, int8: bool = True,
+         task: str = "objectnav") -> tuple[list, list]:
     """(training stages, eval rows): each stage is (name, folder, argv). ``int8``: quantize the trained
     Where2Imagine (``train quantize``) and let the memory calibration and every eval row use the int8 run
-    (about 1.4x more episodes per minute on a CPU, the same SR within noise: docs/train.md)."""
+    (about 1.4x more episodes per minute on a CPU, the same SR within noise: docs/train.md). ``task``: the
+    eval rows' episodes (:data:`TASKS`)."""
     j = ["-j", str(workers)]
     w2i_run = out / ("where2imagine-int8" if int8 else "where2imagine")
     train = [
@@ -156,8 +164,8 @@ def plan(out: Path, s: QuickstartOptions, workers: int, int8: bool = True) -> tu
           tune_seeds(s), "-n", str(s.tune_frames), "--frames-per-house", str(TUNE_FRAMES_PER_HOUSE), "--size",
           str(s.eval_size), "--tune", *j, "--out", str(out / "perception-rule"), "--no-progress"]),
     ]
-    common = ["--split", "grid-val", "--limit", str(s.eval_episodes), "--size", str(s.eval_size), "--max-steps",
-              str(s.max_steps), *j, "--maps", "3", "--no-progress"]
+    common = ["--split", "grid-val", "--task", task, "--limit", str(s.eval_episodes), "--size", str(s.eval_size),
+              "--max-steps", str(s.max_steps), *j, "--maps", "3", "--no-progress"]
     # The framework rows drive with the learned controller, the paper's choice: the PointNav policy bundled
     # with the package (imaginenav_eval/models/pointnav-grid-v1: 90 % SR on grid-val point goals, issue #17),
     # which `--controller learned` uses when no --pointnav is given. Two rows pair with the first on the same
@@ -174,7 +182,8 @@ def plan(out: Path, s: QuickstartOptions, workers: int, int8: bool = True) -> tu
                                           "--controller", "learned", "--pointnav", str(out / "pointnav")]),
         ("imaginenav-warp-nvs", ["--agent", "imaginenav", "--nvs", "warp", *memory, *ckpt]),
         # the same row with the segmenter trained here instead of the simulator's labels (detector and planner):
-        # on ObjectNav episodes nothing privileged is left (InsINav: SIFT, and the goal category as text)
+        # on ObjectNav episodes nothing privileged is left (with --task all, InsINav: SIFT, and the goal
+        # category as text)
         ("imaginenav-learned-perception", ["--agent", "imaginenav", "--nvs", "warp", *memory, *ckpt,
                                            "--perception-preset", "learned", "--perception", str(out / "perception"),
                                            "--perception-rule", str(out / "perception-rule" / RULE)]),
@@ -194,15 +203,18 @@ def w2i_rows(evals) -> set[str]:
 
 
 def run_quickstart(out, run_command, *, tiny: bool = False, workers: int = 2, overwrite: bool = False,
-                   precision: str = "int8") -> Path:
+                   precision: str = "int8", task: str = "objectnav") -> Path:
     """Every stage through ``run_command(argv)`` (the CLI's app), then report.md. ``precision``: the
     Where2Imagine the memory calibration and the eval rows use, ``int8`` (quantized after training, where
-    this torch has the kernels; else float32, said in the log and the report) or ``fp32``."""
+    this torch has the kernels; else float32, said in the log and the report) or ``fp32``. ``task``: the eval
+    rows' episodes, ``objectnav`` or ``all`` (:data:`TASKS`)."""
     from imaginenav_data.cards import make_card, write_json
     from imaginenav_train.int8 import PRECISIONS
 
     if precision not in PRECISIONS:
         raise UserError(f"--w2i-precision {precision!r}: choose int8 or fp32")
+    if task not in TASKS:
+        raise UserError(f"--task {task!r}: choose objectnav or all")
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"{out}: is a file, not a folder")
@@ -236,18 +248,19 @@ def run_quickstart(out, run_command, *, tiny: bool = False, workers: int = 2, ov
     if precision == "int8" and not int8:
         print("quickstart: this torch has no int8 x86 kernels (fbgemm): the eval rows use the float32 "
               "Where2Imagine", flush=True)
-    train, evals = plan(out, sizes, workers, int8=int8)
+    train, evals = plan(out, sizes, workers, int8=int8, task=task)
     todo = []  # the stages that will run: the first training stage not reusable and all after it, ...
     for n, f, a in train:
         if todo or not reusable(n, f, a, finished, made_by, current, marker=stage_done_marker(f).name)[0]:
             todo.append(n)
     retrain = bool(todo)  # ... then every eval row when anything was retrained, else the unfinished or stale ones
-    todo += [n for n, f, _ in evals
-             if retrain or not (_complete(f)) or stale_eval(f)]
+    todo += [n for n, f, a in evals
+             if retrain or not eval_settings_same(n, a, finished) or not _complete(f) or stale_eval(f)]
     rates = probe_rates(log=print, quick=tiny) if todo else dict(state.get("machine") or {})
     planned = {n for n, *_ in train + evals}
     fp32_rows = () if int8 else w2i_rows(evals)
-    etas = {n: v for n, v in estimate(sizes, rates, workers, fp32_rows).items() if n in planned} if rates else {}
+    etas = ({n: v for n, v in estimate(sizes, rates, workers, fp32_rows, task).items() if n in planned}
+            if rates else {})
     if todo:
         state["machine"] = rates
         print_plan(etas, todo)
@@ -277,6 +290,9 @@ def run_quickstart(out, run_command, *, tiny: bool = False, workers: int = 2, ov
     for name, folder, argv in evals:
         if retrained and folder.exists():  # evaluated with older checkpoints
             shutil.rmtree(folder)
+        if folder.exists() and not eval_settings_same(name, argv, finished):  # e.g. another --task
+            print(f"quickstart: eval {name}: made with other settings: redoing it", flush=True)
+            shutil.rmtree(folder)
         stale = stale_eval(folder) if folder.exists() else None
         if stale:  # the same checkpoints' paths, but other code or other files behind them
             print(f"quickstart: eval {name}: made by other code/checkpoints ({stale}): redoing it", flush=True)
@@ -285,13 +301,20 @@ def run_quickstart(out, run_command, *, tiny: bool = False, workers: int = 2, ov
         t0 = time.perf_counter()
         if not done:
             run_stage(run_command, argv, f"eval {name}")
+            finished[name] = argv
+            save_state()
         log.append((name, folder, argv, "reused" if done else redone(stale), time.perf_counter() - t0))
         if not done:
             print_progress(log, etas, todo)
     total = time.perf_counter() - t_all
-    report = write_report(out, log, evals, sizes, tiny, total, rates, etas, int8=int8)
+    if todo and rates:  # these shared machines change speed within minutes: measure the simulator again at the end
+        rates = {**rates, "sim_frames_per_s_end": probe_sim(quick=tiny)}
+        state["machine"] = rates
+        save_state()
+    report = write_report(out, log, evals, sizes, tiny, total, rates, etas, int8=int8, task=task)
     write_json(out / "card.json", make_card("quickstart", config={"tiny": tiny, "workers": workers,
                                                                   "w2i_precision": "int8" if int8 else "fp32",
+                                                                  "task": task,
                                                                   "sizes": dataclasses.asdict(sizes)},
                                             machine=rates,
                                             stages=[{"stage": n, "folder": str(f),
@@ -328,17 +351,24 @@ REF_COST = {  # stage: (probe it scales with, reference seconds per unit, the un
     "perception-frames": ("sim", 0.024, "frame"),
     "train-perception": ("train", 0.021, "frame-epoch"),
     "tune-perception": ("sim", 0.056, "tuning frame"),
-    # the eval rows with the int8 Where2Imagine (float32 framework rows: x FP32_ROW_FACTOR); about half of each
-    # row's CPU goes to its 9 InsINav episodes (SIFT on every step, ~16 ms, and long episodes)
-    "imaginenav-oracle-nvs": ("sim", 4.6, "episode"),
-    "imaginenav-geometric-controller": ("sim", 4.6, "episode"),
-    "imaginenav-quickstart-policy": ("sim", 4.1, "episode"),
-    "imaginenav-warp-nvs": ("sim", 5.45, "episode"),
-    "imaginenav-learned-perception": ("sim", 8.65, "episode"),  # warp's + the segmenter on every step and view
-    "no-imagination": ("sim", 3.85, "episode"),
+    # the eval rows on ObjectNav episodes with the int8 Where2Imagine (float32 framework rows: x FP32_ROW_FACTOR;
+    # --task all: x ALL_TASKS_ROW_FACTOR): the both-task costs of the run above over the factors below
+    "imaginenav-oracle-nvs": ("sim", 2.4, "episode"),
+    "imaginenav-geometric-controller": ("sim", 2.4, "episode"),
+    "imaginenav-quickstart-policy": ("sim", 2.15, "episode"),
+    "imaginenav-warp-nvs": ("sim", 2.85, "episode"),
+    "imaginenav-learned-perception": ("sim", 7.95, "episode"),  # warp's + the segmenter on every step and view
+    "no-imagination": ("sim", 2.0, "episode"),
     "random": ("sim", 0.35, "episode"),
-    "fbe": ("sim", 8.3, "episode"),
+    "fbe": ("sim", 3.6, "episode"),
 }
+# --task all's rows against ObjectNav-only ones, seconds for 40 episodes measured back to back on 2026-12-21 with
+# the same models (-j 2): the framework with oracle views 60.5 / 31.5 s (its 9 InsINav episodes of 40 run SIFT on
+# every step, ~16 ms, and mostly to the step limit), learned perception 110.8 / 101.7 s (its ObjectNav episodes
+# carry the segmenter on every step and view), FBE 97.1 / 41.8 s
+ALL_TASKS_ROW_FACTOR = {"imaginenav-oracle-nvs": 1.92, "imaginenav-geometric-controller": 1.92,
+                        "imaginenav-quickstart-policy": 1.92, "imaginenav-warp-nvs": 1.92,
+                        "imaginenav-learned-perception": 1.09, "no-imagination": 1.92, "random": 1.0, "fbe": 2.32}
 # float32 framework rows against int8 ones, from the two runs of 2026-12-21 (each row's seconds per probe-scaled
 # episode: 1.34-1.63x, oracle NVS the most)
 FP32_ROW_FACTOR = 1.45
@@ -365,6 +395,14 @@ def probe_rates(log=print, quick: bool = False) -> dict:
     return rates
 
 
+def probe_sim(quick: bool = False) -> float:
+    """The simulator probe of :func:`probe_rates` alone (frames/s, one core): about 2 s."""
+    from imaginenav_eval.sim.bench import run_sim_bench
+
+    sim = run_sim_bench(frames=150 if quick else 600, panoramas=10, steps=50, houses=1)
+    return round(float(sim["frames_per_s"]), 1)
+
+
 def stage_units(s: QuickstartOptions) -> dict:
     """Each stage's work in the units of :data:`REF_COST`."""
     u = {"demos": s.demos, "where2imagine-pairs": s.demos, "train-where2imagine": s.demos * s.w2i_epochs,
@@ -378,10 +416,11 @@ def stage_units(s: QuickstartOptions) -> dict:
     return u
 
 
-def estimate(s: QuickstartOptions, rates: dict, workers: int, fp32_rows=()) -> dict:
-    """Estimated seconds of every stage on this machine (see :data:`REF_COST`). The tiny size's stages
-    are dominated by start-up and their images are smaller: its estimate is rougher. The reference
-    ran with -j 2; more workers are assumed to help the simulator stages up to the cores there are."""
+def estimate(s: QuickstartOptions, rates: dict, workers: int, fp32_rows=(), task: str = "objectnav") -> dict:
+    """Estimated seconds of every stage on this machine (see :data:`REF_COST`; ``task``: the eval rows'
+    episodes, :data:`ALL_TASKS_ROW_FACTOR` for both tasks). The tiny size's stages are dominated by start-up
+    and their images are smaller: its estimate is rougher. The reference ran with -j 2; more workers are
+    assumed to help the simulator stages up to the cores there are."""
     import os
 
     scale_sim = REF_SIM_FPS / max(1.0, rates["sim_frames_per_s"])
@@ -392,6 +431,8 @@ def estimate(s: QuickstartOptions, rates: dict, workers: int, fp32_rows=()) -> d
         probe, cost, _ = REF_COST[name]
         if name in fp32_rows:  # the rows a float32 Where2Imagine runs in (REF_COST is the int8 one's)
             cost *= FP32_ROW_FACTOR
+        if task == "all":  # REF_COST's rows are ObjectNav episodes
+            cost *= ALL_TASKS_ROW_FACTOR.get(name, 1.0)
         if probe == "sim":
             secs = units * cost * scale_sim / par
         else:
@@ -410,8 +451,9 @@ def _mmss(seconds: float) -> str:
 def print_plan(etas: dict, todo: list) -> None:
     total = sum(etas[n] for n in todo)
     print(f"quickstart: {len(todo)} stage(s) to run, estimated {_mmss(total)} here:", flush=True)
+    width = max((len(n) for n in etas), default=0) + 1
     for n in etas:
-        print(f"  {n:<24} {'~' + _mmss(etas[n]) if n in todo else 'reused'}", flush=True)
+        print(f"  {n:<{width}} {'~' + _mmss(etas[n]) if n in todo else 'reused'}", flush=True)
 
 
 def print_progress(log: list, etas: dict, todo: list) -> None:
@@ -428,6 +470,13 @@ def print_progress(log: list, etas: dict, todo: list) -> None:
     print(msg, flush=True)
 
 
+def eval_settings_same(name: str, argv, finished: dict) -> bool:
+    """Whether an eval row's folder was made by this very command (``finished``: the quickstart's record of
+    each stage's command; ``-j`` aside): a row run with other settings (another ``--task``, sizes) is redone,
+    not reused. A row with no record is redone too."""
+    return stage_key(finished.get(name)) == stage_key(argv)
+
+
 def _complete(folder: Path) -> bool:
     """Whether an eval row's folder holds the summary of a complete run (False: none, or unreadable)."""
     import json
@@ -439,7 +488,7 @@ def _complete(folder: Path) -> bool:
 
 
 def write_report(out: Path, log, evals, sizes: QuickstartOptions, tiny: bool, total: float, rates: dict,
-                 etas: dict, int8: bool = False) -> Path:
+                 etas: dict, int8: bool = False, task: str = "objectnav") -> Path:
     import json
 
     from imaginenav_eval.evaluation.results import compare_markdown
@@ -454,7 +503,10 @@ def write_report(out: Path, log, evals, sizes: QuickstartOptions, tiny: bool, to
                    f"(τ_r {t['tau_r']:.3f} / τ_m {t['tau_m']:.3f} / τ_d {t['tau_d']:.3f}, "
                    f"{th['per_episode']['mean_keyframes']:.1f} keyframes per demo; `memory-thresholds/`)")
     lines = [f"# imaginenav quickstart{' (--tiny)' if tiny else ''}", "",
-             f"{sizes.eval_episodes} grid-val episodes (spread over houses and both tasks), {sizes.eval_size}x"
+             f"{sizes.eval_episodes} grid-val "
+             + ("ObjectNav episodes (spread over houses; `--task all` adds InsINav)" if task == "objectnav"
+                else "episodes (spread over houses and both tasks)")
+             + f", {sizes.eval_size}x"
              f"{sizes.eval_size} views, at most {sizes.max_steps} steps; offline planner (privileged semantics); "
              f"the learned controller drives the framework rows with the PointNav policy bundled with the "
              f"package (`imaginenav_eval/models/pointnav-grid-v1`, 90 % SR on grid-val point goals; its card says "
@@ -473,12 +525,17 @@ def write_report(out: Path, log, evals, sizes: QuickstartOptions, tiny: bool, to
              f"is `imaginenav-warp-nvs` with the segmenter trained here (LR-ASPP on {sizes.frames} labelled "
              f"grid-train frames, {sizes.perception_epochs} epochs at {sizes.perception_input} px; its detector "
              f"rule chosen on {sizes.tune_frames} frames of other grid-train houses, `perception-rule/`) in place "
-             f"of the simulator's labels, in the detector and in the planner: on ObjectNav episodes it uses no "
-             f"privileged information (InsINav: SIFT, and the goal category as text)."
+             f"of the simulator's labels, in the detector and in the planner: "
+             + ("it uses no privileged information." if task == "objectnav" else
+                "on ObjectNav episodes it uses no privileged information (InsINav: SIFT, and the goal category "
+                "as text).")
              + (" Tiny models and episodes: the numbers only show that the pipeline runs." if tiny else ""), "",
              (f"This machine: `bench sim` {rates['sim_frames_per_s']:.0f} frames/s (one core), Where2Imagine "
               f"training {rates['train_samples_per_s']:.0f} samples/s at 64 px ({rates['torch_threads']} threads), "
-              "measured when the stages ran." if rates else "This machine's speed was not measured (every stage "
+              "measured before the stages ran"
+              + (f"; `bench sim` {rates['sim_frames_per_s_end']:.0f} frames/s after the last one (shared machines "
+                 "change speed: stage times scale with it)" if rates.get("sim_frames_per_s_end") else "")
+              + "." if rates else "This machine's speed was not measured (every stage "
               "was reused from a run before the probes were recorded)."), ""]
     if not baselines_available():
         lines += ["The `random` and `fbe` baselines are not in this installation (imaginenav_eval.baselines), "
