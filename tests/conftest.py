@@ -10,6 +10,26 @@ if os.environ.get("PYTEST_XDIST_WORKER"):  # one test worker per core (pyproject
     os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 
+def pytest_configure(config):
+    """The suite's own split cache (imaginenav_eval.evaluation.selection), shared by its workers and removed
+    at the end: tests neither read nor fill the user's ~/.cache/imaginenav."""
+    if os.environ.get("PYTEST_XDIST_WORKER") or "IMAGINENAV_CACHE" in os.environ:
+        return  # a worker inherits the controller's
+    import tempfile
+
+    config._imaginenav_cache = tempfile.mkdtemp(prefix="imaginenav-test-cache-")
+    os.environ["IMAGINENAV_CACHE"] = config._imaginenav_cache
+
+
+def pytest_unconfigure(config):
+    path = getattr(config, "_imaginenav_cache", None)
+    if path:
+        import shutil
+
+        shutil.rmtree(path, ignore_errors=True)
+        os.environ.pop("IMAGINENAV_CACHE", None)
+
+
 def pytest_collection_modifyitems(config, items):
     """The tests marked ``long`` (minutes each) go first: a worker that starts one near the end of the
     suite holds the end while the other idles, since a running test cannot be stolen."""

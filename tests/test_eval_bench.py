@@ -11,6 +11,7 @@ from imaginenav_data.errors import UserError
     (["--baseline", "/nonexistent/checkout"], "--baseline"),
     (["--repeats", "0"], "--repeats"),
     (["--cycles", "-1"], "--cycles"),
+    (["--task", "pointnav"], "--task"),
 ])
 def test_bad_options_are_one_line_errors(args, needle):
     one_line_error(run_cli("bench", "eval", *args), needle)
@@ -61,3 +62,21 @@ def test_planning_cycle_is_the_agents_own_first_step(models):
               "cycle_oracle_cpu"):
         assert res[f"{k}_ms"] >= 0.0, k
     assert res["cycles_timed"] == 2 and res["feature_cache_hits"] >= 3  # one per cycle timed, warm-up included
+
+
+def test_task_picks_the_episodes_timed(monkeypatch):
+    """--task chooses the grid-val episodes the rows time (the rows themselves are stubbed: their speed is the
+    command's business)."""
+    from imaginenav_eval.evaluation import bench
+
+    seen = {}
+
+    def row(eps, indices, source, ctrl, **kw):
+        seen[ctrl] = [eps[i].task for i in indices]
+        return {"config": ctrl, "episodes": len(indices)}
+
+    monkeypatch.setattr(bench, "_row", row)
+    for task, want in (("insinav", {"insinav"}), ("objectnav", {"objectnav"}), ("all", {"objectnav", "insinav"})):
+        out = bench.bench_eval(episodes=12, task=task, controllers=("geometric",), cycles=0)
+        assert out["task"] == task and out["episodes"] == 12
+        assert len(seen["geometric"]) == 12 and set(seen["geometric"]) == want, task

@@ -387,3 +387,78 @@ def test_select_episodes_generates_a_source_once_per_process(monkeypatch):
     assert all(x is not y for x, y in zip(a, b))  # copies: a caller's changes do not reach the next caller
     c, _ = selection.select_episodes(seeds="3..4", task="insinav")  # another task: generated anew
     assert len(calls) == 2 and {e.task for e in c} == {"insinav"}
+
+
+def test_episodes_in_this_process_run_with_one_torch_thread_and_the_setting_comes_back(episodes_file, tmp_path,
+                                                                                    monkeypatch):
+    """-j 1 runs the episodes in the calling process: with one torch thread there, as in each worker (libgomp's
+    spinning second thread takes the core the renderer needs), and the caller's thread count afterwards."""
+    import torch
+
+    from imaginenav_eval.agent.agent import ImagineNavAgent
+
+    seen = []
+    real_act = ImagineNavAgent.act
+
+    def act(self, obs):
+        seen.append(torch.get_num_threads())
+        return real_act(self, obs)
+
+    monkeypatch.setattr(ImagineNavAgent, "act", act)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        res = run_cli("eval", "--episodes", episodes_file, "--agent", "imaginenav", "--imagination", "uniform",
+                      "--memory-encoder", "stats",
+                      "--controller", "geometric", "--size", "64", "--max-steps", "12", "--limit", "2",
+                      "--maps", "0", "--no-progress", "--out", tmp_path / "run")
+        assert res.exit_code == 0, res.output
+        assert seen and set(seen) == {1}
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_a_checked_split_is_cached_on_disk_for_the_next_process(tmp_path, monkeypatch):
+    """The next process loads a split's checked episodes from the cache instead of generating them; another
+    code digest, a damaged file or IMAGINENAV_CACHE=off means generating (and checking) again."""
+    import dataclasses
+
+    import imaginenav_eval.sim.episodes as episodes_mod
+    from imaginenav_eval.evaluation import provenance, selection
+
+    calls = []
+    real = episodes_mod.generate_split_episodes
+
+    def counting(*a, **k):
+        calls.append(a[0])
+        return real(*a, **k)
+
+    monkeypatch.setattr(episodes_mod, "generate_split_episodes", counting)
+    monkeypatch.setenv("IMAGINENAV_CACHE", str(tmp_path / "cache"))
+
+    def select():  # a new process: nothing generated in memory yet
+        monkeypatch.setattr(selection, "_GENERATED", {})
+        return selection.select_episodes(split="grid-val", task="objectnav")
+
+    a, src_a = select()
+    files = list((tmp_path / "cache" / "episodes").glob("grid-val-*.pkl"))
+    assert len(calls) == 1 and len(files) == 1
+    b, src_b = select()
+    assert len(calls) == 1 and src_a == src_b  # loaded, not generated
+    assert [dataclasses.asdict(e) for e in a] == [dataclasses.asdict(e) for e in b]
+    assert {e.task for e in b} == {"objectnav"} and len(b) == 200
+    c, _ = selection.select_episodes(split="grid-val", task="insinav")  # the same entry serves every task
+    assert len(calls) == 1 and len(c) == 95
+    files[0].write_bytes(files[0].read_bytes()[:100])  # a truncated file: generated again, and rewritten
+    d, _ = select()
+    assert len(calls) == 2 and [dataclasses.asdict(e) for e in d] == [dataclasses.asdict(e) for e in a]
+    select()
+    assert len(calls) == 2
+    monkeypatch.setattr(provenance, "_CODE", "other code")  # other code: its own entry, the old one goes
+    select()
+    assert len(calls) == 3 and len(list((tmp_path / "cache" / "episodes").glob("grid-val-*.pkl"))) == 1
+    monkeypatch.setenv("IMAGINENAV_CACHE", "off")
+    select()
+    select()
+    assert len(calls) == 5

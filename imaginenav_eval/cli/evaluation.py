@@ -265,6 +265,9 @@ def bench_eval(
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
     episodes: Annotated[int, typer.Option("--episodes", "-n",
                                           help="grid-val episodes (spread evenly over the split).")] = 20,
+    task: Annotated[str, typer.Option("--task", help="objectnav, insinav or all (both, the split's mix: 200 + 95; "
+                                      "the figure of earlier releases). A --baseline checkout must know --task "
+                                      "unless it is all.")] = "all",
     workers: Annotated[int, typer.Option("-j", "--workers", help="Worker processes.")] = 2,
     w2i: Annotated[Optional[Path], typer.Option("--w2i",
                                                 help="Where2Imagine checkpoint (else uniform imagination).")] = None,
@@ -293,6 +296,8 @@ def bench_eval(
 
         if episodes < 1 or workers < 1:
             raise UserError("--episodes and -j must be at least 1")
+        if task not in ("objectnav", "insinav", "all"):
+            raise UserError(f"--task {task!r}: choose objectnav, insinav or all")
         ctrls = tuple(controller or ("learned", "geometric"))
         for c in ctrls:
             if c not in ("learned", "geometric", "oracle"):
@@ -308,7 +313,8 @@ def bench_eval(
             raise UserError(f"--baseline {baseline}: compares noise-free runs (the other checkout may have no noise "
                             "options); drop the noise options")
         pointnav = O.pointnav_for(ctrls, pointnav)
-        res = run(episodes=episodes, workers=workers, w2i=w2i, pointnav=pointnav, controllers=ctrls, size=size,
+        res = run(episodes=episodes, task=task, workers=workers, w2i=w2i, pointnav=pointnav, controllers=ctrls,
+                  size=size,
                   vlm_latency_s=vlm_latency, progress=_progress(progress), keep=str(keep) if keep else None,
                   baseline=str(baseline) if baseline else None, repeats=repeats, cycles=cycles,
                   noise=None if noise.is_none else noise)
@@ -317,7 +323,7 @@ def bench_eval(
 
             typer.echo(json.dumps(res, indent=2))
             return
-        typer.echo(f"bench eval: {res['episodes']} grid-val episodes, {res['size']}x{res['size']}"
+        typer.echo(f"bench eval: {res['episodes']} grid-val episodes ({res['task']}), {res['size']}x{res['size']}"
                    + (f", noise {res['noise']}" if res.get("noise", "none") != "none" else ""))
         for r in res["rows"]:
             if "skipped" in r:

@@ -12,12 +12,14 @@ from imaginenav_eval.evaluation.runner import run_eval
 from imaginenav_eval.evaluation.selection import limit_indices, select_episodes
 
 
-def bench_eval(*, episodes: int = 20, workers: int = 2, w2i=None, pointnav=None, controllers=("learned", "geometric"),
+def bench_eval(*, episodes: int = 20, task: str = "all", workers: int = 2, w2i=None, pointnav=None,
+               controllers=("learned", "geometric"),
                size: int = 128, max_steps: int = 500, vlm_latency_s: float = 2.0, progress: bool = False,
                keep: str | None = None, baseline: str | None = None, repeats: int = 1, cycles: int = 10,
                noise=None) -> dict:
     """Episodes per minute of whole evaluations (worker start-up included) on ``--limit episodes`` of
-    grid-val, for the offline planner + oracle NVS with each controller; and what 1,000 episodes cost
+    grid-val (``task``: objectnav, insinav or all), for the offline planner + oracle NVS with each controller;
+    and what 1,000 episodes cost
     here and with a remote VLM (planner calls per episode × ``vlm_latency_s``).
 
     Wall-clock figures depend on what else runs on the machine, so each row also gives the CPU seconds
@@ -31,7 +33,7 @@ def bench_eval(*, episodes: int = 20, workers: int = 2, w2i=None, pointnav=None,
     ``cycles`` > 0: the planning cycle's milliseconds (:func:`imaginenav_eval.agent.agent_bench.cycle_figures`,
     oracle NVS, this code) are reported too. ``noise``: the simulator's
     :class:`~imaginenav_eval.sim.noise.NoiseOptions` (None: none)."""
-    eps, source = select_episodes(split="grid-val", task="all")
+    eps, source = select_episodes(split="grid-val", task=task)
     indices = limit_indices(len(eps), episodes)
     rows = []
     for ctrl in controllers:
@@ -42,7 +44,7 @@ def bench_eval(*, episodes: int = 20, workers: int = 2, w2i=None, pointnav=None,
         runs, base_runs = [], []
         for rep in range(max(1, int(repeats))):
             if baseline:
-                base_runs.append(_baseline_row(baseline, ctrl, episodes=episodes, workers=workers, w2i=w2i,
+                base_runs.append(_baseline_row(baseline, ctrl, episodes=episodes, task=task, workers=workers, w2i=w2i,
                                                pointnav=pointnav, size=size))
             runs.append(_row(eps, indices, source, ctrl, workers=workers, w2i=w2i, pointnav=pointnav, size=size,
                              max_steps=max_steps, vlm_latency_s=vlm_latency_s, progress=progress,
@@ -63,7 +65,7 @@ def bench_eval(*, episodes: int = 20, workers: int = 2, w2i=None, pointnav=None,
             same = ("success_rate", "steps_per_episode", "planning_cycles_per_episode")
             row["same_results_as_baseline"] = all(b.get(k) == r.get(k) for b in base_runs for r in runs for k in same)
         rows.append(row)
-    out = {"benchmark": "eval", "split": "grid-val", "episodes": len(indices), "size": size, "rows": rows,
+    out = {"benchmark": "eval", "split": "grid-val", "task": task, "episodes": len(indices), "size": size, "rows": rows,
            "repeats": max(1, int(repeats)), "noise": "none" if noise is None else noise.label(),
            "note": ("VLM estimate: planner calls/episode x the stated latency per call, one call at a time, "
                     "plus the local cost; --concurrency K divides the VLM part by about K")}
@@ -74,7 +76,8 @@ def bench_eval(*, episodes: int = 20, workers: int = 2, w2i=None, pointnav=None,
     return out
 
 
-def _baseline_row(baseline, ctrl: str, *, episodes: int, workers: int, w2i, pointnav, size: int) -> dict:
+def _baseline_row(baseline, ctrl: str, *, episodes: int, workers: int, w2i, pointnav, size: int,
+                  task: str = "all") -> dict:
     """One row of ``imaginenav bench eval`` run by the code checked out at ``baseline``."""
     import json
     import os
@@ -88,7 +91,7 @@ def _baseline_row(baseline, ctrl: str, *, episodes: int, workers: int, w2i, poin
         raise UserError(f"--baseline {baseline}: not a checkout of this toolkit "
                         "(no imaginenav_eval/evaluation/bench.py)")
     argv = ["bench", "eval", "--json", "-n", str(episodes), "-j", str(workers), "--controller", ctrl,
-            "--size", str(size), "--no-progress"]
+            "--size", str(size), "--no-progress", *(["--task", task] if task != "all" else [])]
     if w2i:
         argv += ["--w2i", str(Path(w2i).resolve())]
     if pointnav:

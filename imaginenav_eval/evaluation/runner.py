@@ -64,9 +64,34 @@ def _thread_state():
         env = NavEnv(width=cfg["size"], height=cfg["size"], max_steps=cfg["max_steps"],
                      outputs=("rgb", "depth", "semantic", "instance"), noise=NoiseOptions.from_json(cfg.get("noise")))
         st = _TLS.state = {"env": env, "agent": build_agent(spec), "seed": spec.seed}
-        if multiprocessing_child() and "torch" in sys.modules:
-            sys.modules["torch"].set_num_threads(1)
+        _one_torch_thread()
     return st
+
+
+_SAVED_THREADS: dict = {}
+
+
+def _one_torch_thread() -> None:
+    """Episodes run with one torch thread, in a worker process as in this one (the caller's setting
+    comes back when :func:`run_eval` ends: the quickstart trains in the same process).
+
+    The agent's networks run at batch 1-6 on 64-128 px images, where a second intra-op thread gains
+    little, and libgomp's threads spin-wait between the many small calls: on a 2-core machine they
+    take the core that the renderer and any other process need (10 grid-val episodes with -j 1 beside
+    a 2-process job: 79.8 s with torch's default of 2 threads, 21.3 s with 1). Agents without torch
+    (random, FBE) do not import it for this."""
+    torch = sys.modules.get("torch")
+    if torch is None:
+        return
+    if not multiprocessing_child():
+        _SAVED_THREADS.setdefault("torch", torch.get_num_threads())
+    torch.set_num_threads(1)
+
+
+def _restore_threads() -> None:
+    old = _SAVED_THREADS.pop("torch", None)
+    if old is not None:
+        sys.modules["torch"].set_num_threads(old)
 
 
 def multiprocessing_child() -> bool:
@@ -191,6 +216,7 @@ def run_eval(out, cfg: RunOptions, episodes, indices: list[int], *, workers: int
                                                 outputs=("rgb", "depth", "semantic", "instance"),
                                                 noise=cfg.noise_options()),
                                   "agent": agent, "seed": cfg.spec["seed"]}
+                    _one_torch_thread()
                 for k in todo:
                     handle(_run_key(k))
                     if stopped:
@@ -245,6 +271,7 @@ def run_eval(out, cfg: RunOptions, episodes, indices: list[int], *, workers: int
         if st is not None:
             st["env"].close()
             _TLS.state = None
+        _restore_threads()
     wall = time.perf_counter() - t0
     from imaginenav_eval.evaluation.report import write_run_report
 

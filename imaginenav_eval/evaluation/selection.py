@@ -77,16 +77,20 @@ def select_episodes(episodes_file=None, split=None, seeds=None, task: str = "all
         memo_key = (tuple(house_seeds), tuple(sorted(gen_tasks_all.items())), ep_seed, preset,
                     sp.checksums.get("episodes") if full_split else None)
         eps = _GENERATED.get(memo_key)
+        checked = full_split and bool(sp.checksums.get("episodes"))
+        if eps is None and checked:
+            eps = _load_cached(sp.name, memo_key, preset)
         if eps is None:
             eps, houses, _ = generate_split_episodes(house_seeds, gen_tasks_all, ep_seed, progress=progress,
                                                      preset=preset)
-            if full_split and sp.checksums.get("episodes"):
+            if checked:
                 checksum = episodes_checksum([e.to_json(houses[e.seed]) for e in eps])
                 if checksum != sp.checksums["episodes"]:
                     raise UserError(f"{sp.path}: the generator now gives different episodes than the split "
                                     f"recorded (sha256 {checksum[:12]} != {sp.checksums['episodes'][:12]})")
+                _save_cached(sp.name, memo_key, preset, eps)
             del houses
-            _GENERATED[memo_key] = eps
+        _GENERATED[memo_key] = eps
         kept = [copy.deepcopy(e) for e in eps if e.task in gen_tasks]
         source["episode_seed"] = ep_seed
         source["generator_version"] = generator_version(preset)
@@ -96,6 +100,105 @@ def select_episodes(episodes_file=None, split=None, seeds=None, task: str = "all
         dup = next(k for k in keys if keys.count(k) > 1)
         raise UserError(f"{source.get('episodes_file', 'episodes')}: episode {dup[1]} of {dup[0]} appears twice")
     return kept, source
+
+
+# ------------------------------------------------------------------ the split cache on disk
+#
+# A split's episodes, generated and checked against the checksum the split records, are kept on disk so
+# that the next process (every `imaginenav eval`, `bench eval` row and ablation) loads them instead of
+# generating the split again (houses, navigation grids and every goal's distance field: 3-5 s for
+# grid-val on a 2-core machine). An entry is keyed by everything generation depends on: the source
+# (house seeds, episodes per scene, episode seed, preset, recorded checksum), the generator version,
+# the toolkit's code digest and the versions of the numerical libraries; anything else, or a file that
+# does not load, and the split is generated (and checked) again. IMAGINENAV_CACHE=DIR moves the cache
+# (default: $XDG_CACHE_HOME/imaginenav, else ~/.cache/imaginenav); IMAGINENAV_CACHE=off turns it off.
+
+CACHE_FORMAT = "imaginenav-split-episodes/1"
+
+
+def cache_dir() -> Path | None:
+    """Where the split cache lives, or None when ``IMAGINENAV_CACHE`` turns it off."""
+    import os
+
+    v = os.environ.get("IMAGINENAV_CACHE")
+    if v is not None:
+        return None if v.strip().lower() in ("", "0", "off", "no", "none") else Path(v).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "imaginenav"
+
+
+def _cache_key(memo_key: tuple, preset: str) -> str:
+    import json
+    import sys
+    from importlib import metadata
+
+    from imaginenav_eval.evaluation.provenance import code_digest
+    from imaginenav_eval.sim import generator_version
+
+    libs = {}
+    for dist in ("numpy", "scipy", "scikit-fmm", "opencv-python-headless"):
+        try:
+            libs[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            libs[dist] = None
+    blob = json.dumps([CACHE_FORMAT, repr(memo_key), generator_version(preset), code_digest(), libs,
+                       sys.version_info[:2]], sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def _cache_path(name: str, memo_key: tuple, preset: str) -> Path | None:
+    root = cache_dir()
+    if root is None:
+        return None
+    return root / "episodes" / f"{name}-{_cache_key(memo_key, preset)[:20]}.pkl"
+
+
+def _load_cached(name: str, memo_key: tuple, preset: str):
+    """The split's episodes from the cache, or None (no entry, other code or libraries, an unreadable file)."""
+    import pickle
+
+    from imaginenav_eval.sim.episodes import NavEpisode
+
+    path = _cache_path(name, memo_key, preset)
+    if path is None or not path.is_file():
+        return None
+    try:
+        with open(path, "rb") as f:
+            d = pickle.load(f)
+        if d.get("format") != CACHE_FORMAT or d.get("key") != _cache_key(memo_key, preset):
+            return None
+        eps = d["episodes"]
+        if not isinstance(eps, list) or not eps or not all(isinstance(e, NavEpisode) for e in eps):
+            return None
+        return eps
+    except Exception:  # a truncated or foreign file: generate the split instead
+        return None
+
+
+def _save_cached(name: str, memo_key: tuple, preset: str, eps) -> None:
+    """Write the checked episodes (temporary file, then rename); older entries of the split go. A cache
+    that cannot be written (read-only home, full disk) costs only the next process's generation."""
+    import os
+    import pickle
+    import tempfile
+
+    path = _cache_path(name, memo_key, preset)
+    if path is None:
+        return
+    tmp = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+        with os.fdopen(fd, "wb") as f:
+            pickle.dump({"format": CACHE_FORMAT, "key": _cache_key(memo_key, preset), "episodes": eps}, f,
+                        protocol=pickle.HIGHEST_PROTOCOL)
+        os.replace(tmp, path)
+        for old in path.parent.glob(f"{name}-*.pkl"):
+            if old != path:
+                old.unlink(missing_ok=True)
+    except OSError:
+        if tmp is not None and os.path.exists(tmp):
+            os.unlink(tmp)
 
 
 def limit_indices(n_total: int, limit: int | None) -> list[int]:
