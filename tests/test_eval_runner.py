@@ -363,13 +363,9 @@ def test_workers_exit_when_the_run_is_killed(episodes_file, tmp_path):
     assert not alive, f"workers {alive} kept running after their parent was killed"
 
 
-def test_select_episodes_generates_a_source_once_per_process(monkeypatch):
-    """The quickstart and the ablations run many eval rows in one process: the second selection of the same
-    source reuses the first's generated (and checksum-checked) episodes, as copies."""
-    import dataclasses
-
+def _count_generations(monkeypatch) -> list:
+    """The house-seed lists that generate_split_episodes is called with from now on (it still generates)."""
     import imaginenav_eval.sim.episodes as episodes_mod
-    from imaginenav_eval.evaluation import selection
 
     calls = []
     real = episodes_mod.generate_split_episodes
@@ -379,6 +375,17 @@ def test_select_episodes_generates_a_source_once_per_process(monkeypatch):
         return real(*a, **k)
 
     monkeypatch.setattr(episodes_mod, "generate_split_episodes", counting)
+    return calls
+
+
+def test_select_episodes_generates_a_source_once_per_process(monkeypatch):
+    """The quickstart and the ablations run many eval rows in one process: the second selection of the same
+    source reuses the first's generated (and checksum-checked) episodes, as copies."""
+    import dataclasses
+
+    from imaginenav_eval.evaluation import selection
+
+    calls = _count_generations(monkeypatch)
     monkeypatch.setattr(selection, "_GENERATED", {})
     a, src_a = selection.select_episodes(seeds="3..4", task="objectnav")
     b, src_b = selection.select_episodes(seeds="3..4", task="objectnav")
@@ -424,17 +431,9 @@ def test_a_checked_split_is_cached_on_disk_for_the_next_process(tmp_path, monkey
     code digest, a damaged file or IMAGINENAV_CACHE=off means generating (and checking) again."""
     import dataclasses
 
-    import imaginenav_eval.sim.episodes as episodes_mod
     from imaginenav_eval.evaluation import provenance, selection
 
-    calls = []
-    real = episodes_mod.generate_split_episodes
-
-    def counting(*a, **k):
-        calls.append(a[0])
-        return real(*a, **k)
-
-    monkeypatch.setattr(episodes_mod, "generate_split_episodes", counting)
+    calls = _count_generations(monkeypatch)
     monkeypatch.setenv("IMAGINENAV_CACHE", str(tmp_path / "cache"))
 
     def select():  # a new process: nothing generated in memory yet
