@@ -78,8 +78,9 @@ def select_episodes(episodes_file=None, split=None, seeds=None, task: str = "all
                     sp.checksums.get("episodes") if full_split else None)
         eps = _GENERATED.get(memo_key)
         checked = full_split and bool(sp.checksums.get("episodes"))
-        if eps is None and checked:
-            eps = _load_cached(sp.name, memo_key, preset)
+        cached = _cache_entry(sp.name, memo_key, preset) if eps is None and checked else None
+        if cached is not None:
+            eps = _load_cached(*cached)
         if eps is None:
             eps, houses, _ = generate_split_episodes(house_seeds, gen_tasks_all, ep_seed, progress=progress,
                                                      preset=preset)
@@ -88,7 +89,8 @@ def select_episodes(episodes_file=None, split=None, seeds=None, task: str = "all
                 if checksum != sp.checksums["episodes"]:
                     raise UserError(f"{sp.path}: the generator now gives different episodes than the split "
                                     f"recorded (sha256 {checksum[:12]} != {sp.checksums['episodes'][:12]})")
-                _save_cached(sp.name, memo_key, preset, eps)
+                if cached is not None:
+                    _save_cached(*cached, eps)
             del houses
         _GENERATED[memo_key] = eps
         kept = [copy.deepcopy(e) for e in eps if e.task in gen_tasks]
@@ -146,26 +148,27 @@ def _cache_key(memo_key: tuple, preset: str) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
-def _cache_path(name: str, memo_key: tuple, preset: str) -> Path | None:
+def _cache_entry(name: str, memo_key: tuple, preset: str) -> tuple[Path, str] | None:
+    """(the entry's file, its full key) for a split, or None when the cache is off."""
     root = cache_dir()
     if root is None:
         return None
-    return root / "episodes" / f"{name}-{_cache_key(memo_key, preset)[:20]}.pkl"
+    key = _cache_key(memo_key, preset)
+    return root / "episodes" / f"{name}-{key[:20]}.pkl", key
 
 
-def _load_cached(name: str, memo_key: tuple, preset: str):
+def _load_cached(path: Path, key: str):
     """The split's episodes from the cache, or None (no entry, other code or libraries, an unreadable file)."""
     import pickle
 
     from imaginenav_eval.sim.episodes import NavEpisode
 
-    path = _cache_path(name, memo_key, preset)
-    if path is None or not path.is_file():
+    if not path.is_file():
         return None
     try:
         with open(path, "rb") as f:
             d = pickle.load(f)
-        if d.get("format") != CACHE_FORMAT or d.get("key") != _cache_key(memo_key, preset):
+        if d.get("format") != CACHE_FORMAT or d.get("key") != key:
             return None
         eps = d["episodes"]
         if not isinstance(eps, list) or not eps or not all(isinstance(e, NavEpisode) for e in eps):
@@ -175,23 +178,20 @@ def _load_cached(name: str, memo_key: tuple, preset: str):
         return None
 
 
-def _save_cached(name: str, memo_key: tuple, preset: str, eps) -> None:
+def _save_cached(path: Path, key: str, eps) -> None:
     """Write the checked episodes (temporary file, then rename); older entries of the split go. A cache
     that cannot be written (read-only home, full disk) costs only the next process's generation."""
     import os
     import pickle
     import tempfile
 
-    path = _cache_path(name, memo_key, preset)
-    if path is None:
-        return
+    name = path.name.rsplit("-", 1)[0]
     tmp = None
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
         with os.fdopen(fd, "wb") as f:
-            pickle.dump({"format": CACHE_FORMAT, "key": _cache_key(memo_key, preset), "episodes": eps}, f,
-                        protocol=pickle.HIGHEST_PROTOCOL)
+            pickle.dump({"format": CACHE_FORMAT, "key": key, "episodes": eps}, f, protocol=pickle.HIGHEST_PROTOCOL)
         os.replace(tmp, path)
         for old in path.parent.glob(f"{name}-*.pkl"):
             if old != path:

@@ -365,10 +365,10 @@ REF_COST = {  # stage: (probe it scales with, reference seconds per unit, the un
 # --task all's rows against ObjectNav-only ones, seconds for 40 episodes measured back to back on 2026-12-21 with
 # the same models (-j 2): the framework with oracle views 60.5 / 31.5 s (its 9 InsINav episodes of 40 run SIFT on
 # every step, ~16 ms, and mostly to the step limit), learned perception 110.8 / 101.7 s (its ObjectNav episodes
-# carry the segmenter on every step and view), FBE 97.1 / 41.8 s
-ALL_TASKS_ROW_FACTOR = {"imaginenav-oracle-nvs": 1.92, "imaginenav-geometric-controller": 1.92,
-                        "imaginenav-quickstart-policy": 1.92, "imaginenav-warp-nvs": 1.92,
-                        "imaginenav-learned-perception": 1.09, "no-imagination": 1.92, "random": 1.0, "fbe": 2.32}
+# carry the segmenter on every step and view), FBE 97.1 / 41.8 s; every other row (the framework's, the
+# no-imagination variant) as the oracle-NVS row, random as ObjectNav
+ALL_TASKS_ROW_FACTOR = {"imaginenav-learned-perception": 1.09, "random": 1.0, "fbe": 2.32}
+ALL_TASKS_FRAMEWORK_FACTOR = 1.92
 # float32 framework rows against int8 ones, from the two runs of 2026-12-21 (each row's seconds per probe-scaled
 # episode: 1.34-1.63x, oracle NVS the most)
 FP32_ROW_FACTOR = 1.45
@@ -380,11 +380,10 @@ def probe_rates(log=print, quick: bool = False) -> dict:
     (ResNet-18 at 64 px, batch 32, this process's torch threads). ``quick``: fewer frames (--tiny)."""
     import torch
 
-    from imaginenav_eval.sim.bench import run_sim_bench
     from imaginenav_train.bench import in_memory_samples_per_s
 
     t0 = time.perf_counter()
-    sim = run_sim_bench(frames=150 if quick else 600, panoramas=10, steps=50, houses=1 if quick else 2)
+    sim = _sim_probe(quick, houses=1 if quick else 2)
     sps = in_memory_samples_per_s(64, 32, 3, warm=1)
     rates = {"sim_frames_per_s": round(float(sim["frames_per_s"]), 1), "house_s_mean": sim.get("house_s_mean"),
              "train_samples_per_s": round(sps, 1), "torch_threads": torch.get_num_threads(),
@@ -395,12 +394,15 @@ def probe_rates(log=print, quick: bool = False) -> dict:
     return rates
 
 
-def probe_sim(quick: bool = False) -> float:
-    """The simulator probe of :func:`probe_rates` alone (frames/s, one core): about 2 s."""
+def _sim_probe(quick: bool, houses: int) -> dict:
     from imaginenav_eval.sim.bench import run_sim_bench
 
-    sim = run_sim_bench(frames=150 if quick else 600, panoramas=10, steps=50, houses=1)
-    return round(float(sim["frames_per_s"]), 1)
+    return run_sim_bench(frames=150 if quick else 600, panoramas=10, steps=50, houses=houses)
+
+
+def probe_sim(quick: bool = False) -> float:
+    """The simulator probe of :func:`probe_rates` alone (frames/s, one core): about 2 s."""
+    return round(float(_sim_probe(quick, houses=1)["frames_per_s"]), 1)
 
 
 def stage_units(s: QuickstartOptions) -> dict:
@@ -428,11 +430,11 @@ def estimate(s: QuickstartOptions, rates: dict, workers: int, fp32_rows=(), task
     par = max(1, min(workers, os.cpu_count() or 1)) / 2
     out = {}
     for name, units in stage_units(s).items():
-        probe, cost, _ = REF_COST[name]
+        probe, cost, unit = REF_COST[name]
         if name in fp32_rows:  # the rows a float32 Where2Imagine runs in (REF_COST is the int8 one's)
             cost *= FP32_ROW_FACTOR
-        if task == "all":  # REF_COST's rows are ObjectNav episodes
-            cost *= ALL_TASKS_ROW_FACTOR.get(name, 1.0)
+        if task == "all" and unit == "episode":  # REF_COST's eval rows are ObjectNav episodes
+            cost *= ALL_TASKS_ROW_FACTOR.get(name, ALL_TASKS_FRAMEWORK_FACTOR)
         if probe == "sim":
             secs = units * cost * scale_sim / par
         else:
