@@ -283,19 +283,21 @@ def test_learned_detector_confirmation_needs_consecutive_nearby_detections():
                 lab[20:40, band:band + 6] = chair
             return lab, np.full(lab.shape, 0.9, np.float32)
 
-    obs = {"rgb": np.zeros((64, 64, 3), np.uint8), "depth": np.full((64, 64), 3.0, np.float32)}
+    def obs(k):  # step k's frame: the script answers per call, so every step shows another frame
+        return {"rgb": np.full((64, 64, 3), k, np.uint8), "depth": np.full((64, 64), 3.0, np.float32)}
+
     pose = [0.0, 0.0, np.pi / 2]
     # 30 = the chair ahead; 0 = the chair far to the left (~1.2 m from the first at 3 m depth); None = nothing
     seq = [30, None, 30, 30, 30, 0, 30, 30]
     det = make_detector("objectnav", "learned", perception=Script(seq), rule=parse_rule("20,0.5,2"))
-    got = [det.detect(obs, goal, pose, intr) is not None for _ in seq]
+    got = [det.detect(obs(k), goal, pose, intr) is not None for k in range(len(seq))]
     assert got == [False, False, False, True, True, False, False, True]
     one = LearnedDetector(Script(seq), min_pixels_128=20)  # confirm 1: every frame counts on its own
-    assert [one.detect(obs, goal, pose, intr) is not None for _ in seq] == [b is not None for b in seq]
+    assert [one.detect(obs(k), goal, pose, intr) is not None for k in range(len(seq))] == [b is not None for b in seq]
     det = make_detector("objectnav", "learned", perception=Script([30, 30]), rule=parse_rule("20,0.5,2"))
-    det.detect(obs, goal, pose, intr)
+    det.detect(obs(0), goal, pose, intr)
     det.reset()  # the agent calls this at every episode start
-    assert det.detect(obs, goal, pose, intr) is None
+    assert det.detect(obs(1), goal, pose, intr) is None
     assert parse_rule("100,0.5,3") == {"min_pixels_128": 100.0, "min_confidence": 0.5, "confirm": 3}
     assert parse_rule("100,0.5")["confirm"] == 1
     assert rule_option("100,0.5,2") == "100,0.5,2"

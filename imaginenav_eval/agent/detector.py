@@ -35,6 +35,11 @@ Kinds (``make_detector(task, kind)``; ``auto`` = ``semantic`` for ObjectNav, ``s
   segmenter's object proposals of the goal image's category, embedded by the matcher and compared with
   the goal crop's embedding; confirmed over consecutive steps. No privileged information.
 
+Per-frame work is reused for frames seen before (:mod:`imaginenav_eval.agent.frame_cache`): ``sift``
+keeps the SIFT features of the last 128 distinct frames, ``learned`` and ``matcher`` the segmenter's
+labels (and ``matcher`` its proposals' similarities), so an agent that loops through the same poses
+pays once per frame; the detections are the ones a fresh computation gives.
+
 The target's position: the detected pixels (target pixels, or the observation-side inlier
 keypoints for ``sift``) with a depth nearer than the far clip are unprojected with the pinhole
 model (z-depth, the observation's camera pitch) to the floor plane of the odometry frame; the
@@ -49,6 +54,7 @@ import math
 
 import numpy as np
 
+from imaginenav_eval.agent.frame_cache import FrameCache, frame_key
 from imaginenav_eval.agent.types import (
     PRIV_GOAL_CATEGORY,
     PRIV_INSTANCE_DETECTOR,
@@ -181,6 +187,7 @@ class SiftDetector(Detector):
         self._goal_key = None
         self._goal = None
         self._sift = None
+        self.frames = FrameCache()  # features of frames seen before (exact reuse: agent/frame_cache.py)
         self.last = {}  # diagnostics of the last call: matches, inliers
 
     def _features(self, rgb):
@@ -226,7 +233,8 @@ class SiftDetector(Detector):
         self.last = {"matches": 0, "inliers": 0}
         if gdes is None or len(gdes) < 2:
             return None
-        kp, des = self._features(obs["rgb"])
+        rgb = obs["rgb"]
+        kp, des = self.frames.get(frame_key(rgb), lambda: self._features(rgb))
         if des is None or len(des) < 2:
             return None
         pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(gdes, des, k=2)
@@ -341,6 +349,7 @@ class MatcherDetector(Detector):
         self._goal_key = None
         self._goal = None  # (category, embedding) of the current goal image
         self._recent: list = []
+        self._proposals_seen = FrameCache()  # a frame seen before gets its proposals again (exact reuse)
         self.last: dict = {}
 
     def reset(self) -> None:
@@ -375,9 +384,14 @@ class MatcherDetector(Detector):
         """(components, similarities): the segmenter's connected components of ``category`` with at least
         ``min_pixels`` pixels with a measured depth (nearer than ``far``), largest first, and each one's cosine
         similarity to ``goal_embedding`` (one matcher batch)."""
+        depth = np.asarray(depth)
+        key = frame_key(rgb, depth, goal_embedding, extra=(category, int(min_pixels), float(far)))
+        return self._proposals_seen.get(key, lambda: self._proposals(rgb, depth, category, goal_embedding,
+                                                                     min_pixels, far))
+
+    def _proposals(self, rgb, depth, category, goal_embedding, min_pixels, far):
         from imaginenav_eval.agent.matcher import components
 
-        depth = np.asarray(depth)
         lab, _ = self.perception.segment(rgb, depth, use="step", confidence=False)
         m = (np.asarray(lab) == self.perception.classes.index(category)) & np.isfinite(depth) & (depth > 0) & (
             depth < far - 1e-4)

@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from imaginenav_data.errors import UserError
+from imaginenav_eval.agent.frame_cache import FrameCache, frame_key
 
 # the detector's rule without calibration: the semantic detector's pixel count and eval perception's confidence
 DEFAULT_RULE = {"min_pixels_128": 50, "min_confidence": 0.5, "confirm": 1}
@@ -142,7 +143,8 @@ class Perception:
             self._labels_only = "confidence" in inspect.signature(runner.predict).parameters
         except (TypeError, ValueError):
             self._labels_only = False
-        self._n = {f"{u}_{k}": 0 for u in USES for k in ("calls", "images")}
+        self._n = {f"{u}_{k}": 0 for u in USES for k in ("calls", "images", "cached")}
+        self.frames = FrameCache()  # labels of single frames seen before (exact reuse)
         self._s = {f"{u}_{k}": 0.0 for u in USES for k in ("cpu_s", "wall_s")}
         self._snap: dict = {}
         self.last_batch = 0
@@ -164,10 +166,24 @@ class Perception:
             raise ValueError("this perception checkpoint takes depth as well as RGB (inputs rgbd)")
         t0, p0 = time.perf_counter(), time.process_time()
         d = depth if self.uses_depth else None
-        if confidence or not self._labels_only:
-            lab, conf = self.runner.predict(rgb, d)
+        want_conf = bool(confidence or not self._labels_only)
+
+        def run():
+            if want_conf:
+                out = self.runner.predict(rgb, d)
+            else:
+                out = self.runner.predict(rgb, d, confidence=False)
+            for a in out:  # kept in the frame cache and handed out again: nobody may change them
+                if isinstance(a, np.ndarray):
+                    a.flags.writeable = False
+            return out
+
+        if rgb.ndim == 3:  # one frame (a step): a frame seen before gets its labels again (agent/frame_cache.py)
+            hits = self.frames.hits
+            lab, conf = self.frames.get(frame_key(rgb, d, extra=(want_conf,)), run)
+            self._n[f"{use}_cached"] += self.frames.hits - hits
         else:
-            lab, conf = self.runner.predict(rgb, d, confidence=False)
+            lab, conf = run()
         self._s[f"{use}_wall_s"] += time.perf_counter() - t0
         self._s[f"{use}_cpu_s"] += time.process_time() - p0
         self._n[f"{use}_calls"] += 1
