@@ -213,6 +213,31 @@ def test_shards_merge_to_the_unsharded_summary(episodes_file, tmp_path):
     res = run_cli("eval", "compare", full, merged, shards[0])
     assert res.exit_code == 0, res.output
     assert "≈" in res.output and "privileged: oracle-agent" in res.output and "not finish the same" in res.output
+    # --did: (merged - full) - (merged - full) is 0 on every episode
+    res = run_cli("eval", "compare", full, merged, full, merged, "--did")
+    assert res.exit_code == 0, res.output
+    row = next(line for line in res.output.splitlines() if line.startswith("| (merged − full) − (merged − full)"))
+    assert row.count("+0.0 [+0.0, +0.0]") == 2 * 3 and "| 7 |" in row, row  # all, insinav, objectnav
+    one_line_error(run_cli("eval", "compare", full, merged, full, "--did"), "--did", "exactly four runs", "got 3")
+
+
+def test_difference_in_differences_is_paired_per_episode():
+    from imaginenav_eval.evaluation.results import did_delta, paired_delta
+
+    def recs(values, task="objectnav"):
+        return [{"scene_id": "s", "episode_id": str(i), "index": i, "task": task, "success": v}
+                for i, v in enumerate(values)]
+
+    a0, a1 = recs([1, 1, 0, 1]), recs([1, 1, 0, 1])  # A does not change
+    b0, b1 = recs([1, 1, 1, 1]), recs([0, 1, 0, 1])  # B loses two of four
+    m = did_delta(a0, a1, b0, b1, "success")
+    assert m["mean"] == pytest.approx(0.5) and m["episodes"] == 4 and 0 <= m["ci_low"] < 0.5 < m["ci_high"] <= 1
+    # it is the paired difference of the two paired differences
+    assert m["mean"] == pytest.approx(paired_delta(a1, a0, "success")["mean"] - paired_delta(b1, b0, "success")["mean"])
+    # only the episodes all four runs finished count; another task is left out when one is asked for
+    m = did_delta(a0, a1[:3], b0, b1, "success")
+    assert m["episodes"] == 3 and m["mean"] == pytest.approx(2 / 3)
+    assert did_delta(a0, a1, b0, b1, "success", task="insinav") is None
 
 
 def test_resume_refuses_episodes_that_other_code_made(episodes_file, tmp_path, monkeypatch):

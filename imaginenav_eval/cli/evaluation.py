@@ -218,8 +218,12 @@ def eval_compare(
     runs: Annotated[list[Path], typer.Argument(help="Run folders (the first is the reference).")],
     out: Annotated[Optional[Path], typer.Option("--out", help="Also write the table to this markdown file.")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing --out file.")] = False,
+    did: Annotated[bool, typer.Option("--did", help="Exactly four runs A0 A1 B0 B1 (say: agent A noise-free, "
+                                      "A noisy, agent B noise-free, B noisy): also the difference in differences "
+                                      "(A1 - A0) - (B1 - B0), paired per episode, with its CI.")] = False,
 ) -> None:
-    """Put runs side by side with 95 % CIs; ≈ marks values whose CI overlaps the first run's."""
+    """Put runs side by side with 95 % CIs and paired differences against the first; ≈ marks values whose CI
+    overlaps the first run's; --did adds a difference in differences."""
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():
@@ -227,7 +231,7 @@ def eval_compare(
 
         if len(runs) < 2:
             raise UserError("eval compare: give at least two run folders")
-        md = compare_markdown([str(r) for r in runs])
+        md = compare_markdown([str(r) for r in runs], did=did)
         if out is not None:
             from imaginenav_data.cards import atomic_output_file
 

@@ -209,6 +209,20 @@ def paired_delta(a: list[dict], b: list[dict], key: str, task: str | None = None
     """Mean of ``a[key] - b[key]`` over the episodes both finished (optionally one task), with a 95 %
     paired percentile-bootstrap CI: rows run on the same episodes, so pairing removes the episodes'
     own difficulty from the comparison (far tighter than comparing two CIs)."""
+    return _paired(((1.0, a), (-1.0, b)), key, task, n_boot, seed)
+
+
+def did_delta(a0: list[dict], a1: list[dict], b0: list[dict], b1: list[dict], key: str, task: str | None = None,
+              n_boot: int = 2000, seed: int = 0) -> dict | None:
+    """Difference in differences: the mean over the episodes all four runs finished of ``(a1 - a0) - (b1 - b0)``
+    in ``key`` (how much more ``a`` changes than ``b`` between two conditions, say noise-free and noisy), with
+    the same paired bootstrap CI as :func:`paired_delta`."""
+    return _paired(((-1.0, a0), (1.0, a1), (1.0, b0), (-1.0, b1)), key, task, n_boot, seed)
+
+
+def _paired(terms, key: str, task: str | None, n_boot: int, seed: int) -> dict | None:
+    """Mean and 95 % percentile-bootstrap CI (resampling episodes) of sum(w * run[key]) over ``terms`` of
+    (weight w, records), on the episodes every run finished; None when there is none."""
     import numpy as np
 
     from imaginenav_eval.evaluation.selection import episode_key
@@ -216,11 +230,12 @@ def paired_delta(a: list[dict], b: list[dict], key: str, task: str | None = None
     def table(recs):
         return {episode_key(r["scene_id"], r["episode_id"]): r for r in recs if task is None or r["task"] == task}
 
-    ta, tb = table(a), table(b)
-    common = sorted(set(ta) & set(tb), key=lambda k: ta[k]["index"])
+    tables = [(w, table(recs)) for w, recs in terms]
+    first = tables[0][1]
+    common = sorted(set.intersection(*(set(t) for _, t in tables)), key=lambda k: first[k]["index"])
     if not common:
         return None
-    d = np.array([float(ta[k][key] or 0.0) - float(tb[k][key] or 0.0) for k in common])
+    d = np.array([sum(w * float(t[k][key] or 0.0) for w, t in tables) for k in common])
     rng = np.random.default_rng(seed)
     boots = d[rng.integers(0, len(d), size=(n_boot, len(d)))].mean(axis=1)
     lo, hi = np.percentile(boots, [2.5, 97.5])
@@ -248,9 +263,13 @@ def task_sets(sums: list[dict]) -> list[tuple[str | None, str]]:
     return [(None, "all")] + [(t, t) for t in tasks]
 
 
-def compare_markdown(runs: list, names: list[str] | None = None) -> str:
+def compare_markdown(runs: list, names: list[str] | None = None, did: bool = False) -> str:
     """Runs side by side: each cell ``mean [lo, hi]``; a ``≈`` marks a value whose CI overlaps the
-    first run's (the difference is not significant at 95 %); ``▲``/``▼`` marks one that does not."""
+    first run's (the difference is not significant at 95 %); ``▲``/``▼`` marks one that does not.
+    ``did`` (exactly four runs A0 A1 B0 B1): also the difference in differences (A1 - A0) - (B1 - B0)."""
+    if did and len(runs) != 4:
+        raise UserError(f"--did: give exactly four runs, A0 A1 B0 B1 (the difference in differences is "
+                        f"(A1 - A0) - (B1 - B0)); got {len(runs)}")
     sums = [load_summary(r) for r in runs]
     names = names or [Path(r).name or str(r) for r in runs]
     lines = ["| metric | set | " + " | ".join(names) + " |", "| --- | --- |" + " --- |" * len(names)]
@@ -286,7 +305,34 @@ def compare_markdown(runs: list, names: list[str] | None = None) -> str:
     if len(digests) > 1:
         out.append("")
         out.append("warning: the runs did not finish the same episodes; their numbers are not paired.")
-    return "\n".join(out + [""] + lines + paired_vs_first(runs, names, sums)) + "\n"
+    extra = paired_vs_first(runs, names, sums) + (did_lines(runs, names, sums) if did else [])
+    return "\n".join(out + [""] + lines + extra) + "\n"
+
+
+def did_lines(runs: list, names: list[str], sums: list[dict]) -> list[str]:
+    """Markdown lines: the difference in differences (run 2 - run 1) - (run 4 - run 3) in SR and SPL, overall
+    and per task, on the episodes all four finished (percentage points, 95 % paired bootstrap CI)."""
+    from imaginenav_eval.evaluation.run_folder import read_results
+
+    recs = []
+    for r in runs:
+        if not Path(r).is_dir():
+            raise UserError(f"--did: {r} is not a run folder with per-episode results")
+        recs.append(list(read_results(r).values()))
+    a, b = f"({names[1]} − {names[0]})", f"({names[3]} − {names[2]})"
+    sets = task_sets(sums)
+    head = " | ".join(f"{st_label} ΔSR | {st_label} ΔSPL" for _, st_label in sets)
+    cells, n = [], 0
+    for st, _ in sets:
+        for key in ("success", "spl"):
+            m = did_delta(*recs, key, task=st)
+            n = max(n, m["episodes"]) if m else n
+            cells.append(delta_cell(m))
+    return ["", f"Difference in differences: {a} − {b}, per episode, on the episodes all four finished "
+            "(percentage points, 95 % paired bootstrap CI; ▲/▼ where the CI excludes 0).", "",
+            f"| difference in differences | n | {head} |",
+            "| --- | ---: | " + " | ".join("---" for _ in range(2 * len(sets))) + " |",
+            f"| {a} − {b} | {n} | " + " | ".join(cells) + " |"]
 
 
 def paired_vs_first(runs: list, names: list[str], sums: list[dict]) -> list[str]:
