@@ -32,6 +32,20 @@ def test_lru_keeps_the_last_distinct_frames_and_counts_hits():
     for bad in (-1, 1.5):
         with pytest.raises(ValueError):
             FrameCache(bad)
+        with pytest.raises(ValueError):
+            FrameCache(4, max_bytes=bad)
+
+
+def test_the_cache_keeps_within_its_byte_budget():
+    c = FrameCache(10, max_bytes=3000)
+    for k in range(5):  # 1,000 bytes each: the oldest go once three are kept
+        c.get(bytes([k]), lambda: (np.zeros(125), None))
+    assert len(c) == 3 and c.bytes == 3000
+    assert c.get(bytes([0]), lambda: "recomputed") == "recomputed"  # evicted
+    big = c.get(b"big", lambda: [np.zeros(500), {"x": np.zeros(10)}])  # over the budget alone: not kept
+    assert len(big) == 2 and b"big" not in c._d and c.bytes <= 3000
+    c.clear()
+    assert len(c) == 0 and c.bytes == 0
 
 
 def test_keys_tell_bytes_shapes_dtypes_and_extras_apart():

@@ -19,7 +19,19 @@ from collections import OrderedDict
 import numpy as np
 
 FRAME_CACHE_SIZE = 128
+FRAME_CACHE_BYTES = 64 << 20  # noisy frames never repeat, and SIFT finds ~7x the keypoints in them: bound the memory
 _MISSING = object()
+
+
+def nbytes(value) -> int:
+    """The bytes of the numpy arrays in ``value`` (an array, or tuples / lists / dicts of them)."""
+    if isinstance(value, np.ndarray):
+        return int(value.nbytes)
+    if isinstance(value, (tuple, list)):
+        return sum(nbytes(v) for v in value)
+    if isinstance(value, dict):
+        return sum(nbytes(v) for v in value.values())
+    return 0
 
 
 def frame_key(*arrays, extra: tuple = ()) -> bytes:
@@ -37,12 +49,17 @@ def frame_key(*arrays, extra: tuple = ()) -> bytes:
 
 
 class FrameCache:
-    """A least-recently-used map from :func:`frame_key` digests to results (``size`` entries; 0: off)."""
+    """A least-recently-used map from :func:`frame_key` digests to results: at most ``size`` entries (0: off)
+    whose arrays hold at most ``max_bytes`` together (the least recently used go first)."""
 
-    def __init__(self, size: int = FRAME_CACHE_SIZE):
+    def __init__(self, size: int = FRAME_CACHE_SIZE, max_bytes: int = FRAME_CACHE_BYTES):
         if int(size) != size or size < 0:
             raise ValueError(f"frame cache size must be a whole number >= 0, got {size}")
+        if int(max_bytes) != max_bytes or max_bytes < 0:
+            raise ValueError(f"frame cache max_bytes must be a whole number >= 0, got {max_bytes}")
         self.size = int(size)
+        self.max_bytes = int(max_bytes)
+        self.bytes = 0
         self._d: OrderedDict = OrderedDict()
         self.hits = 0
         self.misses = 0
@@ -50,21 +67,24 @@ class FrameCache:
     def get(self, key: bytes, compute):
         """The result kept for ``key``, else ``compute()`` (kept for next time)."""
         if self.size:
-            v = self._d.get(key, _MISSING)
-            if v is not _MISSING:
+            hit = self._d.get(key, _MISSING)
+            if hit is not _MISSING:
                 self._d.move_to_end(key)
                 self.hits += 1
-                return v
+                return hit[0]
         self.misses += 1
         v = compute()
-        if self.size:
-            self._d[key] = v
-            if len(self._d) > self.size:
-                self._d.popitem(last=False)
+        n = nbytes(v)
+        if self.size and n <= self.max_bytes:
+            self._d[key] = (v, n)
+            self.bytes += n
+            while len(self._d) > self.size or self.bytes > self.max_bytes:
+                self.bytes -= self._d.popitem(last=False)[1][1]
         return v
 
     def clear(self) -> None:
         self._d.clear()
+        self.bytes = 0
 
     def __len__(self) -> int:
         return len(self._d)
