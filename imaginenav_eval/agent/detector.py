@@ -37,7 +37,7 @@ Kinds (``make_detector(task, kind)``; ``auto`` = ``semantic`` for ObjectNav, ``s
 
 Per-frame work is reused for frames seen before (:mod:`imaginenav_eval.agent.frame_cache`): ``sift``
 keeps the SIFT features of the last 128 distinct frames, ``learned`` and ``matcher`` the segmenter's
-labels (and ``matcher`` its proposals' similarities), so an agent that loops through the same poses
+labels (the perception's own cache), so an agent that loops through the same poses
 pays once per frame; the detections are the ones a fresh computation gives.
 
 The target's position: the detected pixels (target pixels, or the observation-side inlier
@@ -349,7 +349,6 @@ class MatcherDetector(Detector):
         self._goal_key = None
         self._goal = None  # (category, embedding) of the current goal image
         self._recent: list = []
-        self._proposals_seen = FrameCache()  # a frame seen before gets its proposals again (exact reuse)
         self.last: dict = {}
 
     def reset(self) -> None:
@@ -384,14 +383,9 @@ class MatcherDetector(Detector):
         """(components, similarities): the segmenter's connected components of ``category`` with at least
         ``min_pixels`` pixels with a measured depth (nearer than ``far``), largest first, and each one's cosine
         similarity to ``goal_embedding`` (one matcher batch)."""
-        depth = np.asarray(depth)
-        key = frame_key(rgb, depth, goal_embedding, extra=(category, int(min_pixels), float(far)))
-        return self._proposals_seen.get(key, lambda: self._proposals(rgb, depth, category, goal_embedding,
-                                                                     min_pixels, far))
-
-    def _proposals(self, rgb, depth, category, goal_embedding, min_pixels, far):
         from imaginenav_eval.agent.matcher import components
 
+        depth = np.asarray(depth)
         lab, _ = self.perception.segment(rgb, depth, use="step", confidence=False)
         m = (np.asarray(lab) == self.perception.classes.index(category)) & np.isfinite(depth) & (depth > 0) & (
             depth < far - 1e-4)

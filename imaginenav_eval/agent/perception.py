@@ -169,10 +169,10 @@ class Perception:
         want_conf = bool(confidence or not self._labels_only)
 
         def run():
-            if want_conf:
-                out = self.runner.predict(rgb, d)
-            else:
-                out = self.runner.predict(rgb, d, confidence=False)
+            return self.runner.predict(rgb, d) if want_conf else self.runner.predict(rgb, d, confidence=False)
+
+        def run_kept():
+            out = run()
             for a in out:  # kept in the frame cache and handed out again: nobody may change them
                 if isinstance(a, np.ndarray):
                     a.flags.writeable = False
@@ -180,7 +180,7 @@ class Perception:
 
         if rgb.ndim == 3:  # one frame (a step): a frame seen before gets its labels again (agent/frame_cache.py)
             hits = self.frames.hits
-            lab, conf = self.frames.get(frame_key(rgb, d, extra=(want_conf,)), run)
+            lab, conf = self.frames.get(frame_key(rgb, d, extra=(want_conf,)), run_kept)
             self._n[f"{use}_cached"] += self.frames.hits - hits
         else:
             lab, conf = run()

@@ -305,37 +305,26 @@ def compare_markdown(runs: list, names: list[str] | None = None, did: bool = Fal
     if len(digests) > 1:
         out.append("")
         out.append("warning: the runs did not finish the same episodes; their numbers are not paired.")
-    extra = paired_vs_first(runs, names, sums) + (did_lines(runs, names, sums) if did else [])
+    records: dict = {}  # each run's results read once for both tables
+    extra = paired_vs_first(runs, names, sums, records) + (did_lines(runs, names, sums, records) if did else [])
     return "\n".join(out + [""] + lines + extra) + "\n"
 
 
-def did_lines(runs: list, names: list[str], sums: list[dict]) -> list[str]:
+def did_lines(runs: list, names: list[str], sums: list[dict], records: dict | None = None) -> list[str]:
     """Markdown lines: the difference in differences (run 2 - run 1) - (run 4 - run 3) in SR and SPL, overall
     and per task, on the episodes all four finished (percentage points, 95 % paired bootstrap CI)."""
-    from imaginenav_eval.evaluation.run_folder import read_results
-
-    recs = []
     for r in runs:
         if not Path(r).is_dir():
             raise UserError(f"--did: {r} is not a run folder with per-episode results")
-        recs.append(list(read_results(r).values()))
+    recs = [_run_records(r, records) for r in runs]
     a, b = f"({names[1]} − {names[0]})", f"({names[3]} − {names[2]})"
-    sets = task_sets(sums)
-    head = " | ".join(f"{st_label} ΔSR | {st_label} ΔSPL" for _, st_label in sets)
-    cells, n = [], 0
-    for st, _ in sets:
-        for key in ("success", "spl"):
-            m = did_delta(*recs, key, task=st)
-            n = max(n, m["episodes"]) if m else n
-            cells.append(delta_cell(m))
-    return ["", f"Difference in differences: {a} − {b}, per episode, on the episodes all four finished "
-            "(percentage points, 95 % paired bootstrap CI; ▲/▼ where the CI excludes 0).", "",
-            f"| difference in differences | n | {head} |",
-            "| --- | ---: | " + " | ".join("---" for _ in range(2 * len(sets))) + " |",
-            f"| {a} − {b} | {n} | " + " | ".join(cells) + " |"]
+    return _delta_table(
+        [(f"{a} − {b}", lambda key, st: did_delta(*recs, key, task=st))], sums, "difference in differences",
+        f"Difference in differences: {a} − {b}, per episode, on the episodes all four finished "
+        "(percentage points, 95 % paired bootstrap CI; ▲/▼ where the CI excludes 0).")
 
 
-def paired_vs_first(runs: list, names: list[str], sums: list[dict]) -> list[str]:
+def paired_vs_first(runs: list, names: list[str], sums: list[dict], records: dict | None = None) -> list[str]:
     """Markdown lines: every run minus the first on the episodes both finished (ΔSR, ΔSPL overall and
     per task, percentage points, 95 % paired bootstrap CI) — what separates rows whose CIs overlap.
     Empty when fewer than two runs have per-episode records."""
@@ -344,34 +333,47 @@ def paired_vs_first(runs: list, names: list[str], sums: list[dict]) -> list[str]
     return paired_pairs(
         [(name, r, runs[0]) for name, r in zip(names[1:], runs[1:])], sums,
         f"Paired differences: each run minus **{names[0]}** on the episodes both finished (percentage "
-        "points, 95 % paired bootstrap CI; ▲/▼ where the CI excludes 0; n: the episodes paired).")
+        "points, 95 % paired bootstrap CI; ▲/▼ where the CI excludes 0; n: the episodes paired).", records)
 
 
-def paired_pairs(pairs: list[tuple[str, str, str]], sums: list[dict], caption: str) -> list[str]:
+def paired_pairs(pairs: list[tuple[str, str, str]], sums: list[dict], caption: str,
+                 records: dict | None = None) -> list[str]:
     """Markdown lines: for each ``(label, run_a, run_b)``, run_a minus run_b on the episodes both finished
     (ΔSR, ΔSPL overall and per task over the tasks in ``sums``, percentage points, 95 % paired bootstrap
-    CI). Pairs whose runs lack per-episode records are left out; empty when none is left."""
-    from imaginenav_eval.evaluation.run_folder import read_results
-
-    cache: dict = {}
+    CI). Pairs whose runs lack per-episode records are left out; empty when none is left. ``records``: a
+    dict the caller shares between tables so each run's results are read once."""
+    records = {} if records is None else records
 
     def recs(run):
-        if run not in cache:
-            cache[run] = list(read_results(run).values()) if Path(run).is_dir() else []
-        return cache[run]
+        return _run_records(run, records)
 
-    pairs = [(label, a, b) for label, a, b in pairs if recs(a) and recs(b)]
-    if not pairs:
-        return []
+    rows = [(label, lambda key, st, a=a, b=b: paired_delta(recs(a), recs(b), key, task=st))
+            for label, a, b in pairs if recs(a) and recs(b)]
+    return _delta_table(rows, sums, "run", caption) if rows else []
+
+
+def _run_records(run, records: dict | None) -> list[dict]:
+    """A run folder's per-episode records ([] for no folder), read once per ``records`` dict."""
+    from imaginenav_eval.evaluation.run_folder import read_results
+
+    records = {} if records is None else records
+    if run not in records:
+        records[run] = list(read_results(run).values()) if Path(run).is_dir() else []
+    return records[run]
+
+
+def _delta_table(rows, sums: list[dict], first_header: str, caption: str) -> list[str]:
+    """Markdown lines: a caption and a table of paired differences, one row per ``(label, delta)`` where
+    ``delta(key, task)`` is a :func:`paired_delta`-style dict or None; ΔSR and ΔSPL overall and per task."""
     sets = task_sets(sums)
     head = " | ".join(f"{st_label} ΔSR | {st_label} ΔSPL" for _, st_label in sets)
-    lines = ["", caption, "", f"| run | n | {head} |",
+    lines = ["", caption, "", f"| {first_header} | n | {head} |",
              "| --- | ---: | " + " | ".join("---" for _ in range(2 * len(sets))) + " |"]
-    for label, a, b in pairs:
+    for label, delta in rows:
         cells, n = [], 0
         for st, _ in sets:
             for key in ("success", "spl"):
-                m = paired_delta(recs(a), recs(b), key, task=st)
+                m = delta(key, st)
                 n = max(n, m["episodes"]) if m else n
                 cells.append(delta_cell(m))
         lines.append(f"| {label} | {n} | " + " | ".join(cells) + " |")
