@@ -120,7 +120,7 @@ def train_quantize(
 ) -> None:
     """Quantize a Where2Imagine run to int8 for the CPU (the backbone about 2x faster on one core).
 
-    Static post-training quantization (PyTorch eager mode on torchvision's quantizable ResNet-18, fbgemm x86
+    Static post-training quantization (PyTorch eager mode on torchvision's quantizable ResNet-18 layout, fbgemm x86
     kernels): per-channel int8 weights and int8 activations calibrated on the run's training images; the head
     stays float32. The output is a run folder
     that --w2i takes wherever a Where2Imagine run goes (eval, bench agent, bench eval, memory calibrate): its

@@ -18,12 +18,17 @@ PRECISIONS = ("fp32", "int8")
 
 
 def _eager():
-    """PyTorch's eager-mode quantization (deprecated in favour of torchao, still shipped) and torchvision's
-    quantizable ResNet-18: one clear error where a torch without them is installed. Eager mode, not FX:
-    FX's prepare imports torch._dynamo (~5 s at every process start, which every eval worker would pay)."""
+    """PyTorch's eager-mode quantization (deprecated in favour of torchao, still shipped) and the quantizable
+    ResNet-18 (torchvision's quantizable variant, built by :mod:`imaginenav_train.resnet` without importing
+    torchvision): one clear error where a torch without them is installed. Eager mode, not FX: FX's prepare
+    imports torch._dynamo (~5 s at every process start, which every eval worker would pay)."""
+    from functools import partial
+
+    from imaginenav_train.resnet import resnet18
+
     try:
         import torch.ao.quantization as tq
-        from torchvision.models.quantization import resnet18 as quantizable_resnet18
+        quantizable_resnet18 = partial(resnet18, quantizable=True)
     except ImportError as exc:  # pragma: no cover - depends on the installed torch
         raise UserError(f"int8 Where2Imagine: this torch has no eager-mode quantization ({first_line(exc)})") from None
     return tq, quantizable_resnet18
@@ -42,7 +47,7 @@ def _backbone_class():
     import torch
 
     class QuantBackbone(torch.nn.Module):
-        """torchvision's quantizable ResNet-18 up to the pooled features (its fc is not used: the predictor's
+        """The quantizable ResNet-18 up to the pooled features (its fc is not used: the predictor's
         float32 head is)."""
 
         def __init__(self, m):
@@ -64,7 +69,7 @@ def prepared_backbone(model, engine: str = ENGINE):
     (eager mode needs no example input, so no input size)."""
     check_engine(engine)
     tq, quantizable_resnet18 = _eager()
-    q = quantizable_resnet18(weights=None, quantize=False, num_classes=model.fc.out_features)
+    q = quantizable_resnet18(num_classes=model.fc.out_features)
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
     try:
         q.load_state_dict(state, strict=True)

@@ -1,4 +1,5 @@
-"""The Where2Imagine model: torchvision ResNet-18 (``weights=None``, trained from scratch, the
+"""The Where2Imagine model: ResNet-18 in torchvision's layout and initialisation (``weights=None``; built by
+:mod:`imaginenav_train.resnet`, which does not import torchvision; trained from scratch, the
 paper's best backbone in Table 4) with the 1000-class classifier replaced by a linear head: 3 values for
 the standardised target (dx, dy, dtheta) with the paper's MSE head (``dtheta_head: "mse"``, the default), or
 2 + K values with ``dtheta_head: "classes"`` (standardised dx, dy, then one logit per value in
@@ -16,12 +17,13 @@ EMBED_DIM = 512  # pooled ResNet-18 features (the input of the head)
 def build_where2imagine(config: dict):
     """``nn.Module`` for a Where2Imagine config (``arch`` defaults to resnet18; no download, ever)."""
     import torch.nn as nn
-    from torchvision.models import resnet18
+
+    from imaginenav_train.resnet import resnet18
 
     arch = config.get("arch", "resnet18")
     if arch not in ARCHS:
         raise UserError(f"arch: unknown Where2Imagine backbone {arch!r} (known: {', '.join(ARCHS)})")
-    model = resnet18(weights=None)
+    model = resnet18()
     model.fc = nn.Linear(model.fc.in_features, head_outputs(config))
     return model
 

@@ -86,9 +86,9 @@ def build_segmenter(config: dict):
             net.backbone["0"][0] = nn.Conv2d(in_ch, old.out_channels, old.kernel_size, old.stride, old.padding,
                                              bias=False)
     elif arch == "unet-r18":
-        from torchvision.models import resnet18
+        from imaginenav_train.resnet import resnet18  # torchvision's ResNet-18, without importing torchvision
 
-        r = resnet18(weights=None)
+        r = resnet18()
         if in_ch != 3:
             r.conv1 = nn.Conv2d(in_ch, 64, 7, 2, 3, bias=False)
 

@@ -2,8 +2,9 @@
 
 The agent's planning cycle on a CPU is mostly ResNet-18 convolutions (the six panorama views, the
 imagined views the planner compares with its memory, the memory's frames). Static int8 quantization
-(PyTorch's eager mode on torchvision's quantizable ResNet-18, the ``fbgemm`` x86 kernels: per-channel
-int8 weights, int8 activations whose ranges are calibrated on the run's own training images) runs that
+(PyTorch's eager mode on torchvision's quantizable ResNet-18 layout, built by :mod:`imaginenav_train.resnet`,
+the ``fbgemm`` x86 kernels: per-channel int8 weights, int8 activations whose ranges are calibrated on the
+run's own training images) runs that
 backbone about twice as fast on one core; the head (``fc``) stays float32.
 
 A quantized run is a run folder like any other (``--w2i`` takes it everywhere): the float32 weights
