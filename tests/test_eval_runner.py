@@ -486,3 +486,26 @@ def test_a_checked_split_is_cached_on_disk_for_the_next_process(tmp_path, monkey
     select()
     select()
     assert len(calls) == 5
+
+
+def test_paired_table_leaves_out_a_task_no_pair_has():
+    """An ObjectNav-only run beside a both-task first run: the paired table has no InsINav column of dashes,
+    and keeps it when one pair has InsINav episodes."""
+    from imaginenav_eval.evaluation.results import _delta_table, paired_delta
+
+    def recs(values, task):
+        return [{"scene_id": "s", "episode_id": f"{task}{i}", "index": i, "task": task, "success": v, "spl": v / 2}
+                for i, v in enumerate(values)]
+
+    both = recs([1, 0, 1], "objectnav") + recs([0, 1], "insinav")
+    obj_only = recs([1, 1, 0], "objectnav")
+    sums = [{"per_task": {"objectnav": {}, "insinav": {}}}, {"per_task": {"objectnav": {}}}]
+
+    def row(a, b):
+        return lambda key, st: paired_delta(a, b, key, task=st)
+
+    lines = _delta_table([("obj", row(obj_only, both))], sums, "run", "caption")
+    assert "insinav" not in lines[3] and "all ΔSR" in lines[3] and "objectnav ΔSPL" in lines[3]
+    assert lines[5].startswith("| obj | 3 |") and lines[5].count("[") == 4 and "–" not in lines[5]
+    lines = _delta_table([("obj", row(obj_only, both)), ("both", row(both, both))], sums, "run", "caption")
+    assert "insinav ΔSR" in lines[3] and lines[5].count("–") == 2 and lines[6].count("[") == 6

@@ -364,18 +364,20 @@ def _run_records(run, records: dict | None) -> list[dict]:
 
 def _delta_table(rows, sums: list[dict], first_header: str, caption: str) -> list[str]:
     """Markdown lines: a caption and a table of paired differences, one row per ``(label, delta)`` where
-    ``delta(key, task)`` is a :func:`paired_delta`-style dict or None; ΔSR and ΔSPL overall and per task."""
+    ``delta(key, task)`` is a :func:`paired_delta`-style dict or None; ΔSR and ΔSPL overall and per task.
+    A set no row has a difference for (an InsINav column when a run of the pairs is ObjectNav-only) is
+    left out rather than printed as a column of dashes."""
     sets = task_sets(sums)
-    head = " | ".join(f"{st_label} ΔSR | {st_label} ΔSPL" for _, st_label in sets)
+    table = [(label, {(st, key): delta(key, st) for st, _ in sets for key in ("success", "spl")})
+             for label, delta in rows]
+    kept = [(st, st_label) for st, st_label in sets
+            if any(d[(st, key)] for _, d in table for key in ("success", "spl"))] or sets
+    head = " | ".join(f"{st_label} ΔSR | {st_label} ΔSPL" for _, st_label in kept)
     lines = ["", caption, "", f"| {first_header} | n | {head} |",
-             "| --- | ---: | " + " | ".join("---" for _ in range(2 * len(sets))) + " |"]
-    for label, delta in rows:
-        cells, n = [], 0
-        for st, _ in sets:
-            for key in ("success", "spl"):
-                m = delta(key, st)
-                n = max(n, m["episodes"]) if m else n
-                cells.append(delta_cell(m))
+             "| --- | ---: | " + " | ".join("---" for _ in range(2 * len(kept))) + " |"]
+    for label, d in table:
+        cells = [delta_cell(d[(st, key)]) for st, _ in kept for key in ("success", "spl")]
+        n = max((m["episodes"] for m in d.values() if m), default=0)
         lines.append(f"| {label} | {n} | " + " | ".join(cells) + " |")
     return lines
 
