@@ -28,10 +28,9 @@ def _eager():
 
     try:
         import torch.ao.quantization as tq
-        quantizable_resnet18 = partial(resnet18, quantizable=True)
     except ImportError as exc:  # pragma: no cover - depends on the installed torch
         raise UserError(f"int8 Where2Imagine: this torch has no eager-mode quantization ({first_line(exc)})") from None
-    return tq, quantizable_resnet18
+    return tq, partial(resnet18, quantizable=True)
 
 
 def check_engine(engine: str = ENGINE) -> None:
