@@ -80,3 +80,5 @@ def test_task_picks_the_episodes_timed(monkeypatch):
         out = bench.bench_eval(episodes=12, task=task, controllers=("geometric",), cycles=0)
         assert out["task"] == task and out["episodes"] == 12
         assert len(seen["geometric"]) == 12 and set(seen["geometric"]) == want, task
+        # the output says what the spread subset holds (its mix is not the split's)
+        assert out["episodes_by_task"] == {t: seen["geometric"].count(t) for t in sorted(want)}

@@ -269,9 +269,9 @@ def bench_eval(
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
     episodes: Annotated[int, typer.Option("--episodes", "-n",
                                           help="grid-val episodes (spread evenly over the split).")] = 20,
-    task: Annotated[str, typer.Option("--task", help="objectnav, insinav or all (both, the split's mix: 200 + 95; "
-                                      "the figure of earlier releases). A --baseline checkout must know --task "
-                                      "unless it is all.")] = "all",
+    task: Annotated[str, typer.Option("--task", help="objectnav, insinav or all (both tasks, the figure of earlier "
+                                      "releases; the split holds 200 + 95, the default -n 20 spread over it 18 + 2). "
+                                      "A --baseline checkout must know --task unless it is all.")] = "all",
     workers: Annotated[int, typer.Option("-j", "--workers", help="Worker processes.")] = 2,
     w2i: Annotated[Optional[Path], typer.Option("--w2i",
                                                 help="Where2Imagine checkpoint (else uniform imagination).")] = None,
@@ -327,7 +327,9 @@ def bench_eval(
 
             typer.echo(json.dumps(res, indent=2))
             return
-        typer.echo(f"bench eval: {res['episodes']} grid-val episodes ({res['task']}), {res['size']}x{res['size']}"
+        mix = " + ".join(f"{n} {t}" for t, n in res.get("episodes_by_task", {}).items())
+        typer.echo(f"bench eval: {res['episodes']} grid-val episodes ({res['task']}: {mix}), "
+                   f"{res['size']}x{res['size']}"
                    + (f", noise {res['noise']}" if res.get("noise", "none") != "none" else ""))
         for r in res["rows"]:
             if "skipped" in r:
