@@ -219,6 +219,14 @@ def test_shards_merge_to_the_unsharded_summary(episodes_file, tmp_path):
     row = next(line for line in res.output.splitlines() if line.startswith("| (merged − full) − (merged − full)"))
     assert row.count("+0.0 [+0.0, +0.0]") == 2 * 3 and "| 7 |" in row, row  # all, insinav, objectnav
     one_line_error(run_cli("eval", "compare", full, merged, full, "--did"), "--did", "exactly four runs", "got 3")
+    # --plot: a PNG of the headline; an existing file is kept unless --overwrite; only .png
+    png = tmp_path / "cmp.png"
+    res = run_cli("eval", "compare", full, merged, "--plot", png)
+    assert res.exit_code == 0, res.output
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and not list(tmp_path.glob(".cmp.png.partial-*"))
+    one_line_error(run_cli("eval", "compare", full, merged, "--plot", png), str(png), "already exists", "--overwrite")
+    assert run_cli("eval", "compare", full, merged, "--plot", png, "--overwrite").exit_code == 0
+    one_line_error(run_cli("eval", "compare", full, merged, "--plot", tmp_path / "cmp.jpg"), "--plot", ".png")
 
 
 def test_difference_in_differences_is_paired_per_episode():

@@ -221,9 +221,11 @@ def eval_compare(
     did: Annotated[bool, typer.Option("--did", help="Exactly four runs A0 A1 B0 B1 (say: agent A noise-free, "
                                       "A noisy, agent B noise-free, B noisy): also the difference in differences "
                                       "(A1 - A0) - (B1 - B0), paired per episode, with its CI.")] = False,
+    plot: Annotated[Optional[Path], typer.Option("--plot", help="Also draw SR and SPL of each run with their CIs, "
+                                                 "per task, to this PNG (hatched: privileged runs).")] = None,
 ) -> None:
     """Put runs side by side with 95 % CIs and paired differences against the first; ≈ marks values whose CI
-    overlaps the first run's; --did adds a difference in differences."""
+    overlaps the first run's; --did adds a difference in differences; --plot draws the headline."""
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():
@@ -231,12 +233,22 @@ def eval_compare(
 
         if len(runs) < 2:
             raise UserError("eval compare: give at least two run folders")
+        for p, what in ((out, "--out"), (plot, "--plot")):
+            if p is not None and p.exists() and not overwrite:
+                raise UserError(f"{p}: {what} already exists (pass --overwrite to replace it)")
+        if plot is not None and plot.suffix.lower() != ".png":
+            raise UserError(f"--plot {plot}: give a .png file")
         md = compare_markdown([str(r) for r in runs], did=did)
-        if out is not None:
-            from imaginenav_data.cards import atomic_output_file
+        from imaginenav_data.cards import atomic_output_file
 
+        if out is not None:
             with atomic_output_file(out, overwrite=overwrite) as tmp:
                 Path(tmp).write_text(md)
+        if plot is not None:
+            from imaginenav_eval.evaluation.results import compare_plot
+
+            with atomic_output_file(plot, overwrite=overwrite) as tmp:
+                compare_plot([str(r) for r in runs], tmp)
         typer.echo(md, nl=False)
 
 

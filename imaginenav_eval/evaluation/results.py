@@ -310,6 +310,51 @@ def compare_markdown(runs: list, names: list[str] | None = None, did: bool = Fal
     return "\n".join(out + [""] + lines + extra) + "\n"
 
 
+def compare_plot(runs: list, path, names: list[str] | None = None, title: str = "") -> Path:
+    """A picture of :func:`compare_markdown`'s headline: SR and SPL of each run (bars, 95 % bootstrap CIs as
+    error bars), grouped by task set (every episode, then each task, when the runs hold more than one).
+    Each run's privileged list decides its hatch: hatched bars used privileged information."""
+    from imaginenav_data.plots import _plt
+
+    sums = [load_summary(r) for r in runs]
+    names = names or [Path(r).name or str(r) for r in runs]
+    sets = task_sets(sums)
+    plt = _plt()
+    width = 0.8 / len(runs)
+    fig, axes = plt.subplots(1, 2, figsize=(max(6.0, 1.2 + 0.55 * len(runs) * len(sets)) * 2, 4.2), dpi=110)
+    colours = plt.get_cmap("tab10")
+    for ax, (label, key) in zip(axes, (("SR", "success"), ("SPL", "spl"))):
+        for j, (s, name) in enumerate(zip(sums, names)):
+            xs, ys, lo, hi = [], [], [], []
+            for k, (st, _) in enumerate(sets):
+                m = s["overall"] if st is None else s["per_task"].get(st)
+                v = m.get(key) if m else None
+                if not v or v.get("mean") is None or not math.isfinite(v["mean"]):
+                    continue
+                xs.append(k - 0.4 + width * (j + 0.5))
+                ys.append(v["mean"])
+                lo.append(v["mean"] - v["ci_low"])
+                hi.append(v["ci_high"] - v["mean"])
+            ax.bar(xs, ys, width * 0.92, yerr=[lo, hi], capsize=2, color=colours(j % 10),
+                   hatch="//" if s.get("privileged") else None, edgecolor="white", linewidth=0,
+                   label=name if key == "success" else None)
+        ax.set_xticks(range(len(sets)), [st_label for _, st_label in sets])
+        ax.set_ylim(0, 1)
+        ax.set_ylabel(f"{label} (95 % CI)")
+        ax.grid(axis="y", alpha=0.3)
+    ncol = min(len(runs), 4)
+    rows = -(-len(runs) // ncol)
+    fig.legend(fontsize=8, loc="lower center", ncol=ncol, frameon=False)
+    n = {s["episodes"]["finished"] for s in sums}
+    fig.suptitle(title or f"eval compare: {len(runs)} runs, {'/'.join(str(k) for k in sorted(n))} episodes "
+                 "(hatched: privileged information)", fontsize=10)
+    fig.tight_layout(rect=(0, 0.04 + 0.05 * rows, 1, 1))
+    path = Path(path)
+    fig.savefig(path, format="png", metadata={"Software": None})
+    plt.close(fig)
+    return path
+
+
 def did_lines(runs: list, names: list[str], sums: list[dict], records: dict | None = None) -> list[str]:
     """Markdown lines: the difference in differences (run 2 - run 1) - (run 4 - run 3) in SR and SPL, overall
     and per task, on the episodes all four finished (percentage points, 95 % paired bootstrap CI)."""
