@@ -227,6 +227,9 @@ def test_shards_merge_to_the_unsharded_summary(episodes_file, tmp_path):
     one_line_error(run_cli("eval", "compare", full, merged, "--plot", png), str(png), "already exists", "--overwrite")
     assert run_cli("eval", "compare", full, merged, "--plot", png, "--overwrite").exit_code == 0
     one_line_error(run_cli("eval", "compare", full, merged, "--plot", tmp_path / "cmp.jpg"), "--plot", ".png")
+    res = run_cli("eval", "compare", full, merged, "--names", "unsharded, merged shards")
+    assert res.exit_code == 0 and "| unsharded | merged shards |" in res.output, res.output
+    one_line_error(run_cli("eval", "compare", full, merged, "--names", "only one"), "--names", "2", "got 1")
 
 
 def test_difference_in_differences_is_paired_per_episode():

@@ -223,6 +223,8 @@ def eval_compare(
                                       "(A1 - A0) - (B1 - B0), paired per episode, with its CI.")] = False,
     plot: Annotated[Optional[Path], typer.Option("--plot", help="Also draw SR and SPL of each run with their CIs, "
                                                  "per task, to this PNG (hatched: privileged runs).")] = None,
+    names: Annotated[Optional[str], typer.Option("--names", help="Comma-separated labels for the runs, in order "
+                                                 "(default: the folder names), in the tables and the plot.")] = None,
 ) -> None:
     """Put runs side by side with 95 % CIs and paired differences against the first; ≈ marks values whose CI
     overlaps the first run's; --did adds a difference in differences; --plot draws the headline."""
@@ -238,7 +240,13 @@ def eval_compare(
                 raise UserError(f"{p}: {what} already exists (pass --overwrite to replace it)")
         if plot is not None and plot.suffix.lower() != ".png":
             raise UserError(f"--plot {plot}: give a .png file")
-        md = compare_markdown([str(r) for r in runs], did=did)
+        labels = None
+        if names is not None:
+            labels = [n.strip() for n in names.split(",")]
+            if len(labels) != len(runs) or not all(labels):
+                raise UserError(f"--names: give {len(runs)} non-empty comma-separated labels, one per run "
+                                f"(got {len(labels)})")
+        md = compare_markdown([str(r) for r in runs], names=labels, did=did)
         from imaginenav_data.cards import atomic_output_file
 
         if out is not None:
@@ -248,7 +256,7 @@ def eval_compare(
             from imaginenav_eval.evaluation.results import compare_plot
 
             with atomic_output_file(plot, overwrite=overwrite) as tmp:
-                compare_plot([str(r) for r in runs], tmp)
+                compare_plot([str(r) for r in runs], tmp, names=labels)
         typer.echo(md, nl=False)
 
 
