@@ -231,7 +231,7 @@ def eval_compare(
     from imaginenav_data.errors import UserError, cli_errors
 
     with cli_errors():
-        from imaginenav_eval.evaluation.results import compare_markdown
+        from imaginenav_eval.evaluation.results import compare_markdown, load_summary
 
         if len(runs) < 2:
             raise UserError("eval compare: give at least two run folders")
@@ -246,7 +246,9 @@ def eval_compare(
             if len(labels) != len(runs) or not all(labels):
                 raise UserError(f"--names: give {len(runs)} non-empty comma-separated labels, one per run "
                                 f"(got {len(labels)})")
-        md = compare_markdown([str(r) for r in runs], names=labels, did=did)
+        paths = [str(r) for r in runs]
+        sums = [load_summary(r) for r in paths]  # read once for the tables and the plot
+        md = compare_markdown(paths, names=labels, did=did, sums=sums)
         from imaginenav_data.cards import atomic_output_file
 
         if out is not None:
@@ -256,7 +258,7 @@ def eval_compare(
             from imaginenav_eval.evaluation.results import compare_plot
 
             with atomic_output_file(plot, overwrite=overwrite) as tmp:
-                compare_plot([str(r) for r in runs], tmp, names=labels)
+                compare_plot(paths, tmp, names=labels, sums=sums)
         typer.echo(md, nl=False)
 
 

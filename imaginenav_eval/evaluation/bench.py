@@ -65,9 +65,9 @@ def bench_eval(*, episodes: int = 20, task: str = "all", workers: int = 2, w2i=N
             same = ("success_rate", "steps_per_episode", "planning_cycles_per_episode")
             row["same_results_as_baseline"] = all(b.get(k) == r.get(k) for b in base_runs for r in runs for k in same)
         rows.append(row)
-    by_task: dict = {}
-    for i in indices:  # what the spread subset holds (its mix is not the split's: 2 InsINav of -n 20)
-        by_task[eps[i].task] = by_task.get(eps[i].task, 0) + 1
+    from collections import Counter
+
+    by_task = Counter(eps[i].task for i in indices)  # what the spread subset holds (not the split's mix)
     out = {"benchmark": "eval", "split": "grid-val", "task": task, "episodes": len(indices),
            "episodes_by_task": dict(sorted(by_task.items())), "size": size, "rows": rows,
            "repeats": max(1, int(repeats)), "noise": "none" if noise is None else noise.label(),

@@ -263,19 +263,25 @@ def task_sets(sums: list[dict]) -> list[tuple[str | None, str]]:
     return [(None, "all")] + [(t, t) for t in tasks]
 
 
-def compare_markdown(runs: list, names: list[str] | None = None, did: bool = False) -> str:
+def set_metrics(summary: dict, task: str | None) -> dict | None:
+    """A summary's metrics for one set of :func:`task_sets` (None: every episode; else that task's, if any)."""
+    return summary["overall"] if task is None else summary["per_task"].get(task)
+
+
+def compare_markdown(runs: list, names: list[str] | None = None, did: bool = False,
+                     sums: list[dict] | None = None) -> str:
     """Runs side by side: each cell ``mean [lo, hi]``; a ``≈`` marks a value whose CI overlaps the
     first run's (the difference is not significant at 95 %); ``▲``/``▼`` marks one that does not.
     ``did`` (exactly four runs A0 A1 B0 B1): also the difference in differences (A1 - A0) - (B1 - B0)."""
     if did and len(runs) != 4:
         raise UserError(f"--did: give exactly four runs, A0 A1 B0 B1 (the difference in differences is "
                         f"(A1 - A0) - (B1 - B0)); got {len(runs)}")
-    sums = [load_summary(r) for r in runs]
+    sums = sums if sums is not None else [load_summary(r) for r in runs]
     names = names or [Path(r).name or str(r) for r in runs]
     lines = ["| metric | set | " + " | ".join(names) + " |", "| --- | --- |" + " --- |" * len(names)]
     for label, key in HEADLINE:
         for st, st_label in task_sets(sums):
-            ms = [s["overall"] if st is None else s["per_task"].get(st) for s in sums]
+            ms = [set_metrics(s, st) for s in sums]
             if all(m is None or key not in m for m in ms):
                 continue
             cells = []
@@ -310,13 +316,15 @@ def compare_markdown(runs: list, names: list[str] | None = None, did: bool = Fal
     return "\n".join(out + [""] + lines + extra) + "\n"
 
 
-def compare_plot(runs: list, path, names: list[str] | None = None, title: str = "") -> Path:
+def compare_plot(runs: list, path, names: list[str] | None = None, title: str = "",
+                 sums: list[dict] | None = None) -> Path:
     """A picture of :func:`compare_markdown`'s headline: SR and SPL of each run (bars, 95 % bootstrap CIs as
     error bars), grouped by task set (every episode, then each task, when the runs hold more than one).
-    Each run's privileged list decides its hatch: hatched bars used privileged information."""
+    Each run's privileged list decides its hatch: hatched bars used privileged information. ``sums``: the
+    runs' summaries when the caller has loaded them already."""
     from imaginenav_data.plots import _plt
 
-    sums = [load_summary(r) for r in runs]
+    sums = sums if sums is not None else [load_summary(r) for r in runs]
     names = names or [Path(r).name or str(r) for r in runs]
     sets = task_sets(sums)
     plt = _plt()
@@ -327,7 +335,7 @@ def compare_plot(runs: list, path, names: list[str] | None = None, title: str = 
         for j, (s, name) in enumerate(zip(sums, names)):
             xs, ys, lo, hi = [], [], [], []
             for k, (st, _) in enumerate(sets):
-                m = s["overall"] if st is None else s["per_task"].get(st)
+                m = set_metrics(s, st)
                 v = m.get(key) if m else None
                 if not v or v.get("mean") is None or not math.isfinite(v["mean"]):
                     continue
