@@ -105,11 +105,13 @@ def train_where2imagine(
 
 def train_quantize(
     run: Annotated[Path, typer.Argument(
-        metavar="RUN", help="The float32 Where2Imagine run (or checkpoint) to quantize.", show_default=False)],
+        metavar="RUN", help="The float32 run (or checkpoint) to quantize: Where2Imagine, or a perception "
+        "segmenter trained with --arch unet-r18.", show_default=False)],
     out: Annotated[Path, typer.Option("--out", "-o", help="The int8 run folder to create.", show_default=False)],
     data: Annotated[Optional[Path], typer.Option(
-        "--data", help="Pair dataset whose train images calibrate the activations \\[default: the run's own "
-        "training data, from its config].", show_default=False)] = None,
+        "--data", help="Dataset whose train images calibrate the activations (pairs for Where2Imagine, labelled "
+        "frames for perception) \\[default: the run's own training data, from its config].",
+        show_default=False)] = None,
     calibration_images: Annotated[int, typer.Option(
         "--calibration-images", help="Train images (a seeded sample) the activation ranges are calibrated on.")] = 256,
     val_images: Annotated[int, typer.Option(
@@ -118,25 +120,39 @@ def train_quantize(
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace --out if it exists.")] = False,
     progress: Annotated[bool, typer.Option("--progress/--no-progress", help="Progress bar.")] = True,
 ) -> None:
-    """Quantize a Where2Imagine run to int8 for the CPU (the backbone about 2x faster on one core).
+    """Quantize a Where2Imagine or perception (U-Net) run to int8 for the CPU (about 2x faster on one core).
 
     Static post-training quantization (PyTorch eager mode on torchvision's quantizable ResNet-18 layout, fbgemm x86
-    kernels): per-channel int8 weights and int8 activations calibrated on the run's training images; the head
-    stays float32. The output is a run folder
-    that --w2i takes wherever a Where2Imagine run goes (eval, bench agent, bench eval, memory calibrate): its
-    config says precision int8, and card.json shows how far its waypoints are from the float32 model's on the
-    validation split. CPU only; the same command gives the same bytes.
+    kernels): per-channel int8 weights and int8 activations calibrated on the run's training images. Where2Imagine:
+    the head stays float32, and --w2i takes the output wherever a Where2Imagine run goes. Perception (the ResNet-18
+    U-Net of `train perception --arch unet-r18`; LR-ASPP has no int8 path): encoder and decoder in int8, and
+    --perception takes the output wherever a segmenter goes. The output's config says precision int8, and card.json
+    shows how far it is from the float32 model on the validation split. CPU only; the same command gives the same
+    bytes.
     """
     with cli_errors():
         passive_omp_waits()
         import numpy as np
 
-        from imaginenav_train.quantize import quantize_where2imagine
+        from imaginenav_train.checkpoints import read_checkpoint_meta
+        from imaginenav_train.quantize import quantize_perception, quantize_where2imagine
 
-        card = quantize_where2imagine(run, out, data=data, images=calibration_images, seed=seed,
-                                      val_images=val_images, overwrite=overwrite, progress=progress)
+        kind = read_checkpoint_meta(run)[1]["kind"]
+        if kind not in ("where2imagine", "perception"):
+            from imaginenav_data.errors import UserError
+
+            raise UserError(f"{run}: a {kind} checkpoint; train quantize takes a Where2Imagine or perception run")
+        fn = quantize_perception if kind == "perception" else quantize_where2imagine
+        card = fn(run, out, data=data, images=calibration_images, seed=seed, val_images=val_images,
+                  overwrite=overwrite, progress=progress)
         cmp = card.get("compared_with_fp32")
-        if cmp:
+        if cmp and kind == "perception":
+            ms = cmp["network_ms_per_6_frames"]
+            typer.echo(f"int8 vs float32 on {cmp['val_frames']} val frames: labels agree on "
+                       f"{100 * cmp['label_agreement']:.1f} % of pixels; goal mIoU "
+                       f"{100 * cmp['val_goal_miou_int8']:.1f} vs {100 * cmp['val_goal_miou_fp32']:.1f} %; "
+                       f"network {ms['int8']:.1f} vs {ms['fp32']:.1f} ms per 6 frames")
+        elif cmp:
             d = cmp["abs_diff_mean"]
             ms = cmp["backbone_ms_per_6_views"]
             typer.echo(f"int8 vs float32 on {cmp['val_images']} val images: waypoints differ by "

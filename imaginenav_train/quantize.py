@@ -153,3 +153,135 @@ def quantize_where2imagine(run, out, *, data=None, images: int = 256, seed: int 
         write_json(tmp / "card.json", card)
         Where2ImaginePredictor.from_checkpoint(tmp)  # it loads, or nothing is written
     return card
+
+
+def _compare_segmenters(fp32, int8, data, classes, batch: int = 6) -> dict:
+    """int8 against float32 on the validation frames (at the network's input size): where their labels agree,
+    the goal categories' mean IoU of each, and the network's time for the agent's batch of 6 (one pass each)."""
+    import torch
+
+    from imaginenav_train.perception import confusion, iou_from_confusion, mean_goal_iou
+
+    k = len(classes)
+    ignore = 255
+    cm32 = np.zeros((k, k), np.int64)
+    cm8 = np.zeros((k, k), np.int64)
+    agree = total = 0
+    t32 = t8 = 0.0
+    n = len(data)
+    with torch.inference_mode():
+        for i in range(0, n, batch):
+            rt = torch.from_numpy(np.ascontiguousarray(data.rgb[i:i + batch])).permute(0, 3, 1, 2)
+            dt = None if data.depth is None else torch.from_numpy(data.depth[i:i + batch])[:, None]
+            h, w = rt.shape[-2:]
+            t0 = time.perf_counter()
+            a = fp32._logits(rt, dt, h, w).max(1).indices.numpy()
+            t1 = time.perf_counter()
+            b = int8._logits(rt, dt, h, w).max(1).indices.numpy()
+            t8 += time.perf_counter() - t1
+            t32 += t1 - t0
+            lab = data.label[i:i + batch]
+            cm32 += confusion(a, lab, k, ignore)
+            cm8 += confusion(b, lab, k, ignore)
+            agree += int((a == b).sum())
+            total += a.size
+    batches = -(-n // batch)
+    return {
+        "val_frames": int(n), "label_agreement": agree / max(total, 1),
+        "val_goal_miou_fp32": mean_goal_iou(iou_from_confusion(cm32), classes),
+        "val_goal_miou_int8": mean_goal_iou(iou_from_confusion(cm8), classes),
+        "network_ms_per_6_frames": {"fp32": 1e3 * t32 / batches, "int8": 1e3 * t8 / batches,
+                                    "note": "measured once while quantizing (threads as set), the first call's "
+                                            "graph build included; `imaginenav bench agent` times the agent"},
+    }
+
+
+def quantize_perception(run, out, *, data=None, images: int = 256, seed: int = 0, val_images: int = 512,
+                        overwrite: bool = False, progress: bool = True) -> dict:
+    """Quantize the perception run ``run`` (a ResNet-18 U-Net) into the run folder ``out``; the card. The same
+    scheme as :func:`quantize_where2imagine`: the float32 weights unchanged plus the activation observers'
+    statistics, calibrated on a seeded sample of the run's own training frames (its houses, not its val ones)."""
+    import torch
+    from safetensors.torch import save_file
+    from tqdm import tqdm
+
+    from imaginenav_data.cards import atomic_output_dir, make_card, write_json
+    from imaginenav_data.pairs import split_scenes
+    from imaginenav_train.checkpoints import CKPT_FORMAT, load_checkpoint, read_checkpoint_meta
+    from imaginenav_train.int8 import int8_segmenter, prepared_segmenter
+    from imaginenav_train.perception import SegmenterRunner, load_frames
+
+    if images < 8:
+        raise UserError(f"--calibration-images {images}: at least 8 (256 is the default)")
+    if val_images < 0:
+        raise UserError(f"--val-images {val_images}: must be 0 or more")
+    weights, meta = read_checkpoint_meta(run, kind="perception")
+    config = dict(meta["config"])
+    where = weights.with_suffix(".json")
+    if config.get("precision", "fp32") != "fp32":
+        raise UserError(f"{where}: already {config['precision']} (quantize the float32 run)")
+    if config.get("arch") != "unet-r18":
+        raise UserError(f"{where}: arch {config.get('arch')!r} has no int8 path (LR-ASPP's hard-swish and "
+                        "squeeze-excitation blocks); quantize an --arch unet-r18 run")
+    check_engine(ENGINE)
+    model, _ = load_checkpoint(run, kind="perception")
+    if data is None:
+        data = (config.get("data") or {}).get("path")
+        if not data:
+            raise UserError(f"{where}: names no training frames; give --data FRAMES")
+        if not Path(data).exists():
+            raise UserError(f"{data}: the run's training frames are gone; give --data FRAMES (frames like its own)")
+    frames = load_frames(data, int(config["input_size"]), config.get("inputs") == "rgbd", progress=progress)
+    if list(frames.classes) != list(config["classes"]):
+        raise UserError(f"{data}: its class list differs from the run's ({where.name})")
+    tr = config.get("train") or {}
+    _, val_scenes = split_scenes(frames.scene_ids, float(tr.get("val_fraction", 0.1)), int(tr.get("seed", 0)))
+    vset = set(val_scenes)
+    tr_idx = np.array([i for i, s in enumerate(frames.scene_ids) if s not in vset], np.int64)
+    va_idx = np.array([i for i, s in enumerate(frames.scene_ids) if s in vset], np.int64)
+    rng = np.random.default_rng(seed)
+    idx = np.sort(rng.choice(tr_idx, size=min(int(images), len(tr_idx)), replace=False))
+    threads = torch.get_num_threads()
+    prepared = prepared_segmenter(model)
+    with torch.inference_mode():
+        bar = tqdm(total=len(idx), desc="int8 calibration", unit="frame", disable=not progress, dynamic_ncols=True)
+        for i in range(0, len(idx), 32):  # fixed batches in a fixed order: the statistics are reproducible
+            b = idx[i:i + 32]
+            rt = torch.from_numpy(np.ascontiguousarray(frames.rgb[b])).permute(0, 3, 1, 2)
+            dt = None if frames.depth is None else torch.from_numpy(frames.depth[b])[:, None]
+            prepared(rt, dt)
+            bar.update(len(b))
+        bar.close()
+    state = observer_state(prepared)
+    int8_model = int8_segmenter(load_checkpoint(run, kind="perception")[0], state)
+    nval = min(int(val_images), len(va_idx))
+    cmp = (_compare_segmenters(SegmenterRunner(model, config), SegmenterRunner(int8_model, config),
+                               frames.subset(va_idx[:nval]), list(config["classes"])) if nval else None)
+
+    with atomic_output_dir(out, overwrite=overwrite, inputs=[weights.parent, Path(data)]) as tmp:
+        cal_path = tmp / CALIBRATION_FILE
+        save_file(state, str(cal_path), metadata={"imaginenav": json.dumps(
+            {"format": CKPT_FORMAT, "kind": "perception-int8-calibration"}, sort_keys=True)})
+        qconf = {"engine": ENGINE,
+                 "scheme": "torch.ao eager-mode static quantization of the ResNet-18 U-Net (torchvision's "
+                 "quantizable ResNet-18 encoder; conv+BN+ReLU fused in encoder and decoder; one FloatFunctional "
+                 "per skip concatenation; bilinear upsampling on int8), the engine's default qconfig (per-channel "
+                 "int8 weights, histogram-calibrated int8 activations); input normalisation and the last "
+                 "upsampling float32",
+                 "torch": torch.__version__,
+                 "calibration": {"file": CALIBRATION_FILE, "sha256": sha256_file(cal_path),
+                                 "bytes": cal_path.stat().st_size, "images": int(len(idx)), "seed": int(seed),
+                                 "split": "train", "data": str(data),
+                                 "data_card_sha256": frames.source.get("card_sha256")},
+                 "source": {"run": str(Path(run)), "weights": str(weights), "sha256": meta["weights"]["sha256"]}}
+        config.update(precision="int8", quantization=qconf)
+        dst = tmp / "best.safetensors"
+        dst.write_bytes(weights.read_bytes())
+        write_json(tmp / "best.json", {"format": CKPT_FORMAT, "kind": "perception",
+                                       "weights": {"file": dst.name, "sha256": meta["weights"]["sha256"],
+                                                   "bytes": meta["weights"]["bytes"]}, "config": config})
+        card = make_card("perception-int8", config, source_run=str(Path(run)), threads=threads,
+                         compared_with_fp32=cmp, privileged=[])
+        write_json(tmp / "card.json", card)
+        SegmenterRunner.from_checkpoint(tmp)  # it loads, or nothing is written
+    return card

@@ -230,3 +230,26 @@ def test_segmenter_runner_frozen_graph_gives_the_eager_models_answers(inputs):
     if inputs == "rgbd":
         with pytest.raises(ValueError, match="takes depth"):
             runner.predict(rgb)
+
+
+def test_segmenter_runner_labels_take_the_first_class_on_ties():
+    """predict's labels (with and without the softmax) are the first of the tied top classes, as argmax's."""
+    import torch
+
+    from imaginenav_eval.sim.objects import PERCEPTION_CLASSES
+    from imaginenav_train.perception import SegmenterRunner, build_segmenter
+
+    config = {"arch": "lraspp", "classes": list(PERCEPTION_CLASSES), "input_size": SIZE}
+    model = build_segmenter(config)
+    cls = model.net.classifier
+    with torch.no_grad():  # constant logits: classes 3 and 5 tie for the top everywhere
+        for conv in (cls.low_classifier, cls.high_classifier):
+            conv.weight.zero_()
+            conv.bias.zero_()
+        cls.low_classifier.bias[[3, 5]] = 2.0
+    runner = SegmenterRunner(model, config)
+    rgb = np.random.default_rng(1).integers(0, 256, (6, 48, 48, 3), dtype=np.uint8)
+    with_conf, conf = runner.predict(rgb)
+    without, _ = runner.predict(rgb, confidence=False)
+    assert (with_conf == 3).all() and (without == 3).all()
+    assert np.allclose(conf, np.exp(2.0) / (2 * np.exp(2.0) + len(PERCEPTION_CLASSES) - 2), atol=1e-5)

@@ -131,6 +131,8 @@ def summary_markdown(summary: dict, title: str = "") -> str:
     lines.append(f"agent `{spec.get('agent')}`" + (_components_text(spec) if spec.get("agent") == "imaginenav" else ""))
     if summary.get("w2i_precision") == "int8":
         lines += ["", f"Where2Imagine: int8 (`imaginenav train quantize`), `{spec.get('w2i')}`"]
+    if summary.get("perception_precision") == "int8":
+        lines += ["", f"perception segmenter: int8 (`imaginenav train quantize`), `{spec.get('perception')}`"]
     lines.append("")
     lines.append(privileged_line(summary["privileged"]))
     if summary.get("noise"):
