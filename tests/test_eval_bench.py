@@ -12,6 +12,7 @@ from imaginenav_data.errors import UserError
     (["--repeats", "0"], "--repeats"),
     (["--cycles", "-1"], "--cycles"),
     (["--task", "pointnav"], "--task"),
+    (["--perception-rule", "50,0.6"], "needs --perception"),
 ])
 def test_bad_options_are_one_line_errors(args, needle):
     one_line_error(run_cli("bench", "eval", *args), needle)
@@ -82,3 +83,42 @@ def test_task_picks_the_episodes_timed(monkeypatch):
         assert len(seen["geometric"]) == 12 and set(seen["geometric"]) == want, task
         # the output says what the spread subset holds (its mix is not the split's)
         assert out["episodes_by_task"] == {t: seen["geometric"].count(t) for t in sorted(want)}
+
+
+def test_perception_rows_run_the_learned_preset(monkeypatch, tmp_path):
+    """--perception: each row's agent is the non-privileged one (learned detector and planner semantics from that
+    segmenter, with the rule given); the row and the output say so. The evaluation itself is stubbed."""
+    import types
+
+    import torch
+
+    from imaginenav_eval.evaluation import bench
+    from imaginenav_eval.sim.objects import PERCEPTION_CLASSES
+    from imaginenav_train.checkpoints import save_checkpoint
+    from imaginenav_train.perception import GOAL_CATEGORIES, RGB_MEAN, RGB_STD, build_segmenter
+
+    torch.manual_seed(0)
+    cfg = {"kind": "perception", "arch": "lraspp", "inputs": "rgb", "input_size": 32,
+           "classes": list(PERCEPTION_CLASSES), "ignore_index": 255, "goal_categories": list(GOAL_CATEGORIES),
+           "rgb_mean": list(RGB_MEAN), "rgb_std": list(RGB_STD)}
+    ckpt = tmp_path / "seg"
+    save_checkpoint(ckpt, "best", build_segmenter(cfg), cfg)
+    specs = []
+
+    def run_eval(out, run_cfg, eps, indices, **kw):
+        specs.append(run_cfg.spec)
+        return types.SimpleNamespace(wall_s=1.0, errors=0)
+
+    monkeypatch.setattr(bench, "run_eval", run_eval)
+    monkeypatch.setattr(bench, "read_results", lambda out: {0: {"planning_cycles": 2, "steps": 10, "cpu_s": 0.5,
+                                                                  "success": True}})
+    out = bench.bench_eval(episodes=2, controllers=("geometric",), cycles=0, perception=ckpt,
+                           perception_rule="40,0.6")
+    (spec,) = specs
+    assert spec["detector"] == "learned" and spec["planner_semantics"] == "learned"
+    assert spec["perception"] == str(ckpt) and spec["perception_rule"] == "40,0.6"
+    assert out["perception"] == str(ckpt) and out["rows"][0]["config"].endswith("+ learned perception")
+    specs.clear()
+    plain = bench.bench_eval(episodes=2, controllers=("geometric",), cycles=0)
+    assert specs[0]["detector"] == "auto" and specs[0].get("perception") is None
+    assert plain["perception"] == "truth (privileged)"

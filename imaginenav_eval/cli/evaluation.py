@@ -311,6 +311,11 @@ def bench_eval(
     repeats: Annotated[int, typer.Option("--repeats", help="Runs of each row (and of the baseline's); medians.")] = 1,
     cycles: Annotated[int, typer.Option("--cycles", help="Planning cycles to time at episode starts (oracle NVS, "
                                         "one thread; 0: none).")] = 10,
+    perception: Annotated[Optional[Path], typer.Option(
+        "--perception", help="Segmenter checkpoint: time the rows with learned perception (--perception-preset "
+        "learned: the learned detector on ObjectNav, SIFT on InsINav, the planner's semantics from the segmenter; "
+        "no privileged perception).")] = None,
+    perception_rule: O.PerceptionRule = None,
     progress: O.Progress = None,
     noise_args=None,
 ) -> None:
@@ -334,6 +339,8 @@ def bench_eval(
             raise UserError(f"--repeats {repeats} / --cycles {cycles}: need --repeats >= 1 and --cycles >= 0")
         if baseline is not None and not (baseline / "imaginenav_eval").is_dir():
             raise UserError(f"--baseline {baseline}: not a checkout of this toolkit (no imaginenav_eval folder)")
+        if perception_rule and not perception:
+            raise UserError("--perception-rule: a rule of the learned detector, which needs --perception CKPT")
         noise = noise_args.build()
         if baseline is not None and not noise.is_none:
             raise UserError(f"--baseline {baseline}: compares noise-free runs (the other checkout may have no noise "
@@ -343,7 +350,7 @@ def bench_eval(
                   size=size,
                   vlm_latency_s=vlm_latency, progress=_progress(progress), keep=str(keep) if keep else None,
                   baseline=str(baseline) if baseline else None, repeats=repeats, cycles=cycles,
-                  noise=None if noise.is_none else noise)
+                  noise=None if noise.is_none else noise, perception=perception, perception_rule=perception_rule)
         if as_json:
             import json
 
@@ -352,7 +359,8 @@ def bench_eval(
         mix = " + ".join(f"{n} {t}" for t, n in res.get("episodes_by_task", {}).items())
         typer.echo(f"bench eval: {res['episodes']} grid-val episodes ({res['task']}: {mix}), "
                    f"{res['size']}x{res['size']}"
-                   + (f", noise {res['noise']}" if res.get("noise", "none") != "none" else ""))
+                   + (f", noise {res['noise']}" if res.get("noise", "none") != "none" else "")
+                   + (f", perception {res['perception']}" if perception else ""))
         for r in res["rows"]:
             if "skipped" in r:
                 typer.echo(f"  {r['config']}: skipped ({r['skipped']})")

@@ -16,7 +16,7 @@ def bench_eval(*, episodes: int = 20, task: str = "all", workers: int = 2, w2i=N
                controllers=("learned", "geometric"),
                size: int = 128, max_steps: int = 500, vlm_latency_s: float = 2.0, progress: bool = False,
                keep: str | None = None, baseline: str | None = None, repeats: int = 1, cycles: int = 10,
-               noise=None) -> dict:
+               noise=None, perception=None, perception_rule=None) -> dict:
     """Episodes per minute of whole evaluations (worker start-up included) on ``--limit episodes`` of
     grid-val (``task``: objectnav, insinav or all), for the offline planner + oracle NVS with each controller;
     and what 1,000 episodes cost
@@ -32,7 +32,9 @@ def bench_eval(*, episodes: int = 20, task: str = "all", workers: int = 2, w2i=N
     and whether the two gave the same results (success rate, steps and planning cycles per episode).
     ``cycles`` > 0: the planning cycle's milliseconds (:func:`imaginenav_eval.agent.agent_bench.cycle_figures`,
     oracle NVS, this code) are reported too. ``noise``: the simulator's
-    :class:`~imaginenav_eval.sim.noise.NoiseOptions` (None: none)."""
+    :class:`~imaginenav_eval.sim.noise.NoiseOptions` (None: none). ``perception``: a segmenter checkpoint; the rows
+    then run the learned perception (``--perception-preset learned``: the learned detector on ObjectNav, SIFT on
+    InsINav, the planner's semantics from the segmenter) with ``perception_rule`` (``--perception-rule``)."""
     eps, source = select_episodes(split="grid-val", task=task)
     indices = limit_indices(len(eps), episodes)
     rows = []
@@ -45,10 +47,12 @@ def bench_eval(*, episodes: int = 20, task: str = "all", workers: int = 2, w2i=N
         for rep in range(max(1, int(repeats))):
             if baseline:
                 base_runs.append(_baseline_row(baseline, ctrl, episodes=episodes, task=task, workers=workers, w2i=w2i,
-                                               pointnav=pointnav, size=size))
+                                               pointnav=pointnav, size=size, perception=perception,
+                                               perception_rule=perception_rule))
             runs.append(_row(eps, indices, source, ctrl, workers=workers, w2i=w2i, pointnav=pointnav, size=size,
                              max_steps=max_steps, vlm_latency_s=vlm_latency_s, progress=progress,
-                             keep=keep if rep == 0 else None, noise=noise))
+                             keep=keep if rep == 0 else None, noise=noise, perception=perception,
+                             perception_rule=perception_rule))
         row = dict(runs[0])
         if len(runs) > 1:
             row["episodes_per_minute_runs"] = [r["episodes_per_minute"] for r in runs]
@@ -71,6 +75,7 @@ def bench_eval(*, episodes: int = 20, task: str = "all", workers: int = 2, w2i=N
     out = {"benchmark": "eval", "split": "grid-val", "task": task, "episodes": len(indices),
            "episodes_by_task": dict(sorted(by_task.items())), "size": size, "rows": rows,
            "repeats": max(1, int(repeats)), "noise": "none" if noise is None else noise.label(),
+           "perception": str(perception) if perception else "truth (privileged)",
            "note": ("VLM estimate: planner calls/episode x the stated latency per call, one call at a time, "
                     "plus the local cost; --concurrency K divides the VLM part by about K")}
     if cycles > 0:
@@ -81,7 +86,7 @@ def bench_eval(*, episodes: int = 20, task: str = "all", workers: int = 2, w2i=N
 
 
 def _baseline_row(baseline, ctrl: str, *, episodes: int, workers: int, w2i, pointnav, size: int,
-                  task: str = "all") -> dict:
+                  task: str = "all", perception=None, perception_rule=None) -> dict:
     """One row of ``imaginenav bench eval`` run by the code checked out at ``baseline``."""
     import json
     import os
@@ -100,6 +105,11 @@ def _baseline_row(baseline, ctrl: str, *, episodes: int, workers: int, w2i, poin
         argv += ["--w2i", str(Path(w2i).resolve())]
     if pointnav:
         argv += ["--pointnav", str(Path(pointnav).resolve())]
+    if perception:  # an older checkout without the option says so in its error
+        argv += ["--perception", str(Path(perception).resolve())]
+        if perception_rule:
+            rule = Path(perception_rule)
+            argv += ["--perception-rule", str(rule.resolve()) if rule.is_file() else str(perception_rule)]
     code = "import sys; from imaginenav_eval.cli.app import main; sys.argv[0] = 'imaginenav'; main()"
     env = {**os.environ, "PYTHONPATH": str(root)}
     p = subprocess.run([sys.executable, "-c", code, *argv], cwd=root, env=env, capture_output=True, text=True)
@@ -113,7 +123,8 @@ def _baseline_row(baseline, ctrl: str, *, episodes: int, workers: int, w2i, poin
 
 
 def _row(eps, indices, source, ctrl: str, *, workers: int, w2i, pointnav, size: int, max_steps: int,
-         vlm_latency_s: float, progress: bool, keep: str | None, noise=None) -> dict:
+         vlm_latency_s: float, progress: bool, keep: str | None, noise=None, perception=None,
+         perception_rule=None) -> dict:
     """One controller's row: a whole evaluation of ``indices`` in a temporary run folder."""
     import shutil
     import tempfile
@@ -123,6 +134,13 @@ def _row(eps, indices, source, ctrl: str, *, workers: int, w2i, pointnav, size: 
     spec = AgentOptions(imagination="where2imagine" if w2i else "uniform", nvs="oracle", planner="offline",
                      controller=ctrl, memory="global", memory_encoder="w2i" if w2i else "stats",
                      w2i=str(w2i) if w2i else None, pointnav=str(pointnav) if pointnav else None)
+    if perception:
+        import dataclasses
+
+        from imaginenav_eval.agent.perception import rule_option
+
+        spec = dataclasses.replace(spec, detector="learned", planner_semantics="learned", perception=str(perception),
+                                   perception_rule=rule_option(perception_rule))
     validate_spec(spec)
     from imaginenav_eval.evaluation.run_config import check_noise_for_spec
 
@@ -146,7 +164,8 @@ def _row(eps, indices, source, ctrl: str, *, workers: int, w2i, pointnav, size: 
     local_min = 1000.0 / epm if epm > 0 else float("nan")
     vlm_min = 1000.0 * calls * vlm_latency_s / 60.0
     return {
-        "config": f"{spec.imagination} imagination + offline planner + oracle NVS + {ctrl} controller",
+        "config": f"{spec.imagination} imagination + offline planner + oracle NVS + {ctrl} controller"
+                  + (" + learned perception" if perception else ""),
         "episodes": n, "workers": workers, "wall_s": round(res.wall_s, 2),
         "episodes_per_minute": round(epm, 2), "steps_per_episode": round(steps, 1),
         "cpu_s_per_episode": round(cpu, 2), "cpu_ms_per_step": round(1000 * cpu / max(steps, 1), 2),
