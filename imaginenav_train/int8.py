@@ -101,7 +101,11 @@ def convert(prepared):
 
 def int8_backbone(model, state: dict, engine: str = ENGINE, where: str = "int8 calibration"):
     """The quantized backbone: (N, 3, S, S) normalised float -> (N, 512) float features."""
-    prepared = prepared_backbone(model, engine)
+    return _calibrated(prepared_backbone(model, engine), state, where)
+
+
+def _calibrated(prepared, state: dict, where: str):
+    """``prepared`` with the observer statistics ``state`` loaded (exactly its observers' entries), converted."""
     expected = {k for k in prepared.state_dict() if "activation_post_process" in k}
     if set(state) != expected:
         raise UserError(f"{where}: does not fit this model's observers ({len(set(state) ^ expected)} "
@@ -141,6 +145,8 @@ def _segmenter_class():
     import torch
     from torch.nn import functional as F
 
+    from imaginenav_train.perception import network_input
+
     class QuantUNetR18(torch.nn.Module):
         """The ResNet-18 U-Net of :func:`imaginenav_train.perception.build_segmenter` for eager-mode int8: the
         encoder is the quantizable ResNet-18 (its weights the U-Net's), the decoder blocks are fused conv + BN +
@@ -170,13 +176,7 @@ def _segmenter_class():
                 torch.ao.quantization.fuse_modules(b, ["0", "1", "2"], inplace=True)
 
         def forward(self, rgb, depth=None):
-            x = rgb.float() / 255.0 if rgb.dtype == torch.uint8 else rgb.float()
-            x = (x - self.mean) / self.std
-            if self.in_channels == 4:
-                if depth is None:
-                    raise ValueError("this segmenter takes depth as well as RGB")
-                d = depth.float() / 255.0 if depth.dtype == torch.uint8 else depth.float()
-                x = torch.cat([x, d], 1)
+            x = network_input(rgb, depth, self.mean, self.std, self.in_channels)
             e = self.enc
             size = x.shape[-2:]
             x0 = e.relu(e.bn1(e.conv1(self.quant(x))))
@@ -233,13 +233,4 @@ def prepared_segmenter(seg, engine: str = ENGINE):
 
 def int8_segmenter(seg, state: dict, engine: str = ENGINE, where: str = "int8 calibration"):
     """The quantized segmenter (the float32 model's ``forward(rgb, depth) -> logits``) from its calibration."""
-    prepared = prepared_segmenter(seg, engine)
-    expected = {k for k in prepared.state_dict() if "activation_post_process" in k}
-    if set(state) != expected:
-        raise UserError(f"{where}: does not fit this model's observers ({len(set(state) ^ expected)} "
-                        "entries differ)")
-    try:
-        prepared.load_state_dict(state, strict=False)
-    except RuntimeError as exc:
-        raise UserError(f"{where}: does not fit this model's observers ({first_line(exc)})") from None
-    return convert(prepared)
+    return _calibrated(prepared_segmenter(seg, engine), state, where)

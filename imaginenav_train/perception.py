@@ -133,16 +133,24 @@ def build_segmenter(config: dict):
         def forward(self, rgb, depth=None):
             """rgb (B, 3, S, S) uint8 or float in [0, 1]; depth (B, 1, S, S) uint8 (0-255 = 0.5-5 m) or float in
             [0, 1] when the model takes depth. Returns logits (B, K, S, S)."""
-            x = rgb.float() / 255.0 if rgb.dtype == torch.uint8 else rgb.float()
-            x = (x - self.mean) / self.std
-            if self.in_channels == 4:
-                if depth is None:
-                    raise ValueError("this segmenter takes depth as well as RGB")
-                d = depth.float() / 255.0 if depth.dtype == torch.uint8 else depth.float()
-                x = torch.cat([x, d], 1)
-            return self.net(x)["out"]
+            return self.net(network_input(rgb, depth, self.mean, self.std, self.in_channels))["out"]
 
     return Segmenter()
+
+
+def network_input(rgb, depth, mean, std, in_channels: int):
+    """The segmenter's input tensor: RGB scaled to [0, 1] and standardised, depth appended as a fourth channel
+    when the model takes it (the float32 and the int8 segmenter share it)."""
+    import torch
+
+    x = rgb.float() / 255.0 if rgb.dtype == torch.uint8 else rgb.float()
+    x = (x - mean) / std
+    if in_channels == 4:
+        if depth is None:
+            raise ValueError("this segmenter takes depth as well as RGB")
+        d = depth.float() / 255.0 if depth.dtype == torch.uint8 else depth.float()
+        x = torch.cat([x, d], 1)
+    return x
 
 
 # ------------------------------------------------------------------ inputs

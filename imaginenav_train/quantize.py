@@ -85,11 +85,9 @@ def quantize_where2imagine(run, out, *, data=None, images: int = 256, seed: int 
                            overwrite: bool = False, progress: bool = True) -> dict:
     """Quantize the Where2Imagine run ``run`` into the run folder ``out`` (see the module doc); the card."""
     import torch
-    from safetensors.torch import save_file
     from tqdm import tqdm
 
-    from imaginenav_data.cards import atomic_output_dir, make_card, write_json
-    from imaginenav_train.checkpoints import CKPT_FORMAT, load_checkpoint, read_checkpoint_meta
+    from imaginenav_train.checkpoints import load_checkpoint, read_checkpoint_meta
     from imaginenav_train.inference import Where2ImaginePredictor, resize_batch, to_tensor
     from imaginenav_train.where2imagine import load_pair_data
 
@@ -127,31 +125,45 @@ def quantize_where2imagine(run, out, *, data=None, images: int = 256, seed: int 
     val = np.stack([pairs.val.rgb(i) for i in range(nval)]) if nval else None
     cmp = _compare(fp32, int8_model, val, pairs.val.targets[:nval].astype(np.float64)) if nval else None
 
-    with atomic_output_dir(out, overwrite=overwrite, inputs=[weights.parent, pairs.path]) as tmp:
+    scheme = ("torch.ao eager-mode static quantization of torchvision's quantizable ResNet-18 (conv+BN+ReLU fused), "
+              "the engine's default qconfig (per-channel int8 weights, histogram-calibrated int8 activations); "
+              "fc stays float32")
+    return _write_int8_run(out, overwrite, run, weights, meta, config, state, scheme=scheme, kind="where2imagine",
+                           calibration={"images": len(idx), "seed": int(seed), "split": "train",
+                                        "data": str(pairs.path), "data_card_sha256": pairs.card_digest},
+                           inputs=[weights.parent, pairs.path], threads=threads, compared=cmp,
+                           check=Where2ImaginePredictor.from_checkpoint)
+
+
+def _write_int8_run(out, overwrite, run, weights, meta, config, state, *, scheme: str, kind: str, calibration: dict,
+                    inputs, threads: int, compared, check) -> dict:
+    """The int8 run folder (atomically): the observers' statistics, the float32 weights as they were (same bytes:
+    the int8 model is rebuilt from them + the statistics), best.json saying precision int8 with the calibration's
+    SHA-256, card.json; ``check(folder)`` must load it, or nothing is written. Returns the card."""
+    import torch
+    from safetensors.torch import save_file
+
+    from imaginenav_data.cards import atomic_output_dir, make_card, write_json
+    from imaginenav_train.checkpoints import CKPT_FORMAT
+
+    with atomic_output_dir(out, overwrite=overwrite, inputs=inputs) as tmp:
         cal_path = tmp / CALIBRATION_FILE
         save_file(state, str(cal_path), metadata={"imaginenav": json.dumps(
-            {"format": CKPT_FORMAT, "kind": "where2imagine-int8-calibration"}, sort_keys=True)})
-        qconf = {"engine": ENGINE,
-                 "scheme": "torch.ao eager-mode static quantization of torchvision's quantizable ResNet-18 "
-                 "(conv+BN+ReLU fused), the engine's default qconfig "
-                 "(per-channel int8 weights, histogram-calibrated int8 activations); fc stays float32",
-                 "torch": torch.__version__,
+            {"format": CKPT_FORMAT, "kind": f"{kind}-int8-calibration"}, sort_keys=True)})
+        qconf = {"engine": ENGINE, "scheme": scheme, "torch": torch.__version__,
                  "calibration": {"file": CALIBRATION_FILE, "sha256": sha256_file(cal_path),
-                                 "bytes": cal_path.stat().st_size, "images": len(idx), "seed": int(seed),
-                                 "split": "train", "data": str(pairs.path),
-                                 "data_card_sha256": pairs.card_digest},
+                                 "bytes": cal_path.stat().st_size, **calibration},
                  "source": {"run": str(Path(run)), "weights": str(weights), "sha256": meta["weights"]["sha256"]}}
-        config.update(precision="int8", quantization=qconf)
-        # the float32 weights as they were (same bytes): the int8 model is rebuilt from them + the statistics
+        config = {**config, "precision": "int8", "quantization": qconf}
         dst = tmp / "best.safetensors"
         dst.write_bytes(weights.read_bytes())
-        write_json(tmp / "best.json", {"format": CKPT_FORMAT, "kind": "where2imagine",
+        write_json(tmp / "best.json", {"format": CKPT_FORMAT, "kind": kind,
                                        "weights": {"file": dst.name, "sha256": meta["weights"]["sha256"],
                                                    "bytes": meta["weights"]["bytes"]}, "config": config})
-        card = make_card("where2imagine-int8", config, source_run=str(Path(run)), threads=threads,
-                         compared_with_fp32=cmp, privileged=[])
+        card = make_card(f"{kind}-int8", config, source_run=str(Path(run)), threads=threads,
+                         compared_with_fp32=compared, privileged=[])
         write_json(tmp / "card.json", card)
-        Where2ImaginePredictor.from_checkpoint(tmp)  # it loads, or nothing is written
+        check(tmp)
     return card
 
 
@@ -202,12 +214,10 @@ def quantize_perception(run, out, *, data=None, images: int = 256, seed: int = 0
     scheme as :func:`quantize_where2imagine`: the float32 weights unchanged plus the activation observers'
     statistics, calibrated on a seeded sample of the run's own training frames (its houses, not its val ones)."""
     import torch
-    from safetensors.torch import save_file
     from tqdm import tqdm
 
-    from imaginenav_data.cards import atomic_output_dir, make_card, write_json
     from imaginenav_data.pairs import split_scenes
-    from imaginenav_train.checkpoints import CKPT_FORMAT, load_checkpoint, read_checkpoint_meta
+    from imaginenav_train.checkpoints import load_checkpoint, read_checkpoint_meta
     from imaginenav_train.int8 import int8_segmenter, prepared_segmenter
     from imaginenav_train.perception import SegmenterRunner, load_frames
 
@@ -258,30 +268,12 @@ def quantize_perception(run, out, *, data=None, images: int = 256, seed: int = 0
     cmp = (_compare_segmenters(SegmenterRunner(model, config), SegmenterRunner(int8_model, config),
                                frames.subset(va_idx[:nval]), list(config["classes"])) if nval else None)
 
-    with atomic_output_dir(out, overwrite=overwrite, inputs=[weights.parent, Path(data)]) as tmp:
-        cal_path = tmp / CALIBRATION_FILE
-        save_file(state, str(cal_path), metadata={"imaginenav": json.dumps(
-            {"format": CKPT_FORMAT, "kind": "perception-int8-calibration"}, sort_keys=True)})
-        qconf = {"engine": ENGINE,
-                 "scheme": "torch.ao eager-mode static quantization of the ResNet-18 U-Net (torchvision's "
-                 "quantizable ResNet-18 encoder; conv+BN+ReLU fused in encoder and decoder; one FloatFunctional "
-                 "per skip concatenation; bilinear upsampling on int8), the engine's default qconfig (per-channel "
-                 "int8 weights, histogram-calibrated int8 activations); input normalisation and the last "
-                 "upsampling float32",
-                 "torch": torch.__version__,
-                 "calibration": {"file": CALIBRATION_FILE, "sha256": sha256_file(cal_path),
-                                 "bytes": cal_path.stat().st_size, "images": int(len(idx)), "seed": int(seed),
-                                 "split": "train", "data": str(data),
-                                 "data_card_sha256": frames.source.get("card_sha256")},
-                 "source": {"run": str(Path(run)), "weights": str(weights), "sha256": meta["weights"]["sha256"]}}
-        config.update(precision="int8", quantization=qconf)
-        dst = tmp / "best.safetensors"
-        dst.write_bytes(weights.read_bytes())
-        write_json(tmp / "best.json", {"format": CKPT_FORMAT, "kind": "perception",
-                                       "weights": {"file": dst.name, "sha256": meta["weights"]["sha256"],
-                                                   "bytes": meta["weights"]["bytes"]}, "config": config})
-        card = make_card("perception-int8", config, source_run=str(Path(run)), threads=threads,
-                         compared_with_fp32=cmp, privileged=[])
-        write_json(tmp / "card.json", card)
-        SegmenterRunner.from_checkpoint(tmp)  # it loads, or nothing is written
-    return card
+    scheme = ("torch.ao eager-mode static quantization of the ResNet-18 U-Net (torchvision's quantizable ResNet-18 "
+              "encoder; conv+BN+ReLU fused in encoder and decoder; one FloatFunctional per skip concatenation; "
+              "bilinear upsampling on int8), the engine's default qconfig (per-channel int8 weights, "
+              "histogram-calibrated int8 activations); input normalisation and the last upsampling float32")
+    return _write_int8_run(out, overwrite, run, weights, meta, config, state, scheme=scheme, kind="perception",
+                           calibration={"images": int(len(idx)), "seed": int(seed), "split": "train",
+                                        "data": str(data), "data_card_sha256": frames.source.get("card_sha256")},
+                           inputs=[weights.parent, Path(data)], threads=threads, compared=cmp,
+                           check=SegmenterRunner.from_checkpoint)
