@@ -446,6 +446,7 @@ class PerceptionTrainOptions:
     seed: int = 0
     class_weighting: str = "sqrt"  # sqrt | none
     augment: bool = True
+    init: str | None = None  # start from this perception checkpoint's weights (fine-tuning, another input size)
 
     def validate(self) -> None:
         if self.arch not in ARCHS:
@@ -468,6 +469,8 @@ class PerceptionTrainOptions:
             raise UserError(f"--seed {self.seed}: seeds are non-negative integers")
         if self.class_weighting not in ("sqrt", "none"):
             raise UserError(f"--class-weights {self.class_weighting!r}: choose sqrt or none")
+        if self.init is not None and not Path(self.init).exists():
+            raise UserError(f"--init {self.init}: no such checkpoint")
         if not (math.isfinite(self.warmup_epochs) and self.warmup_epochs >= 0):
             raise UserError(f"--warmup {self.warmup_epochs}: must be >= 0")
 
@@ -582,6 +585,7 @@ def train_perception(data_path, out, cfg: PerceptionTrainOptions, *, device: str
                  "depth_encoding": ("z-depth clipped to 0.5-5 m as 0-255 (0 = unknown)" if cfg.inputs == "rgbd"
                                     else None)}
     model = build_segmenter(model_cfg).to(dev)
+    init = _load_init(model, cfg.init, model_cfg) if cfg.init and not resume else None
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     src_counts = {s: data.sources.count(s) for s in sorted(set(data.sources))}
     config = {**model_cfg, "train": dataclasses.asdict(cfg), "data": data.source,
@@ -589,8 +593,11 @@ def train_perception(data_path, out, cfg: PerceptionTrainOptions, *, device: str
               "class_weights": [round(float(w), 5) for w in weights_np],
               "split": {"train_frames": len(tr_idx), "val_frames": len(va_idx), "val_scenes": val_scenes[:50]},
               "device": str(dev), **(command or {})}
+    if init is not None:
+        config["init"] = init
     start_epoch, step, best = 0, 0, -math.inf
     if resume:
+        config["init"] = run.read_config().get("init")
         st = run.load_state(model=model, optimizer=optimizer)
         start_epoch, step = int(st["epoch"]), int(st["step"])
         best = float(st["extra"].get("best", -math.inf))
@@ -656,6 +663,26 @@ def train_perception(data_path, out, cfg: PerceptionTrainOptions, *, device: str
     return {"epochs": cfg.epochs, "seconds": round(time.perf_counter() - t_run, 2), "best_score": best,
             "history": history, "run": str(run.path), "config": config, "run_dir": run, "val": val,
             "model": model, "device": dev}
+
+
+def _load_init(model, path: str, model_cfg: dict) -> dict:
+    """Load a float32 perception checkpoint's weights into ``model`` (the same architecture, inputs and classes;
+    the input size may differ: the network is fully convolutional); what was loaded, for the run's config."""
+    from imaginenav_train.checkpoints import load_checkpoint, read_checkpoint_meta
+
+    weights, meta = read_checkpoint_meta(path, kind=KIND)
+    src = meta["config"]
+    where = weights.with_suffix(".json")
+    if src.get("precision", "fp32") != "fp32":
+        raise UserError(f"--init {path}: an {src['precision']} run; start from the float32 one")
+    for key in ("arch", "inputs", "classes"):
+        if src.get(key, "rgb" if key == "inputs" else None) != model_cfg[key]:
+            raise UserError(f"--init {path}: its {key} ({src.get(key)!r}) differs from this run's "
+                            f"({model_cfg[key]!r}; {where.name})")
+    src_model, _ = load_checkpoint(path, kind=KIND)
+    model.load_state_dict(src_model.state_dict())
+    return {"path": str(path), "weights": str(weights), "sha256": meta["weights"]["sha256"],
+            "input_size": int(src.get("input_size", 0))}
 
 
 def plot_curves(path, history: list[dict]) -> None:

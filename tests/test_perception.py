@@ -253,3 +253,40 @@ def test_segmenter_runner_labels_take_the_first_class_on_ties():
     without, _ = runner.predict(rgb, confidence=False)
     assert (with_conf == 3).all() and (without == 3).all()
     assert np.allclose(conf, np.exp(2.0) / (2 * np.exp(2.0) + len(PERCEPTION_CLASSES) - 2), atol=1e-5)
+
+
+def test_train_perception_init_starts_from_a_checkpoint_at_another_input_size(tmp_path, frames):
+    """--init: the weights of a float32 perception run (fine-tuning at another input size); the run records it;
+    a checkpoint of another kind or architecture is one line and writes nothing."""
+    import torch
+
+    from imaginenav_train.checkpoints import load_checkpoint
+
+    args = ["--batch-size", 4, "--val-fraction", 0.34, "--threads", 1, "--device", "cpu", "--no-progress"]
+    src = tmp_path / "src"
+    res = run_cli("train", "perception", "--data", frames / "a", "--out", src, "--epochs", 1, "--input-size", SIZE,
+                  *args)
+    assert res.exit_code == 0, res.output
+    ft = tmp_path / "ft"
+    res = run_cli("train", "perception", "--data", frames / "a", "--out", ft, "--epochs", 1, "--input-size", 48,
+                  "--init", src, "--lr", 1e-9, *args)
+    assert res.exit_code == 0, res.output
+    cfg = json.loads((ft / "config.json").read_text())
+    assert cfg["input_size"] == 48 and cfg["init"]["input_size"] == SIZE
+    assert cfg["init"]["sha256"] == json.loads((src / "best.json").read_text())["weights"]["sha256"]
+    a, _ = load_checkpoint(src, kind="perception")
+    b, _ = load_checkpoint(ft, kind="perception")
+    scratch = tmp_path / "scratch"  # the same run without --init: far from the source's weights
+    res = run_cli("train", "perception", "--data", frames / "a", "--out", scratch, "--epochs", 1, "--input-size", 48,
+                  "--lr", 1e-9, "--seed", 1, *args)
+    assert res.exit_code == 0, res.output
+    c, _ = load_checkpoint(scratch, kind="perception")
+    conv = "net.backbone.0.0.weight"
+    assert torch.allclose(a.state_dict()[conv], b.state_dict()[conv], atol=1e-6)
+    assert not torch.allclose(a.state_dict()[conv], c.state_dict()[conv], atol=1e-3)
+
+    one_line_error(run_cli("train", "perception", "--data", frames / "a", "--out", tmp_path / "x1", "--arch",
+                           "unet-r18", "--init", src, "--input-size", SIZE, *args), "its arch")
+    one_line_error(run_cli("train", "perception", "--data", frames / "a", "--out", tmp_path / "x2",
+                           "--init", tmp_path / "nope", *args), "no such checkpoint")
+    assert not (tmp_path / "x1").exists() and not (tmp_path / "x2").exists()

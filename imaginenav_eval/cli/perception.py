@@ -101,12 +101,16 @@ def train_perception(
     device: Annotated[str, typer.Option("--device", help="auto, cpu, cuda or mps.")] = "auto",
     threads: Annotated[Optional[int], typer.Option("--threads", help="torch CPU threads (default: torch's).",
                                                    show_default=False)] = None,
+    init: Annotated[Optional[Path], typer.Option("--init", help="Start from this float32 perception checkpoint's "
+                                                 "weights (the same --arch, --inputs and classes; another "
+                                                 "--input-size is fine: fine-tune a 64 px run at 96) instead of "
+                                                 "from scratch.", show_default=False)] = None,
     resume: Annotated[Optional[Path], typer.Option("--resume", help="Continue this interrupted run folder (its own "
                                                    "data and options).", show_default=False)] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing run folder.")] = False,
     progress: Annotated[Optional[bool], _PROGRESS] = None,
 ) -> None:
-    """Train the perception segmenter from scratch on labelled frames (per-pixel classes).
+    """Train the perception segmenter from scratch (or from --init) on labelled frames (per-pixel classes).
 
     The run folder gets config.json, metrics.csv (per epoch: train and val loss, val per-class IoU and the mean IoU over the 6 ObjectNav categories, val houses held out), best/last checkpoints (safetensors + JSON, kind perception), loss_curves.png, val_examples.png (image | truth | prediction), card.json and state/ for --resume.
     """  # noqa: E501
@@ -120,6 +124,8 @@ def train_perception(
                 raise UserError("--overwrite and --resume exclude each other")
             if data is not None:
                 raise UserError(f"--data: fixed by the run being resumed ({resume}/config.json)")
+            if init is not None:
+                raise UserError(f"--init: fixed by the run being resumed ({resume}/config.json)")
             out = resume
         if out is None:
             raise UserError("--out: give the run folder to write")
@@ -138,7 +144,8 @@ def train_perception(
         cfg = PerceptionTrainOptions(arch=arch, inputs=inputs, input_size=input_size,
                                      epochs=epochs or PerceptionTrainOptions.epochs, batch_size=batch_size, lr=lr,
                                      weight_decay=weight_decay, val_fraction=val_fraction, seed=seed,
-                                     class_weighting=class_weights, augment=augment)
+                                     class_weighting=class_weights, augment=augment,
+                                     init=str(init) if init is not None else None)
         if resume is None:
             cfg.validate()
             from imaginenav_data.frames import read_frames_meta
