@@ -134,3 +134,29 @@ def test_bad_input_is_one_line(quantized, unet, frames, tmp_path):  # noqa: F811
         SegmenterRunner.from_checkpoint(broken)
     with pytest.raises(UserError, match="CPU only"):
         SegmenterRunner.from_checkpoint(quantized, device="cuda")
+
+
+@pytest.mark.parametrize("inputs", ["rgb", "rgbd"])
+def test_int8_unet_tracks_the_float32_network(inputs):
+    """The int8 U-Net (with depth as a fourth channel too) computes what the float32 one does, to int8 precision,
+    with its encoder's weights taken over from the U-Net's; LR-ASPP is refused."""
+    from imaginenav_eval.sim.objects import PERCEPTION_CLASSES
+    from imaginenav_train.int8 import int8_segmenter, observer_state, prepared_segmenter
+    from imaginenav_train.perception import build_segmenter
+
+    torch.manual_seed(0)
+    cfg = {"arch": "unet-r18", "classes": list(PERCEPTION_CLASSES), "inputs": inputs, "input_size": 32}
+    seg = build_segmenter(cfg).eval()
+    g = torch.Generator().manual_seed(1)
+    rgb = torch.randint(0, 256, (8, 3, 32, 32), dtype=torch.uint8, generator=g)
+    depth = torch.randint(0, 256, (8, 1, 32, 32), dtype=torch.uint8, generator=g) if inputs == "rgbd" else None
+    prepared = prepared_segmenter(seg)
+    with torch.inference_mode():
+        prepared(rgb, depth)
+        q = int8_segmenter(seg, observer_state(prepared))
+        a, b = seg(rgb, depth), q(rgb, depth)
+    assert a.shape == b.shape == (8, len(PERCEPTION_CLASSES), 32, 32)
+    assert np.corrcoef(a.flatten().numpy(), b.flatten().numpy())[0, 1] > 0.99
+    assert not torch.equal(a, b)
+    with pytest.raises(UserError, match="only the ResNet-18 U-Net"):
+        prepared_segmenter(build_segmenter({**cfg, "arch": "lraspp"}))
