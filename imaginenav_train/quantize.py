@@ -218,8 +218,7 @@ def quantize_perception(run, out, *, data=None, images: int = 256, seed: int = 0
 
     from imaginenav_data.pairs import split_scenes
     from imaginenav_train.checkpoints import load_checkpoint, read_checkpoint_meta
-    from imaginenav_train.int8 import int8_segmenter, prepared_segmenter
-    from imaginenav_train.perception import SegmenterRunner, load_frames
+    from imaginenav_train.perception import SegmenterRunner, int8_segmenter, load_frames, prepared_segmenter
 
     if images < 8:
         raise UserError(f"--calibration-images {images}: at least 8 (256 is the default)")

@@ -141,8 +141,8 @@ def test_int8_unet_tracks_the_float32_network(inputs):
     """The int8 U-Net (with depth as a fourth channel too) computes what the float32 one does, to int8 precision,
     with its encoder's weights taken over from the U-Net's; LR-ASPP is refused."""
     from imaginenav_eval.sim.objects import PERCEPTION_CLASSES
-    from imaginenav_train.int8 import int8_segmenter, observer_state, prepared_segmenter
-    from imaginenav_train.perception import build_segmenter
+    from imaginenav_train.int8 import observer_state
+    from imaginenav_train.perception import build_segmenter, int8_segmenter, prepared_segmenter
 
     torch.manual_seed(0)
     cfg = {"arch": "unet-r18", "classes": list(PERCEPTION_CLASSES), "inputs": inputs, "input_size": 32}
