@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from imaginenav_data.errors import UserError
+from imaginenav_data.errors import UserError, first_line
 
 KIND = "perception"
 ARCHS = ("lraspp", "unet-r18")
@@ -504,17 +504,13 @@ def prepared_segmenter(seg, engine: str | None = None):
     conv = net.stem[0]
     if conv.in_channels != 3:  # rgbd: the U-Net's own 4-channel first convolution
         enc.conv1 = torch.nn.Conv2d(conv.in_channels, 64, 7, 2, 3, bias=False)
-    names = {"stem.0": "conv1", "stem.1": "bn1", "l1": "layer1", "l2": "layer2", "l3": "layer3", "l4": "layer4"}
-    state = {}
-    for k, v in net.state_dict().items():
-        head, _, rest = k.partition(".")
-        key = f"{head}.{rest.split('.', 1)[0]}" if head == "stem" else head
-        if key in names:
-            tail = rest.split(".", 1)[1] if head == "stem" else rest
-            state[f"{names[key]}.{tail}"] = v.detach().cpu()
-    missing, _ = enc.load_state_dict(state, strict=False)
-    if [k for k in missing if not k.startswith("fc.")]:
-        raise UserError(f"int8 perception: the encoder is not a ResNet-18 ({len(missing)} weights missing)")
+    pairs = ((enc.conv1, net.stem[0]), (enc.bn1, net.stem[1]), (enc.layer1, net.l1), (enc.layer2, net.l2),
+             (enc.layer3, net.l3), (enc.layer4, net.l4))
+    try:  # the U-Net's encoder modules are ResNet-18's, module for module
+        for dst, src in pairs:
+            dst.load_state_dict(src.state_dict())
+    except RuntimeError as exc:
+        raise UserError(f"int8 perception: the encoder is not a ResNet-18 ({first_line(exc)})") from None
     q = _segmenter_class()(seg.cpu().eval(), enc).eval()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -586,6 +582,18 @@ def _lr_at(cfg: PerceptionTrainOptions, step: int, total: int, per_epoch: int) -
     return cfg.lr * (0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * min(t, 1.0))))
 
 
+def house_split(scene_ids, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray, list]:
+    """(train frame indices, val frame indices, val houses): frames split by house
+    (:func:`imaginenav_data.pairs.split_scenes`), as training does and as quantization repeats it."""
+    from imaginenav_data.pairs import split_scenes
+
+    _, val_scenes = split_scenes(scene_ids, val_fraction, seed)
+    vset = set(val_scenes)
+    tr_idx = np.array([i for i, s in enumerate(scene_ids) if s not in vset], np.int64)
+    va_idx = np.array([i for i, s in enumerate(scene_ids) if s in vset], np.int64)
+    return tr_idx, va_idx, val_scenes
+
+
 def _batch(data: FrameData, idx, device, rng=None, augment=False):
     import torch
 
@@ -647,7 +655,6 @@ def train_perception(data_path, out, cfg: PerceptionTrainOptions, *, device: str
     import torch.nn.functional as F
 
     from imaginenav_data.frames import IGNORE_INDEX
-    from imaginenav_data.pairs import split_scenes
     from imaginenav_train import runs
     from imaginenav_train.checkpoints import save_checkpoint
 
@@ -671,10 +678,7 @@ def train_perception(data_path, out, cfg: PerceptionTrainOptions, *, device: str
     classes = data.classes
     goal_indices(classes)  # a class list without the ObjectNav categories is refused here
     k = len(classes)
-    train_scenes, val_scenes = split_scenes(data.scene_ids, cfg.val_fraction, cfg.seed)
-    vset = set(val_scenes)
-    tr_idx = np.array([i for i, s in enumerate(data.scene_ids) if s not in vset], np.int64)
-    va_idx = np.array([i for i, s in enumerate(data.scene_ids) if s in vset], np.int64)
+    tr_idx, va_idx, val_scenes = house_split(data.scene_ids, cfg.val_fraction, cfg.seed)
     if len(tr_idx) < 2:
         raise UserError(f"{data_path}: fewer than 2 training frames after the validation split")
     train, val = data.subset(tr_idx), (data.subset(va_idx) if len(va_idx) else None)
@@ -688,7 +692,8 @@ def train_perception(data_path, out, cfg: PerceptionTrainOptions, *, device: str
                  "depth_encoding": ("z-depth clipped to 0.5-5 m as 0-255 (0 = unknown)" if cfg.inputs == "rgbd"
                                     else None)}
     model = build_segmenter(model_cfg).to(dev)
-    init = _load_init(model, cfg.init, model_cfg) if cfg.init and not resume else None
+    init = (stored.get("init") if resume else
+            _load_init(model, cfg.init, model_cfg) if cfg.init else None)  # what the weights started from
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     src_counts = {s: data.sources.count(s) for s in sorted(set(data.sources))}
     config = {**model_cfg, "train": dataclasses.asdict(cfg), "data": data.source,
@@ -700,7 +705,6 @@ def train_perception(data_path, out, cfg: PerceptionTrainOptions, *, device: str
         config["init"] = init
     start_epoch, step, best = 0, 0, -math.inf
     if resume:
-        config["init"] = run.read_config().get("init")
         st = run.load_state(model=model, optimizer=optimizer)
         start_epoch, step = int(st["epoch"]), int(st["step"])
         best = float(st["extra"].get("best", -math.inf))

@@ -35,6 +35,13 @@ from imaginenav_train.int8 import (
 )
 
 
+def _check_counts(images: int, val_images: int) -> None:
+    if images < 8:
+        raise UserError(f"--calibration-images {images}: at least 8 (256 is the default)")
+    if val_images < 0:
+        raise UserError(f"--val-images {val_images}: must be 0 or more")
+
+
 def _calibration_images(data, n: int, seed: int) -> tuple[np.ndarray, list[int]]:
     rng = np.random.default_rng(seed)
     n = min(int(n), len(data.train))
@@ -91,10 +98,7 @@ def quantize_where2imagine(run, out, *, data=None, images: int = 256, seed: int 
     from imaginenav_train.inference import Where2ImaginePredictor, resize_batch, to_tensor
     from imaginenav_train.where2imagine import load_pair_data
 
-    if images < 8:
-        raise UserError(f"--calibration-images {images}: at least 8 (256 is the default)")
-    if val_images < 0:
-        raise UserError(f"--val-images {val_images}: must be 0 or more")
+    _check_counts(images, val_images)
     weights, meta = read_checkpoint_meta(run, kind="where2imagine")
     config = dict(meta["config"])
     if config.get("precision", "fp32") != "fp32":
@@ -172,10 +176,10 @@ def _compare_segmenters(fp32, int8, data, classes, batch: int = 6) -> dict:
     the goal categories' mean IoU of each, and the network's time for the agent's batch of 6 (one pass each)."""
     import torch
 
-    from imaginenav_train.perception import confusion, iou_from_confusion, mean_goal_iou
+    from imaginenav_data.frames import IGNORE_INDEX
+    from imaginenav_train.perception import _batch, confusion, iou_from_confusion, mean_goal_iou
 
     k = len(classes)
-    ignore = 255
     cm32 = np.zeros((k, k), np.int64)
     cm8 = np.zeros((k, k), np.int64)
     agree = total = 0
@@ -183,8 +187,7 @@ def _compare_segmenters(fp32, int8, data, classes, batch: int = 6) -> dict:
     n = len(data)
     with torch.inference_mode():
         for i in range(0, n, batch):
-            rt = torch.from_numpy(np.ascontiguousarray(data.rgb[i:i + batch])).permute(0, 3, 1, 2)
-            dt = None if data.depth is None else torch.from_numpy(data.depth[i:i + batch])[:, None]
+            rt, dt, _ = _batch(data, np.arange(i, min(i + batch, n)), "cpu")
             h, w = rt.shape[-2:]
             t0 = time.perf_counter()
             a = fp32._logits(rt, dt, h, w).max(1).indices.numpy()
@@ -193,8 +196,8 @@ def _compare_segmenters(fp32, int8, data, classes, batch: int = 6) -> dict:
             t8 += time.perf_counter() - t1
             t32 += t1 - t0
             lab = data.label[i:i + batch]
-            cm32 += confusion(a, lab, k, ignore)
-            cm8 += confusion(b, lab, k, ignore)
+            cm32 += confusion(a, lab, k, IGNORE_INDEX)
+            cm8 += confusion(b, lab, k, IGNORE_INDEX)
             agree += int((a == b).sum())
             total += a.size
     batches = -(-n // batch)
@@ -216,14 +219,17 @@ def quantize_perception(run, out, *, data=None, images: int = 256, seed: int = 0
     import torch
     from tqdm import tqdm
 
-    from imaginenav_data.pairs import split_scenes
     from imaginenav_train.checkpoints import load_checkpoint, read_checkpoint_meta
-    from imaginenav_train.perception import SegmenterRunner, int8_segmenter, load_frames, prepared_segmenter
+    from imaginenav_train.perception import (
+        SegmenterRunner,
+        _batch,
+        house_split,
+        int8_segmenter,
+        load_frames,
+        prepared_segmenter,
+    )
 
-    if images < 8:
-        raise UserError(f"--calibration-images {images}: at least 8 (256 is the default)")
-    if val_images < 0:
-        raise UserError(f"--val-images {val_images}: must be 0 or more")
+    _check_counts(images, val_images)
     weights, meta = read_checkpoint_meta(run, kind="perception")
     config = dict(meta["config"])
     where = weights.with_suffix(".json")
@@ -244,10 +250,7 @@ def quantize_perception(run, out, *, data=None, images: int = 256, seed: int = 0
     if list(frames.classes) != list(config["classes"]):
         raise UserError(f"{data}: its class list differs from the run's ({where.name})")
     tr = config.get("train") or {}
-    _, val_scenes = split_scenes(frames.scene_ids, float(tr.get("val_fraction", 0.1)), int(tr.get("seed", 0)))
-    vset = set(val_scenes)
-    tr_idx = np.array([i for i, s in enumerate(frames.scene_ids) if s not in vset], np.int64)
-    va_idx = np.array([i for i, s in enumerate(frames.scene_ids) if s in vset], np.int64)
+    tr_idx, va_idx, _ = house_split(frames.scene_ids, float(tr.get("val_fraction", 0.1)), int(tr.get("seed", 0)))
     rng = np.random.default_rng(seed)
     idx = np.sort(rng.choice(tr_idx, size=min(int(images), len(tr_idx)), replace=False))
     threads = torch.get_num_threads()
@@ -256,13 +259,11 @@ def quantize_perception(run, out, *, data=None, images: int = 256, seed: int = 0
         bar = tqdm(total=len(idx), desc="int8 calibration", unit="frame", disable=not progress, dynamic_ncols=True)
         for i in range(0, len(idx), 32):  # fixed batches in a fixed order: the statistics are reproducible
             b = idx[i:i + 32]
-            rt = torch.from_numpy(np.ascontiguousarray(frames.rgb[b])).permute(0, 3, 1, 2)
-            dt = None if frames.depth is None else torch.from_numpy(frames.depth[b])[:, None]
-            prepared(rt, dt)
+            prepared(*_batch(frames, b, "cpu")[:2])
             bar.update(len(b))
         bar.close()
     state = observer_state(prepared)
-    int8_model = int8_segmenter(load_checkpoint(run, kind="perception")[0], state)
+    int8_model = int8_segmenter(model, state)  # the float32 model stays as it is (the encoder is a copy)
     nval = min(int(val_images), len(va_idx))
     cmp = (_compare_segmenters(SegmenterRunner(model, config), SegmenterRunner(int8_model, config),
                                frames.subset(va_idx[:nval]), list(config["classes"])) if nval else None)

@@ -114,7 +114,12 @@ def test_bad_input_is_one_line(quantized, uninterrupted, pairs, tmp_path):  # no
     r = h.run_cli("train", "quantize", moved, "--out", tmp_path / "o4", "--data", pairs, *QUICK)
     assert r.exit_code == 0, r.output
 
-    # a calibration file that is altered or missing is refused by name at load
+    calibration_is_checked_at_load(quantized, tmp_path, Where2ImaginePredictor.from_checkpoint)
+
+
+def calibration_is_checked_at_load(quantized, tmp_path, load):
+    """An int8 run whose calibration file is altered or missing is refused by name by ``load(folder, device=...)``,
+    and so is a device other than the CPU (shared by both int8 models' tests)."""
     broken = tmp_path / "broken"
     shutil.copytree(quantized, broken)
     cal = broken / CALIBRATION_FILE
@@ -122,9 +127,9 @@ def test_bad_input_is_one_line(quantized, uninterrupted, pairs, tmp_path):  # no
     data[-1] ^= 1
     cal.write_bytes(bytes(data))
     with pytest.raises(UserError, match="altered or replaced"):
-        Where2ImaginePredictor.from_checkpoint(broken)
+        load(broken)
     cal.unlink()
     with pytest.raises(UserError, match="missing"):
-        Where2ImaginePredictor.from_checkpoint(broken)
+        load(broken)
     with pytest.raises(UserError, match="CPU only"):
-        Where2ImaginePredictor.from_checkpoint(quantized, device="cuda")
+        load(quantized, device="cuda")

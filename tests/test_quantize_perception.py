@@ -10,6 +10,7 @@ import pytest
 import torch
 from clitools import one_line_error, run_cli
 from test_perception import SIZE, frames  # noqa: F401 (module fixture: tiny labelled frames)
+from test_quantize import calibration_is_checked_at_load
 
 from imaginenav_data.errors import UserError
 from imaginenav_train.int8 import CALIBRATION_FILE
@@ -121,19 +122,7 @@ def test_bad_input_is_one_line(quantized, unet, frames, tmp_path):  # noqa: F811
 
     from imaginenav_train.perception import SegmenterRunner
 
-    broken = tmp_path / "broken"  # a calibration file altered or missing is refused by name at load
-    shutil.copytree(quantized, broken)
-    cal = broken / CALIBRATION_FILE
-    data = bytearray(cal.read_bytes())
-    data[-1] ^= 1
-    cal.write_bytes(bytes(data))
-    with pytest.raises(UserError, match="altered or replaced"):
-        SegmenterRunner.from_checkpoint(broken)
-    cal.unlink()
-    with pytest.raises(UserError, match="missing"):
-        SegmenterRunner.from_checkpoint(broken)
-    with pytest.raises(UserError, match="CPU only"):
-        SegmenterRunner.from_checkpoint(quantized, device="cuda")
+    calibration_is_checked_at_load(quantized, tmp_path, SegmenterRunner.from_checkpoint)
 
 
 @pytest.mark.parametrize("inputs", ["rgb", "rgbd"])

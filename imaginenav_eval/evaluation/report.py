@@ -37,9 +37,9 @@ def write_run_report(out, cfg, records: list[dict], *, total: int, errors: int, 
     if noise is not None:  # the simulator's noise: the label, and every setting
         summary["noise"] = noise.label()
         summary["noise_options"] = noise.to_json()
-    if _w2i_precision(cfg.spec.get("w2i")) == "int8":  # `train quantize`'s run: named in every summary
+    if _precision(cfg.spec.get("w2i")) == "int8":  # `train quantize`'s run: named in every summary
         summary["w2i_precision"] = "int8"
-    if _w2i_precision(cfg.spec.get("perception"), kind="perception") == "int8":  # the same for the segmenter
+    if _precision(cfg.spec.get("perception"), kind="perception") == "int8":  # the same for the segmenter
         summary["perception_precision"] = "int8"
     recorded = run_config_json(out)
     if recorded.get("stale_accepted"):  # episodes other code/checkpoints made, kept with --accept-stale
@@ -79,15 +79,15 @@ def write_run_report(out, cfg, records: list[dict], *, total: int, errors: int, 
     return summary
 
 
-def _w2i_precision(w2i, kind: str = "where2imagine") -> str | None:
+def _precision(ckpt, kind: str = "where2imagine") -> str | None:
     """The precision a Where2Imagine (or ``kind``) checkpoint's config records (fp32 when it records none; None
     when it cannot be read: the run's option checks already named that)."""
-    if not w2i:
+    if not ckpt:
         return None
     try:
         from imaginenav_train.checkpoints import read_checkpoint_meta
 
-        return read_checkpoint_meta(w2i, kind=kind)[1]["config"].get("precision", "fp32")
+        return read_checkpoint_meta(ckpt, kind=kind)[1]["config"].get("precision", "fp32")
     except Exception:
         return None
 
