@@ -219,7 +219,8 @@ def test_offline_planner_restricted_to_the_vlm_planners_inputs():
     assert f["unexplored_used"] and not v["unexplored_used"] and np.all(v["terms"][:, 4] == 0.0)
     assert f["terms"][0, 3] == pytest.approx(0.0, abs=1e-9) and v["terms"][0, 3] > 0.5  # novelty vs the shown ones
     assert full.inputs() == ["imagined-rgb", "imagined-semantic", "imagined-depth", "option-waypoints",
-                             "keyframe-poses", "keyframe-embeddings(all)"]
+                             "keyframe-poses", "keyframe-embeddings(all)",
+                             "checked-targets(own choices, insinav)"]
     assert vlm.inputs() == ["imagined-rgb", "imagined-semantic", "keyframe-rgb(<=12)"]
     vlm.choose(opts, kfs, _goal("plant"), step=1, embed=_embed)  # a goal with its category as text
     assert vlm.inputs()[-1] == "goal-category-text"
@@ -234,6 +235,61 @@ def test_offline_planner_restricted_to_the_vlm_planners_inputs():
         assert p.inputs() == ["imagined-rgb", "option-directions", "keyframe-rgb(<=4)"]
         p.choose(_options(), [], _goal("chair", task="insinav", image=np.zeros((H, W, 3), np.uint8)), step=0)
         assert "goal-image" in p.stats()["inputs"]
+
+
+def _block(opt, cat, depth, rows=(10, 20), cols=(13, 19)):
+    """A compact object: a block of ``cat`` pixels at ``depth`` in the middle of ``opt``'s view."""
+    opt.semantic[rows[0]:rows[1], cols[0]:cols[1]] = CATEGORY_INDEX[cat]
+    opt.depth[rows[0]:rows[1], cols[0]:cols[1]] = depth
+
+
+def _lure_options():
+    """View 3 shows a chair 2 m ahead; view 5 is the most open (5 m) and shows none."""
+    opts = _options(depth=2.5)
+    _block(opts[3], "chair", 2.0)
+    opts[5].depth[:] = 5.0
+    return opts
+
+
+def test_offline_checked_targets_stop_luring_on_insinav_only():
+    """A goal-category object the agent walked up to without the detector firing stops counting on InsINav (one goal
+    instance: it is a look-alike); on ObjectNav (any instance is a goal) and with --planner-checked off it keeps
+    luring; ``on`` applies it to ObjectNav too."""
+    ins, obj = _goal("chair", task="insinav"), _goal("chair")
+    for checked, goal, lured in (("auto", ins, False), ("auto", obj, True), ("off", ins, True), ("on", obj, False)):
+        p = make_planner("offline", seed=0, checked=checked)
+        p.reset(seed=0)
+        assert p.choose(_lure_options(), [], goal, step=0).choice == 3  # the chair in view: go and look
+        second = p.choose(_lure_options(), [], goal, step=11)
+        assert (second.choice == 3) == lured, (checked, goal.task, second.reason)
+        if not lured:
+            assert second.choice == 5 and "already checked skipped" in p.log[-1]["reason"]
+            assert p.log[-1]["checked"] == 1
+    # a new episode forgets what was checked
+    p.reset(seed=1)
+    assert p.choose(_lure_options(), [], obj, step=0).choice == 3
+
+
+def test_offline_checked_targets_keep_other_objects_and_far_ones():
+    """Only pixels near a checked centre are skipped: a chair elsewhere (view 1 faces the other way) still lures; an
+    object beyond check_distance when chosen is not recorded (the agent did not get close enough to judge it)."""
+    goal = _goal("chair", task="insinav")
+    p = make_planner("offline", seed=0)
+    p.reset(seed=0)
+    assert p.choose(_lure_options(), [], goal, step=0).choice == 3
+    opts = _lure_options()
+    opts[1].pose = np.array([0.0, 0.0, math.pi])  # from the same spot, facing the other way: another chair
+    _block(opts[1], "chair", 2.0)
+    assert p.choose(opts, [], goal, step=11).choice == 1
+    far = make_planner("offline", seed=0, check_distance=1.5)
+    far.reset(seed=0)
+    assert far.choose(_lure_options(), [], goal, step=0).choice == 3
+    assert far.choose(_lure_options(), [], goal, step=11).choice == 3  # 2 m > 1.5 m: never judged
+    # the planner restricted to the VLM's inputs has no depth nor waypoints: the rule is off
+    vlm = make_planner("offline", seed=0, inputs="vlm")
+    assert not vlm.checks(goal) and not any(i.startswith("checked") for i in vlm.inputs())
+    with pytest.raises(UserError, match="checked: expected auto, on or off"):
+        make_planner("offline", checked="sometimes")
 
 
 def test_offline_ties_are_broken_by_a_seeded_draw():

@@ -305,7 +305,8 @@ def test_planner_inputs_are_recorded_and_the_offline_planner_can_take_the_vlms(e
     s = json.loads((tmp_path / "full" / "summary.json").read_text())
     assert "planner_inputs" not in s["spec"]  # the default keeps existing run digests
     assert s["planner_inputs"] == ["imagined-rgb", "imagined-semantic", "imagined-depth", "option-waypoints",
-                                   "keyframe-poses", "keyframe-embeddings(all)", "goal-category-text"]
+                                   "keyframe-poses", "keyframe-embeddings(all)",
+                                   "checked-targets(own choices, insinav)", "goal-category-text"]
     assert result_lines(tmp_path / "full")[0]["info"]["planner"]["inputs"] == s["planner_inputs"]
     md = (tmp_path / "full" / "summary.md").read_text()
     assert "planner inputs: imagined-rgb, imagined-semantic, imagined-depth" in md

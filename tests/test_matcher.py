@@ -375,6 +375,8 @@ def test_bad_matcher_options_are_one_line_and_write_nothing(tmp_path, seg_ckpt, 
           "--planner-target", "instance"], "--planner-target instance"),
         (["--task", "insinav", "--detector", "matcher", "--perception", seg_ckpt, "--matcher", matcher_run,
           "--planner-target", "goal"], "choose category or instance"),
+        (["--task", "insinav", "--planner-checked", "never"], "choose auto, on or off"),
+        (["--task", "insinav", "--agent", "fbe", "--planner-checked", "on"], "an option of the offline planner"),
     ]
     for i, (extra, needle) in enumerate(cases):
         out = tmp_path / f"o{i}"

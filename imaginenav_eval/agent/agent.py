@@ -165,6 +165,8 @@ class ImagineNavAgent:
             self.detector.reset()
         if callable(getattr(self.planner, "attach_detector", None)):  # the offline planner's instance target
             self.planner.attach_detector(self.detector)
+        if callable(getattr(self.planner, "attach_camera", None)):  # the offline planner's checked targets
+            self.planner.attach_camera(getattr(sensors, "intrinsics", None))
         self.memory.reset()
         if self.perception is not None:
             self.perception.reset_episode()

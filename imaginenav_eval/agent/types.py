@@ -410,6 +410,8 @@ class AgentOptions:
     # what the offline planner's target term counts: "category" or "instance" (InsINav with the matcher: the
     # components the matcher takes for the goal instance)
     planner_target: str = "category"
+    # the offline planner's checked targets: "auto" (InsINav), "on" (every task) or "off"
+    planner_checked: str = "auto"
 
     def __post_init__(self) -> None:
         if not isinstance(self.vlm, VLMOptions):
@@ -424,7 +426,8 @@ class AgentOptions:
             d.pop("planner_inputs", None)
         # absent = no learned perception, as before the options: older runs keep their digest
         for k, default in (("perception", None), ("planner_semantics", "truth"), ("perception_rule", None),
-                           ("matcher", None), ("matcher_rule", None), ("planner_target", "category")):
+                           ("matcher", None), ("matcher_rule", None), ("planner_target", "category"),
+                           ("planner_checked", "auto")):
             if d.get(k) == default:
                 d.pop(k, None)
         return d

@@ -54,6 +54,7 @@ def eval_run(
     matcher: O.Matcher = None,
     matcher_rule: O.MatcherRule = None,
     planner_target: O.PlannerTarget = "category",
+    planner_checked: O.PlannerChecked = "auto",
     vlm_url: O.VlmUrl = None,
     vlm_server: O.VlmServer = None,
     vlm_model: O.VlmModel = None,
@@ -118,7 +119,7 @@ def eval_run(
                          w2i=str(w2i) if w2i else None, pointnav=str(pointnav) if pointnav else None,
                          cycle_steps=cycle_steps, uniform_distance=uniform_distance, vlm=vlm, seed=seed)
         spec = _with_perception(spec, perception, perception_preset, planner_semantics, perception_rule, matcher,
-                                matcher_rule, planner_target)
+                                matcher_rule, planner_target, planner_checked)
         validate_spec(spec)
         from imaginenav_eval.evaluation.run_config import check_matcher_size, check_noise_for_spec
 
@@ -152,7 +153,7 @@ def eval_run(
 
 
 def _with_perception(spec, perception, preset, planner_semantics, rule, matcher=None, matcher_rule=None,
-                     planner_target="category"):
+                     planner_target="category", planner_checked="auto"):
     """The spec with the learned-perception options (``--perception*``, ``--planner-semantics``, ``--matcher*``)."""
     import dataclasses
 
@@ -163,7 +164,7 @@ def _with_perception(spec, perception, preset, planner_semantics, rule, matcher=
     return dataclasses.replace(spec, detector=detector, planner_semantics=semantics,
                                perception=str(perception) if perception else None, perception_rule=rule_option(rule),
                                matcher=str(matcher) if matcher else None, matcher_rule=match_rule_option(matcher_rule),
-                               planner_target=planner_target)
+                               planner_target=planner_target, planner_checked=planner_checked)
 
 
 def check_detector_tasks(spec, eps) -> None:
@@ -436,6 +437,7 @@ def eval_ablation(
     matcher: O.Matcher = None,
     matcher_rule: O.MatcherRule = None,
     planner_target: O.PlannerTarget = "category",
+    planner_checked: O.PlannerChecked = "auto",
     vlm_url: O.VlmUrl = None,
     vlm_model: O.VlmModel = None,
     vlm_api_key_env: O.VlmApiKeyEnv = None,
@@ -521,7 +523,7 @@ def eval_ablation(
                          memory_thresholds=thresholds_option(memory_thresholds),
                          pointnav=str(pointnav) if pointnav else None, cycle_steps=cycle_steps, seed=seed, vlm=vlm)
         base = _with_perception(base, perception, perception_preset, planner_semantics, perception_rule, matcher,
-                                matcher_rule, planner_target)
+                                matcher_rule, planner_target, planner_checked)
         from imaginenav_eval.evaluation.run_config import check_matcher_size, check_noise_for_spec
 
         check_matcher_size(base, size)

@@ -154,6 +154,12 @@ PlannerTarget = Annotated[str, typer.Option(
     "category (every goal-category pixel of an imagined view) or instance (InsINav with the matcher: only the "
     "components the matcher takes for the goal instance count in full, look-alikes at 0.3).")]
 
+PlannerChecked = Annotated[str, typer.Option(
+    "--planner-checked", help="offline planner: goal-category objects the agent already walked up to without the "
+    "detector firing stop counting in its target term: auto (InsINav, where a same-category object is a "
+    "look-alike; not ObjectNav, where any instance is a goal), on (every task) or off (the planner before "
+    "this option).")]
+
 
 def perception_preset(preset: str, detector: str, planner_semantics: str) -> tuple[str, str]:
     """``--perception-preset``: (detector, planner semantics). ``learned`` sets both to learned; a detector

@@ -152,8 +152,14 @@ def _validate_perception(spec) -> None:
         raise UserError(f"--planner-semantics {spec.planner_semantics}: an option of the offline planner "
                         f"(--agent {spec.agent}, --planner {spec.planner})")
     matcher = getattr(spec, "matcher", None)
-    from imaginenav_eval.agent.planners.offline import TARGETS
+    from imaginenav_eval.agent.planners.offline import CHECKED, TARGETS
 
+    checked = getattr(spec, "planner_checked", "auto")
+    if checked not in CHECKED:
+        raise UserError(f"--planner-checked {checked!r}: choose auto, on or off")
+    if checked != "auto" and not (spec.agent == "imaginenav" and spec.planner == "offline"):
+        raise UserError(f"--planner-checked {checked}: an option of the offline planner "
+                        f"(--agent {spec.agent}, --planner {spec.planner})")
     target = getattr(spec, "planner_target", "category")
     if target not in TARGETS:
         raise UserError(f"--planner-target {target!r}: choose category or instance")

@@ -41,7 +41,8 @@ def _offline_options(spec) -> dict:
     sem = getattr(spec, "planner_semantics", "truth")
     return {"seed": spec.seed, **({"inputs": spec.planner_inputs} if spec.planner_inputs != "full" else {}),
             **({"semantics": sem} if sem != "truth" else {}),
-            **({"target": spec.planner_target} if getattr(spec, "planner_target", "category") != "category" else {})}
+            **({"target": spec.planner_target} if getattr(spec, "planner_target", "category") != "category" else {}),
+            **({"checked": spec.planner_checked} if getattr(spec, "planner_checked", "auto") != "auto" else {})}
 
 
 def _vlm_options(spec) -> dict:

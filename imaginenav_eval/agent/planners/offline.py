@@ -15,6 +15,8 @@ from imaginenav_eval.agent.types import PRIV_GOAL_CATEGORY, PRIV_OFFLINE_PLANNER
 INPUT_SETS = ("full", "vlm")  # the offline planner's inputs: all it can use, or only what the VLM planner is shown
 SEMANTICS = ("truth", "learned")  # where the imagined views' semantic maps come from
 TARGETS = ("category", "instance")  # what the target term counts: the goal's category, or the matched goal instance
+# goal-category objects the agent already went to look at stop luring it: on InsINav only (auto), always, never
+CHECKED = ("auto", "on", "off")
 GOAL_IMAGE_MATCHED = "goal-image(matched in imagined-rgb)"
 
 
@@ -71,6 +73,21 @@ class OfflinePlanner(Planner):
     not take for the goal scores ``unmatched_target`` (0.3) times the category term, so a look-alike is a
     weaker lure than the goal itself and still better than nothing (the matcher sees imagined, holed views).
     Without a matcher or a goal image it is ``category``. Not privileged: the goal image is the task's input.
+
+    ``checked``: goal-category objects the agent has already gone to look at stop counting for ``target``.
+    When a cycle's chosen view shows goal-category pixels (its target term > 0), the centre of those pixels
+    (unprojected with the imagined depth from the option's waypoint, in the odometry frame) is recorded if the
+    waypoint lies within ``check_distance`` (4 m) of it: the agent then walks to that waypoint facing the
+    object with its detector on every step, so had it been the goal the episode would have switched to the
+    approach. From the next cycle on, goal-category pixels of an imagined view that unproject within
+    ``checked_radius`` (1 m) of a recorded centre count as background. ``auto`` (the default) is on for
+    InsINav and off for ObjectNav: an InsINav episode has one goal instance, so a same-category object the
+    detector passed over is a look-alike, and without this the planner kept choosing it (on 100 grid-train
+    episodes with the instance oracle, 48 of 52 failures ran to the step limit around look-alikes, 41 % of
+    their cycles decided by a look-alike in view, and the goal's room visited in 1 of the 48); on ObjectNav
+    every instance is a goal, so an object the detector passed over is a miss the planner should not give up
+    on. Needs the imagined depth and the waypoints, so it is off with ``inputs="vlm"``. Not privileged: the
+    imagined views, their depth and the agent's own choices.
     """
 
     name = "offline"
@@ -83,8 +100,15 @@ class OfflinePlanner(Planner):
                  cooc_min_depth: float = 2.5, cooccurrence=None, depth_range: tuple[float, float] = (0.5, 5.0),
                  w_unexplored: float = 1.5, unexplored_radius: float = 2.0, inputs: str = "full",
                  max_memory: int = MAX_MEMORY, semantics: str = "truth", segmenter=None, target: str = "category",
-                 unmatched_target: float = 0.3):
+                 unmatched_target: float = 0.3, checked: str = "auto", checked_radius: float = 1.0,
+                 check_distance: float = 4.0):
         super().__init__(seed)
+        if checked not in CHECKED:
+            raise ValueError(f"checked: expected auto, on or off, got {checked!r}")
+        self.checked = checked
+        self._checked: list[np.ndarray] = []  # this episode's checked goal-category centres (odometry x, y)
+        self._pending: np.ndarray | None = None  # the last chosen view's, recorded when the next cycle starts
+        self.intrinsics = None  # the agent's camera (attach_camera); else the views' size at the default field of view
         if target not in TARGETS:
             raise ValueError(f"target: expected category or instance, got {target!r}")
         if target == "instance" and semantics != "learned":
@@ -112,7 +136,8 @@ class OfflinePlanner(Planner):
         for k, v in (("w_target", w_target), ("w_cooc", w_cooc), ("w_open", w_open), ("w_novel", w_novel),
                      ("min_target_share", min_target_share), ("min_share", min_share),
                      ("cooc_min_depth", cooc_min_depth), ("w_unexplored", w_unexplored),
-                     ("unexplored_radius", unexplored_radius), ("unmatched_target", unmatched_target)):
+                     ("unexplored_radius", unexplored_radius), ("unmatched_target", unmatched_target),
+                     ("checked_radius", checked_radius), ("check_distance", check_distance)):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"{k}: expected a number >= 0, got {v!r}")
         self.w = {"target": float(w_target), "cooccurrence": float(w_cooc), "open_space": float(w_open),
@@ -121,6 +146,8 @@ class OfflinePlanner(Planner):
             raise ValueError(f"unexplored_radius: expected a number > 0, got {unexplored_radius!r}")
         self.unexplored_radius = float(unexplored_radius)
         self.unmatched_target = float(unmatched_target)
+        self.checked_radius = float(checked_radius)
+        self.check_distance = float(check_distance)
         self.min_target_share = float(min_target_share)
         self.min_share = float(min_share)
         self.cooc_min_depth = float(cooc_min_depth)
@@ -141,6 +168,64 @@ class OfflinePlanner(Planner):
         category as text (the task gives only the goal image), one more privilege there; with learned semantics
         it is what the agent's segmenter sees in the goal image (none seen: no target term), no privilege."""
         return self.privileged + ([PRIV_GOAL_CATEGORY] if task == "insinav" and self.privileged else [])
+
+    def reset(self, seed: int | None = None) -> None:
+        super().reset(seed)
+        self._checked, self._pending = [], None
+
+    def attach_camera(self, intrinsics) -> None:
+        """The agent's camera (the agent calls this at reset): the ``checked`` rule unprojects with it."""
+        self.intrinsics = intrinsics
+        self._checked, self._pending = [], None
+
+    def checks(self, goal: Goal) -> bool:
+        """Whether the ``checked`` rule is on for this goal's task (and the planner sees depth and waypoints)."""
+        if self.input_set == "vlm" or self.checked == "off":
+            return False
+        return self.checked == "on" or goal.task == "insinav"
+
+    def _target_points(self, o, goal: Goal):
+        """(the option's goal-category pixel mask with a measured depth, their (N, 2) odometry points) or None."""
+        if o.semantic is None or o.depth is None or goal.category_index is None:
+            return None
+        from imaginenav_eval.agent.detector import unproject_to_odom
+        from imaginenav_eval.agent.types import Intrinsics
+
+        sem = np.asarray(o.semantic)
+        dep = np.asarray(o.depth, np.float64)
+        if dep.shape != sem.shape:
+            return None
+        m = (sem == goal.category_index) & np.isfinite(dep) & (dep > 0)
+        rows, cols = np.nonzero(m)
+        cam = self.intrinsics
+        if cam is None or (cam.height, cam.width) != sem.shape:
+            kw = {} if cam is None else {"hfov_deg": cam.hfov_deg}
+            cam = Intrinsics(width=sem.shape[1], height=sem.shape[0], **kw)
+        return m, unproject_to_odom(rows, cols, dep[rows, cols], np.asarray(o.pose, np.float64), cam)
+
+    def _skip_checked(self, options, goal: Goal) -> tuple[list, list]:
+        """(the options with goal-category pixels near a checked centre set to background, per option: the
+        centre of its remaining goal-category pixels or None, and how many pixels were skipped)."""
+        out, meta = [], []
+        C = np.stack(self._checked) if self._checked else None
+        for o in options:
+            tp = self._target_points(o, goal)
+            if tp is None or not tp[0].any():
+                out.append(o)
+                meta.append((None, 0))
+                continue
+            m, pts = tp
+            drop = np.zeros(len(pts), bool)
+            if C is not None:
+                drop = np.sqrt(((pts[:, None, :] - C[None]) ** 2).sum(-1)).min(axis=1) <= self.checked_radius
+            if drop.any():
+                sem = np.array(o.semantic, copy=True)
+                rows, cols = np.nonzero(m)
+                sem[rows[drop], cols[drop]] = 0
+                o = dataclasses.replace(o, semantic=sem)
+            out.append(o)
+            meta.append((pts[~drop].mean(axis=0) if (~drop).any() else None, int(drop.sum())))
+        return out, meta
 
     def attach_detector(self, detector) -> None:
         """The episode's detector (the agent calls this at reset): the instance target reads a matcher's
@@ -268,6 +353,8 @@ class OfflinePlanner(Planner):
 
         if self.target == "instance" and self.instance is not None:
             out.append(GOAL_IMAGE_MATCHED)
+        if not vlm and self.checked != "off":
+            out.append("checked-targets(own choices" + (", insinav)" if self.checked == "auto" else ")"))
         return (out + (["goal-category-text"] if self._goal_text else [])
                 + ([GOAL_CATEGORY_FROM_IMAGE] if self._goal_from_image else []))
 
@@ -291,6 +378,9 @@ class OfflinePlanner(Planner):
         """Every option's terms and total (what :meth:`choose` decides on); for reports and tests."""
         if self.semantics == "learned":
             options = self.learned_maps(options)
+        checked = None
+        if self.checks(goal):
+            options, checked = self._skip_checked(options, goal)
         like_vlm = self.input_set == "vlm"
         if like_vlm:  # only what the VLM planner is shown: no depth, no poses, its keyframes
             options = [dataclasses.replace(o, depth=None) for o in options]
@@ -311,27 +401,36 @@ class OfflinePlanner(Planner):
             op = self._open(o.depth)
             T[i] = (target, cooc, 0.5 if op is None else op, 0.0 if nov is None else nov[i],
                     0.0 if unexp is None else unexp[i])
+            if checked is not None:
+                rec.update(target_centre=checked[i][0], skipped_checked=checked[i][1])
             info.append({**rec, "open_known": op is not None})
         if like_vlm:
             T[:, 2] = 0.0  # the open-space term is off, not "unknown depth" (0.5)
         W = np.array([self.w[t] for t in self.TERMS])
         C = T * W
         return {"terms": T, "contrib": C, "total": C.sum(axis=1), "info": info, "novelty_used": nov is not None,
-                "unexplored_used": unexp is not None,
+                "unexplored_used": unexp is not None, "checked": len(self._checked) if checked is not None else None,
                 "semantic_used": any(o.semantic is not None for o in options)}
 
     def _choose(self, options, keyframes, goal, *, step, embed) -> Decision:
+        if self._pending is not None:  # the previous cycle's agent walked to look at it: not the goal
+            self._checked.append(self._pending)
+            self._pending = None
         sc = self.score(options, keyframes, goal, embed=embed)
         total = sc["total"]
         best = np.flatnonzero(total >= total.max() - 1e-9)
         tie = len(best) > 1
         k = int(best[self._rng(step).integers(len(best))]) if tie else int(best[0])
+        centre = sc["info"][k].get("target_centre")
+        if centre is not None and sc["terms"][k, 0] > 0 and \
+                float(np.hypot(*(centre - np.asarray(options[k].pose, np.float64)[:2]))) <= self.check_distance:
+            self._pending = centre
         reason = self._reason(options, goal, sc, k, best)
         self.log.append({"step": int(step), "choice": int(options[k].index),
                          "scores": [round(float(x), 4) for x in total],
                          "terms": {t: [round(float(x), 4) for x in sc["terms"][:, j]]
                                    for j, t in enumerate(self.TERMS)},
-                         "reason": reason})
+                         "reason": reason, **({"checked": sc["checked"]} if sc["checked"] is not None else {})})
         return Decision(choice=int(options[k].index), reason=reason)
 
     def _reason(self, options, goal, sc, k, best) -> str:
@@ -344,6 +443,9 @@ class OfflinePlanner(Planner):
         elif info[k]["target_share"] > 0 and sc["terms"][k, 0] > 0:
             parts.append(f"{goal.category} visible ({100 * info[k]['target_share']:.1f}% of pixels"
                          + (", not matched as the goal instance)" if "instance_share" in info[k] else ")"))
+        skipped = [label(i) for i in range(len(options)) if info[i].get("skipped_checked")]
+        if skipped:
+            parts.append(f"{goal.category} already checked skipped in {', '.join(skipped)}")
         if info[k]["seen"]:
             parts.append(f"co-occurrence (objects >= {self.cooc_min_depth:g} m) "
                          + ", ".join(f"{c} {100 * s:.1f}%×{w:.2f}" for c, s, w in info[k]["seen"][:3])
