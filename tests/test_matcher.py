@@ -336,16 +336,20 @@ def test_eval_with_the_matcher_is_unprivileged_on_insinav(tmp_path, seg_ckpt, ma
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["config"]["spec"]["matcher"] == str(matcher_run)
     assert "planner_target" not in cfg["config"]["spec"]  # the default, category: earlier runs keep their digest
+    assert "planner_checked" not in cfg["config"]["spec"]  # the default, auto: earlier runs keep their digest
+    assert all("checked-targets(own choices, insinav)" in r["info"]["planner"]["inputs"] for r in recs)
     # the planner's instance target: still nothing privileged, the goal image among the planner's inputs
     out1 = tmp_path / "instance"
     res = run_cli("eval", "--episodes", episodes, *BASE, "--task", "insinav", "--detector", "matcher",
                   "--planner-semantics", "learned", "--perception", seg_ckpt, "--matcher", matcher_run,
-                  "--planner-target", "instance", "--out", out1)
+                  "--planner-target", "instance", "--planner-checked", "off", "--out", out1)
     assert res.exit_code == 0, res.output
     recs = result_lines(out1)
     assert len(recs) == 2 and all(r["privileged"] == [] for r in recs)
     assert all("goal-image(matched in imagined-rgb)" in r["info"]["planner"]["inputs"] for r in recs)
-    assert json.loads((out1 / "config.json").read_text())["config"]["spec"]["planner_target"] == "instance"
+    spec1 = json.loads((out1 / "config.json").read_text())["config"]["spec"]
+    assert spec1["planner_target"] == "instance" and spec1["planner_checked"] == "off"
+    assert not any(i.startswith("checked-targets") for r in recs for i in r["info"]["planner"]["inputs"])
     assert len(cfg["provenance"]["inputs"]["--matcher"]["sha256"]) == 64
     # the learned preset on all tasks: the segmenter on ObjectNav, the matcher on InsINav, nothing privileged
     out2 = tmp_path / "all"
