@@ -142,24 +142,29 @@ def validate_spec(spec) -> None:
         check_predicted_distance(spec.w2i)
 
 
+def _offline_planner_only(flag: str, value, spec) -> None:
+    """``flag value`` is an option of the framework's offline planner: a one-line error for another agent or planner."""
+    if not (spec.agent == "imaginenav" and spec.planner == "offline"):
+        raise UserError(f"{flag} {value}: an option of the offline planner "
+                        f"(--agent {spec.agent}, --planner {spec.planner})")
+
+
 def _validate_perception(spec) -> None:
     """The learned-perception options: a checkpoint exactly when something uses it, a valid rule."""
     from imaginenav_eval.agent.perception import needs_perception, parse_rule
 
     if spec.planner_semantics not in ("truth", "learned"):
         raise UserError(f"--planner-semantics {spec.planner_semantics!r}: choose truth or learned")
-    if spec.planner_semantics != "truth" and not (spec.agent == "imaginenav" and spec.planner == "offline"):
-        raise UserError(f"--planner-semantics {spec.planner_semantics}: an option of the offline planner "
-                        f"(--agent {spec.agent}, --planner {spec.planner})")
+    if spec.planner_semantics != "truth":
+        _offline_planner_only("--planner-semantics", spec.planner_semantics, spec)
     matcher = getattr(spec, "matcher", None)
     from imaginenav_eval.agent.planners.offline import CHECKED, TARGETS
 
     checked = getattr(spec, "planner_checked", "auto")
     if checked not in CHECKED:
         raise UserError(f"--planner-checked {checked!r}: choose auto, on or off")
-    if checked != "auto" and not (spec.agent == "imaginenav" and spec.planner == "offline"):
-        raise UserError(f"--planner-checked {checked}: an option of the offline planner "
-                        f"(--agent {spec.agent}, --planner {spec.planner})")
+    if checked != "auto":
+        _offline_planner_only("--planner-checked", checked, spec)
     target = getattr(spec, "planner_target", "category")
     if target not in TARGETS:
         raise UserError(f"--planner-target {target!r}: choose category or instance")

@@ -185,7 +185,8 @@ class OfflinePlanner(Planner):
         return self.checked == "on" or goal.task == "insinav"
 
     def _target_points(self, o, goal: Goal):
-        """(the option's goal-category pixel mask with a measured depth, their (N, 2) odometry points) or None."""
+        """(rows, cols of the option's goal-category pixels with a measured depth, their (N, 2) odometry points)
+        or None when the option has no semantic map or depth."""
         if o.semantic is None or o.depth is None or goal.category_index is None:
             return None
         from imaginenav_eval.agent.detector import unproject_to_odom
@@ -201,7 +202,7 @@ class OfflinePlanner(Planner):
         if cam is None or (cam.height, cam.width) != sem.shape:
             kw = {} if cam is None else {"hfov_deg": cam.hfov_deg}
             cam = Intrinsics(width=sem.shape[1], height=sem.shape[0], **kw)
-        return m, unproject_to_odom(rows, cols, dep[rows, cols], np.asarray(o.pose, np.float64), cam)
+        return rows, cols, unproject_to_odom(rows, cols, dep[rows, cols], np.asarray(o.pose, np.float64), cam)
 
     def _skip_checked(self, options, goal: Goal) -> tuple[list, list]:
         """(the options with goal-category pixels near a checked centre set to background, per option: the
@@ -210,17 +211,16 @@ class OfflinePlanner(Planner):
         C = np.stack(self._checked) if self._checked else None
         for o in options:
             tp = self._target_points(o, goal)
-            if tp is None or not tp[0].any():
+            if tp is None or not len(tp[0]):
                 out.append(o)
                 meta.append((None, 0))
                 continue
-            m, pts = tp
+            rows, cols, pts = tp
             drop = np.zeros(len(pts), bool)
             if C is not None:
                 drop = np.sqrt(((pts[:, None, :] - C[None]) ** 2).sum(-1)).min(axis=1) <= self.checked_radius
             if drop.any():
                 sem = np.array(o.semantic, copy=True)
-                rows, cols = np.nonzero(m)
                 sem[rows[drop], cols[drop]] = 0
                 o = dataclasses.replace(o, semantic=sem)
             out.append(o)
