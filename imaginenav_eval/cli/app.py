@@ -79,6 +79,7 @@ train_app.command("quantize")(train_commands.train_quantize)
 bench_app.command("train")(train_commands.bench_train)
 train_app.command("pointnav")(_pointnav.train_pointnav)
 eval_app.command("pointnav")(_pointnav.eval_pointnav)
+eval_app.command("label-ceiling")(_sim.eval_label_ceiling)
 
 # --- learned perception (cli/perception.py) ---
 train_app.command("perception")(_perception.train_perception)

@@ -374,3 +374,65 @@ def bench_demos(
         res = bench_collect(episodes=episodes, size=size, demonstrator=demonstrator, fmt=fmt, core=core,
                             episodes_per_house=per_house, noise=noise, workers=workers)
         _print_table(res, as_json)
+
+
+def eval_label_ceiling(
+    out: Annotated[Path, typer.Option("--out", help="Output folder (summary.json card, summary.md, ceiling.png).")],
+    split: Annotated[str, typer.Option("--split", help="Split whose houses the demonstrator plays (its episode "
+                                       "sampling).")] = "grid-val",
+    houses: Annotated[int, typer.Option("--houses", help="The split's first N houses.")] = 4,
+    per_house: Annotated[int, typer.Option("--episodes-per-house", help="Human-like ObjectNav episodes per house "
+                                           "(many, so that poses recur across episodes).")] = 160,
+    states: Annotated[int, typer.Option("--states", help="Pairs scored per episode (among those the pair rule "
+                                        "keeps).")] = 10,
+    draw_states: Annotated[int, typer.Option("--draw-states", help="Of those, pairs per episode replayed for the "
+                                             "state-aware ceiling (0: none).")] = 1,
+    draws: Annotated[int, typer.Option("--draws", help="Fresh continuations per replayed pair.")] = 6,
+    radius: Annotated[float, typer.Option("--radius", help="Pose neighbours: within this many metres ...")] = 0.25,
+    max_yaw: Annotated[float, typer.Option("--max-yaw", help="... and degrees of heading.")] = 15.0,
+    min_neighbours: Annotated[int, typer.Option("--min-neighbours", help="Pairs with fewer neighbours are not "
+                                                "scored by the neighbour study.")] = 3,
+    horizon: Annotated[int, typer.Option("--horizon", help="T, as in build-dataset.")] = 11,
+    w2i: Annotated[Optional[Path], typer.Option("--w2i", help="A Where2Imagine run or checkpoint to score on the "
+                                                "same pairs and draws.")] = None,
+    size: Annotated[int, typer.Option("--size", help="Image size of the demonstrations (as collect-demos).")] = 128,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the demonstrator (collect-demos' --seed), of the "
+                                      "sampled pairs and of the bootstrap.")] = 0,
+    workers: Annotated[int, typer.Option("-j", "--workers", help="Worker processes (the same result for any "
+                                         "-j).")] = 1,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output folder.")] = False,
+    progress: Annotated[Optional[bool], _PROGRESS] = None,
+) -> None:
+    """How predictable the Where2Imagine label is, from the human-like demonstrator's own behaviour.
+
+    Two studies on the same pairs. Pose neighbours: each pair predicted by the median label of other episodes' pairs at nearly the same pose in the same house; a view is a function of the pose, so a model of O_t alone can do little better. State-aware ceiling: pairs replayed with the demonstrator's randomness up to t and fresh randomness after it (--draws times); each draw predicted by the others of its pair. MAE gains over predicting the mean with 95 % CIs, Δθ class accuracy over the majority, and --w2i's on the same pairs. The demonstrator uses privileged semantics, as in collect-demos.
+    """  # noqa: E501
+    import time
+
+    from imaginenav_data.errors import UserError, cli_errors
+
+    with cli_errors():
+        from imaginenav_eval.demonstrators.ceiling import CeilingOptions, label_ceiling, write_ceiling
+
+        if out.exists() and not overwrite:
+            raise UserError(f"{out}: output already exists (pass --overwrite to replace it)")
+        if workers < 1:
+            raise UserError(f"-j {workers}: must be at least 1")
+        if w2i is not None and not w2i.exists():
+            raise UserError(f"--w2i {w2i}: no such run or checkpoint")
+        cfg = CeilingOptions(split=split, houses=houses, episodes_per_house=per_house, states=states,
+                             draw_states=draw_states, draws=draws, radius_m=radius, max_yaw_deg=max_yaw,
+                             min_neighbours=min_neighbours, seed=seed, size=size, horizon=horizon)
+        cfg.validate()
+        t0 = time.perf_counter()
+        result, sts = label_ceiling(cfg, w2i=w2i, workers=workers, progress=_progress(progress))
+        write_ceiling(out, cfg, result, sts, w2i=w2i, seconds=time.perf_counter() - t0, overwrite=overwrite)
+        parts = []
+        for study, name in (("neighbours", "neighbours"), ("ceiling", "ceiling")) + ((("neighbours", "model"),)
+                                                                                      if w2i is not None else ()):
+            d = result[study].get("dims")
+            if d:
+                parts.append(f"{name} " + ", ".join(f"{k} {100 * d[k][f'gain_{name}']['value']:.1f} %"
+                                                    for k in ("dx", "dy", "dtheta")))
+        typer.echo(f"{result['pool_pairs']} pairs of {result['episodes']} episodes; MAE gain over the mean: "
+                   + "; ".join(parts) + f" -> {out}")
