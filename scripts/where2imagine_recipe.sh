@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
-# The recommended Where2Imagine when a few more CPU minutes are available than the quickstart's budget:
+# A stronger model of the Where2Imagine label than the quickstart's, for a few more CPU minutes:
 # 1,000 human-like demonstrations (grid-train houses 1000-1099, 5x the quickstart's) and the Δθ
 # classification head, 3 epochs at 64 px; then its int8 copy and the memory thresholds calibrated to its
 # encoder, so it drops into `imaginenav eval --w2i OUT/where2imagine-int8 --memory-thresholds
 # OUT/memory-thresholds/thresholds.json`; last, `eval label-ceiling` scores it against what the view decides
 # on unseen grid-val houses. CPU cost here: about 25 min on 2 cores shared with two eval workers
 # (demos 6.4 min, pairs 0.7, training 13.2, label-ceiling 1.5); the figures are in docs/train.md
-# ("How much of the label the view decides").
+# ("How much of the label the view decides"). Downstream it is level with the quickstart's model on Table 2
+# row 3 (200 grid-val ObjectNav episodes: 52.0 against 51.5 % SR).
 #
 #   bash scripts/where2imagine_recipe.sh [OUT]     # OUT defaults to runs/w2i-recipe
 #
