@@ -2,11 +2,13 @@
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 from clitools import one_line_error, run_cli
 
+import imaginenav_eval
 from imaginenav_eval.demonstrators import make_demonstrator
 from imaginenav_eval.demonstrators.ceiling import (
     CeilingOptions,
@@ -181,4 +183,8 @@ def test_label_ceiling_command_is_reproducible_and_checks_its_input(tmp_path):
                    "--draw-states")
     one_line_error(run_cli("eval", "label-ceiling", "--radius", 0, "--out", tmp_path / "c"), "--radius")
     one_line_error(run_cli("eval", "label-ceiling", "--w2i", tmp_path / "nope", "--out", tmp_path / "c"), "--w2i")
+    pointnav = Path(imaginenav_eval.__file__).parent / "models" / "pointnav-grid-v1"
+    one_line_error(run_cli("eval", "label-ceiling", "--w2i", pointnav, "--houses", 1, "--out", tmp_path / "c"),
+                   "not a where2imagine")
+    one_line_error(run_cli("eval", "label-ceiling", "--split", "nope", "--out", tmp_path / "c"), "unknown split")
     assert not (tmp_path / "c").exists()
