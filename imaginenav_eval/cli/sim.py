@@ -423,16 +423,14 @@ def eval_label_ceiling(
         cfg = CeilingOptions(split=split, houses=houses, episodes_per_house=per_house, states=states,
                              draw_states=draw_states, draws=draws, radius_m=radius, max_yaw_deg=max_yaw,
                              min_neighbours=min_neighbours, seed=seed, size=size, horizon=horizon)
-        cfg.validate()
         t0 = time.perf_counter()
         result, sts = label_ceiling(cfg, w2i=w2i, workers=workers, progress=_progress(progress))
         write_ceiling(out, cfg, result, sts, w2i=w2i, seconds=time.perf_counter() - t0, overwrite=overwrite)
         parts = []
-        for study, name in (("neighbours", "neighbours"), ("ceiling", "ceiling")) + ((("neighbours", "model"),)
-                                                                                      if w2i is not None else ()):
+        studies = [("neighbours", "neighbours"), ("ceiling", "ceiling")] + [("neighbours", "model")] * bool(w2i)
+        for study, name in studies:
             d = result[study].get("dims")
             if d:
-                parts.append(f"{name} " + ", ".join(f"{k} {100 * d[k][f'gain_{name}']['value']:.1f} %"
-                                                    for k in ("dx", "dy", "dtheta")))
+                parts.append(f"{name} " + ", ".join(f"{k} {100 * d[k][f'gain_{name}']['value']:.1f} %" for k in d))
         typer.echo(f"{result['pool_pairs']} pairs of {result['episodes']} episodes; MAE gain over the mean: "
                    + "; ".join(parts) + f" -> {out}")

@@ -1,18 +1,20 @@
-"""How predictable is the Where2Imagine label? The demonstrator re-run from the same states.
+"""How predictable is the Where2Imagine label? ``imaginenav eval label-ceiling``.
 
-``imaginenav eval label-ceiling``. The label of a pair (O_t, P_t+T) is where the demonstrator is T
-steps later, and the human-like demonstrator decides with randomness (which door, a glance, a
-random turn). For sampled pairs of its demonstrations (episode, frame t) the episode is replayed with
-the same randomness up to t and fresh randomness after it, ``draws`` times: draws of the label from
-the demonstrator's own distribution *given everything it knows at t* (pose, plan, rooms visited,
-target seen). Each draw is kept only if it passes the pair rule (its episode lasts to t + T and
-|Δθ| <= 30°), as the dataset would keep it.
+The label of a pair (O_t, P_t+T) is where the human-like demonstrator is T steps later, which depends on
+what it looks for, where it has been and its own random choices. Two predictors no model can be given
+bound what a model of O_t can learn, scored on the same sampled pairs (gains over predicting the mean
+label, CIs resampling episodes):
 
-A predictor that knew that whole state could at best predict a draw with the median of the other
-draws of its state (the MAE-optimal value; the mode for the Δθ class; the mean for the squared error).
-Its error against "predict the mean of all draws" is the **ceiling** of the gain any model can show
-on these labels; a model that sees only O_t knows less than the state, so its gain is lower. With
-``w2i`` the model's prediction from O_t is scored against the same draws, beside the ceiling.
+1. **Pose neighbours**: many episodes are played in the same houses, and each scored pair is predicted
+   by the median label (the most frequent Δθ class) of the pairs of *other* episodes of its house within
+   ``radius_m`` and ``max_yaw_deg`` of its pose. In a static house the view is a function of the pose,
+   so this estimates the best a model of the view alone can do.
+2. **The state-aware ceiling**: ``draw_states`` pairs per episode are replayed with the same randomness
+   up to t and fresh randomness after it, ``draws`` times (draws the pair rule would drop are left out);
+   each draw is predicted by the median of the other draws of its pair, a predictor that knows
+   everything the demonstrator knew at t.
+
+With ``w2i`` a Where2Imagine model's prediction from O_t is scored on the same pairs and draws.
 """
 
 from __future__ import annotations
@@ -25,8 +27,10 @@ import numpy as np
 from imaginenav_data.errors import UserError
 from imaginenav_data.pair_rule import DTHETA_TOLERANCE_RAD, PairOptions, select_pairs
 from imaginenav_data.poses import relative_pose
+from imaginenav_train.where2imagine import nearest_class
 
 DIMS = ("dx", "dy", "dtheta")
+_THETA_CLASSES = np.radians([-30.0, 0.0, 30.0])
 
 
 @dataclasses.dataclass
@@ -193,30 +197,23 @@ def _episode(unit):
 
 
 def _loo(values: np.ndarray, how: str) -> np.ndarray:
-    """Each value predicted from the others of its state: median, mean or mode (Δθ classes)."""
-    n = len(values)
-    out = np.empty(n)
-    for i in range(n):
-        rest = np.delete(values, i)
-        out[i] = robust_centre(rest, how)
-    return out
+    """Each value predicted from the others of its state: their median, or their mode (Δθ classes)."""
+    return np.array([robust_centre(np.delete(values, i), how) for i in range(len(values))])
 
 
 def robust_centre(values: np.ndarray, how: str) -> float:
-    """median, mean, or mode of Δθ classes (ties: the class nearest 0, then the smaller)."""
+    """The median, or (``mode``) the most frequent Δθ class in rad (ties: the class nearest 0, then the smaller)."""
     values = np.asarray(values, np.float64)
     if how == "median":
         return float(np.median(values))
-    if how == "mean":
-        return float(values.mean())
     cls, counts = np.unique(theta_class(values), return_counts=True)
     best = cls[counts == counts.max()]
     return float(best[np.argmin(np.abs(best) + 1e-9 * best)]) * math.radians(30.0)
 
 
 def theta_class(v) -> np.ndarray:
-    """Δθ (rad) -> -1 / 0 / +1 (30° steps)."""
-    return np.rint(np.asarray(v, np.float64) / math.radians(30.0)).clip(-1, 1)
+    """Δθ (rad) -> -1 / 0 / +1: the nearest of the pair rule's three values (-30°, 0, +30°)."""
+    return (nearest_class(v, _THETA_CLASSES) - 1).astype(np.float64).reshape(np.shape(v))
 
 
 def neighbour_predictions(states: list[dict], pools: dict, cfg: CeilingOptions):
@@ -388,7 +385,7 @@ def label_ceiling(cfg: CeilingOptions, *, w2i=None, workers: int = 1, progress: 
 
 
 def _pct(v) -> str:
-    return "–" if v is None else f"{100 * v['value']:.1f} % [{100 * v['ci95'][0]:.1f}, {100 * v['ci95'][1]:.1f}]"
+    return f"{100 * v['value']:.1f} % [{100 * v['ci95'][0]:.1f}, {100 * v['ci95'][1]:.1f}]"
 
 
 def _pp(v) -> str:
