@@ -108,6 +108,27 @@ def test_gaussian_rgb_has_the_intensity_as_sigma(which, intensity):
     assert np.array_equal(N.gaussian_rgb(x, src, 0.0), x)
 
 
+@pytest.mark.parametrize("far", [5.0, None])
+@pytest.mark.parametrize("mult,intensity", [(1.0, 0.1), (2.0, 0.2), (0.0, 0.1)])
+def test_in_place_camera_noise_is_depth_then_rgb_bit_for_bit(far, mult, intensity):
+    """The simulator's fused path (both maps written over, one call for a frame's draws) gives the bytes
+    that redwood_depth then gaussian_rgb give from the same source state, frame after frame."""
+    pool = N.NormalPool(3, size=1 << 18)
+    noise = noise_options("pointnav-2020", depth_multiplier=mult, rgb=intensity)
+    fused, general = (N.NormalSource(np.random.default_rng(11), pool) for _ in range(2))
+    rng = np.random.default_rng(0)
+    for i in range(12):
+        shape = [(32, 32), (6, 32, 32), (24, 40)][i % 3]
+        d = rng.uniform(0.05, 7.0, shape).astype(np.float32)
+        d[rng.random(shape) < 0.2] = 5.0  # the far clip
+        x = rng.integers(0, 256, shape + (3,), dtype=np.uint8)
+        got = N.sensor_noise({"depth": d.copy(), "rgb": x.copy()}, noise, fused, far, overwrite=True)
+        want_d = N.redwood_depth(d.copy(), general, mult, far=far)
+        want_x = N.gaussian_rgb(x.copy(), general, intensity)
+        assert got["depth"].tobytes() == want_d.tobytes() and got["rgb"].tobytes() == want_x.tobytes(), i
+    taken = [p for key, p in fused._plans.items() if key[0] == "camera"]
+    assert len(taken) == 3 and all(p is not False for p in taken) == (mult > 0)
+
 # ------------------------------------------------------------------------------------------ actuation
 @pytest.mark.parametrize("kind", ["move", "turn"])
 @pytest.mark.parametrize("mult", [0.5, 1.0])

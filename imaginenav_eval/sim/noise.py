@@ -271,11 +271,9 @@ def _jitter_frames(values: np.ndarray, scale: float, shape):
 
 
 def _saturating_table(values: np.ndarray, scale: float):
-    """``rint(values * scale)`` split into uint8 positive and negative parts, and 255 - positive part."""
+    """``rint(values * scale)`` split into uint8 positive and negative parts."""
     v = np.clip(_rounded_table(values, scale), -255, 255)
-    pos = np.maximum(v, 0).astype(np.uint8)
-    neg = np.maximum(-v, 0).astype(np.uint8)
-    return pos, neg, (255 - pos).astype(np.uint8)
+    return np.maximum(v, 0).astype(np.uint8), np.maximum(-v, 0).astype(np.uint8)
 
 
 class NormalSource:
@@ -347,12 +345,12 @@ class NormalSource:
         a, b = bounds[k], bounds[k + 1]
         return pos[a:b], src[a:b]
 
-    def saturating(self, n: int, scale: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``rint(N(0, scale²))`` over n samples as uint8 (positive part, negative part, 255 - positive)."""
+    def saturating(self, n: int, scale: float) -> tuple[np.ndarray, np.ndarray]:
+        """``rint(N(0, scale²))`` over n samples as uint8 (positive part, negative part)."""
         t, off = self._window("saturating", n, scale, _saturating_table)
         if t is None:
             return _saturating_table(self.rng.standard_normal(n, dtype=np.float32), scale)
-        return t[0][off:off + n], t[1][off:off + n], t[2][off:off + n]
+        return t[0][off:off + n], t[1][off:off + n]
 
     def depth_frame(self, shape, jitter_px: float, sigma: float):
         """:func:`redwood_depth`'s draws for one frame of ``shape``: its jitter (shifted pixels, the pixels
@@ -464,32 +462,43 @@ def redwood_depth(depth, rng, multiplier: float = 1.0, far: float | None = None,
 
 
 def _redwood(d: np.ndarray, src: NormalSource, m: float, far, overwrite: bool) -> np.ndarray:
-    # k = rint((35.130 / d + N(0, sigma²)) * 8): the disparity in 1/8 steps; back to depth 35.130 / (k / 8).
-    # A reading is kept where k > 0 and 35.130 / (k / 8) is finite and within ``far`` (and, with ``far``, its
-    # clean jittered reading was not at the far clip). For k > 0 (whole or +inf), 35.130 / (k / 8) is
-    # +0 (k = inf: d = 0) or positive, and every other k (0, negative, NaN) gives -0, a negative, +-inf or NaN:
-    # so the test is one unsigned comparison of the result's bits, 0 <= bits <= bits(far) (floats >= +0 sort
-    # as their bits, and the sign bit puts negatives above them), and the dropped readings are zeroed as bits.
-    # Work arrays kept by the source, one numpy call per step (this runs on every frame; floating-point
-    # errors are ignored by the caller).
-    shape, c = d.shape, _REDWOOD_C
+    shape = d.shape
     kf, k, seen, valid = src.work(shape)
     thr, bound = _far_limits(far)
-    np.divide(c, d, out=k)  # (the only read of d: the result may go into it)
     if overwrite and d.flags.c_contiguous and d.flags.writeable:
-        out, bits = d, d.view(np.uint32)
+        out = d
     else:
-        bits = np.empty(shape, np.uint32)
-        out = bits.view(np.float32)
-    if m > 0:  # the jitter moves the clean readings (as disparities: the same gather) before the noise
+        out = np.empty(shape, np.uint32).view(np.float32)
+    pos = at = z = None
+    if m > 0:
         pos, at, z = src.depth_frame(shape, REDWOOD_JITTER_PX * m, REDWOOD_DISPARITY_SIGMA * m / REDWOOD_QUANTUM)
+    _redwood_arithmetic(d, out, k, kf, seen, valid, pos, at, z, thr, bound)
+    return out
+
+
+def _redwood_arithmetic(d, out, k, kf, seen, valid, pos, at, z, thr, bound) -> None:
+    """The redwood-like depth of ``d`` into ``out`` (it may be ``d``): k, kf, seen, valid are work arrays
+    (k of d's shape, kf its flat view); ``pos``, ``at``, ``z``: the frame's jitter and normals (None: a
+    multiplier of 0); ``thr``, ``bound``: :func:`_far_limits`. Floating-point errors are ignored by the caller.
+
+    k = rint((35.130 / d + N(0, sigma²)) * 8): the disparity in 1/8 steps; back to depth 35.130 / (k / 8).
+    A reading is kept where k > 0 and 35.130 / (k / 8) is finite and within ``far`` (and, with ``far``, its
+    clean jittered reading was not at the far clip). For k > 0 (whole or +inf), 35.130 / (k / 8) is +0
+    (k = inf: d = 0) or positive, and every other k (0, negative, NaN) gives -0, a negative, +-inf or NaN: so
+    the test is one unsigned comparison of the result's bits, 0 <= bits <= bits(far) (floats >= +0 sort as
+    their bits, and the sign bit puts negatives above them), and the dropped readings are zeroed as bits.
+    One numpy call per step into the work arrays: this runs on every frame."""
+    c = _REDWOOD_C
+    np.divide(c, d, out=k)  # (the only read of d: the result may go into it)
+    if pos is not None:  # the jitter moves the clean readings (as disparities: the same gather) before the noise
         kf[pos] = kf[at]  # the right side is gathered first: in place is safe
     if thr is not None:  # a clean reading at the far clip: nothing within range, dropped
         np.greater(k, thr, out=seen)
-    if m > 0:
+    if z is not None:
         np.add(kf, z, out=kf)
     np.rint(k, out=k)
     np.divide(c, k, out=out)
+    bits = out.view(np.uint32)
     if bound is None:
         bits.fill(0)
     else:
@@ -497,30 +506,89 @@ def _redwood(d: np.ndarray, src: NormalSource, m: float, far, overwrite: bool) -
         if thr is not None:
             np.logical_and(valid, seen, out=valid)
         np.multiply(bits, valid, out=bits)
+
+
+def _saturating_add(x: np.ndarray, pos: np.ndarray, neg: np.ndarray, out=None, work=None) -> np.ndarray:
+    """``x`` (uint8, flat) plus ``pos`` then minus ``neg`` (uint8 of x's size), saturating at 0 and 255:
+    ``min(x, 255 - pos) + pos``, then ``max(., neg) - neg``; 255 - pos is ~pos (into ``work``, if given)."""
+    out = np.minimum(x, np.invert(pos, out=work), out=out)
+    out += pos
+    np.maximum(out, neg, out=out)
+    out -= neg
     return out
 
 
 def gaussian_rgb(rgb, rng, intensity: float, *, overwrite: bool = False) -> np.ndarray:
     """uint8 image (..., 3) plus Gaussian noise of σ = ``intensity`` on the 0-1 scale, clipped, rounded
     (``rint(x + n) = x + rint(n)`` for integer x, so the noise is rounded to whole levels first and
-    added with saturation: ``min(x, 255 - n+) + n+``, then ``max(., n-) - n-``). ``overwrite``: the
-    result may be written over ``rgb`` (an array the caller gives up)."""
+    added with saturation: :func:`_saturating_add`). ``overwrite``: the result may be written over ``rgb``
+    (an array the caller gives up)."""
     x = np.asarray(rgb, np.uint8)
     if intensity <= 0:
         return x.copy()
-    pos, neg, room = _source(rng).saturating(x.size, 255.0 * intensity)
+    pos, neg = _source(rng).saturating(x.size, 255.0 * intensity)
     xf = x.reshape(-1)
-    out = np.minimum(xf, room, out=xf if overwrite and x.flags.c_contiguous and x.flags.writeable else None)
-    out += pos
-    np.maximum(out, neg, out=out)
-    out -= neg
-    return out.reshape(x.shape)
+    return _saturating_add(xf, pos, neg, out=xf if overwrite and x.flags.c_contiguous and x.flags.writeable
+                           else None).reshape(x.shape)
+
+
+def _camera_plan(src: NormalSource, depth: np.ndarray, rgb: np.ndarray, noise: "NoiseOptions", far):
+    """What :func:`_camera_in_place` needs for these maps' shapes, or False: the general path applies (a map
+    too large for the pool, a multiplier or intensity of 0, a far limit that keeps nothing)."""
+    m, sigma = float(noise.depth_multiplier), float(noise.rgb)
+    shape, n, n_rgb = depth.shape, depth.size, rgb.size
+    thr, bound = _far_limits(far)
+    if not (m > 0 and sigma > 0 and bound is not None and src._pooled(n) and src._pooled(n_rgb)):
+        return False
+    pool = src.pool
+    jitter_px, z_sigma = REDWOOD_JITTER_PX * m, REDWOOD_DISPARITY_SIGMA * m / REDWOOD_QUANTUM
+    bounds, pos, at = pool.cached(("jitter", jitter_px, shape), _jitter_frames, jitter_px, shape)
+    z = pool.cached(("scaled", z_sigma), np.multiply, np.float32(z_sigma))
+    plus, minus = pool.cached(("saturating", 255.0 * sigma), _saturating_table, 255.0 * sigma)
+    kf, k, seen, valid = src.work(shape)
+    return (shape, n, n_rgb, bounds, pos, at, len(bounds) - 1, z, len(pool) - n + 1, plus, minus,
+            len(pool) - n_rgb + 1, np.empty(n_rgb, np.uint8), kf, k, seen, valid, thr, bound, _quiet_context())
+
+
+def _camera_in_place(views: dict, noise: "NoiseOptions", src: NormalSource, far) -> bool:
+    """:func:`sensor_noise` of redwood-like depth and Gaussian RGB written over the maps, bit for bit as
+    :func:`redwood_depth` then :func:`gaussian_rgb` with the same draws in the same order (the jitter
+    frame, the depth window, the RGB window: one call for the three uniforms) and every table looked up
+    once per shape. False: nothing was done (the general path applies)."""
+    d, x = views.get("depth"), views.get("rgb")
+    if (noise.depth != "redwood-like" or d is None or x is None or d.dtype != np.float32 or x.dtype != np.uint8
+            or not (d.flags.c_contiguous and d.flags.writeable and x.flags.c_contiguous and x.flags.writeable)):
+        return False
+    key = ("camera", d.shape, x.size, noise.depth_multiplier, noise.rgb, far)
+    plan = src._plans.get(key)
+    if plan is None:
+        plan = src._plans[key] = _camera_plan(src, d, x, noise, far)
+    if plan is False:
+        return False
+    (shape, n, n_rgb, bounds, pos, at, frames, z, offsets, plus, minus, rgb_offsets, work, kf, k, seen, valid,
+     thr, bound, ctx) = plan
+    u = src.rng.random(3).tolist()  # = three rng.random() calls, as NormalSource.depth_frame then saturating
+    j = min(int(u[0] * frames), frames - 1)
+    off = min(int(u[1] * offsets), offsets - 1)
+    r = min(int(u[2] * rgb_offsets), rgb_offsets - 1)
+    a, b = bounds[j], bounds[j + 1]
+    args = (d, d, k, kf, seen, valid, pos[a:b], at[a:b], z[off:off + n], thr, bound)
+    if ctx is None:
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            _redwood_arithmetic(*args)
+    else:
+        ctx.run(_redwood_arithmetic, *args)
+    xf = x.reshape(-1)
+    _saturating_add(xf, plus[r:r + n_rgb], minus[r:r + n_rgb], out=xf, work=work)
+    return True
 
 
 def sensor_noise(views: dict, noise: "NoiseOptions", rng, far: float, overwrite: bool = False) -> dict:
     """``noise``'s camera noise on rendered maps (a single view or panorama stacks), depth first, then RGB
     (the order the draws come from ``rng``); maps other than depth and RGB pass unchanged. ``overwrite``:
     the noisy maps may be written over the clean ones (the caller's fresh renders, nobody else's)."""
+    if overwrite and isinstance(rng, NormalSource) and _camera_in_place(views, noise, rng, far):
+        return views
     if noise.depth != "none" and "depth" in views:
         views["depth"] = redwood_depth(views["depth"], rng, noise.depth_multiplier, far=far, overwrite=overwrite)
     if noise.rgb > 0 and "rgb" in views:
