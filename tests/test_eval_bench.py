@@ -13,6 +13,7 @@ from imaginenav_data.errors import UserError
     (["--cycles", "-1"], "--cycles"),
     (["--task", "pointnav"], "--task"),
     (["--perception-rule", "50,0.6"], "needs --perception"),
+    (["--baseline-w2i", "/nonexistent/w2i"], "--baseline-w2i"),
 ])
 def test_bad_options_are_one_line_errors(args, needle):
     one_line_error(run_cli("bench", "eval", *args), needle)
@@ -40,6 +41,35 @@ def test_baseline_row_is_read_from_the_baseline_codes_own_bench(tmp_path):
         _baseline_row(bad, "geometric", episodes=2, workers=1, w2i=None, pointnav=None, size=64)
     with pytest.raises(UserError, match="not a checkout"):
         _baseline_row(tmp_path, "geometric", episodes=2, workers=1, w2i=None, pointnav=None, size=64)
+
+
+def test_baseline_runs_its_own_w2i_checkpoint(monkeypatch, tmp_path):
+    """--baseline-w2i: the baseline checkout gets that checkpoint (an older one cannot read int8), this code
+    keeps --w2i, and the row names both; a missing checkpoint is a one-line error before anything runs."""
+    from imaginenav_eval.evaluation import bench
+
+    given = {}
+
+    def base(baseline, ctrl, **kw):
+        given["baseline"] = kw["w2i"]
+        return {"episodes_per_minute": 2.0, "cpu_ms_per_step": 5.0}
+
+    def row(eps, indices, source, ctrl, **kw):
+        given["this"] = kw["w2i"]
+        return {"config": ctrl, "episodes_per_minute": 3.0, "cpu_ms_per_step": 4.0}
+
+    monkeypatch.setattr(bench, "_baseline_row", base)
+    monkeypatch.setattr(bench, "_row", row)
+    out = bench.bench_eval(episodes=2, controllers=("geometric",), cycles=0, w2i="int8-run", baseline="old",
+                           baseline_w2i="float-run")
+    assert given == {"baseline": "float-run", "this": "int8-run"}
+    (r,) = out["rows"]
+    assert r["baseline_w2i"] == "float-run" and r["speedup"] == 1.5
+    bench.bench_eval(episodes=2, controllers=("geometric",), cycles=0, w2i="int8-run", baseline="old")
+    assert given["baseline"] == "int8-run"  # by default the same checkpoint
+    (tmp_path / "imaginenav_eval").mkdir()
+    one_line_error(run_cli("bench", "eval", "--baseline", str(tmp_path), "--baseline-w2i", str(tmp_path / "none")),
+                   "no such checkpoint")
 
 
 def test_planning_cycle_is_the_agents_own_first_step(models):

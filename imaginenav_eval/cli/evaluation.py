@@ -309,6 +309,9 @@ def bench_eval(
     baseline: Annotated[Optional[Path], typer.Option("--baseline", help="A checkout of other code (the previous "
                                                      "release): its own bench eval runs each row too, interleaved "
                                                      "with this code's; medians, their ratio, same results?")] = None,
+    baseline_w2i: Annotated[Optional[Path], typer.Option(
+        "--baseline-w2i", help="The Where2Imagine checkpoint the --baseline checkout runs (default: --w2i): an "
+        "older checkout that cannot read an int8 copy runs the float32 run it was made from.")] = None,
     repeats: Annotated[int, typer.Option("--repeats", help="Runs of each row (and of the baseline's); medians.")] = 1,
     cycles: Annotated[int, typer.Option("--cycles", help="Planning cycles to time at episode starts (oracle NVS, "
                                         "one thread; 0: none).")] = 10,
@@ -342,6 +345,12 @@ def bench_eval(
             raise UserError(f"--baseline {baseline}: not a checkout of this toolkit (no imaginenav_eval folder)")
         if perception_rule and not perception:
             raise UserError("--perception-rule: a rule of the learned detector, which needs --perception CKPT")
+        if baseline_w2i is not None:
+            if baseline is None:
+                raise UserError(f"--baseline-w2i {baseline_w2i}: the checkpoint of a --baseline checkout, which "
+                                "is not given")
+            if not baseline_w2i.exists():
+                raise UserError(f"--baseline-w2i {baseline_w2i}: no such checkpoint")
         noise = noise_args.build()
         if baseline is not None and not noise.is_none:
             raise UserError(f"--baseline {baseline}: compares noise-free runs (the other checkout may have no noise "
@@ -350,7 +359,8 @@ def bench_eval(
         res = run(episodes=episodes, task=task, workers=workers, w2i=w2i, pointnav=pointnav, controllers=ctrls,
                   size=size,
                   vlm_latency_s=vlm_latency, progress=_progress(progress), keep=str(keep) if keep else None,
-                  baseline=str(baseline) if baseline else None, repeats=repeats, cycles=cycles,
+                  baseline=str(baseline) if baseline else None, baseline_w2i=baseline_w2i, repeats=repeats,
+                  cycles=cycles,
                   noise=None if noise.is_none else noise, perception=perception, perception_rule=perception_rule)
         if as_json:
             import json
@@ -376,7 +386,8 @@ def bench_eval(
                        f"{r['vlm_assumed_latency_s']} s/call (one episode in flight)")
             if "baseline" in r:
                 mine = r.get("episodes_per_minute_runs", [r["episodes_per_minute"]])
-                typer.echo(f"    baseline {r['baseline']}: {r['baseline_episodes_per_minute']:.1f} episodes/min "
+                bw = f" with --w2i {r['baseline_w2i']}" if baseline_w2i is not None else ""
+                typer.echo(f"    baseline {r['baseline']}{bw}: {r['baseline_episodes_per_minute']:.1f} episodes/min "
                            f"({r['baseline_cpu_ms_per_step']:.1f} CPU ms/step) -> {r['speedup']}x; runs "
                            f"{r['baseline_episodes_per_minute_runs']} vs {mine}; "
                            f"same results: {r['same_results_as_baseline']}")

@@ -15,7 +15,8 @@ from imaginenav_eval.evaluation.selection import limit_indices, select_episodes
 def bench_eval(*, episodes: int = 20, task: str = "all", workers: int = 2, w2i=None, pointnav=None,
                controllers=("learned", "geometric"),
                size: int = 128, max_steps: int = 500, vlm_latency_s: float = 2.0, progress: bool = False,
-               keep: str | None = None, baseline: str | None = None, repeats: int = 1, cycles: int = 10,
+               keep: str | None = None, baseline: str | None = None, baseline_w2i=None, repeats: int = 1,
+               cycles: int = 10,
                noise=None, perception=None, perception_rule=None) -> dict:
     """Episodes per minute of whole evaluations (worker start-up included) on ``--limit episodes`` of
     grid-val (``task``: objectnav, insinav or all), for the offline planner + oracle NVS with each controller;
@@ -30,6 +31,8 @@ def bench_eval(*, episodes: int = 20, task: str = "all", workers: int = 2, w2i=N
     code's own ``imaginenav bench eval`` (a subprocess on its PYTHONPATH), interleaved with this code's
     (baseline, this, baseline, this ... ``repeats`` times each); the row gives both medians, their ratio
     and whether the two gave the same results (success rate, steps and planning cycles per episode).
+    ``baseline_w2i``: the Where2Imagine checkpoint that code runs (None: ``w2i``; an older checkout cannot
+    read an int8 copy, so it runs the float32 run, and the results then need not be the same).
     ``cycles`` > 0: the planning cycle's milliseconds (:func:`imaginenav_eval.agent.agent_bench.cycle_figures`,
     oracle NVS, this code) are reported too. ``noise``: the simulator's
     :class:`~imaginenav_eval.sim.noise.NoiseOptions` (None: none). ``perception``: a segmenter checkpoint; the rows
@@ -46,7 +49,8 @@ def bench_eval(*, episodes: int = 20, task: str = "all", workers: int = 2, w2i=N
         runs, base_runs = [], []
         for rep in range(max(1, int(repeats))):
             if baseline:
-                base_runs.append(_baseline_row(baseline, ctrl, episodes=episodes, task=task, workers=workers, w2i=w2i,
+                base_runs.append(_baseline_row(baseline, ctrl, episodes=episodes, task=task, workers=workers,
+                                               w2i=baseline_w2i or w2i,
                                                pointnav=pointnav, size=size, perception=perception,
                                                perception_rule=perception_rule))
             runs.append(_row(eps, indices, source, ctrl, workers=workers, w2i=w2i, pointnav=pointnav, size=size,
@@ -61,6 +65,7 @@ def bench_eval(*, episodes: int = 20, task: str = "all", workers: int = 2, w2i=N
         if baseline:
             old = [r["episodes_per_minute"] for r in base_runs]
             row["baseline"] = str(baseline)
+            row["baseline_w2i"] = str(baseline_w2i or w2i) if (baseline_w2i or w2i) else None
             row["baseline_episodes_per_minute_runs"] = old
             row["baseline_episodes_per_minute"] = round(float(np.median(old)), 2)
             row["baseline_cpu_ms_per_step"] = round(float(np.median([r["cpu_ms_per_step"] for r in base_runs])), 2)
