@@ -546,8 +546,8 @@ def _camera_plan(src: NormalSource, depth: np.ndarray, rgb: np.ndarray, noise: "
     z = pool.cached(("scaled", z_sigma), np.multiply, np.float32(z_sigma))
     plus, minus = pool.cached(("saturating", 255.0 * sigma), _saturating_table, 255.0 * sigma)
     kf, k, seen, valid = src.work(shape)
-    return (shape, n, n_rgb, bounds, pos, at, len(bounds) - 1, z, len(pool) - n + 1, plus, minus,
-            len(pool) - n_rgb + 1, np.empty(n_rgb, np.uint8), kf, k, seen, valid, thr, bound, _quiet_context())
+    return (n, n_rgb, bounds, pos, at, len(bounds) - 1, z, len(pool) - n + 1, plus, minus, len(pool) - n_rgb + 1,
+            np.empty(n_rgb, np.uint8), kf, k, seen, valid, thr, bound)
 
 
 def _camera_in_place(views: dict, noise: "NoiseOptions", src: NormalSource, far) -> bool:
@@ -565,14 +565,14 @@ def _camera_in_place(views: dict, noise: "NoiseOptions", src: NormalSource, far)
         plan = src._plans[key] = _camera_plan(src, d, x, noise, far)
     if plan is False:
         return False
-    (shape, n, n_rgb, bounds, pos, at, frames, z, offsets, plus, minus, rgb_offsets, work, kf, k, seen, valid,
-     thr, bound, ctx) = plan
+    n, n_rgb, bounds, pos, at, frames, z, offsets, plus, minus, rgb_offsets, work, kf, k, seen, valid, thr, bound = plan
     u = src.rng.random(3).tolist()  # = three rng.random() calls, as NormalSource.depth_frame then saturating
     j = min(int(u[0] * frames), frames - 1)
     off = min(int(u[1] * offsets), offsets - 1)
     r = min(int(u[2] * rgb_offsets), rgb_offsets - 1)
     a, b = bounds[j], bounds[j + 1]
     args = (d, d, k, kf, seen, valid, pos[a:b], at[a:b], z[off:off + n], thr, bound)
+    ctx = _quiet_context()  # (this thread's)
     if ctx is None:
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             _redwood_arithmetic(*args)
