@@ -155,21 +155,16 @@ def _replay_draws(env, demo, ep, base_seed, t: int, pose_t, cfg: CeilingOptions,
 
 def _episode(unit):
     """Play one episode: its kept pairs (the neighbour pool), the sampled states, their replayed draws."""
-    from imaginenav_eval.sim.episodes import generate_episodes
-    from imaginenav_eval.sim.house import scene_id_for_seed
+    from imaginenav_eval.demonstrators.collect import demo_seed, house_episodes
 
     house_seed, k, episode_seed = unit
     cfg, env, demo = _W["cfg"], _W["env"], _W["demo"]
-    if house_seed not in _W["sampled"]:
-        _W["sampled"].clear()
-        house = env.load_house(scene_id_for_seed(house_seed, _W["preset"]))
-        _W["sampled"][house_seed] = generate_episodes(house, cfg.episodes_per_house, seed=episode_seed,
-                                                      task="objectnav")
-    eps = _W["sampled"][house_seed]
+    eps = house_episodes(_W["sampled"], env, house_seed, _W["preset"], cfg.episodes_per_house, episode_seed,
+                         "objectnav")
     if k >= len(eps):
         return None
     ep = eps[k]
-    base_seed = [cfg.seed, house_seed, k, 0xDE30]  # collect-demos' seed of this episode's demonstrator
+    base_seed = demo_seed(cfg.seed, house_seed, k)  # as collect-demos seeds this episode's demonstrator
     counter = _Counter()
     res = demo.run(_ReplayEnv(env, counter), ep, _ForkedRng(base_seed, None, 0, counter))
     frames = res["frames"]
@@ -327,7 +322,7 @@ def score(states: list[dict], pools: dict, cfg: CeilingOptions, model_pred: np.n
         for i in rep:
             d = np.asarray(states[i]["draws"], np.float64)
             dc = theta_class(d[:, 2])
-            loo = np.stack([_loo(d[:, 0], "median"), _loo(d[:, 1], "median"), _loo(d[:, 2], "median")], 1)
+            loo = np.stack([_loo(d[:, k], "median") for k in range(3)], 1)
             errors["mean"].append(np.abs(d - mean).mean(0))
             errors["median"].append(np.abs(d - median).mean(0))
             errors["ceiling"].append(np.abs(d - loo).mean(0))
@@ -453,16 +448,11 @@ def plot(path, card: dict, states: list, n_examples: int = 4) -> None:
     bars = [b for b in bars if b[1].get("dims")]
     x = np.arange(4)
     for j, (name, study, label, colour) in enumerate(bars):
-        vals, err = [], [[], []]
-        for dim in DIMS:
-            v = study["dims"][dim][f"gain_{name}"]
-            vals.append(100 * v["value"])
-            err[0].append(100 * (v["value"] - v["ci95"][0]))
-            err[1].append(100 * (v["ci95"][1] - v["value"]))
-        v = study["dtheta_class_accuracy"][f"{name}_over_majority_pp"]
-        vals.append(v["value"])
-        err[0].append(v["value"] - v["ci95"][0])
-        err[1].append(v["ci95"][1] - v["value"])
+        # MAE gains (fractions, shown in %) of the three dims, then the Δθ class lead (already in pp)
+        shown = [(study["dims"][dim][f"gain_{name}"], 100) for dim in DIMS]
+        shown.append((study["dtheta_class_accuracy"][f"{name}_over_majority_pp"], 1))
+        vals = [f * v["value"] for v, f in shown]
+        err = [[f * (v["value"] - v["ci95"][0]) for v, f in shown], [f * (v["ci95"][1] - v["value"]) for v, f in shown]]
         w = 0.8 / len(bars)
         ax.bar(x + (j - (len(bars) - 1) / 2) * w, vals, w * 0.95, yerr=err, color=colour, label=label, capsize=2)
     ax.axhline(0, color="k", lw=0.6)

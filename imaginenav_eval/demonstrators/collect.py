@@ -134,24 +134,34 @@ def given_units(given, workers: int) -> list[tuple]:
     return units
 
 
+def demo_seed(seed: int, house_seed: int, k: int) -> list[int]:
+    """The seed list of the demonstrator's rng for episode ``k`` sampled in a house (collect-demos')."""
+    return [seed, house_seed, k, 0xDE30]
+
+
+def house_episodes(cache: dict, env, house_seed: int, preset: str, n: int, episode_seed: int, task: str) -> list:
+    """The ``n`` episodes sampled in a house, loading it into ``env`` the first time it is asked for (``cache``
+    keeps the current house's only: a worker's units come house by house)."""
+    if house_seed not in cache:
+        from imaginenav_eval.sim.episodes import generate_episodes
+        from imaginenav_eval.sim.house import scene_id_for_seed
+
+        cache.clear()
+        house = env.load_house(scene_id_for_seed(house_seed, preset))
+        cache[house_seed] = generate_episodes(house, n, seed=episode_seed, task=task)
+    return cache[house_seed]
+
+
 def _episodes_for(unit):
     """(NavEpisode, seed list of its demonstrator rng) of each episode of a unit (None: no such
     episode)."""
-    from imaginenav_eval.sim.episodes import generate_episodes
-
     cfg = _WORKER["cfg"]
     if unit[0] == "given":
         return [(_WORKER["given"][i], [cfg.seed, i, 0xF11E]) for i in unit[1]]
     _, house_seed, ks = unit
-    cache = _WORKER["sampled"]
-    if house_seed not in cache:
-        cache.clear()
-        from imaginenav_eval.sim.house import scene_id_for_seed
-
-        house = _WORKER["env"].load_house(scene_id_for_seed(house_seed, cfg.preset))
-        cache[house_seed] = generate_episodes(house, cfg.episodes_per_house, seed=cfg.episode_seed, task=cfg.task)
-    eps = cache[house_seed]
-    return [((eps[k] if k < len(eps) else None), [cfg.seed, house_seed, k, 0xDE30]) for k in ks]
+    eps = house_episodes(_WORKER["sampled"], _WORKER["env"], house_seed, cfg.preset, cfg.episodes_per_house,
+                         cfg.episode_seed, cfg.task)
+    return [((eps[k] if k < len(eps) else None), demo_seed(cfg.seed, house_seed, k)) for k in ks]
 
 
 def _run_unit(unit) -> list:

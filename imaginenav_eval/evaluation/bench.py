@@ -38,6 +38,7 @@ def bench_eval(*, episodes: int = 20, task: str = "all", workers: int = 2, w2i=N
     :class:`~imaginenav_eval.sim.noise.NoiseOptions` (None: none). ``perception``: a segmenter checkpoint; the rows
     then run the learned perception (``--perception-preset learned``: the learned detector on ObjectNav, SIFT on
     InsINav, the planner's semantics from the segmenter) with ``perception_rule`` (``--perception-rule``)."""
+    base_w2i = baseline_w2i or w2i
     eps, source = select_episodes(split="grid-val", task=task)
     indices = limit_indices(len(eps), episodes)
     rows = []
@@ -50,7 +51,7 @@ def bench_eval(*, episodes: int = 20, task: str = "all", workers: int = 2, w2i=N
         for rep in range(max(1, int(repeats))):
             if baseline:
                 base_runs.append(_baseline_row(baseline, ctrl, episodes=episodes, task=task, workers=workers,
-                                               w2i=baseline_w2i or w2i,
+                                               w2i=base_w2i,
                                                pointnav=pointnav, size=size, perception=perception,
                                                perception_rule=perception_rule))
             runs.append(_row(eps, indices, source, ctrl, workers=workers, w2i=w2i, pointnav=pointnav, size=size,
@@ -65,7 +66,7 @@ def bench_eval(*, episodes: int = 20, task: str = "all", workers: int = 2, w2i=N
         if baseline:
             old = [r["episodes_per_minute"] for r in base_runs]
             row["baseline"] = str(baseline)
-            row["baseline_w2i"] = str(baseline_w2i or w2i) if (baseline_w2i or w2i) else None
+            row["baseline_w2i"] = str(base_w2i) if base_w2i else None
             row["baseline_episodes_per_minute_runs"] = old
             row["baseline_episodes_per_minute"] = round(float(np.median(old)), 2)
             row["baseline_cpu_ms_per_step"] = round(float(np.median([r["cpu_ms_per_step"] for r in base_runs])), 2)

@@ -362,8 +362,7 @@ class NormalSource:
             n = math.prod(shape)
             plan = False
             if self._pooled(n):
-                bounds, pos, at = self.pool.cached(("jitter", jitter_px, shape), _jitter_frames, jitter_px, shape)
-                table = self.pool.cached(("scaled", sigma), np.multiply, np.float32(sigma))
+                bounds, pos, at, table = self._depth_tables(shape, jitter_px, sigma)
                 plan = (bounds, pos, at, len(bounds) - 2, table, len(self.pool) - n, n)
             self._plans[key] = plan
         if plan is False:
@@ -375,6 +374,12 @@ class NormalSource:
         off = min(int(rand() * (last_off + 1)), last_off)
         a, b = bounds[j], bounds[j + 1]
         return pos[a:b], at[a:b], table[off:off + n]
+
+    def _depth_tables(self, shape, jitter_px: float, sigma: float):
+        """The pool's tables for redwood-like depth of frames of ``shape``: the frame-aligned jitter patterns
+        (bounds, shifted pixels, pixels they read) and the normals scaled by ``sigma``."""
+        bounds, pos, at = self.pool.cached(("jitter", jitter_px, shape), _jitter_frames, jitter_px, shape)
+        return bounds, pos, at, self.pool.cached(("scaled", sigma), np.multiply, np.float32(sigma))
 
     def work(self, shape):
         """:func:`redwood_depth`'s work arrays for frames of ``shape`` (never returned): float32 flat, the
@@ -471,9 +476,14 @@ def _redwood(d: np.ndarray, src: NormalSource, m: float, far, overwrite: bool) -
         out = np.empty(shape, np.uint32).view(np.float32)
     pos = at = z = None
     if m > 0:
-        pos, at, z = src.depth_frame(shape, REDWOOD_JITTER_PX * m, REDWOOD_DISPARITY_SIGMA * m / REDWOOD_QUANTUM)
+        pos, at, z = src.depth_frame(shape, *_redwood_sigmas(m))
     _redwood_arithmetic(d, out, k, kf, seen, valid, pos, at, z, thr, bound)
     return out
+
+
+def _redwood_sigmas(m: float) -> tuple[float, float]:
+    """The pixel jitter's σ (px) and the disparity noise's σ in 1/8 steps for a multiplier ``m``."""
+    return REDWOOD_JITTER_PX * m, REDWOOD_DISPARITY_SIGMA * m / REDWOOD_QUANTUM
 
 
 def _redwood_arithmetic(d, out, k, kf, seen, valid, pos, at, z, thr, bound) -> None:
@@ -541,9 +551,7 @@ def _camera_plan(src: NormalSource, depth: np.ndarray, rgb: np.ndarray, noise: "
     if not (m > 0 and sigma > 0 and bound is not None and src._pooled(n) and src._pooled(n_rgb)):
         return False
     pool = src.pool
-    jitter_px, z_sigma = REDWOOD_JITTER_PX * m, REDWOOD_DISPARITY_SIGMA * m / REDWOOD_QUANTUM
-    bounds, pos, at = pool.cached(("jitter", jitter_px, shape), _jitter_frames, jitter_px, shape)
-    z = pool.cached(("scaled", z_sigma), np.multiply, np.float32(z_sigma))
+    bounds, pos, at, z = src._depth_tables(shape, *_redwood_sigmas(m))
     plus, minus = pool.cached(("saturating", 255.0 * sigma), _saturating_table, 255.0 * sigma)
     kf, k, seen, valid = src.work(shape)
     return (n, n_rgb, bounds, pos, at, len(bounds) - 1, z, len(pool) - n + 1, plus, minus, len(pool) - n_rgb + 1,
